@@ -1,0 +1,516 @@
+//! The object dictionary (CiA 301 v4.2, 7.4): typed entries with access rights, PDO
+//! mappability, value limits and a device-state gate, and the SDO abort code a real device
+//! returns for every way an access can fail.
+
+use std::collections::BTreeMap;
+
+use crate::nmt::NmtState;
+use crate::pdo;
+use crate::sdo::{SdoAbortCode, SdoTarget};
+
+/// Basic data types (CiA 301 7.4.7.1, Table 44), with their data type index.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DataType {
+    /// 0x0001.
+    Boolean,
+    /// 0x0002.
+    Integer8,
+    /// 0x0003.
+    Integer16,
+    /// 0x0004.
+    Integer32,
+    /// 0x0005.
+    Unsigned8,
+    /// 0x0006.
+    Unsigned16,
+    /// 0x0007.
+    Unsigned32,
+    /// 0x0009.
+    VisibleString,
+}
+
+impl DataType {
+    /// Size in bytes, for the fixed-size types.
+    pub fn size(self) -> Option<usize> {
+        Some(match self {
+            Self::Boolean | Self::Integer8 | Self::Unsigned8 => 1,
+            Self::Integer16 | Self::Unsigned16 => 2,
+            Self::Integer32 | Self::Unsigned32 => 4,
+            Self::VisibleString => return None,
+        })
+    }
+
+    /// True for the signed integer types.
+    pub fn is_signed(self) -> bool {
+        matches!(self, Self::Integer8 | Self::Integer16 | Self::Integer32)
+    }
+
+    /// The data type's object index (0x0001 = BOOLEAN, ...).
+    pub fn code(self) -> u16 {
+        match self {
+            Self::Boolean => 0x0001,
+            Self::Integer8 => 0x0002,
+            Self::Integer16 => 0x0003,
+            Self::Integer32 => 0x0004,
+            Self::Unsigned8 => 0x0005,
+            Self::Unsigned16 => 0x0006,
+            Self::Unsigned32 => 0x0007,
+            Self::VisibleString => 0x0009,
+        }
+    }
+}
+
+/// A typed value.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Value {
+    /// BOOLEAN.
+    Boolean(bool),
+    /// INTEGER8.
+    I8(i8),
+    /// INTEGER16.
+    I16(i16),
+    /// INTEGER32.
+    I32(i32),
+    /// UNSIGNED8.
+    U8(u8),
+    /// UNSIGNED16.
+    U16(u16),
+    /// UNSIGNED32.
+    U32(u32),
+    /// VISIBLE_STRING.
+    VisibleString(String),
+}
+
+impl Value {
+    /// The value's type.
+    pub fn data_type(&self) -> DataType {
+        match self {
+            Self::Boolean(_) => DataType::Boolean,
+            Self::I8(_) => DataType::Integer8,
+            Self::I16(_) => DataType::Integer16,
+            Self::I32(_) => DataType::Integer32,
+            Self::U8(_) => DataType::Unsigned8,
+            Self::U16(_) => DataType::Unsigned16,
+            Self::U32(_) => DataType::Unsigned32,
+            Self::VisibleString(_) => DataType::VisibleString,
+        }
+    }
+
+    /// Little-endian bytes as transferred by SDO and PDO.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        match self {
+            Self::Boolean(b) => vec![u8::from(*b)],
+            Self::I8(v) => v.to_le_bytes().to_vec(),
+            Self::I16(v) => v.to_le_bytes().to_vec(),
+            Self::I32(v) => v.to_le_bytes().to_vec(),
+            Self::U8(v) => vec![*v],
+            Self::U16(v) => v.to_le_bytes().to_vec(),
+            Self::U32(v) => v.to_le_bytes().to_vec(),
+            Self::VisibleString(s) => s.as_bytes().to_vec(),
+        }
+    }
+
+    /// Decodes bytes of type `ty`, with the abort codes of CiA 301 for a wrong length.
+    pub fn from_bytes(ty: DataType, bytes: &[u8]) -> Result<Self, SdoAbortCode> {
+        if let Some(size) = ty.size() {
+            if bytes.len() > size {
+                return Err(SdoAbortCode::LengthTooHigh);
+            }
+            if bytes.len() < size {
+                return Err(SdoAbortCode::LengthTooLow);
+            }
+        }
+        let mut b4 = [0u8; 4];
+        b4[..bytes.len().min(4)].copy_from_slice(&bytes[..bytes.len().min(4)]);
+        Ok(match ty {
+            DataType::Boolean => match bytes[0] {
+                0 => Self::Boolean(false),
+                1 => Self::Boolean(true),
+                _ => return Err(SdoAbortCode::InvalidValue),
+            },
+            DataType::Integer8 => Self::I8(bytes[0] as i8),
+            DataType::Integer16 => Self::I16(i16::from_le_bytes([b4[0], b4[1]])),
+            DataType::Integer32 => Self::I32(i32::from_le_bytes(b4)),
+            DataType::Unsigned8 => Self::U8(bytes[0]),
+            DataType::Unsigned16 => Self::U16(u16::from_le_bytes([b4[0], b4[1]])),
+            DataType::Unsigned32 => Self::U32(u32::from_le_bytes(b4)),
+            DataType::VisibleString => Self::VisibleString(
+                // VISIBLE_STRING is ISO 646 printable; anything else is an invalid value.
+                std::str::from_utf8(bytes)
+                    .ok()
+                    .filter(|s| s.chars().all(|c| c.is_ascii() && !c.is_ascii_control()))
+                    .ok_or(SdoAbortCode::InvalidValue)?
+                    .to_owned(),
+            ),
+        })
+    }
+
+    /// The value as an integer (booleans as 0/1); `None` for strings.
+    pub fn as_i64(&self) -> Option<i64> {
+        Some(match self {
+            Self::Boolean(b) => i64::from(*b),
+            Self::I8(v) => (*v).into(),
+            Self::I16(v) => (*v).into(),
+            Self::I32(v) => (*v).into(),
+            Self::U8(v) => (*v).into(),
+            Self::U16(v) => (*v).into(),
+            Self::U32(v) => (*v).into(),
+            Self::VisibleString(_) => return None,
+        })
+    }
+
+    /// An integer value of type `ty` from a raw integer (truncating, as a PDO does).
+    pub fn from_i64(ty: DataType, raw: i64) -> Option<Self> {
+        Some(match ty {
+            DataType::Boolean => Self::Boolean(raw != 0),
+            DataType::Integer8 => Self::I8(raw as i8),
+            DataType::Integer16 => Self::I16(raw as i16),
+            DataType::Integer32 => Self::I32(raw as i32),
+            DataType::Unsigned8 => Self::U8(raw as u8),
+            DataType::Unsigned16 => Self::U16(raw as u16),
+            DataType::Unsigned32 => Self::U32(raw as u32),
+            DataType::VisibleString => return None,
+        })
+    }
+}
+
+/// Access rights (CiA 301 7.4.5, Table 43).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Access {
+    /// Read only; the device may change it.
+    Ro,
+    /// Write only.
+    Wo,
+    /// Read and write.
+    Rw,
+    /// Read only, never changes.
+    Const,
+}
+
+impl Access {
+    /// Readable over SDO.
+    pub fn readable(self) -> bool {
+        !matches!(self, Self::Wo)
+    }
+    /// Writable over SDO.
+    pub fn writable(self) -> bool {
+        matches!(self, Self::Wo | Self::Rw)
+    }
+}
+
+/// One sub-entry of the dictionary.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Entry {
+    /// Human-readable name (the parameter name of the profile).
+    pub name: &'static str,
+    /// Access right.
+    pub access: Access,
+    /// May be mapped into a PDO.
+    pub pdo_mappable: bool,
+    /// Inclusive lower limit of a write (integers).
+    pub min: Option<i64>,
+    /// Inclusive upper limit of a write (integers).
+    pub max: Option<i64>,
+    /// Writes are refused (0x08000022) unless the node is pre-operational.
+    pub pre_operational_only: bool,
+    /// The current value; its variant is the entry's type.
+    pub value: Value,
+}
+
+impl Entry {
+    /// A read-write entry with no limits.
+    pub fn rw(name: &'static str, value: Value) -> Self {
+        Self::new(name, Access::Rw, value)
+    }
+    /// A read-only entry.
+    pub fn ro(name: &'static str, value: Value) -> Self {
+        Self::new(name, Access::Ro, value)
+    }
+    /// A constant entry.
+    pub fn constant(name: &'static str, value: Value) -> Self {
+        Self::new(name, Access::Const, value)
+    }
+    /// A write-only entry.
+    pub fn wo(name: &'static str, value: Value) -> Self {
+        Self::new(name, Access::Wo, value)
+    }
+
+    fn new(name: &'static str, access: Access, value: Value) -> Self {
+        Self {
+            name,
+            access,
+            pdo_mappable: false,
+            min: None,
+            max: None,
+            pre_operational_only: false,
+            value,
+        }
+    }
+
+    /// Marks the entry PDO-mappable.
+    pub fn mappable(mut self) -> Self {
+        self.pdo_mappable = true;
+        self
+    }
+
+    /// Sets inclusive write limits.
+    pub fn range(mut self, min: i64, max: i64) -> Self {
+        self.min = Some(min);
+        self.max = Some(max);
+        self
+    }
+
+    /// Refuses writes outside pre-operational.
+    pub fn pre_operational_only(mut self) -> Self {
+        self.pre_operational_only = true;
+        self
+    }
+
+    /// The entry's type.
+    pub fn data_type(&self) -> DataType {
+        self.value.data_type()
+    }
+}
+
+/// The object dictionary of one device.
+///
+/// Writes through [`SdoTarget`] (or [`ObjectDictionary::write`]) are checked as a device
+/// checks them; [`ObjectDictionary::set`] is the device's own, unchecked, update path.
+#[derive(Clone, Debug, Default)]
+pub struct ObjectDictionary {
+    entries: BTreeMap<(u16, u8), Entry>,
+    nmt_state: Option<NmtState>,
+}
+
+impl ObjectDictionary {
+    /// An empty dictionary.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds or replaces an entry.
+    pub fn insert(&mut self, index: u16, sub: u8, entry: Entry) {
+        self.entries.insert((index, sub), entry);
+    }
+
+    /// The NMT state that device-state checks use (`pre_operational_only` entries).
+    pub fn set_nmt_state(&mut self, state: NmtState) {
+        self.nmt_state = Some(state);
+    }
+
+    /// An entry, if present.
+    pub fn entry(&self, index: u16, sub: u8) -> Option<&Entry> {
+        self.entries.get(&(index, sub))
+    }
+
+    /// True if any sub-index of `index` exists.
+    pub fn has_object(&self, index: u16) -> bool {
+        self.entries.range((index, 0)..=(index, u8::MAX)).next().is_some()
+    }
+
+    /// Looks an entry up with the abort code for "no object" or "no sub-index".
+    pub fn lookup(&self, index: u16, sub: u8) -> Result<&Entry, SdoAbortCode> {
+        self.entry(index, sub).ok_or(if self.has_object(index) {
+            SdoAbortCode::NoSubindex
+        } else {
+            SdoAbortCode::NoObject
+        })
+    }
+
+    /// The current value (no access check: the device's own view).
+    pub fn get(&self, index: u16, sub: u8) -> Option<&Value> {
+        self.entry(index, sub).map(|e| &e.value)
+    }
+
+    /// An integer value (no access check).
+    pub fn get_i64(&self, index: u16, sub: u8) -> Option<i64> {
+        self.get(index, sub).and_then(Value::as_i64)
+    }
+
+    /// Sets a value from the device side, bypassing access rights and limits. The type
+    /// must match the entry's; returns false (and changes nothing) otherwise.
+    pub fn set(&mut self, index: u16, sub: u8, value: Value) -> bool {
+        match self.entries.get_mut(&(index, sub)) {
+            Some(e) if e.data_type() == value.data_type() => {
+                e.value = value;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Reads as an SDO client would: the write-only check applies.
+    pub fn read(&self, index: u16, sub: u8) -> Result<&Value, SdoAbortCode> {
+        let e = self.lookup(index, sub)?;
+        if !e.access.readable() {
+            return Err(SdoAbortCode::WriteOnly);
+        }
+        Ok(&e.value)
+    }
+
+    /// Writes as an SDO client would: existence, access, length, limits, device state and
+    /// the PDO parameter rules, in that order, each with its abort code.
+    pub fn write(&mut self, index: u16, sub: u8, bytes: &[u8]) -> Result<(), SdoAbortCode> {
+        let e = self.lookup(index, sub)?;
+        if !e.access.writable() {
+            return Err(SdoAbortCode::ReadOnly);
+        }
+        let value = Value::from_bytes(e.data_type(), bytes)?;
+        if let Some(v) = value.as_i64() {
+            if e.max.is_some_and(|max| v > max) {
+                return Err(SdoAbortCode::ValueTooHigh);
+            }
+            if e.min.is_some_and(|min| v < min) {
+                return Err(SdoAbortCode::ValueTooLow);
+            }
+        }
+        if e.pre_operational_only && self.nmt_state.is_some_and(|s| s != NmtState::PreOperational)
+        {
+            return Err(SdoAbortCode::DeviceState);
+        }
+        pdo::check_parameter_write(self, index, sub, &value)?;
+        self.set(index, sub, value);
+        Ok(())
+    }
+
+    /// Checks that `index:sub` can be mapped with `bits` into an RPDO (`receive`) or TPDO.
+    pub fn check_mappable(
+        &self,
+        index: u16,
+        sub: u8,
+        bits: u8,
+        receive: bool,
+    ) -> Result<(), SdoAbortCode> {
+        let e = self.lookup(index, sub)?;
+        let direction_ok = if receive {
+            e.access.writable()
+        } else {
+            e.access.readable()
+        };
+        let size_ok = e
+            .data_type()
+            .size()
+            .is_some_and(|s| usize::from(bits) == s * 8);
+        if !e.pdo_mappable || !direction_ok || !size_ok {
+            return Err(SdoAbortCode::NotMappable);
+        }
+        Ok(())
+    }
+
+    /// Iterates over all entries in index order.
+    pub fn iter(&self) -> impl Iterator<Item = ((u16, u8), &Entry)> {
+        self.entries.iter().map(|(k, v)| (*k, v))
+    }
+}
+
+impl SdoTarget for ObjectDictionary {
+    fn sdo_upload(&mut self, index: u16, sub: u8) -> Result<Vec<u8>, SdoAbortCode> {
+        self.read(index, sub).map(Value::to_bytes)
+    }
+
+    fn sdo_download_check(
+        &mut self,
+        index: u16,
+        sub: u8,
+        size: Option<u32>,
+    ) -> Result<(), SdoAbortCode> {
+        let e = self.lookup(index, sub)?;
+        if !e.access.writable() {
+            return Err(SdoAbortCode::ReadOnly);
+        }
+        match (e.data_type().size(), size) {
+            (Some(n), Some(s)) if s as usize > n => Err(SdoAbortCode::LengthTooHigh),
+            (Some(n), Some(s)) if (s as usize) < n => Err(SdoAbortCode::LengthTooLow),
+            _ => Ok(()),
+        }
+    }
+
+    fn sdo_download(&mut self, index: u16, sub: u8, data: &[u8]) -> Result<(), SdoAbortCode> {
+        self.write(index, sub, data)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn od() -> ObjectDictionary {
+        let mut od = ObjectDictionary::new();
+        od.insert(0x1000, 0, Entry::constant("device type", Value::U32(0x0002_0192)));
+        od.insert(0x6040, 0, Entry::rw("controlword", Value::U16(0)).mappable());
+        od.insert(0x6041, 0, Entry::ro("statusword", Value::U16(0x0250)).mappable());
+        od.insert(0x6072, 0, Entry::rw("max torque", Value::U16(1000)).range(0, 3000));
+        od.insert(0x6060, 0, Entry::rw("modes of operation", Value::I8(0)).range(-1, 10));
+        od.insert(0x2000, 0, Entry::wo("password", Value::U32(0)));
+        od.insert(0x1008, 0, Entry::constant("name", Value::VisibleString("hil-can drive".into())));
+        od
+    }
+
+    #[test]
+    fn each_failure_has_its_abort_code() {
+        let mut od = od();
+        assert_eq!(od.read(0x1234, 0), Err(SdoAbortCode::NoObject));
+        assert_eq!(od.read(0x6040, 1), Err(SdoAbortCode::NoSubindex));
+        assert_eq!(od.read(0x2000, 0), Err(SdoAbortCode::WriteOnly));
+        assert_eq!(od.write(0x6041, 0, &[0, 0]), Err(SdoAbortCode::ReadOnly));
+        assert_eq!(od.write(0x1000, 0, &[0; 4]), Err(SdoAbortCode::ReadOnly));
+        assert_eq!(od.write(0x6040, 0, &[0]), Err(SdoAbortCode::LengthTooLow));
+        assert_eq!(od.write(0x6040, 0, &[0; 3]), Err(SdoAbortCode::LengthTooHigh));
+        assert_eq!(od.write(0x6072, 0, &3001u16.to_le_bytes()), Err(SdoAbortCode::ValueTooHigh));
+        assert_eq!(od.write(0x6060, 0, &[(-2i8) as u8]), Err(SdoAbortCode::ValueTooLow));
+        assert_eq!(od.check_mappable(0x6072, 0, 16, true), Err(SdoAbortCode::NotMappable));
+        assert_eq!(od.check_mappable(0x6041, 0, 16, true), Err(SdoAbortCode::NotMappable));
+        assert_eq!(od.check_mappable(0x6040, 0, 8, true), Err(SdoAbortCode::NotMappable));
+        assert_eq!(od.check_mappable(0x6041, 0, 16, false), Ok(()));
+        assert_eq!(od.write(0x6072, 0, &1500u16.to_le_bytes()), Ok(()));
+        assert_eq!(od.get(0x6072, 0), Some(&Value::U16(1500)));
+    }
+
+    #[test]
+    fn device_state_gate() {
+        let mut od = od();
+        od.insert(0x1017, 0, Entry::rw("producer heartbeat time", Value::U16(0)).pre_operational_only());
+        od.set_nmt_state(NmtState::Operational);
+        assert_eq!(od.write(0x1017, 0, &[100, 0]), Err(SdoAbortCode::DeviceState));
+        od.set_nmt_state(NmtState::PreOperational);
+        assert_eq!(od.write(0x1017, 0, &[100, 0]), Ok(()));
+    }
+
+    #[test]
+    fn device_side_set_checks_the_type() {
+        let mut od = od();
+        assert!(od.set(0x6041, 0, Value::U16(0x0237)));
+        assert!(!od.set(0x6041, 0, Value::U32(1)));
+        assert!(!od.set(0x9999, 0, Value::U16(1)));
+        assert_eq!(od.get_i64(0x6041, 0), Some(0x0237));
+    }
+
+    fn arb_value() -> impl Strategy<Value = Value> {
+        prop_oneof![
+            any::<bool>().prop_map(Value::Boolean),
+            any::<i8>().prop_map(Value::I8),
+            any::<i16>().prop_map(Value::I16),
+            any::<i32>().prop_map(Value::I32),
+            any::<u8>().prop_map(Value::U8),
+            any::<u16>().prop_map(Value::U16),
+            any::<u32>().prop_map(Value::U32),
+            "[ -~]{0,40}".prop_map(Value::VisibleString),
+        ]
+    }
+
+    proptest! {
+        #[test]
+        fn value_bytes_round_trip(v in arb_value()) {
+            prop_assert_eq!(Value::from_bytes(v.data_type(), &v.to_bytes()), Ok(v));
+        }
+
+        #[test]
+        fn arbitrary_writes_never_panic(index in prop_oneof![Just(0x6040u16), Just(0x6072), Just(0x1008), Just(0x6060), any::<u16>()],
+                                        sub in 0u8..3, bytes in proptest::collection::vec(any::<u8>(), 0..12)) {
+            let mut od = od();
+            let _ = od.write(index, sub, &bytes);
+            let _ = od.sdo_download_check(index, sub, Some(bytes.len() as u32));
+        }
+    }
+}
