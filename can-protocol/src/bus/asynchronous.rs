@@ -1,0 +1,145 @@
+//! An `async` face over any [`Bus`], for tokio code (bring-up, monitoring).
+//!
+//! A small reader thread blocks on the endpoint and forwards frames into a bounded tokio
+//! channel; writes go straight to the endpoint (they do not block). This keeps one
+//! implementation for every backend and keeps tokio's timers out of frame reception.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use tokio::sync::mpsc;
+
+use super::{Bus, BusError, CanFilter, Received};
+use crate::frame::CanFrame;
+
+/// How often the reader thread checks whether it should stop.
+const STOP_POLL: Duration = Duration::from_millis(20);
+/// Frames buffered between the reader thread and the async side.
+const CHANNEL_DEPTH: usize = 1024;
+
+/// An endpoint read with `.await`.
+pub struct AsyncBus {
+    bus: Arc<dyn Bus>,
+    rx: mpsc::Receiver<Result<Received, BusError>>,
+    stop: Arc<AtomicBool>,
+    reader: Option<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for AsyncBus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AsyncBus").field("bus", &self.bus.name()).finish()
+    }
+}
+
+impl AsyncBus {
+    /// Wraps an endpoint; its frames are read by a thread named after the bus.
+    pub fn new(bus: Box<dyn Bus>) -> Result<Self, BusError> {
+        let bus: Arc<dyn Bus> = Arc::from(bus);
+        let (tx, rx) = mpsc::channel(CHANNEL_DEPTH);
+        let stop = Arc::new(AtomicBool::new(false));
+        let (reader_bus, reader_stop) = (Arc::clone(&bus), Arc::clone(&stop));
+        let reader = std::thread::Builder::new()
+            .name(format!("{}-rx", bus.name()))
+            .spawn(move || {
+                while !reader_stop.load(Ordering::Relaxed) {
+                    match reader_bus.read_frame_deadline(Instant::now() + STOP_POLL) {
+                        Ok(Some(frame)) => {
+                            if tx.blocking_send(Ok(frame)).is_err() {
+                                return;
+                            }
+                        }
+                        Ok(None) => {}
+                        Err(e) => {
+                            let _ = tx.blocking_send(Err(e));
+                            return;
+                        }
+                    }
+                }
+            })
+            .map_err(|source| BusError::Io {
+                iface: bus.name().to_owned(),
+                op: "spawn reader thread",
+                source,
+            })?;
+        Ok(Self {
+            bus,
+            rx,
+            stop,
+            reader: Some(reader),
+        })
+    }
+
+    /// The bus name.
+    pub fn name(&self) -> &str {
+        self.bus.name()
+    }
+
+    /// The next frame. An I/O error is returned once; after it, [`BusError::Closed`].
+    pub async fn read_frame(&mut self) -> Result<Received, BusError> {
+        match self.rx.recv().await {
+            Some(r) => r,
+            None => Err(BusError::Closed {
+                iface: self.bus.name().to_owned(),
+            }),
+        }
+    }
+
+    /// The next frame, or `None` if none arrives within `timeout`.
+    pub async fn read_frame_timeout(
+        &mut self,
+        timeout: Duration,
+    ) -> Result<Option<Received>, BusError> {
+        match tokio::time::timeout(timeout, self.read_frame()).await {
+            Ok(r) => r.map(Some),
+            Err(_) => Ok(None),
+        }
+    }
+
+    /// Sends a frame.
+    pub fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
+        self.bus.write_frame(frame)
+    }
+
+    /// Replaces the acceptance filters.
+    pub fn set_filters(&self, filters: &[CanFilter]) -> Result<(), BusError> {
+        self.bus.set_filters(filters)
+    }
+
+    /// The endpoint underneath, e.g. to open a sibling.
+    pub fn bus(&self) -> &Arc<dyn Bus> {
+        &self.bus
+    }
+}
+
+impl Drop for AsyncBus {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        self.rx.close();
+        if let Some(h) = self.reader.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bus::InProcBus;
+
+    #[tokio::test]
+    async fn frames_arrive_through_the_async_face() {
+        let bus = InProcBus::new("async");
+        let tx = bus.endpoint();
+        let mut rx = AsyncBus::new(Box::new(bus.endpoint())).unwrap();
+        tx.write_frame(&CanFrame::standard(0x701, &[0x7F])).unwrap();
+        let got = rx.read_frame().await.unwrap();
+        assert_eq!(got.frame, CanFrame::standard(0x701, &[0x7F]));
+        assert_eq!(rx.read_frame_timeout(Duration::from_millis(10)).await.unwrap(), None);
+        // Writes from the async side reach the other endpoint.
+        rx.write_frame(&CanFrame::standard(0x601, &[0; 8])).unwrap();
+        let back = tx.read_frame_deadline(Instant::now() + Duration::from_secs(1)).unwrap();
+        assert_eq!(back.map(|r| r.frame.id()), Some(crate::CanId::Standard(0x601)));
+    }
+}

@@ -1,0 +1,332 @@
+//! An in-process CAN bus: any number of endpoints, SocketCAN delivery semantics, and an
+//! optional wire-time model.
+//!
+//! With a [`WireModel`], the bus carries one frame at a time: a frame written at `t` starts
+//! when the bus is free (`max(t, end of the previous frame)`), occupies it for its bit
+//! length, and is delivered to readers only when its last bit is through. So a loop over
+//! this bus can never run faster than the same traffic on a real bus of that bitrate.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, Weak};
+use std::time::Instant;
+
+use super::wire::WireModel;
+use super::{Bus, BusError, CanFilter, Received, accepts};
+use crate::frame::CanFrame;
+
+/// Frames an endpoint buffers before it drops new ones (a socket's receive buffer).
+pub const DEFAULT_RX_CAPACITY: usize = 4096;
+
+#[derive(Debug)]
+struct Queue {
+    frames: VecDeque<Received>,
+    filters: Option<Vec<CanFilter>>,
+    dropped: u64,
+    capacity: usize,
+}
+
+#[derive(Debug)]
+struct Endpoint {
+    queue: Mutex<Queue>,
+    ready: Condvar,
+}
+
+#[derive(Debug)]
+struct Medium {
+    endpoints: Vec<(u64, Weak<Endpoint>)>,
+    next_id: u64,
+    bus_free_at: Option<Instant>,
+}
+
+#[derive(Debug)]
+struct Shared {
+    name: String,
+    wire: Option<WireModel>,
+    medium: Mutex<Medium>,
+}
+
+/// Poisoning only means another thread panicked mid-operation; the queues stay consistent
+/// (every critical section is a few pushes and pops), so keep going.
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// An in-process bus. Clone it freely; [`InProcBus::endpoint`] opens an endpoint.
+#[derive(Clone, Debug)]
+pub struct InProcBus {
+    shared: Arc<Shared>,
+}
+
+impl InProcBus {
+    /// A bus that delivers instantly.
+    pub fn new(name: &str) -> Self {
+        Self::build(name, None)
+    }
+
+    /// A bus that charges each frame its time on the wire.
+    pub fn with_wire_model(name: &str, wire: WireModel) -> Self {
+        Self::build(name, Some(wire))
+    }
+
+    fn build(name: &str, wire: Option<WireModel>) -> Self {
+        Self {
+            shared: Arc::new(Shared {
+                name: name.to_owned(),
+                wire,
+                medium: Mutex::new(Medium {
+                    endpoints: Vec::new(),
+                    next_id: 0,
+                    bus_free_at: None,
+                }),
+            }),
+        }
+    }
+
+    /// The wire model, if any.
+    pub fn wire_model(&self) -> Option<WireModel> {
+        self.shared.wire
+    }
+
+    /// Opens a new endpoint with no filters (receives everything).
+    pub fn endpoint(&self) -> InProcEndpoint {
+        self.endpoint_with_capacity(DEFAULT_RX_CAPACITY)
+    }
+
+    /// Opens an endpoint whose receive queue holds `capacity` frames.
+    pub fn endpoint_with_capacity(&self, capacity: usize) -> InProcEndpoint {
+        let ep = Arc::new(Endpoint {
+            queue: Mutex::new(Queue {
+                frames: VecDeque::with_capacity(capacity.min(DEFAULT_RX_CAPACITY)),
+                filters: None,
+                dropped: 0,
+                capacity,
+            }),
+            ready: Condvar::new(),
+        });
+        let mut m = lock(&self.shared.medium);
+        let id = m.next_id;
+        m.next_id += 1;
+        m.endpoints.push((id, Arc::downgrade(&ep)));
+        InProcEndpoint {
+            bus: self.clone(),
+            id,
+            me: ep,
+        }
+    }
+}
+
+/// One endpoint of an [`InProcBus`].
+#[derive(Debug)]
+pub struct InProcEndpoint {
+    bus: InProcBus,
+    id: u64,
+    me: Arc<Endpoint>,
+}
+
+impl InProcEndpoint {
+    /// Frames dropped because this endpoint's queue was full.
+    pub fn dropped(&self) -> u64 {
+        lock(&self.me.queue).dropped
+    }
+
+    /// Frames waiting (delivered or still on the wire).
+    pub fn pending(&self) -> usize {
+        lock(&self.me.queue).frames.len()
+    }
+}
+
+impl Bus for InProcEndpoint {
+    fn name(&self) -> &str {
+        &self.bus.shared.name
+    }
+
+    fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
+        let now = Instant::now();
+        let mut m = lock(&self.bus.shared.medium);
+        let delivered_at = match self.bus.shared.wire {
+            Some(w) => {
+                let start = m.bus_free_at.map_or(now, |free| free.max(now));
+                let end = start + w.frame_time(frame);
+                m.bus_free_at = Some(end);
+                end
+            }
+            None => now,
+        };
+        let rx = Received {
+            frame: *frame,
+            timestamp: delivered_at,
+        };
+        // Deliver while holding the medium lock, so every endpoint sees frames in bus order.
+        m.endpoints.retain(|(id, weak)| {
+            let Some(ep) = weak.upgrade() else {
+                return false;
+            };
+            if *id != self.id {
+                let mut q = lock(&ep.queue);
+                if accepts(q.filters.as_deref(), frame.id()) {
+                    if q.frames.len() >= q.capacity {
+                        q.dropped += 1;
+                    } else {
+                        q.frames.push_back(rx);
+                        ep.ready.notify_all();
+                    }
+                }
+            }
+            true
+        });
+        Ok(())
+    }
+
+    fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
+        let mut q = lock(&self.me.queue);
+        loop {
+            let now = Instant::now();
+            let wake = match q.frames.front() {
+                Some(rx) if rx.timestamp <= now => return Ok(q.frames.pop_front()),
+                // Still on the wire: wait for its last bit, or the deadline if sooner.
+                Some(rx) => rx.timestamp.min(deadline),
+                None => deadline,
+            };
+            if now >= deadline && wake <= now {
+                return Ok(None);
+            }
+            let (guard, _) = self
+                .me
+                .ready
+                .wait_timeout(q, wake.saturating_duration_since(now))
+                .unwrap_or_else(|e| e.into_inner());
+            q = guard;
+        }
+    }
+
+    fn set_filters(&self, filters: &[CanFilter]) -> Result<(), BusError> {
+        lock(&self.me.queue).filters = Some(filters.to_vec());
+        Ok(())
+    }
+
+    fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+        Ok(Box::new(self.bus.endpoint()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bus::wire::{self, Stuffing};
+    use crate::frame::CanId;
+    use std::time::Duration;
+
+    fn f(id: u16, data: &[u8]) -> CanFrame {
+        CanFrame::standard(id, data)
+    }
+
+    fn soon() -> Instant {
+        Instant::now() + Duration::from_millis(200)
+    }
+
+    #[test]
+    fn every_other_endpoint_receives_never_the_sender() {
+        let bus = InProcBus::new("test");
+        let (a, b, c) = (bus.endpoint(), bus.endpoint(), bus.endpoint());
+        a.write_frame(&f(0x123, &[1])).unwrap();
+        assert_eq!(b.read_frame_deadline(soon()).unwrap().map(|r| r.frame), Some(f(0x123, &[1])));
+        assert_eq!(c.read_frame_deadline(soon()).unwrap().map(|r| r.frame), Some(f(0x123, &[1])));
+        assert_eq!(a.read_frame_deadline(Instant::now()).unwrap(), None);
+    }
+
+    #[test]
+    fn filters_select_by_id_and_format() {
+        let bus = InProcBus::new("test");
+        let (tx, rx) = (bus.endpoint(), bus.endpoint());
+        rx.set_filters(&[CanFilter::standard(0x181), CanFilter::standard_masked(0x700, 0x780)]).unwrap();
+        for id in [0x181, 0x182, 0x702, 0x77F, 0x080] {
+            tx.write_frame(&f(id, &[])).unwrap();
+        }
+        tx.write_frame(&CanFrame::new(CanId::Extended(0x181), &[]).unwrap()).unwrap();
+        let mut got = Vec::new();
+        while let Some(r) = rx.read_frame_deadline(Instant::now()).unwrap() {
+            got.push(r.frame.id());
+        }
+        assert_eq!(got, [CanId::Standard(0x181), CanId::Standard(0x702), CanId::Standard(0x77F)]);
+        rx.set_filters(&[]).unwrap();
+        tx.write_frame(&f(0x181, &[])).unwrap();
+        assert_eq!(rx.read_frame_deadline(Instant::now()).unwrap(), None);
+    }
+
+    #[test]
+    fn full_queue_drops_and_counts() {
+        let bus = InProcBus::new("test");
+        let tx = bus.endpoint();
+        let rx = bus.endpoint_with_capacity(2);
+        for i in 0..5 {
+            tx.write_frame(&f(0x100, &[i])).unwrap();
+        }
+        assert_eq!((rx.pending(), rx.dropped()), (2, 3));
+    }
+
+    #[test]
+    fn wire_model_charges_the_frame_length_and_serialises_frames() {
+        // 1 Mbit/s worst-case stuffing: an 8-byte frame is 135 us, an empty one 55 us.
+        let wire = WireModel { bitrate: 1_000_000, stuffing: Stuffing::WorstCase };
+        let bus = InProcBus::with_wire_model("wire", wire);
+        let (tx, rx) = (bus.endpoint(), bus.endpoint());
+        let before = Instant::now();
+        tx.write_frame(&f(0x181, &[0; 8])).unwrap();
+        tx.write_frame(&f(0x080, &[])).unwrap();
+        let after = Instant::now();
+        let first = rx.read_frame_deadline(soon()).unwrap().unwrap();
+        let second = rx.read_frame_deadline(soon()).unwrap().unwrap();
+        // Delivery is at the end of the frame: 135 us after the write started the bus.
+        assert!(first.timestamp >= before + Duration::from_micros(135));
+        assert!(first.timestamp <= after + Duration::from_micros(135));
+        // The second frame waits for the first: exactly 55 us after it.
+        assert_eq!(second.timestamp - first.timestamp, Duration::from_micros(55));
+        // And a reader cannot see a frame before its last bit is through.
+        assert!(Instant::now() >= second.timestamp);
+    }
+
+    #[test]
+    fn exact_model_is_within_design_bounds_on_the_bus() {
+        let bus = InProcBus::with_wire_model("wire", WireModel::one_megabit());
+        let (tx, rx) = (bus.endpoint(), bus.endpoint());
+        tx.write_frame(&f(0x7FF, &[0; 8])).unwrap();
+        tx.write_frame(&f(0x181, &[0xFF; 8])).unwrap();
+        let a = rx.read_frame_deadline(soon()).unwrap().unwrap();
+        let b = rx.read_frame_deadline(soon()).unwrap().unwrap();
+        let us = (b.timestamp - a.timestamp).as_micros() as u32;
+        assert_eq!(us, wire::exact_bits(&f(0x181, &[0xFF; 8])));
+        assert!((111..=135).contains(&us), "{us}");
+    }
+
+    #[test]
+    fn deadline_in_the_past_polls() {
+        let bus = InProcBus::new("test");
+        let rx = bus.endpoint();
+        let t = Instant::now();
+        assert_eq!(rx.read_frame_deadline(t - Duration::from_millis(1)).unwrap(), None);
+    }
+
+    #[test]
+    fn blocked_reader_wakes_on_write_from_another_thread() {
+        let bus = InProcBus::new("test");
+        let rx = bus.endpoint();
+        let tx = bus.endpoint();
+        let h = std::thread::spawn(move || rx.read_frame_deadline(Instant::now() + Duration::from_secs(10)));
+        // The reader may or may not be waiting yet; either way it must get the frame.
+        tx.write_frame(&f(0x123, &[9])).unwrap();
+        let got = h.join().unwrap().unwrap().unwrap();
+        assert_eq!(got.frame, f(0x123, &[9]));
+    }
+
+    #[test]
+    fn dropped_endpoints_are_forgotten() {
+        let bus = InProcBus::new("test");
+        let tx = bus.endpoint();
+        drop(bus.endpoint());
+        tx.write_frame(&f(1, &[])).unwrap();
+        assert_eq!(lock(&bus.shared.medium).endpoints.len(), 1);
+        let sib = tx.open_sibling().unwrap();
+        tx.write_frame(&f(2, &[])).unwrap();
+        assert_eq!(sib.read_frame_deadline(soon()).unwrap().map(|r| r.frame), Some(f(2, &[])));
+    }
+}

@@ -1,0 +1,116 @@
+//! The SocketCAN backend: a raw CAN socket on a Linux interface (`vcan0`, `can0`).
+
+use std::io;
+use std::time::Instant;
+
+use socketcan::{CanSocket, Socket, SocketOptions};
+
+use super::{Bus, BusError, CanFilter, Received};
+use crate::frame::CanFrame;
+
+/// `CAN_EFF_FLAG` of `linux/can.h`: set in a filter's id and mask to match 29-bit frames.
+const CAN_EFF_FLAG: u32 = 0x8000_0000;
+
+/// A raw CAN socket bound to one interface.
+#[derive(Debug)]
+pub struct SocketCanBus {
+    iface: String,
+    socket: CanSocket,
+}
+
+impl SocketCanBus {
+    /// Opens a raw socket on `iface`. A missing interface is an [`BusError::Open`] naming it.
+    pub fn open(iface: &str) -> Result<Self, BusError> {
+        let socket = CanSocket::open(iface).map_err(|source| BusError::Open {
+            iface: iface.to_owned(),
+            source,
+        })?;
+        Ok(Self {
+            iface: iface.to_owned(),
+            socket,
+        })
+    }
+
+    fn io(&self, op: &'static str, source: io::Error) -> BusError {
+        BusError::Io {
+            iface: self.iface.clone(),
+            op,
+            source,
+        }
+    }
+}
+
+impl Bus for SocketCanBus {
+    fn name(&self) -> &str {
+        &self.iface
+    }
+
+    fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
+        let sc = socketcan::CanFrame::from(frame);
+        loop {
+            match self.socket.write_frame(&sc) {
+                Ok(()) => return Ok(()),
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(self.io("write", e)),
+            }
+        }
+    }
+
+    fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
+        loop {
+            let timeout = deadline.saturating_duration_since(Instant::now());
+            match self.socket.read_frame_timeout(timeout) {
+                Ok(frame) => {
+                    let timestamp = Instant::now();
+                    match CanFrame::try_from(&frame) {
+                        Ok(frame) => return Ok(Some(Received { frame, timestamp })),
+                        // Error frames only arrive if an error mask is set; skip them.
+                        Err(_) => continue,
+                    }
+                }
+                Err(e) if matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock) => {
+                    return Ok(None);
+                }
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(self.io("read", e)),
+            }
+        }
+    }
+
+    fn set_filters(&self, filters: &[CanFilter]) -> Result<(), BusError> {
+        let raw: Vec<socketcan::CanFilter> = filters
+            .iter()
+            .map(|f| {
+                let (id, mask) = if f.extended {
+                    (f.id | CAN_EFF_FLAG, f.mask | CAN_EFF_FLAG)
+                } else {
+                    (f.id, f.mask | CAN_EFF_FLAG)
+                };
+                socketcan::CanFilter::new(id, mask)
+            })
+            .collect();
+        let result = if raw.is_empty() {
+            self.socket.set_filter_drop_all()
+        } else {
+            self.socket.set_filters(&raw)
+        };
+        result.map_err(|e| self.io("set filters", e))
+    }
+
+    fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+        Ok(Box::new(Self::open(&self.iface)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missing_interface_is_named_in_the_error() {
+        let err = SocketCanBus::open("nosuchcan7").expect_err("no such interface");
+        let text = err.to_string();
+        assert!(text.contains("nosuchcan7"), "{text}");
+        assert!(matches!(err, BusError::Open { .. }));
+    }
+}

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The project's test command: every test, the vcan0 suite included.
+#
+#   tests/run.sh            unit, property, doc and in-process tests, then the vcan0 suite
+#   tests/run.sh --vcan     only the vcan0 suite
+#
+# The vcan0 suite runs natively where a vcan interface exists or can be created, and
+# otherwise inside a throwaway QEMU VM (tests/vm/vcan-suite.sh). If it cannot run at all,
+# this command fails and says what to install: it never skips it.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+only_vcan=false
+case "${1:-}" in
+  "") ;;
+  --vcan) only_vcan=true ;;
+  *) echo "tests/run.sh: unknown argument '$1' (only --vcan is accepted)" >&2; exit 2 ;;
+esac
+
+if ! $only_vcan; then
+  echo "== cargo test --workspace"
+  cargo test --workspace
+fi
+
+echo "== building the vcan0 suite and the binaries it starts"
+cargo build --workspace --bins
+suite=$(cargo test -p hil-tests --test vcan --no-run --message-format=json \
+  | python3 -c 'import json, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "vcan":
+        print(m["executable"])')
+[ -n "$suite" ] || { echo "tests/run.sh: could not find the vcan suite binary" >&2; exit 1; }
+
+echo "== vcan0 suite"
+tests/vm/vcan-suite.sh -- "$suite" --ignored --test-threads=1 --color never
