@@ -25,11 +25,7 @@ fi
 echo "== building the vcan0 suite and the binaries it starts"
 cargo build --workspace --bins
 suite=$(cargo test -p hil-tests --test vcan --no-run --message-format=json \
-  | python3 -c 'import json, sys
-for line in sys.stdin:
-    m = json.loads(line)
-    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "vcan":
-        print(m["executable"])')
+  | grep -o '"executable":"[^"]*/vcan-[0-9a-f]*"' | sed 's/^"executable":"//; s/"$//' | tail -n 1)
 [ -n "$suite" ] || { echo "tests/run.sh: could not find the vcan suite binary" >&2; exit 1; }
 
 echo "== vcan0 suite"

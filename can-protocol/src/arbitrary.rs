@@ -15,13 +15,16 @@ pub(crate) fn frame() -> impl Strategy<Value = CanFrame> {
             Just(0x201), Just(0x581), Just(0x601), Just(0x701),
         ].prop_map(CanId::Standard),
     ];
-    (id, any::<bool>(), proptest::collection::vec(any::<u8>(), 0..=8)).prop_map(
-        |(id, rtr, data)| {
+    (
+        id,
+        any::<bool>(),
+        proptest::collection::vec(any::<u8>(), 0..=8),
+    )
+        .prop_map(|(id, rtr, data)| {
             if rtr {
                 CanFrame::remote(id, data.len() as u8).expect("dlc <= 8")
             } else {
                 CanFrame::new(id, &data).expect("<= 8 bytes")
             }
-        },
-    )
+        })
 }

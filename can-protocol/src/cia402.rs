@@ -458,24 +458,29 @@ impl Mode {
 
     /// Bit of this mode in 0x6502 supported drive modes (CiA 402-2 Table 60).
     pub fn supported_bit(self) -> Option<u32> {
-        Some(1 << match self {
-            Self::ProfilePosition => 0,
-            Self::Velocity => 1,
-            Self::ProfileVelocity => 2,
-            Self::ProfileTorque => 3,
-            Self::Homing => 5,
-            Self::InterpolatedPosition => 6,
-            Self::CyclicSyncPosition => 7,
-            Self::CyclicSyncVelocity => 8,
-            Self::CyclicSyncTorque => 9,
-            Self::NoMode | Self::Manufacturer(_) => return None,
-        })
+        Some(
+            1 << match self {
+                Self::ProfilePosition => 0,
+                Self::Velocity => 1,
+                Self::ProfileVelocity => 2,
+                Self::ProfileTorque => 3,
+                Self::Homing => 5,
+                Self::InterpolatedPosition => 6,
+                Self::CyclicSyncPosition => 7,
+                Self::CyclicSyncVelocity => 8,
+                Self::CyclicSyncTorque => 9,
+                Self::NoMode | Self::Manufacturer(_) => return None,
+            },
+        )
     }
 }
 
 /// 0x6502 supported drive modes from a list of modes.
 pub fn supported_modes(modes: &[Mode]) -> u32 {
-    modes.iter().filter_map(|m| m.supported_bit()).fold(0, |a, b| a | b)
+    modes
+        .iter()
+        .filter_map(|m| m.supported_bit())
+        .fold(0, |a, b| a | b)
 }
 
 /// True if the 0x6502 value says `mode` is supported.
@@ -502,14 +507,26 @@ mod tests {
         // Typical words from drive manuals: 0x0250 switch on disabled (+remote),
         // 0x0231 ready, 0x0233 switched on, 0x0637 operation enabled + target reached,
         // 0x0217 quick stop active, 0x021F fault reaction, 0x0218 fault.
-        assert_eq!(State::from_statusword(0x0250), Some(State::SwitchOnDisabled));
+        assert_eq!(
+            State::from_statusword(0x0250),
+            Some(State::SwitchOnDisabled)
+        );
         assert_eq!(State::from_statusword(0x0231), Some(State::ReadyToSwitchOn));
         assert_eq!(State::from_statusword(0x0233), Some(State::SwitchedOn));
-        assert_eq!(State::from_statusword(0x0637), Some(State::OperationEnabled));
+        assert_eq!(
+            State::from_statusword(0x0637),
+            Some(State::OperationEnabled)
+        );
         assert_eq!(State::from_statusword(0x0217), Some(State::QuickStopActive));
-        assert_eq!(State::from_statusword(0x021F), Some(State::FaultReactionActive));
+        assert_eq!(
+            State::from_statusword(0x021F),
+            Some(State::FaultReactionActive)
+        );
         assert_eq!(State::from_statusword(0x0218), Some(State::Fault));
-        assert_eq!(State::from_statusword(0x0000), Some(State::NotReadyToSwitchOn));
+        assert_eq!(
+            State::from_statusword(0x0000),
+            Some(State::NotReadyToSwitchOn)
+        );
         assert_eq!(State::from_statusword(0x0001), None);
         for s in State::ALL {
             assert_eq!(State::from_statusword(s.statusword_bits()), Some(s), "{s}");
@@ -521,16 +538,29 @@ mod tests {
         assert_eq!(Command::decode(0x0006, 0), Some(Command::Shutdown));
         assert_eq!(Command::decode(0x000E, 0), Some(Command::Shutdown));
         assert_eq!(Command::decode(0x0007, 0), Some(Command::SwitchOn));
-        assert_eq!(Command::decode(0x000F, 0), Some(Command::SwitchOnEnableOperation));
+        assert_eq!(
+            Command::decode(0x000F, 0),
+            Some(Command::SwitchOnEnableOperation)
+        );
         assert_eq!(Command::decode(0x0000, 0), Some(Command::DisableVoltage));
         assert_eq!(Command::decode(0x0005, 0), Some(Command::DisableVoltage));
         assert_eq!(Command::decode(0x0002, 0), Some(Command::QuickStop));
         assert_eq!(Command::decode(0x000B, 0), Some(Command::QuickStop));
         assert_eq!(Command::decode(0x0080, 0x0000), Some(Command::FaultReset));
         // No edge: bit 7 held is not another reset; the low bits decide.
-        assert_eq!(Command::decode(0x0080, 0x0080), Some(Command::DisableVoltage));
+        assert_eq!(
+            Command::decode(0x0080, 0x0080),
+            Some(Command::DisableVoltage)
+        );
         assert_eq!(Command::decode(0x0004, 0), Some(Command::DisableVoltage));
-        for c in [Command::Shutdown, Command::SwitchOn, Command::SwitchOnEnableOperation, Command::DisableVoltage, Command::QuickStop, Command::FaultReset] {
+        for c in [
+            Command::Shutdown,
+            Command::SwitchOn,
+            Command::SwitchOnEnableOperation,
+            Command::DisableVoltage,
+            Command::QuickStop,
+            Command::FaultReset,
+        ] {
             assert_eq!(Command::decode(c.controlword(), 0), Some(c));
         }
     }
@@ -565,26 +595,80 @@ mod tests {
         let n = |t: Option<Transition>| t.map(|t| (t.number, t.to));
         let mut m = PowerStateMachine::new();
         assert_eq!(n(m.initialised()), Some((1, SwitchOnDisabled)));
-        assert_eq!(n(at(SwitchOnDisabled).on_controlword(0x06)), Some((2, ReadyToSwitchOn)));
-        assert_eq!(n(at(ReadyToSwitchOn).on_controlword(0x07)), Some((3, SwitchedOn)));
-        assert_eq!(n(at(SwitchedOn).on_controlword(0x0F)), Some((4, OperationEnabled)));
-        assert_eq!(n(at(ReadyToSwitchOn).on_controlword(0x0F)), Some((4, OperationEnabled)));
-        assert_eq!(n(at(OperationEnabled).on_controlword(0x07)), Some((5, SwitchedOn)));
-        assert_eq!(n(at(SwitchedOn).on_controlword(0x06)), Some((6, ReadyToSwitchOn)));
-        assert_eq!(n(at(ReadyToSwitchOn).on_controlword(0x00)), Some((7, SwitchOnDisabled)));
-        assert_eq!(n(at(ReadyToSwitchOn).on_controlword(0x02)), Some((7, SwitchOnDisabled)));
-        assert_eq!(n(at(OperationEnabled).on_controlword(0x06)), Some((8, ReadyToSwitchOn)));
-        assert_eq!(n(at(OperationEnabled).on_controlword(0x00)), Some((9, SwitchOnDisabled)));
-        assert_eq!(n(at(SwitchedOn).on_controlword(0x00)), Some((10, SwitchOnDisabled)));
-        assert_eq!(n(at(SwitchedOn).on_controlword(0x02)), Some((10, SwitchOnDisabled)));
-        assert_eq!(n(at(OperationEnabled).on_controlword(0x02)), Some((11, QuickStopActive)));
-        assert_eq!(n(at(QuickStopActive).motion_stopped()), Some((12, SwitchOnDisabled)));
-        assert_eq!(n(at(QuickStopActive).on_controlword(0x00)), Some((12, SwitchOnDisabled)));
-        for s in [SwitchOnDisabled, ReadyToSwitchOn, SwitchedOn, OperationEnabled, QuickStopActive] {
+        assert_eq!(
+            n(at(SwitchOnDisabled).on_controlword(0x06)),
+            Some((2, ReadyToSwitchOn))
+        );
+        assert_eq!(
+            n(at(ReadyToSwitchOn).on_controlword(0x07)),
+            Some((3, SwitchedOn))
+        );
+        assert_eq!(
+            n(at(SwitchedOn).on_controlword(0x0F)),
+            Some((4, OperationEnabled))
+        );
+        assert_eq!(
+            n(at(ReadyToSwitchOn).on_controlword(0x0F)),
+            Some((4, OperationEnabled))
+        );
+        assert_eq!(
+            n(at(OperationEnabled).on_controlword(0x07)),
+            Some((5, SwitchedOn))
+        );
+        assert_eq!(
+            n(at(SwitchedOn).on_controlword(0x06)),
+            Some((6, ReadyToSwitchOn))
+        );
+        assert_eq!(
+            n(at(ReadyToSwitchOn).on_controlword(0x00)),
+            Some((7, SwitchOnDisabled))
+        );
+        assert_eq!(
+            n(at(ReadyToSwitchOn).on_controlword(0x02)),
+            Some((7, SwitchOnDisabled))
+        );
+        assert_eq!(
+            n(at(OperationEnabled).on_controlword(0x06)),
+            Some((8, ReadyToSwitchOn))
+        );
+        assert_eq!(
+            n(at(OperationEnabled).on_controlword(0x00)),
+            Some((9, SwitchOnDisabled))
+        );
+        assert_eq!(
+            n(at(SwitchedOn).on_controlword(0x00)),
+            Some((10, SwitchOnDisabled))
+        );
+        assert_eq!(
+            n(at(SwitchedOn).on_controlword(0x02)),
+            Some((10, SwitchOnDisabled))
+        );
+        assert_eq!(
+            n(at(OperationEnabled).on_controlword(0x02)),
+            Some((11, QuickStopActive))
+        );
+        assert_eq!(
+            n(at(QuickStopActive).motion_stopped()),
+            Some((12, SwitchOnDisabled))
+        );
+        assert_eq!(
+            n(at(QuickStopActive).on_controlword(0x00)),
+            Some((12, SwitchOnDisabled))
+        );
+        for s in [
+            SwitchOnDisabled,
+            ReadyToSwitchOn,
+            SwitchedOn,
+            OperationEnabled,
+            QuickStopActive,
+        ] {
             assert_eq!(n(at(s).fault()), Some((13, FaultReactionActive)), "{s}");
         }
         assert_eq!(at(Fault).fault(), None);
-        assert_eq!(n(at(FaultReactionActive).motion_stopped()), Some((14, Fault)));
+        assert_eq!(
+            n(at(FaultReactionActive).motion_stopped()),
+            Some((14, Fault))
+        );
         let mut f = at(Fault);
         assert_eq!(n(f.on_controlword(0x80)), Some((15, SwitchOnDisabled)));
         let mut q = at(OperationEnabled);
@@ -611,13 +695,26 @@ mod tests {
     #[test]
     fn master_helper_reaches_every_target_from_every_state() {
         for start in State::ALL {
-            for target in [Target::SwitchOnDisabled, Target::ReadyToSwitchOn, Target::SwitchedOn, Target::OperationEnabled] {
-                let mut m = if start == State::NotReadyToSwitchOn { let mut m = PowerStateMachine::new(); m.initialised(); m } else { at(start) };
+            for target in [
+                Target::SwitchOnDisabled,
+                Target::ReadyToSwitchOn,
+                Target::SwitchedOn,
+                Target::OperationEnabled,
+            ] {
+                let mut m = if start == State::NotReadyToSwitchOn {
+                    let mut m = PowerStateMachine::new();
+                    m.initialised();
+                    m
+                } else {
+                    at(start)
+                };
                 if m.state() == State::FaultReactionActive {
                     m.motion_stopped();
                 }
                 for _ in 0..8 {
-                    let Some(cmd) = next_command(m.state(), target) else { break };
+                    let Some(cmd) = next_command(m.state(), target) else {
+                        break;
+                    };
                     if cmd == Command::FaultReset {
                         m.on_controlword(0);
                     }
@@ -637,7 +734,11 @@ mod tests {
         assert_eq!(Mode::from_code(5), None);
         assert_eq!(Mode::from_code(-3), Some(Mode::Manufacturer(-3)));
         // CSP + CSV + CST = bits 7, 8, 9 = 0x0380.
-        let s = supported_modes(&[Mode::CyclicSyncPosition, Mode::CyclicSyncVelocity, Mode::CyclicSyncTorque]);
+        let s = supported_modes(&[
+            Mode::CyclicSyncPosition,
+            Mode::CyclicSyncVelocity,
+            Mode::CyclicSyncTorque,
+        ]);
         assert_eq!(s, 0x0380);
         assert!(supports(s, Mode::CyclicSyncTorque));
         assert!(!supports(s, Mode::ProfilePosition));

@@ -206,7 +206,10 @@ mod tests {
         let e = Emcy::decode(&f).unwrap();
         assert_eq!(e.node.get(), 2);
         assert_eq!(e.error_code, code::HEARTBEAT);
-        assert_eq!(e.error_register, register::GENERIC | register::COMMUNICATION);
+        assert_eq!(
+            e.error_register,
+            register::GENERIC | register::COMMUNICATION
+        );
         assert_eq!(e.family(), ErrorFamily::Monitoring);
         assert_eq!(e.encode(), f);
         assert!(matches!(

@@ -268,10 +268,23 @@ mod tests {
     fn heartbeat_bytes() {
         // CiA 301 Table 51: pre-operational is 0x7F, boot-up 0x00.
         let hb = Heartbeat::decode(&parse_frame("702#7F").unwrap()).unwrap();
-        assert_eq!(hb, Heartbeat { node: node(2), state: NmtState::PreOperational });
-        assert_eq!(Heartbeat::boot_up(node(2)).encode(), parse_frame("702#00").unwrap());
         assert_eq!(
-            Heartbeat { node: node(0x7F), state: NmtState::Operational }.encode(),
+            hb,
+            Heartbeat {
+                node: node(2),
+                state: NmtState::PreOperational
+            }
+        );
+        assert_eq!(
+            Heartbeat::boot_up(node(2)).encode(),
+            parse_frame("702#00").unwrap()
+        );
+        assert_eq!(
+            Heartbeat {
+                node: node(0x7F),
+                state: NmtState::Operational
+            }
+            .encode(),
             parse_frame("77F#05").unwrap()
         );
         assert!(matches!(
@@ -308,7 +321,13 @@ mod tests {
     fn consumer_entry_encoding() {
         // 0x1016 sub1 = 0x000101F4: node 1, 500 ms (CiA 301 7.5.2.19, Figure 77 layout).
         let e = ConsumerEntry::from_u32(0x0001_01F4).unwrap();
-        assert_eq!(e, ConsumerEntry { node: node(1), timeout: ms(500) });
+        assert_eq!(
+            e,
+            ConsumerEntry {
+                node: node(1),
+                timeout: ms(500)
+            }
+        );
         assert_eq!(e.to_u32(), 0x0001_01F4);
         assert_eq!(ConsumerEntry::from_u32(0x0001_0000), None);
         assert_eq!(ConsumerEntry::from_u32(0x0000_01F4), None);
@@ -318,20 +337,33 @@ mod tests {
     fn consumer_times_out_once_and_rearms() {
         let t0 = Instant::now();
         let mut c = HeartbeatConsumer::new();
-        c.watch(ConsumerEntry { node: node(1), timeout: ms(50) });
+        c.watch(ConsumerEntry {
+            node: node(1),
+            timeout: ms(50),
+        });
         // Not armed before the first heartbeat.
         assert_eq!(c.poll(t0 + ms(500)), None);
-        let hb = Heartbeat { node: node(1), state: NmtState::Operational }.encode();
+        let hb = Heartbeat {
+            node: node(1),
+            state: NmtState::Operational,
+        }
+        .encode();
         assert_eq!(
             c.on_frame(&hb, t0),
-            Some(HeartbeatEvent::StateChanged { node: node(1), state: NmtState::Operational })
+            Some(HeartbeatEvent::StateChanged {
+                node: node(1),
+                state: NmtState::Operational
+            })
         );
         assert_eq!(c.on_frame(&hb, t0 + ms(40)), None);
         assert_eq!(c.next_deadline(), Some(t0 + ms(90)));
         assert_eq!(c.poll(t0 + ms(90)), None);
         assert_eq!(c.poll(t0 + ms(91)), Some(HeartbeatEvent::Timeout(node(1))));
         assert_eq!(c.poll(t0 + ms(200)), None);
-        assert_eq!(c.on_frame(&Heartbeat::boot_up(node(1)).encode(), t0 + ms(300)), Some(HeartbeatEvent::BootUp(node(1))));
+        assert_eq!(
+            c.on_frame(&Heartbeat::boot_up(node(1)).encode(), t0 + ms(300)),
+            Some(HeartbeatEvent::BootUp(node(1)))
+        );
         assert_eq!(c.poll(t0 + ms(351)), Some(HeartbeatEvent::Timeout(node(1))));
         // Other nodes are not watched.
         assert_eq!(c.on_frame(&Heartbeat::boot_up(node(9)).encode(), t0), None);

@@ -221,14 +221,21 @@ mod tests {
     fn nmt_frames_on_literal_bytes() {
         // CiA 301 7.2.8.3.1: "Start remote node" to node 2 is 000#0102; 000#8200 resets
         // communication of all nodes.
-        let start = NmtMessage { command: NmtCommand::Start, target: Some(node(2)) };
+        let start = NmtMessage {
+            command: NmtCommand::Start,
+            target: Some(node(2)),
+        };
         assert_eq!(start.encode(), parse_frame("000#0102").unwrap());
         let reset_all = NmtMessage::decode(&parse_frame("000#8200").unwrap()).unwrap();
         assert_eq!(reset_all.command, NmtCommand::ResetCommunication);
         assert!(reset_all.addresses(node(9)));
         assert!(matches!(
             NmtMessage::decode(&parse_frame("000#0302").unwrap()),
-            Err(DecodeError::BadValue { field: "command specifier", value: 3, .. })
+            Err(DecodeError::BadValue {
+                field: "command specifier",
+                value: 3,
+                ..
+            })
         ));
         assert!(matches!(
             NmtMessage::decode(&parse_frame("000#01").unwrap()),
@@ -236,7 +243,11 @@ mod tests {
         ));
         assert!(matches!(
             NmtMessage::decode(&parse_frame("000#0180").unwrap()),
-            Err(DecodeError::BadValue { field: "node id", value: 0x80, .. })
+            Err(DecodeError::BadValue {
+                field: "node id",
+                value: 0x80,
+                ..
+            })
         ));
     }
 
@@ -249,22 +260,37 @@ mod tests {
         assert_eq!(s.state(), NmtState::PreOperational);
         assert_eq!(
             s.on_frame(&parse_frame("000#0105").unwrap()),
-            Some(NmtAction::StateChanged { from: NmtState::PreOperational, to: NmtState::Operational })
+            Some(NmtAction::StateChanged {
+                from: NmtState::PreOperational,
+                to: NmtState::Operational
+            })
         );
         // Addressed to another node: ignored.
         assert_eq!(s.on_frame(&parse_frame("000#0206").unwrap()), None);
         assert_eq!(
             s.on_frame(&parse_frame("000#0200").unwrap()),
-            Some(NmtAction::StateChanged { from: NmtState::Operational, to: NmtState::Stopped })
+            Some(NmtAction::StateChanged {
+                from: NmtState::Operational,
+                to: NmtState::Stopped
+            })
         );
         assert_eq!(
             s.on_frame(&parse_frame("000#8005").unwrap()),
-            Some(NmtAction::StateChanged { from: NmtState::Stopped, to: NmtState::PreOperational })
+            Some(NmtAction::StateChanged {
+                from: NmtState::Stopped,
+                to: NmtState::PreOperational
+            })
         );
-        assert_eq!(s.on_frame(&parse_frame("000#8205").unwrap()), Some(NmtAction::ResetCommunication));
+        assert_eq!(
+            s.on_frame(&parse_frame("000#8205").unwrap()),
+            Some(NmtAction::ResetCommunication)
+        );
         assert_eq!(s.state(), NmtState::Initialising);
         s.boot();
-        assert_eq!(s.on_frame(&parse_frame("000#8100").unwrap()), Some(NmtAction::ResetNode));
+        assert_eq!(
+            s.on_frame(&parse_frame("000#8100").unwrap()),
+            Some(NmtAction::ResetNode)
+        );
         assert_eq!(s.state(), NmtState::Initialising);
     }
 

@@ -305,7 +305,10 @@ impl ObjectDictionary {
 
     /// True if any sub-index of `index` exists.
     pub fn has_object(&self, index: u16) -> bool {
-        self.entries.range((index, 0)..=(index, u8::MAX)).next().is_some()
+        self.entries
+            .range((index, 0)..=(index, u8::MAX))
+            .next()
+            .is_some()
     }
 
     /// Looks an entry up with the abort code for "no object" or "no sub-index".
@@ -364,7 +367,10 @@ impl ObjectDictionary {
                 return Err(SdoAbortCode::ValueTooLow);
             }
         }
-        if e.pre_operational_only && self.nmt_state.is_some_and(|s| s != NmtState::PreOperational)
+        if e.pre_operational_only
+            && self
+                .nmt_state
+                .is_some_and(|s| s != NmtState::PreOperational)
         {
             return Err(SdoAbortCode::DeviceState);
         }
@@ -437,13 +443,37 @@ mod tests {
 
     fn od() -> ObjectDictionary {
         let mut od = ObjectDictionary::new();
-        od.insert(0x1000, 0, Entry::constant("device type", Value::U32(0x0002_0192)));
-        od.insert(0x6040, 0, Entry::rw("controlword", Value::U16(0)).mappable());
-        od.insert(0x6041, 0, Entry::ro("statusword", Value::U16(0x0250)).mappable());
-        od.insert(0x6072, 0, Entry::rw("max torque", Value::U16(1000)).range(0, 3000));
-        od.insert(0x6060, 0, Entry::rw("modes of operation", Value::I8(0)).range(-1, 10));
+        od.insert(
+            0x1000,
+            0,
+            Entry::constant("device type", Value::U32(0x0002_0192)),
+        );
+        od.insert(
+            0x6040,
+            0,
+            Entry::rw("controlword", Value::U16(0)).mappable(),
+        );
+        od.insert(
+            0x6041,
+            0,
+            Entry::ro("statusword", Value::U16(0x0250)).mappable(),
+        );
+        od.insert(
+            0x6072,
+            0,
+            Entry::rw("max torque", Value::U16(1000)).range(0, 3000),
+        );
+        od.insert(
+            0x6060,
+            0,
+            Entry::rw("modes of operation", Value::I8(0)).range(-1, 10),
+        );
         od.insert(0x2000, 0, Entry::wo("password", Value::U32(0)));
-        od.insert(0x1008, 0, Entry::constant("name", Value::VisibleString("hil-can drive".into())));
+        od.insert(
+            0x1008,
+            0,
+            Entry::constant("name", Value::VisibleString("hil-can drive".into())),
+        );
         od
     }
 
@@ -456,12 +486,30 @@ mod tests {
         assert_eq!(od.write(0x6041, 0, &[0, 0]), Err(SdoAbortCode::ReadOnly));
         assert_eq!(od.write(0x1000, 0, &[0; 4]), Err(SdoAbortCode::ReadOnly));
         assert_eq!(od.write(0x6040, 0, &[0]), Err(SdoAbortCode::LengthTooLow));
-        assert_eq!(od.write(0x6040, 0, &[0; 3]), Err(SdoAbortCode::LengthTooHigh));
-        assert_eq!(od.write(0x6072, 0, &3001u16.to_le_bytes()), Err(SdoAbortCode::ValueTooHigh));
-        assert_eq!(od.write(0x6060, 0, &[(-2i8) as u8]), Err(SdoAbortCode::ValueTooLow));
-        assert_eq!(od.check_mappable(0x6072, 0, 16, true), Err(SdoAbortCode::NotMappable));
-        assert_eq!(od.check_mappable(0x6041, 0, 16, true), Err(SdoAbortCode::NotMappable));
-        assert_eq!(od.check_mappable(0x6040, 0, 8, true), Err(SdoAbortCode::NotMappable));
+        assert_eq!(
+            od.write(0x6040, 0, &[0; 3]),
+            Err(SdoAbortCode::LengthTooHigh)
+        );
+        assert_eq!(
+            od.write(0x6072, 0, &3001u16.to_le_bytes()),
+            Err(SdoAbortCode::ValueTooHigh)
+        );
+        assert_eq!(
+            od.write(0x6060, 0, &[(-2i8) as u8]),
+            Err(SdoAbortCode::ValueTooLow)
+        );
+        assert_eq!(
+            od.check_mappable(0x6072, 0, 16, true),
+            Err(SdoAbortCode::NotMappable)
+        );
+        assert_eq!(
+            od.check_mappable(0x6041, 0, 16, true),
+            Err(SdoAbortCode::NotMappable)
+        );
+        assert_eq!(
+            od.check_mappable(0x6040, 0, 8, true),
+            Err(SdoAbortCode::NotMappable)
+        );
         assert_eq!(od.check_mappable(0x6041, 0, 16, false), Ok(()));
         assert_eq!(od.write(0x6072, 0, &1500u16.to_le_bytes()), Ok(()));
         assert_eq!(od.get(0x6072, 0), Some(&Value::U16(1500)));
@@ -470,9 +518,16 @@ mod tests {
     #[test]
     fn device_state_gate() {
         let mut od = od();
-        od.insert(0x1017, 0, Entry::rw("producer heartbeat time", Value::U16(0)).pre_operational_only());
+        od.insert(
+            0x1017,
+            0,
+            Entry::rw("producer heartbeat time", Value::U16(0)).pre_operational_only(),
+        );
         od.set_nmt_state(NmtState::Operational);
-        assert_eq!(od.write(0x1017, 0, &[100, 0]), Err(SdoAbortCode::DeviceState));
+        assert_eq!(
+            od.write(0x1017, 0, &[100, 0]),
+            Err(SdoAbortCode::DeviceState)
+        );
         od.set_nmt_state(NmtState::PreOperational);
         assert_eq!(od.write(0x1017, 0, &[100, 0]), Ok(()));
     }

@@ -371,25 +371,57 @@ pub fn insert_objects(
     let mi = kind.mapping_index(n);
     let transmit = kind == PdoKind::Transmit;
     let highest: u8 = if transmit { 6 } else { 5 };
-    od.insert(ci, 0, Entry::constant("highest sub-index supported", Value::U8(highest)));
-    od.insert(ci, 1, Entry::rw("COB-ID used by PDO", Value::U32(comm.cob_id.to_u32())).pre_operational_only());
-    od.insert(ci, 2, Entry::rw("transmission type", Value::U8(comm.transmission_type)).pre_operational_only());
+    od.insert(
+        ci,
+        0,
+        Entry::constant("highest sub-index supported", Value::U8(highest)),
+    );
+    od.insert(
+        ci,
+        1,
+        Entry::rw("COB-ID used by PDO", Value::U32(comm.cob_id.to_u32())).pre_operational_only(),
+    );
+    od.insert(
+        ci,
+        2,
+        Entry::rw("transmission type", Value::U8(comm.transmission_type)).pre_operational_only(),
+    );
     if transmit {
-        od.insert(ci, 3, Entry::rw("inhibit time", Value::U16(comm.inhibit_time_100us)).pre_operational_only());
-        od.insert(ci, 6, Entry::rw("SYNC start value", Value::U8(comm.sync_start)).pre_operational_only());
+        od.insert(
+            ci,
+            3,
+            Entry::rw("inhibit time", Value::U16(comm.inhibit_time_100us)).pre_operational_only(),
+        );
+        od.insert(
+            ci,
+            6,
+            Entry::rw("SYNC start value", Value::U8(comm.sync_start)).pre_operational_only(),
+        );
     }
-    od.insert(ci, 5, Entry::rw("event timer", Value::U16(comm.event_timer_ms)).pre_operational_only());
+    od.insert(
+        ci,
+        5,
+        Entry::rw("event timer", Value::U16(comm.event_timer_ms)).pre_operational_only(),
+    );
     od.insert(
         mi,
         0,
-        Entry::rw("number of mapped objects", Value::U8(mapping.entries().len() as u8)).pre_operational_only(),
+        Entry::rw(
+            "number of mapped objects",
+            Value::U8(mapping.entries().len() as u8),
+        )
+        .pre_operational_only(),
     );
     for s in 1..=MAX_ENTRIES as u8 {
         let raw = mapping
             .entries()
             .get(usize::from(s) - 1)
             .map_or(0, |e| e.to_u32());
-        od.insert(mi, s, Entry::rw("mapping entry", Value::U32(raw)).pre_operational_only());
+        od.insert(
+            mi,
+            s,
+            Entry::rw("mapping entry", Value::U32(raw)).pre_operational_only(),
+        );
     }
 }
 
@@ -509,7 +541,10 @@ mod tests {
     fn mapping_entry_bytes() {
         // CiA 402 default mapping entry for the statusword: 0x60410010.
         assert_eq!(MapEntry::new(0x6041, 0, 16).to_u32(), 0x6041_0010);
-        assert_eq!(MapEntry::from_u32(0x6064_0020), MapEntry::new(0x6064, 0, 32));
+        assert_eq!(
+            MapEntry::from_u32(0x6064_0020),
+            MapEntry::new(0x6064, 0, 32)
+        );
     }
 
     #[test]
@@ -527,18 +562,29 @@ mod tests {
         // torque 100 per mille: 37 06 FE FF FF FF 64 00.
         let m = tpdo1();
         let (b, n) = m.pack(&[0x0637, (-2i32) as u32 as u64, 100]).unwrap();
-        assert_eq!(&b[..n as usize], &[0x37, 0x06, 0xFE, 0xFF, 0xFF, 0xFF, 0x64, 0x00]);
+        assert_eq!(
+            &b[..n as usize],
+            &[0x37, 0x06, 0xFE, 0xFF, 0xFF, 0xFF, 0x64, 0x00]
+        );
         let raw = m.unpack(&b[..n as usize]).unwrap();
         assert_eq!(sign_extend(raw[1], 32), -2);
         assert_eq!(
             m.unpack(&b[..7]),
-            Err(PdoError::WrongLength { expected: 8, got: 7 })
+            Err(PdoError::WrongLength {
+                expected: 8,
+                got: 7
+            })
         );
     }
 
     #[test]
     fn bit_level_mapping() {
-        let m = PdoMapping::new(&[MapEntry::new(1, 0, 1), MapEntry::new(2, 0, 3), MapEntry::new(3, 0, 4)]).unwrap();
+        let m = PdoMapping::new(&[
+            MapEntry::new(1, 0, 1),
+            MapEntry::new(2, 0, 3),
+            MapEntry::new(3, 0, 4),
+        ])
+        .unwrap();
         let (b, n) = m.pack(&[1, 0b101, 0xA]).unwrap();
         assert_eq!((b[0], n), (0b1010_1011, 1));
         assert!(PdoMapping::new(&[MapEntry::new(1, 0, 32), MapEntry::new(2, 0, 33)]).is_err());
@@ -546,22 +592,45 @@ mod tests {
 
     #[test]
     fn remap_sequence_follows_the_procedure() {
-        let seq = remap_sequence(PdoKind::Transmit, 1, &CommParams::synchronous(0x182), &tpdo1());
-        let steps: Vec<(u16, u8, Value)> = seq.into_iter().map(|w| (w.index, w.sub, w.value)).collect();
+        let seq = remap_sequence(
+            PdoKind::Transmit,
+            1,
+            &CommParams::synchronous(0x182),
+            &tpdo1(),
+        );
+        let steps: Vec<(u16, u8, Value)> =
+            seq.into_iter().map(|w| (w.index, w.sub, w.value)).collect();
         assert_eq!(steps.first(), Some(&(0x1800, 1, Value::U32(0xC000_0182))));
         assert_eq!(steps[1], (0x1800, 2, Value::U8(1)));
         let sub0: Vec<_> = steps.iter().filter(|s| s.0 == 0x1A00 && s.1 == 0).collect();
-        assert_eq!(sub0, [&(0x1A00, 0, Value::U8(0)), &(0x1A00, 0, Value::U8(3))]);
+        assert_eq!(
+            sub0,
+            [&(0x1A00, 0, Value::U8(0)), &(0x1A00, 0, Value::U8(3))]
+        );
         assert_eq!(steps.last(), Some(&(0x1800, 1, Value::U32(0x4000_0182))));
     }
 
     fn drive_od() -> ObjectDictionary {
         let mut od = ObjectDictionary::new();
         od.insert(0x6041, 0, Entry::ro("statusword", Value::U16(0)).mappable());
-        od.insert(0x6064, 0, Entry::ro("position actual", Value::I32(0)).mappable());
-        od.insert(0x6077, 0, Entry::ro("torque actual", Value::I16(0)).mappable());
+        od.insert(
+            0x6064,
+            0,
+            Entry::ro("position actual", Value::I32(0)).mappable(),
+        );
+        od.insert(
+            0x6077,
+            0,
+            Entry::ro("torque actual", Value::I16(0)).mappable(),
+        );
         od.insert(0x6072, 0, Entry::rw("max torque", Value::U16(0)));
-        insert_objects(&mut od, PdoKind::Transmit, 1, &CommParams::synchronous(0x182), &tpdo1());
+        insert_objects(
+            &mut od,
+            PdoKind::Transmit,
+            1,
+            &CommParams::synchronous(0x182),
+            &tpdo1(),
+        );
         od.set_nmt_state(NmtState::PreOperational);
         od
     }
@@ -570,17 +639,35 @@ mod tests {
     fn device_rules_for_pdo_parameters() {
         let mut od = drive_od();
         // Mapping may not change while the PDO is valid.
-        assert_eq!(od.write(0x1A00, 0, &[0]), Err(SdoAbortCode::UnsupportedAccess));
+        assert_eq!(
+            od.write(0x1A00, 0, &[0]),
+            Err(SdoAbortCode::UnsupportedAccess)
+        );
         // COB-ID may not change while valid; invalidating is fine.
-        assert_eq!(od.write(0x1800, 1, &0x4000_0183u32.to_le_bytes()), Err(SdoAbortCode::InvalidValue));
+        assert_eq!(
+            od.write(0x1800, 1, &0x4000_0183u32.to_le_bytes()),
+            Err(SdoAbortCode::InvalidValue)
+        );
         assert_eq!(od.write(0x1800, 2, &[245]), Err(SdoAbortCode::InvalidValue));
         od.write(0x1800, 1, &0xC000_0182u32.to_le_bytes()).unwrap();
         // Entries only with sub 0 = 0.
-        assert_eq!(od.write(0x1A00, 1, &0x6041_0010u32.to_le_bytes()), Err(SdoAbortCode::UnsupportedAccess));
+        assert_eq!(
+            od.write(0x1A00, 1, &0x6041_0010u32.to_le_bytes()),
+            Err(SdoAbortCode::UnsupportedAccess)
+        );
         od.write(0x1A00, 0, &[0]).unwrap();
-        assert_eq!(od.write(0x1A00, 1, &0x6072_0010u32.to_le_bytes()), Err(SdoAbortCode::NotMappable));
-        assert_eq!(od.write(0x1A00, 1, &0x1234_0010u32.to_le_bytes()), Err(SdoAbortCode::NotMappable));
-        assert_eq!(od.write(0x1A00, 9, &0u32.to_le_bytes()), Err(SdoAbortCode::NoSubindex));
+        assert_eq!(
+            od.write(0x1A00, 1, &0x6072_0010u32.to_le_bytes()),
+            Err(SdoAbortCode::NotMappable)
+        );
+        assert_eq!(
+            od.write(0x1A00, 1, &0x1234_0010u32.to_le_bytes()),
+            Err(SdoAbortCode::NotMappable)
+        );
+        assert_eq!(
+            od.write(0x1A00, 9, &0u32.to_le_bytes()),
+            Err(SdoAbortCode::NoSubindex)
+        );
         od.write(0x1A00, 1, &0x6064_0020u32.to_le_bytes()).unwrap();
         od.write(0x1A00, 2, &0x6064_0020u32.to_le_bytes()).unwrap();
         od.write(0x1A00, 3, &0x6041_0010u32.to_le_bytes()).unwrap();
@@ -589,17 +676,29 @@ mod tests {
         od.write(0x1A00, 0, &[2]).unwrap();
         od.write(0x1800, 1, &0x4000_0182u32.to_le_bytes()).unwrap();
         let m = read_mapping(&od, PdoKind::Transmit, 1).unwrap();
-        assert_eq!(m.entries(), &[MapEntry::new(0x6064, 0, 32), MapEntry::new(0x6064, 0, 32)]);
+        assert_eq!(
+            m.entries(),
+            &[MapEntry::new(0x6064, 0, 32), MapEntry::new(0x6064, 0, 32)]
+        );
         // In operational every PDO parameter is refused with the device-state code.
         od.set_nmt_state(NmtState::Operational);
-        assert_eq!(od.write(0x1800, 1, &0xC000_0182u32.to_le_bytes()), Err(SdoAbortCode::DeviceState));
+        assert_eq!(
+            od.write(0x1800, 1, &0xC000_0182u32.to_le_bytes()),
+            Err(SdoAbortCode::DeviceState)
+        );
     }
 
     fn arb_mapping() -> impl Strategy<Value = PdoMapping> {
         proptest::collection::vec(1u8..=32, 1..=8)
-            .prop_filter("fits in 64 bits", |b| b.iter().map(|&x| u32::from(x)).sum::<u32>() <= 64)
+            .prop_filter("fits in 64 bits", |b| {
+                b.iter().map(|&x| u32::from(x)).sum::<u32>() <= 64
+            })
             .prop_map(|bits| {
-                let entries: Vec<_> = bits.iter().enumerate().map(|(i, &b)| MapEntry::new(0x2000 + i as u16, 0, b)).collect();
+                let entries: Vec<_> = bits
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &b)| MapEntry::new(0x2000 + i as u16, 0, b))
+                    .collect();
                 PdoMapping::new(&entries).unwrap()
             })
     }

@@ -82,14 +82,21 @@ mod tests {
     #[test]
     fn sync_bytes() {
         // CiA 301 7.2.5.3: SYNC without counter is an empty frame on 0x080.
-        assert_eq!(SyncMessage { counter: None }.encode(0x80), parse_frame("080#").unwrap());
+        assert_eq!(
+            SyncMessage { counter: None }.encode(0x80),
+            parse_frame("080#").unwrap()
+        );
         assert_eq!(
             SyncMessage::decode_default(&parse_frame("080#05").unwrap()),
             Ok(SyncMessage { counter: Some(5) })
         );
         assert!(matches!(
             SyncMessage::decode_default(&parse_frame("080#00").unwrap()),
-            Err(DecodeError::BadValue { field: "counter", value: 0, .. })
+            Err(DecodeError::BadValue {
+                field: "counter",
+                value: 0,
+                ..
+            })
         ));
         assert!(matches!(
             SyncMessage::decode_default(&parse_frame("080#F1").unwrap()),
@@ -105,7 +112,11 @@ mod tests {
     fn producer_counts_and_wraps() {
         let mut p = SyncProducer::new(0x80, 3);
         let got: Vec<_> = (0..7)
-            .map(|_| SyncMessage::decode_default(&p.next_frame()).unwrap().counter)
+            .map(|_| {
+                SyncMessage::decode_default(&p.next_frame())
+                    .unwrap()
+                    .counter
+            })
             .collect();
         assert_eq!(got, [1, 2, 3, 1, 2, 3, 1].map(Some));
         let mut plain = SyncProducer::new(0x80, 0);

@@ -186,18 +186,9 @@ mod tests {
             parse_frame("123DEAD"),
             Err(TextError::MissingSeparator("123DEAD".into()))
         );
-        assert_eq!(
-            parse_frame("12#00"),
-            Err(TextError::BadId("12".into()))
-        );
-        assert_eq!(
-            parse_frame("800#00"),
-            Err(TextError::BadId("800".into()))
-        );
-        assert_eq!(
-            parse_frame("123#0G"),
-            Err(TextError::BadData("0G".into()))
-        );
+        assert_eq!(parse_frame("12#00"), Err(TextError::BadId("12".into())));
+        assert_eq!(parse_frame("800#00"), Err(TextError::BadId("800".into())));
+        assert_eq!(parse_frame("123#0G"), Err(TextError::BadData("0G".into())));
         assert_eq!(
             parse_frame("123#012"),
             Err(TextError::BadData("012".into()))
@@ -236,15 +227,18 @@ mod tests {
             (0u16..=0x7FF).prop_map(CanId::Standard),
             (0u32..=0x1FFF_FFFF).prop_map(CanId::Extended),
         ];
-        (id, any::<bool>(), proptest::collection::vec(any::<u8>(), 0..=8)).prop_map(
-            |(id, rtr, data)| {
+        (
+            id,
+            any::<bool>(),
+            proptest::collection::vec(any::<u8>(), 0..=8),
+        )
+            .prop_map(|(id, rtr, data)| {
                 if rtr {
                     CanFrame::remote(id, data.len() as u8).unwrap()
                 } else {
                     CanFrame::new(id, &data).unwrap()
                 }
-            },
-        )
+            })
     }
 
     proptest! {

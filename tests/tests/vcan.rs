@@ -11,7 +11,6 @@ use can_protocol::text::{format_frame, parse_frame, parse_log_line};
 use can_protocol::{CanFrame, CanId};
 use hil_tests::{LineProcess, run_tool, vcan_iface};
 
-
 fn open() -> SocketCanBus {
     let iface = vcan_iface();
     SocketCanBus::open(&iface).unwrap_or_else(|e| panic!("{e}: is {iface} up?"))
@@ -49,7 +48,9 @@ fn frames_cross_between_two_sockets_and_never_echo() {
     // A sibling on the same interface does.
     let c = a.open_sibling().expect("sibling");
     b.write_frame(&frames[0]).expect("write");
-    let got = c.read_frame_deadline(Instant::now() + Duration::from_secs(2)).expect("read");
+    let got = c
+        .read_frame_deadline(Instant::now() + Duration::from_secs(2))
+        .expect("read");
     assert_eq!(got.map(|r| r.frame), Some(frames[0]));
 }
 
@@ -96,7 +97,13 @@ fn acceptance_filters_work_on_the_kernel_socket() {
 fn cansend_frames_arrive_in_our_receiver() {
     let iface = vcan_iface();
     let rx = open();
-    for text in ["123#DEADBEEF", "602#4000100000000000", "12345678#11.22.33", "701#R1", "080#"] {
+    for text in [
+        "123#DEADBEEF",
+        "602#4000100000000000",
+        "12345678#11.22.33",
+        "701#R1",
+        "080#",
+    ] {
         run_tool("cansend", &[&iface, text]);
         let got = read(&rx).unwrap_or_else(|| panic!("{text} did not arrive"));
         assert_eq!(got, parse_frame(text).expect("valid text"), "{text}");

@@ -29,7 +29,9 @@ pub struct AsyncBus {
 
 impl std::fmt::Debug for AsyncBus {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("AsyncBus").field("bus", &self.bus.name()).finish()
+        f.debug_struct("AsyncBus")
+            .field("bus", &self.bus.name())
+            .finish()
     }
 }
 
@@ -136,10 +138,20 @@ mod tests {
         tx.write_frame(&CanFrame::standard(0x701, &[0x7F])).unwrap();
         let got = rx.read_frame().await.unwrap();
         assert_eq!(got.frame, CanFrame::standard(0x701, &[0x7F]));
-        assert_eq!(rx.read_frame_timeout(Duration::from_millis(10)).await.unwrap(), None);
+        assert_eq!(
+            rx.read_frame_timeout(Duration::from_millis(10))
+                .await
+                .unwrap(),
+            None
+        );
         // Writes from the async side reach the other endpoint.
         rx.write_frame(&CanFrame::standard(0x601, &[0; 8])).unwrap();
-        let back = tx.read_frame_deadline(Instant::now() + Duration::from_secs(1)).unwrap();
-        assert_eq!(back.map(|r| r.frame.id()), Some(crate::CanId::Standard(0x601)));
+        let back = tx
+            .read_frame_deadline(Instant::now() + Duration::from_secs(1))
+            .unwrap();
+        assert_eq!(
+            back.map(|r| r.frame.id()),
+            Some(crate::CanId::Standard(0x601))
+        );
     }
 }

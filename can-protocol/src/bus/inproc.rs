@@ -229,8 +229,14 @@ mod tests {
         let bus = InProcBus::new("test");
         let (a, b, c) = (bus.endpoint(), bus.endpoint(), bus.endpoint());
         a.write_frame(&f(0x123, &[1])).unwrap();
-        assert_eq!(b.read_frame_deadline(soon()).unwrap().map(|r| r.frame), Some(f(0x123, &[1])));
-        assert_eq!(c.read_frame_deadline(soon()).unwrap().map(|r| r.frame), Some(f(0x123, &[1])));
+        assert_eq!(
+            b.read_frame_deadline(soon()).unwrap().map(|r| r.frame),
+            Some(f(0x123, &[1]))
+        );
+        assert_eq!(
+            c.read_frame_deadline(soon()).unwrap().map(|r| r.frame),
+            Some(f(0x123, &[1]))
+        );
         assert_eq!(a.read_frame_deadline(Instant::now()).unwrap(), None);
     }
 
@@ -238,16 +244,28 @@ mod tests {
     fn filters_select_by_id_and_format() {
         let bus = InProcBus::new("test");
         let (tx, rx) = (bus.endpoint(), bus.endpoint());
-        rx.set_filters(&[CanFilter::standard(0x181), CanFilter::standard_masked(0x700, 0x780)]).unwrap();
+        rx.set_filters(&[
+            CanFilter::standard(0x181),
+            CanFilter::standard_masked(0x700, 0x780),
+        ])
+        .unwrap();
         for id in [0x181, 0x182, 0x702, 0x77F, 0x080] {
             tx.write_frame(&f(id, &[])).unwrap();
         }
-        tx.write_frame(&CanFrame::new(CanId::Extended(0x181), &[]).unwrap()).unwrap();
+        tx.write_frame(&CanFrame::new(CanId::Extended(0x181), &[]).unwrap())
+            .unwrap();
         let mut got = Vec::new();
         while let Some(r) = rx.read_frame_deadline(Instant::now()).unwrap() {
             got.push(r.frame.id());
         }
-        assert_eq!(got, [CanId::Standard(0x181), CanId::Standard(0x702), CanId::Standard(0x77F)]);
+        assert_eq!(
+            got,
+            [
+                CanId::Standard(0x181),
+                CanId::Standard(0x702),
+                CanId::Standard(0x77F)
+            ]
+        );
         rx.set_filters(&[]).unwrap();
         tx.write_frame(&f(0x181, &[])).unwrap();
         assert_eq!(rx.read_frame_deadline(Instant::now()).unwrap(), None);
@@ -267,7 +285,10 @@ mod tests {
     #[test]
     fn wire_model_charges_the_frame_length_and_serialises_frames() {
         // 1 Mbit/s worst-case stuffing: an 8-byte frame is 135 us, an empty one 55 us.
-        let wire = WireModel { bitrate: 1_000_000, stuffing: Stuffing::WorstCase };
+        let wire = WireModel {
+            bitrate: 1_000_000,
+            stuffing: Stuffing::WorstCase,
+        };
         let bus = InProcBus::with_wire_model("wire", wire);
         let (tx, rx) = (bus.endpoint(), bus.endpoint());
         let before = Instant::now();
@@ -280,7 +301,10 @@ mod tests {
         assert!(first.timestamp >= before + Duration::from_micros(135));
         assert!(first.timestamp <= after + Duration::from_micros(135));
         // The second frame waits for the first: exactly 55 us after it.
-        assert_eq!(second.timestamp - first.timestamp, Duration::from_micros(55));
+        assert_eq!(
+            second.timestamp - first.timestamp,
+            Duration::from_micros(55)
+        );
         // And a reader cannot see a frame before its last bit is through.
         assert!(Instant::now() >= second.timestamp);
     }
@@ -303,7 +327,11 @@ mod tests {
         let bus = InProcBus::new("test");
         let rx = bus.endpoint();
         let t = Instant::now();
-        assert_eq!(rx.read_frame_deadline(t - Duration::from_millis(1)).unwrap(), None);
+        assert_eq!(
+            rx.read_frame_deadline(t - Duration::from_millis(1))
+                .unwrap(),
+            None
+        );
     }
 
     #[test]
@@ -311,7 +339,9 @@ mod tests {
         let bus = InProcBus::new("test");
         let rx = bus.endpoint();
         let tx = bus.endpoint();
-        let h = std::thread::spawn(move || rx.read_frame_deadline(Instant::now() + Duration::from_secs(10)));
+        let h = std::thread::spawn(move || {
+            rx.read_frame_deadline(Instant::now() + Duration::from_secs(10))
+        });
         // The reader may or may not be waiting yet; either way it must get the frame.
         tx.write_frame(&f(0x123, &[9])).unwrap();
         let got = h.join().unwrap().unwrap().unwrap();
@@ -327,6 +357,9 @@ mod tests {
         assert_eq!(lock(&bus.shared.medium).endpoints.len(), 1);
         let sib = tx.open_sibling().unwrap();
         tx.write_frame(&f(2, &[])).unwrap();
-        assert_eq!(sib.read_frame_deadline(soon()).unwrap().map(|r| r.frame), Some(f(2, &[])));
+        assert_eq!(
+            sib.read_frame_deadline(soon()).unwrap().map(|r| r.frame),
+            Some(f(2, &[]))
+        );
     }
 }

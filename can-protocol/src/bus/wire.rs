@@ -191,10 +191,22 @@ mod tests {
 
     #[test]
     fn one_megabit_times() {
-        let w = WireModel { bitrate: 1_000_000, stuffing: Stuffing::WorstCase };
-        assert_eq!(w.frame_time(&CanFrame::standard(0x181, &[0; 8])), Duration::from_micros(135));
-        let w = WireModel { bitrate: 500_000, stuffing: Stuffing::None };
-        assert_eq!(w.frame_time(&CanFrame::standard(0x080, &[])), Duration::from_micros(94));
+        let w = WireModel {
+            bitrate: 1_000_000,
+            stuffing: Stuffing::WorstCase,
+        };
+        assert_eq!(
+            w.frame_time(&CanFrame::standard(0x181, &[0; 8])),
+            Duration::from_micros(135)
+        );
+        let w = WireModel {
+            bitrate: 500_000,
+            stuffing: Stuffing::None,
+        };
+        assert_eq!(
+            w.frame_time(&CanFrame::standard(0x080, &[])),
+            Duration::from_micros(94)
+        );
     }
 
     proptest! {

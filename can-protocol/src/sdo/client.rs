@@ -70,7 +70,9 @@ pub enum SdoError {
         timeout: Duration,
     },
     /// The server answered out of protocol; the client aborted with `code`.
-    #[error("SDO {op} of 0x{index:04X}:{sub:02X}: protocol error from node {node}, aborted with {code}")]
+    #[error(
+        "SDO {op} of 0x{index:04X}:{sub:02X}: protocol error from node {node}, aborted with {code}"
+    )]
     Protocol {
         /// Direction.
         op: SdoOp,
@@ -299,7 +301,11 @@ impl SdoClient {
                     }
                 }
             }
-            (Phase::UploadSegment { toggle, size }, SdoOp::Upload, SdoResponse::UploadSegment(seg)) => {
+            (
+                Phase::UploadSegment { toggle, size },
+                SdoOp::Upload,
+                SdoResponse::UploadSegment(seg),
+            ) => {
                 let (toggle, size) = (*toggle, *size);
                 if seg.toggle != toggle {
                     return Some(self.fail(&t, SdoAbortCode::ToggleBit));
@@ -328,7 +334,11 @@ impl SdoClient {
                 }
                 self.next_segment(&mut t, false)
             }
-            (Phase::DownloadSegment { toggle, last }, SdoOp::Download, SdoResponse::DownloadSegment { toggle: echoed }) => {
+            (
+                Phase::DownloadSegment { toggle, last },
+                SdoOp::Download,
+                SdoResponse::DownloadSegment { toggle: echoed },
+            ) => {
                 let (toggle, last) = (*toggle, *last);
                 if echoed != toggle {
                     return Some(self.fail(&t, SdoAbortCode::ToggleBit));

@@ -369,14 +369,29 @@ mod tests {
         // Upload of 0x1000:00 from node 2 and the drive's answer, device type 0x00020192
         // (CiA 402 drive); the bytes as a CANopen analyser shows them.
         let req = SdoRequest::decode(&parse_frame("602#4000100000000000").unwrap(), 0x602).unwrap();
-        assert_eq!(req, SdoRequest::InitiateUpload { index: 0x1000, sub: 0 });
-        let resp = SdoResponse::decode(&parse_frame("582#4300100092010200").unwrap(), 0x582).unwrap();
-        let SdoResponse::InitiateUpload { index: 0x1000, sub: 0, data } = resp else {
+        assert_eq!(
+            req,
+            SdoRequest::InitiateUpload {
+                index: 0x1000,
+                sub: 0
+            }
+        );
+        let resp =
+            SdoResponse::decode(&parse_frame("582#4300100092010200").unwrap(), 0x582).unwrap();
+        let SdoResponse::InitiateUpload {
+            index: 0x1000,
+            sub: 0,
+            data,
+        } = resp
+        else {
             panic!("{resp:?}")
         };
         let bytes = data.expedited_bytes().unwrap();
         assert_eq!(u32::from_le_bytes(bytes.try_into().unwrap()), 0x0002_0192);
-        assert_eq!(resp.encode(0x582), parse_frame("582#4300100092010200").unwrap());
+        assert_eq!(
+            resp.encode(0x582),
+            parse_frame("582#4300100092010200").unwrap()
+        );
     }
 
     #[test]
@@ -387,22 +402,54 @@ mod tests {
             sub: 0,
             data: InitiateData::expedited(&[10]).unwrap(),
         };
-        assert_eq!(req.encode(0x602), parse_frame("602#2F6060000A000000").unwrap());
-        let ack = SdoResponse::decode(&parse_frame("582#6060600000000000").unwrap(), 0x582).unwrap();
-        assert_eq!(ack, SdoResponse::InitiateDownload { index: 0x6060, sub: 0 });
+        assert_eq!(
+            req.encode(0x602),
+            parse_frame("602#2F6060000A000000").unwrap()
+        );
+        let ack =
+            SdoResponse::decode(&parse_frame("582#6060600000000000").unwrap(), 0x582).unwrap();
+        assert_eq!(
+            ack,
+            SdoResponse::InitiateDownload {
+                index: 0x6060,
+                sub: 0
+            }
+        );
         // A 16-bit write (0x2B) and a 32-bit write (0x23).
-        let w16 = SdoRequest::InitiateDownload { index: 0x1017, sub: 0, data: InitiateData::expedited(&100u16.to_le_bytes()).unwrap() };
-        assert_eq!(w16.encode(0x602), parse_frame("602#2B17100064000000").unwrap());
-        let w32 = SdoRequest::InitiateDownload { index: 0x1800, sub: 1, data: InitiateData::expedited(&0x8000_0182u32.to_le_bytes()).unwrap() };
-        assert_eq!(w32.encode(0x602), parse_frame("602#2300180182010080").unwrap());
+        let w16 = SdoRequest::InitiateDownload {
+            index: 0x1017,
+            sub: 0,
+            data: InitiateData::expedited(&100u16.to_le_bytes()).unwrap(),
+        };
+        assert_eq!(
+            w16.encode(0x602),
+            parse_frame("602#2B17100064000000").unwrap()
+        );
+        let w32 = SdoRequest::InitiateDownload {
+            index: 0x1800,
+            sub: 1,
+            data: InitiateData::expedited(&0x8000_0182u32.to_le_bytes()).unwrap(),
+        };
+        assert_eq!(
+            w32.encode(0x602),
+            parse_frame("602#2300180182010080").unwrap()
+        );
     }
 
     #[test]
     fn segmented_upload_of_device_name() {
         // Upload of 0x1008 "hil-can drive" (13 bytes): initiate response 0x41 with size 13,
         // then 0x00 (toggle 0, 7 bytes, more) and 0x13 (toggle 1, n = 1: 6 bytes, last).
-        let init = SdoResponse::decode(&parse_frame("582#410810000D000000").unwrap(), 0x582).unwrap();
-        assert_eq!(init, SdoResponse::InitiateUpload { index: 0x1008, sub: 0, data: InitiateData::Segmented { size: Some(13) } });
+        let init =
+            SdoResponse::decode(&parse_frame("582#410810000D000000").unwrap(), 0x582).unwrap();
+        assert_eq!(
+            init,
+            SdoResponse::InitiateUpload {
+                index: 0x1008,
+                sub: 0,
+                data: InitiateData::Segmented { size: Some(13) }
+            }
+        );
         assert_eq!(
             SdoRequest::UploadSegment { toggle: false }.encode(0x602),
             parse_frame("602#6000000000000000").unwrap()
@@ -412,16 +459,29 @@ mod tests {
             parse_frame("602#7000000000000000").unwrap()
         );
         let s1 = SdoResponse::decode(&parse_frame("582#0068696C2D63616E").unwrap(), 0x582).unwrap();
-        assert_eq!(s1, SdoResponse::UploadSegment(Segment::new(false, b"hil-can", false)));
+        assert_eq!(
+            s1,
+            SdoResponse::UploadSegment(Segment::new(false, b"hil-can", false))
+        );
         let s2 = SdoResponse::decode(&parse_frame("582#1320647269766500").unwrap(), 0x582).unwrap();
-        assert_eq!(s2, SdoResponse::UploadSegment(Segment::new(true, b" drive", true)));
+        assert_eq!(
+            s2,
+            SdoResponse::UploadSegment(Segment::new(true, b" drive", true))
+        );
     }
 
     #[test]
     fn abort_bytes() {
         // Abort of 0x6060:00 with 0x06090030 (invalid value), as a drive answers a bad mode.
         let a = SdoResponse::decode(&parse_frame("582#8060600030000906").unwrap(), 0x582).unwrap();
-        assert_eq!(a, SdoResponse::Abort { index: 0x6060, sub: 0, code: SdoAbortCode::InvalidValue });
+        assert_eq!(
+            a,
+            SdoResponse::Abort {
+                index: 0x6060,
+                sub: 0,
+                code: SdoAbortCode::InvalidValue
+            }
+        );
     }
 
     #[test]
@@ -443,13 +503,18 @@ mod tests {
 
     fn arb_initiate() -> impl Strategy<Value = InitiateData> {
         prop_oneof![
-            proptest::collection::vec(any::<u8>(), 1..=4).prop_map(|v| InitiateData::expedited(&v).unwrap()),
+            proptest::collection::vec(any::<u8>(), 1..=4)
+                .prop_map(|v| InitiateData::expedited(&v).unwrap()),
             proptest::option::of(any::<u32>()).prop_map(|size| InitiateData::Segmented { size }),
         ]
     }
 
     fn arb_segment() -> impl Strategy<Value = Segment> {
-        (any::<bool>(), proptest::collection::vec(any::<u8>(), 0..=7), any::<bool>())
+        (
+            any::<bool>(),
+            proptest::collection::vec(any::<u8>(), 0..=7),
+            any::<bool>(),
+        )
             .prop_map(|(t, d, c)| Segment::new(t, &d, c))
     }
 
@@ -459,21 +524,27 @@ mod tests {
 
     fn arb_request() -> impl Strategy<Value = SdoRequest> {
         prop_oneof![
-            (any::<u16>(), any::<u8>(), arb_initiate()).prop_map(|(index, sub, data)| SdoRequest::InitiateDownload { index, sub, data }),
+            (any::<u16>(), any::<u8>(), arb_initiate())
+                .prop_map(|(index, sub, data)| SdoRequest::InitiateDownload { index, sub, data }),
             arb_segment().prop_map(SdoRequest::DownloadSegment),
-            (any::<u16>(), any::<u8>()).prop_map(|(index, sub)| SdoRequest::InitiateUpload { index, sub }),
+            (any::<u16>(), any::<u8>())
+                .prop_map(|(index, sub)| SdoRequest::InitiateUpload { index, sub }),
             any::<bool>().prop_map(|toggle| SdoRequest::UploadSegment { toggle }),
-            (any::<u16>(), any::<u8>(), arb_code()).prop_map(|(index, sub, code)| SdoRequest::Abort { index, sub, code }),
+            (any::<u16>(), any::<u8>(), arb_code())
+                .prop_map(|(index, sub, code)| SdoRequest::Abort { index, sub, code }),
         ]
     }
 
     fn arb_response() -> impl Strategy<Value = SdoResponse> {
         prop_oneof![
-            (any::<u16>(), any::<u8>()).prop_map(|(index, sub)| SdoResponse::InitiateDownload { index, sub }),
+            (any::<u16>(), any::<u8>())
+                .prop_map(|(index, sub)| SdoResponse::InitiateDownload { index, sub }),
             any::<bool>().prop_map(|toggle| SdoResponse::DownloadSegment { toggle }),
-            (any::<u16>(), any::<u8>(), arb_initiate()).prop_map(|(index, sub, data)| SdoResponse::InitiateUpload { index, sub, data }),
+            (any::<u16>(), any::<u8>(), arb_initiate())
+                .prop_map(|(index, sub, data)| SdoResponse::InitiateUpload { index, sub, data }),
             arb_segment().prop_map(SdoResponse::UploadSegment),
-            (any::<u16>(), any::<u8>(), arb_code()).prop_map(|(index, sub, code)| SdoResponse::Abort { index, sub, code }),
+            (any::<u16>(), any::<u8>(), arb_code())
+                .prop_map(|(index, sub, code)| SdoResponse::Abort { index, sub, code }),
         ]
     }
 

@@ -19,16 +19,53 @@ fn node() -> NodeId {
 
 fn device() -> ObjectDictionary {
     let mut od = ObjectDictionary::new();
-    od.insert(0x1000, 0, Entry::constant("device type", Value::U32(0x0002_0192)));
-    od.insert(0x1008, 0, Entry::constant("device name", Value::VisibleString("hil-can emulated drive".into())));
-    od.insert(0x2001, 0, Entry::rw("user string", Value::VisibleString(String::new())));
+    od.insert(
+        0x1000,
+        0,
+        Entry::constant("device type", Value::U32(0x0002_0192)),
+    );
+    od.insert(
+        0x1008,
+        0,
+        Entry::constant(
+            "device name",
+            Value::VisibleString("hil-can emulated drive".into()),
+        ),
+    );
+    od.insert(
+        0x2001,
+        0,
+        Entry::rw("user string", Value::VisibleString(String::new())),
+    );
     od.insert(0x2002, 0, Entry::wo("write only", Value::U16(0)));
-    od.insert(0x6040, 0, Entry::rw("controlword", Value::U16(0)).mappable());
-    od.insert(0x6041, 0, Entry::ro("statusword", Value::U16(0x0250)).mappable());
-    od.insert(0x6072, 0, Entry::rw("max torque", Value::U16(1000)).range(1, 3000));
-    od.insert(0x1017, 0, Entry::rw("producer heartbeat time", Value::U16(0)).pre_operational_only());
+    od.insert(
+        0x6040,
+        0,
+        Entry::rw("controlword", Value::U16(0)).mappable(),
+    );
+    od.insert(
+        0x6041,
+        0,
+        Entry::ro("statusword", Value::U16(0x0250)).mappable(),
+    );
+    od.insert(
+        0x6072,
+        0,
+        Entry::rw("max torque", Value::U16(1000)).range(1, 3000),
+    );
+    od.insert(
+        0x1017,
+        0,
+        Entry::rw("producer heartbeat time", Value::U16(0)).pre_operational_only(),
+    );
     let m = PdoMapping::new(&[MapEntry::new(0x6040, 0, 16)]).expect("fits");
-    pdo::insert_objects(&mut od, PdoKind::Receive, 1, &CommParams::synchronous(0x202), &m);
+    pdo::insert_objects(
+        &mut od,
+        PdoKind::Receive,
+        1,
+        &CommParams::synchronous(0x202),
+        &m,
+    );
     od.set_nmt_state(NmtState::PreOperational);
     od
 }
@@ -49,7 +86,9 @@ fn run(
             panic!("server did not answer {req}");
         };
         frames += 1;
-        let step = client.on_frame(&resp, now).expect("client handles the response");
+        let step = client
+            .on_frame(&resp, now)
+            .expect("client handles the response");
         if let Some(done) = step.done {
             return (done, frames);
         }
@@ -65,7 +104,12 @@ fn upload(od: &mut ObjectDictionary, index: u16, sub: u8) -> Result<Vec<u8>, Sdo
     run(&mut c, &mut s, od, first).0
 }
 
-fn download(od: &mut ObjectDictionary, index: u16, sub: u8, data: &[u8]) -> Result<Vec<u8>, SdoError> {
+fn download(
+    od: &mut ObjectDictionary,
+    index: u16,
+    sub: u8,
+    data: &[u8],
+) -> Result<Vec<u8>, SdoError> {
     let (mut c, mut s) = (SdoClient::new(node(), T), SdoServer::new(node(), T));
     let first = c.download(index, sub, data, Instant::now()).expect("idle");
     run(&mut c, &mut s, od, first).0
@@ -83,21 +127,48 @@ fn server_returns_the_abort_code_of_each_failure() {
     let mut od = device();
     assert_eq!(code(upload(&mut od, 0x5000, 0)), SdoAbortCode::NoObject);
     assert_eq!(code(upload(&mut od, 0x6040, 7)), SdoAbortCode::NoSubindex);
-    assert_eq!(code(download(&mut od, 0x6041, 0, &[0, 0])), SdoAbortCode::ReadOnly);
+    assert_eq!(
+        code(download(&mut od, 0x6041, 0, &[0, 0])),
+        SdoAbortCode::ReadOnly
+    );
     assert_eq!(code(upload(&mut od, 0x2002, 0)), SdoAbortCode::WriteOnly);
-    assert_eq!(code(download(&mut od, 0x6040, 0, &[1])), SdoAbortCode::LengthTooLow);
-    assert_eq!(code(download(&mut od, 0x6040, 0, &[1, 2, 3])), SdoAbortCode::LengthTooHigh);
+    assert_eq!(
+        code(download(&mut od, 0x6040, 0, &[1])),
+        SdoAbortCode::LengthTooLow
+    );
+    assert_eq!(
+        code(download(&mut od, 0x6040, 0, &[1, 2, 3])),
+        SdoAbortCode::LengthTooHigh
+    );
     // Segmented download of 5 bytes to a 16-bit object is refused at initiate.
-    assert_eq!(code(download(&mut od, 0x6072, 0, &[1, 2, 3, 4, 5])), SdoAbortCode::LengthTooHigh);
-    assert_eq!(code(download(&mut od, 0x6072, 0, &5000u16.to_le_bytes())), SdoAbortCode::ValueTooHigh);
-    assert_eq!(code(download(&mut od, 0x6072, 0, &0u16.to_le_bytes())), SdoAbortCode::ValueTooLow);
+    assert_eq!(
+        code(download(&mut od, 0x6072, 0, &[1, 2, 3, 4, 5])),
+        SdoAbortCode::LengthTooHigh
+    );
+    assert_eq!(
+        code(download(&mut od, 0x6072, 0, &5000u16.to_le_bytes())),
+        SdoAbortCode::ValueTooHigh
+    );
+    assert_eq!(
+        code(download(&mut od, 0x6072, 0, &0u16.to_le_bytes())),
+        SdoAbortCode::ValueTooLow
+    );
     // Not mappable: 0x6072 into RPDO1 (after disabling the PDO and clearing its mapping).
     download(&mut od, 0x1400, 1, &0x8000_0202u32.to_le_bytes()).expect("invalidate");
     download(&mut od, 0x1600, 0, &[0]).expect("clear");
-    assert_eq!(code(download(&mut od, 0x1600, 1, &0x6072_0010u32.to_le_bytes())), SdoAbortCode::NotMappable);
+    assert_eq!(
+        code(download(&mut od, 0x1600, 1, &0x6072_0010u32.to_le_bytes())),
+        SdoAbortCode::NotMappable
+    );
     od.set_nmt_state(NmtState::Operational);
-    assert_eq!(code(download(&mut od, 0x1017, 0, &[100, 0])), SdoAbortCode::DeviceState);
-    assert_eq!(code(download(&mut od, 0x1600, 0, &[1])), SdoAbortCode::DeviceState);
+    assert_eq!(
+        code(download(&mut od, 0x1017, 0, &[100, 0])),
+        SdoAbortCode::DeviceState
+    );
+    assert_eq!(
+        code(download(&mut od, 0x1600, 0, &[1])),
+        SdoAbortCode::DeviceState
+    );
 }
 
 #[test]
@@ -116,7 +187,12 @@ fn segmented_download_of_a_long_string() {
     let mut od = device();
     let text = b"a string of thirty-three bytes..!";
     assert_eq!(download(&mut od, 0x2001, 0, text), Ok(Vec::new()));
-    assert_eq!(od.get(0x2001, 0), Some(&Value::VisibleString(String::from_utf8(text.to_vec()).expect("ascii"))));
+    assert_eq!(
+        od.get(0x2001, 0),
+        Some(&Value::VisibleString(
+            String::from_utf8(text.to_vec()).expect("ascii")
+        ))
+    );
     assert_eq!(upload(&mut od, 0x2001, 0).expect("read back"), text);
     // Exactly 7 and 8 bytes: boundary segments.
     for len in [5usize, 7, 8, 14, 15] {
@@ -131,11 +207,20 @@ fn client_times_out_and_aborts() {
     let t0 = Instant::now();
     let mut c = SdoClient::new(node(), T);
     let _ = c.upload(0x1000, 0, t0).expect("idle");
-    assert!(matches!(c.upload(0x1000, 0, t0), Err(SdoError::Busy { .. })));
+    assert!(matches!(
+        c.upload(0x1000, 0, t0),
+        Err(SdoError::Busy { .. })
+    ));
     assert_eq!(c.poll(t0 + T / 2), None);
     let step = c.poll(t0 + T).expect("timed out");
-    assert_eq!(step.send.map(|f| f.to_string()), Some("602#8000100000000405".to_owned()));
-    assert!(matches!(step.done, Some(Err(SdoError::Timeout { index: 0x1000, .. }))));
+    assert_eq!(
+        step.send.map(|f| f.to_string()),
+        Some("602#8000100000000405".to_owned())
+    );
+    assert!(matches!(
+        step.done,
+        Some(Err(SdoError::Timeout { index: 0x1000, .. }))
+    ));
     assert!(!c.is_busy());
 }
 
@@ -149,7 +234,14 @@ fn server_times_out_a_stalled_segmented_upload() {
     assert!(s.on_frame(&req, &mut od, t0).is_some());
     assert_eq!(s.next_deadline(), Some(t0 + T));
     let abort = s.poll(t0 + T).expect("abort");
-    assert_eq!(SdoResponse::decode(&abort, 0x582), Ok(SdoResponse::Abort { index: 0x1008, sub: 0, code: SdoAbortCode::Timeout }));
+    assert_eq!(
+        SdoResponse::decode(&abort, 0x582),
+        Ok(SdoResponse::Abort {
+            index: 0x1008,
+            sub: 0,
+            code: SdoAbortCode::Timeout
+        })
+    );
 }
 
 #[test]
@@ -157,21 +249,53 @@ fn toggle_errors_and_stray_segments_abort() {
     let t0 = Instant::now();
     let mut od = device();
     let mut s = SdoServer::new(node(), T);
-    let upload_req = SdoRequest::InitiateUpload { index: 0x1008, sub: 0 }.encode(0x602);
-    s.on_frame(&upload_req, &mut od, t0).expect("initiate response");
+    let upload_req = SdoRequest::InitiateUpload {
+        index: 0x1008,
+        sub: 0,
+    }
+    .encode(0x602);
+    s.on_frame(&upload_req, &mut od, t0)
+        .expect("initiate response");
     // First segment must have toggle 0.
     let bad = SdoRequest::UploadSegment { toggle: true }.encode(0x602);
     let resp = s.on_frame(&bad, &mut od, t0).expect("abort");
-    assert!(matches!(SdoResponse::decode(&resp, 0x582), Ok(SdoResponse::Abort { code: SdoAbortCode::ToggleBit, .. })));
+    assert!(matches!(
+        SdoResponse::decode(&resp, 0x582),
+        Ok(SdoResponse::Abort {
+            code: SdoAbortCode::ToggleBit,
+            ..
+        })
+    ));
     // No transfer running: a segment request is an invalid command.
-    let resp = s.on_frame(&SdoRequest::UploadSegment { toggle: false }.encode(0x602), &mut od, t0).expect("abort");
-    assert!(matches!(SdoResponse::decode(&resp, 0x582), Ok(SdoResponse::Abort { code: SdoAbortCode::InvalidCommand, .. })));
+    let resp = s
+        .on_frame(
+            &SdoRequest::UploadSegment { toggle: false }.encode(0x602),
+            &mut od,
+            t0,
+        )
+        .expect("abort");
+    assert!(matches!(
+        SdoResponse::decode(&resp, 0x582),
+        Ok(SdoResponse::Abort {
+            code: SdoAbortCode::InvalidCommand,
+            ..
+        })
+    ));
     // Block upload (ccs 5) is not supported.
     let block = CanFrame::standard(0x602, &[0xA4, 0x08, 0x10, 0, 0x7F, 0, 0, 0]);
     let resp = s.on_frame(&block, &mut od, t0).expect("abort");
-    assert!(matches!(SdoResponse::decode(&resp, 0x582), Ok(SdoResponse::Abort { code: SdoAbortCode::InvalidCommand, .. })));
+    assert!(matches!(
+        SdoResponse::decode(&resp, 0x582),
+        Ok(SdoResponse::Abort {
+            code: SdoAbortCode::InvalidCommand,
+            ..
+        })
+    ));
     // Short frames on the request id are ignored.
-    assert_eq!(s.on_frame(&CanFrame::standard(0x602, &[0x40]), &mut od, t0), None);
+    assert_eq!(
+        s.on_frame(&CanFrame::standard(0x602, &[0x40]), &mut od, t0),
+        None
+    );
 }
 
 #[test]
@@ -179,11 +303,32 @@ fn client_ignores_other_ids_and_aborts_on_nonsense() {
     let t0 = Instant::now();
     let mut c = SdoClient::new(node(), T);
     let _ = c.upload(0x1000, 0, t0).expect("idle");
-    assert_eq!(c.on_frame(&CanFrame::standard(0x583, &[0x43, 0, 0x10, 0, 1, 2, 3, 4]), t0), None);
+    assert_eq!(
+        c.on_frame(
+            &CanFrame::standard(0x583, &[0x43, 0, 0x10, 0, 1, 2, 3, 4]),
+            t0
+        ),
+        None
+    );
     assert!(c.is_busy());
     // A download response to an upload: protocol error, client aborts.
-    let step = c.on_frame(&SdoResponse::InitiateDownload { index: 0x1000, sub: 0 }.encode(0x582), t0).expect("step");
-    assert!(matches!(step.done, Some(Err(SdoError::Protocol { code: SdoAbortCode::InvalidCommand, .. }))));
+    let step = c
+        .on_frame(
+            &SdoResponse::InitiateDownload {
+                index: 0x1000,
+                sub: 0,
+            }
+            .encode(0x582),
+            t0,
+        )
+        .expect("step");
+    assert!(matches!(
+        step.done,
+        Some(Err(SdoError::Protocol {
+            code: SdoAbortCode::InvalidCommand,
+            ..
+        }))
+    ));
     assert!(step.send.is_some());
 }
 
