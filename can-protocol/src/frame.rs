@@ -273,4 +273,12 @@ mod tests {
             assert_eq!(CanFrame::try_from(&sc), Ok(f));
         }
     }
+
+    proptest::proptest! {
+        #[test]
+        fn socketcan_conversion_round_trips(f in crate::arbitrary::frame()) {
+            let sc = socketcan::CanFrame::from(&f);
+            proptest::prop_assert_eq!(CanFrame::try_from(&sc), Ok(f));
+        }
+    }
 }

@@ -1,2 +1,8 @@
 #![deny(missing_docs)]
-//! stub
+//! hil-daemon: LQ design and stability analysis, the fixed-rate controller, the CiA 402
+//! drive master, MCAP logging and analysis.
+
+pub mod config;
+pub mod design;
+
+pub use config::Config;

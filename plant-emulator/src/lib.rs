@@ -1,2 +1,11 @@
 #![deny(missing_docs)]
-//! stub
+//! The emulated CiA 402 drive: the seed paper's geared load (inertia-driven backlash,
+//! Stribeck friction with stiction) behind a CANopen slave.
+
+pub mod drive_config;
+pub mod params;
+
+pub use drive_config::{DriveConfig, DriveConfigError};
+pub use params::{
+    BacklashMode, LinearisedFriction, Partition, PlantParams, Submodel, VelocityRegime,
+};

@@ -1,0 +1,357 @@
+//! The config file: one TOML format for `design` and `run`, and the emulator reads the
+//! sections it shares (`[plant]`, `[drive]`, `[emulator]`) from the same file.
+//!
+//! Unknown keys are errors naming the key (serde's `deny_unknown_fields`, with the line);
+//! out-of-range values are errors naming `section.key` and the value. Values a config
+//! leaves out of `[plant]` come from the seed paper.
+
+use std::path::{Path, PathBuf};
+
+use plant_emulator::{DriveConfig, Partition, PlantParams};
+use serde::{Deserialize, Serialize};
+
+use crate::design::{Gains, Weights};
+
+/// A whole config file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// The geared load (seed section 4 defaults).
+    #[serde(default)]
+    pub plant: PlantParams,
+    /// Drive identity and scaling.
+    #[serde(default)]
+    pub drive: DriveConfig,
+    /// The control cycle (required: `period_us`).
+    pub cycle: CycleConfig,
+    /// Where the gains come from (required).
+    pub controller: ControllerConfig,
+    /// The position reference.
+    #[serde(default)]
+    pub reference: ReferenceConfig,
+    /// How long a run lasts.
+    #[serde(default)]
+    pub run: RunConfig,
+}
+
+/// How the cycle is paced.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Pace {
+    /// Absolute deadlines at the period on the monotonic clock.
+    Realtime,
+    /// The next SYNC as soon as the cycle is done (virtual time, with the `sync` clock).
+    Asap,
+}
+
+/// `[cycle]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CycleConfig {
+    /// Cycle (SYNC) period [us]; written to the drive's 0x1006.
+    pub period_us: u32,
+    /// Pacing (default `realtime`).
+    #[serde(default = "default_pace")]
+    pub pace: Pace,
+}
+
+fn default_pace() -> Pace {
+    Pace::Realtime
+}
+
+impl CycleConfig {
+    /// The period in seconds.
+    pub fn period_s(&self) -> f64 {
+        f64::from(self.period_us) * 1e-6
+    }
+}
+
+/// `[controller]`: a partition to design for, or explicit gains.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerConfig {
+    /// Design the gains at start-up for this partition (`BM-low`, `BM-high`, `CM-low`,
+    /// `CM-high`).
+    pub design: Option<Partition>,
+    /// Use the discrete, delay-aware design instead of the continuous one.
+    #[serde(default)]
+    pub discrete: bool,
+    /// Diagonal of Q on (q_M, qdot_M, q_I) (default: the paper's 100, 2.5, 100).
+    #[serde(default = "default_q")]
+    pub q: [f64; 3],
+    /// Torque weight r (default 1).
+    #[serde(default = "default_r")]
+    pub r: f64,
+    /// Explicit gains instead of a design.
+    pub gains: Option<Gains>,
+}
+
+fn default_q() -> [f64; 3] {
+    [100.0, 2.5, 100.0]
+}
+fn default_r() -> f64 {
+    1.0
+}
+
+impl ControllerConfig {
+    /// The weights.
+    pub fn weights(&self) -> Weights {
+        Weights::diagonal(self.q, self.r)
+    }
+}
+
+/// The kind of reference.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ReferenceKind {
+    /// A step to `target_rad` at `start_s` (the paper's experiments).
+    Step,
+    /// A ramp from 0 at `start_s` towards `target_rad` at `rate_rad_per_s`.
+    Ramp,
+}
+
+/// `[reference]`: the motor position reference q_Mref.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReferenceConfig {
+    /// Step or ramp.
+    pub kind: ReferenceKind,
+    /// Final value [rad] (paper: 1).
+    pub target_rad: f64,
+    /// When it starts [s].
+    pub start_s: f64,
+    /// Ramp rate [rad/s] (ramps only).
+    pub rate_rad_per_s: f64,
+}
+
+impl Default for ReferenceConfig {
+    fn default() -> Self {
+        Self {
+            kind: ReferenceKind::Step,
+            target_rad: 1.0,
+            start_s: 0.0,
+            rate_rad_per_s: 1.0,
+        }
+    }
+}
+
+/// `[run]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Duration of a run [s] (paper: 10).
+    pub duration_s: f64,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { duration_s: 10.0 }
+    }
+}
+
+/// Why a config could not be used. Each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {}: {source}", path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Not valid TOML for this format (unknown key, wrong type, missing required key).
+    #[error("config {}: {message}", path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message, which names the key and the line.
+        message: String,
+    },
+    /// A value out of range.
+    #[error("config {}: {message}", path.display())]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// `section.key = value: reason`.
+        message: String,
+    },
+}
+
+impl Config {
+    /// Reads, parses and validates a config file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text).map_err(|e| match e {
+            ParseError::Toml(message) => ConfigError::Parse {
+                path: path.to_owned(),
+                message,
+            },
+            ParseError::Invalid(message) => ConfigError::Invalid {
+                path: path.to_owned(),
+                message,
+            },
+        })
+    }
+
+    /// Parses and validates config text.
+    pub fn parse(text: &str) -> Result<Self, ParseError> {
+        let config: Config = toml::from_str(text)
+            .map_err(|e| ParseError::Toml(e.to_string().trim_end().to_owned()))?;
+        config.validate().map_err(ParseError::Invalid)?;
+        Ok(config)
+    }
+
+    /// Checks every value; the message names `section.key` and the value.
+    pub fn validate(&self) -> Result<(), String> {
+        self.plant.validate().map_err(|e| e.to_string())?;
+        self.drive.validate().map_err(|e| e.to_string())?;
+        if self.cycle.period_us == 0 {
+            return Err("cycle.period_us = 0: must be positive".into());
+        }
+        let c = &self.controller;
+        match (c.design, &c.gains) {
+            (None, None) => return Err("controller: give `design = \"<partition>\"` or a `[controller.gains]` table (kp, kv, ki)".into()),
+            (Some(p), Some(_)) => return Err(format!("controller: both `design = \"{p}\"` and `[controller.gains]` are given; use one")),
+            _ => {}
+        }
+        if let Some(g) = &c.gains {
+            for (key, v) in [("kp", g.kp), ("kv", g.kv), ("ki", g.ki), ("ku", g.ku)] {
+                if !v.is_finite() {
+                    return Err(format!("controller.gains.{key} = {v}: must be finite"));
+                }
+            }
+        }
+        for (i, q) in c.q.iter().enumerate() {
+            if !(q.is_finite() && *q > 0.0) {
+                return Err(format!(
+                    "controller.q[{i}] = {q}: the diagonal of Q must be positive"
+                ));
+            }
+        }
+        if !(c.r.is_finite() && c.r > 0.0) {
+            return Err(format!("controller.r = {}: must be positive", c.r));
+        }
+        let r = &self.reference;
+        if !r.target_rad.is_finite() || !r.start_s.is_finite() || r.start_s < 0.0 {
+            return Err(format!(
+                "reference: target_rad = {}, start_s = {}: must be finite, start_s >= 0",
+                r.target_rad, r.start_s
+            ));
+        }
+        if r.kind == ReferenceKind::Ramp
+            && !(r.rate_rad_per_s.is_finite() && r.rate_rad_per_s > 0.0)
+        {
+            return Err(format!(
+                "reference.rate_rad_per_s = {}: must be positive for a ramp",
+                r.rate_rad_per_s
+            ));
+        }
+        if !(self.run.duration_s.is_finite() && self.run.duration_s > 0.0) {
+            return Err(format!(
+                "run.duration_s = {}: must be positive",
+                self.run.duration_s
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// [`Config::parse`]'s error, before a path is attached.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ParseError {
+    /// TOML or schema error.
+    Toml(String),
+    /// Out-of-range value.
+    Invalid(String),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = "[cycle]\nperiod_us = 1000\n[controller]\ndesign = \"CM-low\"\n";
+
+    #[test]
+    fn minimal_config_gets_the_paper_defaults() {
+        let c = Config::parse(MINIMAL).unwrap();
+        assert_eq!(c.plant, PlantParams::paper());
+        assert_eq!(c.controller.weights(), Weights::paper());
+        assert_eq!(c.reference.target_rad, 1.0);
+        assert_eq!(c.cycle.pace, Pace::Realtime);
+    }
+
+    #[test]
+    fn unknown_keys_are_named() {
+        let e = Config::parse(&format!("{MINIMAL}colour = 3\n")).unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Toml(m) if m.contains("colour")),
+            "{e:?}"
+        );
+        let e = Config::parse(&MINIMAL.replace("period_us", "perod_us")).unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Toml(m) if m.contains("perod_us")),
+            "{e:?}"
+        );
+        let e = Config::parse(&format!("{MINIMAL}[plant]\nj_m = 0.01\n")).unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Toml(m) if m.contains("j_m")),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn missing_and_out_of_range_values_are_named() {
+        let e = Config::parse("[controller]\ndesign = \"CM-low\"\n").unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Toml(m) if m.contains("cycle")),
+            "{e:?}"
+        );
+        let e = Config::parse("[cycle]\nperiod_us = 1000\n[controller]\n").unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Invalid(m) if m.contains("controller")),
+            "{e:?}"
+        );
+        let e = Config::parse(&MINIMAL.replace("1000", "0")).unwrap_err();
+        assert_eq!(
+            e,
+            ParseError::Invalid("cycle.period_us = 0: must be positive".into())
+        );
+        let e = Config::parse(&format!("{MINIMAL}[plant]\nj_m_kgm2 = -0.01\n")).unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Invalid(m) if m.starts_with("plant.j_m_kgm2 = -0.01")),
+            "{e:?}"
+        );
+        let e = Config::parse(&format!("{MINIMAL}[drive]\nnode_id = 200\n")).unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Invalid(m) if m.starts_with("drive.node_id = 200")),
+            "{e:?}"
+        );
+        let e = Config::parse(&MINIMAL.replace("CM-low", "XM-low")).unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Toml(m) if m.contains("XM-low")),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn explicit_gains() {
+        let c = Config::parse(
+            "[cycle]\nperiod_us = 1000\n[controller.gains]\nkp = 17.36\nkv = 19.98\nki = 10\n",
+        )
+        .unwrap();
+        assert_eq!(
+            c.controller.gains,
+            Some(Gains {
+                kp: 17.36,
+                kv: 19.98,
+                ki: 10.0,
+                ku: 0.0
+            })
+        );
+    }
+}
