@@ -6,7 +6,9 @@ use std::process::Command;
 use serde_json::Value;
 
 fn config(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../configs")
+        .join(name)
 }
 
 fn design(args: &[&str]) -> (bool, String, String) {
@@ -15,7 +17,11 @@ fn design(args: &[&str]) -> (bool, String, String) {
         .args(args)
         .output()
         .expect("run hil-daemon");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn json(args: &[&str]) -> Value {
@@ -25,7 +31,12 @@ fn json(args: &[&str]) -> Value {
 }
 
 fn row<'a>(v: &'a Value, p: &str) -> &'a Value {
-    v["stability"].as_array().unwrap().iter().find(|r| r["partition"] == p).unwrap()
+    v["stability"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["partition"] == p)
+        .unwrap()
 }
 
 #[test]
@@ -38,7 +49,10 @@ fn experiment_1_prints_eq_27_and_its_verdicts() {
     assert_eq!(row(&v, "BM-low")["paper_26_holds"], false);
     assert_eq!(row(&v, "CM-low")["paper_26_holds"], false);
     let (ok, table, _) = design(&["--config", cfg.to_str().unwrap()]);
-    assert!(ok && table.contains("K_P = 11.5373") && table.contains("BM-low"), "{table}");
+    assert!(
+        ok && table.contains("K_P = 11.5373") && table.contains("BM-low"),
+        "{table}"
+    );
 }
 
 #[test]
@@ -57,7 +71,14 @@ fn experiment_2_prints_eq_28_and_flags_the_disagreement() {
 #[test]
 fn partition_and_discrete_flags() {
     let cfg = config("paper-exp2.toml");
-    let v = json(&["--config", cfg.to_str().unwrap(), "--partition", "BM-high", "--discrete", "--json"]);
+    let v = json(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--partition",
+        "BM-high",
+        "--discrete",
+        "--json",
+    ]);
     assert_eq!(v["partition"], "BM-high");
     assert_eq!(v["kind"], "discrete");
     assert_eq!(v["P"].as_array().unwrap().len(), 4);
@@ -85,7 +106,11 @@ fn bad_input_is_a_clear_error() {
     let dir = std::env::temp_dir().join(format!("hil-design-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let bad = dir.join("bad.toml");
-    std::fs::write(&bad, "[cycle]\nperiod_us = 1000\n[controller]\ndesign = \"CM-low\"\nbogus = 1\n").unwrap();
+    std::fs::write(
+        &bad,
+        "[cycle]\nperiod_us = 1000\n[controller]\ndesign = \"CM-low\"\nbogus = 1\n",
+    )
+    .unwrap();
     let (ok, _, err) = design(&["--config", bad.to_str().unwrap()]);
     assert!(!ok && err.contains("bogus"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();

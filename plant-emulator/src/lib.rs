@@ -4,6 +4,7 @@
 
 pub mod drive_config;
 pub mod params;
+pub mod physics;
 
 pub use drive_config::{DriveConfig, DriveConfigError};
 pub use params::{
