@@ -1,4 +1,5 @@
 //! `hil-daemon design` end to end on the shipped configs.
+#![allow(clippy::unwrap_used)] // test code: a panic is the failure report
 
 use std::path::PathBuf;
 use std::process::Command;
