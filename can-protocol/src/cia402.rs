@@ -104,7 +104,7 @@ impl Command {
 }
 
 /// The states of the power drive system (CiA 402-2 Figure 12).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum State {
     /// Low-level power on, self test; no communication of commands.
     NotReadyToSwitchOn,

@@ -1,0 +1,846 @@
+//! The emulated CiA 402 drive: a CANopen slave (NMT, SDO server, heartbeat, EMCY,
+//! synchronous PDOs) over the object dictionary of [`objects`], driving the [`Plant`].
+//!
+//! Sans-IO like the protocol state machines it is built on: frames and `now` go in
+//! ([`Drive::on_frame`], [`Drive::poll`]); frames to send and records to log come out
+//! ([`Drive::take_output`], [`Drive::records`]). The binary and the in-process endpoint
+//! only move frames between this and a bus.
+//!
+//! The one-period latch (CiA 301 synchronous RPDO): an RPDO received between SYNC k-1 and
+//! SYNC k is applied at SYNC k, after the plant has been advanced to the SYNC instant and
+//! sampled. So a torque sent after SYNC k acts from SYNC k+1.
+
+pub mod objects;
+
+use std::time::{Duration, Instant};
+
+use can_protocol::cia402::{self, Mode, PowerStateMachine, QuickStopOption, State, Transition};
+use can_protocol::cob::NodeId;
+use can_protocol::emcy::{self, Emcy};
+use can_protocol::heartbeat::{
+    ConsumerEntry, HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer,
+};
+use can_protocol::nmt::{NmtAction, NmtSlave, NmtState};
+use can_protocol::od::{ObjectDictionary, Value};
+use can_protocol::pdo::{self, PdoKind, PdoMapping, sign_extend, transmission};
+use can_protocol::sdo::{SdoAbortCode, SdoServer, SdoTarget};
+use can_protocol::sync::SyncMessage;
+use can_protocol::{CanFrame, CanId};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use serde::Serialize;
+
+use crate::drive_config::DriveConfig;
+use crate::emulator_config::{Clock, EmulatorConfig};
+use crate::params::PlantParams;
+use crate::physics::{Event, Plant, Truth};
+use objects::index;
+
+/// The plant and the drive's measurements at one SYNC.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SyncSample {
+    /// SYNCs processed so far (1 for the first).
+    pub sync: u64,
+    /// The plant truth at the SYNC instant.
+    pub truth: Truth,
+    /// Drive state after the latch.
+    pub state: State,
+    /// Statusword sent.
+    pub statusword: u16,
+    /// Position actual sent [counts].
+    pub position_counts: i32,
+    /// Velocity actual sent [velocity units].
+    pub velocity_units: i32,
+    /// Torque applied from this SYNC on [per mille of rated].
+    pub torque_permille: i16,
+}
+
+/// Something the drive did or noticed, for the log.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub enum Record {
+    /// One SYNC processed.
+    Sync(SyncSample),
+    /// A plant event (stick, impact, ...).
+    Plant(Event),
+    /// A CiA 402 transition.
+    Transition {
+        /// Number 0-16.
+        number: u8,
+        /// Before.
+        from: State,
+        /// After.
+        to: State,
+    },
+    /// The NMT state changed.
+    Nmt(NmtState),
+    /// A fault: EMCY sent with this code.
+    Fault {
+        /// Error code (0x603F).
+        code: u16,
+    },
+    /// Fault reset: EMCY 0x0000 sent.
+    FaultReset,
+    /// An RPDO with the wrong length was refused.
+    RpdoLength {
+        /// Its COB-ID.
+        cob_id: u16,
+        /// Its length.
+        got: u8,
+        /// The mapped length.
+        expected: u8,
+    },
+    /// A second RPDO on the same COB-ID arrived before the SYNC: another node may be
+    /// sending to this drive.
+    RpdoOverwrite {
+        /// Its COB-ID.
+        cob_id: u16,
+    },
+    /// A frame was dropped or corrupted by fault injection.
+    Injected {
+        /// COB-ID.
+        cob_id: u16,
+        /// True for corruption, false for a drop.
+        corrupted: bool,
+    },
+}
+
+/// Counters over the drive's life.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize)]
+pub struct DriveStats {
+    /// SYNCs processed.
+    pub syncs: u64,
+    /// RPDOs applied.
+    pub rpdos: u64,
+    /// RPDOs refused for their length.
+    pub rpdo_bad_length: u64,
+    /// RPDOs overwritten before a SYNC (more than one per cycle).
+    pub rpdo_overwrites: u64,
+    /// TPDOs dropped by fault injection.
+    pub tpdo_dropped: u64,
+    /// TPDOs corrupted by fault injection.
+    pub tpdo_corrupted: u64,
+}
+
+#[derive(Clone, Debug)]
+struct RxPdo {
+    cob_id: u16,
+    mapping: PdoMapping,
+    synchronous: bool,
+    pending: Option<([u8; 8], u8)>,
+}
+
+#[derive(Clone, Debug)]
+struct TxPdo {
+    cob_id: u16,
+    mapping: PdoMapping,
+    every: u8,
+    counter: u8,
+}
+
+/// The object dictionary with the drive logic that reacts to SDO writes.
+struct Core {
+    od: ObjectDictionary,
+    power: PowerStateMachine,
+    pdo_dirty: bool,
+    heartbeat_dirty: bool,
+    transitions: Vec<Transition>,
+}
+
+impl Core {
+    fn apply_controlword(&mut self, word: u16) {
+        if let Some(t) = self.power.on_controlword(word) {
+            self.transitions.push(t);
+        }
+    }
+
+    fn mode(&self) -> Option<Mode> {
+        Mode::from_code(self.od.get_i64(index::MODES_DISPLAY, 0).unwrap_or(0) as i8)
+    }
+}
+
+impl SdoTarget for Core {
+    fn sdo_upload(&mut self, i: u16, sub: u8) -> Result<Vec<u8>, SdoAbortCode> {
+        self.od.sdo_upload(i, sub)
+    }
+
+    fn sdo_download_check(
+        &mut self,
+        i: u16,
+        sub: u8,
+        size: Option<u32>,
+    ) -> Result<(), SdoAbortCode> {
+        self.od.sdo_download_check(i, sub, size)
+    }
+
+    fn sdo_download(&mut self, i: u16, sub: u8, data: &[u8]) -> Result<(), SdoAbortCode> {
+        if i == index::MODES && sub == 0 {
+            // A mode this drive does not implement is refused as an invalid value, as real
+            // drives do, not silently accepted.
+            let code = *data.first().ok_or(SdoAbortCode::LengthTooLow)? as i8;
+            if data.len() == 1 && code != 0 && !objects::MODES.iter().any(|m| m.code() == code) {
+                return Err(SdoAbortCode::InvalidValue);
+            }
+            self.od.write(i, sub, data)?;
+            self.od.set(index::MODES_DISPLAY, 0, Value::I8(code));
+            return Ok(());
+        }
+        self.od.write(i, sub, data)?;
+        match i {
+            index::CONTROLWORD => {
+                let word = self.od.get_i64(i, 0).unwrap_or(0) as u16;
+                self.apply_controlword(word);
+            }
+            index::QUICK_STOP_OPTION => {
+                let code = self.od.get_i64(i, 0).unwrap_or(2) as i16;
+                if let Some(o) = QuickStopOption::from_code(code) {
+                    self.power.set_quick_stop_option(o);
+                }
+            }
+            index::CONSUMER_HEARTBEAT | index::PRODUCER_HEARTBEAT => self.heartbeat_dirty = true,
+            0x1400..=0x1BFF => self.pdo_dirty = true,
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+/// The emulated drive.
+pub struct Drive {
+    node: NodeId,
+    drive: DriveConfig,
+    emu: EmulatorConfig,
+    default_period_us: u32,
+    nmt: NmtSlave,
+    sdo: SdoServer,
+    core: Core,
+    hb_producer: HeartbeatProducer,
+    hb_consumer: HeartbeatConsumer,
+    plant: Plant,
+    rng: StdRng,
+    noise: Option<Normal<f64>>,
+    rpdos: Vec<RxPdo>,
+    tpdos: Vec<TxPdo>,
+    last_sync: Option<Instant>,
+    wall_start: Option<Instant>,
+    stats: DriveStats,
+    out: Vec<CanFrame>,
+    records: Vec<Record>,
+}
+
+impl Drive {
+    /// A drive in NMT initialising; call [`Drive::boot`] to send the boot-up message.
+    pub fn new(
+        plant: PlantParams,
+        drive: DriveConfig,
+        emu: EmulatorConfig,
+        period_us: u32,
+    ) -> Self {
+        let node = NodeId::new(drive.node_id)
+            .unwrap_or_else(|_| NodeId::new(1).unwrap_or_else(|_| unreachable!()));
+        let noise = (emu.velocity_noise_rad_per_s > 0.0)
+            .then(|| Normal::new(0.0, emu.velocity_noise_rad_per_s).ok())
+            .flatten();
+        let mut d = Self {
+            node,
+            drive,
+            default_period_us: period_us,
+            nmt: NmtSlave::new(node),
+            sdo: SdoServer::new(node, Duration::from_millis(emu.sdo_timeout_ms.into())),
+            core: Core {
+                od: objects::dictionary(node, &drive, period_us),
+                power: PowerStateMachine::new(),
+                pdo_dirty: true,
+                heartbeat_dirty: true,
+                transitions: Vec::new(),
+            },
+            hb_producer: HeartbeatProducer::new(node, 0),
+            hb_consumer: HeartbeatConsumer::new(),
+            plant: Plant::with_initial(plant, emu.load_friction, emu.integrator, emu.initial),
+            rng: StdRng::seed_from_u64(emu.seed),
+            noise,
+            rpdos: Vec::new(),
+            tpdos: Vec::new(),
+            last_sync: None,
+            wall_start: None,
+            stats: DriveStats::default(),
+            out: Vec::with_capacity(16),
+            records: Vec::with_capacity(64),
+            emu,
+        };
+        d.core.od.set_nmt_state(NmtState::PreOperational);
+        d
+    }
+
+    /// The node id.
+    pub fn node(&self) -> NodeId {
+        self.node
+    }
+
+    /// Initialisation done: boot-up message, pre-operational, CiA 402 switch on disabled.
+    pub fn boot(&mut self, now: Instant) {
+        let frame = self.nmt.boot();
+        self.out.push(frame);
+        self.core.od.set_nmt_state(NmtState::PreOperational);
+        self.records.push(Record::Nmt(NmtState::PreOperational));
+        if let Some(t) = self.core.power.initialised() {
+            self.core.transitions.push(t);
+        }
+        self.after_change(now);
+    }
+
+    /// Frames to send, in order; the buffer is reused.
+    pub fn take_output(&mut self) -> std::vec::Drain<'_, CanFrame> {
+        self.out.drain(..)
+    }
+
+    /// Records since the last call; the buffer is reused.
+    pub fn records(&mut self) -> std::vec::Drain<'_, Record> {
+        self.records.drain(..)
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> DriveStats {
+        self.stats
+    }
+
+    /// The CiA 402 state.
+    pub fn state(&self) -> State {
+        self.core.power.state()
+    }
+
+    /// The NMT state.
+    pub fn nmt_state(&self) -> NmtState {
+        self.nmt.state()
+    }
+
+    /// The plant truth now (at the last SYNC in `sync` clock).
+    pub fn truth(&self) -> Truth {
+        self.plant.truth()
+    }
+
+    /// The object dictionary (read-only view, e.g. for tests and logging).
+    pub fn dictionary(&self) -> &ObjectDictionary {
+        &self.core.od
+    }
+
+    /// Energy terms of the plant so far.
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    fn period(&self) -> Duration {
+        let us = self.core.od.get_i64(index::CYCLE_PERIOD, 0).unwrap_or(0) as u64;
+        Duration::from_micros(if us == 0 {
+            u64::from(self.default_period_us)
+        } else {
+            us
+        })
+    }
+
+    fn sync_cob_id(&self) -> u16 {
+        (self.core.od.get_i64(index::COB_ID_SYNC, 0).unwrap_or(0x80) as u32 & 0x7FF) as u16
+    }
+
+    /// When [`Drive::poll`] next has something to do.
+    pub fn next_deadline(&self) -> Option<Instant> {
+        let sync_loss = self.sync_watch().map(|(last, limit)| last + limit);
+        [
+            self.hb_producer.next_deadline(),
+            self.hb_consumer.next_deadline(),
+            self.sdo.next_deadline(),
+            sync_loss,
+        ]
+        .into_iter()
+        .flatten()
+        .min()
+    }
+
+    fn sync_watch(&self) -> Option<(Instant, Duration)> {
+        let last = self.last_sync?;
+        (self.nmt.state() == NmtState::Operational
+            && self.core.power.state() == State::OperationEnabled)
+            .then(|| (last, self.period() * self.emu.sync_loss_periods))
+    }
+
+    /// Handles one received frame.
+    pub fn on_frame(&mut self, frame: &CanFrame, now: Instant) {
+        let Some(id) = frame.standard_id() else {
+            return;
+        };
+        if let Some(action) = self.nmt.on_frame(frame) {
+            self.on_nmt(action, now);
+            return;
+        }
+        if id == self.sdo.request_cob_id() {
+            if let Some(resp) = self.sdo.on_frame(frame, &mut self.core, now) {
+                self.out.push(resp);
+            }
+            self.after_change(now);
+            return;
+        }
+        // The master's heartbeat (0x1016): the consumer re-arms on every one.
+        if self.hb_consumer.on_frame(frame, now).is_some() {
+            return;
+        }
+        if self.nmt.state() != NmtState::Operational {
+            return;
+        }
+        if id == self.sync_cob_id() {
+            match SyncMessage::decode(frame, id) {
+                Ok(_) => self.on_sync(now),
+                Err(_) => self.fault(emcy::code::SYNC_LENGTH, now),
+            }
+            return;
+        }
+        if let Some(k) = self.rpdos.iter().position(|r| r.cob_id == id) {
+            self.on_rpdo(k, frame, now);
+        }
+    }
+
+    /// Timers: heartbeat production, consumer timeout, SYNC loss, SDO timeout.
+    pub fn poll(&mut self, now: Instant) {
+        if let Some(f) = self.sdo.poll(now) {
+            self.out.push(f);
+        }
+        if let Some(f) = self.hb_producer.poll(now, self.nmt.state()) {
+            self.out.push(f);
+        }
+        if let Some(HeartbeatEvent::Timeout(_)) = self.hb_consumer.poll(now) {
+            self.connection_lost(emcy::code::HEARTBEAT, now);
+        }
+        if let Some((last, limit)) = self.sync_watch()
+            && now.duration_since(last) > limit
+        {
+            self.connection_lost(emcy::code::SYNC_CONTROLLER, now);
+        }
+        if self.emu.clock == Clock::Wall
+            && let Some(start) = self.wall_start
+        {
+            self.plant
+                .advance_to(now.duration_since(start).as_secs_f64());
+            self.collect_plant_events();
+        }
+    }
+
+    fn on_nmt(&mut self, action: NmtAction, now: Instant) {
+        match action {
+            NmtAction::StateChanged { from, to } => {
+                self.core.od.set_nmt_state(to);
+                self.records.push(Record::Nmt(to));
+                if to == NmtState::Operational {
+                    self.load_pdos();
+                } else if from == NmtState::Operational && self.core.power.state().torque_enabled()
+                {
+                    // Leaving operational while producing torque: treat as connection loss.
+                    self.connection_lost(emcy::code::COMMUNICATION, now);
+                }
+            }
+            NmtAction::ResetNode | NmtAction::ResetCommunication => {
+                let keep_application = action == NmtAction::ResetCommunication;
+                let old = std::mem::replace(
+                    &mut self.core.od,
+                    objects::dictionary(self.node, &self.drive, self.default_period_us),
+                );
+                if keep_application {
+                    for ((i, s), e) in old.iter().filter(|((i, _), _)| *i >= 0x2000) {
+                        self.core.od.set(i, s, e.value.clone());
+                    }
+                } else {
+                    self.core.power = PowerStateMachine::new();
+                    self.plant.set_torque(0.0);
+                }
+                self.sdo.reset();
+                self.hb_consumer.clear();
+                self.last_sync = None;
+                self.rpdos.clear();
+                self.tpdos.clear();
+                self.core.pdo_dirty = true;
+                self.core.heartbeat_dirty = true;
+                self.boot(now);
+            }
+        }
+    }
+
+    /// Applies the consequences of SDO writes and state changes.
+    fn after_change(&mut self, now: Instant) {
+        if self.core.heartbeat_dirty {
+            self.core.heartbeat_dirty = false;
+            let ms = self
+                .core
+                .od
+                .get_i64(index::PRODUCER_HEARTBEAT, 0)
+                .unwrap_or(0) as u16;
+            self.hb_producer.set_period_ms(ms, Some(now));
+            self.hb_consumer.clear();
+            if let Some(e) = self
+                .core
+                .od
+                .get_i64(index::CONSUMER_HEARTBEAT, 1)
+                .and_then(|v| ConsumerEntry::from_u32(v as u32))
+            {
+                self.hb_consumer.watch(e);
+            }
+        }
+        if self.core.pdo_dirty && self.nmt.state() == NmtState::Operational {
+            self.load_pdos();
+        }
+        let transitions = std::mem::take(&mut self.core.transitions);
+        for t in &transitions {
+            self.records.push(Record::Transition {
+                number: t.number,
+                from: t.from,
+                to: t.to,
+            });
+            if t.number == 15 {
+                self.clear_fault();
+            }
+        }
+        self.core.transitions = transitions;
+        self.core.transitions.clear();
+        self.apply_torque_state();
+        self.update_statusword();
+    }
+
+    fn load_pdos(&mut self) {
+        self.core.pdo_dirty = false;
+        self.rpdos.clear();
+        self.tpdos.clear();
+        for n in 1..=4u16 {
+            if let (Some(c), Some(m)) = (
+                pdo::read_comm(&self.core.od, PdoKind::Receive, n),
+                pdo::read_mapping(&self.core.od, PdoKind::Receive, n),
+            ) && c.cob_id.valid
+                && !c.cob_id.extended
+            {
+                self.rpdos.push(RxPdo {
+                    cob_id: c.cob_id.can_id as u16,
+                    mapping: m,
+                    synchronous: transmission::is_synchronous(c.transmission_type),
+                    pending: None,
+                });
+            }
+            if let (Some(c), Some(m)) = (
+                pdo::read_comm(&self.core.od, PdoKind::Transmit, n),
+                pdo::read_mapping(&self.core.od, PdoKind::Transmit, n),
+            ) && c.cob_id.valid
+                && !c.cob_id.extended
+                && (1..=240).contains(&c.transmission_type)
+            {
+                self.tpdos.push(TxPdo {
+                    cob_id: c.cob_id.can_id as u16,
+                    mapping: m,
+                    every: c.transmission_type,
+                    counter: 0,
+                });
+            }
+        }
+    }
+
+    fn on_rpdo(&mut self, k: usize, frame: &CanFrame, now: Instant) {
+        let r = &mut self.rpdos[k];
+        let expected = r.mapping.byte_len();
+        if frame.is_remote() || frame.dlc() != expected {
+            self.stats.rpdo_bad_length += 1;
+            self.records.push(Record::RpdoLength {
+                cob_id: r.cob_id,
+                got: frame.dlc(),
+                expected,
+            });
+            // CiA 301: a PDO with too few bytes is not processed; EMCY 0x8210 and the
+            // drive's fault reaction.
+            self.fault(emcy::code::PDO_LENGTH, now);
+            return;
+        }
+        let mut bytes = [0u8; 8];
+        bytes[..frame.data().len()].copy_from_slice(frame.data());
+        if r.synchronous {
+            if r.pending.is_some() {
+                self.stats.rpdo_overwrites += 1;
+                self.records
+                    .push(Record::RpdoOverwrite { cob_id: r.cob_id });
+            }
+            r.pending = Some((bytes, frame.dlc()));
+        } else {
+            self.apply_rpdo(k, &bytes, frame.dlc());
+            self.after_change(now);
+        }
+    }
+
+    fn apply_rpdo(&mut self, k: usize, bytes: &[u8; 8], len: u8) {
+        self.stats.rpdos += 1;
+        let mapping = self.rpdos[k].mapping.clone();
+        let mut raw = [0u64; pdo::MAX_ENTRIES];
+        let n = mapping.entries().len();
+        if mapping
+            .unpack_into(&bytes[..usize::from(len)], &mut raw[..n])
+            .is_err()
+        {
+            return;
+        }
+        for (e, &v) in mapping.entries().iter().zip(&raw[..n]) {
+            let Some(ty) = self.core.od.entry(e.index, e.sub).map(|x| x.data_type()) else {
+                continue;
+            };
+            let signed = if ty.is_signed() {
+                sign_extend(v, e.bits)
+            } else {
+                v as i64
+            };
+            if let Some(value) = Value::from_i64(ty, signed) {
+                self.core.od.set(e.index, e.sub, value);
+            }
+            if e.index == index::CONTROLWORD {
+                self.core.apply_controlword(v as u16);
+            }
+        }
+    }
+
+    fn on_sync(&mut self, now: Instant) {
+        self.stats.syncs += 1;
+        self.last_sync = Some(now);
+        // 1. The plant to the SYNC instant, under the torque held since the last SYNC.
+        let t = match self.emu.clock {
+            Clock::Sync => self.plant.time() + self.period().as_secs_f64(),
+            Clock::Wall => now
+                .duration_since(*self.wall_start.get_or_insert(now))
+                .as_secs_f64(),
+        };
+        self.plant.advance_to(t);
+        self.collect_plant_events();
+        // 2. Latch the RPDOs received since the previous SYNC.
+        for k in 0..self.rpdos.len() {
+            if let Some((bytes, len)) = self.rpdos[k].pending.take() {
+                self.apply_rpdo(k, &bytes, len);
+            }
+        }
+        // 3. Quick stop in progress: done when the motor is at rest.
+        if self.core.power.state() == State::QuickStopActive
+            && self.plant.truth().qdot_m.abs() < 1e-3
+            && let Some(tr) = self.core.power.motion_stopped()
+        {
+            self.core.transitions.push(tr);
+        }
+        self.after_change(now);
+        // 4. Sample and transmit.
+        let truth = self.plant.truth();
+        let position = (truth.q_m / self.drive.rad_per_count()).round();
+        let position_counts = position.rem_euclid(4_294_967_296.0) as u32 as i32;
+        let mut v = truth.qdot_m;
+        if let Some(n) = self.noise {
+            v += n.sample(&mut self.rng);
+        }
+        let velocity_units = (v * self.drive.velocity_units_per_rad_s)
+            .round()
+            .clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
+        let torque_permille = self.torque_permille_applied();
+        let od = &mut self.core.od;
+        od.set(index::POSITION_ACTUAL, 0, Value::I32(position_counts));
+        od.set(index::VELOCITY_ACTUAL, 0, Value::I32(velocity_units));
+        od.set(index::TORQUE_ACTUAL, 0, Value::I16(torque_permille));
+        let statusword = self.update_statusword();
+        self.send_tpdos();
+        self.records.push(Record::Sync(SyncSample {
+            sync: self.stats.syncs,
+            truth,
+            state: self.core.power.state(),
+            statusword,
+            position_counts,
+            velocity_units,
+            torque_permille,
+        }));
+    }
+
+    fn send_tpdos(&mut self) {
+        let f = self.emu.faults;
+        let sync = self.stats.syncs;
+        let in_burst = f.drop_burst_len > 0
+            && sync >= f.drop_burst_start
+            && sync < f.drop_burst_start + f.drop_burst_len;
+        for k in 0..self.tpdos.len() {
+            let t = &mut self.tpdos[k];
+            t.counter += 1;
+            if t.counter < t.every {
+                continue;
+            }
+            t.counter = 0;
+            let mut raw = [0u64; pdo::MAX_ENTRIES];
+            for (slot, e) in raw.iter_mut().zip(t.mapping.entries()) {
+                *slot = self.core.od.get_i64(e.index, e.sub).unwrap_or(0) as u64;
+            }
+            let n = t.mapping.entries().len();
+            let Ok((bytes, len)) = t.mapping.pack(&raw[..n]) else {
+                continue;
+            };
+            let cob_id = t.cob_id;
+            if in_burst
+                || (f.drop_tpdo_fraction > 0.0 && self.rng.random::<f64>() < f.drop_tpdo_fraction)
+            {
+                self.stats.tpdo_dropped += 1;
+                self.records.push(Record::Injected {
+                    cob_id,
+                    corrupted: false,
+                });
+                continue;
+            }
+            let len = if f.corrupt_tpdo_fraction > 0.0
+                && self.rng.random::<f64>() < f.corrupt_tpdo_fraction
+                && len > 0
+            {
+                self.stats.tpdo_corrupted += 1;
+                self.records.push(Record::Injected {
+                    cob_id,
+                    corrupted: true,
+                });
+                len - 1
+            } else {
+                len
+            };
+            self.out.push(
+                CanFrame::new(CanId::Standard(cob_id), &bytes[..usize::from(len)])
+                    .unwrap_or_else(|_| CanFrame::standard(cob_id, &[])),
+            );
+        }
+    }
+
+    fn torque_permille_applied(&self) -> i16 {
+        let rated = self
+            .core
+            .od
+            .get_i64(index::RATED_TORQUE, 0)
+            .unwrap_or(1)
+            .max(1) as f64;
+        (self.plant.torque() * 1e6 / rated)
+            .round()
+            .clamp(-32768.0, 32767.0) as i16
+    }
+
+    /// Sets the plant torque from the drive state, mode and target torque (0x6071 clamped
+    /// to 0x6072); zero whenever the state does not allow torque.
+    fn apply_torque_state(&mut self) {
+        let od = &self.core.od;
+        let torque = if self.core.power.state() == State::OperationEnabled
+            && self.core.mode() == Some(Mode::CyclicSyncTorque)
+        {
+            let max = od.get_i64(index::MAX_TORQUE, 0).unwrap_or(0);
+            let target = od
+                .get_i64(index::TARGET_TORQUE, 0)
+                .unwrap_or(0)
+                .clamp(-max, max);
+            let rated_nm = od.get_i64(index::RATED_TORQUE, 0).unwrap_or(0) as f64 / 1000.0;
+            target as f64 / 1000.0 * rated_nm
+        } else {
+            0.0
+        };
+        if torque != self.plant.torque() {
+            self.plant.set_torque(torque);
+            self.collect_plant_events();
+        }
+    }
+
+    fn update_statusword(&mut self) -> u16 {
+        let word = self.core.power.state().statusword_bits() | cia402::sw::REMOTE;
+        self.core.od.set(index::STATUSWORD, 0, Value::U16(word));
+        word
+    }
+
+    fn collect_plant_events(&mut self) {
+        for e in self.plant.events() {
+            self.records.push(Record::Plant(*e));
+        }
+        self.plant.take_events();
+    }
+
+    /// Heartbeat or SYNC lost, or NMT left operational: the 0x6007 reaction.
+    fn connection_lost(&mut self, code: u16, now: Instant) {
+        match self
+            .core
+            .od
+            .get_i64(index::ABORT_CONNECTION, 0)
+            .unwrap_or(1)
+        {
+            0 => {}
+            2 => {
+                self.core
+                    .apply_controlword(cia402::Command::DisableVoltage.controlword());
+                self.emcy(
+                    code,
+                    emcy::register::GENERIC | emcy::register::COMMUNICATION,
+                );
+                self.after_change(now);
+            }
+            3 => {
+                self.core
+                    .apply_controlword(cia402::Command::QuickStop.controlword());
+                self.emcy(
+                    code,
+                    emcy::register::GENERIC | emcy::register::COMMUNICATION,
+                );
+                self.after_change(now);
+            }
+            _ => self.fault(code, now),
+        }
+        // Report a lost master once; the next heartbeat re-arms the consumer.
+        self.last_sync = None;
+    }
+
+    fn emcy(&mut self, code: u16, register: u8) {
+        self.core
+            .od
+            .set(index::ERROR_REGISTER, 0, Value::U8(register));
+        self.out.push(
+            Emcy {
+                node: self.node,
+                error_code: code,
+                error_register: register,
+                manufacturer: [0; 5],
+            }
+            .encode(),
+        );
+    }
+
+    /// The fault reaction: EMCY, 0x603F, fault reaction active (torque off), then fault.
+    pub fn fault(&mut self, code: u16, now: Instant) {
+        if matches!(
+            self.core.power.state(),
+            State::Fault | State::FaultReactionActive
+        ) {
+            return;
+        }
+        if self.emu.clock == Clock::Wall
+            && let Some(start) = self.wall_start
+        {
+            self.plant
+                .advance_to(now.duration_since(start).as_secs_f64());
+            self.collect_plant_events();
+        }
+        let register = emcy::register::GENERIC
+            | if emcy::ErrorFamily::of(code) == emcy::ErrorFamily::Monitoring {
+                emcy::register::COMMUNICATION
+            } else {
+                0
+            };
+        self.core.od.set(index::ERROR_CODE, 0, Value::U16(code));
+        self.emcy(code, register);
+        self.records.push(Record::Fault { code });
+        if let Some(t) = self.core.power.fault() {
+            self.core.transitions.push(t);
+        }
+        // The power stage is off at once, so the reaction is complete: fault.
+        self.plant.set_torque(0.0);
+        self.collect_plant_events();
+        if let Some(t) = self.core.power.motion_stopped() {
+            self.core.transitions.push(t);
+        }
+        self.after_change(now);
+    }
+
+    fn clear_fault(&mut self) {
+        self.core.od.set(index::ERROR_CODE, 0, Value::U16(0));
+        self.emcy(emcy::code::NO_ERROR, 0);
+        self.records.push(Record::FaultReset);
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,218 @@
+//! The `[emulator]` section, and the emulator's view of a whole config file.
+//!
+//! The emulator reads the same file as the daemon (`configs/paper-exp1.toml` works as is):
+//! `[plant]`, `[drive]` and `[emulator]` are its own and fully checked; the daemon's sections
+//! are accepted by name, and of them only `cycle.period_us` is used (the default of 0x1006).
+//! Any other top-level key is an error.
+
+use serde::{Deserialize, Serialize};
+
+use crate::drive_config::DriveConfig;
+use crate::params::PlantParams;
+use crate::physics::{InitialState, IntegratorConfig, LoadFriction};
+
+/// How plant time advances.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Clock {
+    /// Each SYNC advances the plant by exactly the cycle period (0x1006): deterministic.
+    Sync,
+    /// The plant follows the monotonic clock: true HIL timing.
+    Wall,
+}
+
+impl std::str::FromStr for Clock {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "sync" => Ok(Self::Sync),
+            "wall" => Ok(Self::Wall),
+            other => Err(format!("unknown clock `{other}`: use sync or wall")),
+        }
+    }
+}
+
+/// Deliberate misbehaviour of the emulated drive's transmissions, for fault tests.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct FaultInjection {
+    /// Fraction (0..=1) of TPDOs not sent.
+    pub drop_tpdo_fraction: f64,
+    /// Drop every TPDO of SYNCs number `drop_burst_start .. drop_burst_start + drop_burst_len`.
+    pub drop_burst_start: u64,
+    /// Length of that burst (0: none).
+    pub drop_burst_len: u64,
+    /// Fraction (0..=1) of TPDOs sent with one byte cut off (a wrong-length frame).
+    pub corrupt_tpdo_fraction: f64,
+}
+
+/// `[emulator]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EmulatorConfig {
+    /// `sync` or `wall`.
+    pub clock: Clock,
+    /// SYNC loss: the fault reaction starts after this many periods without SYNC while
+    /// operation is enabled.
+    pub sync_loss_periods: u32,
+    /// Integrator step.
+    pub integrator: IntegratorConfig,
+    /// Optional load-side friction.
+    pub load_friction: LoadFriction,
+    /// Initial state (default: at rest, gap centred).
+    pub initial: InitialState,
+    /// Standard deviation of velocity measurement noise [rad/s] (0: none).
+    pub velocity_noise_rad_per_s: f64,
+    /// Seed of the noise and fault-injection generator (runs are reproducible).
+    pub seed: u64,
+    /// SDO server timeout for segmented transfers [ms].
+    pub sdo_timeout_ms: u32,
+    /// Fault injection.
+    pub faults: FaultInjection,
+}
+
+impl Default for EmulatorConfig {
+    fn default() -> Self {
+        Self {
+            clock: Clock::Sync,
+            sync_loss_periods: 20,
+            integrator: IntegratorConfig::default(),
+            load_friction: LoadFriction::default(),
+            initial: InitialState::default(),
+            velocity_noise_rad_per_s: 0.0,
+            seed: 1,
+            sdo_timeout_ms: 1000,
+            faults: FaultInjection::default(),
+        }
+    }
+}
+
+/// The daemon's `[cycle]` as the emulator sees it: only the period matters here.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+struct CyclePeriod {
+    period_us: Option<u32>,
+}
+
+/// Everything the emulator takes from a config file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EmulatorFile {
+    /// `[plant]`.
+    pub plant: PlantParams,
+    /// `[drive]`.
+    pub drive: DriveConfig,
+    /// `[emulator]`.
+    pub emulator: EmulatorConfig,
+    /// Default communication cycle period (0x1006) [us], from `cycle.period_us` (or 1000).
+    pub period_us: u32,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Raw {
+    #[serde(default)]
+    plant: PlantParams,
+    #[serde(default)]
+    drive: DriveConfig,
+    #[serde(default)]
+    emulator: EmulatorConfig,
+    cycle: Option<toml::Value>,
+    // The daemon's sections, accepted by name and checked by the daemon.
+    controller: Option<toml::Value>,
+    reference: Option<toml::Value>,
+    run: Option<toml::Value>,
+    limits: Option<toml::Value>,
+    bus: Option<toml::Value>,
+    logging: Option<toml::Value>,
+}
+
+impl EmulatorFile {
+    /// Parses and checks the emulator's sections. Errors name the key.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let raw: Raw = toml::from_str(text).map_err(|e| e.to_string().trim_end().to_owned())?;
+        let _ = (
+            &raw.controller,
+            &raw.reference,
+            &raw.run,
+            &raw.limits,
+            &raw.bus,
+            &raw.logging,
+        );
+        raw.plant.validate().map_err(|e| e.to_string())?;
+        raw.drive.validate().map_err(|e| e.to_string())?;
+        let period_us = match raw.cycle {
+            Some(v) => v
+                .try_into::<CyclePeriod>()
+                .map_err(|e| format!("cycle: {e}"))?
+                .period_us
+                .unwrap_or(1000),
+            None => 1000,
+        };
+        if period_us == 0 {
+            return Err("cycle.period_us = 0: must be positive".into());
+        }
+        let e = &raw.emulator;
+        if e.sync_loss_periods == 0 {
+            return Err("emulator.sync_loss_periods = 0: must be at least 1".into());
+        }
+        if !(e.integrator.step_s.is_finite()
+            && e.integrator.step_s > 0.0
+            && e.integrator.step_s <= 1e-2)
+        {
+            return Err(format!(
+                "emulator.integrator.step_s = {}: must be in (0, 0.01]",
+                e.integrator.step_s
+            ));
+        }
+        if !(e.velocity_noise_rad_per_s.is_finite() && e.velocity_noise_rad_per_s >= 0.0) {
+            return Err(format!(
+                "emulator.velocity_noise_rad_per_s = {}: must be >= 0",
+                e.velocity_noise_rad_per_s
+            ));
+        }
+        for (key, v) in [
+            ("drop_tpdo_fraction", e.faults.drop_tpdo_fraction),
+            ("corrupt_tpdo_fraction", e.faults.corrupt_tpdo_fraction),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("emulator.faults.{key} = {v}: must be in 0..=1"));
+            }
+        }
+        for (key, v) in [
+            ("f_c_nm", e.load_friction.f_c_nm),
+            ("f_v_nm_s_per_rad", e.load_friction.f_v_nm_s_per_rad),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("emulator.load_friction.{key} = {v}: must be >= 0"));
+            }
+        }
+        Ok(Self {
+            plant: raw.plant,
+            drive: raw.drive,
+            emulator: raw.emulator,
+            period_us,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn daemon_sections_are_accepted_unknown_ones_are_not() {
+        let f = EmulatorFile::parse(
+            "[cycle]\nperiod_us = 500\npace = \"asap\"\n[controller]\ndesign = \"CM-low\"\n",
+        )
+        .unwrap();
+        assert_eq!(f.period_us, 500);
+        assert_eq!(f.plant, PlantParams::paper());
+        let e = EmulatorFile::parse("[bogus]\nx = 1\n").unwrap_err();
+        assert!(e.contains("bogus"), "{e}");
+        let e = EmulatorFile::parse("[emulator]\nclok = \"sync\"\n").unwrap_err();
+        assert!(e.contains("clok"), "{e}");
+        let e = EmulatorFile::parse("[emulator.faults]\ndrop_tpdo_fraction = 2.0\n").unwrap_err();
+        assert!(e.starts_with("emulator.faults.drop_tpdo_fraction"), "{e}");
+        let e = EmulatorFile::parse("[plant]\nj_l_kgm2 = -1\n").unwrap_err();
+        assert!(e.starts_with("plant.j_l_kgm2"), "{e}");
+    }
+}
