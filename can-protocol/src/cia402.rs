@@ -104,7 +104,17 @@ impl Command {
 }
 
 /// The states of the power drive system (CiA 402-2 Figure 12).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+    schemars::JsonSchema,
+)]
 pub enum State {
     /// Low-level power on, self test; no communication of commands.
     NotReadyToSwitchOn,

@@ -91,7 +91,17 @@ impl NmtMessage {
 }
 
 /// NMT states and their heartbeat encoding (CiA 301 7.2.8.3.2.1, Table 51).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+    schemars::JsonSchema,
+)]
 pub enum NmtState {
     /// Initialising; on the wire only as the boot-up message (0x00).
     Initialising,

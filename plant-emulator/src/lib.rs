@@ -5,8 +5,10 @@
 pub mod drive;
 pub mod drive_config;
 pub mod emulator_config;
+pub mod mcap_log;
 pub mod params;
 pub mod physics;
+pub mod runner;
 
 pub use drive::{Drive, DriveStats, Record, SyncSample};
 pub use drive_config::{DriveConfig, DriveConfigError};

@@ -1,1 +1,119 @@
-fn main() {}
+//! `plant-emulator`: the emulated CiA 402 drive on a SocketCAN interface.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use anyhow::Context;
+use can_protocol::bus::SocketCanBus;
+use clap::Parser;
+use plant_emulator::mcap_log::{LogClock, McapLog};
+use plant_emulator::runner::{self, EmulatorRecord};
+use plant_emulator::{Clock, Drive, EmulatorFile};
+
+/// An emulated CiA 402 servo drive with the seed paper's geared load, on a CAN interface.
+#[derive(Parser, Debug)]
+#[command(name = "plant-emulator", version, about)]
+struct Cli {
+    /// The config file (TOML); `[plant]`, `[drive]` and `[emulator]` are read.
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    /// The SocketCAN interface.
+    #[arg(long, value_name = "IFACE", default_value = "vcan0")]
+    iface: String,
+    /// CANopen node id (overrides `drive.node_id`).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u8).range(1..=127))]
+    node_id: Option<u8>,
+    /// Plant clock: `sync` (each SYNC advances one period) or `wall` (monotonic clock).
+    #[arg(long, value_name = "CLOCK")]
+    clock: Option<Clock>,
+    /// Write plant truth, drive events and every frame to this MCAP file.
+    #[arg(long, value_name = "PATH")]
+    mcap: Option<PathBuf>,
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("plant-emulator: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(&cli.config)
+        .with_context(|| format!("cannot read config {}", cli.config.display()))?;
+    let mut file = EmulatorFile::parse(&text)
+        .map_err(|e| anyhow::anyhow!("config {}: {e}", cli.config.display()))?;
+    if let Some(n) = cli.node_id {
+        file.drive.node_id = n;
+    }
+    if let Some(c) = cli.clock {
+        file.emulator.clock = c;
+    }
+    // Open the interface before creating any output, so a bad interface leaves nothing.
+    let bus = SocketCanBus::open(&cli.iface)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))
+            .context("installing signal handlers")?;
+    }
+    let log = match &cli.mcap {
+        Some(p) => {
+            let log = McapLog::<EmulatorRecord>::create(p, runner::channels(), 1 << 16)?;
+            log.metadata(
+                "config",
+                BTreeMap::from([
+                    ("path".to_owned(), cli.config.display().to_string()),
+                    ("toml".to_owned(), text.clone()),
+                ]),
+            );
+            log.metadata(
+                "versions",
+                BTreeMap::from([
+                    (
+                        "plant-emulator".to_owned(),
+                        env!("CARGO_PKG_VERSION").to_owned(),
+                    ),
+                    ("iface".to_owned(), cli.iface.clone()),
+                ]),
+            );
+            Some(log)
+        }
+        None => None,
+    };
+    let mut drive = Drive::new(
+        file.plant,
+        file.drive,
+        file.emulator.clone(),
+        file.period_us,
+    );
+    eprintln!(
+        "plant-emulator: node {} on {} ({:?} clock, period {} us)",
+        file.drive.node_id, cli.iface, file.emulator.clock, file.period_us
+    );
+    let sender = log.as_ref().map(McapLog::sender);
+    let result = runner::serve(&bus, &mut drive, sender.as_ref(), &LogClock::new(), &stop);
+    drop(sender);
+    let stats = drive.stats();
+    if let Some(log) = log {
+        let s = log.finish()?;
+        eprintln!(
+            "plant-emulator: MCAP {} messages ({} dropped), {} bytes",
+            s.messages, s.dropped, s.bytes
+        );
+    }
+    eprintln!(
+        "plant-emulator: {} SYNCs, {} RPDOs ({} wrong length, {} overwritten), final state {}",
+        stats.syncs,
+        stats.rpdos,
+        stats.rpdo_bad_length,
+        stats.rpdo_overwrites,
+        drive.state()
+    );
+    result.map_err(Into::into)
+}

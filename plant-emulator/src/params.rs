@@ -219,7 +219,7 @@ impl LinearisedFriction {
 }
 
 /// Contact (motor and load move together) or backlash (the load coasts).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum BacklashMode {
     /// Inside the gap.
     Backlash,
@@ -228,7 +228,7 @@ pub enum BacklashMode {
 }
 
 /// Below or above the switching velocity qdot_Msw.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum VelocityRegime {
     /// |qdot_M| <= qdot_Msw: the Stribeck (negative slope) line d1.
     Low,
@@ -237,7 +237,7 @@ pub enum VelocityRegime {
 }
 
 /// One of the four submodels of seed eqs. (11)-(14).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Partition {
     /// Eq. (11): backlash mode, low velocity.
     #[serde(rename = "BM-low")]

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::params::{BacklashMode, Partition, PlantParams, VelocityRegime};
 
 /// Which face of the gap is in contact.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Side {
     /// d = -beta: the motor pushes the load in the positive direction.
     Positive,
@@ -61,7 +61,7 @@ impl Default for IntegratorConfig {
 }
 
 /// What happened at an event.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum EventKind {
     /// The motor (or, in contact, motor and load) stopped and stuck: |torque| <= static limit.
     Stick,
@@ -78,7 +78,7 @@ pub enum EventKind {
 }
 
 /// The full truth of the plant at one instant.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct Truth {
     /// Simulation time [s].
     pub t_s: f64,
@@ -109,7 +109,7 @@ pub struct Truth {
 }
 
 /// One located event and the state right after it.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct Event {
     /// What happened.
     pub kind: EventKind,

@@ -38,7 +38,7 @@ use crate::physics::{Event, Plant, Truth};
 use objects::index;
 
 /// The plant and the drive's measurements at one SYNC.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct SyncSample {
     /// SYNCs processed so far (1 for the first).
     pub sync: u64,
@@ -57,7 +57,7 @@ pub struct SyncSample {
 }
 
 /// Something the drive did or noticed, for the log.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, schemars::JsonSchema)]
 pub enum Record {
     /// One SYNC processed.
     Sync(SyncSample),
@@ -106,7 +106,7 @@ pub enum Record {
 }
 
 /// Counters over the drive's life.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, schemars::JsonSchema)]
 pub struct DriveStats {
     /// SYNCs processed.
     pub syncs: u64,

@@ -1,0 +1,116 @@
+//! The emulator as its own process on vcan0 answers `cansend`-injected NMT and SDO frames;
+//! `candump` sees the answers.
+
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use can_protocol::bus::SocketCanBus;
+use can_protocol::text::parse_log_line;
+use hil_tests::{LineProcess, bin_path, run_tool, scratch_dir, vcan_iface};
+use plant_emulator::mcap_log::read_messages;
+
+use super::candump;
+
+/// Waits for candump to print a frame whose `cansend` text is `want`.
+fn expect(dump: &LineProcess, want: &str) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < deadline {
+        if let Some(line) = dump.next_line(Duration::from_millis(200)) {
+            let l = parse_log_line(&line).unwrap_or_else(|e| panic!("{line}: {e}"));
+            if l.frame.to_string() == want {
+                return;
+            }
+        }
+    }
+    panic!("candump never showed {want}");
+}
+
+fn terminate(mut child: Child) -> std::process::ExitStatus {
+    run_tool("kill", &["-TERM", &child.id().to_string()]);
+    child.wait().expect("wait for the emulator")
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn emulator_process_answers_cansend_nmt_and_sdo() {
+    let iface = vcan_iface();
+    let dir = scratch_dir("emu-vcan");
+    let mcap = dir.join("emulator.mcap");
+    let probe_tx = SocketCanBus::open(&iface).expect("open");
+    let dump = candump(&probe_tx);
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp1.toml");
+    let emu = Command::new(bin_path("plant-emulator"))
+        .args([
+            "--config",
+            config,
+            "--iface",
+            &iface,
+            "--node-id",
+            "5",
+            "--mcap",
+        ])
+        .arg(&mcap)
+        .spawn()
+        .expect("start plant-emulator");
+    expect(&dump, "705#00");
+    // Device type of a CiA 402 servo drive (the example, on node 5).
+    run_tool("cansend", &[&iface, "605#4000100000000000"]);
+    expect(&dump, "585#4300100092010200");
+    // An object that does not exist: abort 0x06020000.
+    run_tool("cansend", &[&iface, "605#4000200000000000"]);
+    expect(&dump, "585#8000200000000206");
+    // Producer heartbeat 100 ms, acknowledged, then heartbeats in pre-operational.
+    run_tool("cansend", &[&iface, "605#2B17100064000000"]);
+    expect(&dump, "585#6017100000000000");
+    expect(&dump, "705#7F");
+    // NMT start node 5: the heartbeat says operational.
+    run_tool("cansend", &[&iface, "000#0105"]);
+    expect(&dump, "705#05");
+    // A mode the drive does not implement is refused (0x06090030).
+    run_tool("cansend", &[&iface, "605#2F60600008000000"]);
+    expect(&dump, "585#8060600030000906");
+    // Reset communication: boot-up again.
+    run_tool("cansend", &[&iface, "000#8205"]);
+    expect(&dump, "705#00");
+    let status = terminate(emu);
+    assert!(
+        status.success(),
+        "SIGTERM ends the emulator cleanly: {status}"
+    );
+    let back = read_messages(&std::fs::read(&mcap).expect("MCAP written")).expect("readable");
+    assert!(!back.truncated, "SIGTERM finishes the MCAP");
+    let rx: Vec<&str> = back
+        .messages
+        .iter()
+        .filter(|(t, _, _)| t == "/emulator/can/rx")
+        .map(|(_, _, j)| j.as_str())
+        .collect();
+    assert!(
+        rx.iter()
+            .any(|j| j.contains("\"text\":\"605#4000100000000000\"")),
+        "received frames are logged"
+    );
+    assert!(
+        back.messages
+            .iter()
+            .any(|(t, _, j)| t == "/emulator/can/tx" && j.contains("585#4300100092010200"))
+    );
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn emulator_refuses_a_missing_interface_and_writes_nothing() {
+    let dir = scratch_dir("emu-noiface");
+    let mcap = dir.join("x.mcap");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp1.toml");
+    let out = Command::new(bin_path("plant-emulator"))
+        .args(["--config", config, "--iface", "nosuchcan3", "--mcap"])
+        .arg(&mcap)
+        .output()
+        .expect("run");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nosuchcan3"));
+    assert!(!mcap.exists(), "no output left behind");
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
