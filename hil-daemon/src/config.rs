@@ -32,6 +32,100 @@ pub struct Config {
     /// How long a run lasts.
     #[serde(default)]
     pub run: RunConfig,
+    /// Safety limits and supervision timeouts.
+    #[serde(default)]
+    pub limits: LimitsConfig,
+    /// Where the drive is.
+    #[serde(default)]
+    pub bus: BusConfig,
+    /// Where the log goes.
+    #[serde(default)]
+    pub logging: LoggingConfig,
+    /// The embedded emulator (used when no interface is given).
+    #[serde(default)]
+    pub emulator: plant_emulator::EmulatorConfig,
+}
+
+/// `[limits]`: what ends a run in a safe stop, and how long the daemon waits.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsConfig {
+    /// |q_M| above this stops the run [rad].
+    pub max_position_rad: f64,
+    /// |qdot_M| above this stops the run [rad/s].
+    pub max_velocity_rad_per_s: f64,
+    /// This many consecutive cycles without feedback stop the run.
+    pub max_missed_feedback: u32,
+    /// Torque command limit [Nm]; `None`: the drive's max torque (0x6072 x 0x6076).
+    pub torque_limit_nm: Option<f64>,
+    /// The drive's heartbeat period (0x1017) [ms]; lost after 3 periods.
+    pub drive_heartbeat_ms: u16,
+    /// The daemon's own heartbeat period [ms]; the drive's consumer (0x1016) times out
+    /// after 3 periods.
+    pub master_heartbeat_ms: u16,
+    /// Each bring-up step waits at most this long [ms].
+    pub bringup_timeout_ms: u32,
+    /// The safe stop waits at most this long for the drive to confirm [ms].
+    pub stop_timeout_ms: u32,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        Self {
+            max_position_rad: 100.0,
+            max_velocity_rad_per_s: 200.0,
+            max_missed_feedback: 5,
+            torque_limit_nm: None,
+            drive_heartbeat_ms: 50,
+            master_heartbeat_ms: 50,
+            bringup_timeout_ms: 3000,
+            stop_timeout_ms: 1000,
+        }
+    }
+}
+
+/// `[bus]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BusConfig {
+    /// SocketCAN interface of the drive; absent: the embedded in-process emulator.
+    pub iface: Option<String>,
+    /// The daemon's own node id (its heartbeat is 0x700 + this).
+    pub master_node_id: u8,
+    /// In-process bus only: charge each frame its wire time at `bitrate`.
+    pub wire_model: bool,
+    /// Bitrate of the wire-time model [bit/s].
+    pub bitrate: u32,
+}
+
+impl Default for BusConfig {
+    fn default() -> Self {
+        Self {
+            iface: None,
+            master_node_id: 127,
+            wire_model: false,
+            bitrate: 1_000_000,
+        }
+    }
+}
+
+/// `[logging]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoggingConfig {
+    /// MCAP file; absent: `<config name>.mcap` in the current directory.
+    pub mcap: Option<PathBuf>,
+    /// Records buffered between the cycle thread and the writer.
+    pub channel_capacity: usize,
+}
+
+impl Default for LoggingConfig {
+    fn default() -> Self {
+        Self {
+            mcap: None,
+            channel_capacity: 1 << 16,
+        }
+    }
 }
 
 /// How the cycle is paced.
@@ -53,6 +147,21 @@ pub struct CycleConfig {
     /// Pacing (default `realtime`).
     #[serde(default = "default_pace")]
     pub pace: Pace,
+    /// How long after SYNC the feedback may arrive [us]; default 80 % of the period in
+    /// `realtime`, 5 periods in `asap` (inside a drive's SYNC-loss window).
+    pub feedback_timeout_us: Option<u32>,
+    /// The daemon sends SYNC (true, default) or follows another producer's SYNC.
+    #[serde(default = "default_true")]
+    pub sync_producer: bool,
+    /// SCHED_FIFO priority of the cycle thread (1-99); a warning if not permitted.
+    pub priority: Option<i32>,
+    /// mlockall the process; a warning if not permitted.
+    #[serde(default)]
+    pub lock_memory: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 fn default_pace() -> Pace {
@@ -212,6 +321,52 @@ impl Config {
         self.drive.validate().map_err(|e| e.to_string())?;
         if self.cycle.period_us == 0 {
             return Err("cycle.period_us = 0: must be positive".into());
+        }
+        if let Some(p) = self.cycle.priority
+            && !(1..=99).contains(&p)
+        {
+            return Err(format!(
+                "cycle.priority = {p}: SCHED_FIFO priorities are 1..=99"
+            ));
+        }
+        if self.cycle.feedback_timeout_us == Some(0) {
+            return Err("cycle.feedback_timeout_us = 0: must be positive".into());
+        }
+        let l = &self.limits;
+        for (key, v) in [
+            ("max_position_rad", l.max_position_rad),
+            ("max_velocity_rad_per_s", l.max_velocity_rad_per_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("limits.{key} = {v}: must be positive"));
+            }
+        }
+        if let Some(t) = l.torque_limit_nm
+            && !(t.is_finite() && t > 0.0)
+        {
+            return Err(format!("limits.torque_limit_nm = {t}: must be positive"));
+        }
+        for (key, v) in [
+            ("max_missed_feedback", l.max_missed_feedback),
+            ("drive_heartbeat_ms", l.drive_heartbeat_ms.into()),
+            ("master_heartbeat_ms", l.master_heartbeat_ms.into()),
+            ("bringup_timeout_ms", l.bringup_timeout_ms),
+            ("stop_timeout_ms", l.stop_timeout_ms),
+        ] {
+            if v == 0 {
+                return Err(format!("limits.{key} = 0: must be positive"));
+            }
+        }
+        if !(1..=127).contains(&self.bus.master_node_id)
+            || self.bus.master_node_id == self.drive.node_id
+        {
+            return Err(format!(
+                "bus.master_node_id = {}: must be 1..=127 and not the drive's node id",
+                self.bus.master_node_id
+            ));
+        }
+        if self.bus.bitrate == 0 {
+            return Err("bus.bitrate = 0: must be positive".into());
         }
         let c = &self.controller;
         match (c.design, &c.gains) {

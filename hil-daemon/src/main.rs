@@ -6,7 +6,9 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use hil_daemon::Config;
+use hil_daemon::config::Pace;
 use hil_daemon::design::{self, DesignKind};
+use hil_daemon::run::{self, Overrides};
 use plant_emulator::Partition;
 
 /// Fixed-rate LQ position control of a CiA 402 drive over CANopen.
@@ -34,12 +36,60 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Bring the drive up and run the fixed-rate LQ cycle; without --iface, against the
+    /// emulator in-process.
+    Run {
+        /// The config file (TOML).
+        #[arg(long, value_name = "FILE")]
+        config: PathBuf,
+        /// SocketCAN interface of the drive (can0, vcan0); absent: the embedded emulator.
+        #[arg(long, value_name = "IFACE")]
+        iface: Option<String>,
+        /// CANopen node id of the drive (overrides `drive.node_id`).
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u8).range(1..=127))]
+        node_id: Option<u8>,
+        /// Run length in seconds (overrides `run.duration_s`).
+        #[arg(long, value_name = "SECONDS")]
+        duration: Option<f64>,
+        /// `realtime` (absolute deadlines) or `asap` (next SYNC as soon as the cycle is done).
+        #[arg(long, value_name = "PACE", value_parser = parse_pace)]
+        pace: Option<Pace>,
+        /// The MCAP file (default: `logging.mcap`, else `<config name>.mcap`).
+        #[arg(long, value_name = "PATH")]
+        mcap: Option<PathBuf>,
+        /// Print the run summary as one JSON object (and no status line).
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn parse_pace(s: &str) -> Result<Pace, String> {
+    match s {
+        "realtime" => Ok(Pace::Realtime),
+        "asap" => Ok(Pace::Asap),
+        other => Err(format!("unknown pace `{other}`: use realtime or asap")),
+    }
+}
+
+fn init_tracing() {
+    use tracing_subscriber::prelude::*;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::registry()
+        .with(
+            tracing_subscriber::fmt::layer()
+                .with_writer(std::io::stderr)
+                .with_filter(filter),
+        )
+        .with(hil_daemon::log::McapLayer::default())
+        .try_init();
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+    init_tracing();
+    match dispatch(cli) {
+        Ok(code) => ExitCode::from(code),
         Err(e) => {
             eprintln!("hil-daemon: error: {e:#}");
             ExitCode::FAILURE
@@ -47,7 +97,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
+fn dispatch(cli: Cli) -> anyhow::Result<u8> {
     match cli.command {
         Command::Design {
             config,
@@ -65,7 +115,38 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 print!("{}", design::render(&report));
             }
-            Ok(())
+            Ok(0)
+        }
+        Command::Run {
+            config,
+            iface,
+            node_id,
+            duration,
+            pace,
+            mcap,
+            json,
+        } => {
+            let text = std::fs::read_to_string(&config)
+                .with_context(|| format!("cannot read config {}", config.display()))?;
+            let cfg = Config::load(&config)?;
+            let o = Overrides {
+                iface,
+                node_id,
+                duration_s: duration,
+                pace,
+                mcap,
+                json,
+            };
+            let report = run::run(&cfg, &config, &text, &o)?;
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).context("serialising the summary")?
+                );
+            } else {
+                print!("{}", run::render(&report));
+            }
+            Ok(report.exit_code)
         }
     }
 }

@@ -4,6 +4,8 @@
 //! `tests/run.sh` runs them with `--ignored` where vcan exists, natively or inside a
 //! throwaway VM (see `tests/vm/`), and fails loudly where it cannot.
 
+pub mod proxy;
+
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;

@@ -1,0 +1,762 @@
+//! The cycle thread (DESIGN.md principle 4): absolute deadlines, SYNC, feedback up to a
+//! deadline inside the period, the controller, RPDO1; then the safe stop. It allocates
+//! nothing in steady state (timing samples are preallocated), never blocks on logging, and
+//! never waits past its feedback deadline.
+
+use std::sync::Arc;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use can_protocol::bus::{Bus, CanFilter};
+use can_protocol::cia402::State;
+use can_protocol::cob::{self, NodeId};
+use can_protocol::sync::SyncProducer;
+use can_protocol::{CanFrame, cob::SYNC};
+use plant_emulator::mcap_log::{LogClock, LogSender};
+use serde::Serialize;
+
+use crate::config::{Pace, ReferenceConfig};
+use crate::controller::{ControlOutput, Controller, Measurement, reference};
+use crate::log::{CycleRecord, DaemonRecord, Direction, DriveStateRecord, TimingRecord};
+
+/// Why a run ended. Every cause goes through the same safe stop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum StopCause {
+    /// The configured duration was reached: the normal end.
+    Duration,
+    /// Too many consecutive cycles without feedback.
+    NoFeedback,
+    /// The drive's heartbeat was lost.
+    HeartbeatLost,
+    /// The drive sent an EMCY.
+    Emcy,
+    /// The statusword reported a fault or the drive left operation enabled.
+    DriveFault,
+    /// |q_M| exceeded its limit.
+    PositionLimit,
+    /// |qdot_M| exceeded its limit.
+    VelocityLimit,
+    /// SIGINT.
+    Sigint,
+    /// SIGTERM.
+    Sigterm,
+    /// The bus failed (e.g. the interface went down).
+    BusError,
+}
+
+impl StopCause {
+    /// The process exit code for this cause: 0 only for the normal end.
+    pub fn exit_code(self) -> u8 {
+        match self {
+            Self::Duration => 0,
+            Self::Sigint => 130,
+            Self::Sigterm => 143,
+            _ => 1,
+        }
+    }
+}
+
+/// Shared between the cycle thread and the tokio side: a stop request and a status snapshot.
+#[derive(Debug, Default)]
+pub struct Shared {
+    stop: AtomicBool,
+    cause: Mutex<Option<StopCause>>,
+    /// Cycles done.
+    pub cycles: AtomicU64,
+    /// Bits of the last reference [rad].
+    pub reference_bits: AtomicU64,
+    /// Bits of the last position [rad].
+    pub position_bits: AtomicU64,
+    /// Bits of the last torque command [Nm].
+    pub torque_bits: AtomicU64,
+    /// Last statusword.
+    pub statusword: AtomicU32,
+    /// Missed-feedback cycles.
+    pub missed: AtomicU64,
+    /// Overrun periods.
+    pub overruns: AtomicU64,
+    /// The cycle thread has finished its safe stop.
+    pub finished: AtomicBool,
+}
+
+impl Shared {
+    /// Asks the cycle to stop; the first cause wins.
+    pub fn request_stop(&self, cause: StopCause) {
+        let mut c = self.cause.lock().unwrap_or_else(|e| e.into_inner());
+        c.get_or_insert(cause);
+        self.stop.store(true, Ordering::Release);
+    }
+
+    fn requested(&self) -> Option<StopCause> {
+        if !self.stop.load(Ordering::Acquire) {
+            return None;
+        }
+        *self.cause.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// A value stored as f64 bits.
+    pub fn f64(a: &AtomicU64) -> f64 {
+        f64::from_bits(a.load(Ordering::Relaxed))
+    }
+}
+
+/// Unit conversions between the bus and SI.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Scaling {
+    /// Position [rad] per count.
+    pub rad_per_count: f64,
+    /// 0x606C units per rad/s.
+    pub velocity_units_per_rad_s: f64,
+    /// 0x6076 [Nm].
+    pub rated_torque_nm: f64,
+    /// 0x6072 [per mille].
+    pub max_torque_permille: u16,
+}
+
+/// Everything the cycle needs to know.
+#[derive(Clone, Debug)]
+pub struct CycleSetup {
+    /// The drive.
+    pub node: NodeId,
+    /// Cycle period.
+    pub period: Duration,
+    /// Pacing.
+    pub pace: Pace,
+    /// Feedback deadline after SYNC.
+    pub feedback_timeout: Duration,
+    /// Send SYNC (or wait for another producer's).
+    pub sync_producer: bool,
+    /// Run length [s].
+    pub duration_s: f64,
+    /// Consecutive missed feedback that stops the run.
+    pub max_missed: u32,
+    /// Position limit [rad].
+    pub max_position_rad: f64,
+    /// Velocity limit [rad/s].
+    pub max_velocity_rad_per_s: f64,
+    /// Safe stop confirmation timeout.
+    pub stop_timeout: Duration,
+    /// Scaling.
+    pub scaling: Scaling,
+    /// Reference.
+    pub reference: ReferenceConfig,
+    /// SCHED_FIFO priority.
+    pub priority: Option<i32>,
+    /// mlockall.
+    pub lock_memory: bool,
+}
+
+/// Summary statistics of one timing quantity [us].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Default, schemars::JsonSchema)]
+pub struct Stats {
+    /// Smallest.
+    pub min: f64,
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Largest.
+    pub max: f64,
+    /// Samples.
+    pub count: u64,
+}
+
+/// Timing statistics of a run.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Default, schemars::JsonSchema)]
+pub struct TimingSummary {
+    /// Wake-up latency against the deadline.
+    pub wake_latency: Stats,
+    /// SYNC to the last feedback frame.
+    pub sync_to_feedback: Stats,
+    /// Feedback to RPDO sent.
+    pub compute: Stats,
+}
+
+/// What a run did.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CycleSummary {
+    /// Cycles executed.
+    pub cycles: u64,
+    /// Cycles without feedback.
+    pub missed_feedback: u64,
+    /// Periods skipped because a cycle ran late.
+    pub overruns: u64,
+    /// Frames on the feedback ids with the wrong length, rejected and not used.
+    pub rejected_frames: u64,
+    /// Stale feedback frames (from an earlier cycle) discarded.
+    pub stale_frames: u64,
+    /// Reference minus position at the end [rad].
+    pub final_error_rad: f64,
+    /// Why it ended.
+    pub stop_cause: StopCause,
+    /// The drive confirmed the stop (not producing torque, torque actual 0).
+    pub stop_confirmed: bool,
+    /// The drive's last reported state.
+    pub final_state: Option<State>,
+    /// Timing [us].
+    pub timing_us: TimingSummary,
+}
+
+struct Samples(Vec<f64>);
+
+impl Samples {
+    fn with_capacity(n: usize) -> Self {
+        Self(Vec::with_capacity(n))
+    }
+    fn push(&mut self, v: f64) {
+        // Preallocated: never grows in the loop.
+        if self.0.len() < self.0.capacity() {
+            self.0.push(v);
+        }
+    }
+    fn stats(&mut self) -> Stats {
+        let v = &mut self.0;
+        if v.is_empty() {
+            return Stats::default();
+        }
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        Stats {
+            min: v[0],
+            p50: q(0.5),
+            p99: q(0.99),
+            max: v[v.len() - 1],
+            count: v.len() as u64,
+        }
+    }
+}
+
+/// Sleeps to an absolute instant on CLOCK_MONOTONIC (`clock_nanosleep`, TIMER_ABSTIME).
+struct Sleeper {
+    anchor: Instant,
+    anchor_ts: libc::timespec,
+}
+
+impl Sleeper {
+    fn new() -> Self {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: clock_gettime writes one timespec into the valid pointer.
+        unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+        Self {
+            anchor: Instant::now(),
+            anchor_ts: ts,
+        }
+    }
+
+    fn sleep_until(&self, t: Instant) {
+        let d = t.saturating_duration_since(self.anchor);
+        let mut nsec = self.anchor_ts.tv_nsec + d.subsec_nanos() as libc::c_long;
+        let mut sec = self.anchor_ts.tv_sec + d.as_secs() as libc::time_t;
+        if nsec >= 1_000_000_000 {
+            nsec -= 1_000_000_000;
+            sec += 1;
+        }
+        let ts = libc::timespec {
+            tv_sec: sec,
+            tv_nsec: nsec,
+        };
+        loop {
+            // SAFETY: a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
+            let r = unsafe {
+                libc::clock_nanosleep(
+                    libc::CLOCK_MONOTONIC,
+                    libc::TIMER_ABSTIME,
+                    &ts,
+                    std::ptr::null_mut(),
+                )
+            };
+            if r != libc::EINTR {
+                return;
+            }
+        }
+    }
+}
+
+fn realtime_setup(priority: Option<i32>, lock_memory: bool) {
+    if let Some(p) = priority {
+        let param = libc::sched_param { sched_priority: p };
+        // SAFETY: a valid sched_param for the calling thread (pid 0).
+        let r = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+        if r != 0 {
+            tracing::warn!(
+                "SCHED_FIFO priority {p} not set ({}); running with normal scheduling",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+    if lock_memory {
+        // SAFETY: mlockall takes flags only.
+        let r = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if r != 0 {
+            tracing::warn!(
+                "mlockall failed ({}); memory may be paged",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+}
+
+/// Feedback of one cycle.
+#[derive(Clone, Copy, Debug, Default)]
+struct Feedback {
+    statusword: u16,
+    position_raw: i32,
+    torque_permille: i16,
+    velocity_raw: i32,
+    got_tpdo1: bool,
+    got_tpdo2: bool,
+    last_at: Option<Instant>,
+}
+
+struct Loop<'a> {
+    bus: &'a dyn Bus,
+    setup: &'a CycleSetup,
+    log: Option<&'a LogSender<DaemonRecord>>,
+    clock: LogClock,
+    sync: SyncProducer,
+    tpdo1: u16,
+    tpdo2: u16,
+    rpdo1: u16,
+    rejected: u64,
+    stale: u64,
+    last_state: Option<State>,
+    last_statusword: u16,
+}
+
+impl Loop<'_> {
+    fn send(&self, f: &CanFrame) -> Result<(), ()> {
+        self.bus
+            .write_frame(f)
+            .map_err(|e| tracing::error!("{e}"))?;
+        if let Some(l) = self.log {
+            l.log(DaemonRecord::Frame {
+                dir: Direction::Tx,
+                frame: *f,
+                at_ns: self.clock.ns(Instant::now()),
+            });
+        }
+        Ok(())
+    }
+
+    fn rpdo(&self, controlword: u16, torque_permille: i16) -> Result<(), ()> {
+        let [c0, c1] = controlword.to_le_bytes();
+        let [t0, t1] = torque_permille.to_le_bytes();
+        self.send(&CanFrame::standard(self.rpdo1, &[c0, c1, t0, t1]))
+    }
+
+    /// Discards feedback frames left over from an earlier cycle.
+    fn drain(&mut self) -> Result<(), ()> {
+        let past = Instant::now();
+        while let Some(r) = self
+            .bus
+            .read_frame_deadline(past)
+            .map_err(|e| tracing::error!("{e}"))?
+        {
+            self.note_rx(&r.frame, r.timestamp);
+            self.stale += 1;
+        }
+        Ok(())
+    }
+
+    fn note_rx(&self, f: &CanFrame, at: Instant) {
+        if let Some(l) = self.log {
+            l.log(DaemonRecord::Frame {
+                dir: Direction::Rx,
+                frame: *f,
+                at_ns: self.clock.ns(at),
+            });
+        }
+    }
+
+    /// Waits for SYNC from another producer, until `deadline`.
+    fn wait_sync(&mut self, deadline: Instant) -> Result<Option<Instant>, ()> {
+        while let Some(r) = self
+            .bus
+            .read_frame_deadline(deadline)
+            .map_err(|e| tracing::error!("{e}"))?
+        {
+            self.note_rx(&r.frame, r.timestamp);
+            if r.frame.standard_id() == Some(SYNC) {
+                return Ok(Some(r.timestamp));
+            }
+        }
+        Ok(None)
+    }
+
+    /// Receives TPDO1 and TPDO2 until both are in or the deadline passes.
+    fn feedback(&mut self, deadline: Instant) -> Result<Feedback, ()> {
+        let mut fb = Feedback::default();
+        while !(fb.got_tpdo1 && fb.got_tpdo2) {
+            let Some(r) = self
+                .bus
+                .read_frame_deadline(deadline)
+                .map_err(|e| tracing::error!("{e}"))?
+            else {
+                break;
+            };
+            self.note_rx(&r.frame, r.timestamp);
+            let d = r.frame.data();
+            match r.frame.standard_id() {
+                Some(id) if id == self.tpdo1 && !r.frame.is_remote() && d.len() == 8 => {
+                    fb.statusword = u16::from_le_bytes([d[0], d[1]]);
+                    fb.position_raw = i32::from_le_bytes([d[2], d[3], d[4], d[5]]);
+                    fb.torque_permille = i16::from_le_bytes([d[6], d[7]]);
+                    fb.got_tpdo1 = true;
+                    fb.last_at = Some(r.timestamp);
+                }
+                Some(id) if id == self.tpdo2 && !r.frame.is_remote() && d.len() == 4 => {
+                    fb.velocity_raw = i32::from_le_bytes([d[0], d[1], d[2], d[3]]);
+                    fb.got_tpdo2 = true;
+                    fb.last_at = Some(r.timestamp);
+                }
+                Some(id) if id == self.tpdo1 || id == self.tpdo2 => {
+                    // Looks like the drive's feedback but has the wrong length: not used.
+                    self.rejected += 1;
+                    tracing::warn!("rejected feedback frame {}: wrong length", r.frame);
+                }
+                _ => {}
+            }
+        }
+        if fb.got_tpdo1 {
+            let state = State::from_statusword(fb.statusword);
+            if state != self.last_state || self.last_statusword != fb.statusword {
+                if state != self.last_state
+                    && let Some(l) = self.log
+                {
+                    l.log(DaemonRecord::Drive(
+                        DriveStateRecord::State {
+                            state,
+                            statusword: fb.statusword,
+                        },
+                        self.clock.ns(Instant::now()),
+                    ));
+                }
+                self.last_state = state;
+                self.last_statusword = fb.statusword;
+            }
+        }
+        Ok(fb)
+    }
+
+    fn pace(&self, sleeper: &Sleeper, deadline: Instant) {
+        if self.setup.pace == Pace::Realtime {
+            sleeper.sleep_until(deadline);
+        }
+    }
+
+    /// Zero torque, quick stop, disable voltage, each confirmed through the TPDOs, within
+    /// the stop timeout. Returns whether the drive confirmed (and its last torque).
+    fn safe_stop(&mut self, sleeper: &Sleeper) -> (bool, i16) {
+        let s = self.setup;
+        let end = Instant::now() + s.stop_timeout;
+        let quick_stop_until = Instant::now() + s.stop_timeout / 2;
+        let mut deadline = Instant::now();
+        let mut torque = i16::MAX;
+        let mut phase = 0u8;
+        while Instant::now() < end {
+            deadline += s.period;
+            self.pace(sleeper, deadline);
+            let cw = match phase {
+                0 => 0x000F,
+                1 => 0x0002,
+                _ => 0x0000,
+            };
+            if self.rpdo(cw, 0).is_err() {
+                return (false, torque);
+            }
+            if s.sync_producer {
+                let sync = self.sync.next_frame();
+                if self.send(&sync).is_err() {
+                    return (false, torque);
+                }
+            }
+            let Ok(fb) = self.feedback(Instant::now() + s.feedback_timeout) else {
+                return (false, torque);
+            };
+            if fb.got_tpdo1 {
+                torque = fb.torque_permille;
+            }
+            let state = self.last_state;
+            phase = match phase {
+                0 if fb.got_tpdo1 && fb.torque_permille == 0 => 1,
+                1 if !matches!(
+                    state,
+                    Some(State::OperationEnabled | State::QuickStopActive)
+                ) || Instant::now() > quick_stop_until =>
+                {
+                    2
+                }
+                p => p,
+            };
+            let disabled = matches!(
+                state,
+                Some(
+                    State::SwitchOnDisabled
+                        | State::ReadyToSwitchOn
+                        | State::Fault
+                        | State::NotReadyToSwitchOn
+                )
+            );
+            if phase == 2 && fb.got_tpdo1 && disabled && torque == 0 {
+                return (true, torque);
+            }
+        }
+        (false, torque)
+    }
+}
+
+/// Runs the cycle on `bus` until a stop cause, then the safe stop. Blocks; run it on its
+/// own thread.
+pub fn run(
+    bus: &dyn Bus,
+    setup: &CycleSetup,
+    mut controller: Controller,
+    shared: &Arc<Shared>,
+    log: Option<&LogSender<DaemonRecord>>,
+    clock: LogClock,
+) -> CycleSummary {
+    realtime_setup(setup.priority, setup.lock_memory);
+    let node = setup.node;
+    let mut lp = Loop {
+        bus,
+        setup,
+        log,
+        clock,
+        sync: SyncProducer::new(SYNC, 0),
+        tpdo1: cob::tpdo(1, node),
+        tpdo2: cob::tpdo(2, node),
+        rpdo1: cob::rpdo(1, node),
+        rejected: 0,
+        stale: 0,
+        last_state: None,
+        last_statusword: 0,
+    };
+    let mut filters = vec![CanFilter::standard(lp.tpdo1), CanFilter::standard(lp.tpdo2)];
+    if !setup.sync_producer {
+        filters.push(CanFilter::standard(SYNC));
+    }
+    let _ = bus.set_filters(&filters);
+    let period_s = setup.period.as_secs_f64();
+    let expected = (setup.duration_s / period_s).ceil() as usize + 16;
+    let (mut wake, mut s2f, mut compute) = (
+        Samples::with_capacity(expected),
+        Samples::with_capacity(expected),
+        Samples::with_capacity(expected),
+    );
+    let sleeper = Sleeper::new();
+    let s = setup.scaling;
+    let max_permille = f64::from(s.max_torque_permille);
+    let mut slot: u64 = 0;
+    let mut cycles: u64 = 0;
+    let (mut missed, mut consecutive, mut overruns) = (0u64, 0u32, 0u64);
+    let mut position: Option<(i32, i64)> = None;
+    let mut last_meas = Measurement {
+        q_m: 0.0,
+        qdot_m: 0.0,
+    };
+    let mut last_out: Option<ControlOutput> = None;
+    let start = Instant::now();
+    let mut deadline = start;
+    let cause = 'run: loop {
+        if let Some(c) = shared.requested() {
+            break c;
+        }
+        let t_s = slot as f64 * period_s;
+        if t_s >= setup.duration_s {
+            break StopCause::Duration;
+        }
+        lp.pace(&sleeper, deadline);
+        let woke = Instant::now();
+        if lp.drain().is_err() {
+            break StopCause::BusError;
+        }
+        let t_sync = if setup.sync_producer {
+            let f = lp.sync.next_frame();
+            let t = Instant::now();
+            if lp.send(&f).is_err() {
+                break StopCause::BusError;
+            }
+            t
+        } else {
+            match lp.wait_sync(woke + setup.period * 10) {
+                Ok(Some(t)) => t,
+                Ok(None) => {
+                    missed += 1;
+                    consecutive += 1;
+                    if consecutive >= setup.max_missed {
+                        break StopCause::NoFeedback;
+                    }
+                    continue;
+                }
+                Err(()) => break StopCause::BusError,
+            }
+        };
+        let Ok(fb) = lp.feedback(t_sync + setup.feedback_timeout) else {
+            break StopCause::BusError;
+        };
+        let ok = fb.got_tpdo1 && fb.got_tpdo2;
+        if ok {
+            consecutive = 0;
+            // Unwrap the 32-bit position across rollover.
+            let acc = match position {
+                Some((prev, acc)) => acc + i64::from(fb.position_raw.wrapping_sub(prev)),
+                None => i64::from(fb.position_raw),
+            };
+            position = Some((fb.position_raw, acc));
+            last_meas = Measurement {
+                q_m: acc as f64 * s.rad_per_count,
+                qdot_m: f64::from(fb.velocity_raw) / s.velocity_units_per_rad_s,
+            };
+        } else {
+            missed += 1;
+            consecutive += 1;
+        }
+        let state = State::from_statusword(fb.statusword);
+        // On missed feedback the previous command is held; the controller does not step.
+        let out = if ok {
+            controller.step(reference(&setup.reference, t_s), last_meas, period_s)
+        } else {
+            last_out.unwrap_or(ControlOutput {
+                reference_rad: 0.0,
+                error_rad: 0.0,
+                integral_rad_s: 0.0,
+                command_unsat_nm: 0.0,
+                command_nm: 0.0,
+                saturated: false,
+            })
+        };
+        last_out = Some(out);
+        let permille = (out.command_nm / s.rated_torque_nm * 1000.0)
+            .round()
+            .clamp(-max_permille, max_permille) as i16;
+        if lp.rpdo(0x000F, permille).is_err() {
+            break StopCause::BusError;
+        }
+        let sent = Instant::now();
+        cycles += 1;
+        let wake_us = if setup.pace == Pace::Realtime {
+            woke.saturating_duration_since(deadline).as_secs_f64() * 1e6
+        } else {
+            0.0
+        };
+        let s2f_us = fb.last_at.map_or(f64::NAN, |t| {
+            t.saturating_duration_since(t_sync).as_secs_f64() * 1e6
+        });
+        let comp_us = sent
+            .saturating_duration_since(fb.last_at.unwrap_or(t_sync))
+            .as_secs_f64()
+            * 1e6;
+        if setup.pace == Pace::Realtime {
+            wake.push(wake_us);
+        }
+        if ok {
+            s2f.push(s2f_us);
+            compute.push(comp_us);
+        }
+        if let Some(l) = log {
+            let at = lp.clock.ns(sent);
+            l.log(DaemonRecord::Cycle(
+                CycleRecord {
+                    cycle: slot,
+                    t_s,
+                    q_m: last_meas.q_m,
+                    qdot_m: last_meas.qdot_m,
+                    control: out,
+                    torque_cmd_permille: permille,
+                    torque_actual_permille: fb.torque_permille,
+                    statusword: fb.statusword,
+                    state,
+                    feedback_ok: ok,
+                },
+                at,
+            ));
+            l.log(DaemonRecord::Timing(
+                TimingRecord {
+                    cycle: slot,
+                    wake_latency_us: wake_us,
+                    sync_to_feedback_us: s2f_us,
+                    compute_us: comp_us,
+                    missed_feedback: missed,
+                    overruns,
+                },
+                at,
+            ));
+        }
+        shared.cycles.store(cycles, Ordering::Relaxed);
+        shared
+            .reference_bits
+            .store(out.reference_rad.to_bits(), Ordering::Relaxed);
+        shared
+            .position_bits
+            .store(last_meas.q_m.to_bits(), Ordering::Relaxed);
+        shared
+            .torque_bits
+            .store(out.command_nm.to_bits(), Ordering::Relaxed);
+        shared
+            .statusword
+            .store(u32::from(fb.statusword), Ordering::Relaxed);
+        shared.missed.store(missed, Ordering::Relaxed);
+        shared.overruns.store(overruns, Ordering::Relaxed);
+        // Supervision, after the command for this cycle went out.
+        if consecutive >= setup.max_missed {
+            break 'run StopCause::NoFeedback;
+        }
+        if fb.got_tpdo1 && state != Some(State::OperationEnabled) {
+            break StopCause::DriveFault;
+        }
+        if ok && last_meas.q_m.abs() > setup.max_position_rad {
+            break StopCause::PositionLimit;
+        }
+        if ok && last_meas.qdot_m.abs() > setup.max_velocity_rad_per_s {
+            break StopCause::VelocityLimit;
+        }
+        // Next deadline; a late cycle skips the missed periods (counted), never bursts.
+        slot += 1;
+        deadline += setup.period;
+        if setup.pace == Pace::Realtime {
+            let now = Instant::now();
+            if now > deadline {
+                let behind = (now - deadline).as_nanos() / setup.period.as_nanos().max(1);
+                let skip = behind as u64 + 1;
+                overruns += skip;
+                slot += skip;
+                deadline += setup.period * skip as u32;
+            }
+        }
+    };
+    tracing::info!("stopping: {cause:?}");
+    let (confirmed, _) = if cause == StopCause::BusError {
+        (false, 0)
+    } else {
+        lp.safe_stop(&sleeper)
+    };
+    if !confirmed {
+        tracing::error!(
+            "the drive did not confirm the safe stop within {:?}",
+            setup.stop_timeout
+        );
+    }
+    shared.finished.store(true, Ordering::Release);
+    let final_error_rad = last_out.map_or(0.0, |o| o.error_rad);
+    CycleSummary {
+        cycles,
+        missed_feedback: missed,
+        overruns,
+        rejected_frames: lp.rejected,
+        stale_frames: lp.stale,
+        final_error_rad,
+        stop_cause: cause,
+        stop_confirmed: confirmed,
+        final_state: lp.last_state,
+        timing_us: TimingSummary {
+            wake_latency: wake.stats(),
+            sync_to_feedback: s2f.stats(),
+            compute: compute.stats(),
+        },
+    }
+}

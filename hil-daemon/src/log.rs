@@ -1,0 +1,211 @@
+//! What the daemon logs to MCAP, one topic per kind.
+
+use can_protocol::CanFrame;
+use can_protocol::cia402::State;
+use plant_emulator::mcap_log::{Channel, FrameMessage, LogRecord};
+use serde::Serialize;
+
+use crate::controller::ControlOutput;
+
+/// One control cycle (`/control/cycle`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, schemars::JsonSchema)]
+pub struct CycleRecord {
+    /// Cycle number from 0.
+    pub cycle: u64,
+    /// Time since the first SYNC [s] (virtual time in `asap`: cycle x period).
+    pub t_s: f64,
+    /// Measured motor position [rad].
+    pub q_m: f64,
+    /// Measured motor velocity [rad/s].
+    pub qdot_m: f64,
+    /// The controller's step.
+    pub control: ControlOutput,
+    /// Torque command sent [per mille of rated].
+    pub torque_cmd_permille: i16,
+    /// Torque actual reported by the drive [per mille].
+    pub torque_actual_permille: i16,
+    /// Statusword received.
+    pub statusword: u16,
+    /// Drive state decoded from it.
+    pub state: Option<State>,
+    /// Feedback arrived in time this cycle.
+    pub feedback_ok: bool,
+}
+
+/// Loop timing of one cycle (`/loop/timing`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, schemars::JsonSchema)]
+pub struct TimingRecord {
+    /// Cycle number.
+    pub cycle: u64,
+    /// Wake-up latency against the deadline [us] (0 in `asap`).
+    pub wake_latency_us: f64,
+    /// SYNC sent to the last feedback frame received [us].
+    pub sync_to_feedback_us: f64,
+    /// Feedback to RPDO sent [us].
+    pub compute_us: f64,
+    /// Missed-feedback cycles so far.
+    pub missed_feedback: u64,
+    /// Overrun periods so far.
+    pub overruns: u64,
+}
+
+/// A drive state change or EMCY (`/drive/state`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, schemars::JsonSchema)]
+pub enum DriveStateRecord {
+    /// The statusword's state changed.
+    State {
+        /// New state.
+        state: Option<State>,
+        /// The statusword.
+        statusword: u16,
+    },
+    /// An EMCY from the drive.
+    Emcy {
+        /// Error code.
+        code: u16,
+        /// Error register.
+        register: u8,
+    },
+}
+
+/// A tracing event (`/log`).
+#[derive(Clone, Debug, PartialEq, Serialize, schemars::JsonSchema)]
+pub struct LogLine {
+    /// Level.
+    pub level: String,
+    /// Target (module).
+    pub target: String,
+    /// Message and fields.
+    pub message: String,
+}
+
+/// Received or sent.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Direction {
+    /// Received by the daemon.
+    Rx,
+    /// Sent by the daemon.
+    Tx,
+}
+
+/// Everything the daemon logs.
+#[derive(Clone, Debug)]
+pub enum DaemonRecord {
+    /// A frame.
+    Frame {
+        /// Direction.
+        dir: Direction,
+        /// The frame.
+        frame: CanFrame,
+        /// Time [ns since the Unix epoch].
+        at_ns: u64,
+    },
+    /// A cycle.
+    Cycle(CycleRecord, u64),
+    /// Its timing.
+    Timing(TimingRecord, u64),
+    /// A drive state change or EMCY.
+    Drive(DriveStateRecord, u64),
+    /// A tracing event.
+    Log(LogLine, u64),
+}
+
+/// Topics, in [`LogRecord::channel`] order.
+pub fn channels() -> Vec<Channel> {
+    vec![
+        Channel::of::<FrameMessage<'static>>("/daemon/can/rx"),
+        Channel::of::<FrameMessage<'static>>("/daemon/can/tx"),
+        Channel::of::<CycleRecord>("/control/cycle"),
+        Channel::of::<TimingRecord>("/loop/timing"),
+        Channel::of::<DriveStateRecord>("/drive/state"),
+        Channel::of::<LogLine>("/log"),
+    ]
+}
+
+impl LogRecord for DaemonRecord {
+    fn channel(&self) -> usize {
+        match self {
+            Self::Frame {
+                dir: Direction::Rx, ..
+            } => 0,
+            Self::Frame {
+                dir: Direction::Tx, ..
+            } => 1,
+            Self::Cycle(..) => 2,
+            Self::Timing(..) => 3,
+            Self::Drive(..) => 4,
+            Self::Log(..) => 5,
+        }
+    }
+
+    fn log_time_ns(&self) -> u64 {
+        match self {
+            Self::Frame { at_ns, .. } => *at_ns,
+            Self::Cycle(_, t) | Self::Timing(_, t) | Self::Drive(_, t) | Self::Log(_, t) => *t,
+        }
+    }
+
+    fn write_json(&self, out: &mut Vec<u8>) -> serde_json::Result<()> {
+        match self {
+            Self::Frame { frame, .. } => serde_json::to_writer(out, &FrameMessage::new(frame)),
+            Self::Cycle(r, _) => serde_json::to_writer(out, r),
+            Self::Timing(r, _) => serde_json::to_writer(out, r),
+            Self::Drive(r, _) => serde_json::to_writer(out, r),
+            Self::Log(r, _) => serde_json::to_writer(out, r),
+        }
+    }
+}
+
+static SINK: std::sync::Mutex<Option<plant_emulator::mcap_log::LogSender<DaemonRecord>>> =
+    std::sync::Mutex::new(None);
+
+/// Routes tracing events into this sender's MCAP (`None`: stop, so the log can finish).
+pub fn set_sink(sender: Option<plant_emulator::mcap_log::LogSender<DaemonRecord>>) {
+    *SINK.lock().unwrap_or_else(|e| e.into_inner()) = sender;
+}
+
+/// A tracing layer that writes events to `/log` of the current MCAP.
+#[derive(Debug, Default)]
+pub struct McapLayer {
+    clock: plant_emulator::mcap_log::LogClock,
+}
+
+struct Fields(String);
+
+impl tracing::field::Visit for Fields {
+    fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
+        use std::fmt::Write as _;
+        if !self.0.is_empty() {
+            self.0.push(' ');
+        }
+        if field.name() == "message" {
+            let _ = write!(self.0, "{value:?}");
+        } else {
+            let _ = write!(self.0, "{}={value:?}", field.name());
+        }
+    }
+}
+
+impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for McapLayer {
+    fn on_event(
+        &self,
+        event: &tracing::Event<'_>,
+        _ctx: tracing_subscriber::layer::Context<'_, S>,
+    ) {
+        let guard = SINK.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(sink) = guard.as_ref() {
+            let mut f = Fields(String::new());
+            event.record(&mut f);
+            let meta = event.metadata();
+            let line = LogLine {
+                level: meta.level().to_string(),
+                target: meta.target().to_owned(),
+                message: f.0,
+            };
+            sink.log(DaemonRecord::Log(
+                line,
+                self.clock.ns(std::time::Instant::now()),
+            ));
+        }
+    }
+}

@@ -1,0 +1,533 @@
+//! `hil-daemon run`: bring-up on the tokio side, the cycle on its own thread, supervision,
+//! the safe stop, the MCAP and the summary. The same path for a real drive (`can0`), the
+//! emulator on `vcan0`, and the embedded default (the emulator in-process).
+
+use std::collections::BTreeMap;
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use can_protocol::bus::{AsyncBus, Bus, BusError, InProcBus, SocketCanBus, wire::WireModel};
+use can_protocol::cia402::State;
+use can_protocol::cob::NodeId;
+use can_protocol::emcy::{self, Emcy};
+use can_protocol::heartbeat::{ConsumerEntry, Heartbeat, HeartbeatConsumer, HeartbeatEvent};
+use can_protocol::nmt::NmtState;
+use plant_emulator::EmulatorFile;
+use plant_emulator::mcap_log::{LogClock, LogSummary, McapLog};
+use plant_emulator::runner::InProcEmulator;
+use serde::Serialize;
+
+use crate::config::{Config, Pace};
+use crate::controller::Controller;
+use crate::cycle::{self, CycleSetup, CycleSummary, Scaling, Shared, StopCause};
+use crate::design::{self, DesignKind, Gains};
+use crate::log::{self, DaemonRecord, DriveStateRecord};
+use crate::master::{self, BringUp, BringUpError, DriveInfo};
+
+/// Command-line overrides of the config.
+#[derive(Clone, Debug, Default)]
+pub struct Overrides {
+    /// `--iface`.
+    pub iface: Option<String>,
+    /// `--node-id`.
+    pub node_id: Option<u8>,
+    /// `--duration`.
+    pub duration_s: Option<f64>,
+    /// `--pace`.
+    pub pace: Option<Pace>,
+    /// `--mcap`.
+    pub mcap: Option<PathBuf>,
+    /// `--json`: no status line.
+    pub json: bool,
+}
+
+/// Why a run could not start or finish.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// A bad override.
+    #[error("{0}")]
+    Invalid(String),
+    /// The bus could not be opened.
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    /// The design failed.
+    #[error(transparent)]
+    Design(#[from] design::DesignError),
+    /// Bring-up failed; the MCAP was finished and holds the frames.
+    #[error("bring-up failed: {source} (log: {})", mcap.display())]
+    BringUp {
+        /// Why.
+        #[source]
+        source: BringUpError,
+        /// The MCAP.
+        mcap: PathBuf,
+    },
+    /// Logging failed.
+    #[error(transparent)]
+    Log(#[from] plant_emulator::mcap_log::LogError),
+    /// An OS resource (thread, runtime, signal handler).
+    #[error("{what}: {source}")]
+    Os {
+        /// What.
+        what: &'static str,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// The run's result, as `--json` prints it.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunReport {
+    /// Cycles executed.
+    pub cycles: u64,
+    /// Cycles without feedback.
+    pub missed_feedback: u64,
+    /// Periods skipped by late cycles.
+    pub overruns: u64,
+    /// Wrong-length feedback frames rejected.
+    pub rejected_frames: u64,
+    /// Reference minus position at the end [rad].
+    pub final_error_rad: f64,
+    /// Why the run ended.
+    pub stop_cause: StopCause,
+    /// The drive confirmed the safe stop.
+    pub stop_confirmed: bool,
+    /// The drive's last state.
+    pub final_state: Option<State>,
+    /// Timing statistics [us].
+    pub timing_us: cycle::TimingSummary,
+    /// The gains used.
+    pub gains: Gains,
+    /// The MCAP file.
+    pub mcap: PathBuf,
+    /// Messages written to it.
+    pub mcap_messages: u64,
+    /// Records dropped because the log channel was full.
+    pub mcap_dropped: u64,
+    /// The process exit code.
+    pub exit_code: u8,
+}
+
+fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), design::DesignError> {
+    let period = cfg.cycle.period_s();
+    if let Some(g) = cfg.controller.gains {
+        return Ok((
+            g,
+            serde_json::to_value(design::report_gains(&cfg.plant, &g, period)).unwrap_or_default(),
+        ));
+    }
+    let p = cfg
+        .controller
+        .design
+        .unwrap_or(plant_emulator::Partition::ContactLow);
+    let w = cfg.controller.weights();
+    let d = if cfg.controller.discrete {
+        design::design_discrete(&cfg.plant, p, &w, period)?
+    } else {
+        design::design_continuous(&cfg.plant, p, &w, period)?
+    };
+    debug_assert!(d.kind == DesignKind::Discrete || !cfg.controller.discrete);
+    Ok((
+        d.gains,
+        serde_json::to_value(design::report(&cfg.plant, &d)).unwrap_or_default(),
+    ))
+}
+
+fn default_mcap(config_path: &Path) -> PathBuf {
+    let stem = config_path
+        .file_stem()
+        .map_or_else(|| "run".into(), |s| s.to_string_lossy().into_owned());
+    PathBuf::from(format!("{stem}.mcap"))
+}
+
+/// Two endpoints on the drive's bus: one for the tokio side, one for the cycle thread.
+pub struct Endpoints {
+    /// Bring-up and supervision.
+    pub tokio_side: Box<dyn Bus>,
+    /// The cycle thread.
+    pub cycle_side: Box<dyn Bus>,
+}
+
+/// Runs the daemon: returns the report (the exit code is in it), or an error before the
+/// cycle could start.
+pub fn run(
+    cfg: &Config,
+    config_path: &Path,
+    config_text: &str,
+    o: &Overrides,
+) -> Result<RunReport, RunError> {
+    run_with(cfg, config_path, config_text, o, None)
+}
+
+/// [`run`] on endpoints the caller opened (tests put fault injection between daemon and
+/// drive this way); `None` opens them from the config as `run` does.
+pub fn run_with(
+    cfg: &Config,
+    config_path: &Path,
+    config_text: &str,
+    o: &Overrides,
+    endpoints: Option<Endpoints>,
+) -> Result<RunReport, RunError> {
+    let mut cfg = cfg.clone();
+    if let Some(n) = o.node_id {
+        NodeId::new(n).map_err(|e| RunError::Invalid(format!("--node-id: {e}")))?;
+        cfg.drive.node_id = n;
+    }
+    if let Some(d) = o.duration_s {
+        if !(d.is_finite() && d > 0.0) {
+            return Err(RunError::Invalid(format!(
+                "--duration {d}: must be a positive number of seconds"
+            )));
+        }
+        cfg.run.duration_s = d;
+    }
+    if let Some(p) = o.pace {
+        cfg.cycle.pace = p;
+    }
+    if o.iface.is_some() {
+        cfg.bus.iface = o.iface.clone();
+    }
+    cfg.validate().map_err(RunError::Invalid)?;
+    let node = NodeId::new(cfg.drive.node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
+    let master_node =
+        NodeId::new(cfg.bus.master_node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
+    let (gains, design_json) = gains_and_report(&cfg)?;
+
+    // The bus first: a bad interface leaves no output behind.
+    let mut embedded = None;
+    let (tokio_side, cycle_side): (Box<dyn Bus>, Box<dyn Bus>) = match (endpoints, &cfg.bus.iface) {
+        (Some(e), _) => (e.tokio_side, e.cycle_side),
+        (None, Some(iface)) => {
+            let b = SocketCanBus::open(iface)?;
+            let sibling = b.open_sibling()?;
+            (Box::new(b), sibling)
+        }
+        (None, None) => {
+            let bus = if cfg.bus.wire_model {
+                InProcBus::with_wire_model(
+                    "in-process",
+                    WireModel {
+                        bitrate: cfg.bus.bitrate,
+                        ..WireModel::one_megabit()
+                    },
+                )
+            } else {
+                InProcBus::new("in-process")
+            };
+            let a = bus.endpoint();
+            let c = bus.endpoint();
+            let file = EmulatorFile {
+                plant: cfg.plant,
+                drive: cfg.drive,
+                emulator: cfg.emulator.clone(),
+                period_us: cfg.cycle.period_us,
+            };
+            embedded =
+                Some(
+                    InProcEmulator::spawn(&bus, &file, None).map_err(|source| RunError::Os {
+                        what: "starting the embedded emulator",
+                        source,
+                    })?,
+                );
+            (Box::new(a), Box::new(c))
+        }
+    };
+    let mcap_path = o
+        .mcap
+        .clone()
+        .or_else(|| cfg.logging.mcap.clone())
+        .unwrap_or_else(|| default_mcap(config_path));
+    let mcap =
+        McapLog::<DaemonRecord>::create(&mcap_path, log::channels(), cfg.logging.channel_capacity)?;
+    mcap.metadata(
+        "config",
+        BTreeMap::from([
+            ("path".to_owned(), config_path.display().to_string()),
+            ("toml".to_owned(), config_text.to_owned()),
+        ]),
+    );
+    mcap.metadata(
+        "design",
+        BTreeMap::from([("report".to_owned(), design_json.to_string())]),
+    );
+    mcap.metadata(
+        "versions",
+        BTreeMap::from([
+            (
+                "hil-daemon".to_owned(),
+                env!("CARGO_PKG_VERSION").to_owned(),
+            ),
+            (
+                "bus".to_owned(),
+                cfg.bus
+                    .iface
+                    .clone()
+                    .unwrap_or_else(|| "in-process (embedded emulator)".into()),
+            ),
+        ]),
+    );
+    log::set_sink(Some(mcap.sender()));
+    let clock = LogClock::new();
+    let result = supervise(
+        &cfg,
+        node,
+        master_node,
+        gains,
+        tokio_side,
+        cycle_side,
+        &mcap,
+        clock,
+        o.json,
+    );
+    log::set_sink(None);
+    if let Some(e) = embedded {
+        let _ = e.stop();
+    }
+    let summary_log: LogSummary = mcap.finish()?;
+    match result {
+        Ok(summary) => {
+            let exit_code = if summary.stop_confirmed || summary.stop_cause == StopCause::BusError {
+                summary.stop_cause.exit_code()
+            } else {
+                1
+            };
+            Ok(RunReport {
+                cycles: summary.cycles,
+                missed_feedback: summary.missed_feedback,
+                overruns: summary.overruns,
+                rejected_frames: summary.rejected_frames,
+                final_error_rad: summary.final_error_rad,
+                stop_cause: summary.stop_cause,
+                stop_confirmed: summary.stop_confirmed,
+                final_state: summary.final_state,
+                timing_us: summary.timing_us,
+                gains,
+                mcap: mcap_path,
+                mcap_messages: summary_log.messages,
+                mcap_dropped: summary_log.dropped,
+                exit_code: exit_code.max(u8::from(summary.stop_cause == StopCause::BusError)),
+            })
+        }
+        Err(Supervise::BringUp(source)) => Err(RunError::BringUp {
+            source,
+            mcap: mcap_path,
+        }),
+        Err(Supervise::Os(what, source)) => Err(RunError::Os { what, source }),
+    }
+}
+
+enum Supervise {
+    BringUp(BringUpError),
+    Os(&'static str, std::io::Error),
+}
+
+#[allow(clippy::too_many_arguments)]
+fn supervise(
+    cfg: &Config,
+    node: NodeId,
+    master_node: NodeId,
+    gains: Gains,
+    tokio_side: Box<dyn Bus>,
+    cycle_side: Box<dyn Bus>,
+    mcap: &McapLog<DaemonRecord>,
+    clock: LogClock,
+    json: bool,
+) -> Result<CycleSummary, Supervise> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Supervise::Os("tokio runtime", e))?;
+    rt.block_on(async move {
+        let mut bus = AsyncBus::new(tokio_side).map_err(|e| Supervise::Os("async bus", std::io::Error::other(e.to_string())))?;
+        let raw = Arc::clone(bus.bus());
+        // The daemon's own heartbeat, from the start, so the drive's consumer is armed.
+        let hb_bus = Arc::clone(&raw);
+        let hb_period = Duration::from_millis(cfg.limits.master_heartbeat_ms.into());
+        let heartbeat = tokio::spawn(async move {
+            let mut tick = tokio::time::interval(hb_period);
+            loop {
+                tick.tick().await;
+                let _ = hb_bus.write_frame(&Heartbeat { node: master_node, state: NmtState::Operational }.encode());
+            }
+        });
+        let l = &cfg.limits;
+        let bring = BringUp {
+            node,
+            master: master_node,
+            timeout: Duration::from_millis(l.bringup_timeout_ms.into()),
+            sync_period_us: cfg.cycle.sync_producer.then_some(cfg.cycle.period_us),
+            drive_heartbeat_ms: l.drive_heartbeat_ms,
+            master_heartbeat_ms: l.master_heartbeat_ms,
+        };
+        tracing::info!("bring-up of node {node} on {}", raw.name());
+        let info: DriveInfo = match master::bring_up(&mut bus, &bring).await {
+            Ok(i) => i,
+            Err(e) => {
+                heartbeat.abort();
+                return Err(Supervise::BringUp(e));
+            }
+        };
+        tracing::info!("drive enabled in CST: rated torque {} mNm, max torque {} per mille", info.rated_torque_mnm, info.max_torque_permille);
+        let rated_nm = f64::from(info.rated_torque_mnm) / 1000.0;
+        let drive_max_nm = rated_nm * f64::from(info.max_torque_permille) / 1000.0;
+        let setup = CycleSetup {
+            node,
+            period: Duration::from_micros(cfg.cycle.period_us.into()),
+            pace: cfg.cycle.pace,
+            feedback_timeout: Duration::from_micros(u64::from(cfg.cycle.feedback_timeout_us.unwrap_or(match cfg.cycle.pace {
+                Pace::Realtime => cfg.cycle.period_us * 4 / 5,
+                // Short enough that a few missed cycles stay inside a drive's SYNC-loss
+                // window (the emulator's default is 20 periods).
+                Pace::Asap => cfg.cycle.period_us * 5,
+            }))),
+            sync_producer: cfg.cycle.sync_producer,
+            duration_s: cfg.run.duration_s,
+            max_missed: l.max_missed_feedback,
+            max_position_rad: l.max_position_rad,
+            max_velocity_rad_per_s: l.max_velocity_rad_per_s,
+            stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
+            scaling: Scaling {
+                rad_per_count: cfg.drive.rad_per_count(),
+                velocity_units_per_rad_s: cfg.drive.velocity_units_per_rad_s,
+                rated_torque_nm: rated_nm,
+                max_torque_permille: info.max_torque_permille,
+            },
+            reference: cfg.reference.clone(),
+            priority: cfg.cycle.priority,
+            lock_memory: cfg.cycle.lock_memory,
+        };
+        let controller = Controller::new(gains, l.torque_limit_nm.unwrap_or(drive_max_nm).min(drive_max_nm));
+        let shared = Arc::new(Shared::default());
+        let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
+        let thread_shared = Arc::clone(&shared);
+        let sender = mcap.sender();
+        let cycle_thread = std::thread::Builder::new()
+            .name("hil-cycle".into())
+            .spawn(move || {
+                let s = cycle::run(cycle_side.as_ref(), &setup, controller, &thread_shared, Some(&sender), clock);
+                let _ = done_tx.send(());
+                s
+            })
+            .map_err(|e| Supervise::Os("cycle thread", e))?;
+        // Supervision until the cycle thread has finished its safe stop.
+        let mut consumer = HeartbeatConsumer::new();
+        consumer.watch(ConsumerEntry { node, timeout: Duration::from_millis(u64::from(l.drive_heartbeat_ms) * 3) });
+        let mut sigint = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt()).map_err(|e| Supervise::Os("SIGINT handler", e))?;
+        let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(|e| Supervise::Os("SIGTERM handler", e))?;
+        let mut poll = tokio::time::interval(Duration::from_millis(5));
+        let mut status = tokio::time::interval(Duration::from_millis(200));
+        let tty = !json && std::io::stdout().is_terminal();
+        let started = Instant::now();
+        let log_sender = mcap.sender();
+        loop {
+            tokio::select! {
+                _ = &mut done_rx => break,
+                r = bus.read_frame() => match r {
+                    Ok(rx) => {
+                        let now = Instant::now();
+                        if let Some(HeartbeatEvent::BootUp(_)) = consumer.on_frame(&rx.frame, now) {
+                            tracing::error!("drive rebooted during the run");
+                            shared.request_stop(StopCause::DriveFault);
+                        }
+                        if let Ok(e) = Emcy::decode(&rx.frame) && e.node == node && e.error_code != emcy::code::NO_ERROR {
+                            tracing::error!("EMCY from node {node}: 0x{:04X} ({})", e.error_code, emcy::describe(e.error_code));
+                            log_sender.log(DaemonRecord::Drive(DriveStateRecord::Emcy { code: e.error_code, register: e.error_register }, clock.ns(now)));
+                            shared.request_stop(StopCause::Emcy);
+                        }
+                    }
+                    Err(e) => {
+                        tracing::error!("{e}");
+                        shared.request_stop(StopCause::BusError);
+                        let _ = (&mut done_rx).await;
+                        break;
+                    }
+                },
+                _ = poll.tick() => {
+                    if let Some(HeartbeatEvent::Timeout(n)) = consumer.poll(Instant::now()) {
+                        tracing::error!("heartbeat of node {n} lost");
+                        shared.request_stop(StopCause::HeartbeatLost);
+                    }
+                }
+                _ = sigint.recv() => shared.request_stop(StopCause::Sigint),
+                _ = sigterm.recv() => shared.request_stop(StopCause::Sigterm),
+                _ = status.tick(), if tty => draw_status(&shared, started),
+            }
+        }
+        if tty {
+            println!();
+        }
+        heartbeat.abort();
+        cycle_thread.join().map_err(|_| Supervise::Os("cycle thread", std::io::Error::other("panicked")))
+    })
+}
+
+fn draw_status(s: &Shared, started: Instant) {
+    use std::sync::atomic::Ordering::Relaxed;
+    let sw = s.statusword.load(Relaxed) as u16;
+    let state =
+        State::from_statusword(sw).map_or_else(|| format!("0x{sw:04X}"), |st| st.to_string());
+    let (r, q, t) = (
+        Shared::f64(&s.reference_bits),
+        Shared::f64(&s.position_bits),
+        Shared::f64(&s.torque_bits),
+    );
+    let mut out = std::io::stdout().lock();
+    let _ = write!(
+        out,
+        "\r{:7.2} s  cycle {:>7}  ref {:+.4}  pos {:+.4}  err {:+.5} rad  tau {:+7.3} Nm  {}  missed {} overruns {}   ",
+        started.elapsed().as_secs_f64(),
+        s.cycles.load(Relaxed),
+        r,
+        q,
+        r - q,
+        t,
+        state,
+        s.missed.load(Relaxed),
+        s.overruns.load(Relaxed),
+    );
+    let _ = out.flush();
+}
+
+/// The human-readable summary.
+pub fn render(r: &RunReport) -> String {
+    let t = &r.timing_us;
+    let row = |name: &str, s: &cycle::Stats| {
+        format!(
+            "  {name:<17} min {:>9.1}  p50 {:>9.1}  p99 {:>9.1}  max {:>9.1}  (n = {})\n",
+            s.min, s.p50, s.p99, s.max, s.count
+        )
+    };
+    let mut s = format!(
+        "stop cause: {:?} (drive {} the stop; final state {})\ncycles {}, missed feedback {}, overruns {}, rejected frames {}\nfinal error {:+.6} rad\ngains K_P {:.4} K_V {:.4} K_I {:.4} K_U {:.4}\ntiming [us]:\n",
+        r.stop_cause,
+        if r.stop_confirmed {
+            "confirmed"
+        } else {
+            "did NOT confirm"
+        },
+        r.final_state
+            .map_or_else(|| "unknown".to_owned(), |s| s.to_string()),
+        r.cycles,
+        r.missed_feedback,
+        r.overruns,
+        r.rejected_frames,
+        r.final_error_rad,
+        r.gains.kp,
+        r.gains.kv,
+        r.gains.ki,
+        r.gains.ku,
+    );
+    s.push_str(&row("wake latency", &t.wake_latency));
+    s.push_str(&row("SYNC to feedback", &t.sync_to_feedback));
+    s.push_str(&row("compute", &t.compute));
+    s.push_str(&format!(
+        "MCAP {} ({} messages, {} dropped)\n",
+        r.mcap.display(),
+        r.mcap_messages,
+        r.mcap_dropped
+    ));
+    s
+}

@@ -1,0 +1,370 @@
+//! `hil-daemon run` against the emulator on the in-process bus: bring-up and its failures,
+//! the paper's experiments in virtual time, and every safe-stop cause.
+#![allow(clippy::unwrap_used)] // test code: a panic is the failure report
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use can_protocol::bus::{AsyncBus, InProcBus};
+use can_protocol::cia402::State;
+use can_protocol::emcy::Emcy;
+use can_protocol::sdo::{InitiateData, SdoAbortCode, SdoRequest, SdoResponse};
+use can_protocol::{CanFrame, NodeId};
+use hil_daemon::Config;
+use hil_daemon::config::Pace;
+use hil_daemon::cycle::StopCause;
+use hil_daemon::master::{self, BringUp, BringUpError};
+use hil_daemon::run::{self, Endpoints, Overrides, RunReport};
+use hil_tests::proxy::{From, Proxy, Verdict};
+use hil_tests::scratch_dir;
+use plant_emulator::EmulatorFile;
+use plant_emulator::mcap_log::read_messages;
+use plant_emulator::runner::InProcEmulator;
+
+fn config_path(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../configs")
+        .join(name)
+}
+
+fn load(name: &str) -> Config {
+    let mut c = Config::load(&config_path(name)).unwrap();
+    c.cycle.pace = Pace::Asap;
+    c
+}
+
+fn emulator_file(c: &Config) -> EmulatorFile {
+    EmulatorFile {
+        plant: c.plant,
+        drive: c.drive,
+        emulator: c.emulator.clone(),
+        period_us: c.cycle.period_us,
+    }
+}
+
+/// Runs the daemon against an emulator behind a proxy with `rule`.
+fn run_through(
+    cfg: &Config,
+    mcap: &Path,
+    rule: impl FnMut(From, &CanFrame) -> Verdict + Send + 'static,
+) -> RunReport {
+    let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
+    let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap();
+    let proxy = Proxy::spawn(&master_bus, &drive_bus, rule);
+    let endpoints = Endpoints {
+        tokio_side: Box::new(master_bus.endpoint()),
+        cycle_side: Box::new(master_bus.endpoint()),
+    };
+    let o = Overrides {
+        mcap: Some(mcap.to_owned()),
+        json: true,
+        ..Overrides::default()
+    };
+    let report = run::run_with(
+        cfg,
+        &config_path("paper-exp2.toml"),
+        "",
+        &o,
+        Some(endpoints),
+    )
+    .unwrap();
+    drop(proxy);
+    emu.stop().unwrap();
+    report
+}
+
+fn forward(_: From, _: &CanFrame) -> Verdict {
+    Verdict::Forward
+}
+
+/// The MCAP is complete and readable; returns the `/control/cycle` messages.
+fn cycles(mcap: &Path) -> Vec<String> {
+    let back = read_messages(&std::fs::read(mcap).unwrap()).unwrap();
+    assert!(!back.truncated, "{} is not complete", mcap.display());
+    back.messages
+        .into_iter()
+        .filter(|(t, _, _)| t == "/control/cycle")
+        .map(|(_, _, j)| j)
+        .collect()
+}
+
+fn assert_safe(r: &RunReport, cause: StopCause) {
+    assert_eq!(r.stop_cause, cause, "{r:#?}");
+    assert!(
+        r.stop_confirmed,
+        "the drive confirmed zero torque and disabled: {r:#?}"
+    );
+    assert!(
+        matches!(
+            r.final_state,
+            Some(State::SwitchOnDisabled | State::ReadyToSwitchOn | State::Fault)
+        ),
+        "{:?}",
+        r.final_state
+    );
+}
+
+#[test]
+fn papers_experiments_run_to_completion_deterministically() {
+    let dir = scratch_dir("daemon-determinism");
+    for name in ["paper-exp1.toml", "paper-exp2.toml"] {
+        let cfg = load(name);
+        let (a, b) = (dir.join("a.mcap"), dir.join("b.mcap"));
+        let ra = run_through(&cfg, &a, forward);
+        let rb = run_through(&cfg, &b, forward);
+        assert_safe(&ra, StopCause::Duration);
+        assert_eq!(ra.cycles, 10_000, "{name}: 10 s at 1 kHz");
+        assert_eq!((ra.missed_feedback, ra.exit_code), (0, 0));
+        let (ca, cb) = (cycles(&a), cycles(&b));
+        assert_eq!(ca.len(), 10_000);
+        assert!(ca == cb, "{name}: two runs gave different cycle records");
+        assert_eq!(ra.final_error_rad, rb.final_error_rad);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn missing_feedback_stops_safely() {
+    let dir = scratch_dir("daemon-nofeedback");
+    let mut cfg = load("paper-exp2.toml");
+    // Drop every TPDO of SYNCs 500..508: five in a row stop the run; the drive answers
+    // again in time for the safe stop.
+    cfg.emulator.faults.drop_burst_start = 500;
+    cfg.emulator.faults.drop_burst_len = 8;
+    let r = run_through(&cfg, &dir.join("m.mcap"), forward);
+    assert_safe(&r, StopCause::NoFeedback);
+    assert_eq!(r.missed_feedback, 5);
+    assert_eq!(r.exit_code, 1);
+    cycles(&dir.join("m.mcap"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn lost_drive_heartbeat_stops_safely() {
+    let dir = scratch_dir("daemon-heartbeat");
+    let cfg = load("paper-exp2.toml");
+    let mut seen = 0;
+    let r = run_through(&cfg, &dir.join("h.mcap"), move |from, f| {
+        if from == From::Drive && f.standard_id() == Some(0x701) {
+            seen += 1;
+            if seen > 4 {
+                return Verdict::Drop;
+            }
+        }
+        Verdict::Forward
+    });
+    assert_safe(&r, StopCause::HeartbeatLost);
+    cycles(&dir.join("h.mcap"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn an_emcy_stops_safely() {
+    let dir = scratch_dir("daemon-emcy");
+    let cfg = load("paper-exp2.toml");
+    let mut tpdos = 0;
+    let emcy = Emcy {
+        node: NodeId::new(1).unwrap(),
+        error_code: 0x2310,
+        error_register: 0x03,
+        manufacturer: [0; 5],
+    }
+    .encode();
+    let r = run_through(&cfg, &dir.join("e.mcap"), move |from, f| {
+        if from == From::Drive && f.standard_id() == Some(0x181) {
+            tpdos += 1;
+            if tpdos == 300 {
+                return Verdict::ForwardThen(vec![emcy]);
+            }
+        }
+        Verdict::Forward
+    });
+    assert_safe(&r, StopCause::Emcy);
+    let back = read_messages(&std::fs::read(dir.join("e.mcap")).unwrap()).unwrap();
+    assert!(
+        back.messages
+            .iter()
+            .any(|(t, _, j)| t == "/drive/state" && j.contains("8976")),
+        "EMCY 0x2310 logged"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_drive_fault_in_the_statusword_stops_safely() {
+    let dir = scratch_dir("daemon-fault");
+    let cfg = load("paper-exp2.toml");
+    let mut rpdos = 0;
+    let r = run_through(&cfg, &dir.join("f.mcap"), move |from, f| {
+        match (from, f.standard_id()) {
+            // Cut one RPDO short: the drive faults (0x8210) ...
+            (From::Master, Some(0x201)) => {
+                rpdos += 1;
+                if rpdos == 400 {
+                    return Verdict::Replace(CanFrame::standard(0x201, &f.data()[..3]));
+                }
+                Verdict::Forward
+            }
+            // ... and its EMCY is lost, so only the statusword tells.
+            (From::Drive, Some(0x081)) => Verdict::Drop,
+            _ => Verdict::Forward,
+        }
+    });
+    assert_safe(&r, StopCause::DriveFault);
+    assert_eq!(r.final_state, Some(State::Fault));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn position_and_velocity_limits_stop_safely() {
+    let dir = scratch_dir("daemon-limits");
+    let mut cfg = load("paper-exp1.toml");
+    cfg.limits.max_position_rad = 0.5;
+    assert_safe(
+        &run_through(&cfg, &dir.join("p.mcap"), forward),
+        StopCause::PositionLimit,
+    );
+    let mut cfg = load("paper-exp1.toml");
+    cfg.limits.max_velocity_rad_per_s = 0.5;
+    assert_safe(
+        &run_through(&cfg, &dir.join("v.mcap"), forward),
+        StopCause::VelocityLimit,
+    );
+    cycles(&dir.join("v.mcap"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+// ---- bring-up ------------------------------------------------------------------------
+
+fn bring(timeout_ms: u64) -> BringUp {
+    BringUp {
+        node: NodeId::new(1).unwrap(),
+        master: NodeId::new(127).unwrap(),
+        timeout: Duration::from_millis(timeout_ms),
+        sync_period_us: Some(1000),
+        drive_heartbeat_ms: 50,
+        master_heartbeat_ms: 50,
+    }
+}
+
+/// Bring-up against the emulator behind a proxy with `rule`, or against nothing.
+fn bring_up(
+    with_drive: bool,
+    rule: impl FnMut(From, &CanFrame) -> Verdict + Send + 'static,
+) -> Result<master::DriveInfo, BringUpError> {
+    let cfg = load("paper-exp2.toml");
+    let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
+    let _proxy = Proxy::spawn(&master_bus, &drive_bus, rule);
+    let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let emu =
+        with_drive.then(|| InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap());
+    let result = rt.block_on(master::bring_up(&mut async_bus, &bring(300)));
+    drop(emu);
+    result
+}
+
+fn sdo_upload_of(f: &CanFrame, index: u16) -> bool {
+    f.standard_id() == Some(0x581)
+        && matches!(SdoResponse::decode(f, 0x581), Ok(SdoResponse::InitiateUpload { index: i, .. }) if i == index)
+}
+
+fn sdo_download_to(f: &CanFrame, index: u16) -> bool {
+    f.standard_id() == Some(0x601)
+        && matches!(SdoRequest::decode(f, 0x601), Ok(SdoRequest::InitiateDownload { index: i, .. }) if i == index)
+}
+
+fn upload_response(index: u16, value: u32) -> CanFrame {
+    SdoResponse::InitiateUpload {
+        index,
+        sub: 0,
+        data: InitiateData::expedited(&value.to_le_bytes()).unwrap(),
+    }
+    .encode(0x581)
+}
+
+#[test]
+fn bring_up_reaches_operation_enabled() {
+    let info = bring_up(true, forward).unwrap();
+    assert_eq!(info.device_type, 0x0002_0192);
+    assert_eq!(info.rated_torque_mnm, 10_000);
+}
+
+#[test]
+fn bring_up_failures_name_the_step() {
+    let e = bring_up(false, forward).unwrap_err();
+    assert!(matches!(e, BringUpError::NoBootUp { .. }), "{e}");
+    assert!(e.to_string().contains("node 1 did not answer"), "{e}");
+
+    let e = bring_up(true, |from, f| {
+        if from == From::Drive && sdo_upload_of(f, 0x1000) {
+            Verdict::Replace(upload_response(0x1000, 0x0000_0191))
+        } else {
+            Verdict::Forward
+        }
+    })
+    .unwrap_err();
+    assert!(
+        matches!(e, BringUpError::NotCia402 { value: 0x191, .. }),
+        "{e}"
+    );
+    assert!(e.to_string().contains("0x00000191"), "{e}");
+
+    let e = bring_up(true, |from, f| {
+        if from == From::Drive && sdo_upload_of(f, 0x6502) {
+            Verdict::Replace(upload_response(0x6502, 0x80))
+        } else {
+            Verdict::Forward
+        }
+    })
+    .unwrap_err();
+    assert!(
+        matches!(e, BringUpError::CstNotSupported { value: 0x80, .. }),
+        "{e}"
+    );
+
+    let abort = SdoResponse::Abort {
+        index: 0x6060,
+        sub: 0,
+        code: SdoAbortCode::InvalidValue,
+    }
+    .encode(0x581);
+    let e = bring_up(true, move |from, f| {
+        if from == From::Master && sdo_download_to(f, 0x6060) {
+            Verdict::Reply(abort)
+        } else {
+            Verdict::Forward
+        }
+    })
+    .unwrap_err();
+    let text = e.to_string();
+    assert!(
+        text.contains("0x6060:00 (modes of operation)")
+            && text.contains("I8(10)")
+            && text.contains("invalid value for parameter"),
+        "{text}"
+    );
+
+    // The drive never sees the controlword, though the write is acknowledged: the
+    // transition to operation enabled times out.
+    let ack = SdoResponse::InitiateDownload {
+        index: 0x6040,
+        sub: 0,
+    }
+    .encode(0x581);
+    let e = bring_up(true, move |from, f| {
+        if from == From::Master && sdo_download_to(f, 0x6040) {
+            Verdict::Reply(ack)
+        } else {
+            Verdict::Forward
+        }
+    })
+    .unwrap_err();
+    assert!(
+        matches!(&e, BringUpError::Transition { state, .. } if state == "switch on disabled"),
+        "{e}"
+    );
+}
