@@ -49,7 +49,7 @@ enum Command {
         #[arg(long, value_name = "N", value_parser = clap::value_parser!(u8).range(1..=127))]
         node_id: Option<u8>,
         /// Run length in seconds (overrides `run.duration_s`).
-        #[arg(long, value_name = "SECONDS")]
+        #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
         duration: Option<f64>,
         /// `realtime` (absolute deadlines) or `asap` (next SYNC as soon as the cycle is done).
         #[arg(long, value_name = "PACE", value_parser = parse_pace)]

@@ -1,0 +1,100 @@
+//! The `hil-daemon` binary with the embedded emulator: the README's main job, signals, and
+//! bad input on the command line.
+#![allow(clippy::unwrap_used)] // test code: a panic is the failure report
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+
+use hil_tests::{bin_path, run_tool, scratch_dir};
+use plant_emulator::mcap_log::read_messages;
+use serde_json::Value;
+
+fn config(name: &str) -> String {
+    format!("{}/../configs/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
+    let dir = scratch_dir("cli-embedded");
+    let mcap = dir.join("run.mcap");
+    let out = Command::new(bin_path("hil-daemon"))
+        .args(["run", "--config", &config("paper-exp2.toml"), "--pace", "asap", "--duration", "2", "--json", "--mcap"])
+        .arg(&mcap)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["stop_cause"], "duration");
+    assert_eq!(v["cycles"], 2000);
+    for key in ["missed_feedback", "overruns", "final_error_rad", "mcap"] {
+        assert!(v.get(key).is_some(), "{key}");
+    }
+    for t in ["wake_latency", "sync_to_feedback", "compute"] {
+        for s in ["p50", "p99", "max"] {
+            assert!(v["timing_us"][t][s].is_number(), "{t}.{s}");
+        }
+    }
+    let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
+    assert!(!back.truncated);
+    for topic in ["/control/cycle", "/loop/timing", "/daemon/can/tx", "/daemon/can/rx", "/drive/state", "/log"] {
+        assert!(back.messages.iter().any(|(t, _, _)| t == topic), "{topic} missing");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn sigint_and_sigterm_end_in_the_safe_stop() {
+    for (sig, cause, code) in [("-INT", "sigint", 130), ("-TERM", "sigterm", 143)] {
+        let dir = scratch_dir("cli-signal");
+        let mcap = dir.join("s.mcap");
+        let mut child = Command::new(bin_path("hil-daemon"))
+            .args(["run", "--config", &config("paper-exp2.toml"), "--duration", "600", "--json", "--mcap"])
+            .arg(&mcap)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Synchronise on the daemon's own report that the cycle is about to start.
+        let stderr = BufReader::new(child.stderr.take().unwrap());
+        let mut lines = stderr.lines();
+        for line in lines.by_ref() {
+            if line.unwrap().contains("drive enabled in CST") {
+                break;
+            }
+        }
+        run_tool("kill", &[sig, &child.id().to_string()]);
+        std::thread::spawn(move || lines.for_each(drop));
+        let out = child.wait_with_output().unwrap();
+        assert_eq!(out.status.code(), Some(code), "{sig}");
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["stop_cause"], cause);
+        assert_eq!(v["stop_confirmed"], true);
+        assert!(!read_messages(&std::fs::read(&mcap).unwrap()).unwrap().truncated);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[test]
+fn bad_command_lines_and_configs_are_clear_errors_and_leave_nothing() {
+    let dir = scratch_dir("cli-bad");
+    let mcap = dir.join("never.mcap");
+    let run = |args: &[&str]| {
+        let out = Command::new(bin_path("hil-daemon")).args(args).output().unwrap();
+        (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let m = mcap.to_str().unwrap();
+    let (ok, err) = run(&["run", "--config", &config("paper-exp2.toml"), "--node-id", "200", "--mcap", m]);
+    assert!(!ok && err.contains("200"), "{err}");
+    let (ok, err) = run(&["run", "--config", &config("paper-exp2.toml"), "--pace", "fast", "--mcap", m]);
+    assert!(!ok && err.contains("fast"), "{err}");
+    let (ok, err) = run(&["run", "--config", &config("paper-exp2.toml"), "--duration", "-1", "--mcap", m]);
+    assert!(!ok && err.contains("--duration"), "{err}");
+    let (ok, err) = run(&["run", "--config", &config("paper-exp2.toml"), "--iface", "nosuchcan9", "--mcap", m]);
+    assert!(!ok && err.contains("nosuchcan9"), "{err}");
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[cycle]\nperiod_us = 0\n[controller]\ndesign = \"CM-low\"\n").unwrap();
+    let (ok, err) = run(&["run", "--config", bad.to_str().unwrap(), "--mcap", m]);
+    assert!(!ok && err.contains("cycle.period_us = 0"), "{err}");
+    assert!(!mcap.exists(), "no MCAP left behind by a run that never started");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
