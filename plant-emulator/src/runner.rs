@@ -140,7 +140,10 @@ pub fn serve(
         let deadline = drive
             .next_deadline()
             .map_or(now + MAX_WAIT, |d| d.min(now + MAX_WAIT));
-        if let Some(rx) = bus.read_frame_deadline(deadline)? {
+        // Handle everything already queued before the timers run: after a stall, the
+        // watchdogs must see the newest SYNC and heartbeat, not the oldest.
+        let mut next = bus.read_frame_deadline(deadline)?;
+        while let Some(rx) = next {
             if let Some(l) = log {
                 l.log(EmulatorRecord::Frame {
                     dir: Direction::Rx,
@@ -149,6 +152,8 @@ pub fn serve(
                 });
             }
             drive.on_frame(&rx.frame, rx.timestamp);
+            flush(drive)?;
+            next = bus.read_frame_deadline(Instant::now())?;
         }
         drive.poll(Instant::now());
         flush(drive)?;
@@ -209,5 +214,97 @@ impl Drop for InProcEmulator {
         if let Some(h) = self.handle.take() {
             let _ = h.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::VecDeque;
+    use std::sync::Mutex;
+
+    use can_protocol::bus::{CanFilter, Received};
+    use can_protocol::cia402::State;
+
+    use super::*;
+    use crate::drive_config::DriveConfig;
+    use crate::emulator_config::EmulatorConfig;
+    use crate::params::PlantParams;
+
+    /// A bus that hands out a script of frames at once, as a socket does after the reader
+    /// stalled, then asks the loop to stop.
+    struct Script {
+        frames: Mutex<VecDeque<Received>>,
+        stop: Arc<AtomicBool>,
+    }
+
+    impl Bus for Script {
+        fn name(&self) -> &str {
+            "script"
+        }
+        fn write_frame(&self, _: &CanFrame) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn read_frame_deadline(&self, _: Instant) -> Result<Option<Received>, BusError> {
+            let next = self.frames.lock().unwrap().pop_front();
+            if next.is_none() {
+                self.stop.store(true, Ordering::Relaxed);
+            }
+            Ok(next)
+        }
+        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+            Err(BusError::Closed {
+                iface: "script".into(),
+            })
+        }
+    }
+
+    #[test]
+    fn queued_syncs_are_all_seen_before_the_watchdog_runs() {
+        // Everything happened over 30 ms while the emulator was not scheduled; SYNCs came
+        // every few ms, well inside the 20-period (20 ms) SYNC-loss window.
+        let base = Instant::now() - Duration::from_millis(30);
+        let at = |ms: u64, frame: CanFrame| Received {
+            frame,
+            timestamp: base + Duration::from_millis(ms),
+        };
+        let rpdo = |cw: u8| CanFrame::standard(0x201, &[cw, 0, 0, 0]);
+        let sync = CanFrame::standard(0x080, &[]);
+        let script = vec![
+            at(
+                0,
+                CanFrame::standard(0x601, &[0x2F, 0x60, 0x60, 0x00, 10, 0, 0, 0]),
+            ),
+            at(0, CanFrame::standard(0x000, &[0x01, 0x01])),
+            at(1, rpdo(0x06)),
+            at(1, sync),
+            at(2, rpdo(0x07)),
+            at(2, sync),
+            at(3, rpdo(0x0F)),
+            at(3, sync),
+            at(12, sync),
+            at(21, sync),
+            at(29, sync),
+        ];
+        let stop = Arc::new(AtomicBool::new(false));
+        let bus = Script {
+            frames: Mutex::new(script.into()),
+            stop: Arc::clone(&stop),
+        };
+        let mut drive = Drive::new(
+            PlantParams::paper(),
+            DriveConfig::default(),
+            EmulatorConfig::default(),
+            1000,
+        );
+        serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
+        assert_eq!(drive.stats().syncs, 6);
+        assert_eq!(
+            drive.state(),
+            State::OperationEnabled,
+            "no false SYNC-loss fault"
+        );
     }
 }

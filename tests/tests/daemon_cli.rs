@@ -18,11 +18,25 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
     let dir = scratch_dir("cli-embedded");
     let mcap = dir.join("run.mcap");
     let out = Command::new(bin_path("hil-daemon"))
-        .args(["run", "--config", &config("paper-exp2.toml"), "--pace", "asap", "--duration", "2", "--json", "--mcap"])
+        .args([
+            "run",
+            "--config",
+            &config("paper-exp2.toml"),
+            "--pace",
+            "asap",
+            "--duration",
+            "2",
+            "--json",
+            "--mcap",
+        ])
         .arg(&mcap)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["stop_cause"], "duration");
     assert_eq!(v["cycles"], 2000);
@@ -36,8 +50,18 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
     }
     let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
     assert!(!back.truncated);
-    for topic in ["/control/cycle", "/loop/timing", "/daemon/can/tx", "/daemon/can/rx", "/drive/state", "/log"] {
-        assert!(back.messages.iter().any(|(t, _, _)| t == topic), "{topic} missing");
+    for topic in [
+        "/control/cycle",
+        "/loop/timing",
+        "/daemon/can/tx",
+        "/daemon/can/rx",
+        "/drive/state",
+        "/log",
+    ] {
+        assert!(
+            back.messages.iter().any(|(t, _, _)| t == topic),
+            "{topic} missing"
+        );
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -48,7 +72,15 @@ fn sigint_and_sigterm_end_in_the_safe_stop() {
         let dir = scratch_dir("cli-signal");
         let mcap = dir.join("s.mcap");
         let mut child = Command::new(bin_path("hil-daemon"))
-            .args(["run", "--config", &config("paper-exp2.toml"), "--duration", "600", "--json", "--mcap"])
+            .args([
+                "run",
+                "--config",
+                &config("paper-exp2.toml"),
+                "--duration",
+                "600",
+                "--json",
+                "--mcap",
+            ])
             .arg(&mcap)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -69,7 +101,11 @@ fn sigint_and_sigterm_end_in_the_safe_stop() {
         let v: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["stop_cause"], cause);
         assert_eq!(v["stop_confirmed"], true);
-        assert!(!read_messages(&std::fs::read(&mcap).unwrap()).unwrap().truncated);
+        assert!(
+            !read_messages(&std::fs::read(&mcap).unwrap())
+                .unwrap()
+                .truncated
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
@@ -79,22 +115,67 @@ fn bad_command_lines_and_configs_are_clear_errors_and_leave_nothing() {
     let dir = scratch_dir("cli-bad");
     let mcap = dir.join("never.mcap");
     let run = |args: &[&str]| {
-        let out = Command::new(bin_path("hil-daemon")).args(args).output().unwrap();
-        (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+        let out = Command::new(bin_path("hil-daemon"))
+            .args(args)
+            .output()
+            .unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
     };
     let m = mcap.to_str().unwrap();
-    let (ok, err) = run(&["run", "--config", &config("paper-exp2.toml"), "--node-id", "200", "--mcap", m]);
+    let (ok, err) = run(&[
+        "run",
+        "--config",
+        &config("paper-exp2.toml"),
+        "--node-id",
+        "200",
+        "--mcap",
+        m,
+    ]);
     assert!(!ok && err.contains("200"), "{err}");
-    let (ok, err) = run(&["run", "--config", &config("paper-exp2.toml"), "--pace", "fast", "--mcap", m]);
+    let (ok, err) = run(&[
+        "run",
+        "--config",
+        &config("paper-exp2.toml"),
+        "--pace",
+        "fast",
+        "--mcap",
+        m,
+    ]);
     assert!(!ok && err.contains("fast"), "{err}");
-    let (ok, err) = run(&["run", "--config", &config("paper-exp2.toml"), "--duration", "-1", "--mcap", m]);
+    let (ok, err) = run(&[
+        "run",
+        "--config",
+        &config("paper-exp2.toml"),
+        "--duration",
+        "-1",
+        "--mcap",
+        m,
+    ]);
     assert!(!ok && err.contains("--duration"), "{err}");
-    let (ok, err) = run(&["run", "--config", &config("paper-exp2.toml"), "--iface", "nosuchcan9", "--mcap", m]);
+    let (ok, err) = run(&[
+        "run",
+        "--config",
+        &config("paper-exp2.toml"),
+        "--iface",
+        "nosuchcan9",
+        "--mcap",
+        m,
+    ]);
     assert!(!ok && err.contains("nosuchcan9"), "{err}");
     let bad = dir.join("bad.toml");
-    std::fs::write(&bad, "[cycle]\nperiod_us = 0\n[controller]\ndesign = \"CM-low\"\n").unwrap();
+    std::fs::write(
+        &bad,
+        "[cycle]\nperiod_us = 0\n[controller]\ndesign = \"CM-low\"\n",
+    )
+    .unwrap();
     let (ok, err) = run(&["run", "--config", bad.to_str().unwrap(), "--mcap", m]);
     assert!(!ok && err.contains("cycle.period_us = 0"), "{err}");
-    assert!(!mcap.exists(), "no MCAP left behind by a run that never started");
+    assert!(
+        !mcap.exists(),
+        "no MCAP left behind by a run that never started"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
