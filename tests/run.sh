@@ -17,13 +17,15 @@ case "${1:-}" in
   *) echo "tests/run.sh: unknown argument '$1' (only --vcan is accepted)" >&2; exit 2 ;;
 esac
 
+echo "== building the binaries the cross-crate tests start"
+cargo build --workspace --bins
+
 if ! $only_vcan; then
   echo "== cargo test --workspace"
   cargo test --workspace
 fi
 
-echo "== building the vcan0 suite and the binaries it starts"
-cargo build --workspace --bins
+echo "== building the vcan0 suite"
 suite=$(cargo test -p hil-tests --test vcan --no-run --message-format=json \
   | grep -o '"executable":"[^"]*/vcan-[0-9a-f]*"' | sed 's/^"executable":"//; s/"$//' | tail -n 1)
 [ -n "$suite" ] || { echo "tests/run.sh: could not find the vcan suite binary" >&2; exit 1; }

@@ -148,7 +148,7 @@ pub struct CycleConfig {
     #[serde(default = "default_pace")]
     pub pace: Pace,
     /// How long after SYNC the feedback may arrive [us]; default 80 % of the period in
-    /// `realtime`, 5 periods in `asap` (inside a drive's SYNC-loss window).
+    /// `realtime`, 20 periods in `asap` (inside the emulator's 100-period SYNC-loss window).
     pub feedback_timeout_us: Option<u32>,
     /// The daemon sends SYNC (true, default) or follows another producer's SYNC.
     #[serde(default = "default_true")]

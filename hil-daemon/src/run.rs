@@ -341,6 +341,9 @@ fn supervise(
         .build()
         .map_err(|e| Supervise::Os("tokio runtime", e))?;
     rt.block_on(async move {
+        // Signals first: a Ctrl-C at any point, even during bring-up, ends in the safe stop.
+        let mut sigint = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt()).map_err(|e| Supervise::Os("SIGINT handler", e))?;
+        let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(|e| Supervise::Os("SIGTERM handler", e))?;
         let mut bus = AsyncBus::new(tokio_side).map_err(|e| Supervise::Os("async bus", std::io::Error::other(e.to_string())))?;
         let raw = Arc::clone(bus.bus());
         // The daemon's own heartbeat, from the start, so the drive's consumer is armed.
@@ -381,7 +384,7 @@ fn supervise(
                 Pace::Realtime => cfg.cycle.period_us * 4 / 5,
                 // Short enough that a few missed cycles stay inside a drive's SYNC-loss
                 // window (the emulator's default is 20 periods).
-                Pace::Asap => cfg.cycle.period_us * 5,
+                Pace::Asap => cfg.cycle.period_us * 20,
             }))),
             sync_producer: cfg.cycle.sync_producer,
             duration_s: cfg.run.duration_s,
@@ -415,8 +418,6 @@ fn supervise(
         // Supervision until the cycle thread has finished its safe stop.
         let mut consumer = HeartbeatConsumer::new();
         consumer.watch(ConsumerEntry { node, timeout: Duration::from_millis(u64::from(l.drive_heartbeat_ms) * 3) });
-        let mut sigint = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt()).map_err(|e| Supervise::Os("SIGINT handler", e))?;
-        let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(|e| Supervise::Os("SIGTERM handler", e))?;
         let mut poll = tokio::time::interval(Duration::from_millis(5));
         let mut status = tokio::time::interval(Duration::from_millis(200));
         let tty = !json && std::io::stdout().is_terminal();

@@ -75,7 +75,7 @@ impl Default for EmulatorConfig {
     fn default() -> Self {
         Self {
             clock: Clock::Sync,
-            sync_loss_periods: 20,
+            sync_loss_periods: 100,
             integrator: IntegratorConfig::default(),
             load_friction: LoadFriction::default(),
             initial: InitialState::default(),

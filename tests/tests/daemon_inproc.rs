@@ -108,13 +108,19 @@ fn assert_safe(r: &RunReport, cause: StopCause) {
 fn papers_experiments_run_to_completion_deterministically() {
     let dir = scratch_dir("daemon-determinism");
     for name in ["paper-exp1.toml", "paper-exp2.toml"] {
-        let cfg = load(name);
+        let mut cfg = load(name);
+        // Identical inputs give identical runs; a feedback deadline missed because the
+        // shared test machine stalled would change the inputs. So: deadlines no stall on
+        // this machine reaches, and both runs must show no miss.
+        cfg.cycle.feedback_timeout_us = Some(500_000);
+        cfg.emulator.sync_loss_periods = 10_000;
         let (a, b) = (dir.join("a.mcap"), dir.join("b.mcap"));
         let ra = run_through(&cfg, &a, forward);
         let rb = run_through(&cfg, &b, forward);
         assert_safe(&ra, StopCause::Duration);
         assert_eq!(ra.cycles, 10_000, "{name}: 10 s at 1 kHz");
         assert_eq!((ra.missed_feedback, ra.exit_code), (0, 0));
+        assert_eq!((rb.missed_feedback, rb.exit_code), (0, 0));
         let (ca, cb) = (cycles(&a), cycles(&b));
         assert_eq!(ca.len(), 10_000);
         assert!(ca == cb, "{name}: two runs gave different cycle records");
@@ -180,6 +186,7 @@ fn an_emcy_stops_safely() {
         Verdict::Forward
     });
     assert_safe(&r, StopCause::Emcy);
+    cycles(&dir.join("e.mcap"));
     let back = read_messages(&std::fs::read(dir.join("e.mcap")).unwrap()).unwrap();
     assert!(
         back.messages
@@ -212,6 +219,7 @@ fn a_drive_fault_in_the_statusword_stops_safely() {
     });
     assert_safe(&r, StopCause::DriveFault);
     assert_eq!(r.final_state, Some(State::Fault));
+    cycles(&dir.join("f.mcap"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -224,6 +232,7 @@ fn position_and_velocity_limits_stop_safely() {
         &run_through(&cfg, &dir.join("p.mcap"), forward),
         StopCause::PositionLimit,
     );
+    cycles(&dir.join("p.mcap"));
     let mut cfg = load("paper-exp1.toml");
     cfg.limits.max_velocity_rad_per_s = 0.5;
     assert_safe(

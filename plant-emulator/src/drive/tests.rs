@@ -363,7 +363,10 @@ fn heartbeat_consumer_timeout_faults_with_8130() {
 
 #[test]
 fn sync_loss_faults_with_8700_and_fault_reset_recovers() {
-    let mut m = Master::new();
+    let mut m = Master::with(EmulatorConfig {
+        sync_loss_periods: 20,
+        ..EmulatorConfig::default()
+    });
     m.enable();
     m.rpdo(0x0F, 300);
     m.sync();
