@@ -18,6 +18,8 @@ use crate::physics::Event;
 
 /// The longest the loop blocks, so a stop request is seen promptly.
 const MAX_WAIT: Duration = Duration::from_millis(20);
+/// Frames handled back to back before the timers run at the current time.
+const MAX_BATCH: usize = 256;
 
 /// Received or sent.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -140,9 +142,10 @@ pub fn serve(
         let deadline = drive
             .next_deadline()
             .map_or(now + MAX_WAIT, |d| d.min(now + MAX_WAIT));
-        // Handle everything already queued before the timers run: after a stall, the
-        // watchdogs must see the newest SYNC and heartbeat, not the oldest.
+        // Timers run at each frame's arrival time: after a stall the watchdogs do not see
+        // queued SYNCs as late, and a bus that is never idle still gets its heartbeats.
         let mut next = bus.read_frame_deadline(deadline)?;
+        let mut batch = 0;
         while let Some(rx) = next {
             if let Some(l) = log {
                 l.log(EmulatorRecord::Frame {
@@ -152,8 +155,14 @@ pub fn serve(
                 });
             }
             drive.on_frame(&rx.frame, rx.timestamp);
+            drive.poll(rx.timestamp);
             flush(drive)?;
-            next = bus.read_frame_deadline(Instant::now())?;
+            batch += 1;
+            next = if batch < MAX_BATCH {
+                bus.read_frame_deadline(Instant::now())?
+            } else {
+                None
+            };
         }
         drive.poll(Instant::now());
         flush(drive)?;
@@ -259,6 +268,79 @@ mod tests {
                 iface: "script".into(),
             })
         }
+    }
+
+    /// A bus that always has a frame waiting (stamped as it is read) for 100 ms, after
+    /// one SDO write of 0x1017 = 10 ms; records what the drive sends.
+    struct Busy {
+        until: Instant,
+        first: Mutex<bool>,
+        stop: Arc<AtomicBool>,
+        sent: Mutex<Vec<CanFrame>>,
+    }
+
+    impl Bus for Busy {
+        fn name(&self) -> &str {
+            "busy"
+        }
+        fn write_frame(&self, f: &CanFrame) -> Result<(), BusError> {
+            self.sent.lock().unwrap().push(*f);
+            Ok(())
+        }
+        fn read_frame_deadline(&self, _: Instant) -> Result<Option<Received>, BusError> {
+            let now = Instant::now();
+            if now > self.until {
+                self.stop.store(true, Ordering::Relaxed);
+                return Ok(None);
+            }
+            let first = std::mem::replace(&mut *self.first.lock().unwrap(), false);
+            let frame = if first {
+                CanFrame::standard(0x601, &[0x2B, 0x17, 0x10, 0x00, 10, 0, 0, 0])
+            } else {
+                CanFrame::standard(0x123, &[])
+            };
+            Ok(Some(Received {
+                frame,
+                timestamp: now,
+            }))
+        }
+        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+            Err(BusError::Closed {
+                iface: "busy".into(),
+            })
+        }
+    }
+
+    #[test]
+    fn a_bus_that_is_never_idle_still_gets_heartbeats() {
+        let stop = Arc::new(AtomicBool::new(false));
+        let bus = Busy {
+            until: Instant::now() + Duration::from_millis(100),
+            first: Mutex::new(true),
+            stop: Arc::clone(&stop),
+            sent: Mutex::new(Vec::new()),
+        };
+        let mut drive = Drive::new(
+            PlantParams::paper(),
+            DriveConfig::default(),
+            EmulatorConfig::default(),
+            1000,
+        );
+        serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
+        let heartbeats = bus
+            .sent
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|f| f.standard_id() == Some(0x701) && f.data() == [0x7F])
+            .count();
+        assert!(
+            heartbeats >= 8,
+            "one heartbeat per 10 ms while the bus is busy: {heartbeats}"
+        );
     }
 
     #[test]
