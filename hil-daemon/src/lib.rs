@@ -16,6 +16,7 @@
 //! assert!(bm_high.continuous_stable && !bm_high.discrete_stable); // the PDO delay at 1 kHz
 //! ```
 
+pub mod analyze;
 pub mod config;
 pub mod controller;
 pub mod cycle;

@@ -61,6 +61,30 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Step-response figures, limit cycles, time per partition and loop timing of a run.
+    Analyze {
+        /// The daemon's MCAP of the run.
+        #[arg(value_name = "RUN.mcap")]
+        run: PathBuf,
+        /// The emulator's MCAP of the same run (for the time per partition).
+        #[arg(value_name = "EMULATOR.mcap")]
+        emulator: Option<PathBuf>,
+        /// Settling band as a fraction of the step.
+        #[arg(long, value_name = "FRACTION", default_value = "0.02", value_parser = parse_band)]
+        band: f64,
+        /// Print one JSON object instead of the report.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn parse_band(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v < 1.0 => Ok(v),
+        _ => Err(format!(
+            "band `{s}` must be a fraction of the step between 0 and 1, e.g. 0.02"
+        )),
+    }
 }
 
 fn parse_pace(s: &str) -> Result<Pace, String> {
@@ -147,6 +171,44 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 print!("{}", run::render(&report));
             }
             Ok(report.exit_code)
+        }
+        Command::Analyze {
+            run,
+            emulator,
+            band,
+            json,
+        } => {
+            let read = |p: &PathBuf| {
+                std::fs::read(p).with_context(|| format!("cannot read {}", p.display()))
+            };
+            let run_bytes = read(&run)?;
+            let emu_bytes = emulator.as_ref().map(read).transpose()?;
+            let run_name = run.display().to_string();
+            let emu_name = emulator
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default();
+            let a = hil_daemon::analyze::analyze(
+                (&run_name, &run_bytes),
+                emu_bytes.as_deref().map(|b| (emu_name.as_str(), b)),
+                hil_daemon::analyze::Options {
+                    band_fraction: band,
+                },
+            )?;
+            if a.truncated {
+                eprintln!(
+                    "hil-daemon: warning: a log ends early (crash?); analysed up to where it ends"
+                );
+            }
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&a).context("serialising the analysis")?
+                );
+            } else {
+                print!("{}", hil_daemon::analyze::render(&a));
+            }
+            Ok(0)
         }
     }
 }

@@ -307,6 +307,9 @@ impl<R: LogRecord> McapLog<R> {
 /// Reads every message of an MCAP file: (topic, log time, JSON). A file cut short (a
 /// crash) is read up to its last complete record, and `truncated` says so.
 pub fn read_messages(bytes: &[u8]) -> Result<ReadBack, mcap::McapError> {
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(mcap::McapError::BadMagic);
+    }
     let mut out = Vec::new();
     let mut truncated = false;
     let stream =

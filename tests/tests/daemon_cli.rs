@@ -63,6 +63,42 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
             "{topic} missing"
         );
     }
+    // analyze reads it back.
+    let out = Command::new(bin_path("hil-daemon"))
+        .arg("analyze")
+        .arg(&mcap)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let a: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(a["cycles"], 2000);
+    assert_eq!(a["truncated"], false);
+    for key in [
+        "rise_time_s",
+        "overshoot_percent",
+        "settling_time_s",
+        "final_error_rad",
+        "limit_cycle",
+        "wake_latency_us",
+        "missed_feedback",
+        "overruns",
+    ] {
+        assert!(a.get(key).is_some(), "{key}");
+    }
+    let junk = dir.join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap").unwrap();
+    let out = Command::new(bin_path("hil-daemon"))
+        .arg("analyze")
+        .arg(&junk)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not an MCAP file"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -1,0 +1,550 @@
+//! `hil-daemon analyze`: step-response figures, limit-cycle detection, time per partition
+//! (from the emulator's truth) and loop timing, from a run's MCAP files. A truncated file
+//! (a crash) is analysed up to where it ends, and the result says so.
+
+use std::collections::BTreeMap;
+
+use plant_emulator::Partition;
+use plant_emulator::mcap_log::read_messages;
+use serde::{Deserialize, Serialize};
+
+use crate::cycle::Stats;
+
+/// Why a file could not be analysed.
+#[derive(Debug, thiserror::Error)]
+pub enum AnalyzeError {
+    /// Not an MCAP file at all.
+    #[error("{path}: not an MCAP file ({reason})")]
+    NotMcap {
+        /// The file.
+        path: String,
+        /// What the reader said.
+        reason: String,
+    },
+    /// An MCAP without the daemon's cycle records.
+    #[error("{path}: no /control/cycle messages: is this a hil-daemon run log?")]
+    NoCycles {
+        /// The file.
+        path: String,
+    },
+}
+
+/// The smallest peak-to-peak swing reported as a limit cycle [rad].
+pub const MIN_LIMIT_CYCLE_PP_RAD: f64 = 1e-4;
+
+/// Analysis settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Options {
+    /// Settling band as a fraction of the step (0.02 = 2 %).
+    pub band_fraction: f64,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            band_fraction: 0.02,
+        }
+    }
+}
+
+/// A sustained oscillation at the end of the run.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct LimitCycle {
+    /// Half the peak-to-peak position in the analysed window [rad].
+    pub amplitude_rad: f64,
+    /// Mean period [s].
+    pub period_s: f64,
+    /// `oscillation`, or `stick-slip` when the motor sticks in every period.
+    pub kind: &'static str,
+}
+
+/// Time spent in one partition.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct PartitionTime {
+    /// Seconds (SYNC samples x period).
+    pub seconds: f64,
+    /// Fraction of the run.
+    pub fraction: f64,
+}
+
+/// What `analyze` reports; the `--json` keys are these field names.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Analysis {
+    /// A file ended early; the figures cover what it holds.
+    pub truncated: bool,
+    /// Cycles analysed.
+    pub cycles: usize,
+    /// Time covered [s].
+    pub duration_s: f64,
+    /// Final reference minus the initial position [rad].
+    pub step_rad: f64,
+    /// 10 % to 90 % of the step [s]; `null` if never reached.
+    pub rise_time_s: Option<f64>,
+    /// Peak beyond the reference, in % of the step.
+    pub overshoot_percent: f64,
+    /// The settling band [rad].
+    pub band_rad: f64,
+    /// Time after which the error stays in the band [s]; `null` if it does not settle.
+    pub settling_time_s: Option<f64>,
+    /// Error at the last cycle [rad].
+    pub final_error_rad: f64,
+    /// A limit cycle at the end, if any.
+    pub limit_cycle: Option<LimitCycle>,
+    /// Time per partition, from the emulator's truth (`null` without its MCAP).
+    pub partitions: Option<BTreeMap<String, PartitionTime>>,
+    /// Wake latency [us].
+    pub wake_latency_us: Stats,
+    /// SYNC to feedback [us].
+    pub sync_to_feedback_us: Stats,
+    /// Compute [us].
+    pub compute_us: Stats,
+    /// Missed-feedback cycles.
+    pub missed_feedback: u64,
+    /// Overrun periods.
+    pub overruns: u64,
+}
+
+#[derive(Deserialize)]
+struct Control {
+    reference_rad: f64,
+    command_nm: f64,
+}
+
+#[derive(Deserialize)]
+struct Cycle {
+    t_s: f64,
+    q_m: f64,
+    qdot_m: f64,
+    control: Control,
+    feedback_ok: bool,
+}
+
+#[derive(Deserialize)]
+struct Timing {
+    wake_latency_us: f64,
+    sync_to_feedback_us: f64,
+    compute_us: f64,
+    missed_feedback: u64,
+    overruns: u64,
+}
+
+#[derive(Deserialize)]
+struct TruthRow {
+    partition: Partition,
+}
+
+#[derive(Deserialize)]
+struct SyncRow {
+    truth: TruthRow,
+}
+
+/// One cycle as analysed (also what `--plot` draws).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sample {
+    /// Time [s].
+    pub t_s: f64,
+    /// Reference [rad].
+    pub reference_rad: f64,
+    /// Motor position [rad].
+    pub q_m: f64,
+    /// Motor velocity [rad/s].
+    pub qdot_m: f64,
+    /// Torque command [Nm].
+    pub torque_nm: f64,
+}
+
+fn stats(mut v: Vec<f64>) -> Stats {
+    v.retain(|x| x.is_finite());
+    if v.is_empty() {
+        return Stats::default();
+    }
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    Stats {
+        min: v[0],
+        p50: q(0.5),
+        p99: q(0.99),
+        max: v[v.len() - 1],
+        count: v.len() as u64,
+    }
+}
+
+/// Reads the cycle samples of a daemon MCAP.
+pub fn samples(path: &str, bytes: &[u8]) -> Result<(Vec<Sample>, bool), AnalyzeError> {
+    let back = read_messages(bytes).map_err(|e| AnalyzeError::NotMcap {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    })?;
+    let s: Vec<Sample> = back
+        .messages
+        .iter()
+        .filter(|(t, _, _)| t == "/control/cycle")
+        .filter_map(|(_, _, j)| serde_json::from_str::<Cycle>(j).ok())
+        .filter(|c| c.feedback_ok)
+        .map(|c| Sample {
+            t_s: c.t_s,
+            reference_rad: c.control.reference_rad,
+            q_m: c.q_m,
+            qdot_m: c.qdot_m,
+            torque_nm: c.control.command_nm,
+        })
+        .collect();
+    if s.is_empty() {
+        return Err(AnalyzeError::NoCycles {
+            path: path.to_owned(),
+        });
+    }
+    Ok((s, back.truncated))
+}
+
+/// Detects a sustained oscillation in the last part of the run (the last 30 %, at least
+/// 1 s): the position must swing by more than `min_pp` and cross its mean (with
+/// hysteresis) at least four times.
+pub fn limit_cycle(s: &[Sample], min_pp: f64) -> Option<LimitCycle> {
+    let end = s.last()?.t_s;
+    let span = end - s.first()?.t_s;
+    let from = end - (span * 0.3).max(1.0).min(span);
+    let w: Vec<&Sample> = s.iter().filter(|x| x.t_s >= from).collect();
+    let (lo, hi) = w
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+            (lo.min(x.q_m), hi.max(x.q_m))
+        });
+    let pp = hi - lo;
+    if pp.is_nan() || pp <= min_pp || w.len() < 8 {
+        return None;
+    }
+    let mid = (hi + lo) / 2.0;
+    let h = pp * 0.25;
+    let mut above: Option<bool> = None;
+    let mut crossings = Vec::new();
+    for x in &w {
+        let state = if x.q_m > mid + h {
+            Some(true)
+        } else if x.q_m < mid - h {
+            Some(false)
+        } else {
+            None
+        };
+        if let Some(st) = state {
+            if above.is_some_and(|a| a != st) {
+                crossings.push(x.t_s);
+            }
+            above = Some(st);
+        }
+    }
+    if crossings.len() < 4 {
+        return None;
+    }
+    let period =
+        2.0 * (crossings[crossings.len() - 1] - crossings[0]) / (crossings.len() - 1) as f64;
+    let stuck = w.iter().filter(|x| x.qdot_m == 0.0).count();
+    let kind = if stuck * 10 >= w.len() {
+        "stick-slip"
+    } else {
+        "oscillation"
+    };
+    Some(LimitCycle {
+        amplitude_rad: pp / 2.0,
+        period_s: period,
+        kind,
+    })
+}
+
+/// Analyses a daemon MCAP, and the emulator's when given.
+pub fn analyze(
+    daemon: (&str, &[u8]),
+    emulator: Option<(&str, &[u8])>,
+    o: Options,
+) -> Result<Analysis, AnalyzeError> {
+    let (s, mut truncated) = samples(daemon.0, daemon.1)?;
+    let first = s[0];
+    let last = s[s.len() - 1];
+    let target = last.reference_rad;
+    let step = target - first.q_m;
+    let dir = if step < 0.0 { -1.0 } else { 1.0 };
+    let progress = |x: &Sample| (x.q_m - first.q_m) * dir;
+    let t10 = s
+        .iter()
+        .find(|x| progress(x) >= 0.1 * step.abs())
+        .map(|x| x.t_s);
+    let t90 = s
+        .iter()
+        .find(|x| progress(x) >= 0.9 * step.abs())
+        .map(|x| x.t_s);
+    let peak = s.iter().map(progress).fold(f64::NEG_INFINITY, f64::max);
+    let overshoot = if step != 0.0 {
+        ((peak - step.abs()) / step.abs() * 100.0).max(0.0)
+    } else {
+        0.0
+    };
+    let band = o.band_fraction * step.abs();
+    let outside = s
+        .iter()
+        .rposition(|x| (x.reference_rad - x.q_m).abs() > band);
+    let settling = match outside {
+        None => Some(first.t_s),
+        Some(i) if i + 1 < s.len() => Some(s[i + 1].t_s),
+        Some(_) => None,
+    };
+    let back = read_messages(daemon.1).map_err(|e| AnalyzeError::NotMcap {
+        path: daemon.0.to_owned(),
+        reason: e.to_string(),
+    })?;
+    let timing: Vec<Timing> = back
+        .messages
+        .iter()
+        .filter(|(t, _, _)| t == "/loop/timing")
+        .filter_map(|(_, _, j)| serde_json::from_str(j).ok())
+        .collect();
+    let period = if s.len() > 1 {
+        (last.t_s - first.t_s) / (s.len() - 1) as f64
+    } else {
+        0.0
+    };
+    let partitions = match emulator {
+        None => None,
+        Some((path, bytes)) => {
+            let e = read_messages(bytes).map_err(|e| AnalyzeError::NotMcap {
+                path: path.to_owned(),
+                reason: e.to_string(),
+            })?;
+            truncated |= e.truncated;
+            let mut counts: BTreeMap<String, usize> = Partition::ALL
+                .iter()
+                .map(|p| (p.name().to_owned(), 0))
+                .collect();
+            let mut n = 0usize;
+            for (_, _, j) in e.messages.iter().filter(|(t, _, _)| t == "/plant/sync") {
+                if let Ok(row) = serde_json::from_str::<SyncRow>(j) {
+                    *counts
+                        .entry(row.truth.partition.name().to_owned())
+                        .or_default() += 1;
+                    n += 1;
+                }
+            }
+            Some(
+                counts
+                    .into_iter()
+                    .map(|(k, c)| {
+                        (
+                            k,
+                            PartitionTime {
+                                seconds: c as f64 * period,
+                                fraction: if n > 0 { c as f64 / n as f64 } else { 0.0 },
+                            },
+                        )
+                    })
+                    .collect(),
+            )
+        }
+    };
+    Ok(Analysis {
+        truncated,
+        cycles: s.len(),
+        duration_s: last.t_s - first.t_s,
+        step_rad: step,
+        rise_time_s: t10.zip(t90).map(|(a, b)| b - a),
+        overshoot_percent: overshoot,
+        band_rad: band,
+        settling_time_s: settling,
+        final_error_rad: last.reference_rad - last.q_m,
+        // 0.1 mrad: a tenth of the paper's backlash gap, so chatter inside the gap counts.
+        limit_cycle: limit_cycle(&s, MIN_LIMIT_CYCLE_PP_RAD),
+        partitions,
+        wake_latency_us: stats(timing.iter().map(|t| t.wake_latency_us).collect()),
+        sync_to_feedback_us: stats(timing.iter().map(|t| t.sync_to_feedback_us).collect()),
+        compute_us: stats(timing.iter().map(|t| t.compute_us).collect()),
+        missed_feedback: timing.last().map_or(0, |t| t.missed_feedback),
+        overruns: timing.last().map_or(0, |t| t.overruns),
+    })
+}
+
+/// The human-readable report.
+pub fn render(a: &Analysis) -> String {
+    let opt = |v: Option<f64>| v.map_or_else(|| "never".to_owned(), |v| format!("{v:.4} s"));
+    let mut s = String::new();
+    if a.truncated {
+        s.push_str("WARNING: a log ends early (crash?): the figures cover what it holds\n");
+    }
+    s.push_str(&format!(
+        "{} cycles over {:.3} s, step {:+.4} rad\n",
+        a.cycles, a.duration_s, a.step_rad
+    ));
+    s.push_str(&format!(
+        "rise time (10-90 %) {}, overshoot {:.2} %\n",
+        opt(a.rise_time_s),
+        a.overshoot_percent
+    ));
+    s.push_str(&format!(
+        "settling into +-{:.4} rad: {}\n",
+        a.band_rad,
+        opt(a.settling_time_s)
+    ));
+    s.push_str(&format!("final error {:+.6} rad\n", a.final_error_rad));
+    match &a.limit_cycle {
+        Some(l) => s.push_str(&format!(
+            "limit cycle: {} of amplitude {:.6} rad, period {:.4} s\n",
+            l.kind, l.amplitude_rad, l.period_s
+        )),
+        None => s.push_str("no limit cycle at the end of the run\n"),
+    }
+    if let Some(p) = &a.partitions {
+        s.push_str("time per partition:");
+        for (k, v) in p {
+            s.push_str(&format!(
+                "  {k} {:.3} s ({:.1} %)",
+                v.seconds,
+                v.fraction * 100.0
+            ));
+        }
+        s.push('\n');
+    }
+    let row = |n: &str, t: &Stats| {
+        format!(
+            "  {n:<17} p50 {:>8.1}  p99 {:>8.1}  max {:>8.1} us\n",
+            t.p50, t.p99, t.max
+        )
+    };
+    s.push_str(&format!(
+        "timing (missed feedback {}, overruns {}):\n",
+        a.missed_feedback, a.overruns
+    ));
+    s.push_str(&row("wake latency", &a.wake_latency_us));
+    s.push_str(&row("SYNC to feedback", &a.sync_to_feedback_us));
+    s.push_str(&row("compute", &a.compute_us));
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn second_order(zeta: f64, wn: f64, n: usize, dt: f64) -> Vec<Sample> {
+        // Unit step response of wn^2 / (s^2 + 2 zeta wn s + wn^2), underdamped, closed form.
+        let wd = wn * (1.0 - zeta * zeta).sqrt();
+        let phi = (1.0 - zeta * zeta).sqrt().atan2(zeta);
+        (0..n)
+            .map(|k| {
+                let t = k as f64 * dt;
+                let q = 1.0
+                    - (-zeta * wn * t).exp() / (1.0 - zeta * zeta).sqrt() * (wd * t + phi).sin();
+                Sample {
+                    t_s: t,
+                    reference_rad: 1.0,
+                    q_m: q,
+                    qdot_m: 0.1,
+                    torque_nm: 0.0,
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn limit_cycle_found_in_a_sustained_oscillation_only() {
+        let osc: Vec<Sample> = (0..5000)
+            .map(|k| {
+                let t = k as f64 * 1e-3;
+                Sample {
+                    t_s: t,
+                    reference_rad: 1.0,
+                    q_m: 1.0 + 0.01 * (std::f64::consts::TAU * t / 0.2).sin(),
+                    qdot_m: 1.0,
+                    torque_nm: 0.0,
+                }
+            })
+            .collect();
+        let l = limit_cycle(&osc, 1e-4).unwrap();
+        assert!((l.amplitude_rad - 0.01).abs() < 2e-4, "{l:?}");
+        assert!((l.period_s - 0.2).abs() < 0.005, "{l:?}");
+        assert_eq!(l.kind, "oscillation");
+        // A damped step response has settled by the end: no limit cycle.
+        assert_eq!(
+            limit_cycle(&second_order(0.5, 10.0, 5000, 1e-3), 1e-4),
+            None
+        );
+    }
+
+    /// A daemon MCAP holding `samples` as `/control/cycle` records, and its bytes.
+    fn mcap_of(samples: &[Sample], name: &str) -> (std::path::PathBuf, Vec<u8>) {
+        use crate::controller::ControlOutput;
+        use crate::log::{self, CycleRecord, DaemonRecord};
+        use plant_emulator::mcap_log::McapLog;
+        let path = std::env::temp_dir().join(format!("analyze-{name}-{}.mcap", std::process::id()));
+        let mcap = McapLog::<DaemonRecord>::create(&path, log::channels(), 1 << 16).unwrap();
+        let tx = mcap.sender();
+        for (k, x) in samples.iter().enumerate() {
+            let control = ControlOutput {
+                reference_rad: x.reference_rad,
+                error_rad: x.reference_rad - x.q_m,
+                integral_rad_s: 0.0,
+                command_unsat_nm: 0.0,
+                command_nm: 0.0,
+                saturated: false,
+            };
+            let rec = CycleRecord {
+                cycle: k as u64,
+                t_s: x.t_s,
+                q_m: x.q_m,
+                qdot_m: x.qdot_m,
+                control,
+                torque_cmd_permille: 0,
+                torque_actual_permille: 0,
+                statusword: 0x0237,
+                state: None,
+                feedback_ok: true,
+            };
+            tx.log(DaemonRecord::Cycle(rec, k as u64 * 1_000_000));
+        }
+        drop(tx);
+        mcap.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        (path, bytes)
+    }
+
+    #[test]
+    fn step_figures_of_a_known_second_order_response() {
+        // zeta = 0.5, wn = 10 rad/s, unit step, sampled at 1 kHz for 5 s. References from
+        // the closed form at 1 us resolution (NumPy): rise 10-90 % 0.163758 s, 2 % settling
+        // 0.807635 s, overshoot 16.3034 % (= exp(-pi zeta / sqrt(1 - zeta^2))).
+        let s = second_order(0.5, 10.0, 5000, 1e-3);
+        let (path, bytes) = mcap_of(&s, "step");
+        let a = analyze(("step", &bytes), None, Options::default()).unwrap();
+        assert!(!a.truncated);
+        assert_eq!(a.cycles, 5000);
+        assert!((a.rise_time_s.unwrap() - 0.163758).abs() < 1.5e-3, "{a:?}");
+        assert!(
+            (a.settling_time_s.unwrap() - 0.807635).abs() < 1.5e-3,
+            "{a:?}"
+        );
+        assert!((a.overshoot_percent - 16.3034).abs() < 0.05, "{a:?}");
+        assert!(a.final_error_rad.abs() < 1e-6);
+        assert_eq!(a.limit_cycle, None);
+        // Cut short, as a crash leaves it: analysed up to the cut, with the warning.
+        let cut = &bytes[..bytes.len() * 2 / 3];
+        match analyze(("cut", cut), None, Options::default()) {
+            Ok(a) => {
+                assert!(a.truncated);
+                assert!(a.cycles < 5000);
+                assert!(render(&a).starts_with("WARNING"));
+            }
+            Err(AnalyzeError::NoCycles { .. }) => {} // the cut fell before the first chunk
+            Err(e) => panic!("{e}"),
+        }
+        std::fs::remove_file(path).unwrap();
+    }
+
+    #[test]
+    fn not_an_mcap_is_named() {
+        let e = analyze(
+            ("notes.txt", b"this is not an MCAP file at all"),
+            None,
+            Options::default(),
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().starts_with("notes.txt: not an MCAP file"),
+            "{e}"
+        );
+    }
+}
