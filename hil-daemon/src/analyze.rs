@@ -153,22 +153,6 @@ pub struct Sample {
     pub torque_nm: f64,
 }
 
-fn stats(mut v: Vec<f64>) -> Stats {
-    v.retain(|x| x.is_finite());
-    if v.is_empty() {
-        return Stats::default();
-    }
-    v.sort_by(f64::total_cmp);
-    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
-    Stats {
-        min: v[0],
-        p50: q(0.5),
-        p99: q(0.99),
-        max: v[v.len() - 1],
-        count: v.len() as u64,
-    }
-}
-
 /// Reads the cycle samples of a daemon MCAP.
 pub fn samples(path: &str, bytes: &[u8]) -> Result<(Vec<Sample>, bool), AnalyzeError> {
     let back = read_messages(bytes).map_err(|e| AnalyzeError::NotMcap {
@@ -352,9 +336,9 @@ pub fn analyze(
         // 0.1 mrad: a tenth of the paper's backlash gap, so chatter inside the gap counts.
         limit_cycle: limit_cycle(&s, MIN_LIMIT_CYCLE_PP_RAD),
         partitions,
-        wake_latency_us: stats(timing.iter().map(|t| t.wake_latency_us).collect()),
-        sync_to_feedback_us: stats(timing.iter().map(|t| t.sync_to_feedback_us).collect()),
-        compute_us: stats(timing.iter().map(|t| t.compute_us).collect()),
+        wake_latency_us: Stats::of(timing.iter().map(|t| t.wake_latency_us).collect()),
+        sync_to_feedback_us: Stats::of(timing.iter().map(|t| t.sync_to_feedback_us).collect()),
+        compute_us: Stats::of(timing.iter().map(|t| t.compute_us).collect()),
         missed_feedback: timing.last().map_or(0, |t| t.missed_feedback),
         overruns: timing.last().map_or(0, |t| t.overruns),
     })

@@ -212,13 +212,20 @@ impl Samples {
         }
     }
     fn stats(&mut self) -> Stats {
-        let v = &mut self.0;
+        Stats::of(std::mem::take(&mut self.0))
+    }
+}
+
+impl Stats {
+    /// Min, median, 99th percentile (nearest rank) and max of the finite values.
+    pub fn of(mut v: Vec<f64>) -> Self {
+        v.retain(|x| x.is_finite());
         if v.is_empty() {
-            return Stats::default();
+            return Self::default();
         }
         v.sort_by(f64::total_cmp);
         let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
-        Stats {
+        Self {
             min: v[0],
             p50: q(0.5),
             p99: q(0.99),
