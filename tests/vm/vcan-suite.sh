@@ -97,9 +97,11 @@ cp "$busybox_bin" "$work/initrd/bin/busybox"
 printf -v quoted '%q ' "$@"
 cat > "$work/share/guest.sh" <<GUEST
 #!/bin/sh
-# Runs inside the VM, chrooted into the host's root (read-only) with /tmp a tmpfs.
+# Runs inside the VM, chrooted into the host's root (read-only, /tmp included, so a
+# checkout under /tmp is visible); writable scratch space is a tmpfs on /run.
 export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin:${PATH}
-export HOME=/tmp HIL_VCAN_IFACE=$iface HIL_IN_VM=1 CARGO_TERM_COLOR=never
+mkdir -p /run/hil-home /run/hil-tmp
+export HOME=/run/hil-home TMPDIR=/run/hil-tmp HIL_VCAN_IFACE=$iface HIL_IN_VM=1 CARGO_TERM_COLOR=never
 $(env | grep -E '^(RUST_[A-Z_]*|HIL_[A-Z_]*|PROPTEST_[A-Z_]*)=' | grep -v -E '^HIL_(VCAN_IFACE|IN_VM)=' | sed 's/^/export /; s/=\(.*\)$/="\1"/')
 for m in can can-raw can-dev vcan; do modprobe \$m || { echo "guest: modprobe \$m failed"; echo 97 > $work/share/status; exit 97; }; done
 ip link add dev $iface type vcan && ip link set up $iface || { echo 98 > $work/share/status; exit 98; }
@@ -116,8 +118,7 @@ B=/bin/busybox
 for m in /modules/*.ko; do \$B insmod "\$m" || echo "init: insmod \$m failed"; done
 \$B mount -t 9p -o trans=virtio,version=9p2000.L,ro,msize=262144 hostroot /mnt || echo "init: cannot mount host root"
 \$B mount -t proc proc /mnt/proc; \$B mount -t sysfs sys /mnt/sys; \$B mount -t devtmpfs dev /mnt/dev
-\$B mount -t tmpfs tmp /mnt/tmp; \$B mkdir -p /mnt/dev/shm; \$B mount -t tmpfs shm /mnt/dev/shm
-\$B mkdir -p /mnt$work/share
+\$B mount -t tmpfs run /mnt/run; \$B mkdir -p /mnt/dev/shm; \$B mount -t tmpfs shm /mnt/dev/shm
 \$B mount -t 9p -o trans=virtio,version=9p2000.L,msize=262144 share /mnt$work/share || echo "init: cannot mount share"
 \$B chroot /mnt /bin/sh $work/share/guest.sh
 \$B sync; \$B umount /mnt$work/share 2>/dev/null
