@@ -377,3 +377,34 @@ fn bring_up_failures_name_the_step() {
         "{e}"
     );
 }
+
+#[test]
+fn bring_up_resets_a_faulted_drive_first() {
+    let cfg = load("paper-exp2.toml");
+    let bus = InProcBus::new("bus");
+    let emu = InProcEmulator::spawn(&bus, &emulator_file(&cfg), None).unwrap();
+    let mut async_bus = AsyncBus::new(Box::new(bus.endpoint())).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(master::bring_up(&mut async_bus, &bring(300)))
+        .unwrap();
+    // An RPDO of the wrong length: the drive faults (EMCY 0x8210).
+    let poke = bus.endpoint();
+    can_protocol::bus::Bus::write_frame(&poke, &CanFrame::standard(0x201, &[0x0F])).unwrap();
+    let emcy = rt.block_on(async {
+        loop {
+            let r = async_bus.read_frame().await.unwrap();
+            if let Ok(e) = Emcy::decode(&r.frame) {
+                break e;
+            }
+        }
+    });
+    assert_eq!(emcy.error_code, 0x8210);
+    // A second bring-up finds it in fault, resets it and enables it.
+    rt.block_on(master::bring_up(&mut async_bus, &bring(300)))
+        .unwrap();
+    drop(async_bus);
+    emu.stop().unwrap();
+}
