@@ -42,6 +42,74 @@ fn emulator_file(c: &Config) -> EmulatorFile {
     }
 }
 
+/// Runs the daemon against an emulator behind a proxy with `rule`; with `sync_source`, a
+/// third node on the daemon's side produces SYNC, each after the daemon's RPDO1.
+fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunReport {
+    use can_protocol::bus::{Bus, CanFilter};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
+    let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap();
+    let proxy = Proxy::spawn(&master_bus, &drive_bus, forward);
+    let done = Arc::new(AtomicBool::new(false));
+    let producer = sync_source.then(|| {
+        let ep = master_bus.endpoint();
+        ep.set_filters(&[CanFilter::standard(0x201)]).unwrap();
+        let done = Arc::clone(&done);
+        std::thread::spawn(move || {
+            while !done.load(Ordering::Relaxed) {
+                ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
+                let _ =
+                    ep.read_frame_deadline(std::time::Instant::now() + Duration::from_millis(5));
+            }
+        })
+    });
+    let endpoints = Endpoints {
+        tokio_side: Box::new(master_bus.endpoint()),
+        cycle_side: Box::new(master_bus.endpoint()),
+    };
+    let o = Overrides {
+        mcap: Some(mcap.to_owned()),
+        json: true,
+        ..Overrides::default()
+    };
+    let report = run::run_with(
+        cfg,
+        &config_path("paper-exp2.toml"),
+        "",
+        &o,
+        Some(endpoints),
+    )
+    .unwrap();
+    done.store(true, Ordering::Relaxed);
+    if let Some(p) = producer {
+        p.join().unwrap();
+    }
+    drop(proxy);
+    emu.stop().unwrap();
+    report
+}
+
+#[test]
+fn the_cycle_can_follow_another_sync_producer() {
+    let dir = scratch_dir("daemon-sync-follower");
+    let mut cfg = load("paper-exp2.toml");
+    cfg.cycle.sync_producer = false;
+    cfg.run.duration_s = 1.0;
+    let r = run_with_sync_source(&cfg, &dir.join("s.mcap"), true);
+    assert_safe(&r, StopCause::Duration);
+    assert_eq!(r.cycles, 1000);
+    // The daemon itself sent no SYNC during the cycle.
+    let back = read_messages(&std::fs::read(dir.join("s.mcap")).unwrap()).unwrap();
+    let own_syncs = back
+        .messages
+        .iter()
+        .filter(|(t, _, j)| t == "/daemon/can/tx" && j.contains("\"text\":\"080#\""))
+        .count();
+    assert_eq!(own_syncs, 0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Runs the daemon against an emulator behind a proxy with `rule`.
 fn run_through(
     cfg: &Config,
