@@ -50,8 +50,11 @@ impl Default for Options {
 /// A sustained oscillation at the end of the run.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct LimitCycle {
-    /// Half the peak-to-peak position in the analysed window [rad].
+    /// Half the peak-to-peak position (detrended) [rad]; for a chatter seen only in the
+    /// velocity, the estimate v P / 2 pi.
     pub amplitude_rad: f64,
+    /// Half the peak-to-peak velocity [rad/s].
+    pub velocity_amplitude_rad_per_s: f64,
     /// Mean period [s].
     pub period_s: f64,
     /// `oscillation`, or `stick-slip` when the motor sticks in every period.
@@ -181,38 +184,32 @@ pub fn samples(path: &str, bytes: &[u8]) -> Result<(Vec<Sample>, bool), AnalyzeE
     Ok((s, back.truncated))
 }
 
-/// Detects a sustained oscillation in the last part of the run (the last 30 %, at least
-/// 1 s): the position must swing by more than `min_pp` and cross its mean (with
-/// hysteresis) at least four times.
-pub fn limit_cycle(s: &[Sample], min_pp: f64) -> Option<LimitCycle> {
-    let end = s.last()?.t_s;
-    let span = end - s.first()?.t_s;
-    let from = end - (span * 0.3).max(1.0).min(span);
-    let w: Vec<&Sample> = s.iter().filter(|x| x.t_s >= from).collect();
-    let (lo, hi) = w
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
-            (lo.min(x.q_m), hi.max(x.q_m))
-        });
-    let pp = hi - lo;
-    if pp.is_nan() || pp <= min_pp || w.len() < 8 {
+/// Swing and mean period of a series less its least-squares line, if it swings by more
+/// than `min_pp` and crosses its middle (with hysteresis) at least four times.
+fn oscillation(r: &[(f64, f64)], min_pp: f64) -> Option<(f64, f64)> {
+    if r.len() < 8 {
         return None;
     }
-    let mid = (hi + lo) / 2.0;
-    let h = pp * 0.25;
+    let d = detrended(r);
+    let pp = swing(&d);
+    if pp.is_nan() || pp <= min_pp {
+        return None;
+    }
+    let lo = d.iter().map(|x| x.1).fold(f64::INFINITY, f64::min);
+    let (mid, h) = (lo + pp / 2.0, pp * 0.25);
     let mut above: Option<bool> = None;
     let mut crossings = Vec::new();
-    for x in &w {
-        let state = if x.q_m > mid + h {
+    for &(t, v) in &d {
+        let state = if v > mid + h {
             Some(true)
-        } else if x.q_m < mid - h {
+        } else if v < mid - h {
             Some(false)
         } else {
             None
         };
         if let Some(st) = state {
             if above.is_some_and(|a| a != st) {
-                crossings.push(x.t_s);
+                crossings.push(t);
             }
             above = Some(st);
         }
@@ -222,6 +219,60 @@ pub fn limit_cycle(s: &[Sample], min_pp: f64) -> Option<LimitCycle> {
     }
     let period =
         2.0 * (crossings[crossings.len() - 1] - crossings[0]) / (crossings.len() - 1) as f64;
+    Some((pp, period))
+}
+
+/// The series less its least-squares line: a slow drift neither hides an oscillation
+/// riding on it nor counts as one.
+fn detrended(r: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    let n = r.len() as f64;
+    let mt = r.iter().map(|x| x.0).sum::<f64>() / n;
+    let mv = r.iter().map(|x| x.1).sum::<f64>() / n;
+    let stt: f64 = r.iter().map(|x| (x.0 - mt).powi(2)).sum();
+    let slope = if stt > 0.0 {
+        r.iter().map(|x| (x.0 - mt) * (x.1 - mv)).sum::<f64>() / stt
+    } else {
+        0.0
+    };
+    r.iter()
+        .map(|x| (x.0, x.1 - mv - slope * (x.0 - mt)))
+        .collect()
+}
+
+/// Peak-to-peak of a series.
+fn swing(r: &[(f64, f64)]) -> f64 {
+    let (lo, hi) = r
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+            (lo.min(x.1), hi.max(x.1))
+        });
+    hi - lo
+}
+
+/// The smallest velocity swing reported as a limit cycle [rad/s]; above measurement noise.
+pub const MIN_LIMIT_CYCLE_VELOCITY_PP: f64 = 0.05;
+
+/// Detects a sustained oscillation in the last part of the run (the last 30 %, at least
+/// 1 s) in the position, or in the velocity: a chatter at half the sample rate aliases to
+/// almost nothing in the sampled position while the sampled velocity alternates.
+pub fn limit_cycle(s: &[Sample], min_pp: f64) -> Option<LimitCycle> {
+    let end = s.last()?.t_s;
+    let span = end - s.first()?.t_s;
+    let from = end - (span * 0.3).max(1.0).min(span);
+    let w: Vec<&Sample> = s.iter().filter(|x| x.t_s >= from).collect();
+    let q: Vec<(f64, f64)> = w.iter().map(|x| (x.t_s, x.q_m)).collect();
+    let v: Vec<(f64, f64)> = w.iter().map(|x| (x.t_s, x.qdot_m)).collect();
+    let velocity_amplitude = swing(&detrended(&v)) / 2.0;
+    let (amplitude_rad, period_s) = match (
+        oscillation(&q, min_pp),
+        oscillation(&v, MIN_LIMIT_CYCLE_VELOCITY_PP),
+    ) {
+        (Some((pp, period)), _) => (pp / 2.0, period),
+        // Seen in the velocity only: the sampled position aliases, so estimate the position
+        // amplitude of a sinusoid with this velocity amplitude and period, v P / 2 pi.
+        (None, Some((_, period))) => (velocity_amplitude * period / std::f64::consts::TAU, period),
+        (None, None) => return None,
+    };
     let stuck = w.iter().filter(|x| x.qdot_m == 0.0).count();
     let kind = if stuck * 10 >= w.len() {
         "stick-slip"
@@ -229,8 +280,9 @@ pub fn limit_cycle(s: &[Sample], min_pp: f64) -> Option<LimitCycle> {
         "oscillation"
     };
     Some(LimitCycle {
-        amplitude_rad: pp / 2.0,
-        period_s: period,
+        amplitude_rad,
+        velocity_amplitude_rad_per_s: velocity_amplitude,
+        period_s,
         kind,
     })
 }
@@ -442,6 +494,40 @@ mod tests {
         assert!((l.amplitude_rad - 0.01).abs() < 2e-4, "{l:?}");
         assert!((l.period_s - 0.2).abs() < 0.005, "{l:?}");
         assert_eq!(l.kind, "oscillation");
+        // The same riding on a slow drift is still found; the drift alone is not one.
+        let drifting: Vec<Sample> = osc
+            .iter()
+            .map(|x| Sample {
+                q_m: x.q_m - 0.02 * x.t_s,
+                ..*x
+            })
+            .collect();
+        let l = limit_cycle(&drifting, 1e-4).unwrap();
+        assert!((l.amplitude_rad - 0.01).abs() < 1e-3, "{l:?}");
+        let drift: Vec<Sample> = osc
+            .iter()
+            .map(|x| Sample {
+                q_m: 1.0 - 0.02 * x.t_s,
+                ..*x
+            })
+            .collect();
+        assert_eq!(limit_cycle(&drift, 1e-4), None);
+        // A chatter at half the sample rate: the sampled velocity alternates, the sampled
+        // position hardly moves (it aliases); still a limit cycle.
+        let chatter: Vec<Sample> = (0..5000)
+            .map(|k| Sample {
+                t_s: k as f64 * 1e-3,
+                reference_rad: 1.0,
+                q_m: 0.999,
+                qdot_m: if k % 2 == 0 { 2.0 } else { -2.0 },
+                torque_nm: 0.0,
+            })
+            .collect();
+        let l = limit_cycle(&chatter, 1e-4).unwrap();
+        assert!(
+            (l.period_s - 2e-3).abs() < 1e-4 && (l.velocity_amplitude_rad_per_s - 2.0).abs() < 1e-2,
+            "{l:?}"
+        );
         // A damped step response has settled by the end: no limit cycle.
         assert_eq!(
             limit_cycle(&second_order(0.5, 10.0, 5000, 1e-3), 1e-4),

@@ -23,6 +23,7 @@ pub mod cycle;
 pub mod design;
 pub mod log;
 pub mod master;
+pub mod plot;
 pub mod run;
 
 pub use config::Config;

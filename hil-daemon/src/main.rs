@@ -75,6 +75,9 @@ enum Command {
         /// Print one JSON object instead of the report.
         #[arg(long)]
         json: bool,
+        /// Draw the run like the paper's Figs. 2 and 3 into this PNG.
+        #[arg(long, value_name = "OUT.png")]
+        plot: Option<PathBuf>,
     },
 }
 
@@ -177,6 +180,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             emulator,
             band,
             json,
+            plot,
         } => {
             let read = |p: &PathBuf| {
                 std::fs::read(p).with_context(|| format!("cannot read {}", p.display()))
@@ -199,6 +203,22 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 eprintln!(
                     "hil-daemon: warning: a log ends early (crash?); analysed up to where it ends"
                 );
+            }
+            if let Some(out) = plot {
+                let (samples, _) = hil_daemon::analyze::samples(&run_name, &run_bytes)?;
+                let truth = emu_bytes
+                    .as_deref()
+                    .map(hil_daemon::plot::truth)
+                    .unwrap_or_default();
+                let title = format!(
+                    "{}{}",
+                    run.display(),
+                    emulator
+                        .as_ref()
+                        .map(|e| format!(" + {}", e.display()))
+                        .unwrap_or_default()
+                );
+                hil_daemon::plot::plot(&out, &title, &samples, &truth)?;
             }
             if json {
                 println!(

@@ -90,6 +90,24 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
     ] {
         assert!(a.get(key).is_some(), "{key}");
     }
+    let png = dir.join("run.png");
+    let out = Command::new(bin_path("hil-daemon"))
+        .arg("analyze")
+        .arg(&mcap)
+        .arg("--plot")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(
+        bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 10_000,
+        "a real PNG"
+    );
     let junk = dir.join("junk.mcap");
     std::fs::write(&junk, b"not an mcap").unwrap();
     let out = Command::new(bin_path("hil-daemon"))
