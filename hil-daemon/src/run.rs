@@ -16,7 +16,7 @@ use can_protocol::heartbeat::{ConsumerEntry, Heartbeat, HeartbeatConsumer, Heart
 use can_protocol::nmt::NmtState;
 use plant_emulator::EmulatorFile;
 use plant_emulator::mcap_log::{LogClock, LogSummary, McapLog};
-use plant_emulator::runner::InProcEmulator;
+use plant_emulator::runner::{EmulatorRecord, InProcEmulator};
 use serde::Serialize;
 
 use crate::config::{Config, Pace};
@@ -107,6 +107,8 @@ pub struct RunReport {
     pub mcap_messages: u64,
     /// Records dropped because the log channel was full.
     pub mcap_dropped: u64,
+    /// The embedded emulator's MCAP (plant truth), when the emulator ran in-process.
+    pub emulator_mcap: Option<PathBuf>,
     /// The process exit code.
     pub exit_code: u8,
 }
@@ -134,6 +136,14 @@ fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), design::
         d.gains,
         serde_json::to_value(design::report(&cfg.plant, &d)).unwrap_or_default(),
     ))
+}
+
+/// `run.mcap` -> `run-emulator.mcap`.
+pub fn emulator_mcap_path(mcap: &Path) -> PathBuf {
+    let stem = mcap
+        .file_stem()
+        .map_or_else(|| "run".into(), |s| s.to_string_lossy().into_owned());
+    mcap.with_file_name(format!("{stem}-emulator.mcap"))
 }
 
 fn default_mcap(config_path: &Path) -> PathBuf {
@@ -196,8 +206,14 @@ pub fn run_with(
         NodeId::new(cfg.bus.master_node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
     let (gains, design_json) = gains_and_report(&cfg)?;
 
+    let mcap_path = o
+        .mcap
+        .clone()
+        .or_else(|| cfg.logging.mcap.clone())
+        .unwrap_or_else(|| default_mcap(config_path));
     // The bus first: a bad interface leaves no output behind.
     let mut embedded = None;
+    let mut emulator_log = None;
     let (tokio_side, cycle_side): (Box<dyn Bus>, Box<dyn Bus>) = match (endpoints, &cfg.bus.iface) {
         (Some(e), _) => (e.tokio_side, e.cycle_side),
         (None, Some(iface)) => {
@@ -225,21 +241,24 @@ pub fn run_with(
                 emulator: cfg.emulator.clone(),
                 period_us: cfg.cycle.period_us,
             };
-            embedded =
-                Some(
-                    InProcEmulator::spawn(&bus, &file, None).map_err(|source| RunError::Os {
-                        what: "starting the embedded emulator",
-                        source,
-                    })?,
-                );
+            // The embedded emulator logs its truth beside the daemon's MCAP.
+            let path = emulator_mcap_path(&mcap_path);
+            let log = McapLog::<EmulatorRecord>::create(
+                &path,
+                plant_emulator::runner::channels(),
+                1 << 16,
+            )?;
+            let sender = log.sender();
+            emulator_log = Some(log);
+            embedded = Some(InProcEmulator::spawn(&bus, &file, Some(sender)).map_err(
+                |source| RunError::Os {
+                    what: "starting the embedded emulator",
+                    source,
+                },
+            )?);
             (Box::new(a), Box::new(c))
         }
     };
-    let mcap_path = o
-        .mcap
-        .clone()
-        .or_else(|| cfg.logging.mcap.clone())
-        .unwrap_or_else(|| default_mcap(config_path));
     let mcap =
         McapLog::<DaemonRecord>::create(&mcap_path, log::channels(), cfg.logging.channel_capacity)?;
     mcap.metadata(
@@ -286,6 +305,14 @@ pub fn run_with(
     if let Some(e) = embedded {
         let _ = e.stop();
     }
+    let emulator_mcap = match emulator_log {
+        Some(log) => {
+            let path = log.path().to_owned();
+            log.finish()?;
+            Some(path)
+        }
+        None => None,
+    };
     let summary_log: LogSummary = mcap.finish()?;
     match result {
         Ok(summary) => {
@@ -308,6 +335,7 @@ pub fn run_with(
                 mcap: mcap_path,
                 mcap_messages: summary_log.messages,
                 mcap_dropped: summary_log.dropped,
+                emulator_mcap,
                 exit_code: exit_code.max(u8::from(summary.stop_cause == StopCause::BusError)),
             })
         }
