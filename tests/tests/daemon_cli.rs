@@ -90,10 +90,28 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
     ] {
         assert!(a.get(key).is_some(), "{key}");
     }
+    // The embedded emulator's truth sits beside it; with it, analyze gives the time per
+    // partition and the plot the load and the gap.
+    let emu = dir.join("run-emulator.mcap");
+    assert_eq!(v["emulator_mcap"], emu.to_str().unwrap());
+    let out = Command::new(bin_path("hil-daemon"))
+        .arg("analyze")
+        .arg(&mcap)
+        .arg(&emu)
+        .arg("--json")
+        .output()
+        .unwrap();
+    let a: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let total: f64 = ["BM-low", "BM-high", "CM-low", "CM-high"]
+        .iter()
+        .map(|p| a["partitions"][p]["fraction"].as_f64().unwrap())
+        .sum();
+    assert!((total - 1.0).abs() < 1e-9, "{a}");
     let png = dir.join("run.png");
     let out = Command::new(bin_path("hil-daemon"))
         .arg("analyze")
         .arg(&mcap)
+        .arg(&emu)
         .arg("--plot")
         .arg(&png)
         .output()
