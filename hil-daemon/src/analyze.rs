@@ -217,6 +217,13 @@ fn oscillation(r: &[(f64, f64)], min_pp: f64) -> Option<(f64, f64)> {
     if crossings.len() < 4 {
         return None;
     }
+    // Sustained: the last third still swings by at least half as much (a decaying
+    // response does not).
+    let t_last_third = d[d.len() - 1].0 - (d[d.len() - 1].0 - d[0].0) / 3.0;
+    let tail: Vec<(f64, f64)> = d.iter().copied().filter(|x| x.0 >= t_last_third).collect();
+    if swing(&tail) < 0.5 * pp {
+        return None;
+    }
     let period =
         2.0 * (crossings[crossings.len() - 1] - crossings[0]) / (crossings.len() - 1) as f64;
     Some((pp, period))
@@ -252,13 +259,13 @@ fn swing(r: &[(f64, f64)]) -> f64 {
 /// The smallest velocity swing reported as a limit cycle [rad/s]; above measurement noise.
 pub const MIN_LIMIT_CYCLE_VELOCITY_PP: f64 = 0.05;
 
-/// Detects a sustained oscillation in the last part of the run (the last 30 %, at least
-/// 1 s) in the position, or in the velocity: a chatter at half the sample rate aliases to
+/// Detects a sustained oscillation from `from` (default: the last 30 % of the run, at
+/// least 1 s) to the end, in the position or in the velocity: a chatter at half the sample rate aliases to
 /// almost nothing in the sampled position while the sampled velocity alternates.
-pub fn limit_cycle(s: &[Sample], min_pp: f64) -> Option<LimitCycle> {
+pub fn limit_cycle(s: &[Sample], min_pp: f64, from: Option<f64>) -> Option<LimitCycle> {
     let end = s.last()?.t_s;
     let span = end - s.first()?.t_s;
-    let from = end - (span * 0.3).max(1.0).min(span);
+    let from = from.unwrap_or(end - (span * 0.3).max(1.0).min(span));
     let w: Vec<&Sample> = s.iter().filter(|x| x.t_s >= from).collect();
     let q: Vec<(f64, f64)> = w.iter().map(|x| (x.t_s, x.q_m)).collect();
     let v: Vec<(f64, f64)> = w.iter().map(|x| (x.t_s, x.qdot_m)).collect();
@@ -309,6 +316,10 @@ pub fn analyze(
         .find(|x| progress(x) >= 0.9 * step.abs())
         .map(|x| x.t_s);
     let peak = s.iter().map(progress).fold(f64::NEG_INFINITY, f64::max);
+    let first_crossing = s
+        .iter()
+        .find(|x| (x.reference_rad - x.q_m) * dir <= 0.0 && progress(x) > 0.0)
+        .map(|x| x.t_s);
     let overshoot = if step != 0.0 {
         ((peak - step.abs()) / step.abs() * 100.0).max(0.0)
     } else {
@@ -386,7 +397,9 @@ pub fn analyze(
         settling_time_s: settling,
         final_error_rad: last.reference_rad - last.q_m,
         // 0.1 mrad: a tenth of the paper's backlash gap, so chatter inside the gap counts.
-        limit_cycle: limit_cycle(&s, MIN_LIMIT_CYCLE_PP_RAD),
+        // From the first crossing of the reference, where hunting can start: a stick-slip
+        // hunt can take tens of seconds a period.
+        limit_cycle: limit_cycle(&s, MIN_LIMIT_CYCLE_PP_RAD, first_crossing),
         partitions,
         wake_latency_us: Stats::of(timing.iter().map(|t| t.wake_latency_us).collect()),
         sync_to_feedback_us: Stats::of(timing.iter().map(|t| t.sync_to_feedback_us).collect()),
@@ -490,7 +503,7 @@ mod tests {
                 }
             })
             .collect();
-        let l = limit_cycle(&osc, 1e-4).unwrap();
+        let l = limit_cycle(&osc, 1e-4, None).unwrap();
         assert!((l.amplitude_rad - 0.01).abs() < 2e-4, "{l:?}");
         assert!((l.period_s - 0.2).abs() < 0.005, "{l:?}");
         assert_eq!(l.kind, "oscillation");
@@ -502,7 +515,7 @@ mod tests {
                 ..*x
             })
             .collect();
-        let l = limit_cycle(&drifting, 1e-4).unwrap();
+        let l = limit_cycle(&drifting, 1e-4, None).unwrap();
         assert!((l.amplitude_rad - 0.01).abs() < 1e-3, "{l:?}");
         let drift: Vec<Sample> = osc
             .iter()
@@ -511,7 +524,7 @@ mod tests {
                 ..*x
             })
             .collect();
-        assert_eq!(limit_cycle(&drift, 1e-4), None);
+        assert_eq!(limit_cycle(&drift, 1e-4, None), None);
         // A chatter at half the sample rate: the sampled velocity alternates, the sampled
         // position hardly moves (it aliases); still a limit cycle.
         let chatter: Vec<Sample> = (0..5000)
@@ -523,14 +536,14 @@ mod tests {
                 torque_nm: 0.0,
             })
             .collect();
-        let l = limit_cycle(&chatter, 1e-4).unwrap();
+        let l = limit_cycle(&chatter, 1e-4, None).unwrap();
         assert!(
             (l.period_s - 2e-3).abs() < 1e-4 && (l.velocity_amplitude_rad_per_s - 2.0).abs() < 1e-2,
             "{l:?}"
         );
         // A damped step response has settled by the end: no limit cycle.
         assert_eq!(
-            limit_cycle(&second_order(0.5, 10.0, 5000, 1e-3), 1e-4),
+            limit_cycle(&second_order(0.5, 10.0, 5000, 1e-3), 1e-4, Some(0.2)),
             None
         );
     }

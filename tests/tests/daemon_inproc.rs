@@ -476,3 +476,30 @@ fn bring_up_resets_a_faulted_drive_first() {
     drop(async_bus);
     emu.stop().unwrap();
 }
+
+#[test]
+fn experiment_1_hunts_in_a_stick_slip_limit_cycle_as_the_paper_says() {
+    // The paper (section 4, Fig. 2): designed for BM-high, "the limit cycle appears". Here
+    // it is stick-slip hunting around the target: the integrator ramps the torque to F_S,
+    // the motor breaks away, overshoots across the gap and sticks again, about every 17 s,
+    // so it takes a minute to see two periods.
+    let dir = scratch_dir("daemon-exp1-hunting");
+    let mut cfg = load("paper-exp1.toml");
+    cfg.run.duration_s = 60.0;
+    let mcap = dir.join("exp1.mcap");
+    let r = run_through(&cfg, &mcap, forward);
+    assert_safe(&r, StopCause::Duration);
+    let bytes = std::fs::read(&mcap).unwrap();
+    let a = hil_daemon::analyze::analyze(
+        ("exp1", &bytes),
+        None,
+        hil_daemon::analyze::Options::default(),
+    )
+    .unwrap();
+    let l = a.limit_cycle.expect("a limit cycle");
+    assert_eq!(l.kind, "stick-slip");
+    assert!((10.0..25.0).contains(&l.period_s), "{l:?}");
+    assert!((0.01..0.06).contains(&l.amplitude_rad), "{l:?}");
+    assert_eq!(a.settling_time_s, None, "it never settles into 2 %");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
