@@ -365,7 +365,17 @@ impl Loop<'_> {
             .map_err(|e| tracing::error!("{e}"))?
         {
             self.note_rx(&r.frame, r.timestamp);
-            self.stale += 1;
+            let expected = match r.frame.standard_id() {
+                Some(id) if id == self.tpdo1 => Some(8),
+                Some(id) if id == self.tpdo2 => Some(4),
+                _ => None,
+            };
+            if expected.is_some_and(|n| r.frame.is_remote() || r.frame.dlc() != n) {
+                self.rejected += 1;
+                tracing::warn!("rejected feedback frame {}: wrong length", r.frame);
+            } else {
+                self.stale += 1;
+            }
         }
         Ok(())
     }

@@ -13,6 +13,8 @@ use hil_tests::{LineProcess, vcan_iface};
 mod daemon;
 #[path = "vcan/emulator.rs"]
 mod emulator;
+#[path = "vcan/faults.rs"]
+mod faults;
 #[path = "vcan/foundation.rs"]
 mod foundation;
 

@@ -1,0 +1,298 @@
+//! Faults on the live bus, with daemon and emulator as separate processes on vcan0: each
+//! ends in the daemon's safe stop (or the drive's own fault reaction) with the right
+//! cause, and every MCAP stays readable.
+
+use std::io::{BufRead, BufReader, Read};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use hil_tests::{LineProcess, bin_path, run_tool, scratch_dir, vcan_iface};
+use plant_emulator::mcap_log::read_messages;
+use serde_json::Value;
+
+const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp2.toml");
+
+/// A `hil-daemon run` process: its stderr lines on a channel (and echoed), its stdout
+/// (the JSON summary) collected at the end.
+struct Daemon {
+    child: Child,
+    lines: mpsc::Receiver<String>,
+    stdout: std::thread::JoinHandle<String>,
+}
+
+impl Daemon {
+    fn spawn(mcap: &std::path::Path, extra: &[&str]) -> Self {
+        let iface = vcan_iface();
+        let mut child = Command::new(bin_path("hil-daemon"))
+            .args([
+                "run", "--config", CONFIG, "--iface", &iface, "--json", "--mcap",
+            ])
+            .arg(mcap)
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start hil-daemon");
+        let err = child.stderr.take().expect("stderr");
+        let mut out = child.stdout.take().expect("stdout");
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                eprintln!("daemon: {line}");
+                let _ = tx.send(line);
+            }
+        });
+        let stdout = std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = out.read_to_string(&mut s);
+            s
+        });
+        Self {
+            child,
+            lines,
+            stdout,
+        }
+    }
+
+    /// Waits for a stderr line containing `needle`.
+    fn wait_for(&self, needle: &str) {
+        let end = Instant::now() + Duration::from_secs(60);
+        while Instant::now() < end {
+            if let Ok(l) = self.lines.recv_timeout(Duration::from_millis(200))
+                && l.contains(needle)
+            {
+                return;
+            }
+        }
+        panic!("the daemon never said `{needle}`");
+    }
+
+    fn finish(mut self) -> (ExitStatus, Value) {
+        let status = self.child.wait().expect("wait");
+        let out = self.stdout.join().expect("stdout reader");
+        (
+            status,
+            serde_json::from_str(&out).unwrap_or_else(|e| panic!("no JSON summary ({e}): {out}")),
+        )
+    }
+}
+
+fn emulator(mcap: &std::path::Path) -> LineProcess {
+    LineProcess::spawn(
+        bin_path("plant-emulator").to_str().expect("utf-8"),
+        &[
+            "--config",
+            CONFIG,
+            "--iface",
+            &vcan_iface(),
+            "--mcap",
+            mcap.to_str().expect("utf-8"),
+        ],
+    )
+}
+
+fn readable(path: &std::path::Path) -> plant_emulator::mcap_log::ReadBack {
+    read_messages(&std::fs::read(path).expect("MCAP exists")).expect("an MCAP, readable")
+}
+
+fn disabled(state: &Value) -> bool {
+    ["SwitchOnDisabled", "ReadyToSwitchOn", "Fault"]
+        .iter()
+        .any(|s| state == s)
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn emulator_killed_mid_run_ends_in_the_safe_stop() {
+    let dir = scratch_dir("fault-kill-emu");
+    let mut emu = emulator(&dir.join("emu.mcap"));
+    let d = Daemon::spawn(
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    run_tool("kill", &["-KILL", &emu.pid().to_string()]);
+    let _ = emu.wait();
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(1));
+    let cause = v["stop_cause"].as_str().expect("cause");
+    assert!(cause == "no_feedback" || cause == "heartbeat_lost", "{v}");
+    assert_eq!(
+        v["stop_confirmed"], false,
+        "a dead drive cannot confirm: {v}"
+    );
+    assert!(
+        !readable(&dir.join("d.mcap")).truncated,
+        "the daemon finished its MCAP"
+    );
+    // The emulator's MCAP was cut by SIGKILL: readable up to its last flushed chunk.
+    let emu_log = readable(&dir.join("emu.mcap"));
+    assert!(emu_log.truncated);
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
+    use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
+    use can_protocol::emcy::Emcy;
+    let dir = scratch_dir("fault-kill-daemon");
+    let mut emu = emulator(&dir.join("emu.mcap"));
+    let watch = SocketCanBus::open(&vcan_iface()).expect("open");
+    watch
+        .set_filters(&[CanFilter::standard(0x081)])
+        .expect("filter");
+    let mut d = Daemon::spawn(
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    run_tool("kill", &["-KILL", &d.child.id().to_string()]);
+    let _ = d.child.wait();
+    // The drive's own reaction, seen on the bus: SYNC loss (0x8700) or the master's
+    // heartbeat lost (0x8130).
+    let emcy = loop {
+        let r = watch
+            .read_frame_deadline(Instant::now() + Duration::from_secs(10))
+            .expect("read")
+            .expect("an EMCY from the drive");
+        if let Ok(e) = Emcy::decode(&r.frame) {
+            break e;
+        }
+    };
+    assert!(
+        emcy.error_code == 0x8700 || emcy.error_code == 0x8130,
+        "EMCY 0x{:04X}",
+        emcy.error_code
+    );
+    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
+    assert!(emu.wait().is_some_and(|s| s.success()));
+    let log = readable(&dir.join("emu.mcap"));
+    assert!(!log.truncated);
+    let fault = log
+        .messages
+        .iter()
+        .find(|(t, _, j)| t == "/drive/event" && j.contains("\"Fault\""))
+        .expect("the drive faulted");
+    let code: Value = serde_json::from_str(&fault.2).expect("JSON");
+    assert_eq!(
+        code["Fault"]["code"].as_u64(),
+        Some(u64::from(emcy.error_code))
+    );
+    // In fault the torque is zero: the drive's state machine went to Fault (13, 14).
+    assert!(
+        log.messages
+            .iter()
+            .any(|(t, _, j)| t == "/drive/event" && j.contains("\"number\":14")),
+        "transition 14 to fault"
+    );
+    // Shown from its MCAP: the reaction came within the watchdog windows (SYNC loss 100
+    // periods = 100 ms, heartbeat 3 x 50 ms), plus the loop's 20 ms poll and VM slack.
+    let last_sync = log
+        .messages
+        .iter()
+        .filter(|(t, _, j)| t == "/emulator/can/rx" && j.contains("\"text\":\"080#\""))
+        .map(|m| m.1)
+        .max()
+        .expect("SYNCs");
+    let reaction_ms = fault.1.saturating_sub(last_sync) as f64 / 1e6;
+    eprintln!("fault reaction {reaction_ms:.1} ms after the last SYNC");
+    assert!(
+        reaction_ms <= 400.0,
+        "fault reaction {reaction_ms} ms after the last SYNC"
+    );
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn an_emcy_from_cansend_ends_in_the_safe_stop() {
+    let dir = scratch_dir("fault-cansend-emcy");
+    let mut emu = emulator(&dir.join("emu.mcap"));
+    let d = Daemon::spawn(
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    // Node 1, error code 0x2310 (current), error register 0x03.
+    run_tool("cansend", &[&vcan_iface(), "081#1023030000000000"]);
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(1));
+    assert_eq!(v["stop_cause"], "emcy", "{v}");
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    assert!(disabled(&v["final_state"]), "{v}");
+    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
+    assert!(emu.wait().is_some_and(|s| s.success()));
+    assert!(!readable(&dir.join("d.mcap")).truncated);
+    assert!(!readable(&dir.join("emu.mcap")).truncated);
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
+    let dir = scratch_dir("fault-wrong-length");
+    let mut emu = emulator(&dir.join("emu.mcap"));
+    let d = Daemon::spawn(
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    // On the drive's TPDO ids, with the wrong lengths: the daemon must not use them.
+    for f in ["181#0102", "281#01", "181#01020304050607"] {
+        run_tool("cansend", &[&vcan_iface(), f]);
+        d.wait_for(&format!("rejected feedback frame {}", f.to_uppercase()));
+    }
+    run_tool("kill", &["-INT", &d.child.id().to_string()]);
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(130), "{v}");
+    assert_eq!(v["stop_cause"], "sigint");
+    assert_eq!(v["stop_confirmed"], true, "the run went on normally: {v}");
+    assert_eq!(v["rejected_frames"], 3, "{v}");
+    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
+    assert!(emu.wait().is_some_and(|s| s.success()));
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_cangen_flood_crashes_neither_process() {
+    let dir = scratch_dir("fault-cangen");
+    let mut emu = emulator(&dir.join("emu.mcap"));
+    let d = Daemon::spawn(&dir.join("d.mcap"), &["--pace", "asap", "--duration", "5"]);
+    d.wait_for("drive enabled in CST");
+    // 2000 random frames: random ids, lengths and data, as fast as cangen sends them.
+    run_tool(
+        "cangen",
+        &[
+            &vcan_iface(),
+            "-g",
+            "0",
+            "-n",
+            "2000",
+            "-I",
+            "r",
+            "-L",
+            "r",
+            "-D",
+            "r",
+        ],
+    );
+    let (status, v) = d.finish();
+    // The flood may well hit the drive's own ids (NMT, RPDO, SDO) and so stop the run; it
+    // must end in a summary, not a crash.
+    assert!(
+        status.code().is_some(),
+        "the daemon was not killed by a signal"
+    );
+    assert!(v["stop_cause"].is_string(), "{v}");
+    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
+    assert!(
+        emu.wait().is_some_and(|s| s.success()),
+        "the emulator survived and ends cleanly"
+    );
+    assert!(!readable(&dir.join("d.mcap")).truncated);
+    assert!(!readable(&dir.join("emu.mcap")).truncated);
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
