@@ -42,6 +42,27 @@ fn emulator_file(c: &Config) -> EmulatorFile {
     }
 }
 
+/// The daemon on two endpoints of `master_bus`, logging to `mcap`.
+fn run_daemon_on(master_bus: &InProcBus, cfg: &Config, mcap: &Path) -> RunReport {
+    let endpoints = Endpoints {
+        tokio_side: Box::new(master_bus.endpoint()),
+        cycle_side: Box::new(master_bus.endpoint()),
+    };
+    let o = Overrides {
+        mcap: Some(mcap.to_owned()),
+        json: true,
+        ..Overrides::default()
+    };
+    run::run_with(
+        cfg,
+        &config_path("paper-exp2.toml"),
+        "",
+        &o,
+        Some(endpoints),
+    )
+    .unwrap()
+}
+
 /// Runs the daemon against an emulator behind a proxy with `rule`; with `sync_source`, a
 /// third node on the daemon's side produces SYNC, each after the daemon's RPDO1.
 fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunReport {
@@ -64,23 +85,7 @@ fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunRepo
             }
         })
     });
-    let endpoints = Endpoints {
-        tokio_side: Box::new(master_bus.endpoint()),
-        cycle_side: Box::new(master_bus.endpoint()),
-    };
-    let o = Overrides {
-        mcap: Some(mcap.to_owned()),
-        json: true,
-        ..Overrides::default()
-    };
-    let report = run::run_with(
-        cfg,
-        &config_path("paper-exp2.toml"),
-        "",
-        &o,
-        Some(endpoints),
-    )
-    .unwrap();
+    let report = run_daemon_on(&master_bus, cfg, mcap);
     done.store(true, Ordering::Relaxed);
     if let Some(p) = producer {
         p.join().unwrap();
@@ -119,23 +124,7 @@ fn run_through(
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
     let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap();
     let proxy = Proxy::spawn(&master_bus, &drive_bus, rule);
-    let endpoints = Endpoints {
-        tokio_side: Box::new(master_bus.endpoint()),
-        cycle_side: Box::new(master_bus.endpoint()),
-    };
-    let o = Overrides {
-        mcap: Some(mcap.to_owned()),
-        json: true,
-        ..Overrides::default()
-    };
-    let report = run::run_with(
-        cfg,
-        &config_path("paper-exp2.toml"),
-        "",
-        &o,
-        Some(endpoints),
-    )
-    .unwrap();
+    let report = run_daemon_on(&master_bus, cfg, mcap);
     drop(proxy);
     emu.stop().unwrap();
     report
