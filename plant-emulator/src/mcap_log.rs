@@ -174,8 +174,18 @@ pub struct McapLog<R> {
 }
 
 impl<R: LogRecord> McapLog<R> {
-    /// Creates `path` (an error names it if that fails) and starts the writer thread.
+    /// Creates `path` and any missing parent directories (an error names it if that fails)
+    /// and starts the writer thread.
     pub fn create(path: &Path, channels: Vec<Channel>, capacity: usize) -> Result<Self, LogError> {
+        if let Some(dir) = path
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty() && !d.exists())
+        {
+            std::fs::create_dir_all(dir).map_err(|source| LogError::Create {
+                path: path.to_owned(),
+                source,
+            })?;
+        }
         let file = File::create(path).map_err(|source| LogError::Create {
             path: path.to_owned(),
             source,
@@ -421,6 +431,16 @@ mod tests {
         let cut = &bytes[..bytes.len() / 2];
         let partial = read_messages(cut);
         assert!(partial.map(|p| p.truncated).unwrap_or(true));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn missing_parent_directories_are_created() {
+        let dir = std::env::temp_dir().join(format!("mcap-dirs-{}", std::process::id()));
+        let path = dir.join("a/b/run.mcap");
+        let log = McapLog::<Num>::create(&path, vec![Channel::of::<u64>("/n")], 4).unwrap();
+        assert_eq!(log.finish().unwrap().messages, 0);
+        assert!(path.exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
