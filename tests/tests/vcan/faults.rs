@@ -296,3 +296,91 @@ fn a_cangen_flood_crashes_neither_process() {
     assert!(!readable(&dir.join("emu.mcap")).truncated);
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
+
+/// `paper-exp2.toml` with an `[emulator.faults]` section appended, in `dir`.
+fn config_with_faults(dir: &std::path::Path, faults: &str) -> String {
+    let text =
+        std::fs::read_to_string(CONFIG).expect("config") + "\n[emulator.faults]\n" + faults + "\n";
+    let path = dir.join("faults.toml");
+    std::fs::write(&path, text).expect("write config");
+    path.to_str().expect("utf-8").to_owned()
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
+    for (len, cause) in [(3, "duration"), (8, "no_feedback")] {
+        let dir = scratch_dir("fault-drop-burst");
+        let config = config_with_faults(
+            &dir,
+            &format!("drop_burst_start = 300\ndrop_burst_len = {len}"),
+        );
+        let mut emu = LineProcess::spawn(
+            bin_path("plant-emulator").to_str().expect("utf-8"),
+            &[
+                "--config",
+                &config,
+                "--iface",
+                &vcan_iface(),
+                "--mcap",
+                dir.join("emu.mcap").to_str().expect("utf-8"),
+            ],
+        );
+        let d = Daemon::spawn(&dir.join("d.mcap"), &["--pace", "asap", "--duration", "1"]);
+        let (status, v) = d.finish();
+        assert_eq!(v["stop_cause"], cause, "burst of {len}: {v}");
+        assert!(
+            v["missed_feedback"].as_u64().expect("count") >= len.min(5),
+            "burst of {len}: {v}"
+        );
+        if cause == "duration" {
+            assert!(status.success(), "{v}");
+            assert_eq!(v["stop_confirmed"], true);
+        } else {
+            assert_eq!(status.code(), Some(1));
+            assert_eq!(
+                v["stop_confirmed"], true,
+                "the drive answers again for the safe stop: {v}"
+            );
+            assert!(disabled(&v["final_state"]), "{v}");
+        }
+        run_tool("kill", &["-TERM", &emu.pid().to_string()]);
+        assert!(emu.wait().is_some_and(|s| s.success()));
+        let log = readable(&dir.join("emu.mcap"));
+        assert!(
+            log.messages
+                .iter()
+                .any(|(t, _, j)| t == "/drive/event" && j.contains("Injected")),
+            "the drops are logged"
+        );
+        std::fs::remove_dir_all(&dir).expect("clean up");
+    }
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_second_node_sending_rpdos_is_detected_and_logged() {
+    let dir = scratch_dir("fault-second-sender");
+    let mut emu = emulator(&dir.join("emu.mcap"));
+    let d = Daemon::spawn(
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    // Another node writes RPDO1 of node 1 (controlword 0x000F, torque 0).
+    run_tool("cansend", &[&vcan_iface(), "201#0F000000"]);
+    run_tool("cansend", &[&vcan_iface(), "201#0F000000"]);
+    run_tool("kill", &["-INT", &d.child.id().to_string()]);
+    let (_, v) = d.finish();
+    assert_eq!(v["stop_cause"], "sigint", "{v}");
+    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
+    assert!(emu.wait().is_some_and(|s| s.success()));
+    let log = readable(&dir.join("emu.mcap"));
+    assert!(
+        log.messages
+            .iter()
+            .any(|(t, _, j)| t == "/drive/event" && j.contains("RpdoOverwrite")),
+        "two RPDOs in one cycle are detected and logged by the drive"
+    );
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
