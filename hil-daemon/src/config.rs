@@ -76,8 +76,8 @@ impl Default for LimitsConfig {
             max_velocity_rad_per_s: 200.0,
             max_missed_feedback: 5,
             torque_limit_nm: None,
-            drive_heartbeat_ms: 50,
-            master_heartbeat_ms: 50,
+            drive_heartbeat_ms: 100,
+            master_heartbeat_ms: 100,
             bringup_timeout_ms: 3000,
             stop_timeout_ms: 1000,
         }

@@ -205,7 +205,9 @@ fn missing_feedback_stops_safely() {
 #[test]
 fn lost_drive_heartbeat_stops_safely() {
     let dir = scratch_dir("daemon-heartbeat");
-    let cfg = load("paper-exp2.toml");
+    let mut cfg = load("paper-exp2.toml");
+    // Long enough that only the heartbeat can end it.
+    cfg.run.duration_s = 600.0;
     let mut seen = 0;
     let r = run_through(&cfg, &dir.join("h.mcap"), move |from, f| {
         if from == From::Drive && f.standard_id() == Some(0x701) {

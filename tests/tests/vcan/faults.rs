@@ -188,7 +188,7 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
         "transition 14 to fault"
     );
     // Shown from its MCAP: the reaction came within the watchdog windows (SYNC loss 100
-    // periods = 100 ms, heartbeat 3 x 50 ms), plus the loop's 20 ms poll and VM slack.
+    // periods = 100 ms, heartbeat 3 x 100 ms), plus the loop's 20 ms poll and VM slack.
     let last_sync = log
         .messages
         .iter()
