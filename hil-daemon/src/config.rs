@@ -148,7 +148,8 @@ pub struct CycleConfig {
     #[serde(default = "default_pace")]
     pub pace: Pace,
     /// How long after SYNC the feedback may arrive [us]; default 80 % of the period in
-    /// `realtime`, 20 periods in `asap` (inside the emulator's 100-period SYNC-loss window).
+    /// `realtime`, 100 periods in `asap` (virtual time: no reason to be strict; the daemon
+    /// keeps sending SYNC while it waits, so the drive's SYNC-loss watchdog is not involved).
     pub feedback_timeout_us: Option<u32>,
     /// The daemon sends SYNC (true, default) or follows another producer's SYNC.
     #[serde(default = "default_true")]

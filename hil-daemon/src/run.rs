@@ -412,7 +412,7 @@ fn supervise(
                 Pace::Realtime => cfg.cycle.period_us * 4 / 5,
                 // Short enough that a few missed cycles stay inside a drive's SYNC-loss
                 // window (the emulator's default is 20 periods).
-                Pace::Asap => cfg.cycle.period_us * 20,
+                Pace::Asap => cfg.cycle.period_us * 100,
             }))),
             sync_producer: cfg.cycle.sync_producer,
             duration_s: cfg.run.duration_s,

@@ -75,7 +75,7 @@ impl Default for EmulatorConfig {
     fn default() -> Self {
         Self {
             clock: Clock::Sync,
-            sync_loss_periods: 100,
+            sync_loss_periods: 500,
             integrator: IntegratorConfig::default(),
             load_friction: LoadFriction::default(),
             initial: InitialState::default(),
