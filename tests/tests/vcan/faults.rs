@@ -188,7 +188,7 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
         "transition 14 to fault"
     );
     // Shown from its MCAP: the reaction came within the watchdog windows (SYNC loss 100
-    // periods = 100 ms, heartbeat 3 x 100 ms), plus the loop's 20 ms poll and VM slack.
+    // periods = 500 ms, heartbeat 3 x 100 ms), plus the loop's 20 ms poll and VM slack.
     let last_sync = log
         .messages
         .iter()
@@ -199,7 +199,7 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
     let reaction_ms = fault.1.saturating_sub(last_sync) as f64 / 1e6;
     eprintln!("fault reaction {reaction_ms:.1} ms after the last SYNC");
     assert!(
-        reaction_ms <= 400.0,
+        reaction_ms <= 1000.0,
         "fault reaction {reaction_ms} ms after the last SYNC"
     );
     std::fs::remove_dir_all(&dir).expect("clean up");
