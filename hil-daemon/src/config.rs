@@ -148,8 +148,8 @@ pub struct CycleConfig {
     #[serde(default = "default_pace")]
     pub pace: Pace,
     /// How long after SYNC the feedback may arrive [us]; default 80 % of the period in
-    /// `realtime`, 100 periods in `asap` (virtual time: no reason to be strict; the daemon
-    /// keeps sending SYNC while it waits, so the drive's SYNC-loss watchdog is not involved).
+    /// `realtime`, 100 periods in `asap` (virtual time: no reason to be strict). No SYNC goes
+    /// out while the daemon waits, so this must stay inside the drive's SYNC-loss window.
     pub feedback_timeout_us: Option<u32>,
     /// The daemon sends SYNC (true, default) or follows another producer's SYNC.
     #[serde(default = "default_true")]

@@ -187,7 +187,7 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
             .any(|(t, _, j)| t == "/drive/event" && j.contains("\"number\":14")),
         "transition 14 to fault"
     );
-    // Shown from its MCAP: the reaction came within the watchdog windows (SYNC loss 100
+    // Shown from its MCAP: the reaction came within the watchdog windows (SYNC loss 500
     // periods = 500 ms, heartbeat 3 x 100 ms), plus the loop's 20 ms poll and VM slack.
     let last_sync = log
         .messages
