@@ -133,6 +133,7 @@ struct Timing {
 
 #[derive(Deserialize)]
 struct TruthRow {
+    t_s: f64,
     partition: Partition,
 }
 
@@ -357,28 +358,38 @@ pub fn analyze(
                 reason: e.to_string(),
             })?;
             truncated |= e.truncated;
-            let mut counts: BTreeMap<String, usize> = Partition::ALL
+            // Each SYNC sample's partition holds until the next sample, in the plant's
+            // own time (a skipped or late SYNC does not stretch or shrink it); the last
+            // sample holds as long as the one before it.
+            let rows: Vec<TruthRow> = e
+                .messages
                 .iter()
-                .map(|p| (p.name().to_owned(), 0))
+                .filter(|(t, _, _)| t == "/plant/sync")
+                .filter_map(|(_, _, j)| serde_json::from_str::<SyncRow>(j).ok())
+                .map(|r| r.truth)
                 .collect();
-            let mut n = 0usize;
-            for (_, _, j) in e.messages.iter().filter(|(t, _, _)| t == "/plant/sync") {
-                if let Ok(row) = serde_json::from_str::<SyncRow>(j) {
-                    *counts
-                        .entry(row.truth.partition.name().to_owned())
-                        .or_default() += 1;
-                    n += 1;
-                }
+            let mut seconds: BTreeMap<String, f64> = Partition::ALL
+                .iter()
+                .map(|p| (p.name().to_owned(), 0.0))
+                .collect();
+            for (i, row) in rows.iter().enumerate() {
+                let dt = match (rows.get(i + 1), i.checked_sub(1).map(|j| &rows[j])) {
+                    (Some(next), _) => next.t_s - row.t_s,
+                    (None, Some(prev)) => row.t_s - prev.t_s,
+                    (None, None) => period,
+                };
+                *seconds.entry(row.partition.name().to_owned()).or_default() += dt.max(0.0);
             }
+            let total: f64 = seconds.values().sum();
             Some(
-                counts
+                seconds
                     .into_iter()
-                    .map(|(k, c)| {
+                    .map(|(k, sec)| {
                         (
                             k,
                             PartitionTime {
-                                seconds: c as f64 * period,
-                                fraction: if n > 0 { c as f64 / n as f64 } else { 0.0 },
+                                seconds: sec,
+                                fraction: if total > 0.0 { sec / total } else { 0.0 },
                             },
                         )
                     })
@@ -615,6 +626,69 @@ mod tests {
             Err(e) => panic!("{e}"),
         }
         std::fs::remove_file(path).unwrap();
+    }
+
+    /// An emulator MCAP with `/plant/sync` rows `(plant time, partition)`.
+    fn emulator_mcap_of(rows: &[(f64, &'static str)], name: &str) -> Vec<u8> {
+        use plant_emulator::mcap_log::{Channel, LogRecord, McapLog};
+        struct Row(f64, &'static str, u64);
+        impl LogRecord for Row {
+            fn channel(&self) -> usize {
+                0
+            }
+            fn log_time_ns(&self) -> u64 {
+                self.2
+            }
+            fn write_json(&self, out: &mut Vec<u8>) -> serde_json::Result<()> {
+                let v = serde_json::json!({"truth": {"t_s": self.0, "partition": self.1}});
+                serde_json::to_writer(out, &v)
+            }
+        }
+        let path = std::env::temp_dir().join(format!("analyze-{name}-{}.mcap", std::process::id()));
+        let ch = vec![Channel::of::<serde_json::Value>("/plant/sync")];
+        let mcap = McapLog::<Row>::create(&path, ch, 1 << 16).unwrap();
+        let tx = mcap.sender();
+        for (k, &(t, p)) in rows.iter().enumerate() {
+            tx.log(Row(t, p, k as u64 * 1_000_000));
+        }
+        drop(tx);
+        mcap.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        bytes
+    }
+
+    #[test]
+    fn partition_time_is_plant_time_even_when_cycles_were_skipped() {
+        // The daemon logged every third slot (a late host skips periods); the drive,
+        // clocked by SYNC, sampled the plant every 1 ms of its own time: 0.3 s in BM-high,
+        // then 0.7 s in CM-low. The daemon's sample spacing (3 ms) must not scale it.
+        let daemon: Vec<Sample> = (0..334)
+            .map(|k| Sample {
+                t_s: k as f64 * 0.003,
+                reference_rad: 1.0,
+                q_m: 1.0,
+                qdot_m: 0.0,
+                torque_nm: 0.0,
+            })
+            .collect();
+        let (path, bytes) = mcap_of(&daemon, "skipped");
+        std::fs::remove_file(&path).unwrap();
+        let rows: Vec<(f64, &'static str)> = (0..1000)
+            .map(|k| (k as f64 * 0.001, if k < 300 { "BM-high" } else { "CM-low" }))
+            .collect();
+        let emu = emulator_mcap_of(&rows, "skipped-emu");
+        let a = analyze(
+            ("run.mcap", &bytes),
+            Some(("emu.mcap", &emu)),
+            Options::default(),
+        )
+        .unwrap();
+        let p = a.partitions.unwrap();
+        assert!((p["BM-high"].seconds - 0.300).abs() < 1e-9, "{p:?}");
+        assert!((p["CM-low"].seconds - 0.700).abs() < 1e-9, "{p:?}");
+        assert!((p["BM-high"].fraction + p["CM-low"].fraction - 1.0).abs() < 1e-12);
+        assert_eq!(p["BM-low"].seconds, 0.0);
     }
 
     #[test]

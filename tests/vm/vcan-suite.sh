@@ -134,7 +134,7 @@ timeout "${HIL_VM_TIMEOUT_S:-1800}" qemu-system-x86_64 \
   -machine q35,accel=tcg -cpu max -smp "$cpus" -m "${HIL_VM_MEM_MB:-2048}" \
   -nographic -no-reboot -nic none \
   -kernel "$kernel" -initrd "$work/initrd.gz" \
-  -append "console=ttyS0 quiet loglevel=3 panic=-1" \
+  -append "console=ttyS0 quiet loglevel=3 panic=-1 ${HIL_VM_APPEND:-}" \
   -virtfs local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap \
   -virtfs local,path="$work/share",mount_tag=share,security_model=none </dev/null
 qemu_status=$?
