@@ -55,6 +55,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     if let Some(c) = cli.clock {
         file.emulator.clock = c;
     }
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
     // Open the interface before creating any output, so a bad interface leaves nothing.
     let bus = SocketCanBus::open(&cli.iface)?;
     let stop = Arc::new(AtomicBool::new(false));

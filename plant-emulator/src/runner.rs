@@ -105,7 +105,42 @@ impl LogRecord for EmulatorRecord {
     }
 }
 
-/// Runs the drive on `bus` until `stop` is set or the bus fails.
+/// A bus that fails (interface down, controller gone) stops traffic, not the drive: its
+/// watchdogs go on and fault it, as a real drive's do. Only a closed bus ends the loop.
+#[derive(Default)]
+struct Outage {
+    /// Failed reads and writes in the current outage.
+    errors: u64,
+}
+
+impl Outage {
+    /// The bus carried a frame: an outage, if any, is over.
+    fn back(&mut self) {
+        if self.errors > 0 {
+            tracing::warn!("bus back after {} failed operations", self.errors);
+            self.errors = 0;
+        }
+    }
+
+    /// The value of `r`, or `None` after logging a failure (the first of an outage).
+    fn ride<T>(&mut self, r: Result<T, BusError>) -> Result<Option<T>, BusError> {
+        match r {
+            Ok(v) => Ok(Some(v)),
+            Err(e @ BusError::Closed { .. }) => Err(e),
+            Err(e) => {
+                if self.errors == 0 {
+                    tracing::error!("{e}; the drive goes on without the bus");
+                }
+                self.errors += 1;
+                Ok(None)
+            }
+        }
+    }
+}
+
+/// Runs the drive on `bus` until `stop` is set or the bus is closed. Read and write
+/// failures (e.g. `ip link set vcan0 down`) are ridden through: frames are lost, the
+/// drive's timers run on.
 pub fn serve(
     bus: &dyn Bus,
     drive: &mut Drive,
@@ -113,10 +148,16 @@ pub fn serve(
     clock: &LogClock,
     stop: &AtomicBool,
 ) -> Result<(), BusError> {
+    let outage = std::cell::RefCell::new(Outage::default());
     let flush = |drive: &mut Drive| -> Result<(), BusError> {
         let now = Instant::now();
         for f in drive.take_output() {
-            bus.write_frame(&f)?;
+            let mut o = outage.borrow_mut();
+            if o.ride(bus.write_frame(&f))?.is_none() {
+                continue;
+            }
+            o.back();
+            drop(o);
             if let Some(l) = log {
                 l.log(EmulatorRecord::Frame {
                     dir: Direction::Tx,
@@ -144,9 +185,16 @@ pub fn serve(
             .map_or(now + MAX_WAIT, |d| d.min(now + MAX_WAIT));
         // Timers run at each frame's arrival time: after a stall the watchdogs do not see
         // queued SYNCs as late, and a bus that is never idle still gets its heartbeats.
-        let mut next = bus.read_frame_deadline(deadline)?;
+        let read = bus.read_frame_deadline(deadline);
+        let failed = read.is_err();
+        let mut next = outage.borrow_mut().ride(read)?.flatten();
+        if failed {
+            // A failing socket may fail at once every time: wait out the timer slice.
+            std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
+        }
         let mut batch = 0;
         while let Some(rx) = next {
+            outage.borrow_mut().back();
             if let Some(l) = log {
                 l.log(EmulatorRecord::Frame {
                     dir: Direction::Rx,
@@ -159,7 +207,10 @@ pub fn serve(
             flush(drive)?;
             batch += 1;
             next = if batch < MAX_BATCH {
-                bus.read_frame_deadline(Instant::now())?
+                outage
+                    .borrow_mut()
+                    .ride(bus.read_frame_deadline(Instant::now()))?
+                    .flatten()
             } else {
                 None
             };
@@ -312,6 +363,96 @@ mod tests {
                 iface: "busy".into(),
             })
         }
+    }
+
+    /// A bus that is down (reads and writes fail, as on ENETDOWN) from 20 to 80 ms, then
+    /// up until 150 ms; records what the drive sent and when.
+    struct Flaky {
+        start: Instant,
+        first: Mutex<bool>,
+        stop: Arc<AtomicBool>,
+        sent: Mutex<Vec<(Duration, CanFrame)>>,
+    }
+
+    impl Flaky {
+        fn down(&self) -> Option<BusError> {
+            let t = self.start.elapsed();
+            (t > Duration::from_millis(20) && t < Duration::from_millis(80)).then(|| BusError::Io {
+                iface: "flaky".into(),
+                op: "write",
+                source: std::io::Error::from_raw_os_error(ENETDOWN),
+            })
+        }
+    }
+
+    /// ENETDOWN on Linux.
+    const ENETDOWN: i32 = 100;
+
+    impl Bus for Flaky {
+        fn name(&self) -> &str {
+            "flaky"
+        }
+        fn write_frame(&self, f: &CanFrame) -> Result<(), BusError> {
+            if let Some(e) = self.down() {
+                return Err(e);
+            }
+            self.sent.lock().unwrap().push((self.start.elapsed(), *f));
+            Ok(())
+        }
+        fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
+            if let Some(e) = self.down() {
+                return Err(e);
+            }
+            if self.start.elapsed() > Duration::from_millis(150) {
+                self.stop.store(true, Ordering::Relaxed);
+                return Ok(None);
+            }
+            if std::mem::replace(&mut *self.first.lock().unwrap(), false) {
+                // 0x1017 = 10 ms: a heartbeat every 10 ms.
+                let f = CanFrame::standard(0x601, &[0x2B, 0x17, 0x10, 0x00, 10, 0, 0, 0]);
+                return Ok(Some(Received {
+                    frame: f,
+                    timestamp: Instant::now(),
+                }));
+            }
+            std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
+            Ok(None)
+        }
+        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+            Err(BusError::Closed {
+                iface: "flaky".into(),
+            })
+        }
+    }
+
+    #[test]
+    fn a_bus_that_goes_down_and_up_does_not_end_the_drive() {
+        let stop = Arc::new(AtomicBool::new(false));
+        let bus = Flaky {
+            start: Instant::now(),
+            first: Mutex::new(true),
+            stop: Arc::clone(&stop),
+            sent: Mutex::new(Vec::new()),
+        };
+        let mut drive = Drive::new(
+            PlantParams::paper(),
+            DriveConfig::default(),
+            EmulatorConfig::default(),
+            1000,
+        );
+        serve(&bus, &mut drive, None, &LogClock::new(), &stop).expect("rides the outage");
+        let sent = bus.sent.lock().unwrap();
+        let heartbeats_after = sent
+            .iter()
+            .filter(|(t, f)| f.standard_id() == Some(0x701) && *t > Duration::from_millis(80))
+            .count();
+        assert!(
+            heartbeats_after >= 4,
+            "heartbeats resume once the bus is back: {heartbeats_after} in 70 ms"
+        );
     }
 
     #[test]

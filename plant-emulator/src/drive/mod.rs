@@ -828,6 +828,10 @@ impl Drive {
         }
         // The power stage is off at once, so the reaction is complete: fault.
         self.plant.set_torque(0.0);
+        let torque = self.torque_permille_applied();
+        self.core
+            .od
+            .set(index::TORQUE_ACTUAL, 0, Value::I16(torque));
         self.collect_plant_events();
         if let Some(t) = self.core.power.motion_stopped() {
             self.core.transitions.push(t);

@@ -339,6 +339,10 @@ fn heartbeat_consumer_timeout_faults_with_8130() {
     // Watch node 0x7F (the master) with 50 ms.
     m.write(0x1016, 1, &0x007F_0032u32.to_le_bytes()).unwrap();
     m.enable();
+    m.rpdo(0x0F, 300);
+    m.sync();
+    m.sync();
+    assert_eq!(m.read(0x6077, 0).unwrap(), 300i16.to_le_bytes());
     m.send(
         Heartbeat {
             node: NodeId::new(0x7F).unwrap(),
@@ -359,6 +363,8 @@ fn heartbeat_consumer_timeout_faults_with_8130() {
         emcy::code::HEARTBEAT.to_le_bytes()
     );
     assert_eq!(m.drive.plant().torque(), 0.0);
+    // Torque actual tells the truth at once, not only at the next SYNC.
+    assert_eq!(m.read(0x6077, 0).unwrap(), 0i16.to_le_bytes());
 }
 
 #[test]
