@@ -333,13 +333,22 @@ struct Loop<'a> {
     stale: u64,
     last_state: Option<State>,
     last_statusword: u16,
+    /// Failed bus operations (reads and writes).
+    bus_errors: std::cell::Cell<u64>,
 }
 
 impl Loop<'_> {
+    /// Logs a failed bus operation: the first in full, later ones only counted.
+    fn bus_failed(&self, e: &can_protocol::bus::BusError) {
+        let n = self.bus_errors.get();
+        if n == 0 {
+            tracing::error!("{e}");
+        }
+        self.bus_errors.set(n + 1);
+    }
+
     fn send(&self, f: &CanFrame) -> Result<(), ()> {
-        self.bus
-            .write_frame(f)
-            .map_err(|e| tracing::error!("{e}"))?;
+        self.bus.write_frame(f).map_err(|e| self.bus_failed(&e))?;
         if let Some(l) = self.log {
             l.log(DaemonRecord::Frame {
                 dir: Direction::Tx,
@@ -362,7 +371,7 @@ impl Loop<'_> {
         while let Some(r) = self
             .bus
             .read_frame_deadline(past)
-            .map_err(|e| tracing::error!("{e}"))?
+            .map_err(|e| self.bus_failed(&e))?
         {
             self.note_rx(&r.frame, r.timestamp);
             let expected = match r.frame.standard_id() {
@@ -395,7 +404,7 @@ impl Loop<'_> {
         while let Some(r) = self
             .bus
             .read_frame_deadline(deadline)
-            .map_err(|e| tracing::error!("{e}"))?
+            .map_err(|e| self.bus_failed(&e))?
         {
             self.note_rx(&r.frame, r.timestamp);
             if r.frame.standard_id() == Some(SYNC) {
@@ -412,7 +421,7 @@ impl Loop<'_> {
             let Some(r) = self
                 .bus
                 .read_frame_deadline(deadline)
-                .map_err(|e| tracing::error!("{e}"))?
+                .map_err(|e| self.bus_failed(&e))?
             else {
                 break;
             };
@@ -467,7 +476,9 @@ impl Loop<'_> {
     }
 
     /// Zero torque, quick stop, disable voltage, each confirmed through the TPDOs, within
-    /// the stop timeout. Returns whether the drive confirmed (and its last torque).
+    /// the stop timeout. Returns whether the drive confirmed (and its last torque). A bus
+    /// that fails (interface down) is retried every period until the timeout: if it comes
+    /// back in time the stop is still confirmed; otherwise the drive's own watchdogs act.
     fn safe_stop(&mut self, sleeper: &Sleeper) -> (bool, i16) {
         let s = self.setup;
         let end = Instant::now() + s.stop_timeout;
@@ -483,17 +494,18 @@ impl Loop<'_> {
                 1 => 0x0002,
                 _ => 0x0000,
             };
-            if self.rpdo(cw, 0).is_err() {
-                return (false, torque);
-            }
-            if s.sync_producer {
-                let sync = self.sync.next_frame();
-                if self.send(&sync).is_err() {
-                    return (false, torque);
+            let sent = self.rpdo(cw, 0).and_then(|()| {
+                if s.sync_producer {
+                    let sync = self.sync.next_frame();
+                    self.send(&sync)
+                } else {
+                    Ok(())
                 }
-            }
-            let Ok(fb) = self.feedback(Instant::now() + s.feedback_timeout) else {
-                return (false, torque);
+            });
+            let fb = sent.and_then(|()| self.feedback(Instant::now() + s.feedback_timeout));
+            let Ok(fb) = fb else {
+                sleeper.sleep_until(deadline);
+                continue;
             };
             if fb.got_tpdo1 {
                 torque = fb.torque_permille;
@@ -550,6 +562,7 @@ pub fn run(
         rpdo1: cob::rpdo(1, node),
         rejected: 0,
         stale: 0,
+        bus_errors: std::cell::Cell::new(0),
         last_state: None,
         last_statusword: 0,
     };
@@ -747,11 +760,10 @@ pub fn run(
         }
     };
     tracing::info!("stopping: {cause:?}");
-    let (confirmed, _) = if cause == StopCause::BusError {
-        (false, 0)
-    } else {
-        lp.safe_stop(&sleeper)
-    };
+    let (confirmed, _) = lp.safe_stop(&sleeper);
+    if lp.bus_errors.get() > 1 {
+        tracing::error!("{} bus operations failed in all", lp.bus_errors.get());
+    }
     if !confirmed {
         tracing::error!(
             "the drive did not confirm the safe stop within {:?}",
