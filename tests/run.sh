@@ -25,8 +25,11 @@ if ! $only_vcan; then
   cargo test --workspace
 fi
 
-echo "== building the vcan0 suite"
-suite=$(cargo test -p hil-tests --test vcan --no-run --message-format=json \
+# The vcan0 suite runs optimised: in the VM (software emulation) a debug build is several
+# times slower and starves the 1 kHz loops.
+echo "== building the vcan0 suite and its binaries (release)"
+cargo build --release --workspace --bins
+suite=$(cargo test --release -p hil-tests --test vcan --no-run --message-format=json \
   | grep -o '"executable":"[^"]*/vcan-[0-9a-f]*"' | sed 's/^"executable":"//; s/"$//' | tail -n 1)
 [ -n "$suite" ] || { echo "tests/run.sh: could not find the vcan suite binary" >&2; exit 1; }
 

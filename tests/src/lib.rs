@@ -6,10 +6,13 @@
 
 pub mod proxy;
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use std::io::{BufRead, BufReader, Read};
+use std::path::Path;
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::mpsc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
 
 /// A binary of this workspace, next to the test executable (`target/<profile>/NAME`).
 /// `tests/run.sh` builds them before the suite runs.
@@ -106,4 +109,122 @@ impl Drop for LineProcess {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// Starts `plant-emulator --config CONFIG --iface <suite's> --mcap MCAP EXTRA...`.
+pub fn emulator(config: &str, mcap: &Path, extra: &[&str]) -> LineProcess {
+    let iface = vcan_iface();
+    let mut args = vec![
+        "--config",
+        config,
+        "--iface",
+        &iface,
+        "--mcap",
+        mcap.to_str().expect("utf-8 path"),
+    ];
+    args.extend_from_slice(extra);
+    LineProcess::spawn(bin_path("plant-emulator").to_str().expect("utf-8"), &args)
+}
+
+/// Ends an emulator with SIGTERM and asserts it finished cleanly (its MCAP is complete).
+pub fn stop_emulator(mut emu: LineProcess) {
+    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
+    // stdbuf execs the emulator, so this is its exit: the MCAP is finished after it.
+    assert!(
+        emu.wait().is_some_and(|s| s.success()),
+        "the emulator ends cleanly on SIGTERM"
+    );
+}
+
+/// A `hil-daemon run --iface <suite's> --json` process: its stderr lines on a channel
+/// (and echoed), its stdout (the JSON summary) collected at the end.
+pub struct Daemon {
+    child: Child,
+    lines: mpsc::Receiver<String>,
+    stdout: std::thread::JoinHandle<String>,
+}
+
+impl Daemon {
+    /// Starts `hil-daemon run --config CONFIG --iface <suite's> --json --mcap MCAP EXTRA...`.
+    pub fn spawn(config: &str, mcap: &Path, extra: &[&str]) -> Self {
+        let iface = vcan_iface();
+        let mut child = Command::new(bin_path("hil-daemon"))
+            .args([
+                "run", "--config", config, "--iface", &iface, "--json", "--mcap",
+            ])
+            .arg(mcap)
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start hil-daemon");
+        let err = child.stderr.take().expect("stderr");
+        let mut out = child.stdout.take().expect("stdout");
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                eprintln!("daemon: {line}");
+                let _ = tx.send(line);
+            }
+        });
+        let stdout = std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = out.read_to_string(&mut s);
+            s
+        });
+        Self {
+            child,
+            lines,
+            stdout,
+        }
+    }
+
+    /// The process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Waits for the process to exit (after a signal), without its summary.
+    pub fn wait(&mut self) {
+        let _ = self.child.wait();
+    }
+
+    /// Waits for a stderr line containing `needle`.
+    pub fn wait_for(&self, needle: &str) {
+        let end = Instant::now() + Duration::from_secs(60);
+        while Instant::now() < end {
+            if let Ok(l) = self.lines.recv_timeout(Duration::from_millis(200))
+                && l.contains(needle)
+            {
+                return;
+            }
+        }
+        panic!("the daemon never said `{needle}`");
+    }
+
+    /// Waits for the exit; its status and JSON summary.
+    pub fn finish(mut self) -> (ExitStatus, Value) {
+        let status = self.child.wait().expect("wait");
+        let out = self.stdout.join().expect("stdout reader");
+        (
+            status,
+            serde_json::from_str(&out).unwrap_or_else(|e| panic!("no JSON summary ({e}): {out}")),
+        )
+    }
+}
+
+/// `hil-daemon analyze DAEMON [EMULATOR] --json`, parsed.
+pub fn analyze(daemon: &Path, emulator: Option<&Path>) -> Value {
+    let mut cmd = Command::new(bin_path("hil-daemon"));
+    cmd.arg("analyze").arg(daemon);
+    if let Some(e) = emulator {
+        cmd.arg(e);
+    }
+    let out = cmd.arg("--json").output().expect("run hil-daemon analyze");
+    assert!(
+        out.status.success(),
+        "analyze failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("analyze JSON")
 }

@@ -9,14 +9,14 @@ use can_protocol::CanFrame;
 use can_protocol::bus::Bus;
 use hil_tests::{LineProcess, vcan_iface};
 
-#[path = "vcan/daemon.rs"]
-mod daemon;
 #[path = "vcan/emulator.rs"]
 mod emulator;
 #[path = "vcan/faults.rs"]
 mod faults;
 #[path = "vcan/foundation.rs"]
 mod foundation;
+#[path = "vcan/paper.rs"]
+mod paper;
 
 /// Starts `candump -L` on the suite's interface and waits until it is listening: a probe
 /// frame (`7FF#01`) is repeated through `tx` until candump prints it.

@@ -2,95 +2,13 @@
 //! ends in the daemon's safe stop (or the drive's own fault reaction) with the right
 //! cause, and every MCAP stays readable.
 
-use std::io::{BufRead, BufReader, Read};
-use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use hil_tests::{LineProcess, bin_path, run_tool, scratch_dir, vcan_iface};
+use hil_tests::{Daemon, LineProcess, run_tool, scratch_dir, stop_emulator, vcan_iface};
 use plant_emulator::mcap_log::read_messages;
 use serde_json::Value;
 
 const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp2.toml");
-
-/// A `hil-daemon run` process: its stderr lines on a channel (and echoed), its stdout
-/// (the JSON summary) collected at the end.
-struct Daemon {
-    child: Child,
-    lines: mpsc::Receiver<String>,
-    stdout: std::thread::JoinHandle<String>,
-}
-
-impl Daemon {
-    fn spawn(mcap: &std::path::Path, extra: &[&str]) -> Self {
-        let iface = vcan_iface();
-        let mut child = Command::new(bin_path("hil-daemon"))
-            .args([
-                "run", "--config", CONFIG, "--iface", &iface, "--json", "--mcap",
-            ])
-            .arg(mcap)
-            .args(extra)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("start hil-daemon");
-        let err = child.stderr.take().expect("stderr");
-        let mut out = child.stdout.take().expect("stdout");
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(err).lines().map_while(Result::ok) {
-                eprintln!("daemon: {line}");
-                let _ = tx.send(line);
-            }
-        });
-        let stdout = std::thread::spawn(move || {
-            let mut s = String::new();
-            let _ = out.read_to_string(&mut s);
-            s
-        });
-        Self {
-            child,
-            lines,
-            stdout,
-        }
-    }
-
-    /// Waits for a stderr line containing `needle`.
-    fn wait_for(&self, needle: &str) {
-        let end = Instant::now() + Duration::from_secs(60);
-        while Instant::now() < end {
-            if let Ok(l) = self.lines.recv_timeout(Duration::from_millis(200))
-                && l.contains(needle)
-            {
-                return;
-            }
-        }
-        panic!("the daemon never said `{needle}`");
-    }
-
-    fn finish(mut self) -> (ExitStatus, Value) {
-        let status = self.child.wait().expect("wait");
-        let out = self.stdout.join().expect("stdout reader");
-        (
-            status,
-            serde_json::from_str(&out).unwrap_or_else(|e| panic!("no JSON summary ({e}): {out}")),
-        )
-    }
-}
-
-fn emulator(mcap: &std::path::Path) -> LineProcess {
-    LineProcess::spawn(
-        bin_path("plant-emulator").to_str().expect("utf-8"),
-        &[
-            "--config",
-            CONFIG,
-            "--iface",
-            &vcan_iface(),
-            "--mcap",
-            mcap.to_str().expect("utf-8"),
-        ],
-    )
-}
 
 fn readable(path: &std::path::Path) -> plant_emulator::mcap_log::ReadBack {
     read_messages(&std::fs::read(path).expect("MCAP exists")).expect("an MCAP, readable")
@@ -108,6 +26,7 @@ fn emulator_killed_mid_run_ends_in_the_safe_stop() {
     let dir = scratch_dir("fault-kill-emu");
     let mut emu = emulator(&dir.join("emu.mcap"));
     let d = Daemon::spawn(
+        CONFIG,
         &dir.join("d.mcap"),
         &["--pace", "asap", "--duration", "600"],
     );
@@ -144,12 +63,13 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
         .set_filters(&[CanFilter::standard(0x081)])
         .expect("filter");
     let mut d = Daemon::spawn(
+        CONFIG,
         &dir.join("d.mcap"),
         &["--pace", "asap", "--duration", "600"],
     );
     d.wait_for("drive enabled in CST");
-    run_tool("kill", &["-KILL", &d.child.id().to_string()]);
-    let _ = d.child.wait();
+    run_tool("kill", &["-KILL", &d.pid().to_string()]);
+    d.wait();
     // The drive's own reaction, seen on the bus: SYNC loss (0x8700) or the master's
     // heartbeat lost (0x8130).
     let emcy = loop {
@@ -211,6 +131,7 @@ fn an_emcy_from_cansend_ends_in_the_safe_stop() {
     let dir = scratch_dir("fault-cansend-emcy");
     let mut emu = emulator(&dir.join("emu.mcap"));
     let d = Daemon::spawn(
+        CONFIG,
         &dir.join("d.mcap"),
         &["--pace", "asap", "--duration", "600"],
     );
@@ -235,6 +156,7 @@ fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
     let dir = scratch_dir("fault-wrong-length");
     let mut emu = emulator(&dir.join("emu.mcap"));
     let d = Daemon::spawn(
+        CONFIG,
         &dir.join("d.mcap"),
         &["--pace", "asap", "--duration", "600"],
     );
@@ -244,7 +166,7 @@ fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
         run_tool("cansend", &[&vcan_iface(), f]);
         d.wait_for(&format!("rejected feedback frame {}", f.to_uppercase()));
     }
-    run_tool("kill", &["-INT", &d.child.id().to_string()]);
+    run_tool("kill", &["-INT", &d.pid().to_string()]);
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(130), "{v}");
     assert_eq!(v["stop_cause"], "sigint");
@@ -260,7 +182,11 @@ fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
 fn a_cangen_flood_crashes_neither_process() {
     let dir = scratch_dir("fault-cangen");
     let mut emu = emulator(&dir.join("emu.mcap"));
-    let d = Daemon::spawn(&dir.join("d.mcap"), &["--pace", "asap", "--duration", "5"]);
+    let d = Daemon::spawn(
+        CONFIG,
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "5"],
+    );
     d.wait_for("drive enabled in CST");
     // 2000 random frames: random ids, lengths and data, as fast as cangen sends them.
     run_tool(
@@ -315,18 +241,12 @@ fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
             &dir,
             &format!("drop_burst_start = 300\ndrop_burst_len = {len}"),
         );
-        let mut emu = LineProcess::spawn(
-            bin_path("plant-emulator").to_str().expect("utf-8"),
-            &[
-                "--config",
-                &config,
-                "--iface",
-                &vcan_iface(),
-                "--mcap",
-                dir.join("emu.mcap").to_str().expect("utf-8"),
-            ],
+        let mut emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
+        let d = Daemon::spawn(
+            CONFIG,
+            &dir.join("d.mcap"),
+            &["--pace", "asap", "--duration", "1"],
         );
-        let d = Daemon::spawn(&dir.join("d.mcap"), &["--pace", "asap", "--duration", "1"]);
         let (status, v) = d.finish();
         assert_eq!(v["stop_cause"], cause, "burst of {len}: {v}");
         assert!(
@@ -363,6 +283,7 @@ fn a_second_node_sending_rpdos_is_detected_and_logged() {
     let dir = scratch_dir("fault-second-sender");
     let mut emu = emulator(&dir.join("emu.mcap"));
     let d = Daemon::spawn(
+        CONFIG,
         &dir.join("d.mcap"),
         &["--pace", "asap", "--duration", "600"],
     );
@@ -370,7 +291,7 @@ fn a_second_node_sending_rpdos_is_detected_and_logged() {
     // Another node writes RPDO1 of node 1 (controlword 0x000F, torque 0).
     run_tool("cansend", &[&vcan_iface(), "201#0F000000"]);
     run_tool("cansend", &[&vcan_iface(), "201#0F000000"]);
-    run_tool("kill", &["-INT", &d.child.id().to_string()]);
+    run_tool("kill", &["-INT", &d.pid().to_string()]);
     let (_, v) = d.finish();
     assert_eq!(v["stop_cause"], "sigint", "{v}");
     run_tool("kill", &["-TERM", &emu.pid().to_string()]);
@@ -381,6 +302,94 @@ fn a_second_node_sending_rpdos_is_detected_and_logged() {
             .iter()
             .any(|(t, _, j)| t == "/drive/event" && j.contains("RpdoOverwrite")),
         "two RPDOs in one cycle are detected and logged by the drive"
+    );
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+fn emulator(mcap: &std::path::Path) -> LineProcess {
+    hil_tests::emulator(CONFIG, mcap, &[])
+}
+
+/// Sets the suite's interface up again when dropped: a failing test still leaves a bus.
+struct LinkUpOnDrop;
+
+impl Drop for LinkUpOnDrop {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("ip")
+            .args(["link", "set", &vcan_iface(), "up"])
+            .status();
+    }
+}
+
+/// One expedited SDO upload of `index:00` from node 1 over `bus`: the value's bytes.
+fn sdo_upload(bus: &dyn can_protocol::bus::Bus, index: u16) -> Vec<u8> {
+    let [lo, hi] = index.to_le_bytes();
+    let request = can_protocol::CanFrame::standard(0x601, &[0x40, lo, hi, 0, 0, 0, 0, 0]);
+    bus.write_frame(&request).expect("write SDO request");
+    let end = Instant::now() + Duration::from_secs(5);
+    loop {
+        let r = bus
+            .read_frame_deadline(end)
+            .expect("read")
+            .expect("an SDO response from the drive");
+        let d = r.frame.data();
+        if r.frame.standard_id() == Some(0x581) && d[1..3] == [lo, hi] {
+            assert_eq!(d[0] & 0xF3, 0x43, "expedited upload response: {}", r.frame);
+            let len = 4 - usize::from((d[0] >> 2) & 3);
+            return d[4..4 + len].to_vec();
+        }
+    }
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn interface_down_mid_run_the_daemon_stops_and_the_drive_faults() {
+    use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
+    let dir = scratch_dir("fault-link-down");
+    let emu = emulator(&dir.join("emu.mcap"));
+    let d = Daemon::spawn(
+        CONFIG,
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    let up = LinkUpOnDrop;
+    run_tool("ip", &["link", "set", &vcan_iface(), "down"]);
+    // The daemon sees the bus fail, retries its safe stop for the stop timeout (1 s) on a
+    // bus that is down, and reports it unconfirmed.
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(1), "{v}");
+    assert_eq!(v["stop_cause"], "bus_error", "{v}");
+    assert_eq!(v["stop_confirmed"], false, "{v}");
+    assert!(!readable(&dir.join("d.mcap")).truncated);
+    // By now (over 1 s without SYNC or heartbeat) the drive has faulted on its own; its
+    // EMCY was lost with the bus. Back up, the drive is still there and tells its state.
+    drop(up);
+    let probe = SocketCanBus::open(&vcan_iface()).expect("open");
+    probe
+        .set_filters(&[CanFilter::standard(0x581)])
+        .expect("filter");
+    let statusword = u16::from_le_bytes(sdo_upload(&probe, 0x6041)[..2].try_into().expect("u16"));
+    assert_eq!(
+        statusword & 0x004F,
+        0x0008,
+        "Fault: statusword 0x{statusword:04X}"
+    );
+    let torque = i16::from_le_bytes(sdo_upload(&probe, 0x6077)[..2].try_into().expect("i16"));
+    assert_eq!(torque, 0, "torque actual in fault");
+    stop_emulator(emu);
+    let log = readable(&dir.join("emu.mcap"));
+    assert!(!log.truncated);
+    let fault = log
+        .messages
+        .iter()
+        .find(|(t, _, j)| t == "/drive/event" && j.contains("\"Fault\""))
+        .expect("the drive faulted");
+    let f: Value = serde_json::from_str(&fault.2).expect("JSON");
+    let code = f["Fault"]["code"].as_u64().expect("code");
+    assert!(
+        code == 0x8700 || code == 0x8130,
+        "SYNC or heartbeat loss: {f}"
     );
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
