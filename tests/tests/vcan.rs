@@ -9,6 +9,8 @@ use can_protocol::CanFrame;
 use can_protocol::bus::Bus;
 use hil_tests::{LineProcess, vcan_iface};
 
+#[path = "vcan/bad_input.rs"]
+mod bad_input;
 #[path = "vcan/emulator.rs"]
 mod emulator;
 #[path = "vcan/faults.rs"]
