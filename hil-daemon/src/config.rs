@@ -117,6 +117,11 @@ pub struct LoggingConfig {
     pub mcap: Option<PathBuf>,
     /// Records buffered between the cycle thread and the writer.
     pub channel_capacity: usize,
+    /// Per-cycle records (frames, `/control/cycle`, `/loop/timing`, the embedded
+    /// emulator's truth, drive state changes). Off, the MCAP keeps only metadata, EMCYs
+    /// and log lines, and the embedded emulator writes none: for soak runs, and to
+    /// measure what logging costs.
+    pub cycle_records: bool,
 }
 
 impl Default for LoggingConfig {
@@ -124,6 +129,7 @@ impl Default for LoggingConfig {
         Self {
             mcap: None,
             channel_capacity: 1 << 16,
+            cycle_records: true,
         }
     }
 }

@@ -197,6 +197,10 @@ pub struct CycleSummary {
     pub final_state: Option<State>,
     /// Timing [us].
     pub timing_us: TimingSummary,
+    /// Wall time of the cycle loop, from the first cycle to the stop cause [s].
+    pub loop_wall_s: f64,
+    /// CPU time of the cycle thread, bring-up excluded, safe stop included [s].
+    pub cycle_cpu_s: f64,
 }
 
 struct Samples(Vec<f64>);
@@ -591,6 +595,7 @@ pub fn run(
     };
     let mut last_out: Option<ControlOutput> = None;
     let start = Instant::now();
+    let cpu_start = plant_emulator::runner::thread_cpu_s();
     let mut deadline = start;
     let cause = 'run: loop {
         if let Some(c) = shared.requested() {
@@ -759,6 +764,7 @@ pub fn run(
             }
         }
     };
+    let loop_wall_s = start.elapsed().as_secs_f64();
     tracing::info!("stopping: {cause:?}");
     let (confirmed, _) = lp.safe_stop(&sleeper);
     if lp.bus_errors.get() > 1 {
@@ -787,5 +793,7 @@ pub fn run(
             sync_to_feedback: s2f.stats(),
             compute: compute.stats(),
         },
+        loop_wall_s,
+        cycle_cpu_s: plant_emulator::runner::thread_cpu_s() - cpu_start,
     }
 }

@@ -109,8 +109,33 @@ pub struct RunReport {
     pub mcap_dropped: u64,
     /// The embedded emulator's MCAP (plant truth), when the emulator ran in-process.
     pub emulator_mcap: Option<PathBuf>,
+    /// Wall time of the cycle loop, bring-up and safe stop excluded [s].
+    pub loop_wall_s: f64,
+    /// CPU time used [s].
+    pub cpu_s: CpuTimes,
     /// The process exit code.
     pub exit_code: u8,
+}
+
+/// CPU time (user + system) of a run [s].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct CpuTimes {
+    /// The cycle thread, from its first cycle to the end of the safe stop.
+    pub cycle_thread: f64,
+    /// The embedded emulator's thread (none on a real bus).
+    pub emulator_thread: Option<f64>,
+    /// The whole process, start to end (bring-up, supervision and MCAP writers included).
+    pub process: f64,
+}
+
+/// User + system CPU time of this process so far [s].
+fn process_cpu_s() -> f64 {
+    // SAFETY: an all-zero rusage is a valid value to overwrite.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: `ru` is a valid out-pointer.
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(ru.ru_utime) + tv(ru.ru_stime)
 }
 
 fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), design::DesignError> {
@@ -242,20 +267,25 @@ pub fn run_with(
                 period_us: cfg.cycle.period_us,
             };
             // The embedded emulator logs its truth beside the daemon's MCAP.
-            let path = emulator_mcap_path(&mcap_path);
-            let log = McapLog::<EmulatorRecord>::create(
-                &path,
-                plant_emulator::runner::channels(),
-                1 << 16,
-            )?;
-            let sender = log.sender();
-            emulator_log = Some(log);
-            embedded = Some(InProcEmulator::spawn(&bus, &file, Some(sender)).map_err(
-                |source| RunError::Os {
+            let sender = if cfg.logging.cycle_records {
+                let path = emulator_mcap_path(&mcap_path);
+                let log = McapLog::<EmulatorRecord>::create(
+                    &path,
+                    plant_emulator::runner::channels(),
+                    1 << 16,
+                )?;
+                let sender = log.sender();
+                emulator_log = Some(log);
+                Some(sender)
+            } else {
+                None
+            };
+            embedded = Some(
+                InProcEmulator::spawn(&bus, &file, sender).map_err(|source| RunError::Os {
                     what: "starting the embedded emulator",
                     source,
-                },
-            )?);
+                })?,
+            );
             (Box::new(a), Box::new(c))
         }
     };
@@ -302,9 +332,9 @@ pub fn run_with(
         o.json,
     );
     log::set_sink(None);
-    if let Some(e) = embedded {
-        let _ = e.stop();
-    }
+    let emulator_cpu = embedded
+        .and_then(|e| e.stop_timed().ok())
+        .map(|(_, cpu)| cpu);
     let emulator_mcap = match emulator_log {
         Some(log) => {
             let path = log.path().to_owned();
@@ -336,6 +366,12 @@ pub fn run_with(
                 mcap_messages: summary_log.messages,
                 mcap_dropped: summary_log.dropped,
                 emulator_mcap,
+                loop_wall_s: summary.loop_wall_s,
+                cpu_s: CpuTimes {
+                    cycle_thread: summary.cycle_cpu_s,
+                    emulator_thread: emulator_cpu,
+                    process: process_cpu_s(),
+                },
                 exit_code: exit_code.max(u8::from(summary.stop_cause == StopCause::BusError)),
             })
         }
@@ -435,10 +471,12 @@ fn supervise(
         let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
         let thread_shared = Arc::clone(&shared);
         let sender = mcap.sender();
+        let records = cfg.logging.cycle_records;
         let cycle_thread = std::thread::Builder::new()
             .name("hil-cycle".into())
             .spawn(move || {
-                let s = cycle::run(cycle_side.as_ref(), &setup, controller, &thread_shared, Some(&sender), clock);
+                let log = records.then_some(&sender);
+                let s = cycle::run(cycle_side.as_ref(), &setup, controller, &thread_shared, log, clock);
                 let _ = done_tx.send(());
                 s
             })

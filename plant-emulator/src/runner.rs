@@ -224,7 +224,18 @@ pub fn serve(
 /// The emulator on an in-process bus, in its own thread (the daemon's embedded default).
 pub struct InProcEmulator {
     stop: Arc<AtomicBool>,
-    handle: Option<JoinHandle<Result<DriveStats, BusError>>>,
+    handle: Option<JoinHandle<Result<(DriveStats, f64), BusError>>>,
+}
+
+/// CPU time of the calling thread [s].
+pub fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid out-pointer; CLOCK_THREAD_CPUTIME_ID always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
 impl InProcEmulator {
@@ -248,7 +259,7 @@ impl InProcEmulator {
             .spawn(move || {
                 let clock = LogClock::new();
                 serve(&endpoint, &mut drive, log.as_ref(), &clock, &flag)?;
-                Ok(drive.stats())
+                Ok((drive.stats(), thread_cpu_s()))
             })?;
         Ok(Self {
             stop,
@@ -257,7 +268,12 @@ impl InProcEmulator {
     }
 
     /// Stops the drive thread and returns its counters.
-    pub fn stop(mut self) -> Result<DriveStats, BusError> {
+    pub fn stop(self) -> Result<DriveStats, BusError> {
+        self.stop_timed().map(|(stats, _)| stats)
+    }
+
+    /// Stops the drive thread; its counters and the CPU time it used [s].
+    pub fn stop_timed(mut self) -> Result<(DriveStats, f64), BusError> {
         self.stop.store(true, Ordering::Relaxed);
         match self.handle.take().map(JoinHandle::join) {
             Some(Ok(r)) => r,

@@ -48,6 +48,12 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
             assert!(v["timing_us"][t][s].is_number(), "{t}.{s}");
         }
     }
+    // What the benchmarks read: loop wall time and CPU time per thread.
+    assert!(v["loop_wall_s"].as_f64().unwrap() > 0.0, "{v}");
+    for cpu in ["cycle_thread", "emulator_thread", "process"] {
+        assert!(v["cpu_s"][cpu].as_f64().unwrap() > 0.0, "cpu_s.{cpu}: {v}");
+    }
+    assert!(v["cpu_s"]["process"].as_f64() > v["cpu_s"]["cycle_thread"].as_f64());
     let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
     assert!(!back.truncated);
     for topic in [
@@ -249,5 +255,43 @@ fn bad_command_lines_and_configs_are_clear_errors_and_leave_nothing() {
         !mcap.exists(),
         "no MCAP left behind by a run that never started"
     );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn cycle_records_off_leaves_an_mcap_without_per_cycle_records() {
+    let dir = scratch_dir("cli-no-records");
+    let cfg = dir.join("quiet.toml");
+    let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
+    std::fs::write(&cfg, text + "\n[logging]\ncycle_records = false\n").unwrap();
+    let mcap = dir.join("quiet.mcap");
+    let out = Command::new(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--pace",
+            "asap",
+            "--duration",
+            "0.5",
+            "--json",
+            "--config",
+        ])
+        .arg(&cfg)
+        .arg("--mcap")
+        .arg(&mcap)
+        .output()
+        .unwrap();
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["stop_cause"], "duration", "{v}");
+    assert_eq!(v["cycles"], 500);
+    assert!(v["emulator_mcap"].is_null(), "{v}");
+    assert!(!dir.join("quiet-emulator.mcap").exists());
+    let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
+    assert!(!back.truncated);
+    let topics: std::collections::BTreeSet<&str> =
+        back.messages.iter().map(|(t, _, _)| t.as_str()).collect();
+    for per_cycle in ["/control/cycle", "/loop/timing", "/daemon/can/tx"] {
+        assert!(!topics.contains(per_cycle), "{per_cycle} in {topics:?}");
+    }
+    assert!(topics.contains("/log"), "{topics:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
