@@ -1,0 +1,305 @@
+//! The loop against the machine's and the bus's limits: whole `hil-daemon run`s with the
+//! embedded emulator, measured and printed as a table (BENCHMARKS.md). Nothing here
+//! asserts on a time.
+//!
+//!   cargo bench -p hil-daemon --bench system
+//!
+//! Environment: `HIL_BENCH_SECONDS` (length of each realtime run, default 60),
+//! `HIL_BENCH_REPEATS` (latency repeats, default 2), `HIL_BENCH_ONLY` (comma-separated
+//! subset of latency,rate,sweep,speed,cost).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use can_protocol::bus::wire::{Stuffing, frame_bits};
+use can_protocol::text::parse_frame;
+use plant_emulator::mcap_log::read_messages;
+use serde_json::Value;
+
+const DAEMON: &str = env!("CARGO_BIN_EXE_hil-daemon");
+const CONFIGS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs");
+
+fn env_u64(name: &str, default: u64) -> u64 {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// A scratch directory for the runs' configs and MCAPs.
+fn scratch() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("hil-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+/// `configs/NAME.toml` with `extra` TOML appended, written to `dir`.
+fn config(dir: &Path, name: &str, tag: &str, extra: &str) -> PathBuf {
+    let text = std::fs::read_to_string(format!("{CONFIGS}/{name}.toml")).expect("config");
+    let path = dir.join(format!("{name}-{tag}.toml"));
+    std::fs::write(&path, format!("{text}\n{extra}\n")).expect("write config");
+    path
+}
+
+/// One `hil-daemon run --json`: its summary.
+fn run(config: &Path, mcap: &Path, pace: &str, duration_s: f64) -> Value {
+    let out = Command::new(DAEMON)
+        .args(["run", "--json", "--pace", pace, "--duration"])
+        .arg(duration_s.to_string())
+        .arg("--config")
+        .arg(config)
+        .arg("--mcap")
+        .arg(mcap)
+        .output()
+        .expect("start hil-daemon");
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "no JSON from hil-daemon ({e}): {}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    });
+    if v["stop_cause"] != "duration" {
+        eprintln!("note: run ended early: {}", v["stop_cause"]);
+    }
+    v
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+/// p50, p99, max of a latency histogram of 1 us buckets.
+fn percentiles(hist: &[u64], max: f64) -> (f64, f64, f64) {
+    let total: u64 = hist.iter().sum();
+    let at = |q: f64| {
+        let want = (q * total as f64).ceil() as u64;
+        let mut acc = 0;
+        for (us, n) in hist.iter().enumerate() {
+            acc += n;
+            if acc >= want {
+                return us as f64;
+            }
+        }
+        max
+    };
+    (at(0.50), at(0.99), max)
+}
+
+/// `cyclictest` at the daemon's period, priority and policy (SCHED_OTHER, no priority,
+/// no mlockall, no /dev/cpu_dma_latency: `--laptop`), one thread, absolute sleeps.
+fn cyclictest(period_us: u64, seconds: u64) -> Option<(f64, f64, f64)> {
+    let out = Command::new("cyclictest")
+        .args(["-q", "--laptop", "-t1", "-n", "-h", "20000"])
+        .arg(format!("-i{period_us}"))
+        .arg(format!("-D{seconds}"))
+        .output()
+        .map_err(|e| eprintln!("note: cyclictest not run ({e}); install rt-tests"))
+        .ok()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut hist = vec![0u64; 20_001];
+    let mut max = f64::NAN;
+    for line in text.lines() {
+        if let Some(rest) = line.strip_prefix("# Max Latencies:") {
+            max = rest.trim().parse().unwrap_or(f64::NAN);
+        } else if !line.starts_with('#') {
+            let mut it = line.split_whitespace();
+            if let (Some(a), Some(b)) = (it.next(), it.next())
+                && let (Ok(us), Ok(n)) = (a.parse::<usize>(), b.parse::<u64>())
+                && us < hist.len()
+            {
+                hist[us] = n;
+            }
+        }
+    }
+    Some(percentiles(&hist, max))
+}
+
+fn latency(dir: &Path, seconds: u64, repeats: u64) {
+    println!("\n## 1. Wake-up latency, realtime 1 kHz, {seconds} s each, in-process, sync clock");
+    println!("| run | daemon p50 | p99 | max | cyclictest p50 | p99 | max | p99 ratio |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let cfg = config(dir, "paper-exp2", "latency", "");
+    for k in 1..=repeats {
+        let v = run(&cfg, &dir.join("latency.mcap"), "realtime", seconds as f64);
+        let w = &v["timing_us"]["wake_latency"];
+        let (d50, d99, dmax) = (f(&w["p50"]), f(&w["p99"]), f(&w["max"]));
+        let (c50, c99, cmax) = cyclictest(1000, seconds).unwrap_or((f64::NAN, f64::NAN, f64::NAN));
+        println!(
+            "| {k} | {d50:.0} us | {d99:.0} us | {dmax:.0} us | {c50:.0} us | {c99:.0} us | \
+             {cmax:.0} us | {:.2} |",
+            d99 / c99
+        );
+        println!(
+            "|   | missed {} overruns {} |",
+            v["missed_feedback"], v["overruns"]
+        );
+    }
+}
+
+/// Bus time the model charges for every frame of a run (the embedded emulator sees them
+/// all), between the first and the last SYNC [s]; and the count of SYNCs.
+fn bus_time(emulator_mcap: &Path, bitrate: f64) -> (f64, u64) {
+    let back = read_messages(&std::fs::read(emulator_mcap).expect("emulator MCAP")).expect("MCAP");
+    let mut bits = 0u64;
+    let mut syncs = 0u64;
+    for (topic, _, json) in &back.messages {
+        if topic != "/emulator/can/rx" && topic != "/emulator/can/tx" {
+            continue;
+        }
+        let v: Value = serde_json::from_str(json).expect("frame JSON");
+        let Some(frame) = v["text"].as_str().and_then(|t| parse_frame(t).ok()) else {
+            continue;
+        };
+        if frame.standard_id() == Some(0x080) {
+            syncs += 1;
+        }
+        bits += u64::from(frame_bits(&frame, Stuffing::Exact));
+    }
+    (bits as f64 / bitrate, syncs)
+}
+
+fn rate(dir: &Path) {
+    println!("\n## 2. Rate against the bus limit, asap, in-process wire model at 1 Mbit/s");
+    // The default PDO profile per cycle: SYNC (0 bytes), RPDO1 (4), TPDO1 (8), TPDO2 (4).
+    let frames = [0usize, 4, 8, 4].map(|n| can_protocol::CanFrame::standard(0x181, &vec![0u8; n]));
+    let per_cycle = |s: Stuffing| -> u32 { frames.iter().map(|fr| frame_bits(fr, s)).sum() };
+    let (lo, hi) = (per_cycle(Stuffing::None), per_cycle(Stuffing::WorstCase));
+    let cfg = config(
+        dir,
+        "paper-exp2",
+        "rate",
+        "[bus]\nwire_model = true\nbitrate = 1000000\n",
+    );
+    let mcap = dir.join("rate.mcap");
+    let v = run(&cfg, &mcap, "asap", 10.0);
+    let cycles = f(&v["cycles"]);
+    let wall = f(&v["loop_wall_s"]);
+    let achieved = cycles / wall;
+    let emu = dir.join("rate-emulator.mcap");
+    let (busy_s, syncs) = bus_time(&emu, 1e6);
+    let model_limit = syncs as f64 / busy_s;
+    println!("| figure | value |");
+    println!("|---|---|");
+    println!("| bits per cycle, unstuffed / worst-case stuffed | {lo} / {hi} |");
+    println!(
+        "| theoretical max, unstuffed / worst case | {:.0} / {:.0} cycles/s |",
+        1e6 / f64::from(lo),
+        1e6 / f64::from(hi)
+    );
+    println!(
+        "| the model's limit for this run's frames (exact stuffing, heartbeats and SDO included) | {model_limit:.0} cycles/s |"
+    );
+    println!("| achieved | {achieved:.0} cycles/s ({cycles} cycles in {wall:.3} s) |");
+    println!(
+        "| achieved / model limit | {:.1} % |",
+        100.0 * achieved / model_limit
+    );
+}
+
+fn sweep(dir: &Path, seconds: u64) {
+    println!(
+        "\n## 2b. Highest realtime rate with zero missed feedback and zero overruns, {seconds} s each"
+    );
+    println!("| period | missed | overruns | wake p99 | verdict |");
+    println!("|---|---|---|---|---|");
+    for period_us in [1000u32, 500, 250, 125] {
+        let cfg = config(dir, "paper-exp2", &format!("sweep{period_us}"), "");
+        let text = std::fs::read_to_string(&cfg)
+            .expect("config")
+            .replace("period_us = 1000", &format!("period_us = {period_us}"));
+        std::fs::write(&cfg, text).expect("write config");
+        let v = run(&cfg, &dir.join("sweep.mcap"), "realtime", seconds as f64);
+        let clean =
+            v["missed_feedback"] == 0 && v["overruns"] == 0 && v["stop_cause"] == "duration";
+        println!(
+            "| {period_us} us | {} | {} | {:.0} us | {} |",
+            v["missed_feedback"],
+            v["overruns"],
+            f(&v["timing_us"]["wake_latency"]["p99"]),
+            if clean { "held" } else { "not held" }
+        );
+        if !clean {
+            break;
+        }
+    }
+}
+
+fn speed(dir: &Path) {
+    println!("\n## 3. Emulation speed, asap, sync clock, in-process, 10 s simulated");
+    println!("| experiment | logging | loop wall | simulated / wall |");
+    println!("|---|---|---|---|");
+    for name in ["paper-exp1", "paper-exp2"] {
+        for records in [true, false] {
+            let cfg = config(
+                dir,
+                name,
+                &format!("speed-{records}"),
+                &format!("[logging]\ncycle_records = {records}\n"),
+            );
+            let v = run(&cfg, &dir.join("speed.mcap"), "asap", 10.0);
+            let sim = f(&v["cycles"]) * 1e-3;
+            let wall = f(&v["loop_wall_s"]);
+            println!(
+                "| {name} | {} | {wall:.3} s | {:.0}x |",
+                if records { "on" } else { "off" },
+                sim / wall
+            );
+        }
+    }
+}
+
+fn cost(dir: &Path, seconds: u64) {
+    println!("\n## 4. Cost of running, realtime 1 kHz, {seconds} s, in-process");
+    println!(
+        "| logging | cycle thread | emulator thread | whole process | MCAP bytes/cycle (daemon + emulator) |"
+    );
+    println!("|---|---|---|---|---|");
+    for records in [true, false] {
+        let cfg = config(
+            dir,
+            "paper-exp2",
+            &format!("cost-{records}"),
+            &format!("[logging]\ncycle_records = {records}\n"),
+        );
+        let mcap = dir.join(format!("cost-{records}.mcap"));
+        let v = run(&cfg, &mcap, "realtime", seconds as f64);
+        let sim = f(&v["cycles"]) * 1e-3 + f(&v["overruns"]) * 1e-3;
+        let pct = |cpu: f64| 100.0 * cpu / sim;
+        let size = |p: &Path| std::fs::metadata(p).map_or(0, |m| m.len());
+        let bytes = size(&mcap) + size(&dir.join(format!("cost-{records}-emulator.mcap")));
+        println!(
+            "| {} | {:.2} % of a core | {:.2} % | {:.2} % | {:.0} |",
+            if records { "on" } else { "off" },
+            pct(f(&v["cpu_s"]["cycle_thread"])),
+            pct(f(&v["cpu_s"]["emulator_thread"])),
+            pct(f(&v["cpu_s"]["process"])),
+            bytes as f64 / f(&v["cycles"])
+        );
+    }
+}
+
+fn main() {
+    // `cargo bench` passes `--bench`; filters are not used here.
+    let seconds = env_u64("HIL_BENCH_SECONDS", 60);
+    let repeats = env_u64("HIL_BENCH_REPEATS", 2);
+    let only = std::env::var("HIL_BENCH_ONLY").unwrap_or_default();
+    let want = |s: &str| only.is_empty() || only.split(',').any(|o| o == s);
+    let dir = scratch();
+    println!("# hil-can system benchmarks ({seconds} s realtime runs)");
+    if want("latency") {
+        latency(&dir, seconds, repeats);
+    }
+    if want("rate") {
+        rate(&dir);
+    }
+    if want("sweep") {
+        sweep(&dir, seconds);
+    }
+    if want("speed") {
+        speed(&dir);
+    }
+    if want("cost") {
+        cost(&dir, seconds);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
