@@ -86,10 +86,18 @@ fn percentiles(hist: &[u64], max: f64) -> (f64, f64, f64) {
 }
 
 /// `cyclictest` at the daemon's period, priority and policy (SCHED_OTHER, no priority,
-/// no mlockall, no /dev/cpu_dma_latency: `--laptop`), one thread, absolute sleeps.
+/// no mlockall, no /dev/cpu_dma_latency: `--default-system`), one thread, absolute
+/// clock_nanosleep. It keeps the default 50 us timer slack; the daemon sets 1 ns.
 fn cyclictest(period_us: u64, seconds: u64) -> Option<(f64, f64, f64)> {
     let out = Command::new("cyclictest")
-        .args(["-q", "--laptop", "-t1", "-n", "-h", "20000"])
+        .args([
+            "-q",
+            "--default-system",
+            "--policy=other",
+            "-t1",
+            "-h",
+            "20000",
+        ])
         .arg(format!("-i{period_us}"))
         .arg(format!("-D{seconds}"))
         .output()
@@ -263,7 +271,8 @@ fn cost(dir: &Path, seconds: u64) {
         );
         let mcap = dir.join(format!("cost-{records}.mcap"));
         let v = run(&cfg, &mcap, "realtime", seconds as f64);
-        let sim = f(&v["cycles"]) * 1e-3 + f(&v["overruns"]) * 1e-3;
+        // Realtime: simulated time is wall time.
+        let sim = f(&v["loop_wall_s"]);
         let pct = |cpu: f64| 100.0 * cpu / sim;
         let size = |p: &Path| std::fs::metadata(p).map_or(0, |m| m.len());
         let bytes = size(&mcap) + size(&dir.join(format!("cost-{records}-emulator.mcap")));

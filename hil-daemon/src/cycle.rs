@@ -289,6 +289,12 @@ impl Sleeper {
 }
 
 fn realtime_setup(priority: Option<i32>, lock_memory: bool) {
+    // Timer slack 1 ns for this thread: a SCHED_OTHER thread's absolute sleeps otherwise
+    // end up to 50 us late by design (SCHED_FIFO threads get no slack anyway).
+    // SAFETY: PR_SET_TIMERSLACK takes an unsigned long and touches only this thread.
+    if unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) } != 0 {
+        tracing::warn!("cannot lower the timer slack: wake-ups may be up to 50 us late");
+    }
     if let Some(p) = priority {
         let param = libc::sched_param { sched_priority: p };
         // SAFETY: a valid sched_param for the calling thread (pid 0).

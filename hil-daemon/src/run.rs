@@ -163,6 +163,9 @@ fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), design::
     ))
 }
 
+/// How long each side of the embedded bus spins for the other's frame in `asap` pace.
+const ASAP_IDLE_SPIN: Duration = Duration::from_micros(50);
+
 /// `run.mcap` -> `run-emulator.mcap`.
 pub fn emulator_mcap_path(mcap: &Path) -> PathBuf {
     let stem = mcap
@@ -258,6 +261,11 @@ pub fn run_with(
             } else {
                 InProcBus::new("in-process")
             };
+            // Flat out, both sides spin briefly for the other's frames instead of paying a
+            // wake-up per frame (BENCHMARKS.md); paced runs block and stay cheap.
+            if cfg.cycle.pace == crate::config::Pace::Asap {
+                bus.set_idle_spin(ASAP_IDLE_SPIN);
+            }
             let a = bus.endpoint();
             let c = bus.endpoint();
             let file = EmulatorFile {

@@ -14,12 +14,16 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{self, SyncSender, TryRecvError, TrySendError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// The longest a message waits in an unfinished chunk.
 pub const FLUSH_INTERVAL: Duration = Duration::from_secs(1);
+
+/// How often the writer thread takes what the producers queued. The channel must hold
+/// this long's worth of records (at 1 kHz about 60 per log; the default capacity is 65536).
+pub const BATCH_INTERVAL: Duration = Duration::from_millis(10);
 
 /// One topic: its name and the JSON Schema of its messages.
 #[derive(Clone, Debug)]
@@ -225,32 +229,45 @@ impl<R: LogRecord> McapLog<R> {
                 let mut buf = Vec::with_capacity(1024);
                 let mut seq: u32 = 0;
                 let mut last_flush = Instant::now();
-                loop {
-                    let wait = FLUSH_INTERVAL.saturating_sub(last_flush.elapsed());
-                    match rx.recv_timeout(wait) {
-                        Ok(Msg::Record(r)) => {
-                            buf.clear();
-                            if r.write_json(&mut buf).is_ok()
-                                && let Some(&channel_id) = ids.get(r.channel())
-                            {
-                                let t = r.log_time_ns();
-                                let header = mcap::records::MessageHeader {
-                                    channel_id,
-                                    sequence: seq,
-                                    log_time: t,
-                                    publish_time: t,
-                                };
-                                writer.write_to_known_channel(&header, &buf).map_err(err)?;
-                                seq = seq.wrapping_add(1);
+                // Batches: the writer wakes every BATCH_INTERVAL and writes what arrived.
+                // It is never parked on the channel, so a producer's send is a plain store,
+                // not a wake-up (at 1 kHz that was ~6000 context switches a second per
+                // log, competing with the loop for the cores).
+                let mut open = true;
+                while open {
+                    std::thread::sleep(BATCH_INTERVAL);
+                    loop {
+                        let msg = match rx.try_recv() {
+                            Ok(m) => m,
+                            Err(TryRecvError::Empty) => break,
+                            Err(TryRecvError::Disconnected) => {
+                                open = false;
+                                break;
+                            }
+                        };
+                        match msg {
+                            Msg::Record(r) => {
+                                buf.clear();
+                                if r.write_json(&mut buf).is_ok()
+                                    && let Some(&channel_id) = ids.get(r.channel())
+                                {
+                                    let t = r.log_time_ns();
+                                    let header = mcap::records::MessageHeader {
+                                        channel_id,
+                                        sequence: seq,
+                                        log_time: t,
+                                        publish_time: t,
+                                    };
+                                    writer.write_to_known_channel(&header, &buf).map_err(err)?;
+                                    seq = seq.wrapping_add(1);
+                                }
+                            }
+                            Msg::Metadata(name, metadata) => {
+                                writer
+                                    .write_metadata(&mcap::records::Metadata { name, metadata })
+                                    .map_err(err)?;
                             }
                         }
-                        Ok(Msg::Metadata(name, metadata)) => {
-                            writer
-                                .write_metadata(&mcap::records::Metadata { name, metadata })
-                                .map_err(err)?;
-                        }
-                        Err(RecvTimeoutError::Timeout) => {}
-                        Err(RecvTimeoutError::Disconnected) => break,
                     }
                     if last_flush.elapsed() >= FLUSH_INTERVAL {
                         writer.flush().map_err(err)?;

@@ -7,12 +7,16 @@
 //! this bus can never run faster than the same traffic on a real bus of that bitrate.
 
 use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, Weak};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use super::wire::WireModel;
 use super::{Bus, BusError, CanFilter, Received, accepts};
 use crate::frame::CanFrame;
+
+/// Waits for a frame still on the wire up to this long are spun, not slept.
+const SPIN_FOR_WIRE: Duration = Duration::from_micros(300);
 
 /// Frames an endpoint buffers before it drops new ones (a socket's receive buffer).
 pub const DEFAULT_RX_CAPACITY: usize = 4096;
@@ -43,6 +47,8 @@ struct Shared {
     name: String,
     wire: Option<WireModel>,
     medium: Mutex<Medium>,
+    /// How long a reader of an empty queue spins before it blocks [ns]; 0: never.
+    idle_spin_ns: AtomicU64,
 }
 
 /// Poisoning only means another thread panicked mid-operation; the queues stay consistent
@@ -78,8 +84,18 @@ impl InProcBus {
                     next_id: 0,
                     bus_free_at: None,
                 }),
+                idle_spin_ns: AtomicU64::new(0),
             }),
         }
+    }
+
+    /// Readers of an empty queue spin this long before they block. A blocked reader
+    /// costs a futex wake-up per frame (tens of microseconds on a shared machine); for a
+    /// loop that runs flat out (`asap`) spinning briefly keeps the peer's answer in
+    /// microseconds. Costs CPU while idle: leave it at zero for paced loops.
+    pub fn set_idle_spin(&self, spin: Duration) {
+        let ns = u64::try_from(spin.as_nanos()).unwrap_or(u64::MAX);
+        self.shared.idle_spin_ns.store(ns, Ordering::Relaxed);
     }
 
     /// The wire model, if any.
@@ -168,6 +184,9 @@ impl Bus for InProcEndpoint {
                         q.dropped += 1;
                     } else {
                         q.frames.push_back(rx);
+                        // Wake the reader after unlocking its queue, so it does not wake
+                        // into a held lock and spin on it.
+                        drop(q);
                         ep.ready.notify_all();
                     }
                 }
@@ -179,6 +198,7 @@ impl Bus for InProcEndpoint {
 
     fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
         let mut q = lock(&self.me.queue);
+        let mut spun = false;
         loop {
             let now = Instant::now();
             let wake = match q.frames.front() {
@@ -189,6 +209,33 @@ impl Bus for InProcEndpoint {
             };
             if now >= deadline && wake <= now {
                 return Ok(None);
+            }
+            // A frame's last bit is at most a frame time away (~135 us at 1 Mbit/s): a
+            // timed sleep would overshoot it by the timer slack (50 us) and the wake-up,
+            // so the reader spins for it instead, with the queue unlocked.
+            if q.frames.front().is_some() && wake - now <= SPIN_FOR_WIRE {
+                drop(q);
+                while Instant::now() < wake {
+                    std::hint::spin_loop();
+                }
+                q = lock(&self.me.queue);
+                continue;
+            }
+            let spin = self.bus.shared.idle_spin_ns.load(Ordering::Relaxed);
+            if q.frames.is_empty() && spin > 0 && !spun {
+                spun = true;
+                drop(q);
+                let until = (now + Duration::from_nanos(spin)).min(deadline);
+                while Instant::now() < until {
+                    std::hint::spin_loop();
+                    if let Ok(g) = self.me.queue.try_lock()
+                        && !g.frames.is_empty()
+                    {
+                        break;
+                    }
+                }
+                q = lock(&self.me.queue);
+                continue;
             }
             let (guard, _) = self
                 .me
@@ -222,6 +269,30 @@ mod tests {
 
     fn soon() -> Instant {
         Instant::now() + Duration::from_millis(200)
+    }
+
+    #[test]
+    fn idle_spin_still_delivers_and_still_times_out() {
+        let bus = InProcBus::new("spin");
+        bus.set_idle_spin(Duration::from_millis(5));
+        let (a, b) = (bus.endpoint(), bus.endpoint());
+        // Nothing comes: the deadline holds, spinning or not.
+        let t0 = Instant::now();
+        assert!(
+            b.read_frame_deadline(t0 + Duration::from_millis(20))
+                .unwrap()
+                .is_none()
+        );
+        assert!(t0.elapsed() >= Duration::from_millis(20));
+        // A frame sent while the reader spins is the one it returns.
+        let writer = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(1));
+            a.write_frame(&f(0x123, &[7])).unwrap();
+            a
+        });
+        let r = b.read_frame_deadline(soon()).unwrap().expect("the frame");
+        assert_eq!(r.frame, f(0x123, &[7]));
+        drop(writer.join().unwrap());
     }
 
     #[test]
