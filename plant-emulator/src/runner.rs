@@ -306,6 +306,16 @@ mod tests {
     use crate::emulator_config::EmulatorConfig;
     use crate::params::PlantParams;
 
+    /// The paper's drive with default settings, 1 ms period.
+    fn paper_drive() -> Drive {
+        Drive::new(
+            PlantParams::paper(),
+            DriveConfig::default(),
+            EmulatorConfig::default(),
+            1000,
+        )
+    }
+
     /// A bus that hands out a script of frames at once, as a socket does after the reader
     /// stalled, then asks the loop to stop.
     struct Script {
@@ -453,12 +463,7 @@ mod tests {
             stop: Arc::clone(&stop),
             sent: Mutex::new(Vec::new()),
         };
-        let mut drive = Drive::new(
-            PlantParams::paper(),
-            DriveConfig::default(),
-            EmulatorConfig::default(),
-            1000,
-        );
+        let mut drive = paper_drive();
         serve(&bus, &mut drive, None, &LogClock::new(), &stop).expect("rides the outage");
         let sent = bus.sent.lock().unwrap();
         let heartbeats_after = sent
@@ -480,12 +485,7 @@ mod tests {
             stop: Arc::clone(&stop),
             sent: Mutex::new(Vec::new()),
         };
-        let mut drive = Drive::new(
-            PlantParams::paper(),
-            DriveConfig::default(),
-            EmulatorConfig::default(),
-            1000,
-        );
+        let mut drive = paper_drive();
         serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
         let heartbeats = bus
             .sent
@@ -532,12 +532,7 @@ mod tests {
             frames: Mutex::new(script.into()),
             stop: Arc::clone(&stop),
         };
-        let mut drive = Drive::new(
-            PlantParams::paper(),
-            DriveConfig::default(),
-            EmulatorConfig::default(),
-            1000,
-        );
+        let mut drive = paper_drive();
         serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
         assert_eq!(drive.stats().syncs, 6);
         assert_eq!(

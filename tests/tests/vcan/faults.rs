@@ -14,6 +14,17 @@ fn readable(path: &std::path::Path) -> plant_emulator::mcap_log::ReadBack {
     read_messages(&std::fs::read(path).expect("MCAP exists")).expect("an MCAP, readable")
 }
 
+/// The drive's first fault in its MCAP: (error code, log time [ns]).
+fn first_fault(log: &plant_emulator::mcap_log::ReadBack) -> (u64, u64) {
+    let (_, at, json) = log
+        .messages
+        .iter()
+        .find(|(t, _, j)| t == "/drive/event" && j.contains("\"Fault\""))
+        .expect("the drive faulted");
+    let v: Value = serde_json::from_str(json).expect("JSON");
+    (v["Fault"]["code"].as_u64().expect("code"), *at)
+}
+
 fn disabled(state: &Value) -> bool {
     ["SwitchOnDisabled", "ReadyToSwitchOn", "Fault"]
         .iter()
@@ -90,16 +101,8 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
     assert!(emu.wait().is_some_and(|s| s.success()));
     let log = readable(&dir.join("emu.mcap"));
     assert!(!log.truncated);
-    let fault = log
-        .messages
-        .iter()
-        .find(|(t, _, j)| t == "/drive/event" && j.contains("\"Fault\""))
-        .expect("the drive faulted");
-    let code: Value = serde_json::from_str(&fault.2).expect("JSON");
-    assert_eq!(
-        code["Fault"]["code"].as_u64(),
-        Some(u64::from(emcy.error_code))
-    );
+    let (code, fault_at) = first_fault(&log);
+    assert_eq!(code, u64::from(emcy.error_code));
     // In fault the torque is zero: the drive's state machine went to Fault (13, 14).
     assert!(
         log.messages
@@ -116,7 +119,7 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
         .map(|m| m.1)
         .max()
         .expect("SYNCs");
-    let reaction_ms = fault.1.saturating_sub(last_sync) as f64 / 1e6;
+    let reaction_ms = fault_at.saturating_sub(last_sync) as f64 / 1e6;
     eprintln!("fault reaction {reaction_ms:.1} ms after the last SYNC");
     assert!(
         reaction_ms <= 1000.0,
@@ -380,16 +383,10 @@ fn interface_down_mid_run_the_daemon_stops_and_the_drive_faults() {
     stop_emulator(emu);
     let log = readable(&dir.join("emu.mcap"));
     assert!(!log.truncated);
-    let fault = log
-        .messages
-        .iter()
-        .find(|(t, _, j)| t == "/drive/event" && j.contains("\"Fault\""))
-        .expect("the drive faulted");
-    let f: Value = serde_json::from_str(&fault.2).expect("JSON");
-    let code = f["Fault"]["code"].as_u64().expect("code");
+    let (code, _) = first_fault(&log);
     assert!(
         code == 0x8700 || code == 0x8130,
-        "SYNC or heartbeat loss: {f}"
+        "SYNC or heartbeat loss: 0x{code:04X}"
     );
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
