@@ -33,6 +33,11 @@ fn scratch() -> PathBuf {
     d
 }
 
+/// Limits that record instead of stopping, for the realtime runs: a shared machine stalls
+/// for milliseconds now and then, and 5 missed feedbacks in a row would end the run early
+/// (the misses are reported either way).
+const RECORD: &str = "[limits]\nmax_missed_feedback = 4000000000\n";
+
 /// `configs/NAME.toml` with `extra` TOML appended, written to `dir`.
 fn config(dir: &Path, name: &str, tag: &str, extra: &str) -> PathBuf {
     let text = std::fs::read_to_string(format!("{CONFIGS}/{name}.toml")).expect("config");
@@ -126,7 +131,7 @@ fn latency(dir: &Path, seconds: u64, repeats: u64) {
     println!("\n## 1. Wake-up latency, realtime 1 kHz, {seconds} s each, in-process, sync clock");
     println!("| run | daemon p50 | p99 | max | cyclictest p50 | p99 | max | p99 ratio |");
     println!("|---|---|---|---|---|---|---|---|");
-    let cfg = config(dir, "paper-exp2", "latency", "");
+    let cfg = config(dir, "paper-exp2", "latency", RECORD);
     for k in 1..=repeats {
         let v = run(&cfg, &dir.join("latency.mcap"), "realtime", seconds as f64);
         let w = &v["timing_us"]["wake_latency"];
@@ -211,7 +216,7 @@ fn sweep(dir: &Path, seconds: u64) {
     println!("| period | missed | overruns | wake p99 | verdict |");
     println!("|---|---|---|---|---|");
     for period_us in [1000u32, 500, 250, 125] {
-        let cfg = config(dir, "paper-exp2", &format!("sweep{period_us}"), "");
+        let cfg = config(dir, "paper-exp2", &format!("sweep{period_us}"), RECORD);
         let text = std::fs::read_to_string(&cfg)
             .expect("config")
             .replace("period_us = 1000", &format!("period_us = {period_us}"));
@@ -267,7 +272,7 @@ fn cost(dir: &Path, seconds: u64) {
             dir,
             "paper-exp2",
             &format!("cost-{records}"),
-            &format!("[logging]\ncycle_records = {records}\n"),
+            &format!("{RECORD}[logging]\ncycle_records = {records}\n"),
         );
         let mcap = dir.join(format!("cost-{records}.mcap"));
         let v = run(&cfg, &mcap, "realtime", seconds as f64);
