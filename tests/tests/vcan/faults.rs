@@ -52,6 +52,8 @@ fn emulator_killed_mid_run_ends_in_the_safe_stop() {
         v["stop_confirmed"], false,
         "a dead drive cannot confirm: {v}"
     );
+    // The last state the drive reported, before it died: nothing later is invented.
+    assert_eq!(v["final_state"], "OperationEnabled", "{v}");
     assert!(
         !readable(&dir.join("d.mcap")).truncated,
         "the daemon finished its MCAP"
@@ -175,6 +177,7 @@ fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
     assert_eq!(v["stop_cause"], "sigint");
     assert_eq!(v["stop_confirmed"], true, "the run went on normally: {v}");
     assert_eq!(v["rejected_frames"], 3, "{v}");
+    assert!(disabled(&v["final_state"]), "{v}");
     run_tool("kill", &["-TERM", &emu.pid().to_string()]);
     assert!(emu.wait().is_some_and(|s| s.success()));
     std::fs::remove_dir_all(&dir).expect("clean up");
@@ -258,15 +261,14 @@ fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
         );
         if cause == "duration" {
             assert!(status.success(), "{v}");
-            assert_eq!(v["stop_confirmed"], true);
         } else {
             assert_eq!(status.code(), Some(1));
-            assert_eq!(
-                v["stop_confirmed"], true,
-                "the drive answers again for the safe stop: {v}"
-            );
-            assert!(disabled(&v["final_state"]), "{v}");
         }
+        assert_eq!(
+            v["stop_confirmed"], true,
+            "the drive answers (again) for the safe stop: {v}"
+        );
+        assert!(disabled(&v["final_state"]), "{v}");
         run_tool("kill", &["-TERM", &emu.pid().to_string()]);
         assert!(emu.wait().is_some_and(|s| s.success()));
         let log = readable(&dir.join("emu.mcap"));
@@ -297,6 +299,8 @@ fn a_second_node_sending_rpdos_is_detected_and_logged() {
     run_tool("kill", &["-INT", &d.pid().to_string()]);
     let (_, v) = d.finish();
     assert_eq!(v["stop_cause"], "sigint", "{v}");
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    assert!(disabled(&v["final_state"]), "{v}");
     run_tool("kill", &["-TERM", &emu.pid().to_string()]);
     assert!(emu.wait().is_some_and(|s| s.success()));
     let log = readable(&dir.join("emu.mcap"));
