@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use plant_emulator::Partition;
-use plant_emulator::mcap_log::read_messages;
+use plant_emulator::mcap_log::{ReadBack, read_messages};
 use serde::{Deserialize, Serialize};
 
 use crate::cycle::Stats;
@@ -157,12 +157,16 @@ pub struct Sample {
     pub torque_nm: f64,
 }
 
-/// Reads the cycle samples of a daemon MCAP.
-pub fn samples(path: &str, bytes: &[u8]) -> Result<(Vec<Sample>, bool), AnalyzeError> {
-    let back = read_messages(bytes).map_err(|e| AnalyzeError::NotMcap {
+/// Reads an MCAP (a truncated one up to where it ends); `path` names it in the error.
+pub fn read(path: &str, bytes: &[u8]) -> Result<ReadBack, AnalyzeError> {
+    read_messages(bytes).map_err(|e| AnalyzeError::NotMcap {
         path: path.to_owned(),
         reason: e.to_string(),
-    })?;
+    })
+}
+
+/// The cycle samples of a daemon MCAP read by [`read`] from `path`.
+pub fn samples(path: &str, back: &ReadBack) -> Result<Vec<Sample>, AnalyzeError> {
     let s: Vec<Sample> = back
         .messages
         .iter()
@@ -182,7 +186,7 @@ pub fn samples(path: &str, bytes: &[u8]) -> Result<(Vec<Sample>, bool), AnalyzeE
             path: path.to_owned(),
         });
     }
-    Ok((s, back.truncated))
+    Ok(s)
 }
 
 /// Swing and mean period of a series less its least-squares line, if it swings by more
@@ -297,11 +301,13 @@ pub fn limit_cycle(s: &[Sample], min_pp: f64, from: Option<f64>) -> Option<Limit
 
 /// Analyses a daemon MCAP, and the emulator's when given.
 pub fn analyze(
-    daemon: (&str, &[u8]),
-    emulator: Option<(&str, &[u8])>,
+    daemon: (&str, &ReadBack),
+    emulator: Option<&ReadBack>,
     o: Options,
 ) -> Result<Analysis, AnalyzeError> {
-    let (s, mut truncated) = samples(daemon.0, daemon.1)?;
+    let (path, back) = daemon;
+    let s = samples(path, back)?;
+    let truncated = back.truncated || emulator.is_some_and(|e| e.truncated);
     let first = s[0];
     let last = s[s.len() - 1];
     let target = last.reference_rad;
@@ -335,10 +341,6 @@ pub fn analyze(
         Some(i) if i + 1 < s.len() => Some(s[i + 1].t_s),
         Some(_) => None,
     };
-    let back = read_messages(daemon.1).map_err(|e| AnalyzeError::NotMcap {
-        path: daemon.0.to_owned(),
-        reason: e.to_string(),
-    })?;
     let timing: Vec<Timing> = back
         .messages
         .iter()
@@ -352,12 +354,7 @@ pub fn analyze(
     };
     let partitions = match emulator {
         None => None,
-        Some((path, bytes)) => {
-            let e = read_messages(bytes).map_err(|e| AnalyzeError::NotMcap {
-                path: path.to_owned(),
-                reason: e.to_string(),
-            })?;
-            truncated |= e.truncated;
+        Some(e) => {
             // Each SYNC sample's partition holds until the next sample, in the plant's
             // own time (a skipped or late SYNC does not stretch or shrink it); the last
             // sample holds as long as the one before it.
@@ -603,7 +600,12 @@ mod tests {
         // 0.807635 s, overshoot 16.3034 % (= exp(-pi zeta / sqrt(1 - zeta^2))).
         let s = second_order(0.5, 10.0, 5000, 1e-3);
         let (path, bytes) = mcap_of(&s, "step");
-        let a = analyze(("step", &bytes), None, Options::default()).unwrap();
+        let a = analyze(
+            ("step", &read("step", &bytes).unwrap()),
+            None,
+            Options::default(),
+        )
+        .unwrap();
         assert!(!a.truncated);
         assert_eq!(a.cycles, 5000);
         assert!((a.rise_time_s.unwrap() - 0.163758).abs() < 1.5e-3, "{a:?}");
@@ -616,7 +618,7 @@ mod tests {
         assert_eq!(a.limit_cycle, None);
         // Cut short, as a crash leaves it: analysed up to the cut, with the warning.
         let cut = &bytes[..bytes.len() * 2 / 3];
-        match analyze(("cut", cut), None, Options::default()) {
+        match read("cut", cut).and_then(|b| analyze(("cut", &b), None, Options::default())) {
             Ok(a) => {
                 assert!(a.truncated);
                 assert!(a.cycles < 5000);
@@ -679,8 +681,8 @@ mod tests {
             .collect();
         let emu = emulator_mcap_of(&rows, "skipped-emu");
         let a = analyze(
-            ("run.mcap", &bytes),
-            Some(("emu.mcap", &emu)),
+            ("run.mcap", &read("run.mcap", &bytes).unwrap()),
+            Some(&read("emu.mcap", &emu).unwrap()),
             Options::default(),
         )
         .unwrap();
@@ -693,12 +695,7 @@ mod tests {
 
     #[test]
     fn not_an_mcap_is_named() {
-        let e = analyze(
-            ("notes.txt", b"this is not an MCAP file at all"),
-            None,
-            Options::default(),
-        )
-        .unwrap_err();
+        let e = read("notes.txt", b"this is not an MCAP file at all").unwrap_err();
         assert!(
             e.to_string().starts_with("notes.txt: not an MCAP file"),
             "{e}"

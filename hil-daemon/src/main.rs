@@ -192,9 +192,15 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 .as_ref()
                 .map(|p| p.display().to_string())
                 .unwrap_or_default();
+            // Each file is read (decompressed, parsed) once, for the analysis and the plot.
+            let run_back = hil_daemon::analyze::read(&run_name, &run_bytes)?;
+            let emu_back = emu_bytes
+                .as_deref()
+                .map(|b| hil_daemon::analyze::read(&emu_name, b))
+                .transpose()?;
             let a = hil_daemon::analyze::analyze(
-                (&run_name, &run_bytes),
-                emu_bytes.as_deref().map(|b| (emu_name.as_str(), b)),
+                (&run_name, &run_back),
+                emu_back.as_ref(),
                 hil_daemon::analyze::Options {
                     band_fraction: band,
                 },
@@ -205,9 +211,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 );
             }
             if let Some(out) = plot {
-                let (samples, _) = hil_daemon::analyze::samples(&run_name, &run_bytes)?;
-                let truth = emu_bytes
-                    .as_deref()
+                let samples = hil_daemon::analyze::samples(&run_name, &run_back)?;
+                let truth = emu_back
+                    .as_ref()
                     .map(hil_daemon::plot::truth)
                     .unwrap_or_default();
                 let title = format!(

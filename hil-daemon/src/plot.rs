@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::sync::OnceLock;
 
-use plant_emulator::mcap_log::read_messages;
+use plant_emulator::mcap_log::ReadBack;
 use plotters::prelude::*;
 use serde::Deserialize;
 
@@ -51,10 +51,7 @@ struct SyncRow {
 }
 
 /// The emulator's truth at every SYNC: (t, q_M, q_L, gap d, in contact).
-pub fn truth(bytes: &[u8]) -> Vec<(f64, f64, f64, f64, bool)> {
-    let Ok(back) = read_messages(bytes) else {
-        return Vec::new();
-    };
+pub fn truth(back: &ReadBack) -> Vec<(f64, f64, f64, f64, bool)> {
     back.messages
         .iter()
         .filter(|(t, _, _)| t == "/plant/sync")

@@ -481,8 +481,9 @@ fn experiment_1_hunts_in_a_stick_slip_limit_cycle_as_the_paper_says() {
     let r = run_through(&cfg, &mcap, forward);
     assert_safe(&r, StopCause::Duration);
     let bytes = std::fs::read(&mcap).unwrap();
+    let back = hil_daemon::analyze::read("exp1", &bytes).unwrap();
     let a = hil_daemon::analyze::analyze(
-        ("exp1", &bytes),
+        ("exp1", &back),
         None,
         hil_daemon::analyze::Options::default(),
     )
