@@ -228,3 +228,23 @@ pub fn analyze(daemon: &Path, emulator: Option<&Path>) -> Value {
     );
     serde_json::from_slice(&out.stdout).expect("analyze JSON")
 }
+
+/// Runs this workspace's `program args`; asserts it fails, its stderr names `needle`, and
+/// it left no file at `output`.
+pub fn refused(program: &str, args: &[&str], needle: &str, output: &Path) {
+    let out = Command::new(bin_path(program))
+        .args(args)
+        .output()
+        .expect("run the binary");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{program} {args:?} succeeded: {err}");
+    assert!(
+        err.contains(needle),
+        "{program} {args:?}: the error does not name `{needle}`: {err}"
+    );
+    assert!(
+        !output.exists(),
+        "{program} {args:?} left {}",
+        output.display()
+    );
+}

@@ -5,7 +5,7 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
-use hil_tests::{bin_path, run_tool, scratch_dir};
+use hil_tests::{bin_path, refused, run_tool, scratch_dir};
 use plant_emulator::mcap_log::read_messages;
 use serde_json::Value;
 
@@ -100,14 +100,7 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
     // partition and the plot the load and the gap.
     let emu = dir.join("run-emulator.mcap");
     assert_eq!(v["emulator_mcap"], emu.to_str().unwrap());
-    let out = Command::new(bin_path("hil-daemon"))
-        .arg("analyze")
-        .arg(&mcap)
-        .arg(&emu)
-        .arg("--json")
-        .output()
-        .unwrap();
-    let a: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let a = hil_tests::analyze(&mcap, Some(&emu));
     let total: f64 = ["BM-low", "BM-high", "CM-low", "CM-high"]
         .iter()
         .map(|p| a["partitions"][p]["fraction"].as_f64().unwrap())
@@ -192,69 +185,30 @@ fn sigint_and_sigterm_end_in_the_safe_stop() {
 fn bad_command_lines_and_configs_are_clear_errors_and_leave_nothing() {
     let dir = scratch_dir("cli-bad");
     let mcap = dir.join("never.mcap");
-    let run = |args: &[&str]| {
-        let out = Command::new(bin_path("hil-daemon"))
-            .args(args)
-            .output()
-            .unwrap();
-        (
-            out.status.success(),
-            String::from_utf8_lossy(&out.stderr).into_owned(),
-        )
-    };
     let m = mcap.to_str().unwrap();
-    let (ok, err) = run(&[
-        "run",
-        "--config",
-        &config("paper-exp2.toml"),
-        "--node-id",
-        "200",
-        "--mcap",
-        m,
-    ]);
-    assert!(!ok && err.contains("200"), "{err}");
-    let (ok, err) = run(&[
-        "run",
-        "--config",
-        &config("paper-exp2.toml"),
-        "--pace",
-        "fast",
-        "--mcap",
-        m,
-    ]);
-    assert!(!ok && err.contains("fast"), "{err}");
-    let (ok, err) = run(&[
-        "run",
-        "--config",
-        &config("paper-exp2.toml"),
-        "--duration",
-        "-1",
-        "--mcap",
-        m,
-    ]);
-    assert!(!ok && err.contains("--duration"), "{err}");
-    let (ok, err) = run(&[
-        "run",
-        "--config",
-        &config("paper-exp2.toml"),
-        "--iface",
-        "nosuchcan9",
-        "--mcap",
-        m,
-    ]);
-    assert!(!ok && err.contains("nosuchcan9"), "{err}");
+    let exp2 = config("paper-exp2.toml");
     let bad = dir.join("bad.toml");
     std::fs::write(
         &bad,
         "[cycle]\nperiod_us = 0\n[controller]\ndesign = \"CM-low\"\n",
     )
     .unwrap();
-    let (ok, err) = run(&["run", "--config", bad.to_str().unwrap(), "--mcap", m]);
-    assert!(!ok && err.contains("cycle.period_us = 0"), "{err}");
-    assert!(
-        !mcap.exists(),
-        "no MCAP left behind by a run that never started"
-    );
+    let bad = bad.to_str().unwrap();
+    // (the flag and its value, or the config, and what the error must name)
+    let cases: [(&[&str], &str); 5] = [
+        (&["--config", &exp2, "--node-id", "200"], "200"),
+        (&["--config", &exp2, "--pace", "fast"], "fast"),
+        (&["--config", &exp2, "--duration", "-1"], "--duration"),
+        (&["--config", &exp2, "--iface", "nosuchcan9"], "nosuchcan9"),
+        (&["--config", bad], "cycle.period_us = 0"),
+    ];
+    for (args, needle) in cases {
+        let mut full = vec!["run"];
+        full.extend_from_slice(args);
+        full.extend_from_slice(&["--mcap", m]);
+        // No MCAP is left behind by a run that never started.
+        refused("hil-daemon", &full, needle, &mcap);
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

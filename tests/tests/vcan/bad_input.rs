@@ -2,27 +2,9 @@
 //! is a clear error naming what was wrong, a non-zero exit, and no output file left behind
 //! as if it were complete, from both binaries.
 
-use std::path::Path;
-use std::process::Command;
-
-use hil_tests::{bin_path, scratch_dir, vcan_iface};
+use hil_tests::{refused, scratch_dir, vcan_iface};
 
 const EXP2: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp2.toml");
-
-/// Runs `program args`; asserts failure, a stderr naming `needle`, and no `mcap` file.
-fn refused(program: &str, args: &[&str], needle: &str, mcap: &Path) {
-    let out = Command::new(bin_path(program))
-        .args(args)
-        .output()
-        .expect("run the binary");
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{program} {args:?} succeeded: {err}");
-    assert!(
-        err.contains(needle),
-        "{program} {args:?}: the error does not name `{needle}`: {err}"
-    );
-    assert!(!mcap.exists(), "{program} {args:?} left {}", mcap.display());
-}
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]

@@ -35,13 +35,7 @@ fn disabled(state: &Value) -> bool {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn emulator_killed_mid_run_ends_in_the_safe_stop() {
     let dir = scratch_dir("fault-kill-emu");
-    let mut emu = emulator(&dir.join("emu.mcap"));
-    let d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "600"],
-    );
-    d.wait_for("drive enabled in CST");
+    let (mut emu, d) = enabled_run(&dir, "600");
     run_tool("kill", &["-KILL", &emu.pid().to_string()]);
     let _ = emu.wait();
     let (status, v) = d.finish();
@@ -70,17 +64,12 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
     use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
     use can_protocol::emcy::Emcy;
     let dir = scratch_dir("fault-kill-daemon");
-    let mut emu = emulator(&dir.join("emu.mcap"));
+    let (emu, mut d) = enabled_run(&dir, "600");
+    // Open before the kill: the drive's EMCY comes after it.
     let watch = SocketCanBus::open(&vcan_iface()).expect("open");
     watch
         .set_filters(&[CanFilter::standard(0x081)])
         .expect("filter");
-    let mut d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "600"],
-    );
-    d.wait_for("drive enabled in CST");
     run_tool("kill", &["-KILL", &d.pid().to_string()]);
     d.wait();
     // The drive's own reaction, seen on the bus: SYNC loss (0x8700) or the master's
@@ -99,8 +88,7 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
         "EMCY 0x{:04X}",
         emcy.error_code
     );
-    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
-    assert!(emu.wait().is_some_and(|s| s.success()));
+    stop_emulator(emu);
     let log = readable(&dir.join("emu.mcap"));
     assert!(!log.truncated);
     let (code, fault_at) = first_fault(&log);
@@ -134,13 +122,7 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn an_emcy_from_cansend_ends_in_the_safe_stop() {
     let dir = scratch_dir("fault-cansend-emcy");
-    let mut emu = emulator(&dir.join("emu.mcap"));
-    let d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "600"],
-    );
-    d.wait_for("drive enabled in CST");
+    let (emu, d) = enabled_run(&dir, "600");
     // Node 1, error code 0x2310 (current), error register 0x03.
     run_tool("cansend", &[&vcan_iface(), "081#1023030000000000"]);
     let (status, v) = d.finish();
@@ -148,8 +130,7 @@ fn an_emcy_from_cansend_ends_in_the_safe_stop() {
     assert_eq!(v["stop_cause"], "emcy", "{v}");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert!(disabled(&v["final_state"]), "{v}");
-    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
-    assert!(emu.wait().is_some_and(|s| s.success()));
+    stop_emulator(emu);
     assert!(!readable(&dir.join("d.mcap")).truncated);
     assert!(!readable(&dir.join("emu.mcap")).truncated);
     std::fs::remove_dir_all(&dir).expect("clean up");
@@ -159,13 +140,7 @@ fn an_emcy_from_cansend_ends_in_the_safe_stop() {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
     let dir = scratch_dir("fault-wrong-length");
-    let mut emu = emulator(&dir.join("emu.mcap"));
-    let d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "600"],
-    );
-    d.wait_for("drive enabled in CST");
+    let (emu, d) = enabled_run(&dir, "600");
     // On the drive's TPDO ids, with the wrong lengths: the daemon must not use them.
     for f in ["181#0102", "281#01", "181#01020304050607"] {
         run_tool("cansend", &[&vcan_iface(), f]);
@@ -178,8 +153,7 @@ fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
     assert_eq!(v["stop_confirmed"], true, "the run went on normally: {v}");
     assert_eq!(v["rejected_frames"], 3, "{v}");
     assert!(disabled(&v["final_state"]), "{v}");
-    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
-    assert!(emu.wait().is_some_and(|s| s.success()));
+    stop_emulator(emu);
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
@@ -187,13 +161,7 @@ fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_cangen_flood_crashes_neither_process() {
     let dir = scratch_dir("fault-cangen");
-    let mut emu = emulator(&dir.join("emu.mcap"));
-    let d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "5"],
-    );
-    d.wait_for("drive enabled in CST");
+    let (emu, d) = enabled_run(&dir, "5");
     // 2000 random frames: random ids, lengths and data, as fast as cangen sends them.
     run_tool(
         "cangen",
@@ -219,11 +187,8 @@ fn a_cangen_flood_crashes_neither_process() {
         "the daemon was not killed by a signal"
     );
     assert!(v["stop_cause"].is_string(), "{v}");
-    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
-    assert!(
-        emu.wait().is_some_and(|s| s.success()),
-        "the emulator survived and ends cleanly"
-    );
+    // The emulator survived and ends cleanly.
+    stop_emulator(emu);
     assert!(!readable(&dir.join("d.mcap")).truncated);
     assert!(!readable(&dir.join("emu.mcap")).truncated);
     std::fs::remove_dir_all(&dir).expect("clean up");
@@ -247,7 +212,7 @@ fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
             &dir,
             &format!("drop_burst_start = 300\ndrop_burst_len = {len}"),
         );
-        let mut emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
+        let emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
         let d = Daemon::spawn(
             CONFIG,
             &dir.join("d.mcap"),
@@ -269,8 +234,7 @@ fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
             "the drive answers (again) for the safe stop: {v}"
         );
         assert!(disabled(&v["final_state"]), "{v}");
-        run_tool("kill", &["-TERM", &emu.pid().to_string()]);
-        assert!(emu.wait().is_some_and(|s| s.success()));
+        stop_emulator(emu);
         let log = readable(&dir.join("emu.mcap"));
         assert!(
             log.messages
@@ -286,13 +250,7 @@ fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_second_node_sending_rpdos_is_detected_and_logged() {
     let dir = scratch_dir("fault-second-sender");
-    let mut emu = emulator(&dir.join("emu.mcap"));
-    let d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "600"],
-    );
-    d.wait_for("drive enabled in CST");
+    let (emu, d) = enabled_run(&dir, "600");
     // Another node writes RPDO1 of node 1 (controlword 0x000F, torque 0).
     run_tool("cansend", &[&vcan_iface(), "201#0F000000"]);
     run_tool("cansend", &[&vcan_iface(), "201#0F000000"]);
@@ -301,8 +259,7 @@ fn a_second_node_sending_rpdos_is_detected_and_logged() {
     assert_eq!(v["stop_cause"], "sigint", "{v}");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert!(disabled(&v["final_state"]), "{v}");
-    run_tool("kill", &["-TERM", &emu.pid().to_string()]);
-    assert!(emu.wait().is_some_and(|s| s.success()));
+    stop_emulator(emu);
     let log = readable(&dir.join("emu.mcap"));
     assert!(
         log.messages
@@ -315,6 +272,19 @@ fn a_second_node_sending_rpdos_is_detected_and_logged() {
 
 fn emulator(mcap: &std::path::Path) -> LineProcess {
     hil_tests::emulator(CONFIG, mcap, &[])
+}
+
+/// The emulator (`DIR/emu.mcap`) and an asap daemon run of `duration` s (`DIR/d.mcap`),
+/// once the daemon has the drive enabled in CST.
+fn enabled_run(dir: &std::path::Path, duration: &str) -> (LineProcess, Daemon) {
+    let emu = emulator(&dir.join("emu.mcap"));
+    let d = Daemon::spawn(
+        CONFIG,
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", duration],
+    );
+    d.wait_for("drive enabled in CST");
+    (emu, d)
 }
 
 /// Sets the suite's interface up again when dropped: a failing test still leaves a bus.
@@ -353,13 +323,7 @@ fn sdo_upload(bus: &dyn can_protocol::bus::Bus, index: u16) -> Vec<u8> {
 fn interface_down_mid_run_the_daemon_stops_and_the_drive_faults() {
     use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
     let dir = scratch_dir("fault-link-down");
-    let emu = emulator(&dir.join("emu.mcap"));
-    let d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "600"],
-    );
-    d.wait_for("drive enabled in CST");
+    let (emu, d) = enabled_run(&dir, "600");
     let up = LinkUpOnDrop;
     run_tool("ip", &["link", "set", &vcan_iface(), "down"]);
     // The daemon sees the bus fail, retries its safe stop for the stop timeout (1 s) on a
