@@ -354,7 +354,8 @@ pub fn run_with(
     let summary_log: LogSummary = mcap.finish()?;
     match result {
         Ok(summary) => {
-            let exit_code = if summary.stop_confirmed || summary.stop_cause == StopCause::BusError {
+            // An unconfirmed stop is a failure whatever the cause.
+            let exit_code = if summary.stop_confirmed {
                 summary.stop_cause.exit_code()
             } else {
                 1
@@ -380,7 +381,7 @@ pub fn run_with(
                     emulator_thread: emulator_cpu,
                     process: process_cpu_s(),
                 },
-                exit_code: exit_code.max(u8::from(summary.stop_cause == StopCause::BusError)),
+                exit_code,
             })
         }
         Err(Supervise::BringUp(source)) => Err(RunError::BringUp {
