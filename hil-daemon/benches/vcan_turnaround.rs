@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use can_protocol::CanFrame;
 use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
+use hil_daemon::cycle::Stats;
 use plant_emulator::mcap_log::read_messages;
 use serde_json::Value;
 
@@ -39,12 +40,6 @@ fn echo() {
         bus.write_frame(&CanFrame::standard(PONG, r.frame.data()))
             .expect("write");
     }
-}
-
-fn percentiles(mut v: Vec<f64>) -> (f64, f64, usize) {
-    v.sort_by(f64::total_cmp);
-    let at = |q: f64| v[((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
-    (at(0.5), at(0.99), v.len())
 }
 
 /// Round trips through the echo process [us].
@@ -140,8 +135,10 @@ fn main() {
         .status();
     let _ = emu.wait();
     let v: Value = serde_json::from_slice(&out.stdout).expect("JSON summary");
-    let (t50, t99, tn) = percentiles(turnaround(&emu_mcap));
-    let (e50, e99, en) = percentiles(echo_round_trips(5000));
+    let t = Stats::of(turnaround(&emu_mcap));
+    let e = Stats::of(echo_round_trips(5000));
+    let (t50, t99, tn) = (t.p50, t.p99, t.count);
+    let (e50, e99, en) = (e.p50, e.p99, e.count);
     let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
     println!(
         "\n## 6. On {} (kernel {}{}), asap, 5 s",
