@@ -19,11 +19,19 @@ use serde_json::Value;
 const DAEMON: &str = env!("CARGO_BIN_EXE_hil-daemon");
 const CONFIGS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs");
 
+/// The sections `HIL_BENCH_ONLY` may name.
+const SECTIONS: [&str; 5] = ["latency", "rate", "sweep", "speed", "cost"];
+
+/// `$name` as a positive integer, `default` when unset; anything else stops the bench
+/// with the variable and the value named, rather than running with a figure nobody set.
 fn env_u64(name: &str, default: u64) -> u64 {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
+    match std::env::var(name) {
+        Err(_) => default,
+        Ok(v) => match v.parse::<u64>() {
+            Ok(n) if n > 0 => n,
+            _ => panic!("{name}={v:?}: expected a positive integer"),
+        },
+    }
 }
 
 /// A scratch directory for the runs' configs and MCAPs.
@@ -297,6 +305,13 @@ fn main() {
     let seconds = env_u64("HIL_BENCH_SECONDS", 60);
     let repeats = env_u64("HIL_BENCH_REPEATS", 2);
     let only = std::env::var("HIL_BENCH_ONLY").unwrap_or_default();
+    for o in only.split(',').filter(|o| !o.is_empty()) {
+        assert!(
+            SECTIONS.contains(&o),
+            "HIL_BENCH_ONLY: unknown section {o:?} (one of {})",
+            SECTIONS.join(", ")
+        );
+    }
     let want = |s: &str| only.is_empty() || only.split(',').any(|o| o == s);
     let dir = scratch();
     println!("# hil-can system benchmarks ({seconds} s realtime runs)");
