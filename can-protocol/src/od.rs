@@ -2,6 +2,7 @@
 //! mappability, value limits and a device-state gate, and the SDO abort code a real device
 //! returns for every way an access can fail.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 
 use crate::nmt::NmtState;
@@ -25,24 +26,63 @@ pub enum DataType {
     Unsigned16,
     /// 0x0007.
     Unsigned32,
+    /// 0x0008.
+    Real32,
     /// 0x0009.
     VisibleString,
+    /// 0x000A.
+    OctetString,
+    /// 0x000F: an opaque block of bytes (firmware, files).
+    Domain,
+    /// 0x0015.
+    Integer64,
+    /// 0x001B.
+    Unsigned64,
 }
 
 impl DataType {
+    /// Every type this dictionary holds.
+    pub const ALL: [DataType; 13] = [
+        Self::Boolean,
+        Self::Integer8,
+        Self::Integer16,
+        Self::Integer32,
+        Self::Unsigned8,
+        Self::Unsigned16,
+        Self::Unsigned32,
+        Self::Real32,
+        Self::VisibleString,
+        Self::OctetString,
+        Self::Domain,
+        Self::Integer64,
+        Self::Unsigned64,
+    ];
+
     /// Size in bytes, for the fixed-size types.
     pub fn size(self) -> Option<usize> {
         Some(match self {
             Self::Boolean | Self::Integer8 | Self::Unsigned8 => 1,
             Self::Integer16 | Self::Unsigned16 => 2,
-            Self::Integer32 | Self::Unsigned32 => 4,
-            Self::VisibleString => return None,
+            Self::Integer32 | Self::Unsigned32 | Self::Real32 => 4,
+            Self::Integer64 | Self::Unsigned64 => 8,
+            Self::VisibleString | Self::OctetString | Self::Domain => return None,
         })
     }
 
     /// True for the signed integer types.
     pub fn is_signed(self) -> bool {
-        matches!(self, Self::Integer8 | Self::Integer16 | Self::Integer32)
+        matches!(
+            self,
+            Self::Integer8 | Self::Integer16 | Self::Integer32 | Self::Integer64
+        )
+    }
+
+    /// True for the integer types (booleans included), whose values are numbers.
+    pub fn is_integer(self) -> bool {
+        !matches!(
+            self,
+            Self::Real32 | Self::VisibleString | Self::OctetString | Self::Domain
+        )
     }
 
     /// The data type's object index (0x0001 = BOOLEAN, ...).
@@ -55,7 +95,28 @@ impl DataType {
             Self::Unsigned8 => 0x0005,
             Self::Unsigned16 => 0x0006,
             Self::Unsigned32 => 0x0007,
+            Self::Real32 => 0x0008,
             Self::VisibleString => 0x0009,
+            Self::OctetString => 0x000A,
+            Self::Domain => 0x000F,
+            Self::Integer64 => 0x0015,
+            Self::Unsigned64 => 0x001B,
+        }
+    }
+
+    /// The type of a data type index, if this dictionary holds it.
+    pub fn from_code(code: u16) -> Option<Self> {
+        Self::ALL.into_iter().find(|t| t.code() == code)
+    }
+
+    /// The value a freshly created entry of this type holds: zero, or empty.
+    pub fn zero(self) -> Value {
+        match self {
+            Self::Real32 => Value::Real32(0),
+            Self::VisibleString => Value::VisibleString(String::new()),
+            Self::OctetString => Value::OctetString(Vec::new()),
+            Self::Domain => Value::Domain(Vec::new()),
+            t => Value::from_i64(t, 0).unwrap_or(Value::U8(0)),
         }
     }
 }
@@ -77,8 +138,18 @@ pub enum Value {
     U16(u16),
     /// UNSIGNED32.
     U32(u32),
+    /// REAL32, as its IEEE 754 bits (so values compare exactly).
+    Real32(u32),
+    /// INTEGER64.
+    I64(i64),
+    /// UNSIGNED64.
+    U64(u64),
     /// VISIBLE_STRING.
     VisibleString(String),
+    /// OCTET_STRING.
+    OctetString(Vec<u8>),
+    /// DOMAIN.
+    Domain(Vec<u8>),
 }
 
 impl Value {
@@ -92,7 +163,12 @@ impl Value {
             Self::U8(_) => DataType::Unsigned8,
             Self::U16(_) => DataType::Unsigned16,
             Self::U32(_) => DataType::Unsigned32,
+            Self::Real32(_) => DataType::Real32,
+            Self::I64(_) => DataType::Integer64,
+            Self::U64(_) => DataType::Unsigned64,
             Self::VisibleString(_) => DataType::VisibleString,
+            Self::OctetString(_) => DataType::OctetString,
+            Self::Domain(_) => DataType::Domain,
         }
     }
 
@@ -105,8 +181,11 @@ impl Value {
             Self::I32(v) => v.to_le_bytes().to_vec(),
             Self::U8(v) => vec![*v],
             Self::U16(v) => v.to_le_bytes().to_vec(),
-            Self::U32(v) => v.to_le_bytes().to_vec(),
+            Self::U32(v) | Self::Real32(v) => v.to_le_bytes().to_vec(),
+            Self::I64(v) => v.to_le_bytes().to_vec(),
+            Self::U64(v) => v.to_le_bytes().to_vec(),
             Self::VisibleString(s) => s.as_bytes().to_vec(),
+            Self::OctetString(b) | Self::Domain(b) => b.clone(),
         }
     }
 
@@ -120,20 +199,16 @@ impl Value {
                 return Err(SdoAbortCode::LengthTooLow);
             }
         }
-        let mut b4 = [0u8; 4];
-        b4[..bytes.len().min(4)].copy_from_slice(&bytes[..bytes.len().min(4)]);
+        let mut b8 = [0u8; 8];
+        b8[..bytes.len().min(8)].copy_from_slice(&bytes[..bytes.len().min(8)]);
+        let u = u64::from_le_bytes(b8);
         Ok(match ty {
             DataType::Boolean => match bytes[0] {
                 0 => Self::Boolean(false),
                 1 => Self::Boolean(true),
                 _ => return Err(SdoAbortCode::InvalidValue),
             },
-            DataType::Integer8 => Self::I8(bytes[0] as i8),
-            DataType::Integer16 => Self::I16(i16::from_le_bytes([b4[0], b4[1]])),
-            DataType::Integer32 => Self::I32(i32::from_le_bytes(b4)),
-            DataType::Unsigned8 => Self::U8(bytes[0]),
-            DataType::Unsigned16 => Self::U16(u16::from_le_bytes([b4[0], b4[1]])),
-            DataType::Unsigned32 => Self::U32(u32::from_le_bytes(b4)),
+            DataType::Real32 => Self::Real32(u as u32),
             DataType::VisibleString => Self::VisibleString(
                 // VISIBLE_STRING is ISO 646 printable; anything else is an invalid value.
                 std::str::from_utf8(bytes)
@@ -142,10 +217,14 @@ impl Value {
                     .ok_or(SdoAbortCode::InvalidValue)?
                     .to_owned(),
             ),
+            DataType::OctetString => Self::OctetString(bytes.to_vec()),
+            DataType::Domain => Self::Domain(bytes.to_vec()),
+            t => Self::from_i64(t, u as i64).ok_or(SdoAbortCode::InvalidValue)?,
         })
     }
 
-    /// The value as an integer (booleans as 0/1); `None` for strings.
+    /// The value as an integer (booleans as 0/1, UNSIGNED64 as its bits); `None` for
+    /// strings, domains and reals.
     pub fn as_i64(&self) -> Option<i64> {
         Some(match self {
             Self::Boolean(b) => i64::from(*b),
@@ -155,7 +234,11 @@ impl Value {
             Self::U8(v) => (*v).into(),
             Self::U16(v) => (*v).into(),
             Self::U32(v) => (*v).into(),
-            Self::VisibleString(_) => return None,
+            Self::I64(v) => *v,
+            Self::U64(v) => *v as i64,
+            Self::Real32(_) | Self::VisibleString(_) | Self::OctetString(_) | Self::Domain(_) => {
+                return None;
+            }
         })
     }
 
@@ -169,12 +252,33 @@ impl Value {
             DataType::Unsigned8 => Self::U8(raw as u8),
             DataType::Unsigned16 => Self::U16(raw as u16),
             DataType::Unsigned32 => Self::U32(raw as u32),
-            DataType::VisibleString => return None,
+            DataType::Integer64 => Self::I64(raw),
+            DataType::Unsigned64 => Self::U64(raw as u64),
+            DataType::Real32
+            | DataType::VisibleString
+            | DataType::OctetString
+            | DataType::Domain => return None,
+        })
+    }
+
+    /// The integer range a type holds, for limit checks and EDS values.
+    pub fn range_of(ty: DataType) -> Option<(i128, i128)> {
+        Some(match ty {
+            DataType::Boolean => (0, 1),
+            DataType::Integer8 => (i8::MIN.into(), i8::MAX.into()),
+            DataType::Integer16 => (i16::MIN.into(), i16::MAX.into()),
+            DataType::Integer32 => (i32::MIN.into(), i32::MAX.into()),
+            DataType::Integer64 => (i64::MIN.into(), i64::MAX.into()),
+            DataType::Unsigned8 => (0, u8::MAX.into()),
+            DataType::Unsigned16 => (0, u16::MAX.into()),
+            DataType::Unsigned32 => (0, u32::MAX.into()),
+            DataType::Unsigned64 => (0, u64::MAX.into()),
+            _ => return None,
         })
     }
 }
 
-/// Access rights (CiA 301 7.4.5, Table 43).
+/// Access rights (CiA 301 7.4.5, Table 43; CiA 306 adds `rwr` and `rww`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Access {
     /// Read only; the device may change it.
@@ -183,6 +287,10 @@ pub enum Access {
     Wo,
     /// Read and write.
     Rw,
+    /// Read and write; process input (mapped into TPDOs).
+    Rwr,
+    /// Read and write; process output (mapped into RPDOs).
+    Rww,
     /// Read only, never changes.
     Const,
 }
@@ -194,15 +302,38 @@ impl Access {
     }
     /// Writable over SDO.
     pub fn writable(self) -> bool {
-        matches!(self, Self::Wo | Self::Rw)
+        matches!(self, Self::Wo | Self::Rw | Self::Rwr | Self::Rww)
+    }
+    /// The CiA 306 spelling (`ro`, `wo`, `rw`, `rwr`, `rww`, `const`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Ro => "ro",
+            Self::Wo => "wo",
+            Self::Rw => "rw",
+            Self::Rwr => "rwr",
+            Self::Rww => "rww",
+            Self::Const => "const",
+        }
+    }
+    /// Parses the CiA 306 spelling, in any case.
+    pub fn parse(text: &str) -> Option<Self> {
+        Some(match text.trim().to_ascii_lowercase().as_str() {
+            "ro" => Self::Ro,
+            "wo" => Self::Wo,
+            "rw" => Self::Rw,
+            "rwr" => Self::Rwr,
+            "rww" => Self::Rww,
+            "const" => Self::Const,
+            _ => return None,
+        })
     }
 }
 
 /// One sub-entry of the dictionary.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Entry {
-    /// Human-readable name (the parameter name of the profile).
-    pub name: &'static str,
+    /// Human-readable name (the parameter name of the profile or the EDS).
+    pub name: Cow<'static, str>,
     /// Access right.
     pub access: Access,
     /// May be mapped into a PDO.
@@ -235,9 +366,10 @@ impl Entry {
         Self::new(name, Access::Wo, value)
     }
 
-    fn new(name: &'static str, access: Access, value: Value) -> Self {
+    /// An entry with the given access and no limits.
+    pub fn new(name: impl Into<Cow<'static, str>>, access: Access, value: Value) -> Self {
         Self {
-            name,
+            name: name.into(),
             access,
             pdo_mappable: false,
             min: None,
@@ -279,6 +411,7 @@ impl Entry {
 #[derive(Clone, Debug, Default)]
 pub struct ObjectDictionary {
     entries: BTreeMap<(u16, u8), Entry>,
+    object_names: BTreeMap<u16, Cow<'static, str>>,
     nmt_state: Option<NmtState>,
 }
 
@@ -291,6 +424,39 @@ impl ObjectDictionary {
     /// Adds or replaces an entry.
     pub fn insert(&mut self, index: u16, sub: u8, entry: Entry) {
         self.entries.insert((index, sub), entry);
+    }
+
+    /// Names an object (a record's or an array's own name, beside its sub-entries').
+    pub fn set_object_name(&mut self, index: u16, name: impl Into<Cow<'static, str>>) {
+        self.object_names.insert(index, name.into());
+    }
+
+    /// The object's own name: the one set, else its sub-index 0's.
+    pub fn object_name(&self, index: u16) -> Option<&str> {
+        self.object_names
+            .get(&index)
+            .map(|n| n.as_ref())
+            .or_else(|| self.entry(index, 0).map(|e| e.name.as_ref()))
+    }
+
+    /// The indices present, in order.
+    pub fn indices(&self) -> Vec<u16> {
+        let mut v: Vec<u16> = self.entries.keys().map(|(i, _)| *i).collect();
+        v.dedup();
+        v
+    }
+
+    /// The sub-entries of one object, in order.
+    pub fn subs(&self, index: u16) -> impl Iterator<Item = (u8, &Entry)> {
+        self.entries
+            .range((index, 0)..=(index, u8::MAX))
+            .map(|((_, s), e)| (*s, e))
+    }
+
+    /// Removes an object with all its sub-entries.
+    pub fn remove_object(&mut self, index: u16) {
+        self.entries.retain(|(i, _), _| *i != index);
+        self.object_names.remove(&index);
     }
 
     /// The NMT state that device-state checks use (`pre_operational_only` entries).

@@ -370,6 +370,9 @@ pub fn insert_objects(
     let ci = kind.comm_index(n);
     let mi = kind.mapping_index(n);
     let transmit = kind == PdoKind::Transmit;
+    let word = if transmit { "transmit" } else { "receive" };
+    od.set_object_name(ci, format!("{word} PDO {n} communication parameter"));
+    od.set_object_name(mi, format!("{word} PDO {n} mapping parameter"));
     let highest: u8 = if transmit { 6 } else { 5 };
     od.insert(
         ci,

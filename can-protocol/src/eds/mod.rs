@@ -1,0 +1,826 @@
+//! Electronic data sheets and device configuration files (CiA 306 v1.3): reading a drive
+//! maker's EDS (or a DCF written by its tool) into an [`ObjectDictionary`], and writing one.
+//!
+//! The file layer is an INI parser (`rust-ini`); this module gives its sections their CiA 306
+//! meaning. Vendor files bend the standard, so the reader is tolerant where a master can
+//! be: a `[Comments]` section without `Lines`, an `EDSVersion` other than 4.0, a mapping
+//! object without its count, a record without `SubNumber`, an object listed but not
+//! described (or described but not listed), a data type this dictionary does not hold.
+//! Each is a [`Warning`] with its line. What no master can read (INI syntax, a sub-entry
+//! without a data type, a number that is not one) is an [`EdsError`] naming the line and
+//! the key.
+
+mod write;
+
+use std::collections::{BTreeMap, HashMap};
+
+use ini::{Ini, ParseOption, Properties};
+
+use crate::cob::NodeId;
+use crate::od::{Access, DataType, Entry, ObjectDictionary, Value};
+
+pub use write::{WriteInfo, write_eds};
+
+/// CiA 306 object types (the `ObjectType` key).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ObjectType {
+    /// 0x2: a DOMAIN object.
+    Domain,
+    /// 0x7: a single variable (sub-index 0 only).
+    Var,
+    /// 0x8: an array: sub 0 the count, subs of one type.
+    Array,
+    /// 0x9: a record: sub 0 the highest sub-index, subs of any type.
+    Record,
+}
+
+impl ObjectType {
+    /// The code written in an EDS.
+    pub fn code(self) -> u8 {
+        match self {
+            Self::Domain => 0x2,
+            Self::Var => 0x7,
+            Self::Array => 0x8,
+            Self::Record => 0x9,
+        }
+    }
+}
+
+/// `[DeviceInfo]`: what the device says of itself.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct DeviceInfo {
+    /// `VendorName`.
+    pub vendor_name: String,
+    /// `VendorNumber` (0x1018:01).
+    pub vendor_number: Option<u32>,
+    /// `ProductName`.
+    pub product_name: String,
+    /// `ProductNumber` (0x1018:02).
+    pub product_number: Option<u32>,
+    /// `RevisionNumber` (0x1018:03).
+    pub revision_number: Option<u32>,
+    /// `OrderCode`.
+    pub order_code: String,
+    /// Bit rates the device supports [kbit/s] (`BaudRate_N=1`).
+    pub baud_rates_kbit: Vec<u32>,
+    /// `SimpleBootUpMaster`.
+    pub simple_boot_up_master: bool,
+    /// `SimpleBootUpSlave`.
+    pub simple_boot_up_slave: bool,
+    /// `Granularity`: the mapping granularity in bits (8: byte-wise; 0: no mapping).
+    pub granularity: u8,
+    /// `NrOfRXPDO`.
+    pub nr_of_rx_pdo: u16,
+    /// `NrOfTXPDO`.
+    pub nr_of_tx_pdo: u16,
+    /// `LSS_Supported`.
+    pub lss_supported: bool,
+}
+
+/// A value as the file writes it: a number, possibly relative to the node id, or text.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum RawValue {
+    /// `constant + node_id * (1 if relative)`: `0x180`, `$NODEID+0x180`.
+    Number {
+        /// The constant part.
+        constant: i128,
+        /// `$NODEID` is added.
+        relative: bool,
+    },
+    /// Text (strings; octet strings as hex digits).
+    Text(String),
+}
+
+impl RawValue {
+    /// The value for a node, of type `ty`; `None` if it does not fit the type.
+    pub fn resolve(&self, ty: DataType, node: NodeId) -> Option<Value> {
+        match (self, ty) {
+            (Self::Text(t), DataType::VisibleString) => Some(Value::VisibleString(t.clone())),
+            (Self::Text(t), DataType::OctetString) => hex_bytes(t).map(Value::OctetString),
+            (Self::Text(t), DataType::Domain) => hex_bytes(t).map(Value::Domain),
+            (Self::Number { constant, relative }, ty) => {
+                let v = constant + if *relative { i128::from(node.get()) } else { 0 };
+                if ty == DataType::Real32 {
+                    return u32::try_from(v).ok().map(Value::Real32);
+                }
+                let (lo, hi) = Value::range_of(ty)?;
+                (lo..=hi)
+                    .contains(&v)
+                    .then(|| Value::from_i64(ty, v as i64))
+                    .flatten()
+            }
+            (Self::Text(_), _) => None,
+        }
+    }
+}
+
+/// One sub-entry as the file describes it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct EdsEntry {
+    /// Sub-index.
+    pub sub: u8,
+    /// `ParameterName`.
+    pub name: String,
+    /// `DataType`.
+    pub data_type: DataType,
+    /// `AccessType`.
+    pub access: Access,
+    /// `DefaultValue`, if the file gives one.
+    pub default: Option<RawValue>,
+    /// `ParameterValue` (a DCF: the value configured for this device).
+    pub parameter_value: Option<RawValue>,
+    /// `LowLimit`.
+    pub low_limit: Option<i64>,
+    /// `HighLimit`.
+    pub high_limit: Option<i64>,
+    /// `PDOMapping`.
+    pub pdo_mapping: bool,
+    /// The line of its section header.
+    pub line: usize,
+}
+
+/// One object (an index) as the file describes it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct EdsObject {
+    /// Index.
+    pub index: u16,
+    /// `ParameterName` of the object.
+    pub name: String,
+    /// `ObjectType`.
+    pub object_type: ObjectType,
+    /// Its sub-entries in sub-index order (a VAR has one, sub 0).
+    pub entries: Vec<EdsEntry>,
+}
+
+/// Something the reader tolerated.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Warning {
+    /// 1-based line (0: the file as a whole).
+    pub line: usize,
+    /// What was bent.
+    pub message: String,
+}
+
+impl std::fmt::Display for Warning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "line {}: {}", self.line, self.message)
+    }
+}
+
+/// A file that cannot be read. Names the line, the section and the key.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("line {line}: [{section}] {key}: {message}")]
+pub struct EdsError {
+    /// 1-based line.
+    pub line: usize,
+    /// The section.
+    pub section: String,
+    /// The key (empty for the section itself).
+    pub key: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+/// A parsed EDS or DCF.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Eds {
+    /// `[FileInfo]` keys, as written.
+    pub file_info: BTreeMap<String, String>,
+    /// `[DeviceInfo]`.
+    pub device_info: DeviceInfo,
+    /// The objects, in index order.
+    pub objects: Vec<EdsObject>,
+    /// `[DeviceComissioning]` `NodeID` (a DCF's node).
+    pub node_id: Option<u8>,
+    /// What the reader tolerated.
+    pub warnings: Vec<Warning>,
+}
+
+/// Parses a CiA 306 number: `0x` hex, a leading `0` octal, else decimal, optionally signed,
+/// optionally `$NODEID` plus or minus constants (`$NODEID+0x180`, `0x600+$NODEID`).
+pub fn parse_number(text: &str) -> Option<RawValue> {
+    let t = text.trim();
+    if t.is_empty() {
+        return None;
+    }
+    let mut constant: i128 = 0;
+    let mut relative = false;
+    // Split into signed terms.
+    let mut terms = Vec::new();
+    let mut start = 0;
+    for (i, c) in t.char_indices() {
+        if (c == '+' || c == '-') && i > 0 {
+            terms.push(&t[start..i]);
+            start = i;
+        }
+    }
+    terms.push(&t[start..]);
+    for term in terms {
+        let term = term.trim();
+        let (neg, body) = match term.strip_prefix('-') {
+            Some(b) => (true, b.trim()),
+            None => (false, term.strip_prefix('+').unwrap_or(term).trim()),
+        };
+        if body.eq_ignore_ascii_case("$NODEID") {
+            if neg || relative {
+                return None;
+            }
+            relative = true;
+            continue;
+        }
+        let v = if let Some(h) = body.strip_prefix("0x").or_else(|| body.strip_prefix("0X")) {
+            i128::from_str_radix(h, 16).ok()?
+        } else if body.len() > 1 && body.starts_with('0') {
+            i128::from_str_radix(&body[1..], 8).ok()?
+        } else {
+            body.parse::<i128>().ok()?
+        };
+        constant += if neg { -v } else { v };
+    }
+    Some(RawValue::Number { constant, relative })
+}
+
+fn hex_bytes(t: &str) -> Option<Vec<u8>> {
+    let t: String = t.chars().filter(|c| !c.is_whitespace()).collect();
+    if !t.len().is_multiple_of(2) {
+        return None;
+    }
+    (0..t.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(t.get(i..i + 2)?, 16).ok())
+        .collect()
+}
+
+/// Where each section and key is, for error messages (the INI layer keeps no lines).
+struct Lines {
+    sections: HashMap<String, usize>,
+    keys: HashMap<(String, String), usize>,
+}
+
+impl Lines {
+    fn of(text: &str) -> Self {
+        let mut sections = HashMap::new();
+        let mut keys = HashMap::new();
+        let mut current = String::new();
+        for (n, line) in text.lines().enumerate() {
+            let l = line.trim();
+            if let Some(name) = l.strip_prefix('[').and_then(|r| r.split(']').next()) {
+                current = name.trim().to_ascii_uppercase();
+                sections.entry(current.clone()).or_insert(n + 1);
+            } else if let Some((k, _)) = l.split_once('=')
+                && !l.starts_with(';')
+                && !l.starts_with('#')
+            {
+                keys.entry((current.clone(), k.trim().to_ascii_uppercase()))
+                    .or_insert(n + 1);
+            }
+        }
+        Self { sections, keys }
+    }
+
+    fn section(&self, section: &str) -> usize {
+        self.sections
+            .get(&section.to_ascii_uppercase())
+            .copied()
+            .unwrap_or(0)
+    }
+
+    fn key(&self, section: &str, key: &str) -> usize {
+        self.keys
+            .get(&(section.to_ascii_uppercase(), key.to_ascii_uppercase()))
+            .copied()
+            .unwrap_or_else(|| self.section(section))
+    }
+}
+
+struct Reader<'a> {
+    ini: &'a Ini,
+    lines: Lines,
+    warnings: Vec<Warning>,
+}
+
+impl Reader<'_> {
+    fn error(&self, section: &str, key: &str, message: impl Into<String>) -> EdsError {
+        EdsError {
+            line: self.lines.key(section, key),
+            section: section.to_owned(),
+            key: key.to_owned(),
+            message: message.into(),
+        }
+    }
+
+    fn warn(&mut self, line: usize, message: impl Into<String>) {
+        self.warnings.push(Warning {
+            line,
+            message: message.into(),
+        });
+    }
+
+    fn section(&self, name: &str) -> Option<&Properties> {
+        self.ini.section(Some(name))
+    }
+
+    /// A number key of a section: absent or empty is `None`; garbage is an error.
+    fn number(&self, section: &str, key: &str) -> Result<Option<i128>, EdsError> {
+        let Some(text) = self.section(section).and_then(|p| p.get(key)) else {
+            return Ok(None);
+        };
+        if text.trim().is_empty() {
+            return Ok(None);
+        }
+        match parse_number(text) {
+            Some(RawValue::Number {
+                constant,
+                relative: false,
+            }) => Ok(Some(constant)),
+            _ => Err(self.error(section, key, format!("`{text}` is not a number"))),
+        }
+    }
+
+    fn flag(&self, section: &str, key: &str) -> Result<bool, EdsError> {
+        Ok(self.number(section, key)?.unwrap_or(0) != 0)
+    }
+
+    fn text(&self, section: &str, key: &str) -> String {
+        self.section(section)
+            .and_then(|p| p.get(key))
+            .unwrap_or("")
+            .trim()
+            .to_owned()
+    }
+
+    fn device_info(&mut self) -> Result<DeviceInfo, EdsError> {
+        const S: &str = "DeviceInfo";
+        if self.section(S).is_none() {
+            self.warn(0, "no [DeviceInfo] section: device information unknown");
+        }
+        let u32_of = |r: &Self, key: &str| -> Result<Option<u32>, EdsError> {
+            r.number(S, key)?
+                .map(|v| {
+                    u32::try_from(v)
+                        .map_err(|_| r.error(S, key, format!("{v} is not a UNSIGNED32")))
+                })
+                .transpose()
+        };
+        let mut baud_rates_kbit = Vec::new();
+        for kbit in [10u32, 20, 50, 125, 250, 500, 800, 1000] {
+            if self.flag(S, &format!("BaudRate_{kbit}"))? {
+                baud_rates_kbit.push(kbit);
+            }
+        }
+        let small = |r: &Self, key: &str| -> Result<u16, EdsError> {
+            let v = r.number(S, key)?.unwrap_or(0);
+            u16::try_from(v).map_err(|_| r.error(S, key, format!("{v} is out of range")))
+        };
+        Ok(DeviceInfo {
+            vendor_name: self.text(S, "VendorName"),
+            vendor_number: u32_of(self, "VendorNumber")?,
+            product_name: self.text(S, "ProductName"),
+            product_number: u32_of(self, "ProductNumber")?,
+            revision_number: u32_of(self, "RevisionNumber")?,
+            order_code: self.text(S, "OrderCode"),
+            baud_rates_kbit,
+            simple_boot_up_master: self.flag(S, "SimpleBootUpMaster")?,
+            simple_boot_up_slave: self.flag(S, "SimpleBootUpSlave")?,
+            granularity: small(self, "Granularity")?.min(64) as u8,
+            nr_of_rx_pdo: small(self, "NrOfRXPDO")?,
+            nr_of_tx_pdo: small(self, "NrOfTXPDO")?,
+            lss_supported: self.flag(S, "LSS_Supported")?,
+        })
+    }
+
+    fn check_file_info(&mut self) {
+        let version = self.text("FileInfo", "EDSVersion");
+        if self.section("FileInfo").is_none() {
+            self.warn(0, "no [FileInfo] section");
+        } else if version != "4.0" {
+            let line = self.lines.key("FileInfo", "EDSVersion");
+            self.warn(
+                line,
+                format!("EDSVersion `{version}`, not 4.0: read as CiA 306 v1.3"),
+            );
+        }
+        if self.section("Comments").is_some() {
+            let line = self.lines.section("Comments");
+            let declared = self
+                .number("Comments", "Lines")
+                .ok()
+                .flatten()
+                .unwrap_or(-1);
+            let present = self.section("Comments").map_or(0, |p| {
+                p.iter()
+                    .filter(|(k, _)| {
+                        k.to_ascii_lowercase().starts_with("line")
+                            && !k.eq_ignore_ascii_case("lines")
+                    })
+                    .count()
+            });
+            if declared < 0 {
+                self.warn(line, "[Comments] without `Lines`");
+            } else if declared as usize != present {
+                self.warn(
+                    line,
+                    format!("[Comments] says Lines={declared} but has {present}"),
+                );
+            }
+        }
+    }
+
+    /// The indices the object lists name, with the line of the list entry.
+    fn listed(&mut self) -> Result<BTreeMap<u16, usize>, EdsError> {
+        let mut out = BTreeMap::new();
+        for list in ["MandatoryObjects", "OptionalObjects", "ManufacturerObjects"] {
+            let Some(props) = self.section(list) else {
+                continue;
+            };
+            let declared = self.number(list, "SupportedObjects")?;
+            let mut count = 0i128;
+            let items: Vec<(String, String)> = props
+                .iter()
+                .filter(|(k, _)| !k.eq_ignore_ascii_case("SupportedObjects"))
+                .map(|(k, v)| (k.to_owned(), v.to_owned()))
+                .collect();
+            for (k, v) in items {
+                count += 1;
+                match parse_number(&v) {
+                    Some(RawValue::Number {
+                        constant,
+                        relative: false,
+                    }) if (0..=0xFFFF).contains(&constant) => {
+                        out.insert(constant as u16, self.lines.key(list, &k));
+                    }
+                    _ => return Err(self.error(list, &k, format!("`{v}` is not an object index"))),
+                }
+            }
+            if let Some(d) = declared
+                && d != count
+            {
+                let line = self.lines.key(list, "SupportedObjects");
+                self.warn(
+                    line,
+                    format!("[{list}] says SupportedObjects={d} but lists {count}"),
+                );
+            }
+        }
+        Ok(out)
+    }
+
+    fn entry(
+        &mut self,
+        section: &str,
+        sub: u8,
+        object: Option<&str>,
+    ) -> Result<Option<EdsEntry>, EdsError> {
+        let line = self.lines.section(section);
+        let Some(dt) = self.number(section, "DataType")? else {
+            return Err(self.error(
+                section,
+                "DataType",
+                "missing: every sub-entry needs a data type",
+            ));
+        };
+        let Some(data_type) = u16::try_from(dt).ok().and_then(DataType::from_code) else {
+            self.warn(
+                line,
+                format!("[{section}] DataType 0x{dt:04X} is not supported here: entry skipped"),
+            );
+            return Ok(None);
+        };
+        let access_text = self.text(section, "AccessType");
+        let access = match Access::parse(&access_text) {
+            Some(a) => a,
+            None => {
+                self.warn(
+                    self.lines.key(section, "AccessType"),
+                    format!("[{section}] AccessType `{access_text}` unknown: read as ro"),
+                );
+                Access::Ro
+            }
+        };
+        let value_of = |r: &Self, key: &str| -> Result<Option<RawValue>, EdsError> {
+            let Some(text) = r.section(section).and_then(|p| p.get(key)) else {
+                return Ok(None);
+            };
+            if data_type.is_integer() || data_type == DataType::Real32 {
+                if text.trim().is_empty() {
+                    return Ok(None);
+                }
+                let raw = parse_number(text)
+                    .ok_or_else(|| r.error(section, key, format!("`{text}` is not a number")))?;
+                let probe = NodeId::new(1).map_err(|_| r.error(section, key, "node id"))?;
+                if raw.resolve(data_type, probe).is_none() {
+                    return Err(r.error(
+                        section,
+                        key,
+                        format!("`{text}` does not fit {data_type:?}"),
+                    ));
+                }
+                Ok(Some(raw))
+            } else if text.is_empty() && data_type != DataType::VisibleString {
+                Ok(None)
+            } else {
+                let raw = RawValue::Text(text.to_owned());
+                let probe = NodeId::new(1).map_err(|_| r.error(section, key, "node id"))?;
+                if raw.resolve(data_type, probe).is_none() {
+                    return Err(r.error(section, key, format!("`{text}` is not a {data_type:?}")));
+                }
+                Ok(Some(raw))
+            }
+        };
+        let limit = |r: &Self, key: &str| -> Result<Option<i64>, EdsError> {
+            if !data_type.is_integer() {
+                return Ok(None);
+            }
+            Ok(r.number(section, key)?
+                .map(|v| v.clamp(i64::MIN.into(), i64::MAX.into()) as i64))
+        };
+        let mut name = self.text(section, "ParameterName");
+        if name.is_empty() {
+            name = object.map_or_else(|| format!("sub-index {sub}"), |o| format!("{o} {sub}"));
+        }
+        Ok(Some(EdsEntry {
+            sub,
+            name,
+            data_type,
+            access,
+            default: value_of(self, "DefaultValue")?,
+            parameter_value: value_of(self, "ParameterValue")?,
+            low_limit: limit(self, "LowLimit")?,
+            high_limit: limit(self, "HighLimit")?,
+            pdo_mapping: self.flag(section, "PDOMapping")?,
+            line,
+        }))
+    }
+
+    fn object(&mut self, index: u16, section: &str) -> Result<Option<EdsObject>, EdsError> {
+        let line = self.lines.section(section);
+        let name = self.text(section, "ParameterName");
+        let code = self.number(section, "ObjectType")?.unwrap_or(0x7);
+        let object_type = match code {
+            0x2 => ObjectType::Domain,
+            0x7 => ObjectType::Var,
+            0x8 => ObjectType::Array,
+            0x9 => ObjectType::Record,
+            0x0 | 0x5 | 0x6 => return Ok(None), // NULL, DEFTYPE, DEFSTRUCT: no data
+            other => {
+                self.warn(
+                    line,
+                    format!("[{section}] ObjectType {other} unknown: skipped"),
+                );
+                return Ok(None);
+            }
+        };
+        if matches!(object_type, ObjectType::Var | ObjectType::Domain) {
+            let entry = if object_type == ObjectType::Domain
+                && self.number(section, "DataType")?.is_none()
+            {
+                Some(EdsEntry {
+                    sub: 0,
+                    name: name.clone(),
+                    data_type: DataType::Domain,
+                    access: Access::parse(&self.text(section, "AccessType")).unwrap_or(Access::Rw),
+                    default: None,
+                    parameter_value: None,
+                    low_limit: None,
+                    high_limit: None,
+                    pdo_mapping: false,
+                    line,
+                })
+            } else {
+                self.entry(section, 0, None)?
+            };
+            return Ok(entry.map(|e| EdsObject {
+                index,
+                name,
+                object_type,
+                entries: vec![e],
+            }));
+        }
+        if self.number(section, "CompactSubObj")?.unwrap_or(0) != 0 {
+            self.warn(
+                line,
+                format!("[{section}] CompactSubObj is not supported: skipped"),
+            );
+            return Ok(None);
+        }
+        let declared = self.number(section, "SubNumber")?;
+        let prefix = format!("{index:04X}SUB").to_ascii_uppercase();
+        let mut subs: Vec<(u8, String)> = self
+            .ini
+            .sections()
+            .flatten()
+            .filter_map(|s| {
+                let up = s.to_ascii_uppercase();
+                let rest = up.strip_prefix(&prefix)?;
+                u8::from_str_radix(rest, 16).ok().map(|n| (n, s.to_owned()))
+            })
+            .collect();
+        subs.sort_by_key(|(n, _)| *n);
+        subs.dedup_by_key(|(n, _)| *n);
+        match declared {
+            None => self.warn(
+                line,
+                format!(
+                    "[{section}] has no SubNumber: {} sub-entries found",
+                    subs.len()
+                ),
+            ),
+            Some(d) if d != subs.len() as i128 => self.warn(
+                line,
+                format!(
+                    "[{section}] says SubNumber={d} but has {} sub-entries",
+                    subs.len()
+                ),
+            ),
+            _ => {}
+        }
+        let mut entries = Vec::with_capacity(subs.len());
+        for (n, s) in subs {
+            if let Some(e) = self.entry(&s, n, Some(&name))? {
+                entries.push(e);
+            }
+        }
+        // A mapping object without its count: count the entries that map something.
+        if (0x1600..=0x17FF).contains(&index) || (0x1A00..=0x1BFF).contains(&index) {
+            let mapped = entries
+                .iter()
+                .filter(|e| e.sub > 0)
+                .filter(|e| {
+                    matches!(e.parameter_value.as_ref().or(e.default.as_ref()),
+                        Some(RawValue::Number { constant, .. }) if *constant != 0)
+                })
+                .count();
+            match entries.iter_mut().find(|e| e.sub == 0) {
+                Some(count) if count.default.is_none() && count.parameter_value.is_none() => {
+                    self.warnings.push(Warning {
+                        line: count.line,
+                        message: format!(
+                            "[{section}] mapping count (sub 0) has no value: {mapped}, the entries that map an object"
+                        ),
+                    });
+                    count.default = Some(RawValue::Number {
+                        constant: mapped as i128,
+                        relative: false,
+                    });
+                }
+                Some(_) => {}
+                None => {
+                    self.warnings.push(Warning {
+                        line,
+                        message: format!(
+                            "[{section}] has no mapping count (sub 0): {mapped}, the entries that map an object"
+                        ),
+                    });
+                    entries.insert(
+                        0,
+                        EdsEntry {
+                            sub: 0,
+                            name: "Number of mapped objects".into(),
+                            data_type: DataType::Unsigned8,
+                            access: Access::Rw,
+                            default: Some(RawValue::Number {
+                                constant: mapped as i128,
+                                relative: false,
+                            }),
+                            parameter_value: None,
+                            low_limit: None,
+                            high_limit: None,
+                            pdo_mapping: false,
+                            line,
+                        },
+                    );
+                }
+            }
+        }
+        Ok(Some(EdsObject {
+            index,
+            name,
+            object_type,
+            entries,
+        }))
+    }
+}
+
+impl Eds {
+    /// Parses EDS or DCF text. Errors name the line, section and key.
+    pub fn parse(text: &str) -> Result<Self, EdsError> {
+        let opt = ParseOption {
+            enabled_quote: false,
+            enabled_escape: false,
+            enabled_indented_mutiline_value: false,
+            enabled_preserve_key_leading_whitespace: false,
+        };
+        let ini = Ini::load_from_str_opt(text, opt).map_err(|e| EdsError {
+            line: e.line,
+            section: String::new(),
+            key: String::new(),
+            message: format!("not an INI file: {}", e.msg),
+        })?;
+        let mut r = Reader {
+            ini: &ini,
+            lines: Lines::of(text),
+            warnings: Vec::new(),
+        };
+        r.check_file_info();
+        let device_info = r.device_info()?;
+        let listed = r.listed()?;
+        let mut described: BTreeMap<u16, String> = BTreeMap::new();
+        for s in ini.sections().flatten() {
+            if s.len() == 4
+                && let Ok(i) = u16::from_str_radix(s, 16)
+            {
+                described.entry(i).or_insert_with(|| s.to_owned());
+            }
+        }
+        let mut objects = Vec::new();
+        for (&index, section) in &described {
+            if !listed.is_empty() && !listed.contains_key(&index) {
+                let line = r.lines.section(section);
+                r.warn(
+                    line,
+                    format!("[{section}] is described but in no object list: read anyway"),
+                );
+            }
+            if let Some(o) = r.object(index, section)? {
+                objects.push(o);
+            }
+        }
+        for (index, line) in &listed {
+            if !described.contains_key(index) {
+                r.warn(
+                    *line,
+                    format!("object 0x{index:04X} is listed but not described: absent"),
+                );
+            }
+        }
+        let node_id = r
+            .number("DeviceComissioning", "NodeID")?
+            .and_then(|v| u8::try_from(v).ok());
+        let file_info = ini
+            .section(Some("FileInfo"))
+            .map(|p| {
+                p.iter()
+                    .map(|(k, v)| (k.to_owned(), v.to_owned()))
+                    .collect()
+            })
+            .unwrap_or_default();
+        let warnings = r.warnings;
+        Ok(Self {
+            file_info,
+            device_info,
+            objects,
+            node_id,
+            warnings,
+        })
+    }
+
+    /// The object at `index`.
+    pub fn object(&self, index: u16) -> Option<&EdsObject> {
+        self.objects.iter().find(|o| o.index == index)
+    }
+
+    /// The sub-entry `index:sub`.
+    pub fn entry(&self, index: u16, sub: u8) -> Option<&EdsEntry> {
+        self.object(index)?.entries.iter().find(|e| e.sub == sub)
+    }
+
+    /// The value the device starts with at `index:sub` for `node`: the DCF's
+    /// ParameterValue, else the DefaultValue; `None` where the file gives neither.
+    pub fn value(&self, index: u16, sub: u8, node: NodeId) -> Option<Value> {
+        let e = self.entry(index, sub)?;
+        e.parameter_value
+            .as_ref()
+            .or(e.default.as_ref())?
+            .resolve(e.data_type, node)
+    }
+
+    /// The device's dictionary for `node`. Entries without a value hold zero (or empty);
+    /// they are returned beside it, for the caller to fill in or report.
+    pub fn to_dictionary(&self, node: NodeId) -> (ObjectDictionary, Vec<(u16, u8)>) {
+        let mut od = ObjectDictionary::new();
+        let mut without_value = Vec::new();
+        for o in &self.objects {
+            if o.object_type != ObjectType::Var {
+                od.set_object_name(o.index, o.name.clone());
+            }
+            for e in &o.entries {
+                let value = match self.value(o.index, e.sub, node) {
+                    Some(v) => v,
+                    None => {
+                        without_value.push((o.index, e.sub));
+                        e.data_type.zero()
+                    }
+                };
+                let mut entry = Entry::new(e.name.clone(), e.access, value);
+                entry.pdo_mappable = e.pdo_mapping;
+                entry.min = e.low_limit;
+                entry.max = e.high_limit;
+                od.insert(o.index, e.sub, entry);
+            }
+        }
+        (od, without_value)
+    }
+}
+
+#[cfg(test)]
+mod tests;
