@@ -3,6 +3,66 @@
 
 use serde::{Deserialize, Serialize};
 
+/// The unit of velocity actual (0x606C), as the drive is set up.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum VelocityUnit {
+    /// `velocity_units_per_rad_s` units per rad/s (no SI unit).
+    #[serde(rename = "factor")]
+    Factor,
+    /// Revolutions per minute, times 10^`velocity_prefix` (maxon's and Nanotec's default).
+    #[serde(rename = "rpm")]
+    Rpm,
+    /// Radians per second, times 10^`velocity_prefix`.
+    #[serde(rename = "rad/s")]
+    RadPerS,
+    /// Encoder counts per second (`encoder_counts_per_rev`).
+    #[serde(rename = "counts/s")]
+    CountsPerS,
+}
+
+/// Where the controller's velocity comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VelocitySource {
+    /// The drive's velocity actual 0x606C (TPDO2).
+    Drive,
+    /// Differences of position actual over the cycle period: for drives whose velocity
+    /// unit is coarse (1 rpm is 0.105 rad/s, the size of the paper's Stribeck velocity).
+    Position,
+}
+
+/// What to do when the drive's identity (0x1018) or device type (0x1000) is not the one
+/// expected.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum IdentityPolicy {
+    /// Log expected and actual, and go on.
+    Warn,
+    /// Stop the bring-up with an error naming both.
+    Refuse,
+}
+
+/// `[drive.expect]`: the drive this config was written for (each key optional).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExpectedIdentity {
+    /// 0x1000 device type.
+    pub device_type: Option<u32>,
+    /// 0x1018:01 vendor-ID.
+    pub vendor_id: Option<u32>,
+    /// 0x1018:02 product code.
+    pub product_code: Option<u32>,
+    /// 0x1018:03 revision number.
+    pub revision: Option<u32>,
+    /// `warn` (default) or `refuse`.
+    #[serde(default = "default_policy")]
+    pub policy: IdentityPolicy,
+}
+
+fn default_policy() -> IdentityPolicy {
+    IdentityPolicy::Warn
+}
+
 /// The `[drive]` section of a config.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -15,8 +75,22 @@ pub struct DriveConfig {
     pub max_torque_permille: u16,
     /// Encoder resolution: position actual (0x6064) counts per motor revolution.
     pub encoder_counts_per_rev: u32,
-    /// Velocity actual (0x606C) units per rad/s of motor velocity.
+    /// Velocity actual (0x606C) units per rad/s of motor velocity, for
+    /// `velocity_unit = "factor"`.
     pub velocity_units_per_rad_s: f64,
+    /// The unit of 0x606C: `factor`, `rpm`, `rad/s` or `counts/s`.
+    pub velocity_unit: VelocityUnit,
+    /// Power of ten of an `rpm` or `rad/s` unit (-3: 0.001 rpm). Absent: the daemon sets
+    /// 0.001 where the drive's 0x60A9 is writable, else takes the drive's own (0 without
+    /// 0x60A9).
+    pub velocity_prefix: Option<i8>,
+    /// The controller's velocity: `drive` (0x606C) or `position` (differences).
+    pub velocity_feedback: VelocitySource,
+    /// The daemon writes this to 0x6072 at bring-up where the drive has it writable (to
+    /// raise a drive's low factory limit); absent: the drive's own limit is kept.
+    pub write_max_torque_permille: Option<u16>,
+    /// The drive this config expects.
+    pub expect: Option<ExpectedIdentity>,
 }
 
 impl Default for DriveConfig {
@@ -30,6 +104,11 @@ impl Default for DriveConfig {
             encoder_counts_per_rev: 1 << 20,
             // 0x606C in urad/s.
             velocity_units_per_rad_s: 1e6,
+            velocity_unit: VelocityUnit::Factor,
+            velocity_prefix: None,
+            velocity_feedback: VelocitySource::Drive,
+            write_max_torque_permille: None,
+            expect: None,
         }
     }
 }
@@ -70,6 +149,30 @@ impl DriveConfig {
                 "must be at least 4",
             );
         }
+        if let Some(p) = self.velocity_prefix
+            && !(-9..=3).contains(&p)
+        {
+            return err(
+                "velocity_prefix",
+                p.to_string(),
+                "must be a power of ten in -9..=3",
+            );
+        }
+        if self.velocity_prefix.is_some()
+            && !matches!(
+                self.velocity_unit,
+                VelocityUnit::Rpm | VelocityUnit::RadPerS
+            )
+        {
+            return err(
+                "velocity_prefix",
+                format!("{:?}", self.velocity_prefix),
+                "applies to velocity_unit = \"rpm\" or \"rad/s\" only",
+            );
+        }
+        if self.write_max_torque_permille == Some(0) {
+            return err("write_max_torque_permille", "0".into(), "must be positive");
+        }
         if !(self.velocity_units_per_rad_s.is_finite() && self.velocity_units_per_rad_s > 0.0) {
             return err(
                 "velocity_units_per_rad_s",
@@ -78,6 +181,39 @@ impl DriveConfig {
             );
         }
         Ok(())
+    }
+
+    /// 0x606C units per rad/s as the config states them (the prefix defaulting to 0).
+    pub fn velocity_scale(&self) -> f64 {
+        self.velocity_scale_with(self.velocity_prefix.unwrap_or(0))
+    }
+
+    /// 0x606C units per rad/s for an SI unit with power of ten `prefix`.
+    pub fn velocity_scale_with(&self, prefix: i8) -> f64 {
+        let p = 10f64.powi(-i32::from(prefix));
+        match self.velocity_unit {
+            VelocityUnit::Factor => self.velocity_units_per_rad_s,
+            VelocityUnit::Rpm => 60.0 / std::f64::consts::TAU * p,
+            VelocityUnit::RadPerS => p,
+            VelocityUnit::CountsPerS => {
+                f64::from(self.encoder_counts_per_rev) / std::f64::consts::TAU
+            }
+        }
+    }
+
+    /// The 0x60A9 value of an SI velocity unit with power of ten `prefix`; `None` for
+    /// `factor` and `counts/s`.
+    pub fn si_velocity_unit(&self, prefix: i8) -> Option<can_protocol::profile::SiVelocityUnit> {
+        use can_protocol::profile::{SiVelocityUnit, UNIT_RADIAN, UNIT_SECOND};
+        match self.velocity_unit {
+            VelocityUnit::Rpm => Some(SiVelocityUnit::rpm(prefix)),
+            VelocityUnit::RadPerS => Some(SiVelocityUnit {
+                prefix,
+                numerator: UNIT_RADIAN,
+                denominator: UNIT_SECOND,
+            }),
+            VelocityUnit::Factor | VelocityUnit::CountsPerS => None,
+        }
     }
 
     /// Rated torque [Nm].

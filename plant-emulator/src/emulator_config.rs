@@ -5,6 +5,11 @@
 //! are accepted by name, and of them only `cycle.period_us` is used (the default of 0x1006).
 //! Any other top-level key is an error.
 
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use can_protocol::eds::Eds;
 use serde::{Deserialize, Serialize};
 
 use crate::drive_config::DriveConfig;
@@ -69,6 +74,80 @@ pub struct EmulatorConfig {
     pub sdo_timeout_ms: u32,
     /// Fault injection.
     pub faults: FaultInjection,
+    /// Be the drive of this EDS (or DCF): its object dictionary, PDOs, limits, access and
+    /// data types. Absent: the built-in dictionary. A relative path is relative to the
+    /// config file.
+    pub eds: Option<PathBuf>,
+    /// Values of objects at boot, over the EDS's defaults (a commissioned drive's
+    /// settings, or what the EDS leaves without a default): `"0x6502" = 0x3A5`,
+    /// `"0x1018:01" = 0xFB`.
+    pub values: BTreeMap<String, ObjectValue>,
+    /// The EDS, once loaded by [`EmulatorConfig::load_eds`].
+    #[serde(skip)]
+    pub eds_loaded: Option<Arc<Eds>>,
+}
+
+/// A value in `[emulator.values]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum ObjectValue {
+    /// Integers (any integer type).
+    Integer(i64),
+    /// Strings.
+    Text(String),
+}
+
+/// Parses an `[emulator.values]` key: `0x6502`, `0x1018:01`, `1018sub1`.
+pub fn parse_object_key(key: &str) -> Option<(u16, u8)> {
+    let k = key.trim();
+    let k = k
+        .strip_prefix("0x")
+        .or_else(|| k.strip_prefix("0X"))
+        .unwrap_or(k);
+    let (i, s) = match k.split_once(':') {
+        Some((i, s)) => (i, Some(s)),
+        None => match k.to_ascii_lowercase().split_once("sub") {
+            Some((i, s)) => {
+                return Some((
+                    u16::from_str_radix(i, 16).ok()?,
+                    u8::from_str_radix(s, 16).ok()?,
+                ));
+            }
+            None => (k, None),
+        },
+    };
+    let index = u16::from_str_radix(i, 16).ok()?;
+    let sub = match s {
+        Some(s) => u8::from_str_radix(s.strip_prefix("0x").unwrap_or(s), 16).ok()?,
+        None => 0,
+    };
+    Some((index, sub))
+}
+
+impl EmulatorConfig {
+    /// Reads `eds` (relative to `base`), keeping it for every drive built from this
+    /// config. Returns the reader's warnings. The error names the file and the line.
+    pub fn load_eds(&mut self, base: &Path) -> Result<Vec<String>, String> {
+        let Some(path) = &self.eds else {
+            return Ok(Vec::new());
+        };
+        let path = if path.is_relative() {
+            base.join(path)
+        } else {
+            path.clone()
+        };
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| format!("emulator.eds: cannot read {}: {e}", path.display()))?;
+        let eds = Eds::parse(&text).map_err(|e| format!("EDS {}: {e}", path.display()))?;
+        let warnings = eds
+            .warnings
+            .iter()
+            .map(|w| format!("EDS {}: {w}", path.display()))
+            .collect();
+        self.eds = Some(path);
+        self.eds_loaded = Some(Arc::new(eds));
+        Ok(warnings)
+    }
 }
 
 impl Default for EmulatorConfig {
@@ -83,6 +162,9 @@ impl Default for EmulatorConfig {
             seed: 1,
             sdo_timeout_ms: 1000,
             faults: FaultInjection::default(),
+            eds: None,
+            values: BTreeMap::new(),
+            eds_loaded: None,
         }
     }
 }
@@ -183,6 +265,13 @@ impl EmulatorFile {
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("emulator.load_friction.{key} = {v}: must be >= 0"));
+            }
+        }
+        for key in e.values.keys() {
+            if parse_object_key(key).is_none() {
+                return Err(format!(
+                    "emulator.values.\"{key}\": not an object (write \"0x6502\" or \"0x1018:01\")"
+                ));
             }
         }
         Ok(Self {

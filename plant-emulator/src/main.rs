@@ -9,6 +9,7 @@ use std::sync::atomic::AtomicBool;
 use anyhow::Context;
 use can_protocol::bus::SocketCanBus;
 use clap::Parser;
+use plant_emulator::drive::objects;
 use plant_emulator::mcap_log::{LogClock, McapLog};
 use plant_emulator::runner::{self, EmulatorRecord};
 use plant_emulator::{Clock, Drive, EmulatorFile};
@@ -20,6 +21,12 @@ struct Cli {
     /// The config file (TOML); `[plant]`, `[drive]` and `[emulator]` are read.
     #[arg(long, value_name = "FILE")]
     config: PathBuf,
+    /// Be the drive of this EDS or DCF (overrides `emulator.eds`).
+    #[arg(long, value_name = "FILE")]
+    eds: Option<PathBuf>,
+    /// Write the drive's object dictionary as an EDS to FILE and exit (no interface).
+    #[arg(long, value_name = "FILE")]
+    export_eds: Option<PathBuf>,
     /// The SocketCAN interface.
     #[arg(long, value_name = "IFACE", default_value = "vcan0")]
     iface: String,
@@ -54,6 +61,59 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
     if let Some(c) = cli.clock {
         file.emulator.clock = c;
+    }
+    if let Some(eds) = &cli.eds {
+        // Relative to the working directory, as any command-line path.
+        file.emulator.eds = Some(std::path::absolute(eds).unwrap_or_else(|_| eds.clone()));
+    }
+    let base = cli
+        .config
+        .parent()
+        .map(std::path::Path::to_path_buf)
+        .unwrap_or_default();
+    for w in file.emulator.load_eds(&base).map_err(anyhow::Error::msg)? {
+        eprintln!("plant-emulator: warning: {w}");
+    }
+    let node = can_protocol::NodeId::new(file.drive.node_id)
+        .map_err(|_| anyhow::anyhow!("drive.node_id = {}: not 1..=127", file.drive.node_id))?;
+    let (od, report) = objects::build(node, &file.drive, file.period_us, &file.emulator);
+    if let Some(bad) = report.bad_values.first() {
+        anyhow::bail!("config {}: {bad}", cli.config.display());
+    }
+    if let Some(out) = &cli.export_eds {
+        let device = file
+            .emulator
+            .eds_loaded
+            .as_ref()
+            .map_or_else(objects::builtin_device_info, |e| e.device_info.clone());
+        let info = can_protocol::eds::WriteInfo {
+            description: format!("{} (emulated by plant-emulator)", device.product_name),
+            created_by: concat!("plant-emulator ", env!("CARGO_PKG_VERSION")).into(),
+            device,
+            node,
+        };
+        std::fs::write(out, can_protocol::eds::write_eds(&od, &info))
+            .with_context(|| format!("cannot write {}", out.display()))?;
+        eprintln!(
+            "plant-emulator: wrote the EDS of node {} ({} objects) to {}",
+            node,
+            od.indices().len(),
+            out.display()
+        );
+        return Ok(());
+    }
+    // The objects a master reads at bring-up; the EDS's other gaps (process data) are 0.
+    let noted: Vec<String> = report
+        .without_value
+        .iter()
+        .filter(|(i, _)| matches!(i, 0x1000 | 0x1018 | 0x6072 | 0x6076 | 0x60A9 | 0x6502))
+        .map(|(i, s)| format!("0x{i:04X}:{s:02X}"))
+        .collect();
+    if !noted.is_empty() {
+        eprintln!(
+            "plant-emulator: note: the EDS gives no value for {}: they read 0 (set them in [emulator.values])",
+            noted.join(", ")
+        );
     }
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -100,8 +160,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         file.period_us,
     );
     eprintln!(
-        "plant-emulator: node {} on {} ({:?} clock, period {} us)",
-        file.drive.node_id, cli.iface, file.emulator.clock, file.period_us
+        "plant-emulator: node {} on {} ({:?} clock, period {} us, {})",
+        file.drive.node_id,
+        cli.iface,
+        file.emulator.clock,
+        file.period_us,
+        file.emulator
+            .eds
+            .as_ref()
+            .map_or("built-in dictionary".to_owned(), |p| format!(
+                "EDS {}",
+                p.display()
+            ))
     );
     let sender = log.as_ref().map(McapLog::sender);
     let result = runner::serve(&bus, &mut drive, sender.as_ref(), &LogClock::new(), &stop);

@@ -134,13 +134,41 @@ struct RxPdo {
 struct TxPdo {
     cob_id: u16,
     mapping: PdoMapping,
-    every: u8,
+    /// Transmission type (CiA 301 Table 67).
+    tt: u8,
     counter: u8,
+    /// Minimum time between two transmissions of an event-driven TPDO (sub 3).
+    inhibit: Duration,
+    /// Event-driven TPDOs are also sent this often (sub 5; absent or 0: never).
+    event_timer: Option<Duration>,
+    last_sent: Option<Instant>,
+    last_data: Option<([u8; 8], u8)>,
+    /// An event came while inhibited: send when the inhibit time is over.
+    pending: bool,
+}
+
+impl TxPdo {
+    fn event_driven(&self) -> bool {
+        self.tt >= transmission::EVENT_MANUFACTURER
+    }
+
+    /// When this event-driven TPDO next has to be looked at.
+    fn next_deadline(&self) -> Option<Instant> {
+        if !self.event_driven() {
+            return None;
+        }
+        let last = self.last_sent?;
+        let inhibit_end = self.pending.then_some(last + self.inhibit);
+        let timer = self.event_timer.map(|t| last + t);
+        inhibit_end.into_iter().chain(timer).min()
+    }
 }
 
 /// The object dictionary with the drive logic that reacts to SDO writes.
 struct Core {
     od: ObjectDictionary,
+    /// The mode in effect (0x6061; kept here, since a drive's EDS may lack 0x6061).
+    mode: i8,
     power: PowerStateMachine,
     pdo_dirty: bool,
     heartbeat_dirty: bool,
@@ -155,7 +183,22 @@ impl Core {
     }
 
     fn mode(&self) -> Option<Mode> {
-        Mode::from_code(self.od.get_i64(index::MODES_DISPLAY, 0).unwrap_or(0) as i8)
+        Mode::from_code(self.mode)
+    }
+
+    /// Whether this drive accepts mode `code`: as 0x6502 says where the drive has it,
+    /// else the modes the emulator implements.
+    fn accepts_mode(&self, code: i8) -> bool {
+        if code == 0 {
+            return true;
+        }
+        let Some(mode) = Mode::from_code(code) else {
+            return false;
+        };
+        match self.od.get_i64(index::SUPPORTED_MODES, 0) {
+            Some(bits) => cia402::supports(bits as u32, mode),
+            None => objects::MODES.contains(&mode),
+        }
     }
 }
 
@@ -178,10 +221,11 @@ impl SdoTarget for Core {
             // A mode this drive does not implement is refused as an invalid value, as real
             // drives do, not silently accepted.
             let code = *data.first().ok_or(SdoAbortCode::LengthTooLow)? as i8;
-            if data.len() == 1 && code != 0 && !objects::MODES.iter().any(|m| m.code() == code) {
+            if data.len() == 1 && !self.accepts_mode(code) {
                 return Err(SdoAbortCode::InvalidValue);
             }
             self.od.write(i, sub, data)?;
+            self.mode = code;
             self.od.set(index::MODES_DISPLAY, 0, Value::I8(code));
             return Ok(());
         }
@@ -226,6 +270,7 @@ pub struct Drive {
     stats: DriveStats,
     out: Vec<CanFrame>,
     records: Vec<Record>,
+    build: objects::BuildReport,
 }
 
 impl Drive {
@@ -241,14 +286,18 @@ impl Drive {
         let noise = (emu.velocity_noise_rad_per_s > 0.0)
             .then(|| Normal::new(0.0, emu.velocity_noise_rad_per_s).ok())
             .flatten();
+        let (od, build) = objects::build(node, &drive, period_us, &emu);
+        let mode = od.get_i64(index::MODES, 0).unwrap_or(0) as i8;
         let mut d = Self {
             node,
             drive,
             default_period_us: period_us,
             nmt: NmtSlave::new(node),
             sdo: SdoServer::new(node, Duration::from_millis(emu.sdo_timeout_ms.into())),
+            build,
             core: Core {
-                od: objects::dictionary(node, &drive, period_us),
+                mode,
+                od,
                 power: PowerStateMachine::new(),
                 pdo_dirty: true,
                 heartbeat_dirty: true,
@@ -269,7 +318,15 @@ impl Drive {
             emu,
         };
         d.core.od.set_nmt_state(NmtState::PreOperational);
+        let m = d.core.mode;
+        d.core.od.set(index::MODES_DISPLAY, 0, Value::I8(m));
         d
+    }
+
+    /// What building the dictionary left unfilled (EDS entries without a value, bad
+    /// `[emulator.values]` keys).
+    pub fn build_report(&self) -> &objects::BuildReport {
+        &self.build
     }
 
     /// The node id.
@@ -329,13 +386,49 @@ impl Drive {
         &self.plant
     }
 
+    /// The SYNC period the drive expects: 0x1006, else the interpolation period 0x60C2
+    /// (drives without 0x1006, such as maxon's EPOS4), else the config's.
     fn period(&self) -> Duration {
-        let us = self.core.od.get_i64(index::CYCLE_PERIOD, 0).unwrap_or(0) as u64;
-        Duration::from_micros(if us == 0 {
-            u64::from(self.default_period_us)
-        } else {
-            us
-        })
+        let od = &self.core.od;
+        let us = od.get_i64(index::CYCLE_PERIOD, 0).unwrap_or(0) as u64;
+        if us != 0 {
+            return Duration::from_micros(us);
+        }
+        let ip = od
+            .get_i64(index::INTERPOLATION_PERIOD, 1)
+            .zip(od.get_i64(index::INTERPOLATION_PERIOD, 2))
+            .and_then(|(v, e)| can_protocol::profile::interpolation_period_us(v as u8, e as i8))
+            .filter(|us| *us > 0);
+        Duration::from_micros(u64::from(ip.unwrap_or(self.default_period_us)))
+    }
+
+    /// Rated torque [mNm]: 0x6076, else (a drive that scales torque otherwise, such as
+    /// Nanotec's to a rated current) the config's `drive.rated_torque_mnm`.
+    fn rated_torque_mnm(&self) -> f64 {
+        self.core
+            .od
+            .get_i64(index::RATED_TORQUE, 0)
+            .map_or(f64::from(self.drive.rated_torque_mnm), |v| v as f64)
+    }
+
+    /// Max torque [per mille]: 0x6072, else the config's `drive.max_torque_permille`.
+    fn max_torque_permille(&self) -> i64 {
+        self.core
+            .od
+            .get_i64(index::MAX_TORQUE, 0)
+            .unwrap_or(i64::from(self.drive.max_torque_permille))
+    }
+
+    /// 0x606C units per rad/s: as 0x60A9 says where the drive has it in SI units, else the
+    /// config's.
+    fn velocity_units_per_rad_s(&self) -> f64 {
+        self.core
+            .od
+            .get_i64(index::SI_UNIT_VELOCITY, 0)
+            .and_then(|raw| {
+                can_protocol::profile::SiVelocityUnit::from_u32(raw as u32).units_per_rad_s()
+            })
+            .unwrap_or_else(|| self.drive.velocity_scale())
     }
 
     fn sync_cob_id(&self) -> u16 {
@@ -345,11 +438,13 @@ impl Drive {
     /// When [`Drive::poll`] next has something to do.
     pub fn next_deadline(&self) -> Option<Instant> {
         let sync_loss = self.sync_watch().map(|(last, limit)| last + limit);
+        let tpdo = self.tpdos.iter().filter_map(TxPdo::next_deadline).min();
         [
             self.hb_producer.next_deadline(),
             self.hb_consumer.next_deadline(),
             self.sdo.next_deadline(),
             sync_loss,
+            tpdo,
         ]
         .into_iter()
         .flatten()
@@ -421,6 +516,7 @@ impl Drive {
                 .advance_to(now.duration_since(start).as_secs_f64());
             self.collect_plant_events();
         }
+        self.send_event_tpdos(now);
     }
 
     fn on_nmt(&mut self, action: NmtAction, now: Instant) {
@@ -438,10 +534,9 @@ impl Drive {
             }
             NmtAction::ResetNode | NmtAction::ResetCommunication => {
                 let keep_application = action == NmtAction::ResetCommunication;
-                let old = std::mem::replace(
-                    &mut self.core.od,
-                    objects::dictionary(self.node, &self.drive, self.default_period_us),
-                );
+                let (fresh, _) =
+                    objects::build(self.node, &self.drive, self.default_period_us, &self.emu);
+                let old = std::mem::replace(&mut self.core.od, fresh);
                 if keep_application {
                     for ((i, s), e) in old.iter().filter(|((i, _), _)| *i >= 0x2000) {
                         self.core.od.set(i, s, e.value.clone());
@@ -449,7 +544,10 @@ impl Drive {
                 } else {
                     self.core.power = PowerStateMachine::new();
                     self.plant.set_torque(0.0);
+                    self.core.mode = self.core.od.get_i64(index::MODES, 0).unwrap_or(0) as i8;
                 }
+                let m = self.core.mode;
+                self.core.od.set(index::MODES_DISPLAY, 0, Value::I8(m));
                 self.sdo.reset();
                 self.hb_consumer.clear();
                 self.last_sync = None;
@@ -500,16 +598,26 @@ impl Drive {
         self.core.transitions.clear();
         self.apply_torque_state();
         self.update_statusword();
+        self.send_event_tpdos(now);
     }
 
+    /// The PDOs the dictionary defines, as many as the drive has (its EDS's count).
     fn load_pdos(&mut self) {
         self.core.pdo_dirty = false;
         self.rpdos.clear();
         self.tpdos.clear();
-        for n in 1..=4u16 {
+        let od = &self.core.od;
+        let numbers = |base: u16| -> Vec<u16> {
+            od.indices()
+                .into_iter()
+                .filter(|i| (base..base + 0x200).contains(i))
+                .map(|i| i - base + 1)
+                .collect()
+        };
+        for n in numbers(0x1400) {
             if let (Some(c), Some(m)) = (
-                pdo::read_comm(&self.core.od, PdoKind::Receive, n),
-                pdo::read_mapping(&self.core.od, PdoKind::Receive, n),
+                pdo::read_comm(od, PdoKind::Receive, n),
+                pdo::read_mapping(od, PdoKind::Receive, n),
             ) && c.cob_id.valid
                 && !c.cob_id.extended
             {
@@ -520,18 +628,29 @@ impl Drive {
                     pending: None,
                 });
             }
+        }
+        for n in numbers(0x1800) {
+            let ci = PdoKind::Transmit.comm_index(n);
             if let (Some(c), Some(m)) = (
-                pdo::read_comm(&self.core.od, PdoKind::Transmit, n),
-                pdo::read_mapping(&self.core.od, PdoKind::Transmit, n),
+                pdo::read_comm(od, PdoKind::Transmit, n),
+                pdo::read_mapping(od, PdoKind::Transmit, n),
             ) && c.cob_id.valid
                 && !c.cob_id.extended
-                && (1..=240).contains(&c.transmission_type)
+                && !matches!(c.transmission_type, 241..=253)
             {
                 self.tpdos.push(TxPdo {
                     cob_id: c.cob_id.can_id as u16,
                     mapping: m,
-                    every: c.transmission_type,
+                    tt: c.transmission_type,
                     counter: 0,
+                    inhibit: Duration::from_micros(u64::from(c.inhibit_time_100us) * 100),
+                    event_timer: od
+                        .get_i64(ci, 5)
+                        .filter(|ms| *ms > 0)
+                        .map(|ms| Duration::from_millis(ms as u64)),
+                    last_sent: None,
+                    last_data: None,
+                    pending: false,
                 });
             }
         }
@@ -630,7 +749,7 @@ impl Drive {
         if let Some(n) = self.noise {
             v += n.sample(&mut self.rng);
         }
-        let velocity_units = (v * self.drive.velocity_units_per_rad_s)
+        let velocity_units = (v * self.velocity_units_per_rad_s())
             .round()
             .clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
         let torque_permille = self.torque_permille_applied();
@@ -639,7 +758,8 @@ impl Drive {
         od.set(index::VELOCITY_ACTUAL, 0, Value::I32(velocity_units));
         od.set(index::TORQUE_ACTUAL, 0, Value::I16(torque_permille));
         let statusword = self.update_statusword();
-        self.send_tpdos();
+        self.send_sync_tpdos();
+        self.send_event_tpdos(now);
         self.records.push(Record::Sync(SyncSample {
             sync: self.stats.syncs,
             truth,
@@ -651,28 +771,89 @@ impl Drive {
         }));
     }
 
-    fn send_tpdos(&mut self) {
+    /// The current data of TPDO `k`.
+    fn tpdo_data(&self, k: usize) -> Option<([u8; 8], u8)> {
+        let t = &self.tpdos[k];
+        let mut raw = [0u64; pdo::MAX_ENTRIES];
+        for (slot, e) in raw.iter_mut().zip(t.mapping.entries()) {
+            *slot = self.core.od.get_i64(e.index, e.sub).unwrap_or(0) as u64;
+        }
+        let n = t.mapping.entries().len();
+        t.mapping.pack(&raw[..n]).ok()
+    }
+
+    /// Synchronous TPDOs at a SYNC: cyclic ones every n-th SYNC (types 1-240), acyclic
+    /// ones (type 0) when their data changed since they were last sent.
+    fn send_sync_tpdos(&mut self) {
+        for k in 0..self.tpdos.len() {
+            let t = &mut self.tpdos[k];
+            let due = match t.tt {
+                0 => true,
+                1..=240 => {
+                    t.counter += 1;
+                    if t.counter < t.tt {
+                        false
+                    } else {
+                        t.counter = 0;
+                        true
+                    }
+                }
+                _ => false,
+            };
+            if !due {
+                continue;
+            }
+            let Some(data) = self.tpdo_data(k) else {
+                continue;
+            };
+            if self.tpdos[k].tt == 0 && self.tpdos[k].last_data == Some(data) {
+                continue;
+            }
+            self.tpdos[k].last_data = Some(data);
+            self.transmit_tpdo(k, data);
+        }
+    }
+
+    /// Event-driven TPDOs (types 254, 255): sent when their data changed or their event
+    /// timer ran out, never sooner than the inhibit time after the last one.
+    fn send_event_tpdos(&mut self, now: Instant) {
+        for k in 0..self.tpdos.len() {
+            if !self.tpdos[k].event_driven() {
+                continue;
+            }
+            let Some(data) = self.tpdo_data(k) else {
+                continue;
+            };
+            let t = &mut self.tpdos[k];
+            let changed = t.last_data != Some(data);
+            let timer = t
+                .event_timer
+                .is_some_and(|et| t.last_sent.is_none_or(|l| now.duration_since(l) >= et));
+            if !(changed || timer || t.pending) {
+                continue;
+            }
+            if t.last_sent
+                .is_some_and(|l| now.duration_since(l) < t.inhibit)
+            {
+                t.pending = true;
+                continue;
+            }
+            t.pending = false;
+            t.last_sent = Some(now);
+            t.last_data = Some(data);
+            self.transmit_tpdo(k, data);
+        }
+    }
+
+    /// Sends TPDO `k` with `data`, through the fault injection.
+    fn transmit_tpdo(&mut self, k: usize, (bytes, len): ([u8; 8], u8)) {
         let f = self.emu.faults;
         let sync = self.stats.syncs;
         let in_burst = f.drop_burst_len > 0
             && sync >= f.drop_burst_start
             && sync < f.drop_burst_start + f.drop_burst_len;
-        for k in 0..self.tpdos.len() {
-            let t = &mut self.tpdos[k];
-            t.counter += 1;
-            if t.counter < t.every {
-                continue;
-            }
-            t.counter = 0;
-            let mut raw = [0u64; pdo::MAX_ENTRIES];
-            for (slot, e) in raw.iter_mut().zip(t.mapping.entries()) {
-                *slot = self.core.od.get_i64(e.index, e.sub).unwrap_or(0) as u64;
-            }
-            let n = t.mapping.entries().len();
-            let Ok((bytes, len)) = t.mapping.pack(&raw[..n]) else {
-                continue;
-            };
-            let cob_id = t.cob_id;
+        {
+            let cob_id = self.tpdos[k].cob_id;
             if in_burst
                 || (f.drop_tpdo_fraction > 0.0 && self.rng.random::<f64>() < f.drop_tpdo_fraction)
             {
@@ -681,7 +862,7 @@ impl Drive {
                     cob_id,
                     corrupted: false,
                 });
-                continue;
+                return;
             }
             let len = if f.corrupt_tpdo_fraction > 0.0
                 && self.rng.random::<f64>() < f.corrupt_tpdo_fraction
@@ -704,12 +885,7 @@ impl Drive {
     }
 
     fn torque_permille_applied(&self) -> i16 {
-        let rated = self
-            .core
-            .od
-            .get_i64(index::RATED_TORQUE, 0)
-            .unwrap_or(1)
-            .max(1) as f64;
+        let rated = self.rated_torque_mnm().max(1.0);
         (self.plant.torque() * 1e6 / rated)
             .round()
             .clamp(-32768.0, 32767.0) as i16
@@ -718,16 +894,17 @@ impl Drive {
     /// Sets the plant torque from the drive state, mode and target torque (0x6071 clamped
     /// to 0x6072); zero whenever the state does not allow torque.
     fn apply_torque_state(&mut self) {
-        let od = &self.core.od;
         let torque = if self.core.power.state() == State::OperationEnabled
             && self.core.mode() == Some(Mode::CyclicSyncTorque)
         {
-            let max = od.get_i64(index::MAX_TORQUE, 0).unwrap_or(0);
-            let target = od
+            let max = self.max_torque_permille();
+            let target = self
+                .core
+                .od
                 .get_i64(index::TARGET_TORQUE, 0)
                 .unwrap_or(0)
                 .clamp(-max, max);
-            let rated_nm = od.get_i64(index::RATED_TORQUE, 0).unwrap_or(0) as f64 / 1000.0;
+            let rated_nm = self.rated_torque_mnm() / 1000.0;
             target as f64 / 1000.0 * rated_nm
         } else {
             0.0

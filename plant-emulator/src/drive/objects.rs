@@ -4,78 +4,24 @@
 use can_protocol::cia402::{self, Mode};
 use can_protocol::cob::{self, NodeId};
 use can_protocol::od::{Entry, ObjectDictionary, Value};
-use can_protocol::pdo::{self, CommParams, MapEntry, PdoCobId, PdoKind, PdoMapping};
+use can_protocol::pdo::{self, CommParams, PdoCobId, PdoKind, PdoMapping};
+
+use can_protocol::eds::DeviceInfo;
 
 use crate::drive_config::DriveConfig;
+use crate::emulator_config::{EmulatorConfig, ObjectValue, parse_object_key};
 
-/// Object indices used by the drive logic.
-pub mod index {
-    /// Error register.
-    pub const ERROR_REGISTER: u16 = 0x1001;
-    /// COB-ID SYNC.
-    pub const COB_ID_SYNC: u16 = 0x1005;
-    /// Communication cycle period [us].
-    pub const CYCLE_PERIOD: u16 = 0x1006;
-    /// Consumer heartbeat time.
-    pub const CONSUMER_HEARTBEAT: u16 = 0x1016;
-    /// Producer heartbeat time [ms].
-    pub const PRODUCER_HEARTBEAT: u16 = 0x1017;
-    /// Abort connection option code.
-    pub const ABORT_CONNECTION: u16 = 0x6007;
-    /// Error code.
-    pub const ERROR_CODE: u16 = 0x603F;
-    /// Controlword.
-    pub const CONTROLWORD: u16 = 0x6040;
-    /// Statusword.
-    pub const STATUSWORD: u16 = 0x6041;
-    /// Quick stop option code.
-    pub const QUICK_STOP_OPTION: u16 = 0x605A;
-    /// Modes of operation.
-    pub const MODES: u16 = 0x6060;
-    /// Modes of operation display.
-    pub const MODES_DISPLAY: u16 = 0x6061;
-    /// Position actual value [counts].
-    pub const POSITION_ACTUAL: u16 = 0x6064;
-    /// Velocity actual value [velocity units].
-    pub const VELOCITY_ACTUAL: u16 = 0x606C;
-    /// Target torque [per mille of rated].
-    pub const TARGET_TORQUE: u16 = 0x6071;
-    /// Max torque [per mille of rated].
-    pub const MAX_TORQUE: u16 = 0x6072;
-    /// Motor rated torque [mNm].
-    pub const RATED_TORQUE: u16 = 0x6076;
-    /// Torque actual value [per mille of rated].
-    pub const TORQUE_ACTUAL: u16 = 0x6077;
-    /// Supported drive modes.
-    pub const SUPPORTED_MODES: u16 = 0x6502;
-}
+pub use can_protocol::profile::index;
 
 /// The modes this drive implements.
 pub const MODES: [Mode; 1] = [Mode::CyclicSyncTorque];
 
-/// Default RPDO1: controlword + target torque.
-pub fn default_rpdo1() -> PdoMapping {
-    PdoMapping::new(&[
-        MapEntry::new(index::CONTROLWORD, 0, 16),
-        MapEntry::new(index::TARGET_TORQUE, 0, 16),
-    ])
-    .unwrap_or_default()
-}
-
+/// Default RPDO1: controlword + target torque (the profile's).
+pub use can_protocol::profile::rpdo1 as default_rpdo1;
 /// Default TPDO1: statusword + position actual + torque actual.
-pub fn default_tpdo1() -> PdoMapping {
-    PdoMapping::new(&[
-        MapEntry::new(index::STATUSWORD, 0, 16),
-        MapEntry::new(index::POSITION_ACTUAL, 0, 32),
-        MapEntry::new(index::TORQUE_ACTUAL, 0, 16),
-    ])
-    .unwrap_or_default()
-}
-
+pub use can_protocol::profile::tpdo1 as default_tpdo1;
 /// Default TPDO2: velocity actual.
-pub fn default_tpdo2() -> PdoMapping {
-    PdoMapping::new(&[MapEntry::new(index::VELOCITY_ACTUAL, 0, 32)]).unwrap_or_default()
-}
+pub use can_protocol::profile::tpdo2 as default_tpdo2;
 
 /// The dictionary of a freshly reset drive.
 pub fn dictionary(node: NodeId, drive: &DriveConfig, period_us: u32) -> ObjectDictionary {
@@ -193,6 +139,12 @@ pub fn dictionary(node: NodeId, drive: &DriveConfig, period_us: u32) -> ObjectDi
             &tmap,
         );
     }
+    for (i, name) in [
+        (index::CONSUMER_HEARTBEAT, "consumer heartbeat time"),
+        (index::IDENTITY, "identity object"),
+    ] {
+        od.set_object_name(i, name);
+    }
     // 0x6007: 1 = fault on connection loss (heartbeat or SYNC), 2 = disable voltage,
     // 3 = quick stop, 0 = no action.
     od.insert(
@@ -266,4 +218,101 @@ pub fn dictionary(node: NodeId, drive: &DriveConfig, period_us: u32) -> ObjectDi
         ),
     );
     od
+}
+
+/// What [`build`] could not fill: objects the EDS lists without a value (they hold zero),
+/// and `[emulator.values]` keys the dictionary has no entry for, or values of the wrong
+/// type.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct BuildReport {
+    /// `(index, sub)` the EDS gives no value for and the config does not set.
+    pub without_value: Vec<(u16, u8)>,
+    /// Problems with `[emulator.values]`, each naming the key.
+    pub bad_values: Vec<String>,
+}
+
+/// The dictionary of a freshly reset drive of this config: the EDS's (`emulator.eds`) or
+/// the built-in one, then `[emulator.values]` over it.
+pub fn build(
+    node: NodeId,
+    drive: &DriveConfig,
+    period_us: u32,
+    emu: &EmulatorConfig,
+) -> (ObjectDictionary, BuildReport) {
+    let mut report = BuildReport::default();
+    let mut od = match &emu.eds_loaded {
+        Some(eds) => {
+            let (mut od, without) = eds.to_dictionary(node);
+            report.without_value = without;
+            // What the EDS does not say but every drive does: PDO parameters change in
+            // pre-operational only (CiA 301 allows either; most CiA 402 drives do this).
+            let pdo_params: Vec<(u16, u8)> = od
+                .iter()
+                .filter(|((i, s), e)| {
+                    (0x1400..=0x1BFF).contains(i) && *s > 0 && e.access.writable()
+                })
+                .map(|(k, _)| k)
+                .collect();
+            for (i, s) in pdo_params {
+                if let Some(mut e) = od.entry(i, s).cloned() {
+                    e.pre_operational_only = true;
+                    od.insert(i, s, e);
+                }
+            }
+            od
+        }
+        None => dictionary(node, drive, period_us),
+    };
+    for (key, v) in &emu.values {
+        let Some((i, s)) = parse_object_key(key) else {
+            report
+                .bad_values
+                .push(format!("emulator.values.\"{key}\": not an object key"));
+            continue;
+        };
+        let Some(ty) = od.entry(i, s).map(|e| e.data_type()) else {
+            report.bad_values.push(format!(
+                "emulator.values.\"{key}\": the drive has no object 0x{i:04X}:{s:02X}"
+            ));
+            continue;
+        };
+        let value = match v {
+            ObjectValue::Integer(n) => Value::range_of(ty)
+                .filter(|(lo, hi)| (*lo..=*hi).contains(&i128::from(*n)))
+                .and_then(|_| Value::from_i64(ty, *n)),
+            ObjectValue::Text(t) if ty == can_protocol::od::DataType::VisibleString => {
+                Some(Value::VisibleString(t.clone()))
+            }
+            ObjectValue::Text(_) => None,
+        };
+        match value {
+            Some(v) => {
+                od.set(i, s, v);
+                report.without_value.retain(|k| *k != (i, s));
+            }
+            None => report
+                .bad_values
+                .push(format!("emulator.values.\"{key}\" = {v:?}: not a {ty:?}")),
+        }
+    }
+    (od, report)
+}
+
+/// The device information of the built-in drive, for its EDS.
+pub fn builtin_device_info() -> DeviceInfo {
+    DeviceInfo {
+        vendor_name: "hil-can".into(),
+        vendor_number: Some(0),
+        product_name: "hil-can emulated CiA 402 drive".into(),
+        product_number: Some(0x0402),
+        revision_number: Some(0x0001_0000),
+        order_code: String::new(),
+        baud_rates_kbit: vec![10, 20, 50, 125, 250, 500, 800, 1000],
+        simple_boot_up_master: false,
+        simple_boot_up_slave: true,
+        granularity: 8,
+        nr_of_rx_pdo: 4,
+        nr_of_tx_pdo: 4,
+        lss_supported: false,
+    }
 }
