@@ -44,6 +44,10 @@ pub struct Config {
     /// The embedded emulator (used when no interface is given).
     #[serde(default)]
     pub emulator: plant_emulator::EmulatorConfig,
+    /// The `[drive]` keys the file sets (a default is not a drive's data: the bring-up
+    /// uses only these as fallbacks for objects a drive lacks).
+    #[serde(skip)]
+    pub drive_keys: std::collections::BTreeSet<String>,
 }
 
 /// `[limits]`: what ends a run in a safe stop, and how long the daemon waits.
@@ -63,8 +67,13 @@ pub struct LimitsConfig {
     /// The daemon's own heartbeat period [ms]; the drive's consumer (0x1016) times out
     /// after 3 periods.
     pub master_heartbeat_ms: u16,
-    /// Each bring-up step waits at most this long [ms].
+    /// Each bring-up step waits at most this long [ms] (boot-up, each CiA 402 transition).
     pub bringup_timeout_ms: u32,
+    /// Each SDO answer is awaited this long [ms]: real drives answer within tens of ms,
+    /// slower just after a reset.
+    pub sdo_timeout_ms: u32,
+    /// An SDO transfer that timed out is tried again this many times.
+    pub sdo_retries: u32,
     /// The safe stop waits at most this long for the drive to confirm [ms].
     pub stop_timeout_ms: u32,
 }
@@ -79,6 +88,8 @@ impl Default for LimitsConfig {
             drive_heartbeat_ms: 100,
             master_heartbeat_ms: 100,
             bringup_timeout_ms: 3000,
+            sdo_timeout_ms: 500,
+            sdo_retries: 1,
             stop_timeout_ms: 1000,
         }
     }
@@ -302,7 +313,7 @@ impl Config {
             path: path.to_owned(),
             source,
         })?;
-        Self::parse(&text).map_err(|e| match e {
+        let mut config = Self::parse(&text).map_err(|e| match e {
             ParseError::Toml(message) => ConfigError::Parse {
                 path: path.to_owned(),
                 message,
@@ -311,13 +322,31 @@ impl Config {
                 path: path.to_owned(),
                 message,
             },
-        })
+        })?;
+        // The embedded emulator's EDS, relative to the config file.
+        let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let warnings = config
+            .emulator
+            .load_eds(&base)
+            .map_err(|message| ConfigError::Invalid {
+                path: path.to_owned(),
+                message,
+            })?;
+        for w in warnings {
+            tracing::warn!("{w}");
+        }
+        Ok(config)
     }
 
     /// Parses and validates config text.
     pub fn parse(text: &str) -> Result<Self, ParseError> {
-        let config: Config = toml::from_str(text)
+        let mut config: Config = toml::from_str(text)
             .map_err(|e| ParseError::Toml(e.to_string().trim_end().to_owned()))?;
+        if let Ok(table) = text.parse::<toml::Table>()
+            && let Some(drive) = table.get("drive").and_then(toml::Value::as_table)
+        {
+            config.drive_keys = drive.keys().cloned().collect();
+        }
         config.validate().map_err(ParseError::Invalid)?;
         Ok(config)
     }
@@ -358,6 +387,7 @@ impl Config {
             ("drive_heartbeat_ms", l.drive_heartbeat_ms.into()),
             ("master_heartbeat_ms", l.master_heartbeat_ms.into()),
             ("bringup_timeout_ms", l.bringup_timeout_ms),
+            ("sdo_timeout_ms", l.sdo_timeout_ms),
             ("stop_timeout_ms", l.stop_timeout_ms),
         ] {
             if v == 0 {

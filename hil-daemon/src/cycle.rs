@@ -109,6 +109,9 @@ pub struct Scaling {
     pub rad_per_count: f64,
     /// 0x606C units per rad/s.
     pub velocity_units_per_rad_s: f64,
+    /// The controller's velocity is the position difference over the period (for a drive
+    /// whose velocity unit is coarse), not 0x606C.
+    pub velocity_from_position: bool,
     /// 0x6076 [Nm].
     pub rated_torque_nm: f64,
     /// 0x6072 [per mille].
@@ -595,6 +598,7 @@ pub fn run(
     let mut cycles: u64 = 0;
     let (mut missed, mut consecutive, mut overruns) = (0u64, 0u32, 0u64);
     let mut position: Option<(i32, i64)> = None;
+    let mut last_feedback_slot: u64 = 0;
     let mut last_meas = Measurement {
         q_m: 0.0,
         qdot_m: 0.0,
@@ -648,10 +652,21 @@ pub fn run(
                 Some((prev, acc)) => acc + i64::from(fb.position_raw.wrapping_sub(prev)),
                 None => i64::from(fb.position_raw),
             };
+            let prev_acc = position.map(|(_, a)| a);
             position = Some((fb.position_raw, acc));
+            let qdot_m = if s.velocity_from_position {
+                // Over the periods since the last feedback (a missed one spans two).
+                let periods = slot.saturating_sub(last_feedback_slot).max(1) as f64;
+                prev_acc.map_or(0.0, |p| {
+                    (acc - p) as f64 * s.rad_per_count / (period_s * periods)
+                })
+            } else {
+                f64::from(fb.velocity_raw) / s.velocity_units_per_rad_s
+            };
+            last_feedback_slot = slot;
             last_meas = Measurement {
                 q_m: acc as f64 * s.rad_per_count,
-                qdot_m: f64::from(fb.velocity_raw) / s.velocity_units_per_rad_s,
+                qdot_m,
             };
         } else {
             missed += 1;

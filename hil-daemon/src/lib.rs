@@ -17,13 +17,16 @@
 //! ```
 
 pub mod analyze;
+pub mod check;
 pub mod config;
 pub mod controller;
 pub mod cycle;
 pub mod design;
+pub mod drive_plan;
 pub mod log;
 pub mod master;
 pub mod plot;
+pub mod probe;
 pub mod run;
 
 pub use config::Config;

@@ -61,6 +61,39 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Offline: will the drive of this EDS run this config? Exit 0 usable, 1 not.
+    Check {
+        /// The config file (TOML).
+        #[arg(long, value_name = "FILE")]
+        config: PathBuf,
+        /// The drive's EDS (or DCF), from its maker.
+        #[arg(long, value_name = "DRIVE.eds")]
+        eds: PathBuf,
+        /// Print one JSON object instead of the report.
+        #[arg(long)]
+        json: bool,
+    },
+    /// What is on the bus: one drive (--node-id) or every node (--scan). Reads only.
+    Probe {
+        /// SocketCAN interface (can0, vcan0).
+        #[arg(long, value_name = "IFACE")]
+        iface: String,
+        /// The drive to probe.
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u8).range(1..=127), conflicts_with = "scan", required_unless_present = "scan")]
+        node_id: Option<u8>,
+        /// Find the nodes on the bus instead.
+        #[arg(long)]
+        scan: bool,
+        /// How long to listen for heartbeats [ms].
+        #[arg(long, value_name = "MS", default_value = "1500")]
+        listen_ms: u64,
+        /// Each SDO answer is awaited this long [ms] (with --scan, all answers together).
+        #[arg(long, value_name = "MS", default_value = "500")]
+        sdo_timeout_ms: u64,
+        /// Print JSON instead of the report.
+        #[arg(long)]
+        json: bool,
+    },
     /// Step-response figures, limit cycles, time per partition and loop timing of a run.
     Analyze {
         /// The daemon's MCAP of the run.
@@ -174,6 +207,82 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 print!("{}", run::render(&report));
             }
             Ok(report.exit_code)
+        }
+        Command::Check { config, eds, json } => {
+            let cfg = Config::load(&config)?;
+            let text = std::fs::read_to_string(&eds)
+                .with_context(|| format!("cannot read EDS {}", eds.display()))?;
+            let parsed = can_protocol::eds::Eds::parse(&text)
+                .map_err(|e| anyhow::anyhow!("EDS {}: {e}", eds.display()))?;
+            let node = can_protocol::NodeId::new(cfg.drive.node_id)
+                .map_err(|_| anyhow::anyhow!("drive.node_id = {}", cfg.drive.node_id))?;
+            let report = hil_daemon::check::check(&cfg, &parsed, &eds.display().to_string(), node);
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).context("serialising the report")?
+                );
+            } else {
+                print!("{}", hil_daemon::check::render(&report));
+            }
+            Ok(if report.usable { 0 } else { 1 })
+        }
+        Command::Probe {
+            iface,
+            node_id,
+            scan,
+            listen_ms,
+            sdo_timeout_ms,
+            json,
+        } => {
+            let bus = can_protocol::bus::SocketCanBus::open(&iface)?;
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .context("tokio runtime")?;
+            let listen = std::time::Duration::from_millis(listen_ms);
+            let timeout = std::time::Duration::from_millis(sdo_timeout_ms);
+            rt.block_on(async {
+                let mut bus = can_protocol::bus::AsyncBus::new(Box::new(bus))?;
+                match (node_id, scan) {
+                    (Some(n), _) => {
+                        let node = can_protocol::NodeId::new(n)
+                            .map_err(|_| anyhow::anyhow!("node id {n}"))?;
+                        let r = hil_daemon::probe::probe(&mut bus, node, listen, timeout).await?;
+                        if json {
+                            println!("{}", serde_json::to_string_pretty(&r)?);
+                        } else {
+                            print!("{}", hil_daemon::probe::render(&r));
+                        }
+                        Ok(if r.device_type.is_some() { 0 } else { 1 })
+                    }
+                    (None, _) => {
+                        let nodes = hil_daemon::probe::scan(&mut bus, listen, timeout).await?;
+                        if json {
+                            println!("{}", serde_json::to_string_pretty(&nodes)?);
+                        } else {
+                            if nodes.is_empty() {
+                                println!("no node answered on {iface}");
+                            }
+                            for n in &nodes {
+                                println!(
+                                    "node {:3}: {}, device type {}",
+                                    n.node,
+                                    n.nmt_state.map_or_else(
+                                        || "no heartbeat".to_owned(),
+                                        |s| format!("heartbeat {s:?}")
+                                    ),
+                                    n.device_type.map_or_else(
+                                        || "no SDO answer".to_owned(),
+                                        |t| format!("0x{t:08X}")
+                                    )
+                                );
+                            }
+                        }
+                        Ok(if nodes.is_empty() { 1 } else { 0 })
+                    }
+                }
+            })
         }
         Command::Analyze {
             run,

@@ -7,12 +7,13 @@ use std::time::{Duration, Instant};
 use can_protocol::bus::{AsyncBus, CanFilter};
 use can_protocol::cia402::{self, Command, Mode, State, Target};
 use can_protocol::cob::{self, NodeId};
-use can_protocol::heartbeat::{ConsumerEntry, Heartbeat};
-use can_protocol::nmt::{NmtCommand, NmtMessage, NmtState};
+use can_protocol::heartbeat::Heartbeat;
+use can_protocol::nmt::{NmtCommand, NmtMessage};
 use can_protocol::od::Value;
-use can_protocol::pdo::{self, CommParams, PdoKind, PdoMapping};
-use can_protocol::sdo::{SdoClient, SdoError};
-use plant_emulator::drive::objects;
+use can_protocol::pdo::PdoKind;
+use can_protocol::sdo::{SdoAbortCode, SdoClient, SdoError};
+
+use crate::drive_plan::{self, DriveFacts, Fact, Plan, PlanInput};
 
 /// Why bring-up failed. Each variant names the step and what did not answer or fit.
 #[derive(Debug, thiserror::Error)]
@@ -94,6 +95,14 @@ pub enum BringUpError {
         /// Its last statusword.
         statusword: u16,
     },
+    /// The drive cannot run this config (a missing capability, with the reason).
+    #[error("node {node} cannot run this config: {}", reasons.join("; "))]
+    Unusable {
+        /// The node.
+        node: NodeId,
+        /// Each missing capability.
+        reasons: Vec<String>,
+    },
     /// 0x6061 does not confirm CST.
     #[error("drive reports mode 0x6061 = {0}, not 10 (cyclic synchronous torque)")]
     ModeNotConfirmed(i8),
@@ -103,38 +112,41 @@ pub enum BringUpError {
 }
 
 /// What bring-up learnt about the drive.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct DriveInfo {
     /// 0x1000.
     pub device_type: u32,
-    /// 0x6502.
-    pub supported_modes: u32,
-    /// 0x6076 [mNm].
-    pub rated_torque_mnm: u32,
-    /// 0x6072 [per mille].
-    pub max_torque_permille: u16,
+    /// 0x1018:01-04 (vendor, product, revision, serial), where the drive has them.
+    pub identity: [Option<u32>; 4],
+    /// 0x6502, where the drive has it.
+    pub supported_modes: Option<u32>,
+    /// The plan carried out: writes, fallbacks, warnings, scaling.
+    pub plan: Plan,
 }
 
 /// Bring-up settings.
 #[derive(Clone, Debug)]
-pub struct BringUp {
-    /// The drive.
-    pub node: NodeId,
-    /// The daemon's own node id (heartbeat producer).
-    pub master: NodeId,
-    /// Each step's timeout.
+pub struct BringUp<'a> {
+    /// What the config asks (node, units, period, heartbeats).
+    pub input: PlanInput<'a>,
+    /// Waiting for boot-up and for each CiA 402 transition.
     pub timeout: Duration,
-    /// Write 0x1006 (the daemon is the SYNC producer) with this period [us].
-    pub sync_period_us: Option<u32>,
-    /// The drive's heartbeat period (0x1017) [ms].
-    pub drive_heartbeat_ms: u16,
-    /// The daemon's heartbeat period [ms]; the drive's consumer gets 3x this.
-    pub master_heartbeat_ms: u16,
+    /// Each SDO response.
+    pub sdo_timeout: Duration,
+    /// Retries of an SDO transfer that timed out.
+    pub sdo_retries: u32,
 }
 
 fn name(index: u16) -> &'static str {
     match index {
         0x1000 => "device type",
+        0x1001 => "error register",
+        0x1003 => "pre-defined error field",
+        0x1018 => "identity object",
+        0x6071 => "target torque",
+        0x6077 => "torque actual value",
+        0x60A9 => "SI unit velocity",
+        0x60C2 => "interpolation time period",
         0x1006 => "communication cycle period",
         0x1016 => "consumer heartbeat time",
         0x1017 => "producer heartbeat time",
@@ -161,18 +173,69 @@ fn object(index: u16, sub: u8) -> String {
 pub struct Sdo<'a> {
     bus: &'a mut AsyncBus,
     client: SdoClient,
+    retries: u32,
 }
 
 impl<'a> Sdo<'a> {
-    /// A client for `node` with a per-response timeout.
+    /// A client for `node` with a per-response timeout, no retry.
     pub fn new(bus: &'a mut AsyncBus, node: NodeId, timeout: Duration) -> Self {
         Self {
             bus,
             client: SdoClient::new(node, timeout),
+            retries: 0,
         }
     }
 
-    async fn transfer(&mut self, first: can_protocol::CanFrame) -> Result<Vec<u8>, SdoError> {
+    /// Retries a transfer that timed out this many times (a drive busy after a reset
+    /// misses the first answer; REAL-DRIVES.md).
+    pub fn with_retries(mut self, retries: u32) -> Self {
+        self.retries = retries;
+        self
+    }
+
+    /// Reads an object; `Ok(None)` if the drive has no such object or sub-index.
+    pub async fn read_optional(
+        &mut self,
+        index: u16,
+        sub: u8,
+    ) -> Result<Option<Vec<u8>>, BringUpError> {
+        match self.read(index, sub).await {
+            Ok(b) => Ok(Some(b)),
+            Err(BringUpError::Sdo {
+                source:
+                    SdoError::Aborted {
+                        code: SdoAbortCode::NoObject | SdoAbortCode::NoSubindex,
+                        ..
+                    },
+                ..
+            }) => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// One transfer, retried on timeout: `start` builds its first frame each time.
+    async fn request(
+        &mut self,
+        start: impl Fn(&mut SdoClient) -> Result<can_protocol::CanFrame, SdoError>,
+    ) -> Result<Vec<u8>, SdoError> {
+        let mut tries = 0;
+        loop {
+            let first = start(&mut self.client)?;
+            match self.transfer_once(first).await {
+                Err(SdoError::Timeout { index, sub, .. }) if tries < self.retries => {
+                    tries += 1;
+                    tracing::warn!(
+                        "SDO timeout on {}, retry {tries} of {}",
+                        object(index, sub),
+                        self.retries
+                    );
+                }
+                r => return r,
+            }
+        }
+    }
+
+    async fn transfer_once(&mut self, first: can_protocol::CanFrame) -> Result<Vec<u8>, SdoError> {
         let _ = self.bus.write_frame(&first);
         loop {
             let wait = self
@@ -200,21 +263,14 @@ impl<'a> Sdo<'a> {
 
     /// Reads an object.
     pub async fn read(&mut self, index: u16, sub: u8) -> Result<Vec<u8>, BringUpError> {
-        let f = self
-            .client
-            .upload(index, sub, Instant::now())
+        self.request(|c| c.upload(index, sub, Instant::now()))
+            .await
             .map_err(|source| BringUpError::Sdo {
                 what: "reading",
                 object: object(index, sub),
                 value: None,
                 source,
-            })?;
-        self.transfer(f).await.map_err(|source| BringUpError::Sdo {
-            what: "reading",
-            object: object(index, sub),
-            value: None,
-            source,
-        })
+            })
     }
 
     /// Reads an object of a fixed size as an unsigned integer.
@@ -244,28 +300,12 @@ impl<'a> Sdo<'a> {
         sub: u8,
         value: &Value,
     ) -> Result<(), BringUpError> {
-        let bytes = value.to_bytes();
-        let shown = format!("{value:?}");
-        let f = self
-            .client
-            .download(index, sub, &bytes, Instant::now())
-            .map_err(|source| BringUpError::Sdo {
-                what: "writing",
-                object: object(index, sub),
-                value: Some(shown.clone()),
-                source,
-            })?;
-        self.transfer(f).await.map_err(|source| BringUpError::Sdo {
-            what: "writing",
-            object: object(index, sub),
-            value: Some(shown.clone()),
-            source,
-        })?;
+        self.write(index, sub, value).await?;
         let back = self.read(index, sub).await?;
-        if back != bytes {
+        if back != value.to_bytes() {
             return Err(BringUpError::ReadBack {
                 object: object(index, sub),
-                wrote: shown,
+                wrote: drive_plan::show(value),
                 read: format!("{back:02X?}"),
             });
         }
@@ -274,22 +314,14 @@ impl<'a> Sdo<'a> {
 
     /// Writes a value without reading it back (controlword: the drive acts on it).
     pub async fn write(&mut self, index: u16, sub: u8, value: &Value) -> Result<(), BringUpError> {
-        let f = self
-            .client
-            .download(index, sub, &value.to_bytes(), Instant::now())
-            .map_err(|source| BringUpError::Sdo {
-                what: "writing",
-                object: object(index, sub),
-                value: Some(format!("{value:?}")),
-                source,
-            })?;
-        self.transfer(f)
+        let bytes = value.to_bytes();
+        self.request(|c| c.download(index, sub, &bytes, Instant::now()))
             .await
             .map(|_| ())
             .map_err(|source| BringUpError::Sdo {
                 what: "writing",
                 object: object(index, sub),
-                value: Some(format!("{value:?}")),
+                value: Some(drive_plan::show(value)),
                 source,
             })
     }
@@ -313,10 +345,109 @@ async fn wait_alive(bus: &mut AsyncBus, node: NodeId, timeout: Duration) -> bool
     false
 }
 
+/// Reads what the plan needs to know of the drive: [`drive_plan::QUERIED`], the PDO
+/// parameters, and whether 0x6072 and 0x60A9 take writes (by writing back what they hold:
+/// no change on the drive). An absent object is a fact, not an error.
+pub async fn gather_facts(
+    sdo: &mut Sdo<'_>,
+    want_max_torque_write: bool,
+) -> Result<DriveFacts, BringUpError> {
+    let mut facts = DriveFacts {
+        source: "SDO".into(),
+        from_drive: true,
+        ..DriveFacts::default()
+    };
+    let read = async |sdo: &mut Sdo<'_>,
+                      facts: &mut DriveFacts,
+                      i: u16,
+                      s: u8|
+           -> Result<Option<Vec<u8>>, BringUpError> {
+        let b = sdo.read_optional(i, s).await?;
+        if let Some(bytes) = &b {
+            let mut le = [0u8; 8];
+            let n = bytes.len().min(8);
+            le[..n].copy_from_slice(&bytes[..n]);
+            let raw = u64::from_le_bytes(le);
+            // Sign-extend the signed objects the plan compares (0x60C2:02, 0x6060).
+            let value = if (i, s) == (0x60C2, 2) || i == 0x6060 {
+                i64::from(raw as u8 as i8)
+            } else {
+                raw as i64
+            };
+            facts.entries.insert(
+                (i, s),
+                Fact {
+                    value: Some(value),
+                    writable: None,
+                },
+            );
+        }
+        Ok(b)
+    };
+    for (i, s) in drive_plan::QUERIED {
+        read(sdo, &mut facts, i, s).await?;
+    }
+    for kind in [PdoKind::Receive, PdoKind::Transmit] {
+        for n in 1..=512u16 {
+            let ci = kind.comm_index(n);
+            if read(sdo, &mut facts, ci, 1).await?.is_none() {
+                break;
+            }
+            if n <= 2 {
+                for sub in [2, 3, 5] {
+                    read(sdo, &mut facts, ci, sub).await?;
+                }
+                let mi = kind.mapping_index(n);
+                for sub in 0..=3 {
+                    read(sdo, &mut facts, mi, sub).await?;
+                }
+            }
+        }
+    }
+    let probe_write = async |sdo: &mut Sdo<'_>,
+                             facts: &mut DriveFacts,
+                             i: u16,
+                             value: Value|
+           -> Result<(), BringUpError> {
+        let writable = match sdo.write(i, 0, &value).await {
+            Ok(()) => true,
+            Err(BringUpError::Sdo {
+                source:
+                    SdoError::Aborted {
+                        code:
+                            SdoAbortCode::ReadOnly
+                            | SdoAbortCode::UnsupportedAccess
+                            | SdoAbortCode::DeviceState,
+                        ..
+                    },
+                ..
+            }) => false,
+            Err(e) => return Err(e),
+        };
+        if let Some(f) = facts.entries.get_mut(&(i, 0)) {
+            f.writable = Some(writable);
+        }
+        Ok(())
+    };
+    if let Some(v) = facts.value(0x60A9, 0) {
+        probe_write(sdo, &mut facts, 0x60A9, Value::U32(v as u32)).await?;
+    }
+    if want_max_torque_write && let Some(v) = facts.value(0x6072, 0) {
+        probe_write(sdo, &mut facts, 0x6072, Value::U16(v as u16)).await?;
+    }
+    Ok(facts)
+}
+
 /// Brings the drive up to operation enabled in CST. `bus` is the tokio side's endpoint;
 /// its filters are set for SDO responses, heartbeat and EMCY of the drive.
-pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp) -> Result<DriveInfo, BringUpError> {
-    let node = b.node;
+///
+/// Order (REAL-DRIVES.md): alive (else reset communication), pre-operational, what the
+/// drive has, the plan (refused before any write if the drive cannot run the config),
+/// target torque 0, PDOs by the CiA 301 procedure, SYNC period, heartbeats, 0x6060 = 10,
+/// every write read back; NMT start; 0x6061 = 10 confirmed; then one CiA 402 transition at
+/// a time, each confirmed in 0x6041.
+pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, BringUpError> {
+    let node = b.input.node;
     bus.set_filters(&[
         CanFilter::standard(cob::sdo_tx(node)),
         CanFilter::standard(cob::heartbeat(node)),
@@ -346,65 +477,56 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp) -> Result<DriveInfo, Brin
         }
         .encode(),
     )?;
-    let mut sdo = Sdo::new(bus, node, b.timeout);
-    // 2. What is it?
-    let device_type = sdo.read_uint(0x1000, 0, 4).await? as u32;
-    if !cia402::is_cia402_device(device_type) {
-        return Err(BringUpError::NotCia402 {
-            node,
-            value: device_type,
-        });
+    let mut sdo = Sdo::new(bus, node, b.sdo_timeout).with_retries(b.sdo_retries);
+    // 2. What is it, and what does it have?
+    let facts = gather_facts(&mut sdo, b.input.drive.write_max_torque_permille.is_some()).await?;
+    let device_type = facts.value(0x1000, 0).unwrap_or(0) as u32;
+    let identity = [1, 2, 3, 4].map(|s| facts.value(0x1018, s).map(|v| v as u32));
+    let supported_modes = facts.value(0x6502, 0).map(|v| v as u32);
+    tracing::info!(
+        "node {node}: device type 0x{device_type:08X}, vendor {}, product {}, revision {}, serial {}, supported modes {}",
+        hex(identity[0]),
+        hex(identity[1]),
+        hex(identity[2]),
+        hex(identity[3]),
+        hex(supported_modes)
+    );
+    let plan = drive_plan::plan(&b.input, &facts);
+    for f in &plan.fallbacks {
+        tracing::warn!("fallback: {f}");
     }
-    let supported_modes = sdo.read_uint(0x6502, 0, 4).await? as u32;
-    if !cia402::supports(supported_modes, Mode::CyclicSyncTorque) {
-        return Err(BringUpError::CstNotSupported {
-            node,
-            value: supported_modes,
-        });
+    for w in &plan.warnings {
+        tracing::warn!("{w}");
     }
-    let rated_torque_mnm = sdo.read_uint(0x6076, 0, 4).await? as u32;
-    let max_torque_permille = sdo.read_uint(0x6072, 0, 2).await? as u16;
-    // 3. PDOs by the remapping procedure, each write read back.
-    let layout: [(PdoKind, u16, u16, PdoMapping); 3] = [
-        (
-            PdoKind::Receive,
-            1,
-            cob::rpdo(1, node),
-            objects::default_rpdo1(),
-        ),
-        (
-            PdoKind::Transmit,
-            1,
-            cob::tpdo(1, node),
-            objects::default_tpdo1(),
-        ),
-        (
-            PdoKind::Transmit,
-            2,
-            cob::tpdo(2, node),
-            objects::default_tpdo2(),
-        ),
-    ];
-    for (kind, n, id, mapping) in &layout {
-        for w in pdo::remap_sequence(*kind, *n, &CommParams::synchronous(*id), mapping) {
-            sdo.write_checked(w.index, w.sub, &w.value).await?;
+    if !plan.usable() {
+        if supported_modes.is_some_and(|m| !cia402::supports(m, Mode::CyclicSyncTorque)) {
+            return Err(BringUpError::CstNotSupported {
+                node,
+                value: supported_modes.unwrap_or(0),
+            });
         }
+        if !cia402::is_cia402_device(device_type) {
+            return Err(BringUpError::NotCia402 {
+                node,
+                value: device_type,
+            });
+        }
+        return Err(BringUpError::Unusable {
+            node,
+            reasons: plan.missing.clone(),
+        });
     }
-    // 4. SYNC period, heartbeats, mode.
-    if let Some(us) = b.sync_period_us {
-        sdo.write_checked(0x1006, 0, &Value::U32(us)).await?;
+    // 3. The plan's writes, each read back.
+    for w in &plan.writes {
+        tracing::debug!(
+            "write {} = {} ({})",
+            object(w.index, w.sub),
+            drive_plan::show(&w.value),
+            w.why
+        );
+        sdo.write_checked(w.index, w.sub, &w.value).await?;
     }
-    sdo.write_checked(0x1017, 0, &Value::U16(b.drive_heartbeat_ms))
-        .await?;
-    let consumer = ConsumerEntry {
-        node: b.master,
-        timeout: Duration::from_millis(u64::from(b.master_heartbeat_ms) * 3),
-    };
-    sdo.write_checked(0x1016, 1, &Value::U32(consumer.to_u32()))
-        .await?;
-    sdo.write_checked(0x6060, 0, &Value::I8(Mode::CyclicSyncTorque.code()))
-        .await?;
-    // 5. Start, then CiA 402 to operation enabled (fault reset first if faulted).
+    // 4. Start, then CiA 402 to operation enabled (fault reset first if faulted).
     sdo.bus.write_frame(
         &NmtMessage {
             command: NmtCommand::Start,
@@ -417,13 +539,16 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp) -> Result<DriveInfo, Brin
         return Err(BringUpError::ModeNotConfirmed(display));
     }
     walk_to(&mut sdo, Target::OperationEnabled, b.timeout).await?;
-    let _ = NmtState::Operational;
     Ok(DriveInfo {
         device_type,
+        identity,
         supported_modes,
-        rated_torque_mnm,
-        max_torque_permille,
+        plan,
     })
+}
+
+fn hex(v: Option<u32>) -> String {
+    v.map_or_else(|| "absent".to_owned(), |v| format!("0x{v:08X}"))
 }
 
 /// Steps the drive towards `target` by controlword writes, confirming the statusword at

@@ -23,6 +23,7 @@ use crate::config::{Config, Pace};
 use crate::controller::Controller;
 use crate::cycle::{self, CycleSetup, CycleSummary, Scaling, Shared, StopCause};
 use crate::design::{self, DesignKind, Gains};
+use crate::drive_plan::PlanInput;
 use crate::log::{self, DaemonRecord, DriveStateRecord};
 use crate::master::{self, BringUp, BringUpError, DriveInfo};
 
@@ -113,6 +114,9 @@ pub struct RunReport {
     pub loop_wall_s: f64,
     /// CPU time used [s].
     pub cpu_s: CpuTimes,
+    /// What the bring-up found and did: identity, device type, supported modes, the
+    /// writes, fallbacks and warnings, the scale factors.
+    pub drive: DriveInfo,
     /// The process exit code.
     pub exit_code: u8,
 }
@@ -353,7 +357,7 @@ pub fn run_with(
     };
     let summary_log: LogSummary = mcap.finish()?;
     match result {
-        Ok(summary) => {
+        Ok((summary, drive)) => {
             // An unconfirmed stop is a failure whatever the cause.
             let exit_code = if summary.stop_confirmed {
                 summary.stop_cause.exit_code()
@@ -381,6 +385,7 @@ pub fn run_with(
                     emulator_thread: emulator_cpu,
                     process: process_cpu_s(),
                 },
+                drive,
                 exit_code,
             })
         }
@@ -397,6 +402,20 @@ enum Supervise {
     Os(&'static str, std::io::Error),
 }
 
+/// What the config asks of the bring-up.
+pub fn plan_input(cfg: &Config, node: NodeId, master: NodeId) -> PlanInput<'_> {
+    PlanInput {
+        node,
+        master,
+        drive: &cfg.drive,
+        drive_keys: &cfg.drive_keys,
+        period_us: cfg.cycle.period_us,
+        sync_producer: cfg.cycle.sync_producer,
+        drive_heartbeat_ms: cfg.limits.drive_heartbeat_ms,
+        master_heartbeat_ms: cfg.limits.master_heartbeat_ms,
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn supervise(
     cfg: &Config,
@@ -408,7 +427,7 @@ fn supervise(
     mcap: &McapLog<DaemonRecord>,
     clock: LogClock,
     json: bool,
-) -> Result<CycleSummary, Supervise> {
+) -> Result<(CycleSummary, DriveInfo), Supervise> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -431,12 +450,10 @@ fn supervise(
         });
         let l = &cfg.limits;
         let bring = BringUp {
-            node,
-            master: master_node,
+            input: plan_input(cfg, node, master_node),
             timeout: Duration::from_millis(l.bringup_timeout_ms.into()),
-            sync_period_us: cfg.cycle.sync_producer.then_some(cfg.cycle.period_us),
-            drive_heartbeat_ms: l.drive_heartbeat_ms,
-            master_heartbeat_ms: l.master_heartbeat_ms,
+            sdo_timeout: Duration::from_millis(l.sdo_timeout_ms.into()),
+            sdo_retries: l.sdo_retries,
         };
         tracing::info!("bring-up of node {node} on {}", raw.name());
         let info: DriveInfo = match master::bring_up(&mut bus, &bring).await {
@@ -446,9 +463,15 @@ fn supervise(
                 return Err(Supervise::BringUp(e));
             }
         };
-        tracing::info!("drive enabled in CST: rated torque {} mNm, max torque {} per mille", info.rated_torque_mnm, info.max_torque_permille);
-        let rated_nm = f64::from(info.rated_torque_mnm) / 1000.0;
-        let drive_max_nm = rated_nm * f64::from(info.max_torque_permille) / 1000.0;
+        let sc = info.plan.scaling.clone();
+        tracing::info!(
+            "drive enabled in CST: rated torque {} mNm, max torque {} per mille, velocity {}{}, {} writes, {} fallbacks",
+            sc.rated_torque_mnm, sc.max_torque_permille, sc.velocity_unit,
+            if sc.velocity_from_position { " (controller: position differences)" } else { "" },
+            info.plan.writes.len(), info.plan.fallbacks.len()
+        );
+        let rated_nm = f64::from(sc.rated_torque_mnm) / 1000.0;
+        let drive_max_nm = rated_nm * f64::from(sc.max_torque_permille) / 1000.0;
         let setup = CycleSetup {
             node,
             period: Duration::from_micros(cfg.cycle.period_us.into()),
@@ -467,9 +490,10 @@ fn supervise(
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
             scaling: Scaling {
                 rad_per_count: cfg.drive.rad_per_count(),
-                velocity_units_per_rad_s: cfg.drive.velocity_units_per_rad_s,
+                velocity_units_per_rad_s: sc.velocity_units_per_rad_s,
+                velocity_from_position: sc.velocity_from_position,
                 rated_torque_nm: rated_nm,
-                max_torque_permille: info.max_torque_permille,
+                max_torque_permille: sc.max_torque_permille,
             },
             reference: cfg.reference.clone(),
             priority: cfg.cycle.priority,
@@ -492,7 +516,9 @@ fn supervise(
             .map_err(|e| Supervise::Os("cycle thread", e))?;
         // Supervision until the cycle thread has finished its safe stop.
         let mut consumer = HeartbeatConsumer::new();
-        consumer.watch(ConsumerEntry { node, timeout: Duration::from_millis(u64::from(l.drive_heartbeat_ms) * 3) });
+        if info.plan.drive_heartbeat {
+            consumer.watch(ConsumerEntry { node, timeout: Duration::from_millis(u64::from(l.drive_heartbeat_ms) * 3) });
+        }
         let mut poll = tokio::time::interval(Duration::from_millis(5));
         let mut status = tokio::time::interval(Duration::from_millis(200));
         let tty = !json && std::io::stdout().is_terminal();
@@ -536,7 +562,10 @@ fn supervise(
             println!();
         }
         heartbeat.abort();
-        cycle_thread.join().map_err(|_| Supervise::Os("cycle thread", std::io::Error::other("panicked")))
+        cycle_thread
+            .join()
+            .map(|summary| (summary, info))
+            .map_err(|_| Supervise::Os("cycle thread", std::io::Error::other("panicked")))
     })
 }
 

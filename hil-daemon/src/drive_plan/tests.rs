@@ -1,0 +1,294 @@
+use super::*;
+use plant_emulator::drive::objects;
+use plant_emulator::drive_config::ExpectedIdentity;
+
+macro_rules! fixture {
+    ($name:literal) => {
+        include_str!(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../tests/fixtures/eds/",
+            $name
+        ))
+    };
+}
+
+fn node(n: u8) -> NodeId {
+    NodeId::new(n).unwrap()
+}
+
+fn input<'a>(drive: &'a DriveConfig, keys: &'a BTreeSet<String>) -> PlanInput<'a> {
+    PlanInput {
+        node: node(drive.node_id),
+        master: node(127),
+        drive,
+        drive_keys: keys,
+        period_us: 1000,
+        sync_producer: true,
+        drive_heartbeat_ms: 100,
+        master_heartbeat_ms: 100,
+    }
+}
+
+fn keys(k: &[&str]) -> BTreeSet<String> {
+    k.iter().map(|s| (*s).to_owned()).collect()
+}
+
+fn eds_facts(text: &str, n: u8) -> DriveFacts {
+    DriveFacts::from_eds(&Eds::parse(text).unwrap(), node(n), "test")
+}
+
+/// The facts of the built-in emulated drive, as its own dictionary gives them.
+fn builtin_facts() -> DriveFacts {
+    let d = DriveConfig::default();
+    let od = objects::dictionary(node(1), &d, 1000);
+    DriveFacts {
+        entries: od
+            .iter()
+            .map(|(k, e)| {
+                (
+                    k,
+                    Fact {
+                        value: e.value.as_i64(),
+                        writable: Some(e.access.writable()),
+                    },
+                )
+            })
+            .collect(),
+        source: "built-in".into(),
+        from_drive: true,
+    }
+}
+
+#[test]
+fn the_built_in_drive_needs_no_fallback() {
+    let d = DriveConfig::default();
+    let k = keys(&[]);
+    let p = plan(&input(&d, &k), &builtin_facts());
+    assert!(p.usable(), "{:?}", p.missing);
+    assert!(p.fallbacks.is_empty(), "{:?}", p.fallbacks);
+    assert!(p.warnings.is_empty(), "{:?}", p.warnings);
+    assert_eq!(p.scaling.rated_torque_mnm, 10_000);
+    assert_eq!(p.scaling.max_torque_permille, 3000);
+    // Target torque 0 comes before the mode, the mode last.
+    let at = |i: u16| p.writes.iter().position(|w| w.index == i).unwrap();
+    assert!(at(0x6071) < at(0x1600));
+    assert_eq!(p.writes.last().unwrap().index, 0x6060);
+    assert!(
+        p.writes
+            .iter()
+            .any(|w| w.index == 0x1006 && w.value == Value::U32(1000))
+    );
+}
+
+#[test]
+fn remap_follows_cia_301_keeping_bit_30() {
+    let d = DriveConfig::default();
+    let k = keys(&[]);
+    let p = plan(&input(&d, &k), &builtin_facts());
+    let tpdo1: Vec<(u16, u8, Value)> = p
+        .writes
+        .iter()
+        .filter(|w| w.why == "TPDO1 remap")
+        .map(|w| (w.index, w.sub, w.value.clone()))
+        .collect();
+    assert_eq!(
+        tpdo1,
+        vec![
+            (0x1800, 1, Value::U32(0xC000_0181)),
+            (0x1A00, 0, Value::U8(0)),
+            (0x1A00, 1, Value::U32(0x6041_0010)),
+            (0x1A00, 2, Value::U32(0x6064_0020)),
+            (0x1A00, 3, Value::U32(0x6077_0010)),
+            (0x1A00, 0, Value::U8(3)),
+            (0x1800, 2, Value::U8(1)),
+            (0x1800, 1, Value::U32(0x4000_0181)),
+        ]
+    );
+    // Nanotec's TPDO1 allows RTR (bit 30 clear): it stays clear.
+    let d = DriveConfig {
+        node_id: 3,
+        ..DriveConfig::default()
+    };
+    let k = keys(&["rated_torque_mnm"]);
+    let p = plan(
+        &input(&d, &k),
+        &eds_facts(fixture!("nanotec-c5e-2-09.eds"), 3),
+    );
+    assert!(
+        p.writes
+            .iter()
+            .any(|w| (w.index, w.sub, &w.value) == (0x1800, 1, &Value::U32(0x183)))
+    );
+}
+
+#[test]
+fn epos4_usable_with_its_fallbacks() {
+    let d = DriveConfig {
+        velocity_unit: VelocityUnit::Rpm,
+        ..DriveConfig::default()
+    };
+    let k = keys(&["velocity_unit", "max_torque_permille"]);
+    let p = plan(
+        &input(&d, &k),
+        &eds_facts(fixture!("maxon-epos4-50-5.eds"), 1),
+    );
+    assert!(p.usable(), "{:?}", p.missing);
+    assert!(
+        p.fallbacks
+            .iter()
+            .any(|f| f.contains("no 0x1006") && f.contains("0x60C2"))
+    );
+    assert!(p.fallbacks.iter().any(|f| f.contains("no 0x6072")));
+    assert!(!p.writes.iter().any(|w| w.index == 0x1006));
+    assert!(
+        p.writes
+            .iter()
+            .any(|w| w.index == 0x60C2 && w.sub == 2 && w.value == Value::I8(-3))
+    );
+    // 0.001 rpm where 0x60A9 is writable.
+    assert!(
+        p.writes
+            .iter()
+            .any(|w| w.index == 0x60A9 && w.value == Value::U32(0xFDB4_4700))
+    );
+    assert!((p.scaling.velocity_units_per_rad_s - 60_000.0 / std::f64::consts::TAU).abs() < 1e-9);
+    // No event-timer sub-index on its TPDOs: none written.
+    assert!(!p.writes.iter().any(|w| w.index == 0x1800 && w.sub == 5));
+    // Without the config key for the missing 0x6072, the key to set is named.
+    let k = keys(&["velocity_unit"]);
+    let p = plan(
+        &input(&d, &k),
+        &eds_facts(fixture!("maxon-epos4-50-5.eds"), 1),
+    );
+    assert!(
+        p.missing
+            .iter()
+            .any(|m| m.contains("drive.max_torque_permille")),
+        "{:?}",
+        p.missing
+    );
+}
+
+#[test]
+fn c5e_usable_torque_limit_raised_other_pdos_disabled() {
+    let d = DriveConfig {
+        node_id: 3,
+        write_max_torque_permille: Some(3000),
+        ..DriveConfig::default()
+    };
+    let k = keys(&["rated_torque_mnm"]);
+    let p = plan(
+        &input(&d, &k),
+        &eds_facts(fixture!("nanotec-c5e-2-09.eds"), 3),
+    );
+    assert!(p.usable(), "{:?}", p.missing);
+    assert!(p.fallbacks.iter().any(|f| f.contains("no 0x6076")));
+    assert!(
+        p.writes
+            .iter()
+            .any(|w| w.index == 0x6072 && w.value == Value::U16(3000))
+    );
+    assert_eq!(p.scaling.max_torque_permille, 3000);
+    for i in [0x1401u16, 0x1402, 0x1403, 0x1802, 0x1803] {
+        assert!(
+            p.writes
+                .iter()
+                .any(|w| w.index == i && w.why.contains("disabled")),
+            "0x{i:04X}"
+        );
+    }
+    // Without raising it, the factory 100 per mille is kept, and said to be too low.
+    let d = DriveConfig {
+        node_id: 3,
+        ..DriveConfig::default()
+    };
+    let p = plan(
+        &input(&d, &k),
+        &eds_facts(fixture!("nanotec-c5e-2-09.eds"), 3),
+    );
+    assert_eq!(p.scaling.max_torque_permille, 100);
+    assert!(
+        p.warnings.iter().any(|w| w.contains("1.00 Nm")),
+        "{:?}",
+        p.warnings
+    );
+    // Without drive.rated_torque_mnm there is no torque scale: the key is named.
+    let p = plan(
+        &input(&d, &keys(&[])),
+        &eds_facts(fixture!("nanotec-c5e-2-09.eds"), 3),
+    );
+    assert!(
+        p.missing
+            .iter()
+            .any(|m| m.contains("drive.rated_torque_mnm"))
+    );
+}
+
+#[test]
+fn ipos_refused_naming_0x6502() {
+    let d = DriveConfig::default();
+    let k = keys(&["rated_torque_mnm", "max_torque_permille"]);
+    let p = plan(
+        &input(&d, &k),
+        &eds_facts(fixture!("technosoft-ipos-d-v1.04.eds"), 1),
+    );
+    assert!(!p.usable());
+    assert_eq!(p.missing.len(), 1, "{:?}", p.missing);
+    assert!(p.missing[0].contains("0x6502") && p.missing[0].contains("0x001F0065"));
+    assert!(p.warnings.iter().any(|w| w.contains("no 0x1016")));
+}
+
+#[test]
+fn identity_policy_warns_or_refuses() {
+    let mut d = DriveConfig {
+        expect: Some(ExpectedIdentity {
+            device_type: None,
+            vendor_id: Some(0x26C),
+            product_code: None,
+            revision: None,
+            policy: IdentityPolicy::Warn,
+        }),
+        ..DriveConfig::default()
+    };
+    let k = keys(&[]);
+    let p = plan(&input(&d, &k), &builtin_facts());
+    assert!(p.usable());
+    assert!(
+        p.warnings
+            .iter()
+            .any(|w| w.contains("0x1018:01") && w.contains("0x0000026C"))
+    );
+    if let Some(e) = &mut d.expect {
+        e.policy = IdentityPolicy::Refuse;
+    }
+    let p = plan(&input(&d, &k), &builtin_facts());
+    assert!(
+        p.missing
+            .iter()
+            .any(|m| m.contains("drive.expect.vendor_id"))
+    );
+}
+
+#[test]
+fn velocity_from_position_and_coarse_units() {
+    let d = DriveConfig {
+        velocity_unit: VelocityUnit::Rpm,
+        velocity_prefix: Some(0),
+        ..DriveConfig::default()
+    };
+    let k = keys(&[]);
+    let p = plan(&input(&d, &k), &builtin_facts());
+    assert!(
+        p.warnings.iter().any(|w| w.contains("coarse")),
+        "{:?}",
+        p.warnings
+    );
+    assert!(p.fallbacks.iter().any(|f| f.contains("no 0x60A9")));
+    let d = DriveConfig {
+        velocity_feedback: VelocitySource::Position,
+        ..d
+    };
+    let p = plan(&input(&d, &k), &builtin_facts());
+    assert!(p.scaling.velocity_from_position);
+    assert!(!p.warnings.iter().any(|w| w.contains("coarse")));
+}

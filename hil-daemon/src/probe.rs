@@ -1,0 +1,365 @@
+//! `hil-daemon probe`: what a user runs first on a real bus. What one drive is and holds
+//! (NMT state, identity, device type, modes, CiA 402 state, PDO mappings, errors, torque
+//! objects), or which nodes answer at all (`--scan`). Reads only: it writes nothing to
+//! the drive and sends no NMT command.
+
+use std::time::{Duration, Instant};
+
+use can_protocol::bus::{AsyncBus, CanFilter};
+use can_protocol::cia402::State;
+use can_protocol::cob::{self, NodeId};
+use can_protocol::heartbeat::Heartbeat;
+use can_protocol::nmt::NmtState;
+use can_protocol::pdo::{MapEntry, PdoCobId, PdoKind};
+use can_protocol::sdo::SdoClient;
+use serde::Serialize;
+
+use crate::master::{BringUpError, Sdo};
+
+/// One PDO as the drive holds it now.
+#[derive(Clone, Debug, Serialize)]
+pub struct ProbedPdo {
+    /// `RPDO1`, `TPDO2`, ...
+    pub name: String,
+    /// COB-ID (sub 1), raw.
+    pub cob_id: u32,
+    /// Bit 31 clear.
+    pub valid: bool,
+    /// Transmission type (sub 2).
+    pub transmission_type: Option<u8>,
+    /// Mapped objects as `0xIIII:SS/bits`.
+    pub mapping: Vec<String>,
+}
+
+/// What `probe --node-id N` found.
+#[derive(Clone, Debug, Serialize)]
+pub struct ProbeReport {
+    /// The node.
+    pub node: u8,
+    /// From its heartbeat or boot-up message, if one was seen.
+    pub nmt_state: Option<NmtState>,
+    /// 0x1000.
+    pub device_type: Option<u32>,
+    /// 0x1018:01-04.
+    pub vendor_id: Option<u32>,
+    /// 0x1018:02.
+    pub product_code: Option<u32>,
+    /// 0x1018:03.
+    pub revision: Option<u32>,
+    /// 0x1018:04.
+    pub serial: Option<u32>,
+    /// 0x1008.
+    pub device_name: Option<String>,
+    /// 0x100A.
+    pub software_version: Option<String>,
+    /// 0x6502.
+    pub supported_modes: Option<u32>,
+    /// 0x6041.
+    pub statusword: Option<u16>,
+    /// 0x6041 decoded.
+    pub state: Option<String>,
+    /// 0x6061.
+    pub mode_display: Option<i8>,
+    /// 0x1001.
+    pub error_register: Option<u8>,
+    /// 0x1003 sub 1.. (newest first).
+    pub error_history: Vec<u32>,
+    /// 0x6076 [mNm].
+    pub rated_torque_mnm: Option<u32>,
+    /// 0x6072 [per mille].
+    pub max_torque_permille: Option<u16>,
+    /// 0x60A9.
+    pub si_unit_velocity: Option<u32>,
+    /// 0x1006 [us].
+    pub cycle_period_us: Option<u32>,
+    /// Every PDO the drive has.
+    pub pdos: Vec<ProbedPdo>,
+}
+
+fn le(b: &[u8]) -> u64 {
+    let mut x = [0u8; 8];
+    let n = b.len().min(8);
+    x[..n].copy_from_slice(&b[..n]);
+    u64::from_le_bytes(x)
+}
+
+async fn listen_heartbeat(bus: &mut AsyncBus, node: NodeId, wait: Duration) -> Option<NmtState> {
+    let end = Instant::now() + wait;
+    while let Some(left) = end.checked_duration_since(Instant::now()) {
+        match bus.read_frame_timeout(left).await {
+            Ok(Some(r)) => {
+                if let Ok(hb) = Heartbeat::decode(&r.frame)
+                    && hb.node == node
+                {
+                    return Some(hb.state);
+                }
+            }
+            _ => return None,
+        }
+    }
+    None
+}
+
+/// Probes one node: listens `listen` for its heartbeat, then reads over SDO.
+pub async fn probe(
+    bus: &mut AsyncBus,
+    node: NodeId,
+    listen: Duration,
+    sdo_timeout: Duration,
+) -> Result<ProbeReport, BringUpError> {
+    bus.set_filters(&[
+        CanFilter::standard(cob::sdo_tx(node)),
+        CanFilter::standard(cob::heartbeat(node)),
+    ])?;
+    let nmt_state = listen_heartbeat(bus, node, listen).await;
+    let mut sdo = Sdo::new(bus, node, sdo_timeout).with_retries(1);
+    let u = async |sdo: &mut Sdo<'_>, i: u16, s: u8| -> Result<Option<u64>, BringUpError> {
+        Ok(sdo.read_optional(i, s).await?.map(|b| le(&b)))
+    };
+    let text = async |sdo: &mut Sdo<'_>, i: u16| -> Result<Option<String>, BringUpError> {
+        Ok(sdo.read_optional(i, 0).await?.map(|b| {
+            String::from_utf8_lossy(&b)
+                .trim_end_matches('\0')
+                .to_owned()
+        }))
+    };
+    let device_type = u(&mut sdo, 0x1000, 0).await?.map(|v| v as u32);
+    let mut id = [None; 4];
+    for (k, slot) in id.iter_mut().enumerate() {
+        *slot = u(&mut sdo, 0x1018, k as u8 + 1).await?.map(|v| v as u32);
+    }
+    let statusword = u(&mut sdo, 0x6041, 0).await?.map(|v| v as u16);
+    let mut error_history = Vec::new();
+    let count = u(&mut sdo, 0x1003, 0).await?.unwrap_or(0).min(254) as u8;
+    for s in 1..=count {
+        if let Some(v) = u(&mut sdo, 0x1003, s).await? {
+            error_history.push(v as u32);
+        }
+    }
+    let mut pdos = Vec::new();
+    for kind in [PdoKind::Receive, PdoKind::Transmit] {
+        for n in 1..=512u16 {
+            let ci = kind.comm_index(n);
+            let Some(raw) = u(&mut sdo, ci, 1).await? else {
+                break;
+            };
+            let tt = u(&mut sdo, ci, 2).await?.map(|v| v as u8);
+            let mi = kind.mapping_index(n);
+            let count = u(&mut sdo, mi, 0).await?.unwrap_or(0).min(64) as u8;
+            let mut mapping = Vec::new();
+            for s in 1..=count {
+                if let Some(e) = u(&mut sdo, mi, s).await? {
+                    let e = MapEntry::from_u32(e as u32);
+                    mapping.push(format!("0x{:04X}:{:02X}/{}", e.index, e.sub, e.bits));
+                }
+            }
+            pdos.push(ProbedPdo {
+                name: format!(
+                    "{}{n}",
+                    if kind == PdoKind::Receive {
+                        "RPDO"
+                    } else {
+                        "TPDO"
+                    }
+                ),
+                cob_id: raw as u32,
+                valid: PdoCobId::from_u32(raw as u32).valid,
+                transmission_type: tt,
+                mapping,
+            });
+        }
+    }
+    Ok(ProbeReport {
+        node: node.get(),
+        nmt_state,
+        device_type,
+        vendor_id: id[0],
+        product_code: id[1],
+        revision: id[2],
+        serial: id[3],
+        device_name: text(&mut sdo, 0x1008).await?,
+        software_version: text(&mut sdo, 0x100A).await?,
+        supported_modes: u(&mut sdo, 0x6502, 0).await?.map(|v| v as u32),
+        statusword,
+        state: statusword.map(|w| {
+            State::from_statusword(w).map_or_else(|| "undefined".to_owned(), |s| s.to_string())
+        }),
+        mode_display: u(&mut sdo, 0x6061, 0).await?.map(|v| v as u8 as i8),
+        error_register: u(&mut sdo, 0x1001, 0).await?.map(|v| v as u8),
+        error_history,
+        rated_torque_mnm: u(&mut sdo, 0x6076, 0).await?.map(|v| v as u32),
+        max_torque_permille: u(&mut sdo, 0x6072, 0).await?.map(|v| v as u16),
+        si_unit_velocity: u(&mut sdo, 0x60A9, 0).await?.map(|v| v as u32),
+        cycle_period_us: u(&mut sdo, 0x1006, 0).await?.map(|v| v as u32),
+        pdos,
+    })
+}
+
+/// One node `--scan` found.
+#[derive(Clone, Debug, Serialize)]
+pub struct ScannedNode {
+    /// Node id.
+    pub node: u8,
+    /// NMT state from a heartbeat or boot-up seen during the scan.
+    pub nmt_state: Option<NmtState>,
+    /// 0x1000, if it answered the SDO read.
+    pub device_type: Option<u32>,
+}
+
+/// Finds the nodes on the bus: heartbeats heard during `listen`, and an SDO read of 0x1000
+/// sent to every node id, each answer awaited `sdo_timeout` (all in parallel).
+pub async fn scan(
+    bus: &mut AsyncBus,
+    listen: Duration,
+    sdo_timeout: Duration,
+) -> Result<Vec<ScannedNode>, BringUpError> {
+    bus.set_filters(&[
+        CanFilter::standard_masked(0x580, 0x780),
+        CanFilter::standard_masked(0x700, 0x780),
+    ])?;
+    let mut found: std::collections::BTreeMap<u8, ScannedNode> = Default::default();
+    let mut clients: Vec<SdoClient> = Vec::new();
+    for n in 1..=127u8 {
+        let node = NodeId::new(n).map_err(|_| BringUpError::Unusable {
+            node: NodeId::new(1).unwrap_or_else(|_| unreachable!()),
+            reasons: vec![format!("node id {n}")],
+        })?;
+        let mut c = SdoClient::new(node, sdo_timeout);
+        if let Ok(f) = c.upload(0x1000, 0, Instant::now()) {
+            bus.write_frame(&f)?;
+        }
+        clients.push(c);
+    }
+    let end = Instant::now() + listen.max(sdo_timeout);
+    while let Some(left) = end.checked_duration_since(Instant::now()) {
+        let Ok(Some(r)) = bus.read_frame_timeout(left).await else {
+            break;
+        };
+        let now = Instant::now();
+        if let Ok(hb) = Heartbeat::decode(&r.frame) {
+            found
+                .entry(hb.node.get())
+                .or_insert(ScannedNode {
+                    node: hb.node.get(),
+                    nmt_state: None,
+                    device_type: None,
+                })
+                .nmt_state = Some(hb.state);
+            continue;
+        }
+        let Some(id) = r.frame.standard_id() else {
+            continue;
+        };
+        let n = (id & 0x7F) as u8;
+        if (id & 0x780) == 0x580
+            && n >= 1
+            && let Some(c) = clients.get_mut(usize::from(n) - 1)
+            && let Some(step) = c.on_frame(&r.frame, now)
+            && let Some(Ok(bytes)) = step.done
+        {
+            found
+                .entry(n)
+                .or_insert(ScannedNode {
+                    node: n,
+                    nmt_state: None,
+                    device_type: None,
+                })
+                .device_type = Some(le(&bytes) as u32);
+        }
+    }
+    Ok(found.into_values().collect())
+}
+
+fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
+    v.map_or_else(|| "absent".to_owned(), |v| v.to_string())
+}
+
+fn hex(v: Option<u32>) -> String {
+    v.map_or_else(|| "absent".to_owned(), |v| format!("0x{v:08X}"))
+}
+
+/// The report as text.
+pub fn render(r: &ProbeReport) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "node {}", r.node);
+    let _ = writeln!(
+        s,
+        "  NMT state          {}",
+        r.nmt_state
+            .map_or_else(|| "no heartbeat seen".to_owned(), |n| format!("{n:?}"))
+    );
+    let _ = writeln!(s, "  device type 0x1000 {}", hex(r.device_type));
+    let _ = writeln!(
+        s,
+        "  identity 0x1018    vendor {}, product {}, revision {}, serial {}",
+        hex(r.vendor_id),
+        hex(r.product_code),
+        hex(r.revision),
+        hex(r.serial)
+    );
+    let _ = writeln!(s, "  device name        {}", opt(r.device_name.as_ref()));
+    let _ = writeln!(
+        s,
+        "  software version   {}",
+        opt(r.software_version.as_ref())
+    );
+    let cst = r
+        .supported_modes
+        .map(|m| {
+            if m & (1 << 9) != 0 {
+                " (CST: yes)"
+            } else {
+                " (CST: no)"
+            }
+        })
+        .unwrap_or("");
+    let _ = writeln!(s, "  modes 0x6502       {}{cst}", hex(r.supported_modes));
+    let _ = writeln!(
+        s,
+        "  state 0x6041       {} ({})",
+        r.statusword
+            .map_or_else(|| "absent".to_owned(), |w| format!("0x{w:04X}")),
+        opt(r.state.as_ref())
+    );
+    let _ = writeln!(s, "  mode 0x6061        {}", opt(r.mode_display));
+    let _ = writeln!(
+        s,
+        "  error register     {}; history 0x1003: {}",
+        r.error_register
+            .map_or_else(|| "absent".to_owned(), |e| format!("0x{e:02X}")),
+        if r.error_history.is_empty() {
+            "empty".to_owned()
+        } else {
+            r.error_history
+                .iter()
+                .map(|e| format!("0x{e:08X}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        }
+    );
+    let _ = writeln!(s, "  rated torque 0x6076 {} mNm", opt(r.rated_torque_mnm));
+    let _ = writeln!(
+        s,
+        "  max torque 0x6072  {} per mille",
+        opt(r.max_torque_permille)
+    );
+    let _ = writeln!(s, "  velocity 0x60A9    {}", hex(r.si_unit_velocity));
+    let _ = writeln!(s, "  cycle 0x1006       {} us", opt(r.cycle_period_us));
+    for p in &r.pdos {
+        let _ = writeln!(
+            s,
+            "  {:<6} 0x{:08X} {} type {}: {}",
+            p.name,
+            p.cob_id,
+            if p.valid { "valid   " } else { "disabled" },
+            opt(p.transmission_type),
+            if p.mapping.is_empty() {
+                "nothing mapped".to_owned()
+            } else {
+                p.mapping.join(" ")
+            }
+        );
+    }
+    s
+}
