@@ -17,6 +17,13 @@ case "${1:-}" in
   *) echo "tests/run.sh: unknown argument '$1' (only --vcan is accepted)" >&2; exit 2 ;;
 esac
 
+# The EDS interop test reads our exported EDS with python canopen, the reader people use.
+if ! python3 -c "import canopen" 2>/dev/null; then
+  echo "== installing python canopen (for the EDS interop test)"
+  python3 -m pip install --quiet canopen \
+    || { echo "tests/run.sh: python canopen is missing and pip could not install it: pip install canopen" >&2; exit 1; }
+fi
+
 echo "== building the binaries the cross-crate tests start"
 cargo build --workspace --bins
 

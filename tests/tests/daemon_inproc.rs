@@ -304,14 +304,16 @@ fn position_and_velocity_limits_stop_safely() {
 
 // ---- bring-up ------------------------------------------------------------------------
 
-fn bring(timeout_ms: u64) -> BringUp {
+fn bring(cfg: &Config, timeout_ms: u64) -> BringUp<'_> {
+    let mut input =
+        hil_daemon::run::plan_input(cfg, NodeId::new(1).unwrap(), NodeId::new(127).unwrap());
+    input.drive_heartbeat_ms = 50;
+    input.master_heartbeat_ms = 50;
     BringUp {
-        node: NodeId::new(1).unwrap(),
-        master: NodeId::new(127).unwrap(),
+        input,
         timeout: Duration::from_millis(timeout_ms),
-        sync_period_us: Some(1000),
-        drive_heartbeat_ms: 50,
-        master_heartbeat_ms: 50,
+        sdo_timeout: Duration::from_millis(timeout_ms),
+        sdo_retries: 0,
     }
 }
 
@@ -330,7 +332,7 @@ fn bring_up(
         .unwrap();
     let emu =
         with_drive.then(|| InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap());
-    let result = rt.block_on(master::bring_up(&mut async_bus, &bring(300)));
+    let result = rt.block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)));
     drop(emu);
     result
 }
@@ -358,7 +360,8 @@ fn upload_response(index: u16, value: u32) -> CanFrame {
 fn bring_up_reaches_operation_enabled() {
     let info = bring_up(true, forward).unwrap();
     assert_eq!(info.device_type, 0x0002_0192);
-    assert_eq!(info.rated_torque_mnm, 10_000);
+    assert_eq!(info.plan.scaling.rated_torque_mnm, 10_000);
+    assert!(info.plan.fallbacks.is_empty(), "{:?}", info.plan.fallbacks);
 }
 
 #[test]
@@ -411,7 +414,7 @@ fn bring_up_failures_name_the_step() {
     let text = e.to_string();
     assert!(
         text.contains("0x6060:00 (modes of operation)")
-            && text.contains("I8(10)")
+            && text.contains(" = 10:")
             && text.contains("invalid value for parameter"),
         "{text}"
     );
@@ -447,7 +450,7 @@ fn bring_up_resets_a_faulted_drive_first() {
         .enable_all()
         .build()
         .unwrap();
-    rt.block_on(master::bring_up(&mut async_bus, &bring(300)))
+    rt.block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)))
         .unwrap();
     // An RPDO of the wrong length: the drive faults (EMCY 0x8210).
     let poke = bus.endpoint();
@@ -462,7 +465,7 @@ fn bring_up_resets_a_faulted_drive_first() {
     });
     assert_eq!(emcy.error_code, 0x8210);
     // A second bring-up finds it in fault, resets it and enables it.
-    rt.block_on(master::bring_up(&mut async_bus, &bring(300)))
+    rt.block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)))
         .unwrap();
     drop(async_bus);
     emu.stop().unwrap();

@@ -19,6 +19,8 @@ mod faults;
 mod foundation;
 #[path = "vcan/paper.rs"]
 mod paper;
+#[path = "vcan/real_drives.rs"]
+mod real_drives;
 
 /// Starts `candump -L` on the suite's interface and waits until it is listening: a probe
 /// frame (`7FF#01`) is repeated through `tx` until candump prints it.

@@ -1,0 +1,213 @@
+//! Drives the daemon has never seen, on vcan0: the emulator takes each vendor fixture's
+//! EDS (tests/fixtures/eds) and the daemon checks, probes and brings it up as it would the
+//! real drive on can0.
+
+use std::process::Command;
+
+use hil_tests::{Daemon, analyze, bin_path, emulator, scratch_dir, stop_emulator, vcan_iface};
+use serde_json::Value;
+
+const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures");
+const EXP1: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp1.toml");
+
+fn config(drive: &str) -> String {
+    format!("{FIXTURES}/configs/{drive}-exp1.toml")
+}
+
+fn json_of(args: &[&str]) -> (i32, Value, String) {
+    let out = Command::new(bin_path("hil-daemon"))
+        .args(args)
+        .output()
+        .expect("hil-daemon");
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    let v = serde_json::from_str(&text).unwrap_or(Value::Null);
+    (
+        out.status.code().unwrap_or(-1),
+        v,
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// `check` against each EDS: EPOS4 and C5-E usable with their fallbacks, iPOS not (0x6502).
+fn check(drive: &str, eds: &str) -> Value {
+    let (code, v, err) = json_of(&[
+        "check",
+        "--config",
+        &config(drive),
+        "--eds",
+        &format!("{FIXTURES}/eds/{eds}"),
+        "--json",
+    ]);
+    let usable = v["usable"]
+        .as_bool()
+        .unwrap_or_else(|| panic!("check JSON: {err}"));
+    assert_eq!(
+        code,
+        if usable { 0 } else { 1 },
+        "{drive}: exit code follows the verdict"
+    );
+    eprintln!(
+        "{drive}: check {}; fallbacks {}; missing {}",
+        if usable { "usable" } else { "NOT usable" },
+        v["plan"]["fallbacks"],
+        v["plan"]["missing"]
+    );
+    v
+}
+
+/// `probe` of the emulated drive: identity, CiA 402 state, PDO count as the EDS has them.
+fn probe(node: u8, pdos: usize) -> Value {
+    let iface = vcan_iface();
+    let (code, v, err) = json_of(&[
+        "probe",
+        "--iface",
+        &iface,
+        "--node-id",
+        &node.to_string(),
+        "--listen-ms",
+        "3000",
+        "--json",
+    ]);
+    assert_eq!(code, 0, "probe: {err}");
+    assert_eq!(v["node"], node);
+    assert!(
+        v["device_type"].as_u64().expect("device type") & 0xFFFF == 0x0192,
+        "{v}"
+    );
+    assert_eq!(v["pdos"].as_array().expect("pdos").len(), pdos, "{v}");
+    assert!(v["nmt_state"].is_string(), "a heartbeat was seen: {v}");
+    v
+}
+
+/// Runs the daemon against the emulated drive; the report and the analysis.
+fn run_and_analyze(drive: &str, node: u8, dir: &std::path::Path) -> (Value, Value) {
+    let emu_mcap = dir.join(format!("{drive}-emu.mcap"));
+    let mcap = dir.join(format!("{drive}.mcap"));
+    let emu = emulator(&config(drive), &emu_mcap, &[]);
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let p = probe(node, if drive == "c5e" { 16 } else { 8 });
+    assert_eq!(p["state"], "switch on disabled", "{p}");
+    let d = Daemon::spawn(&config(drive), &mcap, &["--pace", "asap"]);
+    let (status, report) = d.finish();
+    stop_emulator(emu);
+    assert!(status.success(), "{drive}: {report}");
+    assert_eq!(report["stop_cause"], "duration");
+    assert_eq!(report["cycles"], 40_000);
+    assert_eq!(report["final_state"], "SwitchOnDisabled");
+    (report, analyze(&mcap, Some(&emu_mcap)))
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn vendor_drives_checked_probed_and_run_like_the_default_drive() {
+    let dir = scratch_dir("vcan-real-drives");
+    let epos = check("epos4", "maxon-epos4-50-5.eds");
+    let c5e = check("c5e", "nanotec-c5e-2-09.eds");
+    let ipos = check("ipos", "technosoft-ipos-d-v1.04.eds");
+    assert!(epos["usable"].as_bool().unwrap() && c5e["usable"].as_bool().unwrap());
+    let has = |v: &Value, what: &str, needle: &str| {
+        v["plan"][what]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|f| f.as_str().unwrap().contains(needle))
+    };
+    assert!(has(&epos, "fallbacks", "no 0x1006") && has(&epos, "fallbacks", "no 0x6072"));
+    assert!(has(&c5e, "fallbacks", "no 0x6076"));
+    assert!(!ipos["usable"].as_bool().unwrap() && has(&ipos, "missing", "0x6502"));
+
+    // The default drive's run of the same experiment, the reference (the in-process bus
+    // gives the vcan0 run record for record: paper.rs).
+    let ref_mcap = dir.join("default.mcap");
+    let out = Command::new(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--config",
+            EXP1,
+            "--pace",
+            "asap",
+            "--duration",
+            "40",
+            "--json",
+            "--mcap",
+        ])
+        .arg(&ref_mcap)
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let reference = analyze(&ref_mcap, Some(&dir.join("default-emulator.mcap")));
+    let ref_amp = reference["limit_cycle"]["amplitude_rad"]
+        .as_f64()
+        .expect("reference hunts");
+    assert_eq!(reference["limit_cycle"]["kind"], "stick-slip");
+
+    for (drive, node) in [("epos4", 1u8), ("c5e", 3)] {
+        let (report, a) = run_and_analyze(drive, node, &dir);
+        let lc = &a["limit_cycle"];
+        assert_eq!(lc["kind"], "stick-slip", "{drive}: {a}");
+        let amp = lc["amplitude_rad"].as_f64().unwrap();
+        assert!(
+            (amp - ref_amp).abs() <= 0.1 * ref_amp,
+            "{drive}: amplitude {amp} vs the default drive's {ref_amp}"
+        );
+        let plan = &report["drive"]["plan"];
+        let units: Vec<String> = plan["writes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|w| {
+                let i = w["index"].as_u64().unwrap();
+                i == 0x60A9 || i == 0x6072 || i == 0x60C2
+            })
+            .map(|w| {
+                format!(
+                    "0x{:04X}:{:02X} = {} ({})",
+                    w["index"].as_u64().unwrap(),
+                    w["sub"].as_u64().unwrap(),
+                    w["value"].as_str().unwrap(),
+                    w["why"].as_str().unwrap()
+                )
+            })
+            .collect();
+        eprintln!(
+            "{drive}: stick-slip amplitude {:.2} mrad (default drive {:.2} mrad), period {} s; the drive's units changed: {}; fallbacks: {}",
+            amp * 1e3,
+            ref_amp * 1e3,
+            lc["period_s"],
+            units.join("; "),
+            plan["fallbacks"]
+        );
+    }
+
+    // iPOS: refused before anything is enabled, naming 0x6502; the drive stays disabled.
+    let emu_mcap = dir.join("ipos-emu.mcap");
+    let emu = emulator(&config("ipos"), &emu_mcap, &[]);
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    probe(1, 8);
+    let out = Command::new(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--config",
+            &config("ipos"),
+            "--iface",
+            &vcan_iface(),
+            "--pace",
+            "asap",
+            "--json",
+            "--mcap",
+        ])
+        .arg(dir.join("ipos.mcap"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "iPOS must be refused");
+    assert!(
+        err.contains("0x6502") && err.contains("cyclic synchronous torque"),
+        "{err}"
+    );
+    let p = probe(1, 8);
+    assert_eq!(p["state"], "switch on disabled", "left disabled: {p}");
+    assert_eq!(p["mode_display"], 0, "no mode was set: {p}");
+    stop_emulator(emu);
+    std::fs::remove_dir_all(&dir).ok();
+}
