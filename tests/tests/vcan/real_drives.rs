@@ -75,7 +75,8 @@ fn probe(node: u8, pdos: usize) -> Value {
         "{v}"
     );
     assert_eq!(v["pdos"].as_array().expect("pdos").len(), pdos, "{v}");
-    assert!(v["nmt_state"].is_string(), "a heartbeat was seen: {v}");
+    // No NMT state asserted: these drives ship with 0x1017 = 0 (no heartbeat), and the
+    // boot-up may come before the probe listens.
     v
 }
 
