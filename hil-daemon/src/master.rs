@@ -288,9 +288,7 @@ impl<'a> Sdo<'a> {
                 expected: size,
             });
         }
-        let mut le = [0u8; 8];
-        le[..size].copy_from_slice(&b);
-        Ok(u64::from_le_bytes(le))
+        Ok(le_u64(&b))
     }
 
     /// Writes a value and reads it back.
@@ -364,10 +362,7 @@ pub async fn gather_facts(
            -> Result<Option<Vec<u8>>, BringUpError> {
         let b = sdo.read_optional(i, s).await?;
         if let Some(bytes) = &b {
-            let mut le = [0u8; 8];
-            let n = bytes.len().min(8);
-            le[..n].copy_from_slice(&bytes[..n]);
-            let raw = u64::from_le_bytes(le);
+            let raw = le_u64(bytes);
             // Sign-extend the signed objects the plan compares (0x60C2:02, 0x6060).
             let value = if (i, s) == (0x60C2, 2) || i == 0x6060 {
                 i64::from(raw as u8 as i8)
@@ -547,8 +542,17 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
     })
 }
 
-fn hex(v: Option<u32>) -> String {
+/// An optional 32-bit value as the reports print it: `0x0000ABCD`, or `absent`.
+pub(crate) fn hex(v: Option<u32>) -> String {
     v.map_or_else(|| "absent".to_owned(), |v| format!("0x{v:08X}"))
+}
+
+/// The unsigned value of up to 8 little-endian bytes (as an SDO upload returns them).
+pub(crate) fn le_u64(bytes: &[u8]) -> u64 {
+    let mut x = [0u8; 8];
+    let n = bytes.len().min(8);
+    x[..n].copy_from_slice(&bytes[..n]);
+    u64::from_le_bytes(x)
 }
 
 /// Steps the drive towards `target` by controlword writes, confirming the statusword at

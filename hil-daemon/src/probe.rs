@@ -14,7 +14,7 @@ use can_protocol::pdo::{MapEntry, PdoCobId, PdoKind};
 use can_protocol::sdo::SdoClient;
 use serde::Serialize;
 
-use crate::master::{BringUpError, Sdo};
+use crate::master::{BringUpError, Sdo, hex, le_u64 as le};
 
 /// One PDO as the drive holds it now.
 #[derive(Clone, Debug, Serialize)]
@@ -74,13 +74,6 @@ pub struct ProbeReport {
     pub cycle_period_us: Option<u32>,
     /// Every PDO the drive has.
     pub pdos: Vec<ProbedPdo>,
-}
-
-fn le(b: &[u8]) -> u64 {
-    let mut x = [0u8; 8];
-    let n = b.len().min(8);
-    x[..n].copy_from_slice(&b[..n]);
-    u64::from_le_bytes(x)
 }
 
 async fn listen_heartbeat(bus: &mut AsyncBus, node: NodeId, wait: Duration) -> Option<NmtState> {
@@ -272,10 +265,6 @@ pub async fn scan(
 
 fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
     v.map_or_else(|| "absent".to_owned(), |v| v.to_string())
-}
-
-fn hex(v: Option<u32>) -> String {
-    v.map_or_else(|| "absent".to_owned(), |v| format!("0x{v:08X}"))
 }
 
 /// The report as text.

@@ -76,7 +76,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
     let node = can_protocol::NodeId::new(file.drive.node_id)
         .map_err(|_| anyhow::anyhow!("drive.node_id = {}: not 1..=127", file.drive.node_id))?;
-    let (od, report) = objects::build(node, &file.drive, file.period_us, &file.emulator);
+    // The drive is built before any output: a bad `[emulator.values]` key leaves nothing.
+    let mut drive = Drive::new(
+        file.plant,
+        file.drive,
+        file.emulator.clone(),
+        file.period_us,
+    );
+    let report = drive.build_report().clone();
     if let Some(bad) = report.bad_values.first() {
         anyhow::bail!("config {}: {bad}", cli.config.display());
     }
@@ -92,12 +99,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             device,
             node,
         };
-        std::fs::write(out, can_protocol::eds::write_eds(&od, &info))
+        std::fs::write(out, can_protocol::eds::write_eds(drive.dictionary(), &info))
             .with_context(|| format!("cannot write {}", out.display()))?;
         eprintln!(
             "plant-emulator: wrote the EDS of node {} ({} objects) to {}",
             node,
-            od.indices().len(),
+            drive.dictionary().indices().len(),
             out.display()
         );
         return Ok(());
@@ -153,12 +160,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         None => None,
     };
-    let mut drive = Drive::new(
-        file.plant,
-        file.drive,
-        file.emulator.clone(),
-        file.period_us,
-    );
     eprintln!(
         "plant-emulator: node {} on {} ({:?} clock, period {} us, {})",
         file.drive.node_id,

@@ -852,36 +852,34 @@ impl Drive {
         let in_burst = f.drop_burst_len > 0
             && sync >= f.drop_burst_start
             && sync < f.drop_burst_start + f.drop_burst_len;
+        let cob_id = self.tpdos[k].cob_id;
+        if in_burst
+            || (f.drop_tpdo_fraction > 0.0 && self.rng.random::<f64>() < f.drop_tpdo_fraction)
         {
-            let cob_id = self.tpdos[k].cob_id;
-            if in_burst
-                || (f.drop_tpdo_fraction > 0.0 && self.rng.random::<f64>() < f.drop_tpdo_fraction)
-            {
-                self.stats.tpdo_dropped += 1;
-                self.records.push(Record::Injected {
-                    cob_id,
-                    corrupted: false,
-                });
-                return;
-            }
-            let len = if f.corrupt_tpdo_fraction > 0.0
-                && self.rng.random::<f64>() < f.corrupt_tpdo_fraction
-                && len > 0
-            {
-                self.stats.tpdo_corrupted += 1;
-                self.records.push(Record::Injected {
-                    cob_id,
-                    corrupted: true,
-                });
-                len - 1
-            } else {
-                len
-            };
-            self.out.push(
-                CanFrame::new(CanId::Standard(cob_id), &bytes[..usize::from(len)])
-                    .unwrap_or_else(|_| CanFrame::standard(cob_id, &[])),
-            );
+            self.stats.tpdo_dropped += 1;
+            self.records.push(Record::Injected {
+                cob_id,
+                corrupted: false,
+            });
+            return;
         }
+        let len = if f.corrupt_tpdo_fraction > 0.0
+            && self.rng.random::<f64>() < f.corrupt_tpdo_fraction
+            && len > 0
+        {
+            self.stats.tpdo_corrupted += 1;
+            self.records.push(Record::Injected {
+                cob_id,
+                corrupted: true,
+            });
+            len - 1
+        } else {
+            len
+        };
+        self.out.push(
+            CanFrame::new(CanId::Standard(cob_id), &bytes[..usize::from(len)])
+                .unwrap_or_else(|_| CanFrame::standard(cob_id, &[])),
+        );
     }
 
     fn torque_permille_applied(&self) -> i16 {
