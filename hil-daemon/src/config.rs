@@ -335,6 +335,21 @@ impl Config {
         for w in warnings {
             tracing::warn!("{w}");
         }
+        // `[emulator.values]` against the embedded drive's dictionary (built-in or EDS).
+        if let Ok(node) = can_protocol::NodeId::new(config.drive.node_id) {
+            let (_, report) = plant_emulator::drive::objects::build(
+                node,
+                &config.drive,
+                config.cycle.period_us,
+                &config.emulator,
+            );
+            if let Some(message) = report.bad_values.into_iter().next() {
+                return Err(ConfigError::Invalid {
+                    path: path.to_owned(),
+                    message,
+                });
+            }
+        }
         Ok(config)
     }
 
@@ -355,6 +370,7 @@ impl Config {
     pub fn validate(&self) -> Result<(), String> {
         self.plant.validate().map_err(|e| e.to_string())?;
         self.drive.validate().map_err(|e| e.to_string())?;
+        self.emulator.validate()?;
         if self.cycle.period_us == 0 {
             return Err("cycle.period_us = 0: must be positive".into());
         }

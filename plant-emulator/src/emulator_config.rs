@@ -125,6 +125,53 @@ pub fn parse_object_key(key: &str) -> Option<(u16, u8)> {
 }
 
 impl EmulatorConfig {
+    /// Checks every value of `[emulator]`; the message names `emulator.key` and the value.
+    pub fn validate(&self) -> Result<(), String> {
+        let e = self;
+        if e.sync_loss_periods == 0 {
+            return Err("emulator.sync_loss_periods = 0: must be at least 1".into());
+        }
+        if !(e.integrator.step_s.is_finite()
+            && e.integrator.step_s > 0.0
+            && e.integrator.step_s <= 1e-2)
+        {
+            return Err(format!(
+                "emulator.integrator.step_s = {}: must be in (0, 0.01]",
+                e.integrator.step_s
+            ));
+        }
+        if !(e.velocity_noise_rad_per_s.is_finite() && e.velocity_noise_rad_per_s >= 0.0) {
+            return Err(format!(
+                "emulator.velocity_noise_rad_per_s = {}: must be >= 0",
+                e.velocity_noise_rad_per_s
+            ));
+        }
+        for (key, v) in [
+            ("drop_tpdo_fraction", e.faults.drop_tpdo_fraction),
+            ("corrupt_tpdo_fraction", e.faults.corrupt_tpdo_fraction),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("emulator.faults.{key} = {v}: must be in 0..=1"));
+            }
+        }
+        for (key, v) in [
+            ("f_c_nm", e.load_friction.f_c_nm),
+            ("f_v_nm_s_per_rad", e.load_friction.f_v_nm_s_per_rad),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("emulator.load_friction.{key} = {v}: must be >= 0"));
+            }
+        }
+        for key in e.values.keys() {
+            if parse_object_key(key).is_none() {
+                return Err(format!(
+                    "emulator.values.\"{key}\": not an object (write \"0x6502\" or \"0x1018:01\")"
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Reads `eds` (relative to `base`), keeping it for every drive built from this
     /// config. Returns the reader's warnings. The error names the file and the line.
     pub fn load_eds(&mut self, base: &Path) -> Result<Vec<String>, String> {
@@ -232,48 +279,7 @@ impl EmulatorFile {
         if period_us == 0 {
             return Err("cycle.period_us = 0: must be positive".into());
         }
-        let e = &raw.emulator;
-        if e.sync_loss_periods == 0 {
-            return Err("emulator.sync_loss_periods = 0: must be at least 1".into());
-        }
-        if !(e.integrator.step_s.is_finite()
-            && e.integrator.step_s > 0.0
-            && e.integrator.step_s <= 1e-2)
-        {
-            return Err(format!(
-                "emulator.integrator.step_s = {}: must be in (0, 0.01]",
-                e.integrator.step_s
-            ));
-        }
-        if !(e.velocity_noise_rad_per_s.is_finite() && e.velocity_noise_rad_per_s >= 0.0) {
-            return Err(format!(
-                "emulator.velocity_noise_rad_per_s = {}: must be >= 0",
-                e.velocity_noise_rad_per_s
-            ));
-        }
-        for (key, v) in [
-            ("drop_tpdo_fraction", e.faults.drop_tpdo_fraction),
-            ("corrupt_tpdo_fraction", e.faults.corrupt_tpdo_fraction),
-        ] {
-            if !(0.0..=1.0).contains(&v) {
-                return Err(format!("emulator.faults.{key} = {v}: must be in 0..=1"));
-            }
-        }
-        for (key, v) in [
-            ("f_c_nm", e.load_friction.f_c_nm),
-            ("f_v_nm_s_per_rad", e.load_friction.f_v_nm_s_per_rad),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("emulator.load_friction.{key} = {v}: must be >= 0"));
-            }
-        }
-        for key in e.values.keys() {
-            if parse_object_key(key).is_none() {
-                return Err(format!(
-                    "emulator.values.\"{key}\": not an object (write \"0x6502\" or \"0x1018:01\")"
-                ));
-            }
-        }
+        raw.emulator.validate()?;
         Ok(Self {
             plant: raw.plant,
             drive: raw.drive,

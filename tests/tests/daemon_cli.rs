@@ -249,3 +249,125 @@ fn cycle_records_off_leaves_an_mcap_without_per_cycle_records() {
     assert!(topics.contains("/log"), "{topics:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Bad EDS files, `[drive]` and `[emulator.values]` keys, and `check`/`probe` flags: each
+/// a non-zero exit naming what was wrong, and no file written.
+#[test]
+fn bad_eds_files_drive_keys_and_probe_flags_are_clear_errors() {
+    let dir = scratch_dir("cli-bad-eds");
+    let out = dir.join("never.eds");
+    let o = out.to_str().unwrap();
+    let exp1 = config("paper-exp1.toml");
+    let write = |name: &str, text: &str| {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p.to_str().unwrap().to_owned()
+    };
+    let broken = write(
+        "broken.eds",
+        "[FileInfo]\nEDSVersion=4.0\n[1000]\nParameterName=Device type\nObjectType=0x7\nAccessType=ro\n",
+    );
+    let not_a_number = write(
+        "nan.eds",
+        "[1000]\nParameterName=Device type\nObjectType=0x7\nDataType=0x7\nAccessType=ro\nDefaultValue=banana\n",
+    );
+    let missing = dir.join("missing.eds");
+    let missing = missing.to_str().unwrap();
+    let with = |name: &str, extra: &str| {
+        let text = std::fs::read_to_string(&exp1).unwrap();
+        write(name, &format!("{text}\n{extra}"))
+    };
+    let bad_value = with("bad-value.toml", "[emulator.values]\n\"0x9999\" = 1\n");
+    let bad_type = with("bad-type.toml", "[emulator.values]\n\"0x6072\" = -5\n");
+    let bad_unit = with("bad-unit.toml", "[drive]\nvelocity_unit = \"furlongs\"\n");
+    let bad_expect = with("bad-expect.toml", "[drive.expect]\nvendor = 1\n");
+    let bad_prefix = with(
+        "bad-prefix.toml",
+        "[drive]\nvelocity_unit = \"factor\"\nvelocity_prefix = -3\n",
+    );
+
+    // The emulator: nothing exported for a file it cannot read.
+    for (args, needle) in [
+        (vec!["--eds", broken.as_str()], "line 3: [1000] DataType"),
+        (
+            vec!["--eds", not_a_number.as_str()],
+            "`banana` is not a number",
+        ),
+        (vec!["--eds", missing], "missing.eds"),
+    ] {
+        let mut full = vec!["--config", exp1.as_str()];
+        full.extend(args);
+        full.extend(["--export-eds", o]);
+        refused("plant-emulator", &full, needle, &out);
+    }
+    refused(
+        "plant-emulator",
+        &["--config", &bad_value, "--export-eds", o],
+        "emulator.values.\"0x9999\": the drive has no object 0x9999:00",
+        &out,
+    );
+    refused(
+        "plant-emulator",
+        &["--config", &bad_type, "--export-eds", o],
+        "emulator.values.\"0x6072\"",
+        &out,
+    );
+    // The daemon: `check` and `run` name the file, the line, the key.
+    refused(
+        "hil-daemon",
+        &["check", "--config", &exp1, "--eds", &broken],
+        "line 3: [1000] DataType",
+        &out,
+    );
+    refused(
+        "hil-daemon",
+        &["check", "--config", &exp1, "--eds", missing],
+        "missing.eds",
+        &out,
+    );
+    for (cfg, needle) in [
+        (&bad_value, "emulator.values.\"0x9999\""),
+        (&bad_unit, "furlongs"),
+        (&bad_expect, "vendor"),
+        (&bad_prefix, "drive.velocity_prefix"),
+    ] {
+        refused(
+            "hil-daemon",
+            &["check", "--config", cfg, "--eds", &broken],
+            needle,
+            &out,
+        );
+        refused(
+            "hil-daemon",
+            &["run", "--config", cfg, "--mcap", o],
+            needle,
+            &out,
+        );
+    }
+    // probe: one of --node-id and --scan, not both; a missing interface is named.
+    refused(
+        "hil-daemon",
+        &["probe", "--iface", "vcan0"],
+        "--node-id",
+        &out,
+    );
+    refused(
+        "hil-daemon",
+        &["probe", "--iface", "vcan0", "--node-id", "1", "--scan"],
+        "--scan",
+        &out,
+    );
+    refused(
+        "hil-daemon",
+        &["probe", "--iface", "vcan0", "--node-id", "0"],
+        "0",
+        &out,
+    );
+    refused(
+        "hil-daemon",
+        &["probe", "--iface", "nosuchcan9", "--scan"],
+        "nosuchcan9",
+        &out,
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
