@@ -479,7 +479,8 @@ fn supervise(
             feedback_timeout: Duration::from_micros(u64::from(cfg.cycle.feedback_timeout_us.unwrap_or(match cfg.cycle.pace {
                 Pace::Realtime => cfg.cycle.period_us * 4 / 5,
                 // Short enough that a few missed cycles stay inside a drive's SYNC-loss
-                // window (the emulator's default is 20 periods).
+                // window. A real drive's window is a few periods: asap is for emulated
+                // drives, whose configs widen it (configs/paper-*.toml: 500).
                 Pace::Asap => cfg.cycle.period_us * 100,
             }))),
             sync_producer: cfg.cycle.sync_producer,

@@ -58,7 +58,8 @@ pub struct EmulatorConfig {
     /// `sync` or `wall`.
     pub clock: Clock,
     /// SYNC loss: the fault reaction starts after this many periods without SYNC while
-    /// operation is enabled.
+    /// operation is enabled. The default is a real drive's (a few periods; a Delta drive
+    /// alarms after about two): configs for simulation on an ordinary host widen it.
     pub sync_loss_periods: u32,
     /// Integrator step.
     pub integrator: IntegratorConfig,
@@ -201,7 +202,7 @@ impl Default for EmulatorConfig {
     fn default() -> Self {
         Self {
             clock: Clock::Sync,
-            sync_loss_periods: 500,
+            sync_loss_periods: 3,
             integrator: IntegratorConfig::default(),
             load_friction: LoadFriction::default(),
             initial: InitialState::default(),

@@ -503,7 +503,7 @@ mod tests {
     #[test]
     fn queued_syncs_are_all_seen_before_the_watchdog_runs() {
         // Everything happened over 30 ms while the emulator was not scheduled; SYNCs came
-        // every few ms, well inside the 20-period (20 ms) SYNC-loss window.
+        // every few ms, well inside a 20-period (20 ms) SYNC-loss window.
         let base = Instant::now() - Duration::from_millis(30);
         let at = |ms: u64, frame: CanFrame| Received {
             frame,
@@ -532,7 +532,15 @@ mod tests {
             frames: Mutex::new(script.into()),
             stop: Arc::clone(&stop),
         };
-        let mut drive = paper_drive();
+        let mut drive = Drive::new(
+            PlantParams::paper(),
+            DriveConfig::default(),
+            EmulatorConfig {
+                sync_loss_periods: 20,
+                ..EmulatorConfig::default()
+            },
+            1000,
+        );
         serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
         assert_eq!(drive.stats().syncs, 6);
         assert_eq!(

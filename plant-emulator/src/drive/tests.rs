@@ -452,3 +452,20 @@ fn sync_clock_runs_are_bit_for_bit_reproducible() {
         "plant truth differs between runs"
     );
 }
+
+#[test]
+fn by_default_the_drive_faults_after_three_missed_syncs_as_a_real_one() {
+    let mut m = Master::new();
+    m.enable();
+    m.sync();
+    // 3 periods without SYNC: still inside the window.
+    m.now += PERIOD * 3;
+    m.drive.poll(m.now);
+    assert_eq!(m.drive.state(), State::OperationEnabled);
+    // Just past it: EMCY 0x8700 and the fault reaction.
+    m.now += Duration::from_micros(100);
+    m.drive.poll(m.now);
+    m.collect();
+    assert_eq!(m.drive.state(), State::Fault);
+    assert!(m.emcy_codes().contains(&emcy::code::SYNC_CONTROLLER));
+}

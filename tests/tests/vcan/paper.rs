@@ -184,10 +184,12 @@ fn paper_experiments_in_asap_pace_are_the_in_process_loop_exactly() {
 /// processes for longer than the 300 ms heartbeat timeouts); stopping on the miss limit,
 /// a lost heartbeat or SYNC is the fault tests' business.
 fn recording_config(config: &str, dir: &Path) -> String {
-    let text = std::fs::read_to_string(config).expect("config")
+    let text = std::fs::read_to_string(config).expect("config");
+    // The paper's configs already widen the SYNC-loss window; widen it further.
+    assert!(text.contains("sync_loss_periods = 500"), "{config}");
+    let text = text.replace("sync_loss_periods = 500", "sync_loss_periods = 60000")
         + "\n[limits]\nmax_missed_feedback = 4000000000\nmax_position_rad = 1e9\n\
-           max_velocity_rad_per_s = 1e9\ndrive_heartbeat_ms = 2000\nmaster_heartbeat_ms = 2000\n\
-           [emulator]\nsync_loss_periods = 60000\n";
+           max_velocity_rad_per_s = 1e9\ndrive_heartbeat_ms = 2000\nmaster_heartbeat_ms = 2000\n";
     let path = dir.join("recording.toml");
     std::fs::write(&path, text).expect("write config");
     path.to_str().expect("utf-8").to_owned()
