@@ -153,6 +153,9 @@ pub enum Pace {
     Realtime,
     /// The next SYNC as soon as the cycle is done (virtual time, with the `sync` clock).
     Asap,
+    /// As `asap`, but the embedded emulated drive runs on the cycle thread itself after
+    /// bring-up: no thread hand-over per frame (batch simulation; embedded drive only).
+    Lockstep,
 }
 
 /// `[cycle]`.
@@ -379,6 +382,12 @@ impl Config {
         {
             return Err(format!(
                 "cycle.priority = {p}: SCHED_FIFO priorities are 1..=99"
+            ));
+        }
+        if self.cycle.pace == Pace::Lockstep && self.bus.iface.is_some() {
+            return Err(format!(
+                "cycle.pace = \"lockstep\" runs the embedded emulated drive: remove bus.iface = {:?}",
+                self.bus.iface.as_deref().unwrap_or_default()
             ));
         }
         if self.cycle.feedback_timeout_us == Some(0) {

@@ -51,7 +51,8 @@ enum Command {
         /// Run length in seconds (overrides `run.duration_s`).
         #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
         duration: Option<f64>,
-        /// `realtime` (absolute deadlines) or `asap` (next SYNC as soon as the cycle is done).
+        /// `realtime` (absolute deadlines), `asap` (next SYNC as soon as the cycle is done) or
+        /// `lockstep` (asap with the embedded drive on the cycle thread).
         #[arg(long, value_name = "PACE", value_parser = parse_pace)]
         pace: Option<Pace>,
         /// The MCAP file (default: `logging.mcap`, else `<config name>.mcap`).
@@ -127,7 +128,10 @@ fn parse_pace(s: &str) -> Result<Pace, String> {
     match s {
         "realtime" => Ok(Pace::Realtime),
         "asap" => Ok(Pace::Asap),
-        other => Err(format!("unknown pace `{other}`: use realtime or asap")),
+        "lockstep" => Ok(Pace::Lockstep),
+        other => Err(format!(
+            "unknown pace `{other}`: use realtime, asap or lockstep"
+        )),
     }
 }
 

@@ -246,7 +246,13 @@ pub fn run_with(
     // The bus first: a bad interface leaves no output behind.
     let mut embedded = None;
     let mut emulator_log = None;
+    let mut lockstep_bus = None;
     let (tokio_side, cycle_side): (Box<dyn Bus>, Box<dyn Bus>) = match (endpoints, &cfg.bus.iface) {
+        (Some(_), _) if cfg.cycle.pace == Pace::Lockstep => {
+            return Err(RunError::Invalid(
+                "cycle.pace = \"lockstep\" runs the embedded emulated drive only".into(),
+            ));
+        }
         (Some(e), _) => (e.tokio_side, e.cycle_side),
         (None, Some(iface)) => {
             let b = SocketCanBus::open(iface)?;
@@ -267,7 +273,7 @@ pub fn run_with(
             };
             // Flat out, both sides spin briefly for the other's frames instead of paying a
             // wake-up per frame (BENCHMARKS.md); paced runs block and stay cheap.
-            if cfg.cycle.pace == crate::config::Pace::Asap {
+            if cfg.cycle.pace != Pace::Realtime {
                 bus.set_idle_spin(ASAP_IDLE_SPIN);
             }
             let a = bus.endpoint();
@@ -298,6 +304,9 @@ pub fn run_with(
                     source,
                 })?,
             );
+            if cfg.cycle.pace == Pace::Lockstep {
+                lockstep_bus = Some(bus.clone());
+            }
             (Box::new(a), Box::new(c))
         }
     };
@@ -332,21 +341,37 @@ pub fn run_with(
     );
     log::set_sink(Some(mcap.sender()));
     let clock = LogClock::new();
+    let mut emulator_cpu = None;
+    let side = match (lockstep_bus, embedded.take()) {
+        (Some(bus), Some(emulator)) => CycleSide::Lockstep {
+            bus,
+            emulator,
+            wire: WireModel {
+                bitrate: cfg.bus.bitrate,
+                ..WireModel::one_megabit()
+            },
+            cpu: &mut emulator_cpu,
+        },
+        (_, e) => {
+            embedded = e;
+            CycleSide::Bus(cycle_side)
+        }
+    };
     let result = supervise(
         &cfg,
         node,
         master_node,
         gains,
         tokio_side,
-        cycle_side,
+        side,
         &mcap,
         clock,
         o.json,
     );
     log::set_sink(None);
-    let emulator_cpu = embedded
-        .and_then(|e| e.stop_timed().ok())
-        .map(|(_, cpu)| cpu);
+    if let Some(e) = embedded {
+        emulator_cpu = e.stop_timed().ok().map(|(_, cpu)| cpu);
+    }
     let emulator_mcap = match emulator_log {
         Some(log) => {
             let path = log.path().to_owned();
@@ -397,6 +422,19 @@ pub fn run_with(
     }
 }
 
+/// The cycle thread's side of the bus: its endpoint, or in lockstep the embedded drive,
+/// taken over from its thread once bring-up is done.
+enum CycleSide<'a> {
+    Bus(Box<dyn Bus>),
+    Lockstep {
+        bus: InProcBus,
+        emulator: InProcEmulator,
+        wire: WireModel,
+        /// The emulator thread's CPU time, up to the hand-over [s].
+        cpu: &'a mut Option<f64>,
+    },
+}
+
 enum Supervise {
     BringUp(BringUpError),
     Os(&'static str, std::io::Error),
@@ -423,7 +461,7 @@ fn supervise(
     master_node: NodeId,
     gains: Gains,
     tokio_side: Box<dyn Bus>,
-    cycle_side: Box<dyn Bus>,
+    cycle_side: CycleSide<'_>,
     mcap: &McapLog<DaemonRecord>,
     clock: LogClock,
     json: bool,
@@ -481,7 +519,7 @@ fn supervise(
                 // Short enough that a few missed cycles stay inside a drive's SYNC-loss
                 // window. A real drive's window is a few periods: asap is for emulated
                 // drives, whose configs widen it (configs/paper-*.toml: 500).
-                Pace::Asap => cfg.cycle.period_us * 100,
+                Pace::Asap | Pace::Lockstep => cfg.cycle.period_us * 100,
             }))),
             sync_producer: cfg.cycle.sync_producer,
             duration_s: cfg.run.duration_s,
@@ -499,6 +537,21 @@ fn supervise(
             reference: cfg.reference.clone(),
             priority: cfg.cycle.priority,
             lock_memory: cfg.cycle.lock_memory,
+        };
+        let cycle_side: Box<dyn Bus> = match cycle_side {
+            CycleSide::Bus(b) => b,
+            CycleSide::Lockstep { bus, emulator, wire, cpu } => {
+                let master = plant_emulator::lockstep::MasterHeartbeat {
+                    node: master_node,
+                    period: Duration::from_millis(l.master_heartbeat_ms.into()),
+                };
+                let (drive, thread_cpu) = emulator
+                    .into_lockstep(&bus, master, wire)
+                    .map_err(|e| Supervise::Os("lockstep hand-over", std::io::Error::other(e.to_string())))?;
+                *cpu = Some(thread_cpu);
+                tracing::info!("lockstep: the drive runs on the cycle thread from here");
+                Box::new(drive)
+            }
         };
         let controller = Controller::new(gains, l.torque_limit_nm.unwrap_or(drive_max_nm).min(drive_max_nm));
         let shared = Arc::new(Shared::default());

@@ -224,8 +224,11 @@ pub fn serve(
 /// The emulator on an in-process bus, in its own thread (the daemon's embedded default).
 pub struct InProcEmulator {
     stop: Arc<AtomicBool>,
-    handle: Option<JoinHandle<Result<(DriveStats, f64), BusError>>>,
+    handle: Option<JoinHandle<ThreadResult>>,
 }
+
+/// What the emulator thread hands back: the drive, its log, the thread's CPU time [s].
+type ThreadResult = Result<(Drive, Option<LogSender<EmulatorRecord>>, f64), BusError>;
 
 /// CPU time of the calling thread [s].
 pub fn thread_cpu_s() -> f64 {
@@ -259,7 +262,7 @@ impl InProcEmulator {
             .spawn(move || {
                 let clock = LogClock::new();
                 serve(&endpoint, &mut drive, log.as_ref(), &clock, &flag)?;
-                Ok((drive.stats(), thread_cpu_s()))
+                Ok((drive, log, thread_cpu_s()))
             })?;
         Ok(Self {
             stop,
@@ -273,7 +276,27 @@ impl InProcEmulator {
     }
 
     /// Stops the drive thread; its counters and the CPU time it used [s].
-    pub fn stop_timed(mut self) -> Result<(DriveStats, f64), BusError> {
+    pub fn stop_timed(self) -> Result<(DriveStats, f64), BusError> {
+        self.join().map(|(drive, _, cpu)| (drive.stats(), cpu))
+    }
+
+    /// Stops the drive thread and hands the drive over to `lockstep` on `bus` (its own
+    /// endpoint there), with its log; also the CPU time the thread used [s].
+    pub fn into_lockstep(
+        self,
+        bus: &InProcBus,
+        master: crate::lockstep::MasterHeartbeat,
+        wire: can_protocol::bus::wire::WireModel,
+    ) -> Result<(crate::lockstep::LockstepDrive, f64), BusError> {
+        let (drive, log, cpu) = self.join()?;
+        let outside = Box::new(bus.endpoint());
+        Ok((
+            crate::lockstep::LockstepDrive::new(drive, outside, wire, master, log),
+            cpu,
+        ))
+    }
+
+    fn join(mut self) -> ThreadResult {
         self.stop.store(true, Ordering::Relaxed);
         match self.handle.take().map(JoinHandle::join) {
             Some(Ok(r)) => r,

@@ -1,0 +1,218 @@
+//! The emulated drive as a [`Bus`] the daemon's cycle thread writes to directly: lockstep
+//! simulation, one thread, no hand-over. A frame written is handled by the drive at once,
+//! its answers are queued for the next read, and virtual time advances by each frame's
+//! wire time at the bus's bit rate (the bus load is accounted, as on a real bus).
+//!
+//! The drive keeps one foot on the real (in-process) bus: frames from other endpoints
+//! (the daemon's tokio side: SDO, NMT) reach it, and its heartbeats, EMCYs and SDO answers
+//! go out there, so supervision works as in the threaded run. The master's heartbeat is
+//! fed to it in virtual time (the tokio side's wall-clock heartbeats are far too slow for
+//! a clock that runs a thousand times faster).
+
+use std::collections::VecDeque;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use can_protocol::CanFrame;
+use can_protocol::bus::wire::WireModel;
+use can_protocol::bus::{Bus, BusError, CanFilter, Received, accepts};
+use can_protocol::cob::{self, Function, NodeId};
+use can_protocol::heartbeat::Heartbeat;
+use can_protocol::nmt::NmtState;
+
+use crate::drive::Drive;
+use crate::mcap_log::{LogClock, LogSender};
+use crate::runner::{Direction, EmulatorRecord};
+
+/// The master's heartbeat, as the drive should see it in virtual time.
+#[derive(Clone, Copy, Debug)]
+pub struct MasterHeartbeat {
+    /// The master's node id.
+    pub node: NodeId,
+    /// Its period.
+    pub period: Duration,
+}
+
+struct Inner {
+    drive: Drive,
+    /// Answers for the cycle thread, filtered by its acceptance filters.
+    queue: VecDeque<Received>,
+    filters: Vec<CanFilter>,
+    /// Virtual time zero (the hand-over instant).
+    base: Instant,
+    /// Virtual time elapsed: the frames' wire times.
+    virtual_time: Duration,
+    wire: WireModel,
+    master: MasterHeartbeat,
+    next_master_heartbeat: Duration,
+    frames: u64,
+    log: Option<LogSender<EmulatorRecord>>,
+    clock: LogClock,
+}
+
+impl Inner {
+    fn now(&self) -> Instant {
+        self.base + self.virtual_time
+    }
+
+    /// Charges a frame's wire time and returns the instant its last bit is through.
+    fn on_wire(&mut self, f: &CanFrame) -> Instant {
+        self.virtual_time += self.wire.frame_time(f);
+        self.frames += 1;
+        self.now()
+    }
+
+    fn log_frame(&self, dir: Direction, frame: CanFrame) {
+        if let Some(l) = &self.log {
+            l.log(EmulatorRecord::Frame {
+                dir,
+                frame,
+                at_ns: self.clock.ns(Instant::now()),
+            });
+        }
+    }
+
+    /// One frame into the drive at its virtual arrival time, then the drive's answers.
+    fn deliver(&mut self, frame: &CanFrame, outside: &dyn Bus) {
+        let at = self.on_wire(frame);
+        self.log_frame(Direction::Rx, *frame);
+        while self.next_master_heartbeat <= self.virtual_time {
+            let hb = Heartbeat {
+                node: self.master.node,
+                state: NmtState::Operational,
+            }
+            .encode();
+            self.drive
+                .on_frame(&hb, self.base + self.next_master_heartbeat);
+            self.next_master_heartbeat += self.master.period;
+        }
+        self.drive.on_frame(frame, at);
+        self.drive.poll(at);
+        self.flush(outside);
+    }
+
+    /// The drive's output: to the cycle thread's queue (as its filters pass), and
+    /// everything but process data to the real bus.
+    fn flush(&mut self, outside: &dyn Bus) {
+        let out: Vec<CanFrame> = self.drive.take_output().collect();
+        for f in out {
+            self.on_wire(&f);
+            self.log_frame(Direction::Tx, f);
+            if accepts(Some(&self.filters), f.id()) {
+                self.queue.push_back(Received {
+                    frame: f,
+                    timestamp: Instant::now(),
+                });
+            }
+            let process_data = f
+                .standard_id()
+                .and_then(cob::classify)
+                .is_some_and(|c| matches!(c, Function::Tpdo(..) | Function::Rpdo(..)));
+            if !process_data {
+                let _ = outside.write_frame(&f);
+            }
+        }
+        let at_ns = self.clock.ns(Instant::now());
+        for record in self.drive.records() {
+            if let Some(l) = &self.log {
+                l.log(EmulatorRecord::Drive { record, at_ns });
+            }
+        }
+    }
+}
+
+/// The drive, driven by the cycle thread's writes (see the module documentation).
+pub struct LockstepDrive {
+    inner: Mutex<Inner>,
+    outside: Box<dyn Bus>,
+}
+
+impl LockstepDrive {
+    /// The drive from now on in lockstep; `outside` is its endpoint on the real bus.
+    pub fn new(
+        drive: Drive,
+        outside: Box<dyn Bus>,
+        wire: WireModel,
+        master: MasterHeartbeat,
+        log: Option<LogSender<EmulatorRecord>>,
+    ) -> Self {
+        Self {
+            inner: Mutex::new(Inner {
+                drive,
+                queue: VecDeque::with_capacity(64),
+                filters: Vec::new(),
+                base: Instant::now(),
+                virtual_time: Duration::ZERO,
+                wire,
+                master,
+                next_master_heartbeat: Duration::ZERO,
+                frames: 0,
+                log,
+                clock: LogClock::new(),
+            }),
+            outside,
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
+        // Only the cycle thread uses it: never contended, never poisoned by another.
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Frames from the real bus (the tokio side's SDO, NMT, heartbeats) into the drive.
+    fn take_outside(&self, inner: &mut Inner) -> Result<(), BusError> {
+        while let Some(r) = self.outside.read_frame_deadline(Instant::now())? {
+            inner.deliver(&r.frame, self.outside.as_ref());
+        }
+        Ok(())
+    }
+
+    /// Virtual time so far (the wire time of every frame) and the frames carried.
+    pub fn bus_time(&self) -> (Duration, u64) {
+        let i = self.lock();
+        (i.virtual_time, i.frames)
+    }
+}
+
+impl Bus for LockstepDrive {
+    fn name(&self) -> &str {
+        "lockstep"
+    }
+
+    fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
+        let mut inner = self.lock();
+        self.take_outside(&mut inner)?;
+        inner.deliver(frame, self.outside.as_ref());
+        Ok(())
+    }
+
+    /// Never waits: what the drive answered is there already.
+    fn read_frame_deadline(&self, _deadline: Instant) -> Result<Option<Received>, BusError> {
+        let mut inner = self.lock();
+        if inner.queue.is_empty() {
+            self.take_outside(&mut inner)?;
+        }
+        Ok(inner.queue.pop_front())
+    }
+
+    fn set_filters(&self, filters: &[CanFilter]) -> Result<(), BusError> {
+        self.lock().filters = filters.to_vec();
+        Ok(())
+    }
+
+    fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+        self.outside.open_sibling()
+    }
+}
+
+impl Drop for LockstepDrive {
+    fn drop(&mut self) {
+        let i = self.lock();
+        tracing::info!(
+            "lockstep: {} frames, {:.3} s of bus time at {} bit/s",
+            i.frames,
+            i.virtual_time.as_secs_f64(),
+            i.wire.bitrate
+        );
+    }
+}

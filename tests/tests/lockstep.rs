@@ -1,0 +1,88 @@
+//! `--pace lockstep`: the embedded drive on the cycle thread gives the same run as the
+//! threaded `asap` pace, record for record: every `/control/cycle` record of the daemon and
+//! every `/plant/sync` and `/plant/event` record of the drive, for the paper's two
+//! experiments and the robust gains.
+#![allow(clippy::unwrap_used)] // test code: a panic is the failure report
+
+use std::path::Path;
+use std::process::Command;
+
+use hil_tests::{bin_path, scratch_dir};
+use plant_emulator::mcap_log::read_messages;
+use serde_json::Value;
+
+fn config(name: &str) -> String {
+    format!("{}/../configs/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The records of `topics` in `mcap`, in order, as logged (JSON).
+fn records(mcap: &Path, topics: &[&str]) -> Vec<(String, String)> {
+    let back = read_messages(&std::fs::read(mcap).unwrap()).unwrap();
+    assert!(!back.truncated, "{} is complete", mcap.display());
+    back.messages
+        .into_iter()
+        .filter(|(t, _, _)| topics.contains(&t.as_str()))
+        .map(|(t, _, j)| (t, j))
+        .collect()
+}
+
+fn run(config: &str, pace: &str, mcap: &Path) -> Value {
+    let out = Command::new(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--config",
+            config,
+            "--pace",
+            pace,
+            "--duration",
+            "5",
+            "--json",
+            "--mcap",
+        ])
+        .arg(mcap)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{pace}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn lockstep_runs_equal_threaded_asap_runs_record_for_record() {
+    let dir = scratch_dir("lockstep");
+    for name in ["paper-exp1.toml", "paper-exp2.toml", "robust-1khz.toml"] {
+        let (a, l) = (dir.join("asap.mcap"), dir.join("lockstep.mcap"));
+        let ra = run(&config(name), "asap", &a);
+        let rl = run(&config(name), "lockstep", &l);
+        for r in [&ra, &rl] {
+            assert_eq!(r["stop_cause"], "duration", "{name}: {r}");
+            assert_eq!(r["cycles"], 5000);
+            assert_eq!(r["stop_confirmed"], true);
+        }
+        let daemon = |p: &Path| records(p, &["/control/cycle"]);
+        let truth = |p: &Path| {
+            let e = p.with_file_name(format!(
+                "{}-emulator.mcap",
+                p.file_stem().unwrap().to_string_lossy()
+            ));
+            records(&e, &["/plant/sync", "/plant/event"])
+        };
+        let (da, dl) = (daemon(&a), daemon(&l));
+        assert_eq!(da.len(), 5000, "{name}");
+        assert!(da == dl, "{name}: /control/cycle differs");
+        let (ta, tl) = (truth(&a), truth(&l));
+        assert!(ta.len() >= 5000, "{name}: {} plant records", ta.len());
+        assert!(ta == tl, "{name}: plant truth differs");
+        eprintln!(
+            "{name}: {} cycle and {} plant records identical; loop wall {:.3} s asap, {:.3} s lockstep",
+            da.len(),
+            ta.len(),
+            ra["loop_wall_s"].as_f64().unwrap(),
+            rl["loop_wall_s"].as_f64().unwrap()
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
