@@ -55,8 +55,11 @@ pub struct LimitCycle {
     pub amplitude_rad: f64,
     /// Half the peak-to-peak velocity [rad/s].
     pub velocity_amplitude_rad_per_s: f64,
-    /// Mean period [s].
-    pub period_s: f64,
+    /// Period [s]: from one crossing of the swing's middle to the next in the same
+    /// direction (same-phase events), averaged; `None` with fewer than two periods seen.
+    pub period_s: Option<f64>,
+    /// Whole periods seen between the first and the last same-direction crossing.
+    pub periods_seen: u32,
     /// `oscillation`, or `stick-slip` when the motor sticks in every period.
     pub kind: &'static str,
 }
@@ -189,9 +192,19 @@ pub fn samples(path: &str, back: &ReadBack) -> Result<Vec<Sample>, AnalyzeError>
     Ok(s)
 }
 
-/// Swing and mean period of a series less its least-squares line, if it swings by more
-/// than `min_pp` and crosses its middle (with hysteresis) at least four times.
-fn oscillation(r: &[(f64, f64)], min_pp: f64) -> Option<(f64, f64)> {
+/// An oscillation found in one series: its swing, and its period from same-phase events.
+struct Swing {
+    pp: f64,
+    period: Option<f64>,
+    periods: u32,
+}
+
+/// Swing and period of a series less its least-squares line, if it swings by more than
+/// `min_pp` and crosses its middle (with hysteresis) at least four times. The period is
+/// measured between crossings in the same direction: a stick-slip cycle spends unequal
+/// times on its two sides, so half-periods between alternate crossings do not average to
+/// half the period over a few cycles.
+fn oscillation(r: &[(f64, f64)], min_pp: f64) -> Option<Swing> {
     if r.len() < 8 {
         return None;
     }
@@ -229,9 +242,13 @@ fn oscillation(r: &[(f64, f64)], min_pp: f64) -> Option<(f64, f64)> {
     if swing(&tail) < 0.5 * pp {
         return None;
     }
-    let period =
-        2.0 * (crossings[crossings.len() - 1] - crossings[0]) / (crossings.len() - 1) as f64;
-    Some((pp, period))
+    let periods = (crossings.len() - 1) / 2;
+    let period = (periods >= 2).then(|| (crossings[2 * periods] - crossings[0]) / periods as f64);
+    Some(Swing {
+        pp,
+        period,
+        periods: periods as u32,
+    })
 }
 
 /// The series less its least-squares line: a slow drift neither hides an oscillation
@@ -275,14 +292,15 @@ pub fn limit_cycle(s: &[Sample], min_pp: f64, from: Option<f64>) -> Option<Limit
     let q: Vec<(f64, f64)> = w.iter().map(|x| (x.t_s, x.q_m)).collect();
     let v: Vec<(f64, f64)> = w.iter().map(|x| (x.t_s, x.qdot_m)).collect();
     let velocity_amplitude = swing(&detrended(&v)) / 2.0;
-    let (amplitude_rad, period_s) = match (
+    let (amplitude_rad, seen) = match (
         oscillation(&q, min_pp),
         oscillation(&v, MIN_LIMIT_CYCLE_VELOCITY_PP),
     ) {
-        (Some((pp, period)), _) => (pp / 2.0, period),
+        (Some(sw), _) => (sw.pp / 2.0, sw),
         // Seen in the velocity only: the sampled position aliases, so estimate the position
-        // amplitude of a sinusoid with this velocity amplitude and period, v P / 2 pi.
-        (None, Some((_, period))) => (velocity_amplitude * period / std::f64::consts::TAU, period),
+        // amplitude of a sinusoid with this velocity amplitude and period, v P / 2 pi (which
+        // needs the period: a chatter is thousands of periods long).
+        (None, Some(sw)) => (velocity_amplitude * sw.period? / std::f64::consts::TAU, sw),
         (None, None) => return None,
     };
     let stuck = w.iter().filter(|x| x.qdot_m == 0.0).count();
@@ -294,7 +312,8 @@ pub fn limit_cycle(s: &[Sample], min_pp: f64, from: Option<f64>) -> Option<Limit
     Some(LimitCycle {
         amplitude_rad,
         velocity_amplitude_rad_per_s: velocity_amplitude,
-        period_s,
+        period_s: seen.period,
+        periods_seen: seen.periods,
         kind,
     })
 }
@@ -441,8 +460,16 @@ pub fn render(a: &Analysis) -> String {
     s.push_str(&format!("final error {:+.6} rad\n", a.final_error_rad));
     match &a.limit_cycle {
         Some(l) => s.push_str(&format!(
-            "limit cycle: {} of amplitude {:.6} rad, period {:.4} s\n",
-            l.kind, l.amplitude_rad, l.period_s
+            "limit cycle: {} of amplitude {:.6} rad, {}\n",
+            l.kind,
+            l.amplitude_rad,
+            match l.period_s {
+                Some(p) => format!("period {p:.4} s ({} periods seen)", l.periods_seen),
+                None => format!(
+                    "period: not enough periods ({} seen; run longer)",
+                    l.periods_seen
+                ),
+            }
         )),
         None => s.push_str("no limit cycle at the end of the run\n"),
     }
@@ -513,7 +540,9 @@ mod tests {
             .collect();
         let l = limit_cycle(&osc, 1e-4, None).unwrap();
         assert!((l.amplitude_rad - 0.01).abs() < 2e-4, "{l:?}");
-        assert!((l.period_s - 0.2).abs() < 0.005, "{l:?}");
+        assert!((l.period_s.unwrap() - 0.2).abs() < 0.005, "{l:?}");
+        // The last 1.5 s: 7.5 periods, 6 whole ones between same-direction crossings.
+        assert_eq!(l.periods_seen, 6, "{l:?}");
         assert_eq!(l.kind, "oscillation");
         // The same riding on a slow drift is still found; the drift alone is not one.
         let drifting: Vec<Sample> = osc
@@ -546,13 +575,76 @@ mod tests {
             .collect();
         let l = limit_cycle(&chatter, 1e-4, None).unwrap();
         assert!(
-            (l.period_s - 2e-3).abs() < 1e-4 && (l.velocity_amplitude_rad_per_s - 2.0).abs() < 1e-2,
+            (l.period_s.unwrap() - 2e-3).abs() < 1e-4
+                && (l.velocity_amplitude_rad_per_s - 2.0).abs() < 1e-2,
             "{l:?}"
         );
         // A damped step response has settled by the end: no limit cycle.
         assert_eq!(
             limit_cycle(&second_order(0.5, 10.0, 5000, 1e-3), 1e-4, Some(0.2)),
             None
+        );
+    }
+
+    /// Stick-slip with unequal sides: stuck 12 s above the target, 5 s below (period 17 s).
+    fn stick_slip(seconds: f64) -> Vec<Sample> {
+        (0..(seconds * 1000.0) as usize)
+            .map(|k| {
+                let t = k as f64 * 1e-3;
+                let phase = t % 17.0;
+                let (q_m, qdot_m) = match phase {
+                    p if p < 0.2 => (1.02 - 0.2 * p, -0.2),
+                    p if p < 12.0 => (0.98, 0.0),
+                    p if p < 12.2 => (0.98 + 0.2 * (p - 12.0), 0.2),
+                    _ => (1.02, 0.0),
+                };
+                Sample {
+                    t_s: t,
+                    reference_rad: 1.0,
+                    q_m,
+                    qdot_m,
+                    torque_nm: 0.0,
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn stick_slip_period_from_same_phase_events() {
+        // Alternate crossings are 12 s and 5 s apart: averaging half-periods over 3.5
+        // cycles gave (12 + 5 + 12 + 5 + 12 + 5 + 12) / 7 x 2 = 18.3 s, not 17.
+        let l = limit_cycle(&stick_slip(70.0), 1e-4, Some(0.0)).unwrap();
+        assert_eq!(l.kind, "stick-slip");
+        // Crossings at 0.1 (down), 12.1 (up), 17.1, ..., 68.1 s: four whole periods.
+        assert_eq!(l.periods_seen, 4, "{l:?}");
+        assert!((l.period_s.unwrap() - 17.0).abs() < 0.02, "{l:?}");
+        // Half the detrended swing: the line fit of an asymmetric cycle tilts it a little.
+        assert!((0.02..0.026).contains(&l.amplitude_rad), "{l:?}");
+        // Fewer than two whole periods: a limit cycle, but no period.
+        let l = limit_cycle(&stick_slip(30.0), 1e-4, Some(0.0)).unwrap();
+        assert_eq!((l.period_s, l.periods_seen), (None, 1), "{l:?}");
+        let a = Analysis {
+            truncated: false,
+            cycles: 30_000,
+            duration_s: 30.0,
+            step_rad: 1.0,
+            rise_time_s: None,
+            overshoot_percent: 2.0,
+            band_rad: 0.02,
+            settling_time_s: None,
+            final_error_rad: 0.02,
+            limit_cycle: Some(l),
+            partitions: None,
+            wake_latency_us: Stats::default(),
+            sync_to_feedback_us: Stats::default(),
+            compute_us: Stats::default(),
+            missed_feedback: 0,
+            overruns: 0,
+        };
+        assert!(
+            render(&a).contains("not enough periods (1 seen"),
+            "{}",
+            render(&a)
         );
     }
 

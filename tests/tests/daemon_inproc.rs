@@ -493,7 +493,9 @@ fn experiment_1_hunts_in_a_stick_slip_limit_cycle_as_the_paper_says() {
     .unwrap();
     let l = a.limit_cycle.expect("a limit cycle");
     assert_eq!(l.kind, "stick-slip");
-    assert!((10.0..25.0).contains(&l.period_s), "{l:?}");
+    // Same-phase sticks about 17 s apart (the half-period average said 12.8 s).
+    assert!(l.periods_seen >= 2, "{l:?}");
+    assert!((15.0..20.0).contains(&l.period_s.unwrap()), "{l:?}");
     assert!((0.01..0.06).contains(&l.amplitude_rad), "{l:?}");
     assert_eq!(a.settling_time_s, None, "it never settles into 2 %");
     std::fs::remove_dir_all(&dir).unwrap();
