@@ -292,7 +292,13 @@ pub fn run_with(
                     plant_emulator::runner::channels(),
                     1 << 16,
                 )?;
-                let sender = log.sender();
+                // In lockstep the drive runs in virtual time on the cycle thread: its
+                // records wait for the writer rather than being dropped.
+                let sender = if cfg.cycle.pace == Pace::Lockstep {
+                    log.sender().lossless()
+                } else {
+                    log.sender()
+                };
                 emulator_log = Some(log);
                 Some(sender)
             } else {
@@ -557,7 +563,13 @@ fn supervise(
         let shared = Arc::new(Shared::default());
         let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
         let thread_shared = Arc::clone(&shared);
-        let sender = mcap.sender();
+        // The cycle's records: dropped when the writer falls behind in real time, never in
+        // lockstep (virtual time: waiting for the writer costs only wall time).
+        let sender = if cfg.cycle.pace == Pace::Lockstep {
+            mcap.sender().lossless()
+        } else {
+            mcap.sender()
+        };
         let records = cfg.logging.cycle_records;
         let cycle_thread = std::thread::Builder::new()
             .name("hil-cycle".into())

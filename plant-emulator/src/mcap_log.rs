@@ -142,6 +142,7 @@ pub struct LogSummary {
 pub struct LogSender<R> {
     tx: SyncSender<Msg<R>>,
     dropped: Arc<AtomicU64>,
+    lossless: bool,
 }
 
 impl<R> Clone for LogSender<R> {
@@ -149,13 +150,28 @@ impl<R> Clone for LogSender<R> {
         Self {
             tx: self.tx.clone(),
             dropped: Arc::clone(&self.dropped),
+            lossless: self.lossless,
         }
     }
 }
 
 impl<R: LogRecord> LogSender<R> {
-    /// Hands a record to the writer; drops and counts it if the channel is full.
+    /// A sender that waits for room instead of dropping: for producers in virtual time
+    /// (lockstep), which outrun the writer and lose nothing by waiting for it.
+    pub fn lossless(mut self) -> Self {
+        self.lossless = true;
+        self
+    }
+
+    /// Hands a record to the writer; drops and counts it if the channel is full (unless
+    /// [`LogSender::lossless`]: then it waits).
     pub fn log(&self, r: R) {
+        if self.lossless {
+            if self.tx.send(Msg::Record(r)).is_err() {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+            return;
+        }
         match self.tx.try_send(Msg::Record(r)) {
             Ok(()) => {}
             Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
@@ -287,6 +303,7 @@ impl<R: LogRecord> McapLog<R> {
             sender: Some(LogSender {
                 tx,
                 dropped: Arc::new(AtomicU64::new(0)),
+                lossless: false,
             }),
             handle: Some(handle),
         })
