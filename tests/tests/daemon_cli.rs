@@ -142,11 +142,20 @@ fn sigint_and_sigterm_end_in_the_safe_stop() {
     for (sig, cause, code) in [("-INT", "sigint", 130), ("-TERM", "sigterm", 143)] {
         let dir = scratch_dir("cli-signal");
         let mcap = dir.join("s.mcap");
+        // A debug build at 1 kHz beside the other tests misses feedback now and then; only
+        // the signal may end this run (seen once: a stop before the signal).
+        let cfg = dir.join("signal.toml");
+        std::fs::write(
+            &cfg,
+            std::fs::read_to_string(config("paper-exp2.toml")).unwrap()
+                + "\n[limits]\nmax_missed_feedback = 1000000\ndrive_heartbeat_ms = 1000\nmaster_heartbeat_ms = 1000\n",
+        )
+        .unwrap();
         let mut child = Command::new(bin_path("hil-daemon"))
             .args([
                 "run",
                 "--config",
-                &config("paper-exp2.toml"),
+                cfg.to_str().unwrap(),
                 "--duration",
                 "600",
                 "--json",
