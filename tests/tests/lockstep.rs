@@ -86,3 +86,33 @@ fn lockstep_runs_equal_threaded_asap_runs_record_for_record() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_long_lockstep_run_loses_no_record() {
+    // Lockstep outruns the MCAP writer: its records wait for it (60 s once dropped 30134).
+    let dir = scratch_dir("lockstep-long");
+    let mcap = dir.join("long.mcap");
+    let out = Command::new(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--config",
+            &config("paper-exp1.toml"),
+            "--pace",
+            "lockstep",
+        ])
+        .args(["--duration", "60", "--json", "--mcap"])
+        .arg(&mcap)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["mcap_dropped"], 0, "{r}");
+    assert_eq!(records(&mcap, &["/control/cycle"]).len(), 60_000);
+    let truth = records(&dir.join("long-emulator.mcap"), &["/plant/sync"]);
+    assert!(truth.len() >= 60_000, "{}", truth.len());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
