@@ -17,8 +17,12 @@ use plant_emulator::mcap_log::{LogClock, LogSender};
 use serde::Serialize;
 
 use crate::config::{Pace, ReferenceConfig};
-use crate::controller::{ControlOutput, Controller, Measurement, reference};
-use crate::log::{CycleRecord, DaemonRecord, Direction, DriveStateRecord, TimingRecord};
+use crate::controller::Controller;
+use crate::log::{DaemonRecord, Direction, DriveStateRecord, TimingRecord};
+
+mod step;
+
+pub use step::{Absorbed, CycleState, Feedback, Step, Supervision};
 
 /// Why a run ended. Every cause goes through the same safe stop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, schemars::JsonSchema)]
@@ -321,18 +325,6 @@ fn realtime_setup(priority: Option<i32>, lock_memory: bool) {
     }
 }
 
-/// Feedback of one cycle.
-#[derive(Clone, Copy, Debug, Default)]
-struct Feedback {
-    statusword: u16,
-    position_raw: i32,
-    torque_permille: i16,
-    velocity_raw: i32,
-    got_tpdo1: bool,
-    got_tpdo2: bool,
-    last_at: Option<Instant>,
-}
-
 struct Loop<'a> {
     bus: &'a dyn Bus,
     setup: &'a CycleSetup,
@@ -430,7 +422,7 @@ impl Loop<'_> {
     /// Receives TPDO1 and TPDO2 until both are in or the deadline passes.
     fn feedback(&mut self, deadline: Instant) -> Result<Feedback, ()> {
         let mut fb = Feedback::default();
-        while !(fb.got_tpdo1 && fb.got_tpdo2) {
+        while !fb.complete() {
             let Some(r) = self
                 .bus
                 .read_frame_deadline(deadline)
@@ -439,26 +431,10 @@ impl Loop<'_> {
                 break;
             };
             self.note_rx(&r.frame, r.timestamp);
-            let d = r.frame.data();
-            match r.frame.standard_id() {
-                Some(id) if id == self.tpdo1 && !r.frame.is_remote() && d.len() == 8 => {
-                    fb.statusword = u16::from_le_bytes([d[0], d[1]]);
-                    fb.position_raw = i32::from_le_bytes([d[2], d[3], d[4], d[5]]);
-                    fb.torque_permille = i16::from_le_bytes([d[6], d[7]]);
-                    fb.got_tpdo1 = true;
-                    fb.last_at = Some(r.timestamp);
-                }
-                Some(id) if id == self.tpdo2 && !r.frame.is_remote() && d.len() == 4 => {
-                    fb.velocity_raw = i32::from_le_bytes([d[0], d[1], d[2], d[3]]);
-                    fb.got_tpdo2 = true;
-                    fb.last_at = Some(r.timestamp);
-                }
-                Some(id) if id == self.tpdo1 || id == self.tpdo2 => {
-                    // Looks like the drive's feedback but has the wrong length: not used.
-                    self.rejected += 1;
-                    tracing::warn!("rejected feedback frame {}: wrong length", r.frame);
-                }
-                _ => {}
+            if fb.absorb(&r.frame, r.timestamp, self.tpdo1, self.tpdo2) == Absorbed::Rejected {
+                // Looks like the drive's feedback but has the wrong length: not used.
+                self.rejected += 1;
+                tracing::warn!("rejected feedback frame {}: wrong length", r.frame);
             }
         }
         if fb.got_tpdo1 {
@@ -557,7 +533,7 @@ impl Loop<'_> {
 pub fn run(
     bus: &dyn Bus,
     setup: &CycleSetup,
-    mut controller: Controller,
+    controller: Controller,
     shared: &Arc<Shared>,
     log: Option<&LogSender<DaemonRecord>>,
     clock: LogClock,
@@ -592,29 +568,31 @@ pub fn run(
         Samples::with_capacity(expected),
     );
     let sleeper = Sleeper::new();
-    let s = setup.scaling;
-    let max_permille = f64::from(s.max_torque_permille);
+    let mut state = CycleState::new(
+        controller,
+        setup.scaling,
+        setup.reference.clone(),
+        Supervision {
+            max_missed: setup.max_missed,
+            max_position_rad: setup.max_position_rad,
+            max_velocity_rad_per_s: setup.max_velocity_rad_per_s,
+        },
+        period_s,
+    );
     let mut slot: u64 = 0;
     let mut cycles: u64 = 0;
-    let (mut missed, mut consecutive, mut overruns) = (0u64, 0u32, 0u64);
-    let mut position: Option<(i32, i64)> = None;
-    let mut last_feedback_slot: u64 = 0;
-    let mut last_meas = Measurement {
-        q_m: 0.0,
-        qdot_m: 0.0,
-    };
-    let mut last_out: Option<ControlOutput> = None;
+    let mut overruns = 0u64;
     let start = Instant::now();
     let cpu_start = plant_emulator::runner::thread_cpu_s();
     let mut deadline = start;
-    let cause = 'run: loop {
+    let cause = loop {
         if let Some(c) = shared.requested() {
             break c;
         }
-        let t_s = slot as f64 * period_s;
-        if t_s >= setup.duration_s {
+        if slot as f64 * period_s >= setup.duration_s {
             break StopCause::Duration;
         }
+        // I/O: wait for the deadline, SYNC out (or in), feedback in.
         lp.pace(&sleeper, deadline);
         let woke = Instant::now();
         if lp.drain().is_err() {
@@ -630,71 +608,25 @@ pub fn run(
         } else {
             match lp.wait_sync(woke + setup.period * 10) {
                 Ok(Some(t)) => t,
-                Ok(None) => {
-                    missed += 1;
-                    consecutive += 1;
-                    if consecutive >= setup.max_missed {
-                        break StopCause::NoFeedback;
-                    }
-                    continue;
-                }
+                Ok(None) => match state.no_sync() {
+                    Some(c) => break c,
+                    None => continue,
+                },
                 Err(()) => break StopCause::BusError,
             }
         };
         let Ok(fb) = lp.feedback(t_sync + setup.feedback_timeout) else {
             break StopCause::BusError;
         };
-        let ok = fb.got_tpdo1 && fb.got_tpdo2;
-        if ok {
-            consecutive = 0;
-            // Unwrap the 32-bit position across rollover.
-            let acc = match position {
-                Some((prev, acc)) => acc + i64::from(fb.position_raw.wrapping_sub(prev)),
-                None => i64::from(fb.position_raw),
-            };
-            let prev_acc = position.map(|(_, a)| a);
-            position = Some((fb.position_raw, acc));
-            let qdot_m = if s.velocity_from_position {
-                // Over the periods since the last feedback (a missed one spans two).
-                let periods = slot.saturating_sub(last_feedback_slot).max(1) as f64;
-                prev_acc.map_or(0.0, |p| {
-                    (acc - p) as f64 * s.rad_per_count / (period_s * periods)
-                })
-            } else {
-                f64::from(fb.velocity_raw) / s.velocity_units_per_rad_s
-            };
-            last_feedback_slot = slot;
-            last_meas = Measurement {
-                q_m: acc as f64 * s.rad_per_count,
-                qdot_m,
-            };
-        } else {
-            missed += 1;
-            consecutive += 1;
-        }
-        let state = State::from_statusword(fb.statusword);
-        // On missed feedback the previous command is held; the controller does not step.
-        let out = if ok {
-            controller.step(reference(&setup.reference, t_s), last_meas, period_s)
-        } else {
-            last_out.unwrap_or(ControlOutput {
-                reference_rad: 0.0,
-                error_rad: 0.0,
-                integral_rad_s: 0.0,
-                command_unsat_nm: 0.0,
-                command_nm: 0.0,
-                saturated: false,
-            })
-        };
-        last_out = Some(out);
-        let permille = (out.command_nm / s.rated_torque_nm * 1000.0)
-            .round()
-            .clamp(-max_permille, max_permille) as i16;
-        if lp.rpdo(0x000F, permille).is_err() {
+        // The cycle itself: a plain step.
+        let step = state.step(slot, &fb);
+        // I/O: the command out, then the records.
+        if lp.rpdo(0x000F, step.torque_permille).is_err() {
             break StopCause::BusError;
         }
         let sent = Instant::now();
         cycles += 1;
+        let ok = step.record.feedback_ok;
         let wake_us = if setup.pace == Pace::Realtime {
             woke.saturating_duration_since(deadline).as_secs_f64() * 1e6
         } else {
@@ -716,60 +648,38 @@ pub fn run(
         }
         if let Some(l) = log {
             let at = lp.clock.ns(sent);
-            l.log(DaemonRecord::Cycle(
-                CycleRecord {
-                    cycle: slot,
-                    t_s,
-                    q_m: last_meas.q_m,
-                    qdot_m: last_meas.qdot_m,
-                    control: out,
-                    torque_cmd_permille: permille,
-                    torque_actual_permille: fb.torque_permille,
-                    statusword: fb.statusword,
-                    state,
-                    feedback_ok: ok,
-                },
-                at,
-            ));
+            l.log(DaemonRecord::Cycle(step.record, at));
             l.log(DaemonRecord::Timing(
                 TimingRecord {
                     cycle: slot,
                     wake_latency_us: wake_us,
                     sync_to_feedback_us: s2f_us,
                     compute_us: comp_us,
-                    missed_feedback: missed,
+                    missed_feedback: state.missed,
                     overruns,
                 },
                 at,
             ));
         }
+        let r = &step.record;
         shared.cycles.store(cycles, Ordering::Relaxed);
         shared
             .reference_bits
-            .store(out.reference_rad.to_bits(), Ordering::Relaxed);
+            .store(r.control.reference_rad.to_bits(), Ordering::Relaxed);
         shared
             .position_bits
-            .store(last_meas.q_m.to_bits(), Ordering::Relaxed);
+            .store(r.q_m.to_bits(), Ordering::Relaxed);
         shared
             .torque_bits
-            .store(out.command_nm.to_bits(), Ordering::Relaxed);
+            .store(r.control.command_nm.to_bits(), Ordering::Relaxed);
         shared
             .statusword
             .store(u32::from(fb.statusword), Ordering::Relaxed);
-        shared.missed.store(missed, Ordering::Relaxed);
+        shared.missed.store(state.missed, Ordering::Relaxed);
         shared.overruns.store(overruns, Ordering::Relaxed);
         // Supervision, after the command for this cycle went out.
-        if consecutive >= setup.max_missed {
-            break 'run StopCause::NoFeedback;
-        }
-        if fb.got_tpdo1 && state != Some(State::OperationEnabled) {
-            break StopCause::DriveFault;
-        }
-        if ok && last_meas.q_m.abs() > setup.max_position_rad {
-            break StopCause::PositionLimit;
-        }
-        if ok && last_meas.qdot_m.abs() > setup.max_velocity_rad_per_s {
-            break StopCause::VelocityLimit;
+        if let Some(c) = step.stop {
+            break c;
         }
         // Next deadline; a late cycle skips the missed periods (counted), never bursts.
         slot += 1;
@@ -798,10 +708,10 @@ pub fn run(
         );
     }
     shared.finished.store(true, Ordering::Release);
-    let final_error_rad = last_out.map_or(0.0, |o| o.error_rad);
+    let final_error_rad = state.final_error_rad();
     CycleSummary {
         cycles,
-        missed_feedback: missed,
+        missed_feedback: state.missed,
         overruns,
         rejected_frames: lp.rejected,
         stale_frames: lp.stale,
