@@ -246,25 +246,28 @@ fn sweep(dir: &Path, seconds: u64) {
 }
 
 fn speed(dir: &Path) {
-    println!("\n## 3. Emulation speed, asap, sync clock, in-process, 10 s simulated");
-    println!("| experiment | logging | loop wall | simulated / wall |");
-    println!("|---|---|---|---|");
+    println!("\n## 3. Emulation speed, sync clock, in-process, 60 s simulated");
+    println!("| experiment | pace | logging | loop wall | simulated / wall | records dropped |");
+    println!("|---|---|---|---|---|---|");
     for name in ["paper-exp1", "paper-exp2"] {
-        for records in [true, false] {
-            let cfg = config(
-                dir,
-                name,
-                &format!("speed-{records}"),
-                &format!("[logging]\ncycle_records = {records}\n"),
-            );
-            let v = run(&cfg, &dir.join("speed.mcap"), "asap", 10.0);
-            let sim = f(&v["cycles"]) * 1e-3;
-            let wall = f(&v["loop_wall_s"]);
-            println!(
-                "| {name} | {} | {wall:.3} s | {:.0}x |",
-                if records { "on" } else { "off" },
-                sim / wall
-            );
+        for pace in ["asap", "lockstep"] {
+            for records in [true, false] {
+                let cfg = config(
+                    dir,
+                    name,
+                    &format!("speed-{records}"),
+                    &format!("[logging]\ncycle_records = {records}\n"),
+                );
+                let v = run(&cfg, &dir.join("speed.mcap"), pace, 60.0);
+                let sim = f(&v["cycles"]) * 1e-3;
+                let wall = f(&v["loop_wall_s"]);
+                println!(
+                    "| {name} | {pace} | {} | {wall:.3} s | {:.0}x | {} |",
+                    if records { "on" } else { "off" },
+                    sim / wall,
+                    v["mcap_dropped"]
+                );
+            }
         }
     }
 }
