@@ -17,6 +17,26 @@ case "${1:-}" in
   *) echo "tests/run.sh: unknown argument '$1' (only --vcan is accepted)" >&2; exit 2 ;;
 esac
 
+# The system packages the suite needs (the VM path's, or can-utils natively; the plot's
+# font), installed when missing and this is root with apt-get; otherwise named.
+missing="$(tests/vm/vcan-suite.sh --missing)"
+[ -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || [ -n "${HIL_PLOT_FONT:-}" ] \
+  || missing="$missing fonts-dejavu-core"
+missing=$(echo $missing)
+if [ -n "$missing" ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "== installing what the tests need: $missing"
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq
+    # shellcheck disable=SC2086
+    apt-get install -y -qq --no-install-recommends $missing >/dev/null
+  else
+    echo "tests/run.sh: missing system packages: $missing" >&2
+    echo "install them (Debian): apt-get install -y --no-install-recommends $missing" >&2
+    exit 1
+  fi
+fi
+
 # The EDS interop test reads our exported EDS with python canopen, the reader people use.
 if ! python3 -c "import canopen" 2>/dev/null; then
   echo "== installing python canopen (for the EDS interop test)"

@@ -2,6 +2,8 @@
 # Runs a command where a vcan interface exists, and exits with the command's status.
 #
 #   tests/vm/vcan-suite.sh [--vm | --native] -- COMMAND [ARGS...]
+#   tests/vm/vcan-suite.sh --missing    prints the Debian packages this machine lacks to
+#                                       run the suite (nothing if it can), and exits 0
 #
 # 1. If $HIL_VCAN_IFACE (default vcan0) is up here, or can be created here (root with the
 #    vcan module), the command runs natively.
@@ -19,13 +21,14 @@ iface=${HIL_VCAN_IFACE:-vcan0}
 mode=auto
 while [ $# -gt 0 ]; do
   case "$1" in
+    --missing) mode=missing; shift; break ;;
     --vm) mode=vm; shift ;;
     --native) mode=native; shift ;;
     --) shift; break ;;
     *) echo "vcan-suite: unknown option '$1' (use --vm, --native, then -- COMMAND)" >&2; exit 2 ;;
   esac
 done
-[ $# -gt 0 ] || { echo "vcan-suite: no command given after --" >&2; exit 2; }
+[ $# -gt 0 ] || [ "$mode" = missing ] || { echo "vcan-suite: no command given after --" >&2; exit 2; }
 
 say() { echo "vcan-suite: $*" >&2; }
 
@@ -40,6 +43,40 @@ native_vcan() {
   ip link set up "$iface"
 }
 
+# What the VM path needs and this machine lacks (Debian package names).
+vm_missing() {
+  missing=()
+  command -v qemu-system-x86_64 >/dev/null || missing+=(qemu-system-x86)
+  # The initramfs needs a static busybox (package busybox-static).
+  busybox_bin=$(command -v busybox || true)
+  if [ -z "$busybox_bin" ] || ldd "$busybox_bin" >/dev/null 2>&1; then missing+=(busybox-static); fi
+  command -v cpio >/dev/null || missing+=(cpio)
+  command -v modprobe >/dev/null || missing+=(kmod)
+  command -v candump >/dev/null || missing+=(can-utils)
+  command -v ip >/dev/null || missing+=(iproute2)
+  command -v xz >/dev/null || missing+=(xz-utils)
+  command -v zstd >/dev/null || missing+=(zstd)
+  kernel=${HIL_VM_KERNEL:-}
+  if [ -z "$kernel" ]; then
+    for k in $(ls -1 /boot/vmlinuz-* 2>/dev/null | sort -V -r); do
+      v=${k#/boot/vmlinuz-}
+      if ls /lib/modules/"$v"/kernel/drivers/net/can/vcan.ko* >/dev/null 2>&1; then kernel=$k; break; fi
+    done
+  fi
+  [ -n "$kernel" ] || missing+=(linux-image-amd64)
+}
+
+if [ "$mode" = missing ]; then
+  # Natively, only can-utils is needed beside the interface.
+  if native_vcan; then
+    command -v candump >/dev/null || echo can-utils
+  else
+    vm_missing
+    echo "${missing[*]}"
+  fi
+  exit 0
+fi
+
 if [ "$mode" != vm ] && native_vcan; then
   say "running natively on $iface ($(uname -r))"
   exec env HIL_VCAN_IFACE="$iface" "$@"
@@ -50,25 +87,10 @@ if [ "$mode" = native ]; then
 fi
 
 # ---- the VM path ----------------------------------------------------------------------
-missing=()
-command -v qemu-system-x86_64 >/dev/null || missing+=(qemu-system-x86)
-# The initramfs needs a static busybox (package busybox-static).
-busybox_bin=$(command -v busybox || true)
-if [ -z "$busybox_bin" ] || ldd "$busybox_bin" >/dev/null 2>&1; then missing+=(busybox-static); fi
-command -v cpio >/dev/null || missing+=(cpio)
-command -v modprobe >/dev/null || missing+=(kmod)
-command -v candump >/dev/null || missing+=(can-utils)
-kernel=${HIL_VM_KERNEL:-}
-if [ -z "$kernel" ]; then
-  for k in $(ls -1 /boot/vmlinuz-* 2>/dev/null | sort -V -r); do
-    v=${k#/boot/vmlinuz-}
-    if ls /lib/modules/"$v"/kernel/drivers/net/can/vcan.ko* >/dev/null 2>&1; then kernel=$k; break; fi
-  done
-fi
-[ -n "$kernel" ] || missing+=(linux-image-amd64)
+vm_missing
 if [ ${#missing[@]} -gt 0 ]; then
   say "this kernel ($(uname -r)) has no usable $iface, and the VM fallback needs: ${missing[*]}"
-  say "install them with: apt-get install -y --no-install-recommends ${missing[*]} iproute2 xz-utils zstd"
+  say "install them with: apt-get install -y --no-install-recommends ${missing[*]}"
   exit 1
 fi
 kver=${kernel#/boot/vmlinuz-}
