@@ -31,6 +31,11 @@ pub fn bin_path(name: &str) -> std::path::PathBuf {
     path
 }
 
+/// `configs/NAME` of this repository.
+pub fn repo_config(name: &str) -> String {
+    format!("{}/../configs/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
 /// A fresh empty directory for one test's files.
 pub fn scratch_dir(test: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("hil-{test}-{}", std::process::id()));

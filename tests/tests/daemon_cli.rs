@@ -9,9 +9,7 @@ use hil_tests::{bin_path, refused, run_tool, scratch_dir};
 use plant_emulator::mcap_log::read_messages;
 use serde_json::Value;
 
-fn config(name: &str) -> String {
-    format!("{}/../configs/{name}", env!("CARGO_MANIFEST_DIR"))
-}
+use hil_tests::repo_config as config;
 
 #[test]
 fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {

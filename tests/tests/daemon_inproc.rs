@@ -22,9 +22,7 @@ use plant_emulator::mcap_log::read_messages;
 use plant_emulator::runner::InProcEmulator;
 
 fn config_path(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../configs")
-        .join(name)
+    PathBuf::from(hil_tests::repo_config(name))
 }
 
 fn load(name: &str) -> Config {

@@ -11,9 +11,7 @@ use hil_tests::{bin_path, scratch_dir};
 use plant_emulator::mcap_log::read_messages;
 use serde_json::Value;
 
-fn config(name: &str) -> String {
-    format!("{}/../configs/{name}", env!("CARGO_MANIFEST_DIR"))
-}
+use hil_tests::repo_config as config;
 
 /// The records of `topics` in `mcap`, in order, as logged (JSON).
 fn records(mcap: &Path, topics: &[&str]) -> Vec<(String, String)> {
@@ -26,7 +24,7 @@ fn records(mcap: &Path, topics: &[&str]) -> Vec<(String, String)> {
         .collect()
 }
 
-fn run(config: &str, pace: &str, mcap: &Path) -> Value {
+fn run(config: &str, pace: &str, seconds: &str, mcap: &Path) -> Value {
     let out = Command::new(bin_path("hil-daemon"))
         .args([
             "run",
@@ -35,7 +33,7 @@ fn run(config: &str, pace: &str, mcap: &Path) -> Value {
             "--pace",
             pace,
             "--duration",
-            "5",
+            seconds,
             "--json",
             "--mcap",
         ])
@@ -55,8 +53,8 @@ fn lockstep_runs_equal_threaded_asap_runs_record_for_record() {
     let dir = scratch_dir("lockstep");
     for name in ["paper-exp1.toml", "paper-exp2.toml", "robust-1khz.toml"] {
         let (a, l) = (dir.join("asap.mcap"), dir.join("lockstep.mcap"));
-        let ra = run(&config(name), "asap", &a);
-        let rl = run(&config(name), "lockstep", &l);
+        let ra = run(&config(name), "asap", "5", &a);
+        let rl = run(&config(name), "lockstep", "5", &l);
         for r in [&ra, &rl] {
             assert_eq!(r["stop_cause"], "duration", "{name}: {r}");
             assert_eq!(r["cycles"], 5000);
@@ -92,24 +90,7 @@ fn a_long_lockstep_run_loses_no_record() {
     // Lockstep outruns the MCAP writer: its records wait for it (60 s once dropped 30134).
     let dir = scratch_dir("lockstep-long");
     let mcap = dir.join("long.mcap");
-    let out = Command::new(bin_path("hil-daemon"))
-        .args([
-            "run",
-            "--config",
-            &config("paper-exp1.toml"),
-            "--pace",
-            "lockstep",
-        ])
-        .args(["--duration", "60", "--json", "--mcap"])
-        .arg(&mcap)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = run(&config("paper-exp1.toml"), "lockstep", "60", &mcap);
     assert_eq!(r["mcap_dropped"], 0, "{r}");
     assert_eq!(records(&mcap, &["/control/cycle"]).len(), 60_000);
     let truth = records(&dir.join("long-emulator.mcap"), &["/plant/sync"]);
