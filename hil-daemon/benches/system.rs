@@ -13,8 +13,14 @@ use std::process::Command;
 
 use can_protocol::bus::wire::{Stuffing, frame_bits};
 use can_protocol::text::parse_frame;
+use hil_daemon::config::Config;
+use hil_daemon::controller::{Controller, Measurement, reference};
+use hil_daemon::run::gains_and_report;
 use plant_emulator::mcap_log::read_messages;
+use plant_emulator::physics::{IntegratorConfig, Method, Plant};
 use serde_json::Value;
+use std::hint::black_box;
+use std::time::Instant;
 
 const DAEMON: &str = env!("CARGO_BIN_EXE_hil-daemon");
 const CONFIGS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs");
@@ -245,8 +251,67 @@ fn sweep(dir: &Path, seconds: u64) {
     }
 }
 
+/// The physics alone: the config's plant under its controller, one period of command
+/// delay, no bus, drive or records; 60 s simulated. Returns (wall s, events).
+fn physics_alone(name: &str, method: Method) -> (f64, usize) {
+    let cfg = Config::load(Path::new(&format!("{CONFIGS}/{name}.toml"))).expect("config");
+    let (gains, _) = gains_and_report(&cfg).expect("design");
+    let d = &cfg.drive;
+    let drive_max = f64::from(d.rated_torque_mnm) * f64::from(d.max_torque_permille) * 1e-6;
+    let limit = cfg
+        .limits
+        .torque_limit_nm
+        .unwrap_or(drive_max)
+        .min(drive_max);
+    let e = &cfg.emulator;
+    let integrator = IntegratorConfig {
+        method,
+        ..e.integrator
+    };
+    let mut plant = Plant::with_initial(cfg.plant, e.load_friction, integrator, e.initial);
+    let mut ctl = Controller::new(gains, limit);
+    let period = cfg.cycle.period_s();
+    let cycles = (60.0 / period).round() as u64;
+    let (mut pending, mut events) = (0.0, 0);
+    let start = Instant::now();
+    for k in 0..cycles {
+        let t = k as f64 * period;
+        plant.advance_to(t);
+        plant.set_torque(pending);
+        let s = plant.truth();
+        let m = Measurement {
+            q_m: s.q_m,
+            qdot_m: s.qdot_m,
+        };
+        pending = ctl.step(reference(&cfg.reference, t), m, period).command_nm;
+        events += plant.events().len();
+        plant.take_events();
+    }
+    plant.advance_to(60.0);
+    (start.elapsed().as_secs_f64(), black_box(events))
+}
+
 fn speed(dir: &Path) {
     println!("\n## 3. Emulation speed, sync clock, in-process, 60 s simulated");
+    println!(
+        "| experiment | physics alone | integrator | wall | per simulated s | simulated / wall | events |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for name in ["paper-exp1", "paper-exp2"] {
+        for (method, label) in [
+            (Method::Adaptive, "adaptive (default)"),
+            (Method::Rk4, "RK4 0.1 ms"),
+        ] {
+            let (wall, events) = physics_alone(name, method);
+            println!(
+                "| {name} | plant + controller | {label} | {:.1} ms | {:.0} us | {:.0}x | {events} |",
+                wall * 1e3,
+                wall / 60.0 * 1e6,
+                60.0 / wall
+            );
+        }
+    }
+    println!();
     println!("| experiment | pace | logging | loop wall | simulated / wall | records dropped |");
     println!("|---|---|---|---|---|---|");
     for name in ["paper-exp1", "paper-exp2"] {

@@ -142,7 +142,9 @@ fn process_cpu_s() -> f64 {
     tv(ru.ru_utime) + tv(ru.ru_stime)
 }
 
-fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), design::DesignError> {
+/// The gains a run of `cfg` uses (given, or designed from the weights) and the design
+/// report for them (the run report's `design`).
+pub fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), design::DesignError> {
     let period = cfg.cycle.period_s();
     if let Some(g) = cfg.controller.gains {
         return Ok((

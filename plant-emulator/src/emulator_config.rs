@@ -132,15 +132,7 @@ impl EmulatorConfig {
         if e.sync_loss_periods == 0 {
             return Err("emulator.sync_loss_periods = 0: must be at least 1".into());
         }
-        if !(e.integrator.step_s.is_finite()
-            && e.integrator.step_s > 0.0
-            && e.integrator.step_s <= 1e-2)
-        {
-            return Err(format!(
-                "emulator.integrator.step_s = {}: must be in (0, 0.01]",
-                e.integrator.step_s
-            ));
-        }
+        e.integrator.validate("emulator.integrator")?;
         if !(e.velocity_noise_rad_per_s.is_finite() && e.velocity_noise_rad_per_s >= 0.0) {
             return Err(format!(
                 "emulator.velocity_noise_rad_per_s = {}: must be >= 0",

@@ -3,11 +3,17 @@
 //! (eqs. 2-4, Nordin & Gutman 2002), plastic impact at gap closure, separation when the
 //! contact force would change sign. No I/O, no clock: time is an argument.
 //!
-//! Between events the state follows a smooth ODE, integrated with classical RK4 at a fixed
-//! step. Events (velocity zero crossing, breakaway, gap closure, separation, load stop) are
-//! located inside the step by bisection on the RK4 step fraction, to well below a
-//! nanosecond, and the state is put on the event surface exactly. Work in, friction
-//! dissipation and impact losses are accumulated so the energy balance can be checked.
+//! Between events the state follows a smooth ODE. What has a closed form is stepped in closed
+//! form: nothing moves while the motor is stuck and the load is at rest or in contact; a
+//! free load coasts across the gap at constant velocity to its impact, located exactly.
+//! The rest is integrated by the Dormand-Prince 5(4) embedded Runge-Kutta pair with error
+//! control (or, as a reference, classical RK4 at a fixed step). Events (velocity zero
+//! crossing, breakaway, gap closure, separation, load stop) are located inside the step by
+//! a safeguarded regula falsi (Illinois) on the step fraction, to well below a nanosecond,
+//! and the state is put on the event surface exactly. A gap closure that a long step
+//! would straddle (in and out again within the step) is caught from the cubic Hermite
+//! interpolant of the gap over the step. Work in, friction dissipation and impact losses
+//! are accumulated so the energy balance can be checked.
 //!
 //! Geometry: the gap coordinate is `d = K_G q_L - q_M`, |d| <= beta. The face at `d = -beta`
 //! ([`Side::Positive`]) is where the motor drives the load in the positive direction (seed
@@ -45,18 +51,61 @@ pub struct LoadFriction {
     pub f_v_nm_s_per_rad: f64,
 }
 
+/// How the smooth motion between events is integrated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Dormand-Prince 5(4) with error control (`rel_tol`, `abs_tol`, `max_step_s`).
+    Adaptive,
+    /// Classical RK4 at the fixed `step_s`: the reference the adaptive method is checked
+    /// against, and what this emulator used before it had one.
+    Rk4,
+}
+
 /// Integrator settings.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IntegratorConfig {
-    /// RK4 step [s]. The default keeps the energy balance of the paper's 10 s closed-loop
-    /// experiments within 1e-6 relative (see the tests).
+    /// Adaptive (the default) or fixed-step RK4.
+    pub method: Method,
+    /// RK4 step [s] (method `rk4` only).
     pub step_s: f64,
+    /// Relative tolerance of the adaptive step's local error, per state component. The
+    /// default keeps the energy balance of the paper's 10 s closed-loop experiments within
+    /// 1e-9 relative (see the tests).
+    pub rel_tol: f64,
+    /// Absolute tolerance of the adaptive step's local error [rad, rad/s, J].
+    pub abs_tol: f64,
+    /// Longest adaptive step [s].
+    pub max_step_s: f64,
 }
 
 impl Default for IntegratorConfig {
     fn default() -> Self {
-        Self { step_s: 1e-4 }
+        Self {
+            method: Method::Adaptive,
+            step_s: 1e-4,
+            rel_tol: 5e-12,
+            abs_tol: 5e-12,
+            max_step_s: 1e-2,
+        }
+    }
+}
+
+impl IntegratorConfig {
+    /// Checks the values; the message names the key (under `prefix`) and the value.
+    pub fn validate(&self, prefix: &str) -> Result<(), String> {
+        let in_range = |key: &str, v: f64, lo: f64, hi: f64| {
+            if v.is_finite() && v > lo && v <= hi {
+                Ok(())
+            } else {
+                Err(format!("{prefix}.{key} = {v}: must be in ({lo}, {hi}]"))
+            }
+        };
+        in_range("step_s", self.step_s, 0.0, 1e-2)?;
+        in_range("rel_tol", self.rel_tol, 0.0, 1e-3)?;
+        in_range("abs_tol", self.abs_tol, 0.0, 1e-3)?;
+        in_range("max_step_s", self.max_step_s, 0.0, 1.0)
     }
 }
 
@@ -138,6 +187,58 @@ enum Mode {
 const GAP_TOLERANCE_RAD: f64 = 1e-12;
 /// Events at (nearly) the same instant before the step is taken without event handling.
 const MAX_ZERO_PROGRESS_EVENTS: u32 = 64;
+/// The adaptive step never goes below this [s] (it takes the step then, error or not).
+const MIN_STEP_S: f64 = 1e-12;
+/// Width of the time bracket at which an event counts as located [s] (the resolution of
+/// the time itself after a minute is 7e-15 s).
+const LOCATE_TOL_S: f64 = 1e-14;
+
+/// Dormand-Prince 5(4): the stage coefficients a_ij (rows 2..6), the fifth-order weights b
+/// and the error weights b - b* (seven, the last for the first-same-as-last stage).
+const DP_A: [[f64; 5]; 5] = [
+    [1.0 / 5.0, 0.0, 0.0, 0.0, 0.0],
+    [3.0 / 40.0, 9.0 / 40.0, 0.0, 0.0, 0.0],
+    [44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0, 0.0, 0.0],
+    [
+        19372.0 / 6561.0,
+        -25360.0 / 2187.0,
+        64448.0 / 6561.0,
+        -212.0 / 729.0,
+        0.0,
+    ],
+    [
+        9017.0 / 3168.0,
+        -355.0 / 33.0,
+        46732.0 / 5247.0,
+        49.0 / 176.0,
+        -5103.0 / 18656.0,
+    ],
+];
+const DP_B: [f64; 6] = [
+    35.0 / 384.0,
+    0.0,
+    500.0 / 1113.0,
+    125.0 / 192.0,
+    -2187.0 / 6784.0,
+    11.0 / 84.0,
+];
+const DP_E: [f64; 7] = [
+    71.0 / 57600.0,
+    0.0,
+    -71.0 / 16695.0,
+    71.0 / 1920.0,
+    -17253.0 / 339200.0,
+    22.0 / 525.0,
+    -1.0 / 40.0,
+];
+
+fn axpy(y: &Y, a: f64, x: &Y) -> Y {
+    let mut o = *y;
+    for i in 0..6 {
+        o[i] += a * x[i];
+    }
+    o
+}
 
 /// Indices into the integrated vector.
 const QM: usize = 0;
@@ -153,7 +254,12 @@ type Y = [f64; 6];
 pub struct Plant {
     p: PlantParams,
     load: LoadFriction,
+    integrator: IntegratorConfig,
+    /// The step the error control proposes next (adaptive), or the fixed step (RK4).
     h: f64,
+    /// f(y) at the current state while nothing discrete changed since the last accepted
+    /// adaptive step (the pair's first-same-as-last stage), else `None`.
+    k1: Option<Y>,
     t: f64,
     y: Y,
     mode: Mode,
@@ -193,7 +299,12 @@ impl Plant {
         Self {
             p,
             load,
-            h: integrator.step_s,
+            integrator,
+            h: match integrator.method {
+                Method::Adaptive => integrator.max_step_s.min(1e-4),
+                Method::Rk4 => integrator.step_s,
+            },
+            k1: None,
             t: 0.0,
             y: [0.0; 6],
             mode: Mode::Backlash,
@@ -254,6 +365,7 @@ impl Plant {
     /// The torque held from now on [Nm]. A stuck motor breaks away here if the torque
     /// exceeds the static limit in its direction.
     pub fn set_torque(&mut self, torque_nm: f64) {
+        self.k1 = None;
         self.torque = if torque_nm.is_finite() {
             torque_nm
         } else {
@@ -275,15 +387,58 @@ impl Plant {
     /// appended to [`Plant::events`]; `t` before the current time does nothing.
     pub fn advance_to(&mut self, t: f64) {
         while self.t < t {
-            let dt = (t - self.t).min(self.h);
+            let remaining = t - self.t;
+            if self.stuck && (self.mode != Mode::Backlash || self.load_stopped) {
+                // Nothing moves until the torque changes: time passes.
+                self.t = t;
+                return;
+            }
+            if self.stuck && self.load.f_c_nm == 0.0 && self.load.f_v_nm_s_per_rad == 0.0 {
+                // The motor stuck, the load coasting freely across the gap: closed form.
+                self.coast(remaining);
+                continue;
+            }
+            let h = match self.integrator.method {
+                Method::Adaptive => self.h.min(self.integrator.max_step_s),
+                Method::Rk4 => self.integrator.step_s,
+            };
+            let dt = remaining.min(h);
             // The last sliver of a period is merged into the step rather than taken alone.
-            let dt = if t - self.t - dt < 1e-12 {
-                t - self.t
+            let dt = if remaining - dt < 1e-12 {
+                remaining
             } else {
                 dt
             };
             self.step(dt);
         }
+    }
+
+    /// The motor stuck, the load in the gap at constant velocity: advances up to `dt`, or
+    /// to the impact on the face it moves towards if that comes first.
+    fn coast(&mut self, dt: f64) {
+        let (kg, beta) = (self.p.gear_ratio, self.p.backlash_rad);
+        let d0 = kg * self.y[QL] - self.y[QM];
+        let rate = kg * self.y[WL];
+        if rate == 0.0 {
+            self.t += dt;
+            return;
+        }
+        // The face the gap coordinate moves towards, and the time to reach it.
+        let (face, low) = if rate > 0.0 {
+            (beta, false)
+        } else {
+            (-beta, true)
+        };
+        let to_face = (face - d0) / rate;
+        if to_face > dt {
+            self.y[QL] += self.y[WL] * dt;
+            self.t += dt;
+            return;
+        }
+        let tau = to_face.max(0.0);
+        self.y[QL] = (self.y[QM] + face) / kg;
+        self.t += tau;
+        self.handle(EventKind::Impact, low);
     }
 
     /// Events since the last [`Plant::take_events`] (a reused buffer: no allocation in
@@ -347,13 +502,16 @@ impl Plant {
 
     // ---- friction ---------------------------------------------------------------------
 
-    /// Motor friction while sliding in `self.dir` (seed eq. 1, moving branch).
+    /// Motor friction while sliding in `self.dir` (seed eq. 1, moving branch). |w| is
+    /// written `dir w`: the same while the motor slides in `dir` (until the stick guard
+    /// fires at w = 0), and smooth across zero, so a trial stage that overshoots the stop
+    /// does not see a kink (which would wreck the step's error estimate).
     fn motor_friction(&self, w: f64) -> f64 {
         if self.dir == 0.0 {
             return 0.0;
         }
         let p = &self.p;
-        (p.f_c_nm + (p.f_s_nm - p.f_c_nm) * (-w.abs() / p.qdot_s_rad_per_s).exp()) * self.dir
+        (p.f_c_nm + (p.f_s_nm - p.f_c_nm) * (-(self.dir * w) / p.qdot_s_rad_per_s).exp()) * self.dir
             + p.f_v_nm_s_per_rad * w
     }
 
@@ -417,23 +575,77 @@ impl Plant {
         d
     }
 
-    fn rk4(&self, y: &Y, h: f64) -> Y {
-        let add = |a: &Y, k: &Y, s: f64| -> Y {
-            let mut o = *a;
-            for i in 0..6 {
-                o[i] += k[i] * s;
-            }
-            o
-        };
-        let k1 = self.derivative(y);
-        let k2 = self.derivative(&add(y, &k1, h / 2.0));
-        let k3 = self.derivative(&add(y, &k2, h / 2.0));
-        let k4 = self.derivative(&add(y, &k3, h));
+    fn rk4(&self, y: &Y, k1: &Y, h: f64) -> Y {
+        let k2 = self.derivative(&axpy(y, h / 2.0, k1));
+        let k3 = self.derivative(&axpy(y, h / 2.0, &k2));
+        let k4 = self.derivative(&axpy(y, h, &k3));
         let mut o = *y;
         for i in 0..6 {
             o[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
         }
         o
+    }
+
+    /// One Dormand-Prince 5(4) step from `y` (with `k1 = f(y)`): the fifth-order solution,
+    /// the embedded error estimate, and f at the solution (the next step's first stage).
+    fn dopri(&self, y: &Y, k1: &Y, h: f64) -> (Y, Y, Y) {
+        let [a2, a3, a4, a5, a6] = DP_A;
+        let mut s = [0.0; 6];
+        for i in 0..6 {
+            s[i] = y[i] + h * a2[0] * k1[i];
+        }
+        let k2 = self.derivative(&s);
+        for i in 0..6 {
+            s[i] = y[i] + h * (a3[0] * k1[i] + a3[1] * k2[i]);
+        }
+        let k3 = self.derivative(&s);
+        for i in 0..6 {
+            s[i] = y[i] + h * (a4[0] * k1[i] + a4[1] * k2[i] + a4[2] * k3[i]);
+        }
+        let k4 = self.derivative(&s);
+        for i in 0..6 {
+            s[i] = y[i] + h * (a5[0] * k1[i] + a5[1] * k2[i] + a5[2] * k3[i] + a5[3] * k4[i]);
+        }
+        let k5 = self.derivative(&s);
+        for i in 0..6 {
+            s[i] = y[i]
+                + h * (a6[0] * k1[i]
+                    + a6[1] * k2[i]
+                    + a6[2] * k3[i]
+                    + a6[3] * k4[i]
+                    + a6[4] * k5[i]);
+        }
+        let k6 = self.derivative(&s);
+        let mut y1 = [0.0; 6];
+        for i in 0..6 {
+            // b_2 = 0.
+            y1[i] = y[i]
+                + h * (DP_B[0] * k1[i]
+                    + DP_B[2] * k3[i]
+                    + DP_B[3] * k4[i]
+                    + DP_B[4] * k5[i]
+                    + DP_B[5] * k6[i]);
+        }
+        let k7 = self.derivative(&y1);
+        let mut err = [0.0; 6];
+        for i in 0..6 {
+            err[i] = h
+                * (DP_E[0] * k1[i]
+                    + DP_E[2] * k3[i]
+                    + DP_E[3] * k4[i]
+                    + DP_E[4] * k5[i]
+                    + DP_E[5] * k6[i]
+                    + DP_E[6] * k7[i]);
+        }
+        (y1, err, k7)
+    }
+
+    /// The state a step of `h` from `y` (with `k1 = f(y)`) reaches, by the configured method.
+    fn trial(&self, y: &Y, k1: &Y, h: f64) -> Y {
+        match self.integrator.method {
+            Method::Adaptive => self.dopri(y, k1, h).0,
+            Method::Rk4 => self.rk4(y, k1, h),
+        }
     }
 
     /// Contact force in motor-side units, positive when the motor pushes the load in the
@@ -484,32 +696,89 @@ impl Plant {
         }
     }
 
+    /// One step of at most `dt`: shorter if the error control rejects it, or up to the
+    /// first event in it.
     fn step(&mut self, dt: f64) {
-        if self.stuck && (self.mode != Mode::Backlash || self.load_stopped) {
-            // Nothing moves: time passes.
-            self.t += dt;
-            return;
-        }
         let y0 = self.y;
-        let y1 = self.rk4(&y0, dt);
-        let g0 = self.guards(&y0);
-        let g1 = self.guards(&y1);
-        // The earliest triggered guard, located by bisection on the step fraction.
-        let mut first: Option<(f64, usize)> = None;
-        for i in 0..g1.len() {
-            let triggered = g1[i].1 < 0.0 || (g0[i].1 > 0.0 && g1[i].1 == 0.0);
-            if !triggered {
-                continue;
-            }
-            let (mut lo, mut hi) = (0.0f64, 1.0f64);
-            for _ in 0..60 {
-                let mid = 0.5 * (lo + hi);
-                if self.guards(&self.rk4(&y0, mid * dt))[i].1 > 0.0 {
-                    lo = mid
-                } else {
-                    hi = mid
+        let k1 = self.k1.take().unwrap_or_else(|| self.derivative(&y0));
+        let (h, y1, k7) = match self.integrator.method {
+            Method::Rk4 => (dt, self.rk4(&y0, &k1, dt), None),
+            Method::Adaptive => {
+                let (mut h, mut rejected, mut landed) = (dt, false, false);
+                loop {
+                    let (y1, err, k7) = self.dopri(&y0, &k1, h);
+                    if !landed && !self.stuck && y1[WM] * self.dir < 0.0 {
+                        // The step overshoots the motor's stop. Past it the friction branch
+                        // is not the physics (and its exponential grows fast), so rather
+                        // than let the error control creep up to the stop, aim just past
+                        // it: under the deceleration at the start (which only grows as the
+                        // Stribeck term rises towards the stop) it comes within w0 / a0.
+                        let (w0, a0) = (y0[WM] * self.dir, k1[WM] * self.dir);
+                        let to_stop = 1.05 * w0 / -a0;
+                        landed = true;
+                        if w0 > 0.0 && a0 < 0.0 && to_stop < h {
+                            h = to_stop.max(MIN_STEP_S);
+                            continue;
+                        }
+                    }
+                    let tol = &self.integrator;
+                    let mut e = 0.0f64;
+                    for i in 0..6 {
+                        let scale = tol.abs_tol + tol.rel_tol * y0[i].abs().max(y1[i].abs());
+                        let ei = err[i].abs() / scale;
+                        if ei > e || ei.is_nan() {
+                            e = ei;
+                        }
+                    }
+                    // The usual controller: safety 0.9, growth within [0.2, 5]; a step
+                    // that produced a non-finite state shrinks by the most.
+                    let factor = if e == 0.0 {
+                        5.0
+                    } else if e.is_finite() {
+                        (0.9 * e.powf(-0.2)).clamp(0.2, 5.0)
+                    } else {
+                        0.2
+                    };
+                    if e <= 1.0 || h <= MIN_STEP_S {
+                        let proposed = h * factor;
+                        self.h = if rejected {
+                            proposed.min(h)
+                        } else if h < self.h {
+                            // Cut short by the period's end: that says nothing against
+                            // the step the error control had proposed.
+                            self.h.max(proposed)
+                        } else {
+                            proposed
+                        };
+                        break (h, y1, Some(k7));
+                    }
+                    rejected = true;
+                    h = (h * factor).max(MIN_STEP_S);
                 }
             }
+        };
+        let g0 = self.guards(&y0);
+        let g1 = self.guards(&y1);
+        // The earliest triggered guard: (step fraction bracketing it, guard index).
+        let mut first: Option<(f64, usize)> = None;
+        for i in 0..g1.len() {
+            let (hi, ghi) = if g1[i].1 < 0.0 || (g0[i].1 > 0.0 && g1[i].1 == 0.0) {
+                (1.0, g1[i].1)
+            } else if let Some(s) = self.grazing(i, &y0, &y1, h) {
+                // In and out again within the step: the interpolant's excursion past the
+                // face, confirmed by a real step to it.
+                let g = self.guards(&self.trial(&y0, &k1, s * h))[i].1;
+                if g > 0.0 {
+                    continue;
+                }
+                (s, g)
+            } else {
+                continue;
+            };
+            if first.is_some_and(|(t, _)| t <= 0.0) {
+                break;
+            }
+            let hi = self.locate(&y0, &k1, h, i, g0[i].1, hi, ghi);
             if first.is_none_or(|(t, _)| hi < t) {
                 first = Some((hi, i));
             }
@@ -517,27 +786,172 @@ impl Plant {
         match first {
             None => {
                 self.y = y1;
-                self.t += dt;
+                self.t += h;
+                self.k1 = k7;
             }
             Some((frac, _))
-                if frac * dt < 1e-15 && self.zero_progress >= MAX_ZERO_PROGRESS_EVENTS =>
+                if frac * h < 1e-15 && self.zero_progress >= MAX_ZERO_PROGRESS_EVENTS =>
             {
                 // Zeno guard: events keep firing without time passing; take the step.
                 self.zero_progress = 0;
                 self.y = y1;
-                self.t += dt;
+                self.t += h;
+                self.k1 = k7;
             }
             Some((frac, i)) => {
-                self.zero_progress = if frac * dt < 1e-15 {
+                self.zero_progress = if frac * h < 1e-15 {
                     self.zero_progress + 1
                 } else {
                     0
                 };
-                self.y = self.rk4(&y0, frac * dt);
-                self.t += frac * dt;
+                self.y = self.trial(&y0, &k1, frac * h);
+                self.t += frac * h;
                 let kind = g0[i].0;
                 let gap_low_face = i == 1;
                 self.handle(kind, gap_low_face);
+            }
+        }
+    }
+
+    /// For the gap guards in backlash mode: the step fraction at which the cubic Hermite
+    /// interpolant of the gap over the step (ends and slopes from `y0`, `y1`) goes furthest
+    /// past the face, if it does while both ends are inside. Constant relative acceleration
+    /// is represented exactly, so a face the step jumps in and out of is not missed.
+    fn grazing(&self, i: usize, y0: &Y, y1: &Y, h: f64) -> Option<f64> {
+        if self.mode != Mode::Backlash || !(i == 1 || i == 2) {
+            return None;
+        }
+        let kg = self.p.gear_ratio;
+        let (d0, d1) = (kg * y0[QL] - y0[QM], kg * y1[QL] - y1[QM]);
+        let (m0, m1) = (h * (kg * y0[WL] - y0[WM]), h * (kg * y1[WL] - y1[WM]));
+        // p'(s) = a s^2 + b s + c for p(s) = h00 d0 + h10 m0 + h01 d1 + h11 m1.
+        let (a, b, c) = (
+            6.0 * (d0 - d1) + 3.0 * (m0 + m1),
+            -6.0 * (d0 - d1) - 4.0 * m0 - 2.0 * m1,
+            m0,
+        );
+        let p = |s: f64| {
+            let (s2, s3) = (s * s, s * s * s);
+            (2.0 * s3 - 3.0 * s2 + 1.0) * d0
+                + (s3 - 2.0 * s2 + s) * m0
+                + (-2.0 * s3 + 3.0 * s2) * d1
+                + (s3 - s2) * m1
+        };
+        let beta = self.p.backlash_rad + GAP_TOLERANCE_RAD;
+        let past = |s: f64| {
+            if i == 1 {
+                p(s) + beta < 0.0
+            } else {
+                beta - p(s) < 0.0
+            }
+        };
+        let mut roots = [f64::NAN; 2];
+        if a.abs() < 1e-300 {
+            if b != 0.0 {
+                roots[0] = -c / b;
+            }
+        } else {
+            let disc = b * b - 4.0 * a * c;
+            if disc >= 0.0 {
+                let q = -0.5 * (b + b.signum() * disc.sqrt());
+                roots = [q / a, if q != 0.0 { c / q } else { f64::NAN }];
+            }
+        }
+        roots
+            .into_iter()
+            .filter(|s| *s > 0.0 && *s < 1.0 && past(*s))
+            .min_by(f64::total_cmp)
+    }
+
+    /// The time derivative of guard `i` at state `y` with `f = f(y)`, where it has a
+    /// simple one (all but the contact force's).
+    fn guard_rate(&self, i: usize, f: &Y) -> Option<f64> {
+        match (self.mode, i) {
+            (_, 0) => Some(f[WM] * self.dir),
+            (Mode::Backlash, 1) => Some(self.p.gear_ratio * f[QL] - f[QM]),
+            (Mode::Backlash, 2) => Some(f[QM] - self.p.gear_ratio * f[QL]),
+            (Mode::Backlash, 3) => Some(f[WL] * self.load_dir),
+            _ => None,
+        }
+    }
+
+    /// The step fraction in (0, `hi`] at which guard `i` reaches zero (`g0` its value at the
+    /// start, > 0 unless the event is already due; `ghi` at `hi`, <= 0): Newton's method on
+    /// the guard along the trial step where the guard's rate is known, else a regula
+    /// falsi with the Illinois modification, both kept inside the bracket, with bisection
+    /// where they would leave it. The fraction returned is on the triggered side
+    /// (guard <= 0), within 1e-14 s of the crossing.
+    #[allow(clippy::too_many_arguments)]
+    fn locate(&self, y0: &Y, k1: &Y, h: f64, i: usize, g0: f64, hi: f64, ghi: f64) -> f64 {
+        if g0 <= 0.0 {
+            return 0.0;
+        }
+        if ghi > 0.0 {
+            // The end was triggered by equality to zero from a positive start.
+            return hi;
+        }
+        let tol = LOCATE_TOL_S / h;
+        let (mut lo, mut glo, mut hi, mut ghi) = (0.0f64, g0, hi, ghi);
+        let mut s = (lo * ghi - hi * glo) / (ghi - glo);
+        let (mut kept, mut closing) = (0i8, false);
+        for _ in 0..100 {
+            if hi - lo <= tol || ghi == 0.0 {
+                break;
+            }
+            if !(s > lo && s < hi) {
+                s = 0.5 * (lo + hi);
+            }
+            let (y, f) = self.trial_with_rate(y0, k1, s * h);
+            let g = self.guards(&y)[i].1;
+            let newton = self
+                .guard_rate(i, &f)
+                .filter(|r| *r < 0.0)
+                .map(|r| s - g / (r * h));
+            let converged = newton.is_some_and(|n| (n - s).abs() <= tol);
+            if g > 0.0 {
+                (lo, glo) = (s, g);
+                if kept == 1 {
+                    ghi *= 0.5;
+                }
+                kept = 1;
+            } else {
+                (hi, ghi) = (s, g);
+                if kept == -1 {
+                    glo *= 0.5;
+                }
+                kept = -1;
+                if closing || converged {
+                    // On the triggered side, within the tolerance of the root.
+                    break;
+                }
+            }
+            closing = false;
+            s = match newton {
+                Some(next) if next > lo && next < hi => {
+                    if converged {
+                        // Step just past the root, to land on the triggered side.
+                        closing = true;
+                        next + 0.5 * tol
+                    } else {
+                        next
+                    }
+                }
+                _ => (lo * ghi - hi * glo) / (ghi - glo),
+            };
+        }
+        hi
+    }
+
+    /// A trial step and f at its end.
+    fn trial_with_rate(&self, y: &Y, k1: &Y, h: f64) -> (Y, Y) {
+        match self.integrator.method {
+            Method::Adaptive => {
+                let (y1, _, k7) = self.dopri(y, k1, h);
+                (y1, k7)
+            }
+            Method::Rk4 => {
+                let y1 = self.rk4(y, k1, h);
+                (y1, self.derivative(&y1))
             }
         }
     }
@@ -548,6 +962,7 @@ impl Plant {
     }
 
     fn handle(&mut self, kind: EventKind, gap_low_face: bool) {
+        self.k1 = None;
         match kind {
             EventKind::Stick => {
                 self.y[WM] = 0.0;

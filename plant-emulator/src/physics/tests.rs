@@ -297,9 +297,9 @@ fn stiction_in_contact_uses_the_combined_body() {
 }
 
 /// The paper's loop at 1 kHz with the one-period PDO delay and a torque limit.
-fn closed_loop(gains: (f64, f64, f64), seconds: f64, step_s: f64) -> Plant {
+fn closed_loop(gains: (f64, f64, f64), seconds: f64, integrator: IntegratorConfig) -> Plant {
     let p = PlantParams::paper();
-    let mut plant = Plant::new(p, LoadFriction::default(), IntegratorConfig { step_s });
+    let mut plant = Plant::new(p, LoadFriction::default(), integrator);
     let (kp, kv, ki) = gains;
     let (period, mut integral, mut pending) = (1e-3, 0.0, 0.0);
     let n = (seconds / period).round() as usize;
@@ -328,14 +328,14 @@ fn balance_error(plant: &Plant) -> f64 {
 fn energy_balance_over_10_s_of_the_papers_closed_loops() {
     // Experiment 1's gains (eq. 27) and experiment 2's (eq. 28), sampled and delayed.
     for gains in [(11.54, 1.55, 10.0), (17.36, 19.98, 10.0)] {
-        let plant = closed_loop(gains, 10.0, IntegratorConfig::default().step_s);
+        let plant = closed_loop(gains, 10.0, IntegratorConfig::default());
         let err = balance_error(&plant);
         eprintln!(
             "{gains:?}: relative energy balance error {err:e}, work in {} J",
             plant.energy().work_in
         );
         assert!(
-            err < 1e-6,
+            err < 1e-9,
             "{gains:?}: relative energy balance error {err:e}"
         );
         assert!(plant.energy().work_in > 0.0);
@@ -362,4 +362,119 @@ fn arbitrary_torque_sequences_keep_the_invariants() {
         // breakaway or impact in nearly every period.
         prop_assert!(balance_error(&plant) < 1e-5 || e.work_in.abs() < 1e-9, "{e:?} ke {} err {:e}", plant.kinetic_energy(), balance_error(&plant));
     });
+}
+
+fn rk4(step_s: f64) -> IntegratorConfig {
+    IntegratorConfig {
+        method: Method::Rk4,
+        step_s,
+        ..IntegratorConfig::default()
+    }
+}
+
+#[test]
+fn adaptive_steps_agree_with_a_fine_fixed_step_reference_over_the_papers_loops() {
+    // The same loops integrated by RK4 at 10 us (ten times finer than the old default):
+    // the same events, the same final state. Experiment 2 chatters across the gap, so
+    // it is compared over 1 s, before small differences in event times compound.
+    for (gains, seconds) in [((11.54, 1.55, 10.0), 10.0), ((17.36, 19.98, 10.0), 1.0)] {
+        let adaptive = closed_loop(gains, seconds, IntegratorConfig::default());
+        let reference = closed_loop(gains, seconds, rk4(1e-5));
+        let (a, r) = (adaptive.truth(), reference.truth());
+        eprintln!(
+            "{gains:?}: q_m {} vs {}, qdot_m {} vs {}",
+            a.q_m, r.q_m, a.qdot_m, r.qdot_m
+        );
+        assert!(
+            (a.q_m - r.q_m).abs() < 1e-6,
+            "{gains:?}: q_m {} vs {}",
+            a.q_m,
+            r.q_m
+        );
+        assert!(
+            (a.q_l - r.q_l).abs() < 1e-6,
+            "{gains:?}: q_l {} vs {}",
+            a.q_l,
+            r.q_l
+        );
+        assert!(
+            (a.qdot_m - r.qdot_m).abs() < 1e-4,
+            "{gains:?}: qdot_m {} vs {}",
+            a.qdot_m,
+            r.qdot_m
+        );
+        assert_eq!(a.mode, r.mode);
+    }
+}
+
+#[test]
+fn a_free_load_coasts_in_closed_form_to_its_impact() {
+    // The motor stuck, the load crossing the gap at 0.2 rad/s: the impact comes exactly
+    // when the gap coordinate has moved 2 beta (K_G w_L t = 2 beta).
+    let p = PlantParams::paper();
+    let start = InitialState {
+        q_m: 0.0,
+        qdot_m: 0.0,
+        q_l: -p.backlash_rad / p.gear_ratio,
+        qdot_l: 0.2,
+        contact: None,
+    };
+    let mut plant = Plant::with_initial(p, LoadFriction::default(), integ(), start);
+    plant.advance_to(0.01);
+    let impact = plant
+        .events()
+        .iter()
+        .find(|e| e.kind == EventKind::Impact)
+        .expect("an impact");
+    let t_star = 2.0 * p.backlash_rad / (p.gear_ratio * 0.2);
+    assert!(
+        (impact.truth.t_s - t_star).abs() < 1e-15,
+        "{} vs {t_star}",
+        impact.truth.t_s
+    );
+    assert_eq!(impact.truth.side, Some(Side::Negative));
+    assert!((impact.truth.gap_rad - p.backlash_rad).abs() < 1e-15);
+    // Momentum shared at the impact, as for any impact.
+    let w = (p.j_l_kgm2 * 0.2 / p.gear_ratio) / p.j_contact();
+    assert!((impact.truth.qdot_m - w).abs() < 1e-12);
+}
+
+#[test]
+fn a_face_grazed_within_one_long_step_is_not_jumped_over() {
+    // The load coasts at -1 rad/s (gap rate -5 rad/s from it); the motor runs at -8 rad/s
+    // and is braked by 30 Nm, so the gap rises, turns where the motor reaches -5 rad/s
+    // and falls again. Started 1.5 % short of the face's reach, the gap pokes past +beta
+    // by about 20 urad for a fraction of a millisecond: an impact. The smooth, nearly
+    // linear motion lets the error control take steps of milliseconds, both ends of which
+    // are inside the gap; only the interpolant's excursion shows the face was hit.
+    let p = PlantParams::paper();
+    let loose = IntegratorConfig {
+        rel_tol: 1e-6,
+        abs_tol: 1e-6,
+        ..IntegratorConfig::default()
+    };
+    // d(t) = d0 + int (K_G w_L - w_M) dt; w_M = -8 + a t with a ~ (30 + F_C + F_V 8) / J_M.
+    let a = (30.0 + p.f_c_nm + p.f_v_nm_s_per_rad * 6.5) / p.j_m_kgm2;
+    let t_turn = 3.0 / a;
+    let rise = 3.0 * t_turn - 0.5 * a * t_turn * t_turn;
+    let d0 = p.backlash_rad - 0.985 * rise;
+    let start = InitialState {
+        q_m: 0.0,
+        qdot_m: -8.0,
+        q_l: d0 / p.gear_ratio,
+        qdot_l: -1.0,
+        contact: None,
+    };
+    let mut plant = Plant::with_initial(p, LoadFriction::default(), loose, start);
+    plant.set_torque(30.0);
+    plant.advance_to(3e-3);
+    let kinds: Vec<_> = plant.events().iter().map(|e| e.kind).collect();
+    assert!(kinds.contains(&EventKind::Impact), "no impact: {kinds:?}");
+    let impact = plant
+        .events()
+        .iter()
+        .find(|e| e.kind == EventKind::Impact)
+        .unwrap();
+    assert_eq!(impact.truth.side, Some(Side::Negative));
+    assert!(impact.truth.t_s > 0.0 && impact.truth.t_s < t_turn);
 }
