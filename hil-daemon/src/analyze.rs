@@ -108,12 +108,87 @@ pub struct Analysis {
     pub missed_feedback: u64,
     /// Overrun periods.
     pub overruns: u64,
+    /// Why the run stopped (`duration` for its normal end; `null` in logs that do not say).
+    pub stop_cause: Option<String>,
+    /// Fraction of the cycles of the run's last 30 % (at least 1 s) whose command was
+    /// clamped at the torque limit.
+    pub saturated_fraction: f64,
+    /// What the run did, in one word (see [`Class`]).
+    pub class: Class,
+}
+
+/// What a run did, from its analysis: the classification of `analyze` and `sweep`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Class {
+    /// Stopped before its end by a limit or a fault (`stop_cause` says which): diverged.
+    Diverged,
+    /// A stick-slip limit cycle: hunting around the target, stuck a tenth of the time
+    /// or more.
+    StickSlip,
+    /// A sustained oscillation with the motor moving: chatter across the backlash gap
+    /// (often with the command saturating at each crossing).
+    Chatter,
+    /// No sustained oscillation, but the command saturated in at least half of the
+    /// final cycles.
+    Saturated,
+    /// Within the settling band to the end, no limit cycle.
+    Settled,
+    /// None of these: still outside the band at the end, no sustained oscillation.
+    NotSettled,
+}
+
+impl Class {
+    /// All classes, in precedence order.
+    pub const ALL: [Class; 6] = [
+        Class::Diverged,
+        Class::StickSlip,
+        Class::Chatter,
+        Class::Saturated,
+        Class::Settled,
+        Class::NotSettled,
+    ];
+
+    /// The name in JSON and CSV.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Diverged => "diverged",
+            Self::Saturated => "saturated",
+            Self::StickSlip => "stick_slip",
+            Self::Chatter => "chatter",
+            Self::Settled => "settled",
+            Self::NotSettled => "not_settled",
+        }
+    }
+}
+
+/// The class of a run, first match wins: stopped by anything but its duration or a
+/// signal: diverged; a limit cycle: stick-slip or chatter by its kind; saturated in half
+/// of the final cycles: saturated; in the band: settled; else not settled.
+pub fn classify(
+    stop_cause: Option<&str>,
+    saturated_fraction: f64,
+    limit_cycle: Option<&LimitCycle>,
+    settling_time_s: Option<f64>,
+) -> Class {
+    if stop_cause.is_some_and(|c| !matches!(c, "duration" | "sigint" | "sigterm")) {
+        return Class::Diverged;
+    }
+    match limit_cycle {
+        Some(lc) if lc.kind == "stick-slip" => Class::StickSlip,
+        Some(_) => Class::Chatter,
+        None if saturated_fraction >= 0.5 => Class::Saturated,
+        None if settling_time_s.is_some() => Class::Settled,
+        None => Class::NotSettled,
+    }
 }
 
 #[derive(Deserialize)]
 struct Control {
     reference_rad: f64,
     command_nm: f64,
+    #[serde(default)]
+    saturated: bool,
 }
 
 #[derive(Deserialize)]
@@ -158,6 +233,8 @@ pub struct Sample {
     pub qdot_m: f64,
     /// Torque command [Nm].
     pub torque_nm: f64,
+    /// The command was clamped at the torque limit.
+    pub saturated: bool,
 }
 
 /// Reads an MCAP (a truncated one up to where it ends); `path` names it in the error.
@@ -182,6 +259,7 @@ pub fn samples(path: &str, back: &ReadBack) -> Result<Vec<Sample>, AnalyzeError>
             q_m: c.q_m,
             qdot_m: c.qdot_m,
             torque_nm: c.control.command_nm,
+            saturated: c.control.saturated,
         })
         .collect();
     if s.is_empty() {
@@ -413,6 +491,26 @@ pub fn analyze(
             )
         }
     };
+    // 0.1 mrad: a tenth of the paper's backlash gap, so chatter inside the gap counts.
+    // From the first crossing of the reference, where hunting can start: a stick-slip
+    // hunt can take tens of seconds a period.
+    let limit_cycle = limit_cycle(&s, MIN_LIMIT_CYCLE_PP_RAD, first_crossing);
+    let stop_cause = back
+        .metadata
+        .iter()
+        .rev()
+        .find(|(name, _)| name == "stop")
+        .and_then(|(_, m)| m.get("cause").cloned());
+    let tail_from = last.t_s - ((last.t_s - first.t_s) * 0.3).max(1.0);
+    let tail: Vec<&Sample> = s.iter().filter(|x| x.t_s >= tail_from).collect();
+    let saturated_fraction =
+        tail.iter().filter(|x| x.saturated).count() as f64 / tail.len().max(1) as f64;
+    let class = classify(
+        stop_cause.as_deref(),
+        saturated_fraction,
+        limit_cycle.as_ref(),
+        settling,
+    );
     Ok(Analysis {
         truncated,
         cycles: s.len(),
@@ -423,16 +521,16 @@ pub fn analyze(
         band_rad: band,
         settling_time_s: settling,
         final_error_rad: last.reference_rad - last.q_m,
-        // 0.1 mrad: a tenth of the paper's backlash gap, so chatter inside the gap counts.
-        // From the first crossing of the reference, where hunting can start: a stick-slip
-        // hunt can take tens of seconds a period.
-        limit_cycle: limit_cycle(&s, MIN_LIMIT_CYCLE_PP_RAD, first_crossing),
+        limit_cycle,
         partitions,
         wake_latency_us: Stats::of(timing.iter().map(|t| t.wake_latency_us).collect()),
         sync_to_feedback_us: Stats::of(timing.iter().map(|t| t.sync_to_feedback_us).collect()),
         compute_us: Stats::of(timing.iter().map(|t| t.compute_us).collect()),
         missed_feedback: timing.last().map_or(0, |t| t.missed_feedback),
         overruns: timing.last().map_or(0, |t| t.overruns),
+        stop_cause,
+        saturated_fraction,
+        class,
     })
 }
 
@@ -458,6 +556,12 @@ pub fn render(a: &Analysis) -> String {
         opt(a.settling_time_s)
     ));
     s.push_str(&format!("final error {:+.6} rad\n", a.final_error_rad));
+    s.push_str(&format!(
+        "class: {} (stopped by {}, saturated in {:.0} % of the final cycles)\n",
+        a.class.name(),
+        a.stop_cause.as_deref().unwrap_or("?"),
+        a.saturated_fraction * 100.0
+    ));
     match &a.limit_cycle {
         Some(l) => s.push_str(&format!(
             "limit cycle: {} of amplitude {:.6} rad, {}\n",
@@ -519,6 +623,7 @@ mod tests {
                     q_m: q,
                     qdot_m: 0.1,
                     torque_nm: 0.0,
+                    saturated: false,
                 }
             })
             .collect()
@@ -535,6 +640,7 @@ mod tests {
                     q_m: 1.0 + 0.01 * (std::f64::consts::TAU * t / 0.2).sin(),
                     qdot_m: 1.0,
                     torque_nm: 0.0,
+                    saturated: false,
                 }
             })
             .collect();
@@ -571,6 +677,7 @@ mod tests {
                 q_m: 0.999,
                 qdot_m: if k % 2 == 0 { 2.0 } else { -2.0 },
                 torque_nm: 0.0,
+                saturated: false,
             })
             .collect();
         let l = limit_cycle(&chatter, 1e-4, None).unwrap();
@@ -604,6 +711,7 @@ mod tests {
                     q_m,
                     qdot_m,
                     torque_nm: 0.0,
+                    saturated: false,
                 }
             })
             .collect()
@@ -640,11 +748,53 @@ mod tests {
             compute_us: Stats::default(),
             missed_feedback: 0,
             overruns: 0,
+            stop_cause: Some("duration".into()),
+            saturated_fraction: 0.0,
+            class: Class::StickSlip,
         };
         assert!(
             render(&a).contains("not enough periods (1 seen"),
             "{}",
             render(&a)
+        );
+    }
+
+    #[test]
+    fn the_class_follows_the_precedence_of_its_rules() {
+        let lc = |kind| LimitCycle {
+            amplitude_rad: 0.01,
+            velocity_amplitude_rad_per_s: 0.1,
+            period_s: Some(1.0),
+            periods_seen: 3,
+            kind,
+        };
+        let (stick, osc) = (lc("stick-slip"), lc("oscillation"));
+        let c = classify;
+        assert_eq!(
+            c(Some("position_limit"), 0.0, None, Some(1.0)),
+            Class::Diverged
+        );
+        assert_eq!(
+            c(Some("no_feedback"), 1.0, Some(&osc), None),
+            Class::Diverged
+        );
+        assert_eq!(
+            c(Some("duration"), 0.9, Some(&stick), None),
+            Class::StickSlip
+        );
+        assert_eq!(c(Some("sigint"), 0.9, Some(&osc), None), Class::Chatter);
+        assert_eq!(c(Some("duration"), 0.5, None, Some(1.0)), Class::Saturated);
+        assert_eq!(c(Some("duration"), 0.49, None, Some(1.0)), Class::Settled);
+        assert_eq!(c(None, 0.0, None, None), Class::NotSettled);
+        let names: Vec<_> = Class::ALL
+            .iter()
+            .map(|c| serde_json::to_value(c).unwrap())
+            .collect();
+        assert_eq!(
+            names,
+            Class::ALL
+                .map(|c| serde_json::Value::from(c.name()))
+                .to_vec()
         );
     }
 
@@ -764,6 +914,7 @@ mod tests {
                 q_m: 1.0,
                 qdot_m: 0.0,
                 torque_nm: 0.0,
+                saturated: false,
             })
             .collect();
         let (path, bytes) = mcap_of(&daemon, "skipped");

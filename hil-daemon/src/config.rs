@@ -316,7 +316,13 @@ impl Config {
             path: path.to_owned(),
             source,
         })?;
-        let mut config = Self::parse(&text).map_err(|e| match e {
+        Self::from_text(path, &text)
+    }
+
+    /// [`Config::load`] of `text` as if read from `path` (its EDS is found relative to
+    /// it; errors name it).
+    pub fn from_text(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let mut config = Self::parse(text).map_err(|e| match e {
             ParseError::Toml(message) => ConfigError::Parse {
                 path: path.to_owned(),
                 message,

@@ -28,5 +28,6 @@ pub mod master;
 pub mod plot;
 pub mod probe;
 pub mod run;
+pub mod sweep;
 
 pub use config::Config;

@@ -95,6 +95,32 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Runs a grid of configs in lockstep, in parallel, classifies each run and writes
+    /// sweep.csv, sweep.json and (for two keys) a sweep.png map with the rho = 1 lines.
+    Sweep {
+        /// The config the grid starts from.
+        #[arg(long, value_name = "FILE")]
+        config: PathBuf,
+        /// A swept key and its values: KEY=V1,V2,... or KEY=START:STOP:COUNT; repeat for
+        /// more keys (the grid is every combination).
+        #[arg(long = "set", value_name = "KEY=LIST", required = true)]
+        set: Vec<String>,
+        /// Runs at once (default: the number of cores).
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+        jobs: Option<u32>,
+        /// Output directory.
+        #[arg(long, value_name = "DIR", default_value = "sweep")]
+        out: PathBuf,
+        /// Simulated seconds per run instead of the config's run.duration_s.
+        #[arg(long, value_name = "SECONDS")]
+        duration: Option<f64>,
+        /// Keep each run's MCAPs in DIR/runs/.
+        #[arg(long)]
+        keep_runs: bool,
+        /// Settling band as a fraction of the step.
+        #[arg(long, value_name = "FRACTION", default_value = "0.02", value_parser = parse_band)]
+        band: f64,
+    },
     /// Step-response figures, limit cycles, time per partition and loop timing of a run.
     Analyze {
         /// The daemon's MCAP of the run.
@@ -135,23 +161,30 @@ fn parse_pace(s: &str) -> Result<Pace, String> {
     }
 }
 
-fn init_tracing() {
+fn init_tracing(sweep: bool) {
     use tracing_subscriber::prelude::*;
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::registry()
-        .with(
-            tracing_subscriber::fmt::layer()
-                .with_writer(std::io::stderr)
-                .with_filter(filter),
-        )
-        .with(hil_daemon::log::McapLayer::default())
-        .try_init();
+    // A sweep's runs share the process: their log lines would interleave (and the MCAP
+    // layer routes to one run at a time), so a sweep prints warnings only and keeps no
+    // log lines in the runs' MCAPs.
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(if sweep { "warn" } else { "info" })
+    });
+    let fmt = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_filter(filter);
+    let _ = if sweep {
+        tracing_subscriber::registry().with(fmt).try_init()
+    } else {
+        tracing_subscriber::registry()
+            .with(fmt)
+            .with(hil_daemon::log::McapLayer::default())
+            .try_init()
+    };
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_tracing();
+    init_tracing(matches!(cli.command, Command::Sweep { .. }));
     match dispatch(cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
@@ -287,6 +320,62 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                     }
                 }
             })
+        }
+        Command::Sweep {
+            config,
+            set,
+            jobs,
+            out,
+            duration,
+            keep_runs,
+            band,
+        } => {
+            use hil_daemon::sweep;
+            let axes = set
+                .iter()
+                .map(|s| sweep::parse_set(s))
+                .collect::<Result<Vec<_>, _>>()?;
+            if let Some(d) = duration
+                && !(d.is_finite() && d > 0.0)
+            {
+                anyhow::bail!("--duration {d}: must be a positive number of seconds");
+            }
+            let jobs = jobs.map_or_else(
+                || std::thread::available_parallelism().map_or(1, |n| n.get()),
+                |j| j as usize,
+            );
+            let o = sweep::Options {
+                jobs,
+                out: out.clone(),
+                duration_s: duration,
+                keep_runs,
+                band_fraction: band,
+                progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            };
+            let started = std::time::Instant::now();
+            let outcome = sweep::sweep(&config, &axes, &o)?;
+            let mut counts = std::collections::BTreeMap::<&str, usize>::new();
+            for r in &outcome.rows {
+                *counts.entry(r.class.as_str()).or_default() += 1;
+            }
+            println!(
+                "{} runs in {:.1} s on {jobs} threads: {}",
+                outcome.rows.len(),
+                started.elapsed().as_secs_f64(),
+                counts
+                    .iter()
+                    .map(|(c, n)| format!("{n} {c}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            for f in &outcome.files {
+                println!("wrote {}", f.display());
+            }
+            if let Some(why) = &outcome.no_map {
+                println!("{why}");
+            }
+            let failed = outcome.rows.iter().filter(|r| r.class == "failed").count();
+            Ok(u8::from(failed > 0))
         }
         Command::Analyze {
             run,

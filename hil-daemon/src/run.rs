@@ -388,6 +388,16 @@ pub fn run_with(
         }
         None => None,
     };
+    if let Ok((summary, _)) = &result {
+        // How the run ended, for `analyze` (and its classification) to read back.
+        mcap.metadata(
+            "stop",
+            BTreeMap::from([
+                ("cause".to_owned(), summary.stop_cause.name().to_owned()),
+                ("confirmed".to_owned(), summary.stop_confirmed.to_string()),
+            ]),
+        );
+    }
     let summary_log: LogSummary = mcap.finish()?;
     match result {
         Ok((summary, drive)) => {

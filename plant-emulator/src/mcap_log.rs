@@ -374,8 +374,22 @@ pub fn read_messages(bytes: &[u8]) -> Result<ReadBack, mcap::McapError> {
     if bytes.len() < 8 || &bytes[bytes.len() - 8..] != mcap::MAGIC {
         truncated = true;
     }
+    // Metadata records sit between the chunks, outside them: a linear pass finds them.
+    let mut metadata = Vec::new();
+    let records = mcap::read::LinearReader::new_with_options(
+        bytes,
+        mcap::read::Options::IgnoreEndMagic.into(),
+    )?;
+    for r in records {
+        match r {
+            Ok(mcap::records::Record::Metadata(m)) => metadata.push((m.name, m.metadata)),
+            Ok(_) => {}
+            Err(_) => break,
+        }
+    }
     Ok(ReadBack {
         messages: out,
+        metadata,
         truncated,
     })
 }
@@ -385,6 +399,8 @@ pub fn read_messages(bytes: &[u8]) -> Result<ReadBack, mcap::McapError> {
 pub struct ReadBack {
     /// (topic, log time ns, JSON text), in file order.
     pub messages: Vec<(String, u64, String)>,
+    /// (name, key-value pairs) of the metadata records, in file order.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
     /// The file does not end with the MCAP footer magic, or a record was cut.
     pub truncated: bool,
 }

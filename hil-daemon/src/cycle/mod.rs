@@ -51,6 +51,22 @@ pub enum StopCause {
 }
 
 impl StopCause {
+    /// The name in the run report and the MCAP (`duration`, `position_limit`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Duration => "duration",
+            Self::NoFeedback => "no_feedback",
+            Self::HeartbeatLost => "heartbeat_lost",
+            Self::Emcy => "emcy",
+            Self::DriveFault => "drive_fault",
+            Self::PositionLimit => "position_limit",
+            Self::VelocityLimit => "velocity_limit",
+            Self::Sigint => "sigint",
+            Self::Sigterm => "sigterm",
+            Self::BusError => "bus_error",
+        }
+    }
+
     /// The process exit code for this cause: 0 only for the normal end.
     pub fn exit_code(self) -> u8 {
         match self {
@@ -59,6 +75,25 @@ impl StopCause {
             Self::Sigterm => 143,
             _ => 1,
         }
+    }
+}
+
+#[cfg(test)]
+#[test]
+fn stop_cause_names_are_the_report_s() {
+    for c in [
+        StopCause::Duration,
+        StopCause::NoFeedback,
+        StopCause::HeartbeatLost,
+        StopCause::Emcy,
+        StopCause::DriveFault,
+        StopCause::PositionLimit,
+        StopCause::VelocityLimit,
+        StopCause::Sigint,
+        StopCause::Sigterm,
+        StopCause::BusError,
+    ] {
+        assert_eq!(serde_json::to_value(c).unwrap(), c.name());
     }
 }
 

@@ -1,0 +1,558 @@
+//! `hil-daemon sweep`: a grid of configs run in lockstep, in parallel, each classified by
+//! `analyze` (settled, stick-slip, chatter, saturated, diverged), written as CSV and JSON
+//! with the design report's spectral radius per partition, and drawn as a map of two keys
+//! with the linear analysis' rho = 1 boundary on it.
+//!
+//! A point of the grid is the config file with some keys replaced (`--set KEY=LIST`, any
+//! dotted key of the config). Gains given as `controller.gains.*` start from the gains the
+//! config designs, so `--set controller.gains.kp=...` sweeps around them.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::analyze::{self, Class, Options as AnalyzeOptions};
+use crate::config::{Config, Pace};
+use crate::design;
+use crate::run::{self, Overrides, gains_and_report};
+
+mod map;
+
+/// One swept key and its values.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Axis {
+    /// Dotted config key (`controller.gains.kp`, `cycle.period_us`, `plant.backlash_rad`).
+    pub key: String,
+    /// Its values, in order.
+    pub values: Vec<toml::Value>,
+}
+
+/// Why a sweep could not run; each names what was wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum SweepError {
+    /// A `--set` argument that is not `KEY=LIST`.
+    #[error("--set {arg:?}: {reason}")]
+    BadSet {
+        /// The argument.
+        arg: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// The base config.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// A grid point whose config does not parse or validate.
+    #[error("grid point {point}: {message}")]
+    Point {
+        /// `key=value, ...`.
+        point: String,
+        /// The config error.
+        message: String,
+    },
+    /// The config's own gains could not be designed.
+    #[error("design: {0}")]
+    Design(String),
+    /// Writing the outputs.
+    #[error("{path}: {message}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+}
+
+/// How to sweep.
+#[derive(Clone, Debug)]
+pub struct Options {
+    /// Runs at once (default: the cores).
+    pub jobs: usize,
+    /// Where `sweep.csv`, `sweep.json`, `sweep.png` and the runs' MCAPs go.
+    pub out: PathBuf,
+    /// Simulated length of each run (default: the config's).
+    pub duration_s: Option<f64>,
+    /// Keep each run's MCAPs in `OUT/runs/` (default: deleted once analysed).
+    pub keep_runs: bool,
+    /// Settling band as a fraction of the step.
+    pub band_fraction: f64,
+    /// Draw a progress bar on the terminal.
+    pub progress: bool,
+}
+
+/// `KEY=LIST`: LIST is comma-separated values (numbers, `true`/`false`, strings) or
+/// `START:STOP:COUNT`, COUNT values evenly spaced from START to STOP.
+pub fn parse_set(arg: &str) -> Result<Axis, SweepError> {
+    let bad = |reason: &str| SweepError::BadSet {
+        arg: arg.to_owned(),
+        reason: reason.to_owned(),
+    };
+    let (key, list) = arg
+        .split_once('=')
+        .ok_or_else(|| bad("expected KEY=LIST, e.g. controller.gains.kp=10,15,20"))?;
+    let key = key.trim();
+    if key.is_empty() || key.split('.').any(|p| p.trim().is_empty()) {
+        return Err(bad("the key is empty or has an empty part"));
+    }
+    let list = list.trim();
+    let parts: Vec<&str> = list.split(':').collect();
+    let values = if parts.len() == 3 {
+        let num = |s: &str, what: &str| {
+            s.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| bad(&format!("{what} {s:?} of START:STOP:COUNT is not a number")))
+        };
+        let (a, b) = (num(parts[0], "START")?, num(parts[1], "STOP")?);
+        let n: usize = parts[2]
+            .trim()
+            .parse()
+            .ok()
+            .filter(|n| *n >= 2)
+            .ok_or_else(|| bad("COUNT of START:STOP:COUNT must be an integer >= 2"))?;
+        (0..n)
+            .map(|i| toml::Value::Float(a + (b - a) * i as f64 / (n - 1) as f64))
+            .collect()
+    } else {
+        list.split(',')
+            .map(|v| {
+                let v = v.trim();
+                if v.is_empty() {
+                    return Err(bad("an empty value in the list"));
+                }
+                Ok(parse_value(v))
+            })
+            .collect::<Result<Vec<_>, _>>()?
+    };
+    Ok(Axis {
+        key: key.to_owned(),
+        values,
+    })
+}
+
+/// A TOML value as written (`12.5`, `1000`, `true`, `"CM-low"`), else the text as a string.
+fn parse_value(v: &str) -> toml::Value {
+    format!("v = {v}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(v.to_owned()))
+}
+
+/// Sets dotted `key` in `table`, creating the tables on the way.
+fn set_key(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<(), String> {
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().unwrap_or_default();
+    let mut t = table;
+    for (i, p) in parts.iter().enumerate() {
+        let entry = t
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        t = entry
+            .as_table_mut()
+            .ok_or_else(|| format!("{key}: {} is a value, not a table", parts[..=i].join(".")))?;
+    }
+    t.insert(last.to_owned(), value);
+    Ok(())
+}
+
+/// One point: (key, value) per axis.
+pub type Point = Vec<(String, toml::Value)>;
+
+/// The grid, the first axis varying slowest.
+pub fn grid(axes: &[Axis]) -> Vec<Point> {
+    let mut points: Vec<Point> = vec![Vec::new()];
+    for a in axes {
+        points = points
+            .into_iter()
+            .flat_map(|p| {
+                a.values.iter().map(move |v| {
+                    let mut q = p.clone();
+                    q.push((a.key.clone(), v.clone()));
+                    q
+                })
+            })
+            .collect();
+    }
+    points
+}
+
+fn describe(point: &Point) -> String {
+    point
+        .iter()
+        .map(|(k, v)| format!("{k}={v}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The base config as a TOML table, with the designed gains made explicit when gains are
+/// swept.
+fn base_table(path: &Path, axes: &[Axis]) -> Result<toml::Table, SweepError> {
+    let text = std::fs::read_to_string(path).map_err(|source| {
+        SweepError::Config(crate::config::ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })
+    })?;
+    let cfg = Config::from_text(path, &text)?;
+    let mut table: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| SweepError::Point {
+            point: "(the config itself)".into(),
+            message: e.to_string(),
+        })?;
+    if axes.iter().any(|a| a.key.starts_with("controller.gains.")) && cfg.controller.gains.is_none()
+    {
+        let (g, _) = gains_and_report(&cfg).map_err(|e| SweepError::Design(e.to_string()))?;
+        // The designed gains replace the design (a config gives one or the other).
+        if let Some(c) = table
+            .get_mut("controller")
+            .and_then(toml::Value::as_table_mut)
+        {
+            for k in ["design", "discrete", "q", "r"] {
+                c.remove(k);
+            }
+        }
+        for (k, v) in [("kp", g.kp), ("kv", g.kv), ("ki", g.ki), ("ku", g.ku)] {
+            set_key(
+                &mut table,
+                &format!("controller.gains.{k}"),
+                toml::Value::Float(v),
+            )
+            .map_err(SweepError::Design)?;
+        }
+    }
+    Ok(table)
+}
+
+/// The config of one point, checked as `run` would check it.
+fn point_config(
+    path: &Path,
+    base: &toml::Table,
+    point: &Point,
+) -> Result<(Config, String), SweepError> {
+    let mut t = base.clone();
+    let err = |message: String| SweepError::Point {
+        point: describe(point),
+        message,
+    };
+    for (k, v) in point {
+        set_key(&mut t, k, v.clone()).map_err(err)?;
+    }
+    let text = toml::to_string(&t).map_err(|e| err(e.to_string()))?;
+    let cfg = Config::from_text(path, &text).map_err(|e| err(e.to_string()))?;
+    Ok((cfg, text))
+}
+
+/// One run of the grid.
+#[derive(Clone, Debug, Serialize)]
+pub struct Row {
+    /// Position in the grid (0-based, first axis slowest).
+    pub index: usize,
+    /// The swept keys' values.
+    pub keys: BTreeMap<String, toml::Value>,
+    /// What the run did (a [`Class`] name), or `failed` when it could not run.
+    pub class: String,
+    /// Why it stopped.
+    pub stop_cause: Option<String>,
+    /// Into the settling band and staying [s].
+    pub settling_time_s: Option<f64>,
+    /// Error at the end [rad].
+    pub final_error_rad: Option<f64>,
+    /// Limit-cycle amplitude [rad] (none: no limit cycle).
+    pub limit_cycle_amplitude_rad: Option<f64>,
+    /// Limit-cycle period [s] (none: fewer than two periods seen, or no limit cycle).
+    pub limit_cycle_period_s: Option<f64>,
+    /// Time per partition [s], from the emulated plant's truth.
+    pub partition_s: BTreeMap<String, f64>,
+    /// Spectral radius of the sampled, delayed loop per partition, for the run's gains
+    /// and period (the design report's `rho(T,d=1)`).
+    pub rho: BTreeMap<String, f64>,
+    /// Why the run failed (class `failed`).
+    pub error: Option<String>,
+}
+
+/// The design report's spectral radius per partition for `cfg`'s gains and period.
+fn spectral_radii(cfg: &Config) -> Result<BTreeMap<String, f64>, String> {
+    let (g, _) = gains_and_report(cfg).map_err(|e| e.to_string())?;
+    let r = design::report_gains(&cfg.plant, &g, cfg.cycle.period_s());
+    Ok(r.stability
+        .iter()
+        .map(|s| (s.partition.name().to_owned(), s.discrete_spectral_radius))
+        .collect())
+}
+
+fn run_point(
+    path: &Path,
+    index: usize,
+    point: &Point,
+    cfg: &Config,
+    text: &str,
+    o: &Options,
+) -> Row {
+    let mut row = Row {
+        index,
+        keys: point.iter().cloned().collect(),
+        class: "failed".into(),
+        stop_cause: None,
+        settling_time_s: None,
+        final_error_rad: None,
+        limit_cycle_amplitude_rad: None,
+        limit_cycle_period_s: None,
+        partition_s: BTreeMap::new(),
+        rho: BTreeMap::new(),
+        error: None,
+    };
+    match spectral_radii(cfg) {
+        Ok(r) => row.rho = r,
+        Err(e) => row.error = Some(format!("design report: {e}")),
+    }
+    let mcap = o.out.join("runs").join(format!("{index:05}.mcap"));
+    let overrides = Overrides {
+        pace: Some(Pace::Lockstep),
+        duration_s: o.duration_s,
+        mcap: Some(mcap.clone()),
+        json: true,
+        ..Overrides::default()
+    };
+    let report = match run::run(cfg, path, text, &overrides) {
+        Ok(r) => r,
+        Err(e) => {
+            row.error = Some(e.to_string());
+            return row;
+        }
+    };
+    row.stop_cause = Some(report.stop_cause.name().to_owned());
+    let analysed = (|| -> Result<analyze::Analysis, String> {
+        let name = mcap.display().to_string();
+        let bytes = std::fs::read(&mcap).map_err(|e| format!("{name}: {e}"))?;
+        let back = analyze::read(&name, &bytes).map_err(|e| e.to_string())?;
+        let emu = match &report.emulator_mcap {
+            Some(p) => {
+                let b = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
+                Some(analyze::read(&p.display().to_string(), &b).map_err(|e| e.to_string())?)
+            }
+            None => None,
+        };
+        analyze::analyze(
+            (&name, &back),
+            emu.as_ref(),
+            AnalyzeOptions {
+                band_fraction: o.band_fraction,
+            },
+        )
+        .map_err(|e| e.to_string())
+    })();
+    if !o.keep_runs {
+        let _ = std::fs::remove_file(&mcap);
+        if let Some(p) = &report.emulator_mcap {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+    match analysed {
+        Ok(a) => {
+            row.class = a.class.name().to_owned();
+            row.settling_time_s = a.settling_time_s;
+            row.final_error_rad = Some(a.final_error_rad);
+            row.limit_cycle_amplitude_rad = a.limit_cycle.as_ref().map(|l| l.amplitude_rad);
+            row.limit_cycle_period_s = a.limit_cycle.as_ref().and_then(|l| l.period_s);
+            row.partition_s = a
+                .partitions
+                .unwrap_or_default()
+                .into_iter()
+                .map(|(k, v)| (k, v.seconds))
+                .collect();
+        }
+        Err(e) => row.error = Some(format!("analyze: {e}")),
+    }
+    row
+}
+
+/// What a sweep wrote.
+#[derive(Debug)]
+pub struct Outcome {
+    /// One row per point, in grid order.
+    pub rows: Vec<Row>,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+    /// Why there is no map, if there is none.
+    pub no_map: Option<String>,
+}
+
+/// Runs the grid of `axes` over the config at `path` and writes the outputs to `o.out`.
+pub fn sweep(path: &Path, axes: &[Axis], o: &Options) -> Result<Outcome, SweepError> {
+    let base = base_table(path, axes)?;
+    let points = grid(axes);
+    // Every point's config is checked before anything runs.
+    let configs: Vec<(Config, String)> = points
+        .iter()
+        .map(|p| point_config(path, &base, p))
+        .collect::<Result<_, _>>()?;
+    let runs = o.out.join("runs");
+    std::fs::create_dir_all(&runs).map_err(|e| SweepError::Write {
+        path: runs.clone(),
+        message: e.to_string(),
+    })?;
+    let bar = if o.progress {
+        indicatif::ProgressBar::new(points.len() as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:40}] {pos}/{len} runs, {eta} left",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(o.jobs.max(1))
+        .build()
+        .map_err(|e| SweepError::Write {
+            path: o.out.clone(),
+            message: format!("thread pool: {e}"),
+        })?;
+    let rows: Vec<Row> = pool.install(|| {
+        points
+            .par_iter()
+            .zip(configs.par_iter())
+            .enumerate()
+            .map(|(i, (p, (cfg, text)))| {
+                let row = run_point(path, i, p, cfg, text, o);
+                bar.inc(1);
+                row
+            })
+            .collect()
+    });
+    bar.finish_and_clear();
+    if !o.keep_runs {
+        let _ = std::fs::remove_dir(&runs);
+    }
+    let mut files = vec![
+        write_csv(&o.out, axes, &rows)?,
+        write_json(&o.out, path, axes, &rows)?,
+    ];
+    let no_map = match map::draw(&o.out.join("sweep.png"), path, &base, axes, &rows) {
+        Ok(f) => {
+            files.push(f);
+            None
+        }
+        Err(map::NoMap::Skipped(why)) => Some(why),
+        Err(map::NoMap::Failed(e)) => {
+            return Err(SweepError::Write {
+                path: o.out.join("sweep.png"),
+                message: e,
+            });
+        }
+    };
+    Ok(Outcome {
+        rows,
+        files,
+        no_map,
+    })
+}
+
+fn value_text(v: &toml::Value) -> String {
+    match v {
+        toml::Value::String(s) => s.clone(),
+        other => other.to_string(),
+    }
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.map(|v| format!("{v}")).unwrap_or_default()
+}
+
+fn write_csv(out: &Path, axes: &[Axis], rows: &[Row]) -> Result<PathBuf, SweepError> {
+    let path = out.join("sweep.csv");
+    let fail = |e: &dyn std::fmt::Display| SweepError::Write {
+        path: path.clone(),
+        message: e.to_string(),
+    };
+    let mut w = csv::Writer::from_path(&path).map_err(|e| fail(&e))?;
+    let partitions: Vec<&str> = plant_emulator::Partition::ALL
+        .iter()
+        .map(|p| p.name())
+        .collect();
+    let mut header = vec!["index".to_owned()];
+    header.extend(axes.iter().map(|a| a.key.clone()));
+    header.extend(
+        [
+            "class",
+            "stop_cause",
+            "settling_time_s",
+            "final_error_rad",
+            "limit_cycle_amplitude_rad",
+            "limit_cycle_period_s",
+        ]
+        .map(str::to_owned),
+    );
+    header.extend(partitions.iter().map(|p| format!("time_{p}_s")));
+    header.extend(partitions.iter().map(|p| format!("rho_{p}")));
+    header.push("error".into());
+    w.write_record(&header).map_err(|e| fail(&e))?;
+    for r in rows {
+        let mut rec = vec![r.index.to_string()];
+        rec.extend(
+            axes.iter()
+                .map(|a| r.keys.get(&a.key).map(value_text).unwrap_or_default()),
+        );
+        rec.extend([
+            r.class.clone(),
+            r.stop_cause.clone().unwrap_or_default(),
+            opt(r.settling_time_s),
+            opt(r.final_error_rad),
+            opt(r.limit_cycle_amplitude_rad),
+            opt(r.limit_cycle_period_s),
+        ]);
+        rec.extend(
+            partitions
+                .iter()
+                .map(|p| opt(r.partition_s.get(*p).copied())),
+        );
+        rec.extend(partitions.iter().map(|p| opt(r.rho.get(*p).copied())));
+        rec.push(r.error.clone().unwrap_or_default());
+        w.write_record(&rec).map_err(|e| fail(&e))?;
+    }
+    w.flush().map_err(|e| fail(&e))?;
+    Ok(path)
+}
+
+fn write_json(
+    out: &Path,
+    config: &Path,
+    axes: &[Axis],
+    rows: &[Row],
+) -> Result<PathBuf, SweepError> {
+    let path = out.join("sweep.json");
+    let doc = serde_json::json!({
+        "config": config.display().to_string(),
+        "axes": axes,
+        "classes": Class::ALL.map(Class::name),
+        "rows": rows,
+    });
+    let text = serde_json::to_string_pretty(&doc).map_err(|e| SweepError::Write {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    std::fs::write(&path, text + "\n").map_err(|e| SweepError::Write {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    Ok(path)
+}
+
+/// The worst spectral radius per partition at one point off the run grid (for the map's
+/// rho = 1 boundary): the config with the point's keys, designed as a run would be.
+pub(crate) fn radii_at(
+    path: &Path,
+    base: &toml::Table,
+    point: &Point,
+) -> Option<BTreeMap<String, f64>> {
+    let (cfg, _) = point_config(path, base, point).ok()?;
+    spectral_radii(&cfg).ok()
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,95 @@
+use super::*;
+
+#[test]
+fn a_set_is_a_list_or_an_even_range() {
+    let a = parse_set("controller.gains.kp=10, 15.5,20").unwrap();
+    assert_eq!(a.key, "controller.gains.kp");
+    assert_eq!(
+        a.values,
+        vec![
+            toml::Value::Integer(10),
+            toml::Value::Float(15.5),
+            toml::Value::Integer(20)
+        ]
+    );
+    let r = parse_set("plant.f_s_nm=1:2:5").unwrap();
+    assert_eq!(
+        r.values,
+        [1.0, 1.25, 1.5, 1.75, 2.0].map(toml::Value::Float).to_vec()
+    );
+    let s = parse_set("controller.design=CM-low,\"BM-high\"").unwrap();
+    assert_eq!(
+        s.values,
+        vec![
+            toml::Value::String("CM-low".into()),
+            toml::Value::String("BM-high".into())
+        ]
+    );
+}
+
+#[test]
+fn a_bad_set_names_what_is_wrong() {
+    for (arg, says) in [
+        ("controller.gains.kp", "KEY=LIST"),
+        ("=1,2", "key is empty"),
+        ("a..b=1", "empty part"),
+        ("k=1,,2", "empty value"),
+        ("k=1:x:3", "STOP"),
+        ("k=1:2:1", "COUNT"),
+    ] {
+        let e = parse_set(arg).unwrap_err().to_string();
+        assert!(e.contains(arg) && e.contains(says), "{arg}: {e}");
+    }
+}
+
+#[test]
+fn the_grid_varies_the_first_key_slowest() {
+    let axes = [
+        parse_set("a=1,2").unwrap(),
+        parse_set("b.c=10,20,30").unwrap(),
+    ];
+    let g = grid(&axes);
+    assert_eq!(g.len(), 6);
+    assert_eq!(describe(&g[0]), "a=1, b.c=10");
+    assert_eq!(describe(&g[2]), "a=1, b.c=30");
+    assert_eq!(describe(&g[3]), "a=2, b.c=10");
+}
+
+#[test]
+fn keys_are_set_in_nested_tables_and_a_value_is_not_a_table() {
+    let mut t: toml::Table = "[cycle]\nperiod_us = 1000\n".parse().unwrap();
+    set_key(&mut t, "cycle.period_us", toml::Value::Integer(500)).unwrap();
+    set_key(&mut t, "controller.gains.kp", toml::Value::Float(3.0)).unwrap();
+    assert_eq!(t["cycle"]["period_us"].as_integer(), Some(500));
+    assert_eq!(t["controller"]["gains"]["kp"].as_float(), Some(3.0));
+    let e = set_key(&mut t, "cycle.period_us.x", toml::Value::Integer(1)).unwrap_err();
+    assert!(e.contains("cycle.period_us is a value"), "{e}");
+}
+
+#[test]
+fn an_unknown_key_fails_before_anything_runs() {
+    let dir = std::env::temp_dir().join(format!("hil-sweep-unit-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("c.toml");
+    std::fs::write(
+        &cfg,
+        "[cycle]\nperiod_us = 1000\n[controller]\ndesign = \"CM-low\"\n",
+    )
+    .unwrap();
+    let o = Options {
+        jobs: 1,
+        out: dir.join("out"),
+        duration_s: Some(0.1),
+        keep_runs: false,
+        band_fraction: 0.02,
+        progress: false,
+    };
+    let e = sweep(&cfg, &[parse_set("plant.no_such_key=1,2").unwrap()], &o).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        msg.contains("plant.no_such_key=1") && msg.contains("no_such_key"),
+        "{msg}"
+    );
+    assert!(!dir.join("out").exists(), "nothing written");
+    let _ = std::fs::remove_dir_all(&dir);
+}

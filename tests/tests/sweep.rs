@@ -1,0 +1,176 @@
+//! `hil-daemon sweep`: a 3x3 grid of experiment 2's gains gives, point for point, the class
+//! that a plain `hil-daemon run` of that point's config and `hil-daemon analyze` of its
+//! MCAPs give; the CSV, the JSON and the map are written.
+#![allow(clippy::unwrap_used)] // test code: a panic is the failure report
+
+use std::path::Path;
+use std::process::Command;
+
+use hil_tests::{bin_path, repo_config, scratch_dir};
+use serde_json::Value;
+
+const SECONDS: &str = "3";
+
+fn daemon(args: &[&str]) -> std::process::Output {
+    Command::new(bin_path("hil-daemon"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn json(out: &std::process::Output) -> Value {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{e}: {}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    })
+}
+
+/// The class of one plain run of experiment 2 with these gains.
+fn individual_class(dir: &Path, i: usize, gains: (f64, f64, f64, f64)) -> String {
+    let base = std::fs::read_to_string(repo_config("paper-exp2.toml")).unwrap();
+    // The same file with the design replaced by the explicit gains.
+    let start = base.find("[controller]").unwrap();
+    let end = start + base[start..].find("\n[reference]").unwrap();
+    let (kp, kv, ki, ku) = gains;
+    let text = format!(
+        "{}[controller.gains]\nkp = {kp:?}\nkv = {kv:?}\nki = {ki:?}\nku = {ku:?}\n{}",
+        &base[..start],
+        &base[end..]
+    );
+    let cfg = dir.join(format!("point-{i}.toml"));
+    std::fs::write(&cfg, text).unwrap();
+    let mcap = dir.join(format!("point-{i}.mcap"));
+    let run = daemon(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--pace",
+        "lockstep",
+        "--duration",
+        SECONDS,
+        "--json",
+        "--mcap",
+        mcap.to_str().unwrap(),
+    ]);
+    let report = json(&run);
+    let emulator = report["emulator_mcap"].as_str().unwrap().to_owned();
+    let analysis = json(&daemon(&[
+        "analyze",
+        mcap.to_str().unwrap(),
+        &emulator,
+        "--json",
+    ]));
+    assert_eq!(analysis["stop_cause"], report["stop_cause"]);
+    analysis["class"].as_str().unwrap().to_owned()
+}
+
+#[test]
+fn a_3x3_sweep_classifies_each_point_as_its_own_run_does() {
+    let dir = scratch_dir("sweep");
+    let out = dir.join("out");
+    let sweep = daemon(&[
+        "sweep",
+        "--config",
+        &repo_config("paper-exp2.toml"),
+        "--set",
+        "controller.gains.kp=10,17.36,25",
+        "--set",
+        "controller.gains.kv=4,8,20",
+        "--duration",
+        SECONDS,
+        "--jobs",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&sweep.stdout);
+    assert!(
+        sweep.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&sweep.stderr)
+    );
+    assert!(stdout.contains("9 runs"), "{stdout}");
+    let doc: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    let rows = doc["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 9);
+    // The gains the config designs (K_I, K_U are not swept).
+    let design = json(&daemon(&[
+        "design",
+        "--config",
+        &repo_config("paper-exp2.toml"),
+        "--json",
+    ]));
+    let (ki, ku) = (
+        design["gains"]["ki"].as_f64().unwrap(),
+        design["gains"]["ku"].as_f64().unwrap(),
+    );
+    let mut classes = std::collections::BTreeSet::new();
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(row["index"], i);
+        let kp = row["keys"]["controller.gains.kp"].as_f64().unwrap();
+        let kv = row["keys"]["controller.gains.kv"].as_f64().unwrap();
+        let class = row["class"].as_str().unwrap();
+        assert_eq!(
+            class,
+            individual_class(&dir, i, (kp, kv, ki, ku)),
+            "point {i}: kp {kp}, kv {kv}"
+        );
+        assert_eq!(row["stop_cause"], "duration");
+        for p in ["BM-low", "BM-high", "CM-low", "CM-high"] {
+            assert!(row["rho"][p].as_f64().unwrap() > 0.0, "{row}");
+        }
+        let total: f64 = row["partition_s"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_f64().unwrap())
+            .sum();
+        // The plant's own time: the run's 3 s plus the SYNCs of the safe stop.
+        assert!(
+            (3.0..3.1).contains(&total),
+            "time per partition adds up: {total}"
+        );
+        classes.insert(class.to_owned());
+    }
+    assert!(
+        classes.len() >= 2,
+        "the grid spans more than one class: {classes:?}"
+    );
+    let csv = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 10, "{csv}");
+    assert!(csv.starts_with("index,controller.gains.kp,controller.gains.kv,class,"));
+    let png = std::fs::read(out.join("sweep.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG"));
+    assert!(!out.join("runs").exists(), "the runs' MCAPs are removed");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_bad_set_is_refused_naming_it_and_nothing_runs() {
+    let dir = scratch_dir("sweep-bad");
+    let out = dir.join("out");
+    for (set, says) in [
+        ("controller.gains.kp", "KEY=LIST"),
+        ("plant.no_such_key=1,2", "no_such_key"),
+        ("cycle.period_us=0,1000", "period"),
+    ] {
+        let r = daemon(&[
+            "sweep",
+            "--config",
+            &repo_config("paper-exp2.toml"),
+            "--set",
+            set,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(!r.status.success(), "{set}");
+        assert!(err.contains(says), "{set}: {err}");
+        assert!(!out.exists(), "{set}: nothing written");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
