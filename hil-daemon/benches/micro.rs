@@ -93,6 +93,16 @@ fn bus(c: &mut Criterion) {
     });
 }
 
+fn wire(c: &mut Criterion) {
+    let f = CanFrame::standard(0x181, &[0x37, 0x12, 0x00, 0x00, 0x9C, 0xFF, 0xFF, 0xFF]);
+    c.bench_function("exact frame length (CRC and stuffing), table-driven", |b| {
+        b.iter(|| black_box(can_protocol::bus::wire::exact_bits(black_box(&f))))
+    });
+    c.bench_function("exact frame length, bit by bit (the reference)", |b| {
+        b.iter(|| black_box(can_protocol::bus::wire::exact_bits_bitwise(black_box(&f))))
+    });
+}
+
 fn plant(c: &mut Criterion) {
     let mut p = Plant::new(
         PlantParams::paper(),
@@ -108,5 +118,7 @@ fn plant(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, controller, pdo_codecs, sdo_codecs, bus, plant);
+criterion_group!(
+    benches, controller, pdo_codecs, sdo_codecs, bus, wire, plant
+);
 criterion_main!(benches);

@@ -316,19 +316,22 @@ fn speed(dir: &Path) {
     println!("|---|---|---|---|---|---|");
     for name in ["paper-exp1", "paper-exp2"] {
         for pace in ["asap", "lockstep"] {
-            for records in [true, false] {
+            for (label, logging) in [
+                ("on", "cycle_records = true"),
+                ("on, frames off", "frames = false"),
+                ("off", "cycle_records = false"),
+            ] {
                 let cfg = config(
                     dir,
                     name,
-                    &format!("speed-{records}"),
-                    &format!("[logging]\ncycle_records = {records}\n"),
+                    &format!("speed-{}", label.len()),
+                    &format!("[logging]\n{logging}\n"),
                 );
                 let v = run(&cfg, &dir.join("speed.mcap"), pace, 60.0);
                 let sim = f(&v["cycles"]) * 1e-3;
                 let wall = f(&v["loop_wall_s"]);
                 println!(
-                    "| {name} | {pace} | {} | {wall:.3} s | {:.0}x | {} |",
-                    if records { "on" } else { "off" },
+                    "| {name} | {pace} | {label} | {wall:.3} s | {:.0}x | {} |",
                     sim / wall,
                     v["mcap_dropped"]
                 );

@@ -133,6 +133,10 @@ pub struct LoggingConfig {
     /// and log lines, and the embedded emulator writes none: for soak runs, and to
     /// measure what logging costs.
     pub cycle_records: bool,
+    /// CAN frames (`/daemon/can/rx`, `/daemon/can/tx`, and the embedded emulator's
+    /// `/emulator/can/rx`, `/emulator/can/tx`): most of a cycle's records. Off, the rest is kept: for long
+    /// runs and sweeps, where what a cycle did matters more than its frames.
+    pub frames: bool,
 }
 
 impl Default for LoggingConfig {
@@ -141,6 +145,7 @@ impl Default for LoggingConfig {
             mcap: None,
             channel_capacity: 1 << 16,
             cycle_records: true,
+            frames: true,
         }
     }
 }

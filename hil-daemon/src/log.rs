@@ -154,6 +154,10 @@ impl LogRecord for DaemonRecord {
             Self::Log(r, _) => serde_json::to_writer(out, r),
         }
     }
+
+    fn is_frame(&self) -> bool {
+        matches!(self, Self::Frame { .. })
+    }
 }
 
 static SINK: std::sync::Mutex<Option<plant_emulator::mcap_log::LogSender<DaemonRecord>>> =

@@ -285,6 +285,7 @@ pub fn run_with(
                 drive: cfg.drive,
                 emulator: cfg.emulator.clone(),
                 period_us: cfg.cycle.period_us,
+                log_frames: cfg.logging.frames,
             };
             // The embedded emulator logs its truth beside the daemon's MCAP.
             let sender = if cfg.logging.cycle_records {
@@ -300,7 +301,8 @@ pub fn run_with(
                     log.sender().lossless()
                 } else {
                     log.sender()
-                };
+                }
+                .frames(cfg.logging.frames);
                 emulator_log = Some(log);
                 Some(sender)
             } else {
@@ -581,7 +583,8 @@ fn supervise(
             mcap.sender().lossless()
         } else {
             mcap.sender()
-        };
+        }
+        .frames(cfg.logging.frames);
         let records = cfg.logging.cycle_records;
         let cycle_thread = std::thread::Builder::new()
             .name("hil-cycle".into())

@@ -383,7 +383,14 @@ pub struct Outcome {
 
 /// Runs the grid of `axes` over the config at `path` and writes the outputs to `o.out`.
 pub fn sweep(path: &Path, axes: &[Axis], o: &Options) -> Result<Outcome, SweepError> {
-    let base = base_table(path, axes)?;
+    let mut base = base_table(path, axes)?;
+    let frames_set = base.get("logging").and_then(|l| l.get("frames")).is_some();
+    if !o.keep_runs && !frames_set {
+        // The classification needs the cycles and the plant's truth, not the frames: half
+        // of what logging costs (kept runs log them, as `run` would).
+        set_key(&mut base, "logging.frames", toml::Value::Boolean(false))
+            .map_err(SweepError::Design)?;
+    }
     let points = grid(axes);
     // Every point's config is checked before anything runs.
     let configs: Vec<(Config, String)> = points

@@ -226,6 +226,9 @@ pub struct EmulatorFile {
     pub emulator: EmulatorConfig,
     /// Default communication cycle period (0x1006) [us], from `cycle.period_us` (or 1000).
     pub period_us: u32,
+    /// Log the CAN frames (`logging.frames`, default true; the rest of `[logging]` is the
+    /// daemon's).
+    pub log_frames: bool,
 }
 
 #[derive(Deserialize)]
@@ -273,11 +276,18 @@ impl EmulatorFile {
             return Err("cycle.period_us = 0: must be positive".into());
         }
         raw.emulator.validate()?;
+        let log_frames = match raw.logging.as_ref().and_then(|l| l.get("frames")) {
+            None => true,
+            Some(v) => v
+                .as_bool()
+                .ok_or_else(|| format!("logging.frames = {v}: must be true or false"))?,
+        };
         Ok(Self {
             plant: raw.plant,
             drive: raw.drive,
             emulator: raw.emulator,
             period_us,
+            log_frames,
         })
     }
 }
@@ -302,5 +312,10 @@ mod tests {
         assert!(e.starts_with("emulator.faults.drop_tpdo_fraction"), "{e}");
         let e = EmulatorFile::parse("[plant]\nj_l_kgm2 = -1\n").unwrap_err();
         assert!(e.starts_with("plant.j_l_kgm2"), "{e}");
+        assert!(f.log_frames);
+        let off = EmulatorFile::parse("[logging]\nframes = false\n").unwrap();
+        assert!(!off.log_frames);
+        let e = EmulatorFile::parse("[logging]\nframes = \"no\"\n").unwrap_err();
+        assert!(e.starts_with("logging.frames"), "{e}");
     }
 }

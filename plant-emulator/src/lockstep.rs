@@ -33,6 +33,9 @@ pub struct MasterHeartbeat {
     pub period: Duration,
 }
 
+/// How often (in virtual time) the real bus is looked at for frames to the drive.
+pub const OUTSIDE_POLL: Duration = Duration::from_micros(500);
+
 struct Inner {
     drive: Drive,
     /// Answers for the cycle thread, filtered by its acceptance filters.
@@ -45,6 +48,8 @@ struct Inner {
     wire: WireModel,
     master: MasterHeartbeat,
     next_master_heartbeat: Duration,
+    /// When the real bus is next looked at.
+    next_outside_poll: Duration,
     frames: u64,
     log: Option<LogSender<EmulatorRecord>>,
     clock: LogClock,
@@ -95,13 +100,17 @@ impl Inner {
     /// everything but process data to the real bus.
     fn flush(&mut self, outside: &dyn Bus) {
         let out: Vec<CanFrame> = self.drive.take_output().collect();
+        if out.is_empty() && self.log.is_none() {
+            return;
+        }
+        let now = Instant::now();
         for f in out {
             self.on_wire(&f);
             self.log_frame(Direction::Tx, f);
             if accepts(Some(&self.filters), f.id()) {
                 self.queue.push_back(Received {
                     frame: f,
-                    timestamp: Instant::now(),
+                    timestamp: now,
                 });
             }
             let process_data = f
@@ -112,7 +121,7 @@ impl Inner {
                 let _ = outside.write_frame(&f);
             }
         }
-        let at_ns = self.clock.ns(Instant::now());
+        let at_ns = self.clock.ns(now);
         for record in self.drive.records() {
             if let Some(l) = &self.log {
                 l.log(EmulatorRecord::Drive { record, at_ns });
@@ -146,6 +155,7 @@ impl LockstepDrive {
                 wire,
                 master,
                 next_master_heartbeat: Duration::ZERO,
+                next_outside_poll: Duration::ZERO,
                 frames: 0,
                 log,
                 clock: LogClock::new(),
@@ -159,8 +169,15 @@ impl LockstepDrive {
         self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Frames from the real bus (the tokio side's SDO, NMT, heartbeats) into the drive.
+    /// Frames from the real bus (the tokio side's SDO, NMT, heartbeats) into the drive, at
+    /// most once per [`OUTSIDE_POLL`] of virtual time: the real bus is quiet during a run
+    /// (the bring-up is over before lockstep starts), and polling it at every frame was a
+    /// tenth of a lockstep cycle.
     fn take_outside(&self, inner: &mut Inner) -> Result<(), BusError> {
+        if inner.virtual_time < inner.next_outside_poll {
+            return Ok(());
+        }
+        inner.next_outside_poll = inner.virtual_time + OUTSIDE_POLL;
         while let Some(r) = self.outside.read_frame_deadline(Instant::now())? {
             inner.deliver(&r.frame, self.outside.as_ref());
         }

@@ -174,7 +174,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 p.display()
             ))
     );
-    let sender = log.as_ref().map(McapLog::sender);
+    let sender = log.as_ref().map(|l| l.sender().frames(file.log_frames));
     let result = runner::serve(&bus, &mut drive, sender.as_ref(), &LogClock::new(), &stop);
     drop(sender);
     let stats = drive.stats();

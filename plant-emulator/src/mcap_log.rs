@@ -60,6 +60,10 @@ pub trait LogRecord: Send + 'static {
     fn log_time_ns(&self) -> u64;
     /// The message's JSON.
     fn write_json(&self, out: &mut Vec<u8>) -> serde_json::Result<()>;
+    /// A CAN frame record (which `logging.frames = false` leaves out).
+    fn is_frame(&self) -> bool {
+        false
+    }
 }
 
 /// Monotonic instants as Unix-epoch nanoseconds, anchored once at start.
@@ -143,6 +147,7 @@ pub struct LogSender<R> {
     tx: SyncSender<Msg<R>>,
     dropped: Arc<AtomicU64>,
     lossless: bool,
+    frames: bool,
 }
 
 impl<R> Clone for LogSender<R> {
@@ -151,6 +156,7 @@ impl<R> Clone for LogSender<R> {
             tx: self.tx.clone(),
             dropped: Arc::clone(&self.dropped),
             lossless: self.lossless,
+            frames: self.frames,
         }
     }
 }
@@ -163,9 +169,20 @@ impl<R: LogRecord> LogSender<R> {
         self
     }
 
+    /// A sender that leaves CAN frame records out (`logging.frames = false`): the frames
+    /// are most of a cycle's records, and what logging costs is mostly per record.
+    pub fn frames(mut self, on: bool) -> Self {
+        self.frames = on;
+        self
+    }
+
     /// Hands a record to the writer; drops and counts it if the channel is full (unless
-    /// [`LogSender::lossless`]: then it waits).
+    /// [`LogSender::lossless`]: then it waits). Frame records of a sender without
+    /// [`LogSender::frames`] are left out, not counted.
     pub fn log(&self, r: R) {
+        if !self.frames && r.is_frame() {
+            return;
+        }
         if self.lossless {
             if self.tx.send(Msg::Record(r)).is_err() {
                 self.dropped.fetch_add(1, Ordering::Relaxed);
@@ -304,6 +321,7 @@ impl<R: LogRecord> McapLog<R> {
                 tx,
                 dropped: Arc::new(AtomicU64::new(0)),
                 lossless: false,
+                frames: true,
             }),
             handle: Some(handle),
         })

@@ -103,6 +103,10 @@ impl LogRecord for EmulatorRecord {
             Self::Drive { record, .. } => serde_json::to_writer(out, record),
         }
     }
+
+    fn is_frame(&self) -> bool {
+        matches!(self, Self::Frame { .. })
+    }
 }
 
 /// A bus that fails (interface down, controller gone) stops traffic, not the drive: its

@@ -257,6 +257,65 @@ fn cycle_records_off_leaves_an_mcap_without_per_cycle_records() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+#[test]
+fn frames_off_keeps_every_record_but_the_frames_in_both_mcaps() {
+    let dir = scratch_dir("cli-no-frames");
+    let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
+    let topics = |mcap: &std::path::Path| -> std::collections::BTreeMap<String, usize> {
+        let back = read_messages(&std::fs::read(mcap).unwrap()).unwrap();
+        assert!(!back.truncated);
+        let mut n = std::collections::BTreeMap::new();
+        for (t, _, _) in back.messages {
+            *n.entry(t).or_insert(0) += 1;
+        }
+        n
+    };
+    let mut seen = Vec::new();
+    for frames in [true, false] {
+        let cfg = dir.join(format!("frames-{frames}.toml"));
+        std::fs::write(&cfg, format!("{text}\n[logging]\nframes = {frames}\n")).unwrap();
+        let mcap = dir.join(format!("frames-{frames}.mcap"));
+        let out = Command::new(bin_path("hil-daemon"))
+            .args([
+                "run",
+                "--pace",
+                "lockstep",
+                "--duration",
+                "0.5",
+                "--json",
+                "--config",
+            ])
+            .arg(&cfg)
+            .arg("--mcap")
+            .arg(&mcap)
+            .output()
+            .unwrap();
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["stop_cause"], "duration", "{v}");
+        let emulator = std::path::PathBuf::from(v["emulator_mcap"].as_str().unwrap());
+        seen.push((topics(&mcap), topics(&emulator)));
+    }
+    let ((d_on, e_on), (d_off, e_off)) = (&seen[0], &seen[1]);
+    for t in ["/daemon/can/rx", "/daemon/can/tx"] {
+        assert!(d_on[t] >= 1000, "{t}: {d_on:?}");
+        assert!(!d_off.contains_key(t), "{t} in {d_off:?}");
+    }
+    for t in ["/emulator/can/rx", "/emulator/can/tx"] {
+        assert!(e_on[t] >= 1000, "{t}: {e_on:?}");
+        assert!(!e_off.contains_key(t), "{t} in {e_off:?}");
+    }
+    // Everything else is as it was: the same count on every other topic.
+    for (on, off) in [(d_on, d_off), (e_on, e_off)] {
+        for (t, n) in on
+            .iter()
+            .filter(|(t, _)| !t.contains("/can/") && *t != "/log")
+        {
+            assert_eq!(off.get(t), Some(n), "{t}");
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Bad EDS files, `[drive]` and `[emulator.values]` keys, and `check`/`probe` flags: each
 /// a non-zero exit naming what was wrong, and no file written.
 #[test]

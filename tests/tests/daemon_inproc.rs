@@ -37,6 +37,7 @@ fn emulator_file(c: &Config) -> EmulatorFile {
         drive: c.drive,
         emulator: c.emulator.clone(),
         period_us: c.cycle.period_us,
+        log_frames: c.logging.frames,
     }
 }
 

@@ -91,8 +91,140 @@ pub fn crc15(bits: &[bool]) -> u16 {
     crc
 }
 
-/// The frame's real length: its bits, its CRC, and the stuff bits they need.
+/// CRC-15-CAN over a byte: the register after eight bits entering a zero register.
+const CRC15_TABLE: [u16; 256] = {
+    let mut t = [0u16; 256];
+    let mut i = 0;
+    while i < 256 {
+        let mut crc = (i as u16) << 7;
+        let mut k = 0;
+        while k < 8 {
+            let top = crc & 0x4000 != 0;
+            crc = (crc << 1) & 0x7FFF;
+            if top {
+                crc ^= 0x4599;
+            }
+            k += 1;
+        }
+        t[i] = crc;
+        i += 1;
+    }
+    t
+};
+
+/// Stuffing state: 0 before the first bit, else 1 + 2 (run length - 1) + last bit, runs of
+/// 1 to 4 (a fifth equal bit is followed by a stuff bit, which starts a run of one).
+const STUFF_STATES: usize = 9;
+
+const fn stuff_step(state: u8, bit: u8) -> (u8, u8) {
+    let (run, last) = if state == 0 {
+        (0, 2)
+    } else {
+        ((state - 1) / 2 + 1, (state - 1) % 2)
+    };
+    let run = if bit == last { run + 1 } else { 1 };
+    if run == 5 {
+        // The stuff bit is the complement and starts the next run.
+        (1, 1 + (1 - bit))
+    } else {
+        (0, 1 + 2 * (run - 1) + bit)
+    }
+}
+
+/// (stuff bits inserted, state after) for each state and the next byte, MSB first.
+const STUFF_TABLE: [[(u8, u8); 256]; STUFF_STATES] = {
+    let mut t = [[(0u8, 0u8); 256]; STUFF_STATES];
+    let mut s = 0;
+    while s < STUFF_STATES {
+        let mut byte = 0;
+        while byte < 256 {
+            let (mut state, mut stuff) = (s as u8, 0u8);
+            let mut k = 0;
+            while k < 8 {
+                let (n, next) = stuff_step(state, ((byte >> (7 - k)) & 1) as u8);
+                stuff += n;
+                state = next;
+                k += 1;
+            }
+            t[s][byte] = (stuff, state);
+            byte += 1;
+        }
+        s += 1;
+    }
+    t
+};
+
+/// The bits of SOF up to the end of the data field, MSB-aligned in a u128, and how many.
+fn header_and_data_word(frame: &CanFrame) -> (u128, u32) {
+    let (mut x, mut n) = (0u128, 0u32);
+    let mut push = |bits: u64, width: u32| {
+        x = (x << width) | u128::from(bits & ((1u64 << width) - 1));
+        n += width;
+    };
+    push(0, 1); // SOF, dominant
+    match frame.id() {
+        CanId::Standard(id) => {
+            // id, RTR, IDE, r0
+            push(
+                (u64::from(id) << 3) | (u64::from(frame.is_remote()) << 2),
+                14,
+            );
+        }
+        CanId::Extended(id) => {
+            let id = u64::from(id);
+            push(id >> 18, 11);
+            push(0b11, 2); // SRR, IDE
+            push(id & 0x3FFFF, 18);
+            push(u64::from(frame.is_remote()) << 2, 3); // RTR, r1, r0
+        }
+    }
+    push(frame.dlc().into(), 4);
+    for &b in frame.data() {
+        push(b.into(), 8);
+    }
+    (x << (128 - n), n)
+}
+
+/// The frame's real length: its bits, its CRC, and the stuff bits they need. Table-driven
+/// (a byte of CRC and of stuffing at a time): it runs for every frame of a lockstep run.
 pub fn exact_bits(frame: &CanFrame) -> u32 {
+    let (x, n) = header_and_data_word(frame);
+    // CRC: the leading n mod 8 bits one by one, then whole bytes.
+    let lead = n % 8;
+    let mut crc: u16 = 0;
+    for i in 0..lead {
+        let bit = (x >> (127 - i)) & 1 == 1;
+        let next = bit ^ (crc & 0x4000 != 0);
+        crc = (crc << 1) & 0x7FFF;
+        if next {
+            crc ^= 0x4599;
+        }
+    }
+    let body = x << lead;
+    for i in 0..n / 8 {
+        let b = (body >> (120 - 8 * i)) as u8;
+        crc = ((crc << 8) & 0x7FFF) ^ CRC15_TABLE[usize::from(((crc >> 7) as u8) ^ b)];
+    }
+    // Stuffing over the bits and the CRC after them.
+    let total = n + 15;
+    let all = x | (u128::from(crc) << (128 - total));
+    let (mut state, mut stuff) = (0u8, 0u32);
+    for i in 0..total / 8 {
+        let (k, next) = STUFF_TABLE[usize::from(state)][usize::from((all >> (120 - 8 * i)) as u8)];
+        stuff += u32::from(k);
+        state = next;
+    }
+    for i in (total / 8) * 8..total {
+        let (k, next) = stuff_step(state, ((all >> (127 - i)) & 1) as u8);
+        stuff += u32::from(k);
+        state = next;
+    }
+    total + stuff + TAIL_BITS
+}
+
+/// [`exact_bits`] one bit at a time, straight from the standard's description: the
+/// reference the table-driven one is checked against.
+pub fn exact_bits_bitwise(frame: &CanFrame) -> u32 {
     let mut bits = [false; 128];
     let n = header_and_data(frame, &mut bits);
     let crc = crc15(&bits[..n]);
@@ -171,6 +303,26 @@ mod tests {
         // 29-bit, 8 bytes: 131 unstuffed, 160 worst case (the usual textbook figures).
         let e8 = CanFrame::new(CanId::Extended(0x1234_5678), &[0; 8]).unwrap();
         assert_eq!((unstuffed_bits(&e8), worst_case_bits(&e8)), (131, 160));
+    }
+
+    proptest! {
+        #[test]
+        fn the_table_driven_length_is_the_bitwise_one(
+            id in 0u32..0x2000_0000,
+            extended in any::<bool>(),
+            remote in any::<bool>(),
+            data in proptest::collection::vec(any::<u8>(), 0..=8),
+        ) {
+            let cid = if extended { CanId::Extended(id) } else { CanId::Standard((id & 0x7FF) as u16) };
+            let f = if remote {
+                CanFrame::remote(cid, data.len() as u8)
+            } else {
+                CanFrame::new(cid, &data)
+            };
+            if let Ok(f) = f {
+                prop_assert_eq!(exact_bits(&f), exact_bits_bitwise(&f), "{}", f);
+            }
+        }
     }
 
     #[test]
