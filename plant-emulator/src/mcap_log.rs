@@ -5,8 +5,8 @@
 //! When the channel is full the record is dropped and counted, never waited for. Every
 //! topic has a JSON Schema (`jsonschema` encoding) so Foxglove and PlotJuggler can plot
 //! every field. The writer finishes a chunk at least once a second, so a crash leaves a
-//! file readable up to the last chunk; [`McapLog::finish`] writes the summary. zstd runs
-//! single-threaded, off the real-time path.
+//! file readable up to the last chunk; [`McapLog::finish`] writes the summary. zstd (level
+//! 1) runs single-threaded, off the real-time path.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -233,6 +233,9 @@ impl<R: LogRecord> McapLog<R> {
         };
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
+            // Level 1: the same size as the default level 3 on these records (JSON of
+            // numbers) and a third less writer time, which a lockstep run waits for.
+            .compression_level(1)
             .compression_threads(0)
             .chunk_size(Some(256 * 1024))
             .library(concat!("hil-can ", env!("CARGO_PKG_VERSION")))
