@@ -104,6 +104,36 @@ pub fn describe(code: u16) -> &'static str {
         code::RPDO_TIMEOUT => "RPDO timeout",
         code::SYNC_CONTROLLER => "sync controller error (SYNC lost)",
         code::FOLLOWING_ERROR => "following error",
+        // The common specific codes of CiA 402 (Annex: error codes) and CiA 301.
+        0x2310 => "continuous overcurrent",
+        0x2320 => "short circuit or earth leakage",
+        0x2330 => "earth leakage",
+        0x2340 => "short circuit",
+        0x3110 => "mains overvoltage",
+        0x3120 => "mains undervoltage",
+        0x3130 => "phase failure",
+        0x3210 => "DC link overvoltage",
+        0x3220 => "DC link undervoltage",
+        0x3230 => "load error (DC link)",
+        0x4110 => "excess ambient temperature",
+        0x4210 => "excess temperature device",
+        0x4310 => "excess temperature drive (power stage)",
+        0x4410 => "excess temperature supply",
+        0x5112 => "supply voltage low (+24 V)",
+        0x5530 => "data storage (non-volatile memory)",
+        0x7121 => "motor blocked",
+        0x7300 => "sensor (encoder) error",
+        0x7305 => "incremental sensor 1 fault (encoder)",
+        0x7306 => "incremental sensor 2 fault (encoder)",
+        0x7310 => "speed sensor (velocity feedback)",
+        0x7320 => "position sensor",
+        0x8111 => "CAN overrun (objects lost)",
+        0x8200 => "protocol error",
+        0x8400 => "velocity (speed controller) error",
+        0x8500 => "position controller error",
+        0x8612 => "reference limit",
+        0x8A00 => "homing error",
+        c if c >= 0xFF00 => "manufacturer-specific error",
         c => match ErrorFamily::of(c) {
             ErrorFamily::NoError => "error reset or no error",
             ErrorFamily::Generic => "generic error",
@@ -138,6 +168,77 @@ pub mod register {
     pub const PROFILE: u8 = 0x20;
     /// Manufacturer specific.
     pub const MANUFACTURER: u8 = 0x80;
+}
+
+/// The names of the bits set in an error register (0x1001), e.g. "generic, current".
+pub fn register_names(r: u8) -> String {
+    const NAMES: [(u8, &str); 7] = [
+        (register::GENERIC, "generic"),
+        (register::CURRENT, "current"),
+        (register::VOLTAGE, "voltage"),
+        (register::TEMPERATURE, "temperature"),
+        (register::COMMUNICATION, "communication"),
+        (register::PROFILE, "device profile specific"),
+        (register::MANUFACTURER, "manufacturer specific"),
+    ];
+    let mut out: Vec<&str> = NAMES
+        .iter()
+        .filter(|(bit, _)| r & bit != 0)
+        .map(|(_, n)| *n)
+        .collect();
+    if r & 0x40 != 0 {
+        out.push("reserved bit 6");
+    }
+    if out.is_empty() {
+        "none".to_owned()
+    } else {
+        out.join(", ")
+    }
+}
+
+/// One line for a log: the code with its meaning and family, the error register with its
+/// bits named, and the manufacturer bytes; a manufacturer-specific code (0xFF00..) names the
+/// drive's vendor id (0x1018:1), if known, as only its manual says what it means.
+pub fn explain(e: &Emcy, vendor_id: Option<u32>) -> String {
+    let m = e.manufacturer;
+    let mut s = format!(
+        "0x{:04X} {} ({}), error register 0x{:02X} [{}], manufacturer bytes {:02X} {:02X} {:02X} {:02X} {:02X}",
+        e.error_code,
+        describe(e.error_code),
+        family_name(e.family()),
+        e.error_register,
+        register_names(e.error_register),
+        m[0],
+        m[1],
+        m[2],
+        m[3],
+        m[4],
+    );
+    if e.error_code >= 0xFF00 || e.family() == ErrorFamily::DeviceSpecific {
+        match vendor_id {
+            Some(v) => s.push_str(&format!(" (vendor 0x{v:08X}: see its manual)")),
+            None => s.push_str(" (vendor unknown: see the drive's manual)"),
+        }
+    }
+    s
+}
+
+fn family_name(f: ErrorFamily) -> &'static str {
+    match f {
+        ErrorFamily::NoError => "no error",
+        ErrorFamily::Generic => "generic",
+        ErrorFamily::Current => "current",
+        ErrorFamily::Voltage => "voltage",
+        ErrorFamily::Temperature => "temperature",
+        ErrorFamily::DeviceHardware => "device hardware",
+        ErrorFamily::DeviceSoftware => "device software",
+        ErrorFamily::AdditionalModules => "additional modules",
+        ErrorFamily::Monitoring => "monitoring",
+        ErrorFamily::External => "external",
+        ErrorFamily::AdditionalFunctions => "additional functions",
+        ErrorFamily::DeviceSpecific => "device specific",
+        ErrorFamily::Unknown => "unknown family",
+    }
 }
 
 /// One EMCY message: always 8 bytes on `0x080+n`.
@@ -230,7 +331,45 @@ mod tests {
         assert_eq!(ErrorFamily::of(0xFF01), ErrorFamily::DeviceSpecific);
         assert_eq!(ErrorFamily::of(0xA000), ErrorFamily::Unknown);
         assert_eq!(describe(0x8210), "PDO not processed due to length error");
-        assert_eq!(describe(0x3210), "voltage");
+        assert_eq!(describe(0x3210), "DC link overvoltage");
+        assert_eq!(describe(0x3299), "voltage");
+    }
+
+    #[test]
+    fn explained_for_a_log() {
+        // Overcurrent from an EPOS4-like drive, register generic + current.
+        let e = Emcy::decode(&parse_frame("081#10230301020304AA").unwrap()).unwrap();
+        assert_eq!(
+            explain(&e, Some(0xFB)),
+            "0x2310 continuous overcurrent (current), error register 0x03 [generic, current], manufacturer bytes 01 02 03 04 AA"
+        );
+        let m = Emcy::decode(&parse_frame("081#01FF810000000000").unwrap()).unwrap();
+        let text = explain(&m, Some(0xFB));
+        assert!(
+            text.starts_with("0xFF01 manufacturer-specific error (device specific)"),
+            "{text}"
+        );
+        assert!(
+            text.contains("[generic, manufacturer specific]")
+                && text.ends_with("(vendor 0x000000FB: see its manual)"),
+            "{text}"
+        );
+        assert!(explain(&m, None).ends_with("(vendor unknown: see the drive's manual)"));
+        assert_eq!(register_names(0), "none");
+        assert_eq!(
+            register_names(0x7F),
+            "generic, current, voltage, temperature, communication, device profile specific, reserved bit 6"
+        );
+        for (code, meaning) in [
+            (0x3220, "DC link undervoltage"),
+            (0x4310, "excess temperature drive (power stage)"),
+            (0x7305, "incremental sensor 1 fault (encoder)"),
+            (0x8700, "sync controller error (SYNC lost)"),
+            (0x8130, "life guard or heartbeat error"),
+            (0x8210, "PDO not processed due to length error"),
+        ] {
+            assert_eq!(describe(code), meaning);
+        }
     }
 
     proptest! {
@@ -244,6 +383,9 @@ mod tests {
         fn arbitrary_frames_never_panic(f in crate::arbitrary::frame()) {
             let _ = Emcy::decode(&f);
             let _ = describe(u16::from_le_bytes([f.dlc(), f.data().first().copied().unwrap_or(0)]));
+            if let Ok(e) = Emcy::decode(&f) {
+                let _ = explain(&e, Some(1));
+            }
         }
     }
 }

@@ -76,6 +76,9 @@ pub struct LimitsConfig {
     pub sdo_retries: u32,
     /// The safe stop waits at most this long for the drive to confirm [ms].
     pub stop_timeout_ms: u32,
+    /// This many cycles in a row losing a frame to a full transmit queue (ENOBUFS) stop
+    /// the run (`tx_queue_full`); fewer are counted and ridden out.
+    pub max_tx_queue_full: u32,
 }
 
 impl Default for LimitsConfig {
@@ -91,6 +94,7 @@ impl Default for LimitsConfig {
             sdo_timeout_ms: 500,
             sdo_retries: 1,
             stop_timeout_ms: 1000,
+            max_tx_queue_full: 5,
         }
     }
 }
@@ -425,6 +429,7 @@ impl Config {
             ("bringup_timeout_ms", l.bringup_timeout_ms),
             ("sdo_timeout_ms", l.sdo_timeout_ms),
             ("stop_timeout_ms", l.stop_timeout_ms),
+            ("max_tx_queue_full", l.max_tx_queue_full),
         ] {
             if v == 0 {
                 return Err(format!("limits.{key} = 0: must be positive"));

@@ -65,6 +65,13 @@ pub enum DriveStateRecord {
         code: u16,
         /// Error register.
         register: u8,
+        /// What the code means (CiA 301 / CiA 402), or its family.
+        meaning: &'static str,
+    },
+    /// An NMT command to the drive from another master, mid-run.
+    ForeignNmt {
+        /// `Stop`, `EnterPreOperational`, `ResetNode` or `ResetCommunication`.
+        command: &'static str,
     },
 }
 

@@ -447,6 +447,8 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
         CanFilter::standard(cob::sdo_tx(node)),
         CanFilter::standard(cob::heartbeat(node)),
         CanFilter::standard(cob::emcy(node)),
+        // Another master's NMT commands to the drive, for the supervision of the run.
+        CanFilter::standard(cob::NMT),
     ])?;
     // 1. Alive? Otherwise reset its communication and wait for the boot-up.
     if !wait_alive(bus, node, b.timeout).await {

@@ -13,7 +13,7 @@ use can_protocol::cia402::State;
 use can_protocol::cob::NodeId;
 use can_protocol::emcy::{self, Emcy};
 use can_protocol::heartbeat::{ConsumerEntry, Heartbeat, HeartbeatConsumer, HeartbeatEvent};
-use can_protocol::nmt::NmtState;
+use can_protocol::nmt::{NmtCommand, NmtMessage, NmtState};
 use plant_emulator::EmulatorFile;
 use plant_emulator::mcap_log::{LogClock, LogSummary, McapLog};
 use plant_emulator::runner::{EmulatorRecord, InProcEmulator};
@@ -98,6 +98,13 @@ pub struct RunReport {
     pub stop_confirmed: bool,
     /// The drive's last state.
     pub final_state: Option<State>,
+    /// Where `final_state` comes from: `tpdo` (the last TPDO1), `sdo` (read at the end
+    /// because the PDOs had stopped: a rebooted, stopped or reset drive) or `none`.
+    pub final_state_from: &'static str,
+    /// Frames a full transmit queue refused (ENOBUFS), dropped rather than sent late.
+    pub tx_dropped_frames: u64,
+    /// Cycles that lost a frame to a full transmit queue.
+    pub tx_queue_full_cycles: u64,
     /// Timing statistics [us].
     pub timing_us: cycle::TimingSummary,
     /// The gains used.
@@ -418,6 +425,9 @@ pub fn run_with(
                 stop_cause: summary.stop_cause,
                 stop_confirmed: summary.stop_confirmed,
                 final_state: summary.final_state,
+                final_state_from: summary.final_state_from,
+                tx_dropped_frames: summary.tx_dropped_frames,
+                tx_queue_full_cycles: summary.tx_queue_full_cycles,
                 timing_us: summary.timing_us,
                 gains,
                 mcap: mcap_path,
@@ -544,6 +554,7 @@ fn supervise(
             sync_producer: cfg.cycle.sync_producer,
             duration_s: cfg.run.duration_s,
             max_missed: l.max_missed_feedback,
+            max_tx_queue_full: l.max_tx_queue_full,
             max_position_rad: l.max_position_rad,
             max_velocity_rad_per_s: l.max_velocity_rad_per_s,
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
@@ -611,13 +622,32 @@ fn supervise(
                 r = bus.read_frame() => match r {
                     Ok(rx) => {
                         let now = Instant::now();
-                        if let Some(HeartbeatEvent::BootUp(_)) = consumer.on_frame(&rx.frame, now) {
-                            tracing::error!("drive rebooted during the run");
-                            shared.request_stop(StopCause::DriveFault);
+                        let f = &rx.frame;
+                        let _ = consumer.on_frame(f, now);
+                        let running = !shared.stopping();
+                        // The drive rebooted: its boot-up message, or its heartbeat no
+                        // longer operational (with or without a consumer configured).
+                        if let Ok(hb) = Heartbeat::decode(f) && hb.node == node && running {
+                            if hb.is_boot_up() {
+                                tracing::error!("node {node} sent its boot-up message mid-run: the drive rebooted");
+                                shared.request_stop(StopCause::DriveRebooted);
+                            } else if hb.state != NmtState::Operational {
+                                tracing::error!("node {node}'s heartbeat says {:?} mid-run: it left operational", hb.state);
+                                shared.request_stop(StopCause::DriveRebooted);
+                            }
                         }
-                        if let Ok(e) = Emcy::decode(&rx.frame) && e.node == node && e.error_code != emcy::code::NO_ERROR {
-                            tracing::error!("EMCY from node {node}: 0x{:04X} ({})", e.error_code, emcy::describe(e.error_code));
-                            log_sender.log(DaemonRecord::Drive(DriveStateRecord::Emcy { code: e.error_code, register: e.error_register }, clock.ns(now)));
+                        // Another master: an NMT command to the drive, or SYNCs beside ours.
+                        if let Ok(m) = NmtMessage::decode(f) && m.addresses(node) && m.command != NmtCommand::Start && running {
+                            tracing::error!("NMT {:?} to {} from another master mid-run: the drive is no longer under this run's control", m.command, m.target.map_or("every node".to_owned(), |n| format!("node {n}")));
+                            if cfg.cycle.pace == Pace::Lockstep {
+                                // Elsewhere the cycle sees it first and logs it.
+                                log_sender.log(DaemonRecord::Drive(DriveStateRecord::ForeignNmt { command: cycle::nmt_name(m.command) }, clock.ns(now)));
+                            }
+                            shared.request_stop(StopCause::ForeignNmt);
+                        }
+                        if let Ok(e) = Emcy::decode(f) && e.node == node && e.error_code != emcy::code::NO_ERROR {
+                            tracing::error!("EMCY from node {node}: {}", emcy::explain(&e, info.identity[0]));
+                            log_sender.log(DaemonRecord::Drive(DriveStateRecord::Emcy { code: e.error_code, register: e.error_register, meaning: emcy::describe(e.error_code) }, clock.ns(now)));
                             shared.request_stop(StopCause::Emcy);
                         }
                     }
@@ -643,10 +673,46 @@ fn supervise(
             println!();
         }
         heartbeat.abort();
-        cycle_thread
+        let mut summary = cycle_thread
             .join()
-            .map(|summary| (summary, info))
-            .map_err(|_| Supervise::Os("cycle thread", std::io::Error::other("panicked")))
+            .map_err(|_| Supervise::Os("cycle thread", std::io::Error::other("panicked")))?;
+        if summary.pdos_stopped && cfg.cycle.pace != Pace::Lockstep {
+            // No TPDO during the safe stop (the drive rebooted, was stopped or reset, or
+            // its PDOs died): its last TPDO is not its state now. Ask it.
+            let timeout = Duration::from_millis(l.sdo_timeout_ms.into());
+            let mut sdo = master::Sdo::new(&mut bus, node, timeout).with_retries(l.sdo_retries);
+            match sdo.read_uint(can_protocol::profile::index::STATUSWORD, 0, 2).await {
+                Ok(sw) => {
+                    let mut state = State::from_statusword(sw as u16);
+                    tracing::info!("no PDOs at the end: statusword 0x{sw:04X} by SDO ({state:?})");
+                    if matches!(state, Some(State::OperationEnabled | State::QuickStopActive | State::SwitchedOn | State::FaultReactionActive)) {
+                        // Still powered and the PDOs gone: the safe stop by SDO, disable
+                        // voltage (torque off at once), then its state again.
+                        tracing::warn!("the drive is still {state:?}: disabling it by SDO (0x6040 = 0)");
+                        let disabled = sdo.write(can_protocol::profile::index::CONTROLWORD, 0, &can_protocol::od::Value::U16(0)).await;
+                        if let Err(e) = &disabled {
+                            tracing::error!("disable by SDO failed: {e}");
+                        }
+                        if let Ok(sw) = sdo.read_uint(can_protocol::profile::index::STATUSWORD, 0, 2).await {
+                            state = State::from_statusword(sw as u16);
+                        }
+                    }
+                    summary.final_state = state;
+                    summary.final_state_from = "sdo";
+                    // Not producing torque, whatever brought it there.
+                    summary.stop_confirmed = matches!(
+                        state,
+                        Some(State::SwitchOnDisabled | State::ReadyToSwitchOn | State::NotReadyToSwitchOn | State::Fault)
+                    );
+                }
+                Err(e) => {
+                    tracing::error!("no PDOs at the end and no answer to an SDO read of the statusword: {e}");
+                    summary.final_state = None;
+                    summary.final_state_from = "none";
+                }
+            }
+        }
+        Ok((summary, info))
     })
 }
 
@@ -687,8 +753,8 @@ pub fn render(r: &RunReport) -> String {
         )
     };
     let mut s = format!(
-        "stop cause: {:?} (drive {} the stop; final state {})\ncycles {}, missed feedback {}, overruns {}, rejected frames {}\nfinal error {:+.6} rad\ngains K_P {:.4} K_V {:.4} K_I {:.4} K_U {:.4}\ntiming [us]:\n",
-        r.stop_cause,
+        "stop cause: {} (drive {} the stop; final state {}, from its {})\ncycles {}, missed feedback {}, overruns {}, rejected frames {}, frames refused by a full transmit queue {} (in {} cycles)\nfinal error {:+.6} rad\ngains K_P {:.4} K_V {:.4} K_I {:.4} K_U {:.4}\ntiming [us]:\n",
+        r.stop_cause.name(),
         if r.stop_confirmed {
             "confirmed"
         } else {
@@ -696,10 +762,17 @@ pub fn render(r: &RunReport) -> String {
         },
         r.final_state
             .map_or_else(|| "unknown".to_owned(), |s| s.to_string()),
+        match r.final_state_from {
+            "sdo" => "statusword read by SDO (the PDOs had stopped)",
+            "tpdo" => "last TPDO",
+            _ => "silence: no PDO, no SDO answer",
+        },
         r.cycles,
         r.missed_feedback,
         r.overruns,
         r.rejected_frames,
+        r.tx_dropped_frames,
+        r.tx_queue_full_cycles,
         r.final_error_rad,
         r.gains.kp,
         r.gains.kv,

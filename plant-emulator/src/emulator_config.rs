@@ -49,6 +49,10 @@ pub struct FaultInjection {
     pub drop_burst_len: u64,
     /// Fraction (0..=1) of TPDOs sent with one byte cut off (a wrong-length frame).
     pub corrupt_tpdo_fraction: f64,
+    /// Power-cycle the drive at this SYNC number (0: never): it boots again in
+    /// pre-operational with its default dictionary and CiA 402 switch on disabled, its
+    /// torque off, as a real drive does after a supply dip; the load coasts on.
+    pub power_cycle_at_sync: u64,
 }
 
 /// `[emulator]`.

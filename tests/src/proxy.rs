@@ -31,6 +31,9 @@ pub enum Verdict {
     ForwardThen(Vec<CanFrame>),
     /// Do not pass it on; answer the sender with this frame.
     Reply(CanFrame),
+    /// Pass it on, then put these frames on both sides, as a third node on one real bus
+    /// would (both hear it).
+    ForwardThenBoth(Vec<CanFrame>),
 }
 
 type Rule = Arc<Mutex<dyn FnMut(From, &CanFrame) -> Verdict + Send>>;
@@ -70,6 +73,13 @@ impl Proxy {
                             more.iter().try_for_each(|f| dst.write_frame(f))
                         }
                         Verdict::Reply(f) => src.write_frame(&f),
+                        Verdict::ForwardThenBoth(more) => {
+                            let _ = dst.write_frame(&r.frame);
+                            more.iter().try_for_each(|f| {
+                                src.write_frame(f)?;
+                                dst.write_frame(f)
+                            })
+                        }
                     };
                 }
             })

@@ -499,3 +499,208 @@ fn experiment_1_hunts_in_a_stick_slip_limit_cycle_as_the_paper_says() {
     assert_eq!(a.settling_time_s, None, "it never settles into 2 %");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The daemon's `/daemon/can/tx` frames with this COB-ID and the log times of the
+/// `/daemon/can/rx` frames with that one, from its MCAP.
+fn tx_and_rx_times(mcap: &Path, tx_id: &str, rx_text: &str) -> (Vec<u64>, Vec<u64>) {
+    let back = read_messages(&std::fs::read(mcap).unwrap()).unwrap();
+    assert!(!back.truncated, "{} is complete", mcap.display());
+    let of = |topic: &str, needle: &str| -> Vec<u64> {
+        back.messages
+            .iter()
+            .filter(|(t, _, j)| t == topic && j.contains(needle))
+            .map(|(_, at, _)| *at)
+            .collect()
+    };
+    (
+        of("/daemon/can/tx", &format!("\"text\":\"{tx_id}#")),
+        of("/daemon/can/rx", &format!("\"text\":\"{rx_text}\"")),
+    )
+}
+
+#[test]
+fn a_drive_power_cycled_mid_run_stops_the_run_and_gets_no_setpoint() {
+    let dir = scratch_dir("daemon-power-cycle");
+    let mut cfg = load("paper-exp2.toml");
+    cfg.run.duration_s = 600.0;
+    cfg.emulator.faults.power_cycle_at_sync = 1500;
+    let mcap = dir.join("p.mcap");
+    let master_bus = InProcBus::new("bench");
+    let emu = InProcEmulator::spawn(&master_bus, &emulator_file(&cfg), None).unwrap();
+    let r = run_daemon_on(&master_bus, &cfg, &mcap);
+    emu.stop().unwrap();
+    assert_eq!(r.stop_cause, StopCause::DriveRebooted, "{r:#?}");
+    // The PDOs stopped with the reboot: the final state is the drive's own word, by SDO.
+    assert_eq!(r.final_state_from, "sdo", "{r:#?}");
+    assert_eq!(r.final_state, Some(State::SwitchOnDisabled));
+    assert!(r.stop_confirmed, "a rebooted drive produces no torque");
+    assert_eq!(r.exit_code, 1);
+    assert!((1490..=1500).contains(&r.cycles), "{}", r.cycles);
+    // No RPDO went out after its boot-up message arrived.
+    let (rpdos, boot) = tx_and_rx_times(&mcap, "201", "701#00");
+    assert_eq!(boot.len(), 1, "one boot-up message");
+    assert!(rpdos.len() >= 1400);
+    let after = rpdos.iter().filter(|t| **t > boot[0]).count();
+    assert_eq!(after, 0, "{after} RPDOs after the boot-up");
+    cycles(&mcap);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn an_nmt_command_from_another_master_stops_the_run() {
+    for (command, cs, state) in [
+        ("enter pre-operational", 0x80u8, Some(State::Fault)),
+        ("stop", 0x02, None),
+    ] {
+        let dir = scratch_dir("daemon-foreign-nmt");
+        let mut cfg = load("paper-exp2.toml");
+        cfg.run.duration_s = 600.0;
+        cfg.limits.sdo_timeout_ms = 100;
+        cfg.limits.sdo_retries = 0;
+        let nmt = CanFrame::standard(0x000, &[cs, 0x01]);
+        let mut tpdos = 0;
+        let mcap = dir.join("n.mcap");
+        let r = run_through(&cfg, &mcap, move |from, f| {
+            // From a third node: both the drive and the daemon hear it.
+            if from == From::Drive && f.standard_id() == Some(0x181) {
+                tpdos += 1;
+                if tpdos == 400 {
+                    return Verdict::ForwardThenBoth(vec![nmt]);
+                }
+            }
+            Verdict::Forward
+        });
+        assert_eq!(r.stop_cause, StopCause::ForeignNmt, "{command}: {r:#?}");
+        assert_eq!(r.final_state, state, "{command}: {r:#?}");
+        match state {
+            // Pre-operational: it left operation with torque on and faulted; SDO answers.
+            Some(_) => {
+                assert_eq!(r.final_state_from, "sdo");
+                assert!(r.stop_confirmed);
+            }
+            // Stopped: no PDO, no SDO; the report says it does not know.
+            None => {
+                assert_eq!(r.final_state_from, "none");
+                assert!(!r.stop_confirmed);
+            }
+        }
+        let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
+        assert!(
+            back.messages
+                .iter()
+                .any(|(t, _, j)| t == "/drive/state" && j.contains("ForeignNmt")),
+            "{command}: logged"
+        );
+        cycles(&mcap);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[test]
+fn a_second_sync_producer_stops_the_run() {
+    let dir = scratch_dir("daemon-second-sync");
+    let mut cfg = load("paper-exp2.toml");
+    cfg.run.duration_s = 600.0;
+    let r = run_with_sync_source(&cfg, &dir.join("s.mcap"), true);
+    assert_safe(&r, StopCause::SecondSyncProducer);
+    cycles(&dir.join("s.mcap"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The cycle's endpoint with a transmit queue that is full (ENOBUFS) for SYNCs number
+/// `from .. from + len` and everything written while it is.
+struct Choking {
+    inner: Box<dyn can_protocol::bus::Bus>,
+    syncs: std::sync::atomic::AtomicU64,
+    from: u64,
+    len: u64,
+}
+
+impl can_protocol::bus::Bus for Choking {
+    fn name(&self) -> &str {
+        "choking"
+    }
+    fn write_frame(&self, frame: &CanFrame) -> Result<(), can_protocol::bus::BusError> {
+        use std::sync::atomic::Ordering::Relaxed;
+        let n = if frame.standard_id() == Some(0x080) {
+            self.syncs.fetch_add(1, Relaxed) + 1
+        } else {
+            self.syncs.load(Relaxed)
+        };
+        if n >= self.from && n < self.from + self.len {
+            return Err(can_protocol::bus::BusError::QueueFull {
+                iface: "choking".into(),
+            });
+        }
+        self.inner.write_frame(frame)
+    }
+    fn read_frame_deadline(
+        &self,
+        deadline: std::time::Instant,
+    ) -> Result<Option<can_protocol::bus::Received>, can_protocol::bus::BusError> {
+        self.inner.read_frame_deadline(deadline)
+    }
+    fn set_filters(
+        &self,
+        filters: &[can_protocol::bus::CanFilter],
+    ) -> Result<(), can_protocol::bus::BusError> {
+        self.inner.set_filters(filters)
+    }
+    fn open_sibling(&self) -> Result<Box<dyn can_protocol::bus::Bus>, can_protocol::bus::BusError> {
+        self.inner.open_sibling()
+    }
+}
+
+fn run_choking(cfg: &Config, mcap: &Path, from: u64, len: u64) -> RunReport {
+    let bus = InProcBus::new("bench");
+    let emu = InProcEmulator::spawn(&bus, &emulator_file(cfg), None).unwrap();
+    let endpoints = Endpoints {
+        tokio_side: Box::new(bus.endpoint()),
+        cycle_side: Box::new(Choking {
+            inner: Box::new(bus.endpoint()),
+            syncs: std::sync::atomic::AtomicU64::new(0),
+            from,
+            len,
+        }),
+    };
+    let o = Overrides {
+        mcap: Some(mcap.to_owned()),
+        json: true,
+        ..Overrides::default()
+    };
+    let r = run::run_with(
+        cfg,
+        &config_path("paper-exp2.toml"),
+        "",
+        &o,
+        Some(endpoints),
+    )
+    .unwrap();
+    emu.stop().unwrap();
+    r
+}
+
+#[test]
+fn a_full_transmit_queue_drops_frames_and_stops_only_when_it_stays_full() {
+    let dir = scratch_dir("daemon-enobufs");
+    let mut cfg = load("paper-exp2.toml");
+    cfg.run.duration_s = 1.0;
+    // Three cycles without their SYNC: counted, ridden out, the run goes on to its end.
+    let r = run_choking(&cfg, &dir.join("a.mcap"), 300, 3);
+    assert_safe(&r, StopCause::Duration);
+    assert_eq!(
+        (r.tx_queue_full_cycles, r.tx_dropped_frames),
+        (3, 3),
+        "{r:#?}"
+    );
+    assert_eq!(r.cycles, 997, "the three periods passed without a cycle");
+    cycles(&dir.join("a.mcap"));
+    // Eight in a row (the limit is 5): stopped, and the safe stop goes through once the
+    // queue drains.
+    cfg.run.duration_s = 600.0;
+    let r = run_choking(&cfg, &dir.join("b.mcap"), 300, 8);
+    assert_safe(&r, StopCause::TxQueueFull);
+    assert_eq!(r.tx_queue_full_cycles, 5, "{r:#?}");
+    cycles(&dir.join("b.mcap"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

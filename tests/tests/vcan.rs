@@ -11,6 +11,8 @@ use hil_tests::{LineProcess, vcan_iface};
 
 #[path = "vcan/bad_input.rs"]
 mod bad_input;
+#[path = "vcan/bench_bus.rs"]
+mod bench_bus;
 #[path = "vcan/emulator.rs"]
 mod emulator;
 #[path = "vcan/faults.rs"]

@@ -105,12 +105,27 @@ pub enum BusError {
         #[source]
         source: std::io::Error,
     },
+    /// The interface's transmit queue is full (ENOBUFS): the frame was not sent. Not a
+    /// failed bus: the queue drains as the bus takes frames (raise `txqueuelen` if it
+    /// fills at all).
+    #[error("CAN interface `{iface}`: transmit queue full (ENOBUFS), frame not sent")]
+    QueueFull {
+        /// Interface name.
+        iface: String,
+    },
     /// The bus (or the reader behind an async face) is gone.
     #[error("CAN bus `{iface}` is closed")]
     Closed {
         /// Bus name.
         iface: String,
     },
+}
+
+impl BusError {
+    /// The transmit queue was full: this frame is lost, the bus is not.
+    pub fn is_queue_full(&self) -> bool {
+        matches!(self, Self::QueueFull { .. })
+    }
 }
 
 /// One endpoint on a CAN bus. Methods take `&self` so an endpoint can be shared between a

@@ -51,6 +51,11 @@ impl Bus for SocketCanBus {
             match self.socket.write_frame(&sc) {
                 Ok(()) => return Ok(()),
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) if e.raw_os_error() == Some(libc::ENOBUFS) => {
+                    return Err(BusError::QueueFull {
+                        iface: self.name().to_owned(),
+                    });
+                }
                 Err(e) => return Err(self.io("write", e)),
             }
         }

@@ -11,6 +11,8 @@ use std::time::{Duration, Instant};
 use can_protocol::bus::{Bus, CanFilter};
 use can_protocol::cia402::State;
 use can_protocol::cob::{self, NodeId};
+use can_protocol::heartbeat::Heartbeat;
+use can_protocol::nmt::{NmtCommand, NmtMessage, NmtState};
 use can_protocol::sync::SyncProducer;
 use can_protocol::{CanFrame, cob::SYNC};
 use plant_emulator::mcap_log::{LogClock, LogSender};
@@ -48,6 +50,16 @@ pub enum StopCause {
     Sigterm,
     /// The bus failed (e.g. the interface went down).
     BusError,
+    /// The drive rebooted mid-run (its boot-up message, or its heartbeat left
+    /// operational): no setpoint goes into it again.
+    DriveRebooted,
+    /// An NMT command to the drive from someone else (stop, pre-operational, reset).
+    ForeignNmt,
+    /// SYNCs from a second producer while the daemon produces them.
+    SecondSyncProducer,
+    /// The transmit queue stayed full (ENOBUFS) for `limits.max_tx_queue_full` cycles
+    /// in a row.
+    TxQueueFull,
 }
 
 impl StopCause {
@@ -64,6 +76,10 @@ impl StopCause {
             Self::Sigint => "sigint",
             Self::Sigterm => "sigterm",
             Self::BusError => "bus_error",
+            Self::DriveRebooted => "drive_rebooted",
+            Self::ForeignNmt => "foreign_nmt",
+            Self::SecondSyncProducer => "second_sync_producer",
+            Self::TxQueueFull => "tx_queue_full",
         }
     }
 
@@ -92,6 +108,10 @@ fn stop_cause_names_are_the_report_s() {
         StopCause::Sigint,
         StopCause::Sigterm,
         StopCause::BusError,
+        StopCause::DriveRebooted,
+        StopCause::ForeignNmt,
+        StopCause::SecondSyncProducer,
+        StopCause::TxQueueFull,
     ] {
         assert_eq!(serde_json::to_value(c).unwrap(), c.name());
     }
@@ -126,6 +146,11 @@ impl Shared {
         let mut c = self.cause.lock().unwrap_or_else(|e| e.into_inner());
         c.get_or_insert(cause);
         self.stop.store(true, Ordering::Release);
+    }
+
+    /// A stop was requested.
+    pub fn stopping(&self) -> bool {
+        self.stop.load(Ordering::Acquire)
     }
 
     fn requested(&self) -> Option<StopCause> {
@@ -180,6 +205,8 @@ pub struct CycleSetup {
     pub max_velocity_rad_per_s: f64,
     /// Safe stop confirmation timeout.
     pub stop_timeout: Duration,
+    /// Cycles in a row that lose a frame to a full transmit queue before the run stops.
+    pub max_tx_queue_full: u32,
     /// Scaling.
     pub scaling: Scaling,
     /// Reference.
@@ -237,12 +264,22 @@ pub struct CycleSummary {
     pub stop_confirmed: bool,
     /// The drive's last reported state.
     pub final_state: Option<State>,
+    /// Where `final_state` comes from: `tpdo` (its last TPDO1), `sdo` (read at the end,
+    /// when the PDOs had stopped) or `none`.
+    pub final_state_from: &'static str,
     /// Timing [us].
     pub timing_us: TimingSummary,
     /// Wall time of the cycle loop, from the first cycle to the stop cause [s].
     pub loop_wall_s: f64,
     /// CPU time of the cycle thread, bring-up excluded, safe stop included [s].
     pub cycle_cpu_s: f64,
+    /// Frames the transmit queue refused (ENOBUFS): dropped, never sent late.
+    pub tx_dropped_frames: u64,
+    /// Cycles that lost a frame to a full transmit queue.
+    pub tx_queue_full_cycles: u64,
+    /// No TPDO1 came during the safe stop (or it was skipped): the final state is not
+    /// the drive's word; the caller asks it by SDO.
+    pub pdos_stopped: bool,
 }
 
 struct Samples(Vec<f64>);
@@ -375,6 +412,37 @@ struct Loop<'a> {
     last_statusword: u16,
     /// Failed bus operations (reads and writes).
     bus_errors: std::cell::Cell<u64>,
+    /// Frames refused by a full transmit queue.
+    tx_dropped: std::cell::Cell<u64>,
+    /// Seen on the bus: the drive rebooted or left operational, or another master sent
+    /// it an NMT command.
+    lost_control: Option<StopCause>,
+    /// SYNCs received while producing them: another producer's (a socket does not get
+    /// its own frames back).
+    foreign_syncs: u32,
+}
+
+/// An NMT command's name in the log (`Stop`, `EnterPreOperational`, ...).
+pub fn nmt_name(c: NmtCommand) -> &'static str {
+    match c {
+        NmtCommand::Start => "Start",
+        NmtCommand::Stop => "Stop",
+        NmtCommand::EnterPreOperational => "EnterPreOperational",
+        NmtCommand::ResetNode => "ResetNode",
+        NmtCommand::ResetCommunication => "ResetCommunication",
+    }
+}
+
+/// SYNCs from another producer before the run stops with `second_sync_producer`.
+const FOREIGN_SYNCS: u32 = 3;
+
+/// Why a frame did not go out.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum SendFail {
+    /// The transmit queue was full: this frame is lost, the bus works.
+    QueueFull,
+    /// The bus failed.
+    Bus,
 }
 
 impl Loop<'_> {
@@ -387,8 +455,20 @@ impl Loop<'_> {
         self.bus_errors.set(n + 1);
     }
 
-    fn send(&self, f: &CanFrame) -> Result<(), ()> {
-        self.bus.write_frame(f).map_err(|e| self.bus_failed(&e))?;
+    fn send(&self, f: &CanFrame) -> Result<(), SendFail> {
+        if let Err(e) = self.bus.write_frame(f) {
+            if e.is_queue_full() {
+                let n = self.tx_dropped.get();
+                if n == 0 {
+                    tracing::warn!("{e} (counted from here on)");
+                }
+                self.tx_dropped.set(n + 1);
+                return Err(SendFail::QueueFull);
+            }
+            self.bus_failed(&e);
+            return Err(SendFail::Bus);
+        }
+
         if let Some(l) = self.log {
             l.log(DaemonRecord::Frame {
                 dir: Direction::Tx,
@@ -399,7 +479,7 @@ impl Loop<'_> {
         Ok(())
     }
 
-    fn rpdo(&self, controlword: u16, torque_permille: i16) -> Result<(), ()> {
+    fn rpdo(&self, controlword: u16, torque_permille: i16) -> Result<(), SendFail> {
         let [c0, c1] = controlword.to_le_bytes();
         let [t0, t1] = torque_permille.to_le_bytes();
         self.send(&CanFrame::standard(self.rpdo1, &[c0, c1, t0, t1]))
@@ -414,6 +494,7 @@ impl Loop<'_> {
             .map_err(|e| self.bus_failed(&e))?
         {
             self.note_rx(&r.frame, r.timestamp);
+            self.watch_control(&r.frame);
             let expected = match r.frame.standard_id() {
                 Some(id) if id == self.tpdo1 => Some(8),
                 Some(id) if id == self.tpdo2 => Some(4),
@@ -427,6 +508,55 @@ impl Loop<'_> {
             }
         }
         Ok(())
+    }
+
+    /// The drive's heartbeat or an NMT command to it: does the run still control it?
+    fn watch_control(&mut self, f: &CanFrame) {
+        if self.lost_control.is_some() {
+            return;
+        }
+        let node = self.setup.node;
+        if self.setup.sync_producer && f.standard_id() == Some(SYNC) {
+            self.foreign_syncs += 1;
+            if self.foreign_syncs == FOREIGN_SYNCS {
+                tracing::error!(
+                    "{FOREIGN_SYNCS} SYNCs from another producer while this run produces them"
+                );
+                self.lost_control = Some(StopCause::SecondSyncProducer);
+            }
+            return;
+        }
+        if let Ok(hb) = Heartbeat::decode(f)
+            && hb.node == node
+            && (hb.is_boot_up() || hb.state != NmtState::Operational)
+        {
+            tracing::error!(
+                "node {node} {} mid-run: the drive rebooted or left operational",
+                if hb.is_boot_up() {
+                    "sent its boot-up message".to_owned()
+                } else {
+                    format!("reports {:?} in its heartbeat", hb.state)
+                }
+            );
+            self.lost_control = Some(StopCause::DriveRebooted);
+        } else if let Ok(m) = NmtMessage::decode(f)
+            && m.addresses(node)
+            && m.command != NmtCommand::Start
+        {
+            tracing::error!(
+                "NMT {:?} to node {node} from another master mid-run",
+                m.command
+            );
+            if let Some(l) = self.log {
+                l.log(DaemonRecord::Drive(
+                    DriveStateRecord::ForeignNmt {
+                        command: nmt_name(m.command),
+                    },
+                    self.clock.ns(Instant::now()),
+                ));
+            }
+            self.lost_control = Some(StopCause::ForeignNmt);
+        }
     }
 
     fn note_rx(&self, f: &CanFrame, at: Instant) {
@@ -450,6 +580,7 @@ impl Loop<'_> {
             if r.frame.standard_id() == Some(SYNC) {
                 return Ok(Some(r.timestamp));
             }
+            self.watch_control(&r.frame);
         }
         Ok(None)
     }
@@ -466,6 +597,14 @@ impl Loop<'_> {
                 break;
             };
             self.note_rx(&r.frame, r.timestamp);
+            self.watch_control(&r.frame);
+            if matches!(
+                self.lost_control,
+                Some(StopCause::DriveRebooted | StopCause::ForeignNmt)
+            ) {
+                // No feedback is coming from a drive the run lost: stop waiting for it.
+                break;
+            }
             if fb.absorb(&r.frame, r.timestamp, self.tpdo1, self.tpdo2) == Absorbed::Rejected {
                 // Looks like the drive's feedback but has the wrong length: not used.
                 self.rejected += 1;
@@ -503,13 +642,16 @@ impl Loop<'_> {
     /// the stop timeout. Returns whether the drive confirmed (and its last torque). A bus
     /// that fails (interface down) is retried every period until the timeout: if it comes
     /// back in time the stop is still confirmed; otherwise the drive's own watchdogs act.
-    fn safe_stop(&mut self, sleeper: &Sleeper) -> (bool, i16) {
+    /// The safe stop: torque 0, quick stop, disable, until the drive confirms or the
+    /// stop timeout. Returns (confirmed, last torque actual, a TPDO1 came at all).
+    fn safe_stop(&mut self, sleeper: &Sleeper) -> (bool, i16, bool) {
         let s = self.setup;
         let end = Instant::now() + s.stop_timeout;
         let quick_stop_until = Instant::now() + s.stop_timeout / 2;
         let mut deadline = Instant::now();
         let mut torque = i16::MAX;
         let mut phase = 0u8;
+        let mut heard = false;
         while Instant::now() < end {
             deadline += s.period;
             self.pace(sleeper, deadline);
@@ -526,13 +668,16 @@ impl Loop<'_> {
                     Ok(())
                 }
             });
-            let fb = sent.and_then(|()| self.feedback(Instant::now() + s.feedback_timeout));
-            let Ok(fb) = fb else {
+            let fb = sent
+                .ok()
+                .and_then(|()| self.feedback(Instant::now() + s.feedback_timeout).ok());
+            let Some(fb) = fb else {
                 sleeper.sleep_until(deadline);
                 continue;
             };
             if fb.got_tpdo1 {
                 torque = fb.torque_permille;
+                heard = true;
             }
             let state = self.last_state;
             phase = match phase {
@@ -556,10 +701,10 @@ impl Loop<'_> {
                 )
             );
             if phase == 2 && fb.got_tpdo1 && disabled && torque == 0 {
-                return (true, torque);
+                return (true, torque, true);
             }
         }
-        (false, torque)
+        (false, torque, heard)
     }
 }
 
@@ -587,14 +732,33 @@ pub fn run(
         rejected: 0,
         stale: 0,
         bus_errors: std::cell::Cell::new(0),
+        tx_dropped: std::cell::Cell::new(0),
+        lost_control: None,
+        foreign_syncs: 0,
         last_state: None,
         last_statusword: 0,
     };
-    let mut filters = vec![CanFilter::standard(lp.tpdo1), CanFilter::standard(lp.tpdo2)];
-    if !setup.sync_producer {
-        filters.push(CanFilter::standard(SYNC));
-    }
+    // Feedback, and what ends control at once: the drive's boot-up message or heartbeat,
+    // and NMT commands to it from another master (seen here, before the next setpoint
+    // goes out, not only by the supervisor a few cycles later).
+    let mut filters = vec![
+        CanFilter::standard(lp.tpdo1),
+        CanFilter::standard(lp.tpdo2),
+        CanFilter::standard(cob::heartbeat(node)),
+        CanFilter::standard(cob::NMT),
+    ];
+    // A follower waits for SYNC; a producer hears only others' (a second producer).
+    filters.push(CanFilter::standard(SYNC));
     let _ = bus.set_filters(&filters);
+    // What queued up during the bring-up (the boot-up message, pre-operational heartbeats)
+    // is history, not news of a reboot.
+    let mut discarded = 0;
+    while let Ok(Some(_)) = bus.read_frame_deadline(Instant::now()) {
+        discarded += 1;
+        if discarded > 10_000 {
+            break;
+        }
+    }
     let period_s = setup.period.as_secs_f64();
     let expected = (setup.duration_s / period_s).ceil() as usize + 16;
     let (mut wake, mut s2f, mut compute) = (
@@ -617,6 +781,7 @@ pub fn run(
     let mut slot: u64 = 0;
     let mut cycles: u64 = 0;
     let mut overruns = 0u64;
+    let (mut tx_full_cycles, mut full_in_a_row) = (0u64, 0u32);
     let start = Instant::now();
     let cpu_start = plant_emulator::runner::thread_cpu_s();
     let mut deadline = start;
@@ -636,10 +801,21 @@ pub fn run(
         let t_sync = if setup.sync_producer {
             let f = lp.sync.next_frame();
             let t = Instant::now();
-            if lp.send(&f).is_err() {
-                break StopCause::BusError;
+            match lp.send(&f) {
+                Ok(()) => t,
+                Err(SendFail::Bus) => break StopCause::BusError,
+                Err(SendFail::QueueFull) => {
+                    // No SYNC, no cycle: the next period tries again, nothing is queued.
+                    tx_full_cycles += 1;
+                    full_in_a_row += 1;
+                    if full_in_a_row >= setup.max_tx_queue_full {
+                        break StopCause::TxQueueFull;
+                    }
+                    slot += 1;
+                    deadline += setup.period;
+                    continue;
+                }
             }
-            t
         } else {
             match lp.wait_sync(woke + setup.period * 10) {
                 Ok(Some(t)) => t,
@@ -653,11 +829,24 @@ pub fn run(
         let Ok(fb) = lp.feedback(t_sync + setup.feedback_timeout) else {
             break StopCause::BusError;
         };
+        if let Some(c) = lp.lost_control {
+            // Before this cycle's setpoint: none goes into a drive the run lost.
+            break c;
+        }
         // The cycle itself: a plain step.
         let step = state.step(slot, &fb);
         // I/O: the command out, then the records.
-        if lp.rpdo(0x000F, step.torque_permille).is_err() {
-            break StopCause::BusError;
+        match lp.rpdo(0x000F, step.torque_permille) {
+            Ok(()) => full_in_a_row = 0,
+            Err(SendFail::Bus) => break StopCause::BusError,
+            Err(SendFail::QueueFull) => {
+                // This cycle's command is lost; the next cycle sends the current one.
+                tx_full_cycles += 1;
+                full_in_a_row += 1;
+                if full_in_a_row >= setup.max_tx_queue_full {
+                    break StopCause::TxQueueFull;
+                }
+            }
         }
         let sent = Instant::now();
         cycles += 1;
@@ -732,7 +921,14 @@ pub fn run(
     };
     let loop_wall_s = start.elapsed().as_secs_f64();
     tracing::info!("stopping: {cause:?}");
-    let (confirmed, _) = lp.safe_stop(&sleeper);
+    let (confirmed, heard) = if matches!(cause, StopCause::DriveRebooted | StopCause::ForeignNmt) {
+        // The drive is not in the state the run put it in: no setpoint goes into it, not
+        // even the safe stop's; the caller asks its state by SDO.
+        (false, false)
+    } else {
+        let (confirmed, _, heard) = lp.safe_stop(&sleeper);
+        (confirmed, heard)
+    };
     if lp.bus_errors.get() > 1 {
         tracing::error!("{} bus operations failed in all", lp.bus_errors.get());
     }
@@ -754,6 +950,11 @@ pub fn run(
         stop_cause: cause,
         stop_confirmed: confirmed,
         final_state: lp.last_state,
+        final_state_from: if lp.last_state.is_some() {
+            "tpdo"
+        } else {
+            "none"
+        },
         timing_us: TimingSummary {
             wake_latency: wake.stats(),
             sync_to_feedback: s2f.stats(),
@@ -761,5 +962,8 @@ pub fn run(
         },
         loop_wall_s,
         cycle_cpu_s: plant_emulator::runner::thread_cpu_s() - cpu_start,
+        tx_dropped_frames: lp.tx_dropped.get(),
+        tx_queue_full_cycles: tx_full_cycles,
+        pdos_stopped: !heard,
     }
 }

@@ -96,6 +96,11 @@ pub enum Record {
         /// Its COB-ID.
         cob_id: u16,
     },
+    /// The drive was power-cycled by fault injection (`power_cycle_at_sync`).
+    PowerCycled {
+        /// At this SYNC number.
+        sync: u64,
+    },
     /// A frame was dropped or corrupted by fault injection.
     Injected {
         /// COB-ID.
@@ -468,6 +473,10 @@ impl Drive {
             return;
         }
         if id == self.sdo.request_cob_id() {
+            if self.nmt.state() == NmtState::Stopped {
+                // CiA 301: a stopped node does NMT and its heartbeat only; no SDO.
+                return;
+            }
             if let Some(resp) = self.sdo.on_frame(frame, &mut self.core, now) {
                 self.out.push(resp);
             }
@@ -533,31 +542,35 @@ impl Drive {
                 }
             }
             NmtAction::ResetNode | NmtAction::ResetCommunication => {
-                let keep_application = action == NmtAction::ResetCommunication;
-                let (fresh, _) =
-                    objects::build(self.node, &self.drive, self.default_period_us, &self.emu);
-                let old = std::mem::replace(&mut self.core.od, fresh);
-                if keep_application {
-                    for ((i, s), e) in old.iter().filter(|((i, _), _)| *i >= 0x2000) {
-                        self.core.od.set(i, s, e.value.clone());
-                    }
-                } else {
-                    self.core.power = PowerStateMachine::new();
-                    self.plant.set_torque(0.0);
-                    self.core.mode = self.core.od.get_i64(index::MODES, 0).unwrap_or(0) as i8;
-                }
-                let m = self.core.mode;
-                self.core.od.set(index::MODES_DISPLAY, 0, Value::I8(m));
-                self.sdo.reset();
-                self.hb_consumer.clear();
-                self.last_sync = None;
-                self.rpdos.clear();
-                self.tpdos.clear();
-                self.core.pdo_dirty = true;
-                self.core.heartbeat_dirty = true;
-                self.boot(now);
+                self.reset(action == NmtAction::ResetCommunication, now);
             }
         }
+    }
+
+    /// NMT reset (node, or communication when `keep_application`), or a power cycle (a
+    /// node reset): the default dictionary, then the boot-up message.
+    fn reset(&mut self, keep_application: bool, now: Instant) {
+        let (fresh, _) = objects::build(self.node, &self.drive, self.default_period_us, &self.emu);
+        let old = std::mem::replace(&mut self.core.od, fresh);
+        if keep_application {
+            for ((i, s), e) in old.iter().filter(|((i, _), _)| *i >= 0x2000) {
+                self.core.od.set(i, s, e.value.clone());
+            }
+        } else {
+            self.core.power = PowerStateMachine::new();
+            self.plant.set_torque(0.0);
+            self.core.mode = self.core.od.get_i64(index::MODES, 0).unwrap_or(0) as i8;
+        }
+        let m = self.core.mode;
+        self.core.od.set(index::MODES_DISPLAY, 0, Value::I8(m));
+        self.sdo.reset();
+        self.hb_consumer.clear();
+        self.last_sync = None;
+        self.rpdos.clear();
+        self.tpdos.clear();
+        self.core.pdo_dirty = true;
+        self.core.heartbeat_dirty = true;
+        self.boot(now);
     }
 
     /// Applies the consequences of SDO writes and state changes.
@@ -718,6 +731,14 @@ impl Drive {
     fn on_sync(&mut self, now: Instant) {
         self.stats.syncs += 1;
         self.last_sync = Some(now);
+        let at = self.emu.faults.power_cycle_at_sync;
+        if at != 0 && self.stats.syncs == at {
+            self.records.push(Record::PowerCycled { sync: at });
+            self.plant
+                .advance_to(self.plant.time() + self.period().as_secs_f64());
+            self.reset(false, now);
+            return;
+        }
         // 1. The plant to the SYNC instant, under the torque held since the last SYNC.
         let t = match self.emu.clock {
             Clock::Sync => self.plant.time() + self.period().as_secs_f64(),

@@ -469,3 +469,58 @@ fn by_default_the_drive_faults_after_three_missed_syncs_as_a_real_one() {
     assert_eq!(m.drive.state(), State::Fault);
     assert!(m.emcy_codes().contains(&emcy::code::SYNC_CONTROLLER));
 }
+
+#[test]
+fn a_power_cycle_at_a_sync_reboots_into_pre_operational_with_torque_off() {
+    let mut emu = EmulatorConfig::default();
+    emu.faults.power_cycle_at_sync = 10;
+    let mut m = Master::with(emu);
+    m.enable();
+    // Running: torque on, TPDOs every SYNC, and a changed dictionary entry.
+    m.write(0x6072, 0, &1000u16.to_le_bytes()).unwrap();
+    while m.drive.stats().syncs < 9 {
+        m.rpdo(0x0F, 200);
+        let out = m.sync();
+        assert!(out.iter().any(|f| f.standard_id() == Some(0x181)));
+    }
+    assert!(m.drive.truth().torque_nm > 0.0);
+    m.rpdo(0x0F, 200);
+    let out = m.sync();
+    // The 10th SYNC: a boot-up message instead of TPDOs.
+    assert!(
+        out.iter().all(|f| f.standard_id() != Some(0x181)),
+        "{out:?}"
+    );
+    assert!(
+        out.iter()
+            .any(|f| f.standard_id() == Some(0x701) && f.data() == [0x00]),
+        "{out:?}"
+    );
+    assert_eq!(m.drive.nmt_state(), NmtState::PreOperational);
+    assert_eq!(m.drive.state(), State::SwitchOnDisabled);
+    assert_eq!(m.drive.truth().torque_nm, 0.0);
+    // The default dictionary again, and no process data until it is started again.
+    assert_eq!(m.read(0x6072, 0).unwrap(), 3000u16.to_le_bytes());
+    m.rpdo(0x0F, 200);
+    assert!(m.sync().iter().all(|f| f.standard_id() != Some(0x181)));
+    assert!(
+        m.drive
+            .records()
+            .any(|r| matches!(r, Record::PowerCycled { sync: 10 }))
+    );
+}
+
+#[test]
+fn a_stopped_node_answers_no_sdo() {
+    let mut m = Master::new();
+    m.nmt(NmtCommand::Stop);
+    let f = m.client.upload(0x1000, 0, m.now).unwrap();
+    let out = m.send(f);
+    assert!(
+        out.iter().all(|f| f.standard_id() != Some(0x581)),
+        "{out:?}"
+    );
+    m.client = SdoClient::new(NodeId::new(1).unwrap(), Duration::from_millis(100));
+    m.nmt(NmtCommand::EnterPreOperational);
+    assert_eq!(m.read(0x1000, 0).unwrap().len(), 4);
+}

@@ -1,0 +1,170 @@
+//! The bus as it is on a bench, on vcan0 with daemon and emulator as separate processes:
+//! a drive that power-cycles mid-run, another master's NMT commands and SYNCs, EMCYs
+//! decoded in the log. Each asserts the cause, the final drive state and where it came
+//! from, and that both MCAPs are complete.
+
+use hil_tests::{Daemon, run_tool, scratch_dir, stop_emulator, vcan_iface};
+use plant_emulator::mcap_log::{ReadBack, read_messages};
+
+const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp2.toml");
+
+fn complete(path: &std::path::Path) -> ReadBack {
+    let back = read_messages(&std::fs::read(path).expect("MCAP exists")).expect("an MCAP");
+    assert!(!back.truncated, "{} is complete", path.display());
+    back
+}
+
+fn with(dir: &std::path::Path, extra: &str) -> String {
+    let text = std::fs::read_to_string(CONFIG).expect("config") + "\n" + extra + "\n";
+    let path = dir.join("bench.toml");
+    std::fs::write(&path, text).expect("write config");
+    path.to_str().expect("utf-8").to_owned()
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_drive_power_cycled_mid_run_gets_no_setpoint_and_is_read_by_sdo() {
+    let dir = scratch_dir("bench-power-cycle");
+    let config = with(&dir, "[emulator.faults]\npower_cycle_at_sync = 1500");
+    let emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
+    let d = Daemon::spawn(
+        &config,
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(1));
+    assert_eq!(v["stop_cause"], "drive_rebooted", "{v}");
+    assert_eq!(v["final_state_from"], "sdo", "{v}");
+    assert_eq!(v["final_state"], "SwitchOnDisabled", "{v}");
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    stop_emulator(emu);
+    let daemon = complete(&dir.join("d.mcap"));
+    let at = |topic: &str, text: &str| -> Vec<u64> {
+        daemon
+            .messages
+            .iter()
+            .filter(|(t, _, j)| t == topic && j.contains(text))
+            .map(|(_, at, _)| *at)
+            .collect()
+    };
+    let boot = at("/daemon/can/rx", "\"text\":\"701#00\"");
+    assert_eq!(boot.len(), 1, "one boot-up message");
+    let late = at("/daemon/can/tx", "\"text\":\"201#")
+        .into_iter()
+        .filter(|t| *t > boot[0])
+        .count();
+    assert_eq!(late, 0, "{late} RPDOs went into the rebooted drive");
+    let emu_log = complete(&dir.join("emu.mcap"));
+    assert!(
+        emu_log
+            .messages
+            .iter()
+            .any(|(t, _, j)| t == "/drive/event" && j.contains("PowerCycled")),
+        "the injection is logged"
+    );
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn nmt_commands_from_another_master_stop_the_run() {
+    // Pre-operational: the drive leaves operation with torque on and faults, and answers
+    // SDO; stopped: it answers nothing, and the report says it does not know.
+    for (frame, state, from, confirmed) in [
+        ("000#8001", "Fault", "sdo", true),
+        ("000#0201", "null", "none", false),
+    ] {
+        let dir = scratch_dir("bench-foreign-nmt");
+        let config = with(&dir, "[limits]\nsdo_timeout_ms = 200\nsdo_retries = 0");
+        let emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
+        let d = Daemon::spawn(
+            &config,
+            &dir.join("d.mcap"),
+            &["--pace", "asap", "--duration", "600"],
+        );
+        d.wait_for("drive enabled in CST");
+        run_tool("cansend", &[&vcan_iface(), frame]);
+        let (status, v) = d.finish();
+        assert_eq!(status.code(), Some(1), "{frame}: {v}");
+        assert_eq!(v["stop_cause"], "foreign_nmt", "{frame}: {v}");
+        assert_eq!(
+            v["final_state"].to_string().trim_matches('"'),
+            state,
+            "{frame}: {v}"
+        );
+        assert_eq!(v["final_state_from"], from, "{frame}: {v}");
+        assert_eq!(v["stop_confirmed"], confirmed, "{frame}: {v}");
+        stop_emulator(emu);
+        let daemon = complete(&dir.join("d.mcap"));
+        assert!(
+            daemon
+                .messages
+                .iter()
+                .any(|(t, _, j)| t == "/drive/state" && j.contains("ForeignNmt")),
+            "{frame}: logged"
+        );
+        complete(&dir.join("emu.mcap"));
+        std::fs::remove_dir_all(&dir).expect("clean up");
+    }
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_second_sync_producer_stops_the_run_safely() {
+    let dir = scratch_dir("bench-second-sync");
+    let emu = hil_tests::emulator(CONFIG, &dir.join("emu.mcap"), &[]);
+    let d = Daemon::spawn(
+        CONFIG,
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    for _ in 0..3 {
+        run_tool("cansend", &[&vcan_iface(), "080#"]);
+    }
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(1));
+    assert_eq!(v["stop_cause"], "second_sync_producer", "{v}");
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    assert_eq!(v["final_state_from"], "tpdo", "{v}");
+    stop_emulator(emu);
+    complete(&dir.join("d.mcap"));
+    complete(&dir.join("emu.mcap"));
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn an_emcy_is_logged_with_its_meaning() {
+    let dir = scratch_dir("bench-emcy-meaning");
+    let emu = hil_tests::emulator(CONFIG, &dir.join("emu.mcap"), &[]);
+    let d = Daemon::spawn(
+        CONFIG,
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    // DC link overvoltage, error register generic + voltage.
+    run_tool("cansend", &[&vcan_iface(), "081#1032050000000000"]);
+    let (_, v) = d.finish();
+    assert_eq!(v["stop_cause"], "emcy", "{v}");
+    stop_emulator(emu);
+    let daemon = complete(&dir.join("d.mcap"));
+    assert!(
+        daemon.messages.iter().any(|(t, _, j)| t == "/log"
+            && j.contains(
+                "0x3210 DC link overvoltage (voltage), error register 0x05 [generic, voltage]"
+            )),
+        "the EMCY explained in the log"
+    );
+    assert!(
+        daemon
+            .messages
+            .iter()
+            .any(|(t, _, j)| t == "/drive/state"
+                && j.contains("\"meaning\":\"DC link overvoltage\"")),
+        "and in the drive state record"
+    );
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
