@@ -111,6 +111,9 @@ pub struct BusConfig {
     pub wire_model: bool,
     /// Bitrate of the wire-time model [bit/s].
     pub bitrate: u32,
+    /// The controller going error-passive stops the run (`error_passive`); otherwise it
+    /// is a warning, counted. Bus-off always stops it.
+    pub stop_on_error_passive: bool,
 }
 
 impl Default for BusConfig {
@@ -120,6 +123,7 @@ impl Default for BusConfig {
             master_node_id: 127,
             wire_model: false,
             bitrate: 1_000_000,
+            stop_on_error_passive: false,
         }
     }
 }

@@ -68,6 +68,11 @@ pub enum DriveStateRecord {
         /// What the code means (CiA 301 / CiA 402), or its family.
         meaning: &'static str,
     },
+    /// A CAN error frame of the cycle's socket, one record per class it reports.
+    CanError {
+        /// `bus_off`, `error_passive`, `error_warning`, `no_ack`, `lost_arbitration`, ...
+        class: &'static str,
+    },
     /// An NMT command to the drive from another master, mid-run.
     ForeignNmt {
         /// `Stop`, `EnterPreOperational`, `ResetNode` or `ResetCommunication`.

@@ -105,6 +105,11 @@ pub struct RunReport {
     pub tx_dropped_frames: u64,
     /// Cycles that lost a frame to a full transmit queue.
     pub tx_queue_full_cycles: u64,
+    /// CAN error frames of the cycle's socket by class (`bus_off`, `error_passive`,
+    /// `error_warning`, `no_ack`, `lost_arbitration`, ...).
+    pub can_errors: std::collections::BTreeMap<&'static str, u64>,
+    /// The highest transmit and receive error counters the controller reported.
+    pub error_counters_max: (u8, u8),
     /// Timing statistics [us].
     pub timing_us: cycle::TimingSummary,
     /// The gains used.
@@ -428,6 +433,8 @@ pub fn run_with(
                 final_state_from: summary.final_state_from,
                 tx_dropped_frames: summary.tx_dropped_frames,
                 tx_queue_full_cycles: summary.tx_queue_full_cycles,
+                can_errors: summary.can_errors.clone(),
+                error_counters_max: summary.error_counters_max,
                 timing_us: summary.timing_us,
                 gains,
                 mcap: mcap_path,
@@ -555,6 +562,7 @@ fn supervise(
             duration_s: cfg.run.duration_s,
             max_missed: l.max_missed_feedback,
             max_tx_queue_full: l.max_tx_queue_full,
+            stop_on_error_passive: cfg.bus.stop_on_error_passive,
             max_position_rad: l.max_position_rad,
             max_velocity_rad_per_s: l.max_velocity_rad_per_s,
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),

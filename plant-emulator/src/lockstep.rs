@@ -220,6 +220,10 @@ impl Bus for LockstepDrive {
     fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
         self.outside.open_sibling()
     }
+
+    fn take_error(&self) -> Option<socketcan::CanError> {
+        self.outside.take_error()
+    }
 }
 
 impl Drop for LockstepDrive {

@@ -219,6 +219,9 @@ pub fn serve(
                 None
             };
         }
+        while let Some(e) = bus.take_error() {
+            drive.on_can_error(&e);
+        }
         drive.poll(Instant::now());
         flush(drive)?;
     }

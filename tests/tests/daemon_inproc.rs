@@ -704,3 +704,82 @@ fn a_full_transmit_queue_drops_frames_and_stops_only_when_it_stays_full() {
     cycles(&dir.join("b.mcap"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Runs the daemon; when the drive has sent `at` TPDO1s, the bus reports `errors` (CAN
+/// error frames, as a controller reports them to every socket).
+fn run_with_error_frames(
+    cfg: &Config,
+    mcap: &Path,
+    at: u32,
+    errors: Vec<(u32, Vec<u8>)>,
+) -> RunReport {
+    let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
+    let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap();
+    let reporter = master_bus.clone();
+    let mut tpdos = 0;
+    let proxy = Proxy::spawn(&master_bus, &drive_bus, move |from, f| {
+        if from == From::Drive && f.standard_id() == Some(0x181) {
+            tpdos += 1;
+            if tpdos == at {
+                for (id, data) in &errors {
+                    reporter.report_error(socketcan::CanErrorFrame::new_error(*id, data).unwrap());
+                }
+            }
+        }
+        Verdict::Forward
+    });
+    let report = run_daemon_on(&master_bus, cfg, mcap);
+    drop(proxy);
+    emu.stop().unwrap();
+    report
+}
+
+#[test]
+fn can_error_frames_are_counted_and_bus_off_stops_the_run() {
+    let dir = scratch_dir("daemon-error-frames");
+    let warning = (0x204, vec![0, 0x0C, 0, 0, 0, 0, 100, 20]);
+    let passive = (0x204, vec![0, 0x30, 0, 0, 0, 0, 130, 20]);
+    // Warning and passive: counted, logged, the run goes on to its end.
+    let mut cfg = load("paper-exp2.toml");
+    cfg.run.duration_s = 1.0;
+    let r = run_with_error_frames(
+        &cfg,
+        &dir.join("w.mcap"),
+        300,
+        vec![warning.clone(), passive.clone()],
+    );
+    assert_safe(&r, StopCause::Duration);
+    assert_eq!(
+        r.can_errors.get("error_warning"),
+        Some(&1),
+        "{:?}",
+        r.can_errors
+    );
+    assert_eq!(
+        r.can_errors.get("error_passive"),
+        Some(&1),
+        "{:?}",
+        r.can_errors
+    );
+    assert_eq!(r.error_counters_max, (130, 20));
+    let back = read_messages(&std::fs::read(dir.join("w.mcap")).unwrap()).unwrap();
+    assert!(
+        back.messages
+            .iter()
+            .any(|(t, _, j)| t == "/drive/state" && j.contains("error_passive"))
+    );
+    // Passive with bus.stop_on_error_passive: stopped.
+    cfg.run.duration_s = 600.0;
+    cfg.bus.stop_on_error_passive = true;
+    let r = run_with_error_frames(&cfg, &dir.join("p.mcap"), 300, vec![passive]);
+    assert_safe(&r, StopCause::ErrorPassive);
+    // Bus-off: stopped, whatever the config; here the "controller" keeps working, so
+    // the safe stop goes through.
+    cfg.bus.stop_on_error_passive = false;
+    let r = run_with_error_frames(&cfg, &dir.join("b.mcap"), 300, vec![(0x040, vec![])]);
+    assert_safe(&r, StopCause::BusOff);
+    assert_eq!(r.can_errors.get("bus_off"), Some(&1));
+    assert!((299..=301).contains(&r.cycles), "{}", r.cycles);
+    cycles(&dir.join("b.mcap"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

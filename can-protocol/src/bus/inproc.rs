@@ -24,6 +24,7 @@ pub const DEFAULT_RX_CAPACITY: usize = 4096;
 #[derive(Debug)]
 struct Queue {
     frames: VecDeque<Received>,
+    errors: VecDeque<::socketcan::CanError>,
     filters: Option<Vec<CanFilter>>,
     dropped: u64,
     capacity: usize,
@@ -103,6 +104,18 @@ impl InProcBus {
         self.shared.wire
     }
 
+    /// Reports a CAN error frame to every endpoint, as a controller would to every socket
+    /// (for tests and fault injection: bus-off, error-passive, ...).
+    pub fn report_error(&self, frame: ::socketcan::CanErrorFrame) {
+        let e = frame.into_error();
+        let m = lock(&self.shared.medium);
+        for (_, weak) in &m.endpoints {
+            if let Some(ep) = weak.upgrade() {
+                lock(&ep.queue).errors.push_back(e.clone());
+            }
+        }
+    }
+
     /// Opens a new endpoint with no filters (receives everything).
     pub fn endpoint(&self) -> InProcEndpoint {
         self.endpoint_with_capacity(DEFAULT_RX_CAPACITY)
@@ -113,6 +126,7 @@ impl InProcBus {
         let ep = Arc::new(Endpoint {
             queue: Mutex::new(Queue {
                 frames: VecDeque::with_capacity(capacity.min(DEFAULT_RX_CAPACITY)),
+                errors: VecDeque::new(),
                 filters: None,
                 dropped: 0,
                 capacity,
@@ -154,6 +168,10 @@ impl InProcEndpoint {
 impl Bus for InProcEndpoint {
     fn name(&self) -> &str {
         &self.bus.shared.name
+    }
+
+    fn take_error(&self) -> Option<::socketcan::CanError> {
+        lock(&self.me.queue).errors.pop_front()
     }
 
     fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {

@@ -146,6 +146,105 @@ pub trait Bus: Send + Sync {
 
     /// Opens another endpoint on the same bus (another socket on the same interface).
     fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError>;
+
+    /// The oldest CAN error frame (bus-off, error-passive, lost arbitration, ...) the
+    /// controller reported since the last call, decoded by the socketcan crate. Error
+    /// frames never come out of [`Bus::read_frame_deadline`]; a reader collects them here
+    /// after its reads. Buses without a controller have none.
+    fn take_error(&self) -> Option<::socketcan::CanError> {
+        None
+    }
+}
+
+/// What a CAN error frame means for a run, one class per cause the kernel set.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum ErrorClass {
+    /// The controller went bus-off: it sends and receives nothing until restarted.
+    BusOff,
+    /// Error-passive (receive or transmit error counter at 128 or more).
+    ErrorPassive,
+    /// Error-warning (a counter at 96 or more).
+    ErrorWarning,
+    /// Back to error-active.
+    ErrorActive,
+    /// The controller restarted after bus-off.
+    Restarted,
+    /// A frame went unacknowledged (no other node on the bus, or the wrong bit rate).
+    NoAck,
+    /// Arbitration lost (another node sending at the same time: normal in moderation).
+    LostArbitration,
+    /// A protocol violation (stuffing, form, bit errors) seen by the controller.
+    Protocol,
+    /// A transceiver fault on CAN-H or CAN-L (wiring, termination).
+    Transceiver,
+    /// The driver's transmit timeout.
+    TxTimeout,
+    /// The controller's receive or transmit buffer overflowed.
+    Overflow,
+    /// A bus error of another kind.
+    BusError,
+    /// The error counters (reported with the state changes).
+    Counters,
+    /// Bits this crate's decoder did not know.
+    Unknown,
+}
+
+impl ErrorClass {
+    /// The name in the run report and the MCAP.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::BusOff => "bus_off",
+            Self::ErrorPassive => "error_passive",
+            Self::ErrorWarning => "error_warning",
+            Self::ErrorActive => "error_active",
+            Self::Restarted => "restarted",
+            Self::NoAck => "no_ack",
+            Self::LostArbitration => "lost_arbitration",
+            Self::Protocol => "protocol_violation",
+            Self::Transceiver => "transceiver",
+            Self::TxTimeout => "tx_timeout",
+            Self::Overflow => "controller_overflow",
+            Self::BusError => "bus_error",
+            Self::Counters => "error_counters",
+            Self::Unknown => "unknown",
+        }
+    }
+
+    /// The classes of every cause of `e`, in the kernel's order (a controller problem can
+    /// be several: warning and passive on RX and TX).
+    pub fn of(e: &::socketcan::CanError) -> Vec<ErrorClass> {
+        use ::socketcan::errors::{ControllerProblems as P, ErrorCause as C};
+        let mut out = Vec::new();
+        for cause in e.causes() {
+            match cause {
+                C::BusOff => out.push(Self::BusOff),
+                C::Restarted => out.push(Self::Restarted),
+                C::NoAck => out.push(Self::NoAck),
+                C::LostArbitration(_) => out.push(Self::LostArbitration),
+                C::Protocol { .. } => out.push(Self::Protocol),
+                C::Transceiver { .. } => out.push(Self::Transceiver),
+                C::TransmitTimeout => out.push(Self::TxTimeout),
+                C::BusError => out.push(Self::BusError),
+                C::Counters { .. } => out.push(Self::Counters),
+                C::Controller(p) => {
+                    if p.intersects(P::RX_PASSIVE | P::TX_PASSIVE) {
+                        out.push(Self::ErrorPassive);
+                    }
+                    if p.intersects(P::RX_WARNING | P::TX_WARNING) {
+                        out.push(Self::ErrorWarning);
+                    }
+                    if p.contains(P::ACTIVE) {
+                        out.push(Self::ErrorActive);
+                    }
+                    if p.intersects(P::RX_OVERFLOW | P::TX_OVERFLOW) {
+                        out.push(Self::Overflow);
+                    }
+                }
+                _ => out.push(Self::Unknown),
+            }
+        }
+        out
+    }
 }
 
 impl<B: Bus + ?Sized> Bus for Box<B> {
@@ -164,6 +263,9 @@ impl<B: Bus + ?Sized> Bus for Box<B> {
     fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
         (**self).open_sibling()
     }
+    fn take_error(&self) -> Option<::socketcan::CanError> {
+        (**self).take_error()
+    }
 }
 
 impl<B: Bus + ?Sized> Bus for std::sync::Arc<B> {
@@ -181,5 +283,88 @@ impl<B: Bus + ?Sized> Bus for std::sync::Arc<B> {
     }
     fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
         (**self).open_sibling()
+    }
+    fn take_error(&self) -> Option<::socketcan::CanError> {
+        (**self).take_error()
+    }
+}
+
+#[cfg(test)]
+mod error_frame_tests {
+    use super::*;
+    use ::socketcan::CanErrorFrame;
+    use proptest::prelude::*;
+
+    /// Class bits and data bytes of `linux/can/error.h`.
+    fn classes(can_id: u32, data: &[u8]) -> Vec<ErrorClass> {
+        ErrorClass::of(&CanErrorFrame::new_error(can_id, data).unwrap().into_error())
+    }
+
+    #[test]
+    fn literal_error_frames_are_classified() {
+        // CAN_ERR_BUSOFF.
+        assert_eq!(classes(0x040, &[]), vec![ErrorClass::BusOff]);
+        // CAN_ERR_CRTL | CAN_ERR_CNT, data[1] = RX_PASSIVE | TX_PASSIVE, counters 130/10.
+        let passive = CanErrorFrame::new_error(0x204, &[0, 0x30, 0, 0, 0, 0, 130, 10])
+            .unwrap()
+            .into_error();
+        assert_eq!(
+            ErrorClass::of(&passive),
+            vec![ErrorClass::ErrorPassive, ErrorClass::Counters]
+        );
+        assert_eq!(passive.counters(), Some((130, 10)));
+        // data[1] = RX_WARNING | TX_WARNING; ACTIVE; RX_OVERFLOW.
+        assert_eq!(classes(0x004, &[0, 0x0C]), vec![ErrorClass::ErrorWarning]);
+        assert_eq!(classes(0x004, &[0, 0x40]), vec![ErrorClass::ErrorActive]);
+        assert_eq!(classes(0x004, &[0, 0x01]), vec![ErrorClass::Overflow]);
+        // CAN_ERR_RESTARTED, CAN_ERR_ACK, CAN_ERR_LOSTARB (bit 5), CAN_ERR_TX_TIMEOUT.
+        assert_eq!(classes(0x100, &[]), vec![ErrorClass::Restarted]);
+        assert_eq!(classes(0x020, &[]), vec![ErrorClass::NoAck]);
+        assert_eq!(classes(0x002, &[5]), vec![ErrorClass::LostArbitration]);
+        assert_eq!(classes(0x001, &[]), vec![ErrorClass::TxTimeout]);
+        // CAN_ERR_PROT (bit stuffing error in the data field), CAN_ERR_TRX (CANH short to
+        // ground), CAN_ERR_BUSERROR.
+        assert_eq!(
+            classes(0x008, &[0, 0, 0x04, 0x0A]),
+            vec![ErrorClass::Protocol]
+        );
+        assert_eq!(
+            classes(0x010, &[0, 0, 0, 0, 0x04]),
+            vec![ErrorClass::Transceiver]
+        );
+        assert_eq!(classes(0x080, &[]), vec![ErrorClass::BusError]);
+        // Bus-off with the restart in one frame: both.
+        assert_eq!(
+            classes(0x140, &[]),
+            vec![ErrorClass::BusOff, ErrorClass::Restarted]
+        );
+    }
+
+    #[test]
+    fn the_in_process_bus_reports_error_frames_to_every_endpoint() {
+        let bus = InProcBus::new("t");
+        let (a, b) = (bus.endpoint(), bus.endpoint());
+        assert!(a.take_error().is_none());
+        bus.report_error(CanErrorFrame::new_error(0x040, &[]).unwrap());
+        for ep in [&a, &b] {
+            let e = ep.take_error().expect("reported");
+            assert_eq!(ErrorClass::of(&e), vec![ErrorClass::BusOff]);
+            assert!(ep.take_error().is_none());
+        }
+        // Boxed, as the daemon holds its endpoints.
+        let boxed: Box<dyn Bus> = Box::new(bus.endpoint());
+        bus.report_error(CanErrorFrame::new_error(0x020, &[]).unwrap());
+        assert!(boxed.take_error().is_some());
+    }
+
+    proptest! {
+        #[test]
+        fn arbitrary_error_frames_never_panic(id in 0u32..0x2000_0000, data in proptest::collection::vec(any::<u8>(), 0..=8)) {
+            if let Ok(f) = CanErrorFrame::new_error(id, &data) {
+                let e = f.into_error();
+                let _ = ErrorClass::of(&e);
+                let _ = e.to_string();
+            }
+        }
     }
 }

@@ -16,7 +16,14 @@ const CAN_EFF_FLAG: u32 = 0x8000_0000;
 pub struct SocketCanBus {
     iface: String,
     socket: CanSocket,
+    /// Error frames read and not yet taken ([`Bus::take_error`]), at most
+    /// [`ERROR_BACKLOG`].
+    errors: std::sync::Mutex<std::collections::VecDeque<socketcan::CanError>>,
 }
+
+/// Error frames kept for [`Bus::take_error`]; older ones beyond it are dropped (a bus
+/// in trouble can report thousands a second).
+const ERROR_BACKLOG: usize = 256;
 
 impl SocketCanBus {
     /// Opens a raw socket on `iface`. A missing interface is an [`BusError::Open`] naming it.
@@ -25,9 +32,18 @@ impl SocketCanBus {
             iface: iface.to_owned(),
             source,
         })?;
+        // Every class of error frame (linux/can/error.h): bus-off, controller state,
+        // protocol, transceiver, ACK, ... decoded by the socketcan crate on read.
+        socket
+            .set_error_filter_accept_all()
+            .map_err(|source| BusError::Open {
+                iface: iface.to_owned(),
+                source,
+            })?;
         Ok(Self {
             iface: iface.to_owned(),
             socket,
+            errors: std::sync::Mutex::new(std::collections::VecDeque::new()),
         })
     }
 
@@ -67,9 +83,16 @@ impl Bus for SocketCanBus {
             match self.socket.read_frame_timeout(timeout) {
                 Ok(frame) => {
                     let timestamp = Instant::now();
+                    if let socketcan::CanFrame::Error(e) = frame {
+                        let mut q = self.errors.lock().unwrap_or_else(|p| p.into_inner());
+                        if q.len() >= ERROR_BACKLOG {
+                            q.pop_front();
+                        }
+                        q.push_back(e.into_error());
+                        continue;
+                    }
                     match CanFrame::try_from(&frame) {
                         Ok(frame) => return Ok(Some(Received { frame, timestamp })),
-                        // Error frames only arrive if an error mask is set; skip them.
                         Err(_) => continue,
                     }
                 }
@@ -109,6 +132,13 @@ impl Bus for SocketCanBus {
 
     fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
         Ok(Box::new(Self::open(&self.iface)?))
+    }
+
+    fn take_error(&self) -> Option<socketcan::CanError> {
+        self.errors
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .pop_front()
     }
 }
 

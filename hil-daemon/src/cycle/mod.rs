@@ -8,7 +8,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use can_protocol::bus::{Bus, CanFilter};
+use can_protocol::bus::{Bus, CanFilter, ErrorClass};
 use can_protocol::cia402::State;
 use can_protocol::cob::{self, NodeId};
 use can_protocol::heartbeat::Heartbeat;
@@ -60,6 +60,10 @@ pub enum StopCause {
     /// The transmit queue stayed full (ENOBUFS) for `limits.max_tx_queue_full` cycles
     /// in a row.
     TxQueueFull,
+    /// The CAN controller went bus-off (an error frame said so).
+    BusOff,
+    /// The controller went error-passive and `bus.stop_on_error_passive` is set.
+    ErrorPassive,
 }
 
 impl StopCause {
@@ -80,6 +84,8 @@ impl StopCause {
             Self::ForeignNmt => "foreign_nmt",
             Self::SecondSyncProducer => "second_sync_producer",
             Self::TxQueueFull => "tx_queue_full",
+            Self::BusOff => "bus_off",
+            Self::ErrorPassive => "error_passive",
         }
     }
 
@@ -112,6 +118,8 @@ fn stop_cause_names_are_the_report_s() {
         StopCause::ForeignNmt,
         StopCause::SecondSyncProducer,
         StopCause::TxQueueFull,
+        StopCause::BusOff,
+        StopCause::ErrorPassive,
     ] {
         assert_eq!(serde_json::to_value(c).unwrap(), c.name());
     }
@@ -207,6 +215,8 @@ pub struct CycleSetup {
     pub stop_timeout: Duration,
     /// Cycles in a row that lose a frame to a full transmit queue before the run stops.
     pub max_tx_queue_full: u32,
+    /// Error-passive stops the run (else it is a warning, counted).
+    pub stop_on_error_passive: bool,
     /// Scaling.
     pub scaling: Scaling,
     /// Reference.
@@ -280,6 +290,11 @@ pub struct CycleSummary {
     /// No TPDO1 came during the safe stop (or it was skipped): the final state is not
     /// the drive's word; the caller asks it by SDO.
     pub pdos_stopped: bool,
+    /// CAN error frames of the cycle's socket, counted by class (`bus_off`,
+    /// `error_passive`, `error_warning`, `no_ack`, ...).
+    pub can_errors: std::collections::BTreeMap<&'static str, u64>,
+    /// The highest transmit and receive error counters the controller reported.
+    pub error_counters_max: (u8, u8),
 }
 
 struct Samples(Vec<f64>);
@@ -420,6 +435,11 @@ struct Loop<'a> {
     /// SYNCs received while producing them: another producer's (a socket does not get
     /// its own frames back).
     foreign_syncs: u32,
+    /// Error frames by class, and the highest error counters.
+    can_errors: std::collections::BTreeMap<&'static str, u64>,
+    error_counters_max: (u8, u8),
+    /// An error frame that ends the run (bus-off; error-passive if so configured).
+    bus_stop: Option<StopCause>,
 }
 
 /// An NMT command's name in the log (`Stop`, `EnterPreOperational`, ...).
@@ -508,6 +528,40 @@ impl Loop<'_> {
             }
         }
         Ok(())
+    }
+
+    /// The controller's error frames since the last look: counted, logged, and bus-off
+    /// (or error-passive, if configured) ends the run.
+    fn poll_errors(&mut self) {
+        while let Some(e) = self.bus.take_error() {
+            let classes = ErrorClass::of(&e);
+            for c in &classes {
+                let n = self.can_errors.entry(c.name()).or_insert(0);
+                *n += 1;
+                if *n == 1 || matches!(c, ErrorClass::BusOff | ErrorClass::ErrorPassive) {
+                    tracing::warn!("CAN error frame: {e} ({})", c.name());
+                }
+                if let Some(l) = self.log {
+                    l.log(DaemonRecord::Drive(
+                        DriveStateRecord::CanError { class: c.name() },
+                        self.clock.ns(Instant::now()),
+                    ));
+                }
+                match c {
+                    ErrorClass::BusOff => {
+                        self.bus_stop.get_or_insert(StopCause::BusOff);
+                    }
+                    ErrorClass::ErrorPassive if self.setup.stop_on_error_passive => {
+                        self.bus_stop.get_or_insert(StopCause::ErrorPassive);
+                    }
+                    _ => {}
+                }
+            }
+            if let Some((tx, rx)) = e.counters() {
+                let (t, r) = self.error_counters_max;
+                self.error_counters_max = (t.max(tx), r.max(rx));
+            }
+        }
     }
 
     /// The drive's heartbeat or an NMT command to it: does the run still control it?
@@ -655,6 +709,8 @@ impl Loop<'_> {
         while Instant::now() < end {
             deadline += s.period;
             self.pace(sleeper, deadline);
+            // Counted during the stop too (a bus-off controller restarting, say).
+            self.poll_errors();
             let cw = match phase {
                 0 => 0x000F,
                 1 => 0x0002,
@@ -735,6 +791,9 @@ pub fn run(
         tx_dropped: std::cell::Cell::new(0),
         lost_control: None,
         foreign_syncs: 0,
+        can_errors: std::collections::BTreeMap::new(),
+        error_counters_max: (0, 0),
+        bus_stop: None,
         last_state: None,
         last_statusword: 0,
     };
@@ -829,6 +888,10 @@ pub fn run(
         let Ok(fb) = lp.feedback(t_sync + setup.feedback_timeout) else {
             break StopCause::BusError;
         };
+        lp.poll_errors();
+        if let Some(c) = lp.bus_stop {
+            break c;
+        }
         if let Some(c) = lp.lost_control {
             // Before this cycle's setpoint: none goes into a drive the run lost.
             break c;
@@ -962,6 +1025,8 @@ pub fn run(
         },
         loop_wall_s,
         cycle_cpu_s: plant_emulator::runner::thread_cpu_s() - cpu_start,
+        can_errors: std::mem::take(&mut lp.can_errors),
+        error_counters_max: lp.error_counters_max,
         tx_dropped_frames: lp.tx_dropped.get(),
         tx_queue_full_cycles: tx_full_cycles,
         pdos_stopped: !heard,

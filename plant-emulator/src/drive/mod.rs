@@ -96,6 +96,11 @@ pub enum Record {
         /// Its COB-ID.
         cob_id: u16,
     },
+    /// A CAN error frame of the drive's controller (its socket), one per class.
+    CanError {
+        /// `bus_off`, `error_passive`, `error_warning`, `no_ack`, ...
+        class: &'static str,
+    },
     /// The drive was power-cycled by fault injection (`power_cycle_at_sync`).
     PowerCycled {
         /// At this SYNC number.
@@ -113,6 +118,8 @@ pub enum Record {
 /// Counters over the drive's life.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, schemars::JsonSchema)]
 pub struct DriveStats {
+    /// CAN error frames its controller reported (each class of each frame counted).
+    pub can_errors: u64,
     /// SYNCs processed.
     pub syncs: u64,
     /// RPDOs applied.
@@ -349,6 +356,16 @@ impl Drive {
             self.core.transitions.push(t);
         }
         self.after_change(now);
+    }
+
+    /// A CAN error frame from the drive's controller: counted and logged. A real drive's
+    /// bus-off handling is its own (it goes on with its watchdogs, which fault it when
+    /// the SYNCs stop); the emulator does the same.
+    pub fn on_can_error(&mut self, e: &socketcan::CanError) {
+        for c in can_protocol::bus::ErrorClass::of(e) {
+            self.stats.can_errors += 1;
+            self.records.push(Record::CanError { class: c.name() });
+        }
     }
 
     /// Frames to send, in order; the buffer is reused.

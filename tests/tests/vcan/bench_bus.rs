@@ -168,3 +168,49 @@ fn an_emcy_is_logged_with_its_meaning() {
     );
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn error_frames_on_vcan0_are_counted_by_both_and_bus_off_stops_the_run() {
+    use socketcan::{CanErrorFrame, CanSocket, Socket};
+    let dir = scratch_dir("bench-error-frames");
+    let emu = hil_tests::emulator(CONFIG, &dir.join("emu.mcap"), &[]);
+    let d = Daemon::spawn(
+        CONFIG,
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    // From a raw socket, as a controller driver would: error-passive (with counters),
+    // then bus-off.
+    let raw = CanSocket::open(&vcan_iface()).expect("raw socket");
+    let passive = CanErrorFrame::new_error(0x204, &[0, 0x30, 0, 0, 0, 0, 130, 8]).expect("frame");
+    raw.write_frame(&passive).expect("write error-passive");
+    let bus_off = CanErrorFrame::new_error(0x040, &[]).expect("frame");
+    raw.write_frame(&bus_off).expect("write bus-off");
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(1));
+    assert_eq!(v["stop_cause"], "bus_off", "{v}");
+    assert_eq!(v["can_errors"]["error_passive"], 1, "{v}");
+    assert_eq!(v["can_errors"]["bus_off"], 1, "{v}");
+    assert_eq!(v["error_counters_max"][0], 130, "{v}");
+    // vcan0 itself never goes bus-off: the safe stop goes through.
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    stop_emulator(emu);
+    let daemon = complete(&dir.join("d.mcap"));
+    assert!(
+        daemon
+            .messages
+            .iter()
+            .any(|(t, _, j)| t == "/drive/state" && j.contains("bus_off"))
+    );
+    let emu_log = complete(&dir.join("emu.mcap"));
+    assert!(
+        emu_log
+            .messages
+            .iter()
+            .any(|(t, _, j)| t == "/drive/event" && j.contains("error_passive")),
+        "the emulator counts and logs them too"
+    );
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
