@@ -115,6 +115,38 @@ pub struct Analysis {
     pub saturated_fraction: f64,
     /// What the run did, in one word (see [`Class`]).
     pub class: Class,
+    /// The drive's EMCYs, in order.
+    pub emcys: Vec<EmcySeen>,
+    /// The controller's CAN error frames, counted by class.
+    pub can_errors: BTreeMap<String, u64>,
+}
+
+/// One EMCY of a run, from `/drive/state`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EmcySeen {
+    /// Seconds after the run's first cycle.
+    pub t_s: f64,
+    /// Error code.
+    pub code: u16,
+    /// Error register.
+    pub register: u8,
+    /// Its meaning (as logged).
+    pub meaning: String,
+}
+
+#[derive(Deserialize)]
+enum DriveStateRow {
+    Emcy {
+        code: u16,
+        register: u8,
+        #[serde(default)]
+        meaning: String,
+    },
+    CanError {
+        class: String,
+    },
+    #[serde(other)]
+    Other,
 }
 
 /// What a run did, from its analysis: the classification of `analyze` and `sweep`.
@@ -501,6 +533,28 @@ pub fn analyze(
         .rev()
         .find(|(name, _)| name == "stop")
         .and_then(|(_, m)| m.get("cause").cloned());
+    let t0_ns = back
+        .messages
+        .iter()
+        .find(|(t, _, _)| t == "/control/cycle")
+        .map_or(0, |(_, at, _)| *at);
+    let (mut emcys, mut can_errors) = (Vec::new(), BTreeMap::new());
+    for (_, at, j) in back.messages.iter().filter(|(t, _, _)| t == "/drive/state") {
+        match serde_json::from_str::<DriveStateRow>(j) {
+            Ok(DriveStateRow::Emcy {
+                code,
+                register,
+                meaning,
+            }) => emcys.push(EmcySeen {
+                t_s: (*at as f64 - t0_ns as f64) * 1e-9,
+                code,
+                register,
+                meaning,
+            }),
+            Ok(DriveStateRow::CanError { class }) => *can_errors.entry(class).or_insert(0) += 1,
+            _ => {}
+        }
+    }
     let tail_from = last.t_s - ((last.t_s - first.t_s) * 0.3).max(1.0);
     let tail: Vec<&Sample> = s.iter().filter(|x| x.t_s >= tail_from).collect();
     let saturated_fraction =
@@ -531,6 +585,8 @@ pub fn analyze(
         stop_cause,
         saturated_fraction,
         class,
+        emcys,
+        can_errors,
     })
 }
 
@@ -562,6 +618,26 @@ pub fn render(a: &Analysis) -> String {
         a.stop_cause.as_deref().unwrap_or("?"),
         a.saturated_fraction * 100.0
     ));
+    for e in &a.emcys {
+        s.push_str(&format!(
+            "EMCY at {:+.3} s: 0x{:04X} {} (error register 0x{:02X} [{}])\n",
+            e.t_s,
+            e.code,
+            e.meaning,
+            e.register,
+            can_protocol::emcy::register_names(e.register)
+        ));
+    }
+    if !a.can_errors.is_empty() {
+        s.push_str(&format!(
+            "CAN error frames: {}\n",
+            a.can_errors
+                .iter()
+                .map(|(k, n)| format!("{n} {k}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    }
     match &a.limit_cycle {
         Some(l) => s.push_str(&format!(
             "limit cycle: {} of amplitude {:.6} rad, {}\n",
@@ -751,7 +827,20 @@ mod tests {
             stop_cause: Some("duration".into()),
             saturated_fraction: 0.0,
             class: Class::StickSlip,
+            emcys: vec![EmcySeen {
+                t_s: 1.5,
+                code: 0x2310,
+                register: 0x03,
+                meaning: "continuous overcurrent".into(),
+            }],
+            can_errors: BTreeMap::from([("bus_off".to_owned(), 1)]),
         };
+        let text = render(&a);
+        assert!(
+            text.contains("EMCY at +1.500 s: 0x2310 continuous overcurrent (error register 0x03 [generic, current])")
+                && text.contains("CAN error frames: 1 bus_off"),
+            "{text}"
+        );
         assert!(
             render(&a).contains("not enough periods (1 seen"),
             "{}",

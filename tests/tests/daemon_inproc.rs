@@ -133,6 +133,20 @@ fn forward(_: From, _: &CanFrame) -> Verdict {
     Verdict::Forward
 }
 
+/// `analyze` of a daemon MCAP.
+fn analysis(mcap: &Path) -> hil_daemon::analyze::Analysis {
+    let name = mcap.display().to_string();
+    let back = hil_daemon::analyze::read(&name, &std::fs::read(mcap).unwrap()).unwrap();
+    hil_daemon::analyze::analyze(
+        (&name, &back),
+        None,
+        hil_daemon::analyze::Options {
+            band_fraction: 0.02,
+        },
+    )
+    .unwrap()
+}
+
 /// The MCAP is complete and readable; returns the `/control/cycle` messages.
 fn cycles(mcap: &Path) -> Vec<String> {
     let back = read_messages(&std::fs::read(mcap).unwrap()).unwrap();
@@ -252,6 +266,11 @@ fn an_emcy_stops_safely() {
             .any(|(t, _, j)| t == "/drive/state" && j.contains("8976")),
         "EMCY 0x2310 logged"
     );
+    let a = analysis(&dir.join("e.mcap"));
+    assert_eq!(a.emcys.len(), 1, "{:?}", a.emcys);
+    assert_eq!((a.emcys[0].code, a.emcys[0].register), (0x2310, 0x03));
+    assert_eq!(a.emcys[0].meaning, "continuous overcurrent");
+    assert_eq!(a.stop_cause.as_deref(), Some("emcy"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -780,6 +799,8 @@ fn can_error_frames_are_counted_and_bus_off_stops_the_run() {
     assert_safe(&r, StopCause::BusOff);
     assert_eq!(r.can_errors.get("bus_off"), Some(&1));
     assert!((299..=301).contains(&r.cycles), "{}", r.cycles);
+    let a = analysis(&dir.join("b.mcap"));
+    assert_eq!(a.can_errors.get("bus_off"), Some(&1), "analyze lists them");
     cycles(&dir.join("b.mcap"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
