@@ -22,6 +22,8 @@ esac
 missing="$(tests/vm/vcan-suite.sh --missing)"
 [ -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || [ -n "${HIL_PLOT_FONT:-}" ] \
   || missing="$missing fonts-dejavu-core"
+# The systemd unit is checked with systemd-analyze verify.
+command -v systemd-analyze >/dev/null || missing="$missing systemd"
 missing=$(echo $missing)
 if [ -n "$missing" ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then

@@ -192,6 +192,10 @@ pub struct CycleConfig {
     /// mlockall the process; a warning if not permitted.
     #[serde(default)]
     pub lock_memory: bool,
+    /// Pin the cycle thread to this CPU (an isolated core on a bench PC: `isolcpus=`);
+    /// absent: wherever the scheduler puts it.
+    #[serde(default)]
+    pub cpu: Option<usize>,
 }
 
 fn default_true() -> bool {
@@ -395,6 +399,15 @@ impl Config {
         self.emulator.validate()?;
         if self.cycle.period_us == 0 {
             return Err("cycle.period_us = 0: must be positive".into());
+        }
+        if let Some(c) = self.cycle.cpu {
+            let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+            if c >= n {
+                return Err(format!(
+                    "cycle.cpu = {c}: this machine has CPUs 0..={}",
+                    n - 1
+                ));
+            }
         }
         if let Some(p) = self.cycle.priority
             && !(1..=99).contains(&p)

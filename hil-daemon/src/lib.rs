@@ -27,6 +27,7 @@ pub mod log;
 pub mod master;
 pub mod plot;
 pub mod probe;
+pub mod rt_check;
 pub mod run;
 pub mod sweep;
 

@@ -95,6 +95,16 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// What this machine offers the cycle thread: SCHED_FIFO, mlockall, a PREEMPT_RT
+    /// kernel, isolated CPUs, timer slack; with the fix for what is missing.
+    RtCheck {
+        /// The SCHED_FIFO priority to try (the config's cycle.priority).
+        #[arg(long, value_name = "PRIORITY", default_value = "80", value_parser = clap::value_parser!(i32).range(1..=99))]
+        priority: i32,
+        /// Print JSON instead of the report.
+        #[arg(long)]
+        json: bool,
+    },
     /// Runs a grid of configs in lockstep, in parallel, classifies each run and writes
     /// sweep.csv, sweep.json and (for two keys) a sweep.png map with the rho = 1 lines.
     Sweep {
@@ -320,6 +330,15 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                     }
                 }
             })
+        }
+        Command::RtCheck { priority, json } => {
+            let r = hil_daemon::rt_check::check(priority);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                print!("{}", hil_daemon::rt_check::render(&r));
+            }
+            Ok(0)
         }
         Command::Sweep {
             config,

@@ -105,6 +105,9 @@ pub struct RunReport {
     pub tx_dropped_frames: u64,
     /// Cycles that lost a frame to a full transmit queue.
     pub tx_queue_full_cycles: u64,
+    /// What the interface check found (a real interface: its bit rate, state,
+    /// restart-ms; vcan: that the bit rate was not checked); `null` in-process.
+    pub interface: Option<can_protocol::bus::interface::InterfaceReport>,
     /// CAN error frames of the cycle's socket by class (`bus_off`, `error_passive`,
     /// `error_warning`, `no_ack`, `lost_arbitration`, ...).
     pub can_errors: std::collections::BTreeMap<&'static str, u64>,
@@ -261,6 +264,7 @@ pub fn run_with(
     let mut embedded = None;
     let mut emulator_log = None;
     let mut lockstep_bus = None;
+    let mut interface = None;
     let (tokio_side, cycle_side): (Box<dyn Bus>, Box<dyn Bus>) = match (endpoints, &cfg.bus.iface) {
         (Some(_), _) if cfg.cycle.pace == Pace::Lockstep => {
             return Err(RunError::Invalid(
@@ -269,6 +273,18 @@ pub fn run_with(
         }
         (Some(e), _) => (e.tokio_side, e.cycle_side),
         (None, Some(iface)) => {
+            // The interface before anything else: there, up, at the config's bit rate.
+            let report = can_protocol::bus::interface::check(iface, cfg.bus.bitrate)
+                .map_err(|e| RunError::Invalid(e.to_string()))?;
+            for n in &report.notes {
+                tracing::info!("{iface}: {n}");
+            }
+            if let Some(state) = report.state
+                && state != "error_active"
+            {
+                tracing::warn!("{iface}: the controller is {state} before the run");
+            }
+            interface = Some(report);
             let b = SocketCanBus::open(iface)?;
             let sibling = b.open_sibling()?;
             (Box::new(b), sibling)
@@ -434,6 +450,7 @@ pub fn run_with(
                 tx_dropped_frames: summary.tx_dropped_frames,
                 tx_queue_full_cycles: summary.tx_queue_full_cycles,
                 can_errors: summary.can_errors.clone(),
+                interface,
                 error_counters_max: summary.error_counters_max,
                 timing_us: summary.timing_us,
                 gains,
@@ -576,6 +593,7 @@ fn supervise(
             reference: cfg.reference.clone(),
             priority: cfg.cycle.priority,
             lock_memory: cfg.cycle.lock_memory,
+            cpu: cfg.cycle.cpu,
         };
         let cycle_side: Box<dyn Bus> = match cycle_side {
             CycleSide::Bus(b) => b,

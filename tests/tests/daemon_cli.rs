@@ -437,3 +437,92 @@ fn bad_eds_files_drive_keys_and_probe_flags_are_clear_errors() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The systemd unit in the repo verifies (`systemd-analyze verify`), with its programs
+/// where this machine has them; and `rt-check` reports every item.
+#[test]
+fn the_systemd_unit_verifies_and_rt_check_reports() {
+    let dir = scratch_dir("cli-systemd");
+    let unit = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../configs/systemd/hil-daemon@.service"
+    ))
+    .unwrap();
+    let ip = ["/sbin/ip", "/usr/sbin/ip", "/bin/ip", "/usr/bin/ip"]
+        .into_iter()
+        .find(|p| std::path::Path::new(p).exists())
+        .expect("iproute2's ip");
+    let daemon = bin_path("hil-daemon");
+    let text = unit
+        .replace("/usr/local/bin/hil-daemon", daemon.to_str().unwrap())
+        .replace("/sbin/ip", ip);
+    let path = dir.join("hil-daemon@paper-exp2.service");
+    std::fs::write(&path, text).unwrap();
+    let out = Command::new("systemd-analyze")
+        .args(["verify", "--man=no"])
+        .arg(&path)
+        .output()
+        .expect("systemd-analyze (tests/run.sh installs systemd)");
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{said}");
+    assert!(!said.contains("Unknown key"), "{said}");
+    let out = Command::new(bin_path("hil-daemon"))
+        .args(["rt-check", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let items: Vec<&str> = v["findings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["item"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        items,
+        [
+            "SCHED_FIFO",
+            "mlockall",
+            "PREEMPT_RT kernel",
+            "isolated CPUs",
+            "timer slack"
+        ]
+    );
+    // cycle.cpu pins the cycle thread; a CPU the machine lacks is refused by name.
+    let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
+    for (cpu, ok) in [(0, true), (4096, false)] {
+        let cfg = dir.join(format!("cpu-{cpu}.toml"));
+        let text = text.replace("[cycle]\n", &format!("[cycle]\ncpu = {cpu}\n"));
+        std::fs::write(&cfg, text).unwrap();
+        let out = Command::new(bin_path("hil-daemon"))
+            .args([
+                "run",
+                "--pace",
+                "asap",
+                "--duration",
+                "0.1",
+                "--json",
+                "--config",
+            ])
+            .arg(&cfg)
+            .arg("--mcap")
+            .arg(dir.join("cpu.mcap"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        if ok {
+            assert!(out.status.success(), "{err}");
+            assert!(err.contains("cycle thread pinned to CPU 0"), "{err}");
+        } else {
+            assert_eq!(out.status.code(), Some(1), "{err}");
+            assert!(err.contains("cycle.cpu = 4096"), "{err}");
+        }
+    }
+    let bad = Command::new(bin_path("hil-daemon"))
+        .args(["rt-check", "--priority", "100"])
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("100"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -13,6 +13,7 @@
 
 mod asynchronous;
 mod inproc;
+pub mod interface;
 mod socketcan;
 pub mod wire;
 

@@ -225,6 +225,8 @@ pub struct CycleSetup {
     pub priority: Option<i32>,
     /// mlockall.
     pub lock_memory: bool,
+    /// Pin the cycle thread to this CPU.
+    pub cpu: Option<usize>,
 }
 
 /// Summary statistics of one timing quantity [us].
@@ -382,7 +384,23 @@ impl Sleeper {
     }
 }
 
-fn realtime_setup(priority: Option<i32>, lock_memory: bool) {
+fn realtime_setup(priority: Option<i32>, lock_memory: bool, cpu: Option<usize>) {
+    if let Some(c) = cpu {
+        // SAFETY: a zeroed cpu_set_t with one CPU set, for the calling thread (pid 0).
+        let r = unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(c, &mut set);
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+        };
+        if r == 0 {
+            tracing::info!("cycle thread pinned to CPU {c}");
+        } else {
+            tracing::warn!(
+                "cycle thread not pinned to CPU {c} ({})",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
     // Timer slack 1 ns for this thread: a SCHED_OTHER thread's absolute sleeps otherwise
     // end up to 50 us late by design (SCHED_FIFO threads get no slack anyway).
     // SAFETY: PR_SET_TIMERSLACK takes an unsigned long and touches only this thread.
@@ -774,7 +792,7 @@ pub fn run(
     log: Option<&LogSender<DaemonRecord>>,
     clock: LogClock,
 ) -> CycleSummary {
-    realtime_setup(setup.priority, setup.lock_memory);
+    realtime_setup(setup.priority, setup.lock_memory, setup.cpu);
     let node = setup.node;
     let mut lp = Loop {
         bus,

@@ -126,6 +126,14 @@ fn a_second_sync_producer_stops_the_run_safely() {
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(1));
     assert_eq!(v["stop_cause"], "second_sync_producer", "{v}");
+    // The interface check ran: vcan0 is virtual, so its bit rate was not checked.
+    assert_eq!(v["interface"]["virtual_interface"], true, "{v}");
+    assert!(
+        v["interface"]["notes"][0]
+            .as_str()
+            .is_some_and(|n| n.contains("bit-rate check skipped")),
+        "{v}"
+    );
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert_eq!(v["final_state_from"], "tpdo", "{v}");
     stop_emulator(emu);
@@ -212,5 +220,50 @@ fn error_frames_on_vcan0_are_counted_by_both_and_bus_off_stops_the_run() {
             .any(|(t, _, j)| t == "/drive/event" && j.contains("error_passive")),
         "the emulator counts and logs them too"
     );
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+/// Sets the interface up again when dropped, so a failing test still leaves a bus.
+struct UpAgain;
+
+impl Drop for UpAgain {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("ip")
+            .args(["link", "set", &vcan_iface(), "up"])
+            .status();
+    }
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_down_or_missing_interface_is_refused_before_anything_with_the_fix() {
+    let dir = scratch_dir("bench-iface-check");
+    let iface = vcan_iface();
+    let mcap = dir.join("d.mcap");
+    let _up = UpAgain;
+    run_tool("ip", &["link", "set", &iface, "down"]);
+    let out = std::process::Command::new(hil_tests::bin_path("hil-daemon"))
+        .args(["run", "--config", CONFIG, "--iface", &iface, "--mcap"])
+        .arg(&mcap)
+        .output()
+        .expect("run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains(&format!(
+            "`{iface}` is down: bring it up with `ip link set {iface} up`"
+        )),
+        "{err}"
+    );
+    assert!(!mcap.exists(), "no MCAP for a run that never started");
+    run_tool("ip", &["link", "set", &iface, "up"]);
+    let out = std::process::Command::new(hil_tests::bin_path("hil-daemon"))
+        .args(["run", "--config", CONFIG, "--iface", "nosuchcan4", "--mcap"])
+        .arg(&mcap)
+        .output()
+        .expect("run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("`nosuchcan4` does not exist"), "{err}");
+    assert!(!mcap.exists());
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
