@@ -63,7 +63,7 @@ fn config(dir: &Path, name: &str, tag: &str, extra: &str) -> PathBuf {
 /// One `hil-daemon run --json`: its summary.
 fn run(config: &Path, mcap: &Path, pace: &str, duration_s: f64) -> Value {
     let out = Command::new(DAEMON)
-        .args(["run", "--json", "--pace", pace, "--duration"])
+        .args(["run", "--json", "--overwrite", "--pace", pace, "--duration"])
         .arg(duration_s.to_string())
         .arg("--config")
         .arg(config)

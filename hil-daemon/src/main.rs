@@ -55,9 +55,13 @@ enum Command {
         /// `lockstep` (asap with the embedded drive on the cycle thread).
         #[arg(long, value_name = "PACE", value_parser = parse_pace)]
         pace: Option<Pace>,
-        /// The MCAP file (default: `logging.mcap`, else `<config name>.mcap`).
+        /// The MCAP file (default: `logging.mcap`, else
+        /// `runs/<config name>-<UTC start>.mcap`); an existing one is refused.
         #[arg(long, value_name = "PATH")]
         mcap: Option<PathBuf>,
+        /// Replace the MCAP files of an explicit `--mcap` (or `logging.mcap`) that exist.
+        #[arg(long)]
+        overwrite: bool,
         /// Print the run summary as one JSON object (and no status line).
         #[arg(long)]
         json: bool,
@@ -231,6 +235,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             duration,
             pace,
             mcap,
+            overwrite,
             json,
         } => {
             let text = std::fs::read_to_string(&config)
@@ -243,6 +248,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 pace,
                 mcap,
                 json,
+                overwrite,
             };
             let report = run::run(&cfg, &config, &text, &o)?;
             if json {

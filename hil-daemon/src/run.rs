@@ -42,6 +42,8 @@ pub struct Overrides {
     pub mcap: Option<PathBuf>,
     /// `--json`: no status line.
     pub json: bool,
+    /// `--overwrite`: an explicit MCAP path that exists may be replaced.
+    pub overwrite: bool,
 }
 
 /// Why a run could not start or finish.
@@ -195,11 +197,32 @@ pub fn emulator_mcap_path(mcap: &Path) -> PathBuf {
     mcap.with_file_name(format!("{stem}-emulator.mcap"))
 }
 
-fn default_mcap(config_path: &Path) -> PathBuf {
+/// `runs/<config name>-<UTC start time>.mcap` (e.g. `runs/paper-exp2-20261215T143313Z.mcap`),
+/// with `-2`, `-3`, ... when a run of the same second has it already: no run replaces
+/// another's log.
+fn default_mcap(config_path: &Path, started: std::time::SystemTime) -> PathBuf {
     let stem = config_path
         .file_stem()
         .map_or_else(|| "run".into(), |s| s.to_string_lossy().into_owned());
-    PathBuf::from(format!("{stem}.mcap"))
+    let stamp: String = humantime::format_rfc3339_seconds(started)
+        .to_string()
+        .chars()
+        .filter(|c| !matches!(c, '-' | ':'))
+        .collect();
+    let dir = PathBuf::from("runs");
+    let mut n = 1;
+    loop {
+        let name = if n == 1 {
+            format!("{stem}-{stamp}.mcap")
+        } else {
+            format!("{stem}-{stamp}-{n}.mcap")
+        };
+        let p = dir.join(name);
+        if !p.exists() && !emulator_mcap_path(&p).exists() {
+            return p;
+        }
+        n += 1;
+    }
 }
 
 /// Two endpoints on the drive's bus: one for the tokio side, one for the cycle thread.
@@ -255,11 +278,24 @@ pub fn run_with(
         NodeId::new(cfg.bus.master_node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
     let (gains, design_json) = gains_and_report(&cfg)?;
 
-    let mcap_path = o
-        .mcap
-        .clone()
-        .or_else(|| cfg.logging.mcap.clone())
-        .unwrap_or_else(|| default_mcap(config_path));
+    let explicit = o.mcap.clone().or_else(|| cfg.logging.mcap.clone());
+    let mcap_path = match &explicit {
+        Some(p) => {
+            // A path given is used as given, but never over another run's log by accident.
+            let emulator = emulator_mcap_path(p);
+            let taken = [p.clone(), emulator].into_iter().find(|f| f.exists());
+            if let Some(f) = taken
+                && !o.overwrite
+            {
+                return Err(RunError::Invalid(format!(
+                    "{} exists (another run's log?): pass --overwrite to replace it, or give another --mcap",
+                    f.display()
+                )));
+            }
+            p.clone()
+        }
+        None => default_mcap(config_path, std::time::SystemTime::now()),
+    };
     // The bus first: a bad interface leaves no output behind.
     let mut embedded = None;
     let mut emulator_log = None;
@@ -732,9 +768,9 @@ fn supervise(
                     );
                 }
                 Err(e) => {
-                    tracing::error!("no PDOs at the end and no answer to an SDO read of the statusword: {e}");
-                    summary.final_state = None;
-                    summary.final_state_from = "none";
+                    // Nothing newer than its last TPDO: that stays the report's state (and
+                    // says so), nothing later is invented.
+                    tracing::error!("no PDOs at the end and no answer to an SDO read of the statusword: {e}; the state reported is the drive's last TPDO's");
                 }
             }
         }

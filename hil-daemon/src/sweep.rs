@@ -315,6 +315,7 @@ fn run_point(
         duration_s: o.duration_s,
         mcap: Some(mcap.clone()),
         json: true,
+        overwrite: true,
         ..Overrides::default()
     };
     let report = match run::run(cfg, path, text, &overrides) {

@@ -526,3 +526,62 @@ fn the_systemd_unit_verifies_and_rt_check_reports() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("100"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Two runs of one config keep both logs (names with the start time); an explicit
+/// `--mcap` that exists is refused, naming it, unless `--overwrite`.
+#[test]
+fn no_run_overwrites_another_runs_log() {
+    let dir = scratch_dir("cli-no-overwrite");
+    let run = |extra: &[&str]| {
+        Command::new(bin_path("hil-daemon"))
+            .current_dir(&dir)
+            .args([
+                "run",
+                "--pace",
+                "asap",
+                "--duration",
+                "0.2",
+                "--json",
+                "--config",
+            ])
+            .arg(config("paper-exp2.toml"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let (a, b) = (run(&[]), run(&[]));
+    let path = |o: &std::process::Output| -> String {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+        v["mcap"].as_str().unwrap().to_owned()
+    };
+    let (pa, pb) = (path(&a), path(&b));
+    assert_ne!(pa, pb, "two runs, two logs");
+    for p in [&pa, &pb] {
+        assert!(
+            p.starts_with("runs/paper-exp2-") && p.ends_with(".mcap"),
+            "{p}"
+        );
+        // runs/paper-exp2-YYYYMMDDTHHMMSSZ[-n].mcap
+        let stamp = &p["runs/paper-exp2-".len()..];
+        assert!(
+            stamp.len() >= 16 && &stamp[8..9] == "T" && &stamp[15..16] == "Z",
+            "{p}"
+        );
+        assert!(dir.join(p).exists(), "{p}");
+        assert!(
+            dir.join(p.replace(".mcap", "-emulator.mcap")).exists(),
+            "{p}"
+        );
+    }
+    // An explicit path that exists: refused, nothing touched; --overwrite replaces it.
+    let before = std::fs::metadata(dir.join(&pa)).unwrap().len();
+    let refused = run(&["--mcap", &pa]);
+    assert_eq!(refused.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains(&pa) && err.contains("--overwrite"), "{err}");
+    assert_eq!(std::fs::metadata(dir.join(&pa)).unwrap().len(), before);
+    let replaced = run(&["--mcap", &pa, "--overwrite"]);
+    assert_eq!(path(&replaced), pa);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -184,7 +184,10 @@ fn papers_experiments_run_to_completion_deterministically() {
         // this machine reaches, and both runs must show no miss.
         cfg.cycle.feedback_timeout_us = Some(500_000);
         cfg.emulator.sync_loss_periods = 10_000;
-        let (a, b) = (dir.join("a.mcap"), dir.join("b.mcap"));
+        let (a, b) = (
+            dir.join(format!("{name}-a.mcap")),
+            dir.join(format!("{name}-b.mcap")),
+        );
         let ra = run_through(&cfg, &a, forward);
         let rb = run_through(&cfg, &b, forward);
         assert_safe(&ra, StopCause::Duration);
@@ -569,7 +572,7 @@ fn a_drive_power_cycled_mid_run_stops_the_run_and_gets_no_setpoint() {
 fn an_nmt_command_from_another_master_stops_the_run() {
     for (command, cs, state) in [
         ("enter pre-operational", 0x80u8, Some(State::Fault)),
-        ("stop", 0x02, None),
+        ("stop", 0x02, Some(State::OperationEnabled)),
     ] {
         let dir = scratch_dir("daemon-foreign-nmt");
         let mut cfg = load("paper-exp2.toml");
@@ -591,17 +594,14 @@ fn an_nmt_command_from_another_master_stops_the_run() {
         });
         assert_eq!(r.stop_cause, StopCause::ForeignNmt, "{command}: {r:#?}");
         assert_eq!(r.final_state, state, "{command}: {r:#?}");
-        match state {
+        if cs == 0x80 {
             // Pre-operational: it left operation with torque on and faulted; SDO answers.
-            Some(_) => {
-                assert_eq!(r.final_state_from, "sdo");
-                assert!(r.stop_confirmed);
-            }
-            // Stopped: no PDO, no SDO; the report says it does not know.
-            None => {
-                assert_eq!(r.final_state_from, "none");
-                assert!(!r.stop_confirmed);
-            }
+            assert_eq!(r.final_state_from, "sdo");
+            assert!(r.stop_confirmed);
+        } else {
+            // Stopped: no PDO, no SDO; the state stays its last TPDO's, and says so.
+            assert_eq!(r.final_state_from, "tpdo");
+            assert!(!r.stop_confirmed);
         }
         let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
         assert!(

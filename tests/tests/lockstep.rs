@@ -35,6 +35,7 @@ fn run(config: &str, pace: &str, seconds: &str, mcap: &Path) -> Value {
             "--duration",
             seconds,
             "--json",
+            "--overwrite",
             "--mcap",
         ])
         .arg(mcap)

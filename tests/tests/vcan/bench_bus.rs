@@ -70,10 +70,10 @@ fn a_drive_power_cycled_mid_run_gets_no_setpoint_and_is_read_by_sdo() {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn nmt_commands_from_another_master_stop_the_run() {
     // Pre-operational: the drive leaves operation with torque on and faults, and answers
-    // SDO; stopped: it answers nothing, and the report says it does not know.
+    // SDO; stopped: it answers nothing, so the state is its last TPDO's, and says so.
     for (frame, state, from, confirmed) in [
         ("000#8001", "Fault", "sdo", true),
-        ("000#0201", "null", "none", false),
+        ("000#0201", "OperationEnabled", "tpdo", false),
     ] {
         let dir = scratch_dir("bench-foreign-nmt");
         let config = with(&dir, "[limits]\nsdo_timeout_ms = 200\nsdo_retries = 0");
@@ -204,6 +204,12 @@ fn error_frames_on_vcan0_are_counted_by_both_and_bus_off_stops_the_run() {
     assert_eq!(v["error_counters_max"][0], 130, "{v}");
     // vcan0 itself never goes bus-off: the safe stop goes through.
     assert_eq!(v["stop_confirmed"], true, "{v}");
+    assert!(
+        ["SwitchOnDisabled", "ReadyToSwitchOn", "Fault"]
+            .iter()
+            .any(|s| v["final_state"] == *s),
+        "{v}"
+    );
     stop_emulator(emu);
     let daemon = complete(&dir.join("d.mcap"));
     assert!(
