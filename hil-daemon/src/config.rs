@@ -286,7 +286,8 @@ impl Default for ReferenceConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
-    /// Duration of a run [s] (paper: 10).
+    /// Duration of a run [s] (paper: 10); `"inf"`: until a signal or a fault.
+    #[serde(with = "plant_emulator::params::maybe_infinite")]
     pub duration_s: f64,
 }
 
@@ -501,9 +502,9 @@ impl Config {
                 r.rate_rad_per_s
             ));
         }
-        if !(self.run.duration_s.is_finite() && self.run.duration_s > 0.0) {
+        if self.run.duration_s.is_nan() || self.run.duration_s <= 0.0 {
             return Err(format!(
-                "run.duration_s = {}: must be positive",
+                "run.duration_s = {}: must be positive (or \"inf\")",
                 self.run.duration_s
             ));
         }

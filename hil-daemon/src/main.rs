@@ -196,6 +196,35 @@ fn init_tracing(sweep: bool) {
     };
 }
 
+/// The global allocator, counting: the heap in use and its peak, for the run report's
+/// `heap_peak_bytes` (constant memory over a long run is a tested property).
+struct Counting;
+
+static HEAP_NOW: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static HEAP_PEAK: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+// SAFETY: forwards to the system allocator unchanged; only counts.
+unsafe impl std::alloc::GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        use std::sync::atomic::Ordering::Relaxed;
+        // SAFETY: the caller's layout, passed on.
+        let p = unsafe { std::alloc::System.alloc(layout) };
+        if !p.is_null() {
+            let now = HEAP_NOW.fetch_add(layout.size(), Relaxed) + layout.size();
+            HEAP_PEAK.fetch_max(now, Relaxed);
+        }
+        p
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        // SAFETY: a pointer this allocator gave out, with its layout.
+        unsafe { std::alloc::System.dealloc(ptr, layout) };
+        HEAP_NOW.fetch_sub(layout.size(), std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Counting = Counting;
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     init_tracing(matches!(cli.command, Command::Sweep { .. }));
@@ -252,10 +281,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             };
             let report = run::run(&cfg, &config, &text, &o)?;
             if json {
-                println!(
-                    "{}",
-                    serde_json::to_string_pretty(&report).context("serialising the summary")?
-                );
+                let mut v = serde_json::to_value(&report).context("serialising the summary")?;
+                v["heap_peak_bytes"] = HEAP_PEAK.load(std::sync::atomic::Ordering::Relaxed).into();
+                println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
                 print!("{}", run::render(&report));
             }

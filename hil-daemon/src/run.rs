@@ -259,9 +259,9 @@ pub fn run_with(
         cfg.drive.node_id = n;
     }
     if let Some(d) = o.duration_s {
-        if !(d.is_finite() && d > 0.0) {
+        if d.is_nan() || d <= 0.0 {
             return Err(RunError::Invalid(format!(
-                "--duration {d}: must be a positive number of seconds"
+                "--duration {d}: must be a positive number of seconds, or inf"
             )));
         }
         cfg.run.duration_s = d;

@@ -161,7 +161,9 @@ impl PlantParams {
     }
 }
 
-mod maybe_infinite {
+/// Serde for an `f64` that may be written `"inf"` (TOML has no infinity literal that
+/// reads well): a number or the string "inf".
+pub mod maybe_infinite {
     use serde::{Deserialize, Deserializer, Serializer};
 
     #[derive(Deserialize)]
@@ -171,6 +173,7 @@ mod maybe_infinite {
         Text(String),
     }
 
+    /// Infinity as "inf", anything else as a number.
     pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
         if v.is_infinite() {
             s.serialize_str("inf")
@@ -179,6 +182,7 @@ mod maybe_infinite {
         }
     }
 
+    /// A number, or "inf".
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
         match Raw::deserialize(d)? {
             Raw::Number(n) => Ok(n),

@@ -299,20 +299,49 @@ pub struct CycleSummary {
     pub error_counters_max: (u8, u8),
 }
 
-struct Samples(Vec<f64>);
+/// Streaming statistics of one timing series [us]: exact min, max and count, p50 and p99
+/// from an HDR histogram (3 significant digits, 1 ns to 100 s). Constant memory, however
+/// long the run: no sample is stored.
+struct Samples {
+    hist: hdrhistogram::Histogram<u64>,
+    min: f64,
+    max: f64,
+    count: u64,
+}
 
 impl Samples {
-    fn with_capacity(n: usize) -> Self {
-        Self(Vec::with_capacity(n))
-    }
-    fn push(&mut self, v: f64) {
-        // Preallocated: never grows in the loop.
-        if self.0.len() < self.0.capacity() {
-            self.0.push(v);
+    fn new() -> Self {
+        Self {
+            hist: hdrhistogram::Histogram::new_with_bounds(1, 100_000_000_000, 3)
+                .unwrap_or_else(|_| unreachable!("valid bounds")),
+            min: f64::INFINITY,
+            max: f64::NEG_INFINITY,
+            count: 0,
         }
     }
+    fn push(&mut self, us: f64) {
+        if !us.is_finite() {
+            return;
+        }
+        self.min = self.min.min(us);
+        self.max = self.max.max(us);
+        self.count += 1;
+        // Saturating: a value beyond the range counts at its top.
+        self.hist
+            .saturating_record((us * 1e3).round().max(1.0) as u64);
+    }
     fn stats(&mut self) -> Stats {
-        Stats::of(std::mem::take(&mut self.0))
+        if self.count == 0 {
+            return Stats::default();
+        }
+        let q = |p: f64| self.hist.value_at_quantile(p) as f64 * 1e-3;
+        Stats {
+            min: self.min,
+            p50: q(0.5).clamp(self.min, self.max),
+            p99: q(0.99).clamp(self.min, self.max),
+            max: self.max,
+            count: self.count,
+        }
     }
 }
 
@@ -837,12 +866,7 @@ pub fn run(
         }
     }
     let period_s = setup.period.as_secs_f64();
-    let expected = (setup.duration_s / period_s).ceil() as usize + 16;
-    let (mut wake, mut s2f, mut compute) = (
-        Samples::with_capacity(expected),
-        Samples::with_capacity(expected),
-        Samples::with_capacity(expected),
-    );
+    let (mut wake, mut s2f, mut compute) = (Samples::new(), Samples::new(), Samples::new());
     let sleeper = Sleeper::new();
     let mut state = CycleState::new(
         controller,
