@@ -134,21 +134,7 @@ pub fn describe(code: u16) -> &'static str {
         0x8612 => "reference limit",
         0x8A00 => "homing error",
         c if c >= 0xFF00 => "manufacturer-specific error",
-        c => match ErrorFamily::of(c) {
-            ErrorFamily::NoError => "error reset or no error",
-            ErrorFamily::Generic => "generic error",
-            ErrorFamily::Current => "current",
-            ErrorFamily::Voltage => "voltage",
-            ErrorFamily::Temperature => "temperature",
-            ErrorFamily::DeviceHardware => "device hardware",
-            ErrorFamily::DeviceSoftware => "device software",
-            ErrorFamily::AdditionalModules => "additional modules",
-            ErrorFamily::Monitoring => "monitoring",
-            ErrorFamily::External => "external error",
-            ErrorFamily::AdditionalFunctions => "additional functions",
-            ErrorFamily::DeviceSpecific => "device specific",
-            ErrorFamily::Unknown => "unknown error code",
-        },
+        c => family_name(ErrorFamily::of(c)),
     }
 }
 
@@ -223,10 +209,11 @@ pub fn explain(e: &Emcy, vendor_id: Option<u32>) -> String {
     s
 }
 
+/// The family's name, the description of a code this crate knows no better.
 fn family_name(f: ErrorFamily) -> &'static str {
     match f {
-        ErrorFamily::NoError => "no error",
-        ErrorFamily::Generic => "generic",
+        ErrorFamily::NoError => "error reset or no error",
+        ErrorFamily::Generic => "generic error",
         ErrorFamily::Current => "current",
         ErrorFamily::Voltage => "voltage",
         ErrorFamily::Temperature => "temperature",
@@ -234,10 +221,10 @@ fn family_name(f: ErrorFamily) -> &'static str {
         ErrorFamily::DeviceSoftware => "device software",
         ErrorFamily::AdditionalModules => "additional modules",
         ErrorFamily::Monitoring => "monitoring",
-        ErrorFamily::External => "external",
+        ErrorFamily::External => "external error",
         ErrorFamily::AdditionalFunctions => "additional functions",
         ErrorFamily::DeviceSpecific => "device specific",
-        ErrorFamily::Unknown => "unknown family",
+        ErrorFamily::Unknown => "unknown error code",
     }
 }
 

@@ -503,6 +503,22 @@ pub fn nmt_name(c: NmtCommand) -> &'static str {
 /// SYNCs from another producer before the run stops with `second_sync_producer`.
 const FOREIGN_SYNCS: u32 = 3;
 
+/// Cycles that lost a frame to a full transmit queue: in all, and in a row.
+struct QueueFullCount {
+    cycles: u64,
+    in_a_row: u32,
+    limit: u32,
+}
+
+impl QueueFullCount {
+    /// One more such cycle; true when that makes `limit` in a row.
+    fn hit(&mut self) -> bool {
+        self.cycles += 1;
+        self.in_a_row += 1;
+        self.in_a_row >= self.limit
+    }
+}
+
 /// Why a frame did not go out.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum SendFail {
@@ -882,7 +898,11 @@ pub fn run(
     let mut slot: u64 = 0;
     let mut cycles: u64 = 0;
     let mut overruns = 0u64;
-    let (mut tx_full_cycles, mut full_in_a_row) = (0u64, 0u32);
+    let mut queue_full = QueueFullCount {
+        cycles: 0,
+        in_a_row: 0,
+        limit: setup.max_tx_queue_full,
+    };
     let start = Instant::now();
     let cpu_start = plant_emulator::runner::thread_cpu_s();
     let mut deadline = start;
@@ -907,9 +927,7 @@ pub fn run(
                 Err(SendFail::Bus) => break StopCause::BusError,
                 Err(SendFail::QueueFull) => {
                     // No SYNC, no cycle: the next period tries again, nothing is queued.
-                    tx_full_cycles += 1;
-                    full_in_a_row += 1;
-                    if full_in_a_row >= setup.max_tx_queue_full {
+                    if queue_full.hit() {
                         break StopCause::TxQueueFull;
                     }
                     slot += 1;
@@ -942,16 +960,11 @@ pub fn run(
         let step = state.step(slot, &fb);
         // I/O: the command out, then the records.
         match lp.rpdo(0x000F, step.torque_permille) {
-            Ok(()) => full_in_a_row = 0,
+            Ok(()) => queue_full.in_a_row = 0,
             Err(SendFail::Bus) => break StopCause::BusError,
-            Err(SendFail::QueueFull) => {
-                // This cycle's command is lost; the next cycle sends the current one.
-                tx_full_cycles += 1;
-                full_in_a_row += 1;
-                if full_in_a_row >= setup.max_tx_queue_full {
-                    break StopCause::TxQueueFull;
-                }
-            }
+            // This cycle's command is lost; the next cycle sends the current one.
+            Err(SendFail::QueueFull) if queue_full.hit() => break StopCause::TxQueueFull,
+            Err(SendFail::QueueFull) => {}
         }
         let sent = Instant::now();
         cycles += 1;
@@ -1070,7 +1083,7 @@ pub fn run(
         can_errors: std::mem::take(&mut lp.can_errors),
         error_counters_max: lp.error_counters_max,
         tx_dropped_frames: lp.tx_dropped.get(),
-        tx_queue_full_cycles: tx_full_cycles,
+        tx_queue_full_cycles: queue_full.cycles,
         pdos_stopped: !heard,
     }
 }

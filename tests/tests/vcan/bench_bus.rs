@@ -14,6 +14,18 @@ fn complete(path: &std::path::Path) -> ReadBack {
     back
 }
 
+/// The emulator and an asap daemon run of 600 s on `config`, once the drive is enabled.
+fn enabled(dir: &std::path::Path, config: &str) -> (hil_tests::LineProcess, Daemon) {
+    let emu = hil_tests::emulator(config, &dir.join("emu.mcap"), &[]);
+    let d = Daemon::spawn(
+        config,
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    d.wait_for("drive enabled in CST");
+    (emu, d)
+}
+
 fn with(dir: &std::path::Path, extra: &str) -> String {
     let text = std::fs::read_to_string(CONFIG).expect("config") + "\n" + extra + "\n";
     let path = dir.join("bench.toml");
@@ -77,13 +89,7 @@ fn nmt_commands_from_another_master_stop_the_run() {
     ] {
         let dir = scratch_dir("bench-foreign-nmt");
         let config = with(&dir, "[limits]\nsdo_timeout_ms = 200\nsdo_retries = 0");
-        let emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
-        let d = Daemon::spawn(
-            &config,
-            &dir.join("d.mcap"),
-            &["--pace", "asap", "--duration", "600"],
-        );
-        d.wait_for("drive enabled in CST");
+        let (emu, d) = enabled(&dir, &config);
         run_tool("cansend", &[&vcan_iface(), frame]);
         let (status, v) = d.finish();
         assert_eq!(status.code(), Some(1), "{frame}: {v}");
@@ -113,13 +119,7 @@ fn nmt_commands_from_another_master_stop_the_run() {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_second_sync_producer_stops_the_run_safely() {
     let dir = scratch_dir("bench-second-sync");
-    let emu = hil_tests::emulator(CONFIG, &dir.join("emu.mcap"), &[]);
-    let d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "600"],
-    );
-    d.wait_for("drive enabled in CST");
+    let (emu, d) = enabled(&dir, CONFIG);
     for _ in 0..3 {
         run_tool("cansend", &[&vcan_iface(), "080#"]);
     }
@@ -146,13 +146,7 @@ fn a_second_sync_producer_stops_the_run_safely() {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn an_emcy_is_logged_with_its_meaning() {
     let dir = scratch_dir("bench-emcy-meaning");
-    let emu = hil_tests::emulator(CONFIG, &dir.join("emu.mcap"), &[]);
-    let d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "600"],
-    );
-    d.wait_for("drive enabled in CST");
+    let (emu, d) = enabled(&dir, CONFIG);
     // DC link overvoltage, error register generic + voltage.
     run_tool("cansend", &[&vcan_iface(), "081#1032050000000000"]);
     let (_, v) = d.finish();
@@ -182,13 +176,7 @@ fn an_emcy_is_logged_with_its_meaning() {
 fn error_frames_on_vcan0_are_counted_by_both_and_bus_off_stops_the_run() {
     use socketcan::{CanErrorFrame, CanSocket, Socket};
     let dir = scratch_dir("bench-error-frames");
-    let emu = hil_tests::emulator(CONFIG, &dir.join("emu.mcap"), &[]);
-    let d = Daemon::spawn(
-        CONFIG,
-        &dir.join("d.mcap"),
-        &["--pace", "asap", "--duration", "600"],
-    );
-    d.wait_for("drive enabled in CST");
+    let (emu, d) = enabled(&dir, CONFIG);
     // From a raw socket, as a controller driver would: error-passive (with counters),
     // then bus-off.
     let raw = CanSocket::open(&vcan_iface()).expect("raw socket");

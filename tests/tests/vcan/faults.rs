@@ -65,11 +65,21 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
     use can_protocol::emcy::Emcy;
     let dir = scratch_dir("fault-kill-daemon");
     let (emu, mut d) = enabled_run(&dir, "600");
-    // Open before the kill: the drive's EMCY comes after it.
+    // Open before the kill: the drive's EMCY comes after it. The kill waits for the
+    // cycle's first SYNC ("drive enabled" is said just before the cycle thread starts).
     let watch = SocketCanBus::open(&vcan_iface()).expect("open");
     watch
-        .set_filters(&[CanFilter::standard(0x081)])
+        .set_filters(&[CanFilter::standard(0x080), CanFilter::standard(0x081)])
         .expect("filter");
+    loop {
+        let r = watch
+            .read_frame_deadline(Instant::now() + Duration::from_secs(10))
+            .expect("read")
+            .expect("the cycle's SYNC");
+        if r.frame.standard_id() == Some(0x080) {
+            break;
+        }
+    }
     run_tool("kill", &["-KILL", &d.pid().to_string()]);
     d.wait();
     // The drive's own reaction, seen on the bus: SYNC loss (0x8700) or the master's
