@@ -968,6 +968,10 @@ pub fn run(
         }
         let sent = Instant::now();
         cycles += 1;
+        if cycles == 1 {
+            // Said once, for an operator (and the tests) to know control has begun.
+            tracing::info!("first cycle done: the drive is under control");
+        }
         let ok = step.record.feedback_ok;
         let wake_us = if setup.pace == Pace::Realtime {
             woke.saturating_duration_since(deadline).as_secs_f64() * 1e6

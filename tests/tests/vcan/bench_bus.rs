@@ -14,7 +14,7 @@ fn complete(path: &std::path::Path) -> ReadBack {
     back
 }
 
-/// The emulator and an asap daemon run of 600 s on `config`, once the drive is enabled.
+/// The emulator and an asap daemon run of 600 s on `config`, once its first cycle is done.
 fn enabled(dir: &std::path::Path, config: &str) -> (hil_tests::LineProcess, Daemon) {
     let emu = hil_tests::emulator(config, &dir.join("emu.mcap"), &[]);
     let d = Daemon::spawn(
@@ -22,7 +22,8 @@ fn enabled(dir: &std::path::Path, config: &str) -> (hil_tests::LineProcess, Daem
         &dir.join("d.mcap"),
         &["--pace", "asap", "--duration", "600"],
     );
-    d.wait_for("drive enabled in CST");
+    // The cycle itself running: what the tests inject must meet a run in control.
+    d.wait_for("first cycle done");
     (emu, d)
 }
 
