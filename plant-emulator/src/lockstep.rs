@@ -100,8 +100,13 @@ impl Inner {
     /// everything but process data to the real bus.
     fn flush(&mut self, outside: &dyn Bus) {
         let out: Vec<CanFrame> = self.drive.take_output().collect();
-        if out.is_empty() && self.log.is_none() {
-            return;
+        if self.log.is_none() {
+            // Nothing to log them to: drop the drive's records now, so they never pile up
+            // between flushes that send frames.
+            self.drive.records().for_each(drop);
+            if out.is_empty() {
+                return;
+            }
         }
         let now = Instant::now();
         for f in out {
