@@ -36,6 +36,10 @@ fn disabled(state: &Value) -> bool {
 fn emulator_killed_mid_run_ends_in_the_safe_stop() {
     let dir = scratch_dir("fault-kill-emu");
     let (mut emu, d) = enabled_run(&dir, "600");
+    // The kill waits for the drive's first TPDO1 in the cycle (its TPDOs answer SYNC, and
+    // only the cycle sends SYNC): before it, the daemon has no state of the drive to report.
+    let watch = watch(&[0x181]);
+    next_frame(&watch, 0x181, "the drive's TPDO1");
     run_tool("kill", &["-KILL", &emu.pid().to_string()]);
     let _ = emu.wait();
     let (status, v) = d.finish();
@@ -61,25 +65,14 @@ fn emulator_killed_mid_run_ends_in_the_safe_stop() {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
-    use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
+    use can_protocol::bus::Bus;
     use can_protocol::emcy::Emcy;
     let dir = scratch_dir("fault-kill-daemon");
     let (emu, mut d) = enabled_run(&dir, "600");
     // Open before the kill: the drive's EMCY comes after it. The kill waits for the
     // cycle's first SYNC ("drive enabled" is said just before the cycle thread starts).
-    let watch = SocketCanBus::open(&vcan_iface()).expect("open");
-    watch
-        .set_filters(&[CanFilter::standard(0x080), CanFilter::standard(0x081)])
-        .expect("filter");
-    loop {
-        let r = watch
-            .read_frame_deadline(Instant::now() + Duration::from_secs(10))
-            .expect("read")
-            .expect("the cycle's SYNC");
-        if r.frame.standard_id() == Some(0x080) {
-            break;
-        }
-    }
+    let watch = watch(&[0x080, 0x081]);
+    next_frame(&watch, 0x080, "the cycle's SYNC");
     run_tool("kill", &["-KILL", &d.pid().to_string()]);
     d.wait();
     // The drive's own reaction, seen on the bus: SYNC loss (0x8700) or the master's
@@ -286,6 +279,27 @@ fn emulator(mcap: &std::path::Path) -> LineProcess {
 
 /// The emulator (`DIR/emu.mcap`) and an asap daemon run of `duration` s (`DIR/d.mcap`),
 /// once the daemon has the drive enabled in CST.
+/// A socket on the suite's interface that hears only the standard ids `ids`.
+fn watch(ids: &[u16]) -> can_protocol::bus::SocketCanBus {
+    use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
+    let bus = SocketCanBus::open(&vcan_iface()).expect("open");
+    let filters: Vec<_> = ids.iter().map(|&id| CanFilter::standard(id)).collect();
+    bus.set_filters(&filters).expect("filter");
+    bus
+}
+
+/// Reads `bus` until a frame with the standard id `id` (10 s at most, else a panic
+/// naming `what`).
+fn next_frame(bus: &dyn can_protocol::bus::Bus, id: u16, what: &str) -> can_protocol::CanFrame {
+    let end = Instant::now() + Duration::from_secs(10);
+    loop {
+        let r = bus.read_frame_deadline(end).expect("read").expect(what);
+        if r.frame.standard_id() == Some(id) {
+            return r.frame;
+        }
+    }
+}
+
 fn enabled_run(dir: &std::path::Path, duration: &str) -> (LineProcess, Daemon) {
     let emu = emulator(&dir.join("emu.mcap"));
     let d = Daemon::spawn(
@@ -331,7 +345,6 @@ fn sdo_upload(bus: &dyn can_protocol::bus::Bus, index: u16) -> Vec<u8> {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn interface_down_mid_run_the_daemon_stops_and_the_drive_faults() {
-    use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
     let dir = scratch_dir("fault-link-down");
     let (emu, d) = enabled_run(&dir, "600");
     let up = LinkUpOnDrop;
@@ -346,10 +359,7 @@ fn interface_down_mid_run_the_daemon_stops_and_the_drive_faults() {
     // By now (over 1 s without SYNC or heartbeat) the drive has faulted on its own; its
     // EMCY was lost with the bus. Back up, the drive is still there and tells its state.
     drop(up);
-    let probe = SocketCanBus::open(&vcan_iface()).expect("open");
-    probe
-        .set_filters(&[CanFilter::standard(0x581)])
-        .expect("filter");
+    let probe = watch(&[0x581]);
     let statusword = u16::from_le_bytes(sdo_upload(&probe, 0x6041)[..2].try_into().expect("u16"));
     assert_eq!(
         statusword & 0x004F,
