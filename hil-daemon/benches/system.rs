@@ -16,7 +16,7 @@ use can_protocol::text::parse_frame;
 use hil_daemon::config::Config;
 use hil_daemon::controller::{Controller, Measurement, reference};
 use hil_daemon::run::gains_and_report;
-use plant_emulator::mcap_log::read_messages;
+use hil_log::read_messages;
 use plant_emulator::physics::{IntegratorConfig, Method, Plant};
 use serde_json::Value;
 use std::hint::black_box;

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use can_protocol::CanFrame;
 use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
 use hil_daemon::cycle::Stats;
-use plant_emulator::mcap_log::read_messages;
+use hil_log::read_messages;
 use serde_json::Value;
 
 const DAEMON: &str = env!("CARGO_BIN_EXE_hil-daemon");

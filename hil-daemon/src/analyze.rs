@@ -4,8 +4,8 @@
 
 use std::collections::BTreeMap;
 
+use hil_log::{ReadBack, read_messages};
 use plant_emulator::Partition;
-use plant_emulator::mcap_log::{ReadBack, read_messages};
 use serde::{Deserialize, Serialize};
 
 use crate::cycle::Stats;
@@ -891,7 +891,7 @@ mod tests {
     fn mcap_of(samples: &[Sample], name: &str) -> (std::path::PathBuf, Vec<u8>) {
         use crate::controller::ControlOutput;
         use crate::log::{self, CycleRecord, DaemonRecord};
-        use plant_emulator::mcap_log::McapLog;
+        use hil_log::McapLog;
         let path = std::env::temp_dir().join(format!("analyze-{name}-{}.mcap", std::process::id()));
         let mcap = McapLog::<DaemonRecord>::create(&path, log::channels(), 1 << 16).unwrap();
         let tx = mcap.sender();
@@ -963,7 +963,7 @@ mod tests {
 
     /// An emulator MCAP with `/plant/sync` rows `(plant time, partition)`.
     fn emulator_mcap_of(rows: &[(f64, &'static str)], name: &str) -> Vec<u8> {
-        use plant_emulator::mcap_log::{Channel, LogRecord, McapLog};
+        use hil_log::{Channel, LogRecord, McapLog};
         struct Row(f64, &'static str, u64);
         impl LogRecord for Row {
             fn channel(&self) -> usize {

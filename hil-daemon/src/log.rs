@@ -2,7 +2,7 @@
 
 use can_protocol::CanFrame;
 use can_protocol::cia402::State;
-use plant_emulator::mcap_log::{Channel, FrameMessage, LogRecord};
+use hil_log::{Channel, FrameMessage, LogRecord};
 use serde::Serialize;
 
 use crate::controller::ControlOutput;
@@ -172,18 +172,18 @@ impl LogRecord for DaemonRecord {
     }
 }
 
-static SINK: std::sync::Mutex<Option<plant_emulator::mcap_log::LogSender<DaemonRecord>>> =
+static SINK: std::sync::Mutex<Option<hil_log::LogSender<DaemonRecord>>> =
     std::sync::Mutex::new(None);
 
 /// Routes tracing events into this sender's MCAP (`None`: stop, so the log can finish).
-pub fn set_sink(sender: Option<plant_emulator::mcap_log::LogSender<DaemonRecord>>) {
+pub fn set_sink(sender: Option<hil_log::LogSender<DaemonRecord>>) {
     *SINK.lock().unwrap_or_else(|e| e.into_inner()) = sender;
 }
 
 /// A tracing layer that writes events to `/log` of the current MCAP.
 #[derive(Debug, Default)]
 pub struct McapLayer {
-    clock: plant_emulator::mcap_log::LogClock,
+    clock: hil_log::LogClock,
 }
 
 struct Fields(String);

@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::sync::OnceLock;
 
-use plant_emulator::mcap_log::ReadBack;
+use hil_log::ReadBack;
 use plotters::prelude::*;
 use serde::Deserialize;
 

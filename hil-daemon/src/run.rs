@@ -14,8 +14,8 @@ use can_protocol::cob::NodeId;
 use can_protocol::emcy::{self, Emcy};
 use can_protocol::heartbeat::{ConsumerEntry, Heartbeat, HeartbeatConsumer, HeartbeatEvent};
 use can_protocol::nmt::{NmtCommand, NmtMessage, NmtState};
+use hil_log::{LogClock, LogSummary, McapLog};
 use plant_emulator::EmulatorFile;
-use plant_emulator::mcap_log::{LogClock, LogSummary, McapLog};
 use plant_emulator::runner::{EmulatorRecord, InProcEmulator};
 use serde::Serialize;
 
@@ -69,7 +69,7 @@ pub enum RunError {
     },
     /// Logging failed.
     #[error(transparent)]
-    Log(#[from] plant_emulator::mcap_log::LogError),
+    Log(#[from] hil_log::LogError),
     /// An OS resource (thread, runtime, signal handler).
     #[error("{what}: {source}")]
     Os {

@@ -24,7 +24,6 @@ pub mod drive;
 pub mod drive_config;
 pub mod emulator_config;
 pub mod lockstep;
-pub mod mcap_log;
 pub mod params;
 pub mod physics;
 pub mod runner;

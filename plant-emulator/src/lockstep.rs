@@ -21,8 +21,8 @@ use can_protocol::heartbeat::Heartbeat;
 use can_protocol::nmt::NmtState;
 
 use crate::drive::Drive;
-use crate::mcap_log::{LogClock, LogSender};
 use crate::runner::{Direction, EmulatorRecord};
+use hil_log::{LogClock, LogSender};
 
 /// The master's heartbeat, as the drive should see it in virtual time.
 #[derive(Clone, Copy, Debug)]

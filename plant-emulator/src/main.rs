@@ -9,8 +9,8 @@ use std::sync::atomic::AtomicBool;
 use anyhow::Context;
 use can_protocol::bus::SocketCanBus;
 use clap::Parser;
+use hil_log::{LogClock, McapLog};
 use plant_emulator::drive::objects;
-use plant_emulator::mcap_log::{LogClock, McapLog};
 use plant_emulator::runner::{self, EmulatorRecord};
 use plant_emulator::{Clock, Drive, EmulatorFile};
 

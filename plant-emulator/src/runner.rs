@@ -13,8 +13,9 @@ use can_protocol::bus::{Bus, BusError, InProcBus};
 use crate::drive::SyncSample;
 use crate::drive::{Drive, DriveStats, Record};
 use crate::emulator_config::EmulatorFile;
-use crate::mcap_log::{Channel, FrameMessage, LogClock, LogRecord, LogSender};
 use crate::physics::Event;
+use hil_log::cpu::thread_cpu_s;
+use hil_log::{Channel, FrameMessage, LogClock, LogRecord, LogSender};
 
 /// The longest the loop blocks, so a stop request is seen promptly.
 const MAX_WAIT: Duration = Duration::from_millis(20);
@@ -236,17 +237,6 @@ pub struct InProcEmulator {
 
 /// What the emulator thread hands back: the drive, its log, the thread's CPU time [s].
 type ThreadResult = Result<(Drive, Option<LogSender<EmulatorRecord>>, f64), BusError>;
-
-/// CPU time of the calling thread [s].
-pub fn thread_cpu_s() -> f64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid out-pointer; CLOCK_THREAD_CPUTIME_ID always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
-}
 
 impl InProcEmulator {
     /// Starts the drive of `file` on a new endpoint of `bus`.

@@ -5,8 +5,8 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
+use hil_log::read_messages;
 use hil_tests::{bin_path, refused, run_tool, scratch_dir};
-use plant_emulator::mcap_log::read_messages;
 use serde_json::Value;
 
 use hil_tests::repo_config as config;

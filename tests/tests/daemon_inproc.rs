@@ -15,10 +15,10 @@ use hil_daemon::config::Pace;
 use hil_daemon::cycle::StopCause;
 use hil_daemon::master::{self, BringUp, BringUpError};
 use hil_daemon::run::{self, Endpoints, Overrides, RunReport};
+use hil_log::read_messages;
 use hil_tests::proxy::{From, Proxy, Verdict};
 use hil_tests::scratch_dir;
 use plant_emulator::EmulatorFile;
-use plant_emulator::mcap_log::read_messages;
 use plant_emulator::runner::InProcEmulator;
 
 fn config_path(name: &str) -> PathBuf {

@@ -9,9 +9,9 @@ use can_protocol::bus::{Bus, CanFilter, InProcBus};
 use can_protocol::nmt::{NmtCommand, NmtMessage};
 use can_protocol::sdo::SdoClient;
 use can_protocol::{CanFrame, NodeId};
+use hil_log::{McapLog, read_messages};
 use hil_tests::scratch_dir;
 use plant_emulator::EmulatorFile;
-use plant_emulator::mcap_log::{McapLog, read_messages};
 use plant_emulator::runner::{self, EmulatorRecord, InProcEmulator};
 
 fn wait_for(bus: &dyn Bus, id: u16) -> CanFrame {

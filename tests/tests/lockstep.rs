@@ -7,8 +7,8 @@
 use std::path::Path;
 use std::process::Command;
 
+use hil_log::read_messages;
 use hil_tests::{bin_path, scratch_dir};
-use plant_emulator::mcap_log::read_messages;
 use serde_json::Value;
 
 use hil_tests::repo_config as config;

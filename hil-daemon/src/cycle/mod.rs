@@ -15,7 +15,7 @@ use can_protocol::heartbeat::Heartbeat;
 use can_protocol::nmt::{NmtCommand, NmtMessage, NmtState};
 use can_protocol::sync::SyncProducer;
 use can_protocol::{CanFrame, cob::SYNC};
-use plant_emulator::mcap_log::{LogClock, LogSender};
+use hil_log::{LogClock, LogSender};
 use serde::Serialize;
 
 use crate::config::{Pace, ReferenceConfig};
@@ -904,7 +904,7 @@ pub fn run(
         limit: setup.max_tx_queue_full,
     };
     let start = Instant::now();
-    let cpu_start = plant_emulator::runner::thread_cpu_s();
+    let cpu_start = hil_log::cpu::thread_cpu_s();
     let mut deadline = start;
     let cause = loop {
         if let Some(c) = shared.requested() {
@@ -1083,7 +1083,7 @@ pub fn run(
             compute: compute.stats(),
         },
         loop_wall_s,
-        cycle_cpu_s: plant_emulator::runner::thread_cpu_s() - cpu_start,
+        cycle_cpu_s: hil_log::cpu::thread_cpu_s() - cpu_start,
         can_errors: std::mem::take(&mut lp.can_errors),
         error_counters_max: lp.error_counters_max,
         tx_dropped_frames: lp.tx_dropped.get(),

@@ -3,8 +3,8 @@
 //! decoded in the log. Each asserts the cause, the final drive state and where it came
 //! from, and that both MCAPs are complete.
 
+use hil_log::{ReadBack, read_messages};
 use hil_tests::{Daemon, run_tool, scratch_dir, stop_emulator, vcan_iface};
-use plant_emulator::mcap_log::{ReadBack, read_messages};
 
 const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp2.toml");
 

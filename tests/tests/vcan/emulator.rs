@@ -6,8 +6,8 @@ use std::time::{Duration, Instant};
 
 use can_protocol::bus::SocketCanBus;
 use can_protocol::text::parse_log_line;
+use hil_log::read_messages;
 use hil_tests::{LineProcess, bin_path, run_tool, scratch_dir, vcan_iface};
-use plant_emulator::mcap_log::read_messages;
 
 use super::candump;
 

@@ -4,18 +4,18 @@
 
 use std::time::{Duration, Instant};
 
+use hil_log::read_messages;
 use hil_tests::{Daemon, LineProcess, run_tool, scratch_dir, stop_emulator, vcan_iface};
-use plant_emulator::mcap_log::read_messages;
 use serde_json::Value;
 
 const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp2.toml");
 
-fn readable(path: &std::path::Path) -> plant_emulator::mcap_log::ReadBack {
+fn readable(path: &std::path::Path) -> hil_log::ReadBack {
     read_messages(&std::fs::read(path).expect("MCAP exists")).expect("an MCAP, readable")
 }
 
 /// The drive's first fault in its MCAP: (error code, log time [ns]).
-fn first_fault(log: &plant_emulator::mcap_log::ReadBack) -> (u64, u64) {
+fn first_fault(log: &hil_log::ReadBack) -> (u64, u64) {
     let (_, at, json) = log
         .messages
         .iter()

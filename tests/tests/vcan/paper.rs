@@ -6,8 +6,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use hil_log::read_messages;
 use hil_tests::{Daemon, analyze, bin_path, scratch_dir, stop_emulator};
-use plant_emulator::mcap_log::read_messages;
 use serde_json::Value;
 
 const EXP1: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp1.toml");

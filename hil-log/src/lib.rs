@@ -1,4 +1,7 @@
-//! MCAP logging from a writer thread fed by a bounded channel; both binaries use it.
+#![deny(missing_docs)]
+//! What a run records, shared by both binaries: MCAP logs and the CPU time a thread used.
+//!
+//! MCAP logging runs on a writer thread fed by a bounded channel.
 //!
 //! Senders hand over small `Copy` records ([`LogRecord`]); JSON is produced on the writer
 //! thread, so logging costs the sender one non-blocking channel send and no allocation.
@@ -17,6 +20,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, SyncSender, TryRecvError, TrySendError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+pub mod cpu;
 
 /// The longest a message waits in an unfinished chunk.
 pub const FLUSH_INTERVAL: Duration = Duration::from_secs(1);
