@@ -897,6 +897,7 @@ pub fn run(
     );
     let mut slot: u64 = 0;
     let mut cycles: u64 = 0;
+    let mut under_control = false;
     let mut overruns = 0u64;
     let mut queue_full = QueueFullCount {
         cycles: 0,
@@ -968,11 +969,15 @@ pub fn run(
         }
         let sent = Instant::now();
         cycles += 1;
-        if cycles == 1 {
-            // Said once, for an operator (and the tests) to know control has begun.
-            tracing::info!("first cycle done: the drive is under control");
-        }
         let ok = step.record.feedback_ok;
+        if ok && !under_control {
+            // Said once, for an operator (and the tests) to know control has begun: the
+            // first cycle that closed the loop on the drive's feedback.
+            under_control = true;
+            tracing::info!(
+                "first cycle done with the drive's feedback: the drive is under control"
+            );
+        }
         let wake_us = if setup.pace == Pace::Realtime {
             woke.saturating_duration_since(deadline).as_secs_f64() * 1e6
         } else {

@@ -14,7 +14,8 @@ fn complete(path: &std::path::Path) -> ReadBack {
     back
 }
 
-/// The emulator and an asap daemon run of 600 s on `config`, once its first cycle is done.
+/// The emulator and an asap daemon run of 600 s on `config`, once its loop has closed on the
+/// drive's feedback.
 fn enabled(dir: &std::path::Path, config: &str) -> (hil_tests::LineProcess, Daemon) {
     let emu = hil_tests::emulator(config, &dir.join("emu.mcap"), &[]);
     let d = Daemon::spawn(
@@ -22,8 +23,9 @@ fn enabled(dir: &std::path::Path, config: &str) -> (hil_tests::LineProcess, Daem
         &dir.join("d.mcap"),
         &["--pace", "asap", "--duration", "600"],
     );
-    // The cycle itself running: what the tests inject must meet a run in control.
-    d.wait_for("first cycle done");
+    // The cycle itself running, with a state of the drive to report: what the tests
+    // inject must meet a run in control.
+    d.wait_for("the drive is under control");
     (emu, d)
 }
 
