@@ -21,6 +21,9 @@ pub enum AnalyzeError {
         /// What the reader said.
         reason: String,
     },
+    /// The log could not be read (no such file nor segments, or not readable).
+    #[error(transparent)]
+    Read(#[from] hil_log::ReadError),
     /// An MCAP without the daemon's cycle records.
     #[error("{path}: no /control/cycle messages: is this a hil-daemon run log?")]
     NoCycles {
@@ -275,6 +278,12 @@ pub fn read(path: &str, bytes: &[u8]) -> Result<ReadBack, AnalyzeError> {
         path: path.to_owned(),
         reason: e.to_string(),
     })
+}
+
+/// Reads the log at `path` as one run: the file, or where it does not exist its
+/// segments (`path.000.mcap`, ... of a rotated log), a truncated one up to where it ends.
+pub fn read_path(path: &std::path::Path) -> Result<ReadBack, AnalyzeError> {
+    Ok(hil_log::read_log(path)?)
 }
 
 /// The cycle samples of a daemon MCAP read by [`read`] from `path`.

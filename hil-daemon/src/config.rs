@@ -132,7 +132,7 @@ impl Default for BusConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LoggingConfig {
-    /// MCAP file; absent: `<config name>.mcap` in the current directory.
+    /// MCAP file; absent: `runs/<config name>-<UTC start time>.mcap`.
     pub mcap: Option<PathBuf>,
     /// Records buffered between the cycle thread and the writer.
     pub channel_capacity: usize,
@@ -145,6 +145,37 @@ pub struct LoggingConfig {
     /// `/emulator/can/rx`, `/emulator/can/tx`): most of a cycle's records. Off, the rest is kept: for long
     /// runs and sweeps, where what a cycle did matters more than its frames.
     pub frames: bool,
+    /// Each MCAP goes on in a new numbered segment (`run.000.mcap`, `run.001.mcap`, ...)
+    /// once its file reaches this size [MB, 10^6 bytes]. Absent: no size bound.
+    pub max_file_mb: Option<f64>,
+    /// ... or once it spans this much log time [s]. Absent: no time bound; with neither
+    /// bound, each log is one file.
+    pub max_file_s: Option<f64>,
+    /// Only the newest this many segments of each log are kept (for open-ended runs).
+    /// Absent: all are kept.
+    pub keep_last: Option<usize>,
+    /// What a failing log (a full disk, a removed device) does to the run: `stop` (the
+    /// default: cause `log_failed`, through the safe stop) or `continue` (the loop goes on
+    /// without logs, and the report counts what was lost).
+    pub on_error: OnLogError,
+}
+
+/// `logging.on_error`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum OnLogError {
+    /// The run stops with `log_failed`.
+    #[default]
+    Stop,
+    /// The run goes on without logs.
+    Continue,
+}
+
+impl LoggingConfig {
+    /// The rotation of both MCAPs, checked.
+    pub fn rotation(&self) -> Result<hil_log::Rotation, String> {
+        hil_log::Rotation::from_keys(self.max_file_mb, self.max_file_s, self.keep_last)
+    }
 }
 
 impl Default for LoggingConfig {
@@ -154,6 +185,10 @@ impl Default for LoggingConfig {
             channel_capacity: 1 << 16,
             cycle_records: true,
             frames: true,
+            max_file_mb: None,
+            max_file_s: None,
+            keep_last: None,
+            on_error: OnLogError::Stop,
         }
     }
 }
@@ -401,6 +436,7 @@ impl Config {
         if self.cycle.period_us == 0 {
             return Err("cycle.period_us = 0: must be positive".into());
         }
+        self.logging.rotation()?;
         if let Some(c) = self.cycle.cpu {
             let n = std::thread::available_parallelism().map_or(1, |n| n.get());
             if c >= n {

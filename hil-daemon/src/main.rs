@@ -137,7 +137,7 @@ enum Command {
     },
     /// Step-response figures, limit cycles, time per partition and loop timing of a run.
     Analyze {
-        /// The daemon's MCAP of the run.
+        /// The daemon's MCAP of the run (of a rotated log, its base name: the run report's `mcap`).
         #[arg(value_name = "RUN.mcap")]
         run: PathBuf,
         /// The emulator's MCAP of the same run (for the time per partition).
@@ -226,6 +226,7 @@ unsafe impl std::alloc::GlobalAlloc for Counting {
 static ALLOCATOR: Counting = Counting;
 
 fn main() -> ExitCode {
+    hil_log::process::survive_file_size_limit();
     let cli = Cli::parse();
     init_tracing(matches!(cli.command, Command::Sweep { .. }));
     match dispatch(cli) {
@@ -437,21 +438,13 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             json,
             plot,
         } => {
-            let read = |p: &PathBuf| {
-                std::fs::read(p).with_context(|| format!("cannot read {}", p.display()))
-            };
-            let run_bytes = read(&run)?;
-            let emu_bytes = emulator.as_ref().map(read).transpose()?;
             let run_name = run.display().to_string();
-            let emu_name = emulator
-                .as_ref()
-                .map(|p| p.display().to_string())
-                .unwrap_or_default();
-            // Each file is read (decompressed, parsed) once, for the analysis and the plot.
-            let run_back = hil_daemon::analyze::read(&run_name, &run_bytes)?;
-            let emu_back = emu_bytes
+            // Each log is read (decompressed, parsed) once, for the analysis and the plot;
+            // a rotated log's segments as one.
+            let run_back = hil_daemon::analyze::read_path(&run)?;
+            let emu_back = emulator
                 .as_deref()
-                .map(|b| hil_daemon::analyze::read(&emu_name, b))
+                .map(hil_daemon::analyze::read_path)
                 .transpose()?;
             let a = hil_daemon::analyze::analyze(
                 (&run_name, &run_back),

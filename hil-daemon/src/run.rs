@@ -19,7 +19,7 @@ use plant_emulator::EmulatorFile;
 use plant_emulator::runner::{EmulatorRecord, InProcEmulator};
 use serde::Serialize;
 
-use crate::config::{Config, Pace};
+use crate::config::{Config, OnLogError, Pace};
 use crate::controller::Controller;
 use crate::cycle::{self, CycleSetup, CycleSummary, Scaling, Shared, StopCause};
 use crate::design::{self, DesignKind, Gains};
@@ -119,14 +119,24 @@ pub struct RunReport {
     pub timing_us: cycle::TimingSummary,
     /// The gains used.
     pub gains: Gains,
-    /// The MCAP file.
+    /// The MCAP file (with `logging.max_file_mb`/`max_file_s`, the base name of its
+    /// segments: `mcap_files` lists them).
     pub mcap: PathBuf,
+    /// The files the daemon's log was written to, in order (the kept segments).
+    pub mcap_files: Vec<PathBuf>,
     /// Messages written to it.
     pub mcap_messages: u64,
     /// Records dropped because the log channel was full.
     pub mcap_dropped: u64,
+    /// Records lost because a log had failed (both logs).
+    pub mcap_lost: u64,
     /// The embedded emulator's MCAP (plant truth), when the emulator ran in-process.
     pub emulator_mcap: Option<PathBuf>,
+    /// The files of the embedded emulator's log, in order.
+    pub emulator_mcap_files: Vec<PathBuf>,
+    /// The first write error of either log (a full disk, a removed device), naming the
+    /// file; `null` when both were written whole.
+    pub log_error: Option<String>,
     /// Wall time of the cycle loop, bring-up and safe stop excluded [s].
     pub loop_wall_s: f64,
     /// CPU time used [s].
@@ -197,6 +207,17 @@ pub fn emulator_mcap_path(mcap: &Path) -> PathBuf {
     mcap.with_file_name(format!("{stem}-emulator.mcap"))
 }
 
+/// The first file of the run logging to `mcap` that exists already: the daemon's or the
+/// embedded emulator's, whole or as segments.
+fn log_files_taken(mcap: &Path) -> Option<PathBuf> {
+    let emulator = emulator_mcap_path(mcap);
+    [mcap, emulator.as_path()].into_iter().find_map(|p| {
+        p.exists()
+            .then(|| p.to_owned())
+            .or_else(|| hil_log::segments_of(p).into_iter().next())
+    })
+}
+
 /// `runs/<config name>-<UTC start time>.mcap` (e.g. `runs/paper-exp2-20261215T143313Z.mcap`),
 /// with `-2`, `-3`, ... when a run of the same second has it already: no run replaces
 /// another's log.
@@ -218,7 +239,7 @@ fn default_mcap(config_path: &Path, started: std::time::SystemTime) -> PathBuf {
             format!("{stem}-{stamp}-{n}.mcap")
         };
         let p = dir.join(name);
-        if !p.exists() && !emulator_mcap_path(&p).exists() {
+        if log_files_taken(&p).is_none() {
             return p;
         }
         n += 1;
@@ -273,6 +294,12 @@ pub fn run_with(
         cfg.bus.iface = o.iface.clone();
     }
     cfg.validate().map_err(RunError::Invalid)?;
+    let rotation = cfg.logging.rotation().map_err(RunError::Invalid)?;
+    if cfg.run.duration_s.is_infinite() && !rotation.splits() {
+        tracing::warn!(
+            "an open-ended run logs into one growing file: set logging.max_file_mb or logging.max_file_s to rotate it"
+        );
+    }
     let node = NodeId::new(cfg.drive.node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
     let master_node =
         NodeId::new(cfg.bus.master_node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
@@ -282,8 +309,7 @@ pub fn run_with(
     let mcap_path = match &explicit {
         Some(p) => {
             // A path given is used as given, but never over another run's log by accident.
-            let emulator = emulator_mcap_path(p);
-            let taken = [p.clone(), emulator].into_iter().find(|f| f.exists());
+            let taken = log_files_taken(p);
             if let Some(f) = taken
                 && !o.overwrite
             {
@@ -350,15 +376,25 @@ pub fn run_with(
                 emulator: cfg.emulator.clone(),
                 period_us: cfg.cycle.period_us,
                 log_frames: cfg.logging.frames,
+                log_rotation: rotation,
             };
             // The embedded emulator logs its truth beside the daemon's MCAP.
             let sender = if cfg.logging.cycle_records {
                 let path = emulator_mcap_path(&mcap_path);
-                let log = McapLog::<EmulatorRecord>::create(
+                let log = McapLog::<EmulatorRecord>::create_rotating(
                     &path,
                     plant_emulator::runner::channels(),
                     1 << 16,
+                    rotation,
                 )?;
+                // What it ran, so the file (each segment) stands on its own.
+                log.metadata(
+                    "config",
+                    BTreeMap::from([
+                        ("path".to_owned(), config_path.display().to_string()),
+                        ("toml".to_owned(), config_text.to_owned()),
+                    ]),
+                );
                 // In lockstep the drive runs in virtual time on the cycle thread: its
                 // records wait for the writer rather than being dropped.
                 let sender = if cfg.cycle.pace == Pace::Lockstep {
@@ -384,8 +420,14 @@ pub fn run_with(
             (Box::new(a), Box::new(c))
         }
     };
-    let mcap =
-        McapLog::<DaemonRecord>::create(&mcap_path, log::channels(), cfg.logging.channel_capacity)?;
+    let mcap = McapLog::<DaemonRecord>::create_rotating(
+        &mcap_path,
+        log::channels(),
+        cfg.logging.channel_capacity,
+        rotation,
+    )?;
+    let mut healths = vec![mcap.health()];
+    healths.extend(emulator_log.as_ref().map(McapLog::health));
     mcap.metadata(
         "config",
         BTreeMap::from([
@@ -439,6 +481,7 @@ pub fn run_with(
         tokio_side,
         side,
         &mcap,
+        &healths,
         clock,
         o.json,
     );
@@ -446,13 +489,12 @@ pub fn run_with(
     if let Some(e) = embedded {
         emulator_cpu = e.stop_timed().ok().map(|(_, cpu)| cpu);
     }
-    let emulator_mcap = match emulator_log {
+    let (emulator_mcap, emulator_summary) = match emulator_log {
         Some(log) => {
             let path = log.path().to_owned();
-            log.finish()?;
-            Some(path)
+            (Some(path), Some(log.finish()?))
         }
-        None => None,
+        None => (None, None),
     };
     if let Ok((summary, _)) = &result {
         // How the run ended, for `analyze` (and its classification) to read back.
@@ -465,6 +507,13 @@ pub fn run_with(
         );
     }
     let summary_log: LogSummary = mcap.finish()?;
+    let log_error = summary_log
+        .error
+        .clone()
+        .or_else(|| emulator_summary.as_ref().and_then(|s| s.error.clone()));
+    if let Some(e) = &log_error {
+        tracing::error!("{e}: the log holds what was written before it");
+    }
     match result {
         Ok((summary, drive)) => {
             // An unconfirmed stop is a failure whatever the cause.
@@ -491,9 +540,13 @@ pub fn run_with(
                 timing_us: summary.timing_us,
                 gains,
                 mcap: mcap_path,
+                mcap_files: summary_log.files,
                 mcap_messages: summary_log.messages,
                 mcap_dropped: summary_log.dropped,
+                mcap_lost: summary_log.lost + emulator_summary.as_ref().map_or(0, |s| s.lost),
                 emulator_mcap,
+                emulator_mcap_files: emulator_summary.map(|s| s.files).unwrap_or_default(),
+                log_error,
                 loop_wall_s: summary.loop_wall_s,
                 cpu_s: CpuTimes {
                     cycle_thread: summary.cycle_cpu_s,
@@ -553,6 +606,7 @@ fn supervise(
     tokio_side: Box<dyn Bus>,
     cycle_side: CycleSide<'_>,
     mcap: &McapLog<DaemonRecord>,
+    logs: &[hil_log::LogHealth],
     clock: LogClock,
     json: bool,
 ) -> Result<(CycleSummary, DriveInfo), Supervise> {
@@ -678,6 +732,7 @@ fn supervise(
         let tty = !json && std::io::stdout().is_terminal();
         let started = Instant::now();
         let log_sender = mcap.sender();
+        let mut log_failure_seen = false;
         loop {
             tokio::select! {
                 _ = &mut done_rx => break,
@@ -724,6 +779,18 @@ fn supervise(
                     if let Some(HeartbeatEvent::Timeout(n)) = consumer.poll(Instant::now()) {
                         tracing::error!("heartbeat of node {n} lost");
                         shared.request_stop(StopCause::HeartbeatLost);
+                    }
+                    // A log that can no longer be written: within a poll (5 ms) of the
+                    // writer meeting the error.
+                    if !log_failure_seen && let Some(e) = logs.iter().find_map(|h| h.failed().then(|| h.error()).flatten()) {
+                        log_failure_seen = true;
+                        match cfg.logging.on_error {
+                            OnLogError::Stop => {
+                                tracing::error!("{e}: stopping (logging.on_error = \"stop\")");
+                                shared.request_stop(StopCause::LogFailed);
+                            }
+                            OnLogError::Continue => tracing::error!("{e}: the run goes on without that log (logging.on_error = \"continue\"); the report counts what was lost"),
+                        }
                     }
                 }
                 _ = sigint.recv() => shared.request_stop(StopCause::Sigint),
@@ -845,10 +912,24 @@ pub fn render(r: &RunReport) -> String {
     s.push_str(&row("SYNC to feedback", &t.sync_to_feedback));
     s.push_str(&row("compute", &t.compute));
     s.push_str(&format!(
-        "MCAP {} ({} messages, {} dropped)\n",
+        "MCAP {} ({} messages, {} dropped{})\n",
         r.mcap.display(),
         r.mcap_messages,
-        r.mcap_dropped
+        r.mcap_dropped,
+        match r.mcap_files.len() {
+            0 | 1 => String::new(),
+            n => format!(
+                "; {n} segments, {} to {}",
+                r.mcap_files[0].display(),
+                r.mcap_files[n - 1].display()
+            ),
+        }
     ));
+    if let Some(e) = &r.log_error {
+        s.push_str(&format!(
+            "LOG FAILED: {e} ({} records lost after it)\n",
+            r.mcap_lost
+        ));
+    }
     s
 }

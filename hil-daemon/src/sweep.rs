@@ -328,15 +328,13 @@ fn run_point(
     row.stop_cause = Some(report.stop_cause.name().to_owned());
     let analysed = (|| -> Result<analyze::Analysis, String> {
         let name = mcap.display().to_string();
-        let bytes = std::fs::read(&mcap).map_err(|e| format!("{name}: {e}"))?;
-        let back = analyze::read(&name, &bytes).map_err(|e| e.to_string())?;
-        let emu = match &report.emulator_mcap {
-            Some(p) => {
-                let b = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
-                Some(analyze::read(&p.display().to_string(), &b).map_err(|e| e.to_string())?)
-            }
-            None => None,
-        };
+        let back = analyze::read_path(&mcap).map_err(|e| e.to_string())?;
+        let emu = report
+            .emulator_mcap
+            .as_deref()
+            .map(analyze::read_path)
+            .transpose()
+            .map_err(|e| e.to_string())?;
         analyze::analyze(
             (&name, &back),
             emu.as_ref(),

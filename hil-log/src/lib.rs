@@ -13,15 +13,15 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{self, SyncSender, TryRecvError, TrySendError};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-pub mod cpu;
+pub mod process;
 
 /// The longest a message waits in an unfinished chunk.
 pub const FLUSH_INTERVAL: Duration = Duration::from_secs(1);
@@ -123,6 +123,15 @@ pub enum LogError {
         #[source]
         source: mcap::McapError,
     },
+    /// Writing the file failed (a full disk, a removed device, a file size limit).
+    #[error("cannot write MCAP {}: {source}", path.display())]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
     /// The writer thread panicked or could not start.
     #[error("MCAP writer thread for {} failed", path.display())]
     Thread {
@@ -131,20 +140,167 @@ pub enum LogError {
     },
 }
 
+impl LogError {
+    /// An MCAP library error on `path`, an I/O error named as such (the library's own
+    /// message for it does not say which).
+    fn mcap(path: &Path, source: mcap::McapError) -> Self {
+        match source {
+            mcap::McapError::Io(source) => Self::Write {
+                path: path.to_owned(),
+                source,
+            },
+            source => Self::Mcap {
+                path: path.to_owned(),
+                source,
+            },
+        }
+    }
+}
+
 enum Msg<R> {
     Record(R),
     Metadata(String, BTreeMap<String, String>),
 }
 
+/// When a log goes on in a new file (`logging.max_file_mb`, `max_file_s`, `keep_last`).
+/// With neither bound the log is one file at the path given; with either, it is numbered
+/// segments beside it ([`segment_path`]), each a complete, indexed MCAP with every
+/// channel and every metadata record written so far.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Rotation {
+    /// A segment ends once its file holds this many bytes (checked as chunks are
+    /// written: a segment may pass it by up to one compressed chunk).
+    pub max_bytes: Option<u64>,
+    /// A segment ends before a message whose log time is this far past its first.
+    pub max_duration: Option<Duration>,
+    /// Only the newest this many segments are kept; older ones are deleted.
+    pub keep_last: Option<usize>,
+}
+
+impl Rotation {
+    /// From the config keys `logging.max_file_mb` (1 MB = 10^6 bytes), `logging.max_file_s`
+    /// and `logging.keep_last`; an error names the key and the value.
+    pub fn from_keys(
+        max_file_mb: Option<f64>,
+        max_file_s: Option<f64>,
+        keep_last: Option<usize>,
+    ) -> Result<Self, String> {
+        let positive = |key: &str, v: Option<f64>| match v {
+            Some(x) if !(x.is_finite() && x > 0.0) => Err(format!(
+                "logging.{key} = {x}: must be a positive number (leave it out for no bound)"
+            )),
+            _ => Ok(v),
+        };
+        let mb = positive("max_file_mb", max_file_mb)?;
+        let s = positive("max_file_s", max_file_s)?;
+        let rotation = Self {
+            max_bytes: mb.map(|mb| (mb * 1e6).ceil() as u64),
+            max_duration: s.map(Duration::from_secs_f64),
+            keep_last,
+        };
+        match keep_last {
+            Some(0) => Err("logging.keep_last = 0: keep at least the segment being written".into()),
+            Some(n) if !rotation.splits() => Err(format!(
+                "logging.keep_last = {n}: needs logging.max_file_mb or logging.max_file_s (without them the log is one file)"
+            )),
+            _ => Ok(rotation),
+        }
+    }
+
+    /// The log is split into segments.
+    pub fn splits(&self) -> bool {
+        self.max_bytes.is_some() || self.max_duration.is_some()
+    }
+}
+
+/// Segment `n` of the log at `path`: `runs/a.mcap` -> `runs/a.000.mcap`, `runs/a.001.mcap`.
+pub fn segment_path(path: &Path, n: u32) -> PathBuf {
+    let stem = path
+        .file_stem()
+        .map_or_else(|| "log".into(), |s| s.to_string_lossy().into_owned());
+    path.with_file_name(format!("{stem}.{n:03}.mcap"))
+}
+
+/// The segments of the log at `path` that exist, in order: `a.000.mcap`, `a.001.mcap`, ...
+/// (the oldest may have been deleted by [`Rotation::keep_last`]).
+pub fn segments_of(path: &Path) -> Vec<PathBuf> {
+    let stem = path
+        .file_stem()
+        .map_or_else(|| "log".into(), |s| s.to_string_lossy().into_owned());
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_owned(),
+        _ => PathBuf::from("."),
+    };
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Vec::new();
+    };
+    let mut found: Vec<(u32, PathBuf)> = entries
+        .filter_map(Result::ok)
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let n = name
+                .strip_prefix(&stem)?
+                .strip_prefix('.')?
+                .strip_suffix(".mcap")?;
+            (n.len() >= 3 && n.bytes().all(|b| b.is_ascii_digit()))
+                .then(|| n.parse().ok())
+                .flatten()
+                .map(|n| (n, path.with_file_name(&name)))
+        })
+        .collect();
+    found.sort();
+    found.into_iter().map(|(_, p)| p).collect()
+}
+
+/// Whether a log still writes, shared by its writer thread and whoever supervises it: a
+/// write error (a full disk, a removed device) is seen here as soon as the writer meets it.
+#[derive(Clone, Debug, Default)]
+pub struct LogHealth(Arc<HealthInner>);
+
+#[derive(Debug, Default)]
+struct HealthInner {
+    failed: AtomicBool,
+    error: Mutex<Option<String>>,
+}
+
+impl LogHealth {
+    /// The log has failed (one atomic load: cheap enough for every cycle).
+    pub fn failed(&self) -> bool {
+        self.0.failed.load(Ordering::Acquire)
+    }
+
+    /// What failed, naming the file.
+    pub fn error(&self) -> Option<String> {
+        self.0.error.lock().ok().and_then(|e| e.clone())
+    }
+
+    fn fail(&self, e: &LogError) {
+        if let Ok(mut slot) = self.0.error.lock()
+            && slot.is_none()
+        {
+            *slot = Some(e.to_string());
+        }
+        self.0.failed.store(true, Ordering::Release);
+    }
+}
+
 /// What the writer did.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[derive(Clone, Debug, PartialEq, Eq, Default)]
 pub struct LogSummary {
-    /// Messages written.
+    /// Messages written (in every segment, deleted ones included).
     pub messages: u64,
     /// Records dropped because the channel was full.
     pub dropped: u64,
-    /// File size [bytes].
+    /// Records lost because the log had failed.
+    pub lost: u64,
+    /// Bytes written, in every file (deleted segments included).
     pub bytes: u64,
+    /// The files that make up the log, in order (one, without rotation; the kept
+    /// segments, with it).
+    pub files: Vec<PathBuf>,
+    /// The write error that ended the log, if one did: the files hold what was written
+    /// before it (the last one possibly cut short, readable up to its last chunk).
+    pub error: Option<String>,
 }
 
 /// The sending side; clone it for every producer.
@@ -208,118 +364,314 @@ impl<R: LogRecord> LogSender<R> {
     }
 }
 
-/// An MCAP file being written by its own thread.
+/// A file below the MCAP writer that counts how far it reaches: the segment's size.
+struct Counted {
+    file: BufWriter<File>,
+    pos: u64,
+    /// The furthest byte written, shared with the [`Segment`] (the MCAP writer owns this).
+    len: Arc<AtomicU64>,
+    /// Writes past this many bytes fail as on a full disk (`u64::MAX` but in tests).
+    limit: u64,
+}
+
+impl Write for Counted {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.pos.saturating_add(buf.len() as u64) > self.limit {
+            return Err(std::io::Error::from_raw_os_error(libc::ENOSPC));
+        }
+        let n = self.file.write(buf)?;
+        self.pos += n as u64;
+        self.len.fetch_max(self.pos, Ordering::Relaxed);
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl Seek for Counted {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        self.pos = self.file.seek(to)?;
+        self.len.fetch_max(self.pos, Ordering::Relaxed);
+        Ok(self.pos)
+    }
+}
+
+/// One file of the log being written.
+struct Segment {
+    path: PathBuf,
+    writer: mcap::Writer<Counted>,
+    ids: Vec<u16>,
+    /// Bytes written to it so far (the chunk in progress not yet among them).
+    len: Arc<AtomicU64>,
+    /// Log time of its first message [ns].
+    first_ns: Option<u64>,
+}
+
+/// Creates `path` (and its missing parent directories) as an MCAP with `channels`.
+fn open_segment(path: &Path, channels: &[Channel], limit: u64) -> Result<Segment, LogError> {
+    if let Some(dir) = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty() && !d.exists())
+    {
+        std::fs::create_dir_all(dir).map_err(|source| LogError::Create {
+            path: path.to_owned(),
+            source,
+        })?;
+    }
+    let file = File::create(path).map_err(|source| LogError::Create {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mcap_err = |source| LogError::mcap(path, source);
+    let len = Arc::new(AtomicU64::new(0));
+    let mut writer = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        // Level 1: the same size as the default level 3 on these records (JSON of
+        // numbers) and a third less writer time, which a lockstep run waits for.
+        .compression_level(1)
+        .compression_threads(0)
+        .chunk_size(Some(256 * 1024))
+        .library(concat!("hil-can ", env!("CARGO_PKG_VERSION")))
+        .create(Counted {
+            file: BufWriter::new(file),
+            pos: 0,
+            len: Arc::clone(&len),
+            limit,
+        })
+        .map_err(mcap_err)?;
+    let mut ids = Vec::with_capacity(channels.len());
+    for c in channels {
+        let schema = serde_json::to_vec(&c.schema).unwrap_or_default();
+        let sid = writer
+            .add_schema(c.schema_name, "jsonschema", &schema)
+            .map_err(mcap_err)?;
+        ids.push(
+            writer
+                .add_channel(sid, c.topic, "json", &BTreeMap::new())
+                .map_err(mcap_err)?,
+        );
+    }
+    Ok(Segment {
+        path: path.to_owned(),
+        writer,
+        ids,
+        len,
+        first_ns: None,
+    })
+}
+
+impl Segment {
+    /// Writes the summary and the footer: a complete file. Returns its size.
+    fn finish(mut self) -> Result<u64, LogError> {
+        let path = self.path.clone();
+        self.writer
+            .finish()
+            .map_err(|source| LogError::mcap(&path, source))?;
+        let mut counted = self.writer.into_inner();
+        counted.file.flush().map_err(|source| LogError::Write {
+            path: self.path.clone(),
+            source,
+        })?;
+        Ok(self.len.load(Ordering::Relaxed))
+    }
+}
+
+/// The writer thread's state: the open segment and what rotation needs.
+struct Writer {
+    base: PathBuf,
+    channels: Vec<Channel>,
+    rotation: Rotation,
+    segment: Option<Segment>,
+    next_segment: u32,
+    /// The segments kept (oldest first), the open one last.
+    files: std::collections::VecDeque<PathBuf>,
+    /// Every metadata record so far: each new segment starts with them.
+    metadata: Vec<(String, BTreeMap<String, String>)>,
+    messages: u64,
+    bytes: u64,
+    seq: u32,
+    /// Each file's size limit, past which writes fail (`u64::MAX` but in tests).
+    limit: u64,
+}
+
+impl Writer {
+    fn err(&self, source: mcap::McapError) -> LogError {
+        let path = self.segment.as_ref().map_or(&self.base, |s| &s.path);
+        LogError::mcap(path, source)
+    }
+
+    /// Opens the next file (segment `n`, or the one file without rotation), with every
+    /// metadata record so far, and deletes segments beyond `keep_last`.
+    fn open_next(&mut self) -> Result<(), LogError> {
+        let path = if self.rotation.splits() {
+            segment_path(&self.base, self.next_segment)
+        } else {
+            self.base.clone()
+        };
+        self.next_segment += 1;
+        let mut seg = open_segment(&path, &self.channels, self.limit)?;
+        for (name, map) in &self.metadata {
+            seg.writer
+                .write_metadata(&mcap::records::Metadata {
+                    name: name.clone(),
+                    metadata: map.clone(),
+                })
+                .map_err(|source| LogError::mcap(&path, source))?;
+        }
+        self.segment = Some(seg);
+        self.files.push_back(path);
+        if let Some(keep) = self.rotation.keep_last {
+            while self.files.len() > keep.max(1) {
+                if let Some(old) = self.files.pop_front() {
+                    // Already gone (someone moved it away) is as good as deleted.
+                    let _ = std::fs::remove_file(old);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Ends the open segment, complete.
+    fn close(&mut self) -> Result<(), LogError> {
+        if let Some(seg) = self.segment.take() {
+            self.bytes += seg.finish()?;
+        }
+        Ok(())
+    }
+
+    fn record<R: LogRecord>(&mut self, r: &R, buf: &mut Vec<u8>) -> Result<(), LogError> {
+        buf.clear();
+        if r.write_json(buf).is_err() {
+            return Ok(());
+        }
+        let t = r.log_time_ns();
+        let first = self.segment.as_ref().and_then(|s| s.first_ns);
+        let late = matches!(
+            (self.rotation.max_duration, first),
+            (Some(max), Some(first)) if t.saturating_sub(first) >= max.as_nanos() as u64
+        );
+        // The size is checked per message, not per batch: a producer that keeps the
+        // channel full (a lockstep run) makes one batch of its whole run. A segment ends
+        // before a message, so none is empty.
+        if first.is_some() && (late || self.full()) {
+            self.close()?;
+            self.open_next()?;
+        }
+        let seq = self.seq;
+        let Some(seg) = self.segment.as_mut() else {
+            return Ok(());
+        };
+        let Some(&channel_id) = seg.ids.get(r.channel()) else {
+            return Ok(());
+        };
+        seg.first_ns.get_or_insert(t);
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence: seq,
+            log_time: t,
+            publish_time: t,
+        };
+        if let Err(e) = seg.writer.write_to_known_channel(&header, buf) {
+            return Err(self.err(e));
+        }
+        self.seq = self.seq.wrapping_add(1);
+        self.messages += 1;
+        Ok(())
+    }
+
+    fn metadata(&mut self, name: String, map: BTreeMap<String, String>) -> Result<(), LogError> {
+        if let Some(seg) = self.segment.as_mut()
+            && let Err(e) = seg.writer.write_metadata(&mcap::records::Metadata {
+                name: name.clone(),
+                metadata: map.clone(),
+            })
+        {
+            return Err(self.err(e));
+        }
+        self.metadata.push((name, map));
+        Ok(())
+    }
+
+    /// Finishes the chunk in progress (a crash keeps everything up to here), then starts
+    /// a new segment if this one has reached its size.
+    fn flush(&mut self) -> Result<(), LogError> {
+        let Some(seg) = self.segment.as_mut() else {
+            return Ok(());
+        };
+        if let Err(e) = seg.writer.flush() {
+            return Err(self.err(e));
+        }
+        if self.full() {
+            self.close()?;
+            self.open_next()?;
+        }
+        Ok(())
+    }
+
+    /// Whether the open segment has reached its size (its chunks written so far).
+    fn full(&self) -> bool {
+        match (self.rotation.max_bytes, self.segment.as_ref()) {
+            (Some(max), Some(seg)) => seg.len.load(Ordering::Relaxed) >= max,
+            _ => false,
+        }
+    }
+}
+
+/// An MCAP log being written by its own thread.
 pub struct McapLog<R> {
     path: PathBuf,
     sender: Option<LogSender<R>>,
-    handle: Option<JoinHandle<Result<(u64, u64), LogError>>>,
+    health: LogHealth,
+    handle: Option<JoinHandle<LogSummary>>,
 }
 
 impl<R: LogRecord> McapLog<R> {
     /// Creates `path` and any missing parent directories (an error names it if that fails)
-    /// and starts the writer thread.
+    /// and starts the writer thread: one file, never rotated.
     pub fn create(path: &Path, channels: Vec<Channel>, capacity: usize) -> Result<Self, LogError> {
-        if let Some(dir) = path
-            .parent()
-            .filter(|d| !d.as_os_str().is_empty() && !d.exists())
-        {
-            std::fs::create_dir_all(dir).map_err(|source| LogError::Create {
-                path: path.to_owned(),
-                source,
-            })?;
-        }
-        let file = File::create(path).map_err(|source| LogError::Create {
-            path: path.to_owned(),
-            source,
-        })?;
-        let mcap_err = |source| LogError::Mcap {
-            path: path.to_owned(),
-            source,
+        Self::create_rotating(path, channels, capacity, Rotation::default())
+    }
+
+    /// [`McapLog::create`], split into segments by `rotation` (when it [`Rotation::splits`]):
+    /// the first segment is created now, so an unwritable place is an error here.
+    pub fn create_rotating(
+        path: &Path,
+        channels: Vec<Channel>,
+        capacity: usize,
+        rotation: Rotation,
+    ) -> Result<Self, LogError> {
+        Self::start(path, channels, capacity, rotation, u64::MAX)
+    }
+
+    fn start(
+        path: &Path,
+        channels: Vec<Channel>,
+        capacity: usize,
+        rotation: Rotation,
+        limit: u64,
+    ) -> Result<Self, LogError> {
+        let mut w = Writer {
+            base: path.to_owned(),
+            channels,
+            rotation,
+            segment: None,
+            next_segment: 0,
+            files: std::collections::VecDeque::new(),
+            metadata: Vec::new(),
+            messages: 0,
+            bytes: 0,
+            seq: 0,
+            limit,
         };
-        let mut writer = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
-            // Level 1: the same size as the default level 3 on these records (JSON of
-            // numbers) and a third less writer time, which a lockstep run waits for.
-            .compression_level(1)
-            .compression_threads(0)
-            .chunk_size(Some(256 * 1024))
-            .library(concat!("hil-can ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::new(file))
-            .map_err(mcap_err)?;
-        let mut ids = Vec::with_capacity(channels.len());
-        for c in &channels {
-            let schema = serde_json::to_vec(&c.schema).unwrap_or_default();
-            let sid = writer
-                .add_schema(c.schema_name, "jsonschema", &schema)
-                .map_err(mcap_err)?;
-            ids.push(
-                writer
-                    .add_channel(sid, c.topic, "json", &BTreeMap::new())
-                    .map_err(mcap_err)?,
-            );
-        }
+        w.open_next()?;
         let (tx, rx) = mpsc::sync_channel::<Msg<R>>(capacity);
-        let owned = path.to_owned();
+        let health = LogHealth::default();
+        let thread_health = health.clone();
         let handle = std::thread::Builder::new()
             .name("mcap-writer".into())
-            .spawn(move || -> Result<(u64, u64), LogError> {
-                let err = |source| LogError::Mcap {
-                    path: owned.clone(),
-                    source,
-                };
-                let mut buf = Vec::with_capacity(1024);
-                let mut seq: u32 = 0;
-                let mut last_flush = Instant::now();
-                // Batches: the writer wakes every BATCH_INTERVAL and writes what arrived.
-                // It is never parked on the channel, so a producer's send is a plain store,
-                // not a wake-up (at 1 kHz that was ~6000 context switches a second per
-                // log, competing with the loop for the cores).
-                let mut open = true;
-                while open {
-                    std::thread::sleep(BATCH_INTERVAL);
-                    loop {
-                        let msg = match rx.try_recv() {
-                            Ok(m) => m,
-                            Err(TryRecvError::Empty) => break,
-                            Err(TryRecvError::Disconnected) => {
-                                open = false;
-                                break;
-                            }
-                        };
-                        match msg {
-                            Msg::Record(r) => {
-                                buf.clear();
-                                if r.write_json(&mut buf).is_ok()
-                                    && let Some(&channel_id) = ids.get(r.channel())
-                                {
-                                    let t = r.log_time_ns();
-                                    let header = mcap::records::MessageHeader {
-                                        channel_id,
-                                        sequence: seq,
-                                        log_time: t,
-                                        publish_time: t,
-                                    };
-                                    writer.write_to_known_channel(&header, &buf).map_err(err)?;
-                                    seq = seq.wrapping_add(1);
-                                }
-                            }
-                            Msg::Metadata(name, metadata) => {
-                                writer
-                                    .write_metadata(&mcap::records::Metadata { name, metadata })
-                                    .map_err(err)?;
-                            }
-                        }
-                    }
-                    if last_flush.elapsed() >= FLUSH_INTERVAL {
-                        writer.flush().map_err(err)?;
-                        last_flush = Instant::now();
-                    }
-                }
-                writer.finish().map_err(err)?;
-                let file = writer.into_inner();
-                let bytes = file.get_ref().metadata().map(|m| m.len()).unwrap_or(0);
-                Ok((u64::from(seq), bytes))
-            })
+            .spawn(move || write_loop(w, &rx, &thread_health))
             .map_err(|_| LogError::Thread {
                 path: path.to_owned(),
             })?;
@@ -331,11 +683,13 @@ impl<R: LogRecord> McapLog<R> {
                 lossless: false,
                 frames: true,
             }),
+            health,
             handle: Some(handle),
         })
     }
 
-    /// The file.
+    /// The path given (without rotation, the file; with it, the base of the segments'
+    /// names).
     pub fn path(&self) -> &Path {
         &self.path
     }
@@ -347,6 +701,11 @@ impl<R: LogRecord> McapLog<R> {
             .unwrap_or_else(|| unreachable!("sender exists until finish"))
     }
 
+    /// Whether the log still writes.
+    pub fn health(&self) -> LogHealth {
+        self.health.clone()
+    }
+
     /// Writes a metadata record (config, versions, design). Blocks if the channel is full:
     /// call it from set-up code, not from a real-time loop.
     pub fn metadata(&self, name: &str, map: BTreeMap<String, String>) {
@@ -356,21 +715,96 @@ impl<R: LogRecord> McapLog<R> {
     }
 
     /// Closes the channel, writes what is queued and the summary, and returns the counts.
-    /// Every other sender must have been dropped for this to return.
+    /// Every other sender must have been dropped for this to return. A write error is not
+    /// an error here: it is in the summary (`error`), beside what was written before it.
     pub fn finish(mut self) -> Result<LogSummary, LogError> {
         let dropped = self.sender.as_ref().map_or(0, LogSender::dropped);
         self.sender = None;
         let handle = self.handle.take().ok_or(LogError::Thread {
             path: self.path.clone(),
         })?;
-        let (messages, bytes) = handle.join().map_err(|_| LogError::Thread {
+        let mut summary = handle.join().map_err(|_| LogError::Thread {
             path: self.path.clone(),
-        })??;
-        Ok(LogSummary {
-            messages,
-            dropped,
-            bytes,
-        })
+        })?;
+        summary.dropped = dropped;
+        Ok(summary)
+    }
+}
+
+/// The writer thread: batches every [`BATCH_INTERVAL`], a chunk at least every
+/// [`FLUSH_INTERVAL`], rotation between batches. After a write error it writes nothing
+/// more but goes on taking records (a lossless producer must never wait on a dead
+/// writer), counting them lost.
+fn write_loop<R: LogRecord>(
+    mut w: Writer,
+    rx: &mpsc::Receiver<Msg<R>>,
+    health: &LogHealth,
+) -> LogSummary {
+    let mut buf = Vec::with_capacity(1024);
+    let mut last_flush = Instant::now();
+    let mut lost = 0u64;
+    let mut failed: Option<LogError> = None;
+    // The writer wakes every BATCH_INTERVAL and writes what arrived. It is never parked on
+    // the channel, so a producer's send is a plain store, not a wake-up (at 1 kHz that was
+    // ~6000 context switches a second per log, competing with the loop for the cores).
+    let mut open = true;
+    while open {
+        std::thread::sleep(BATCH_INTERVAL);
+        loop {
+            let msg = match rx.try_recv() {
+                Ok(m) => m,
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => {
+                    open = false;
+                    break;
+                }
+            };
+            if failed.is_some() {
+                if matches!(msg, Msg::Record(_)) {
+                    lost += 1;
+                }
+                continue;
+            }
+            let r = match msg {
+                Msg::Record(r) => w.record(&r, &mut buf),
+                Msg::Metadata(name, map) => w.metadata(name, map),
+            };
+            if let Err(e) = r {
+                health.fail(&e);
+                failed = Some(e);
+                lost += 1;
+            }
+        }
+        if failed.is_none() && (last_flush.elapsed() >= FLUSH_INTERVAL || w.full()) {
+            if let Err(e) = w.flush() {
+                health.fail(&e);
+                failed = Some(e);
+            }
+            last_flush = Instant::now();
+        }
+    }
+    if failed.is_none()
+        && let Err(e) = w.close()
+    {
+        health.fail(&e);
+        failed = Some(e);
+    }
+    if failed.is_some() {
+        // As far as the filesystem allows: the summary may not fit, the chunks before
+        // the error stay readable.
+        if let Some(seg) = w.segment.take() {
+            let len = Arc::clone(&seg.len);
+            let _ = seg.finish();
+            w.bytes += len.load(Ordering::Relaxed);
+        }
+    }
+    LogSummary {
+        messages: w.messages,
+        dropped: 0,
+        lost,
+        bytes: w.bytes,
+        files: w.files.into_iter().collect(),
+        error: failed.map(|e| e.to_string()),
     }
 }
 
@@ -418,6 +852,77 @@ pub fn read_messages(bytes: &[u8]) -> Result<ReadBack, mcap::McapError> {
         metadata,
         truncated,
     })
+}
+
+/// Why [`read_log`] could not read a log.
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    /// Neither the file nor any segment of it exists, or one could not be read.
+    #[error("cannot read {}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not an MCAP.
+    #[error("{} is not an MCAP file: {source}", path.display())]
+    NotMcap {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: mcap::McapError,
+    },
+}
+
+/// Reads the log at `path` as one: the file itself, or, where it does not exist, its
+/// segments ([`segments_of`]) in order, their messages one after the other and each
+/// metadata record once. `truncated` if any file was cut short.
+pub fn read_log(path: &Path) -> Result<ReadBack, ReadError> {
+    let files = if path.exists() {
+        vec![path.to_owned()]
+    } else {
+        let segments = segments_of(path);
+        if segments.is_empty() {
+            return Err(ReadError::Io {
+                path: path.to_owned(),
+                source: std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    format!(
+                        "no such file, nor segments of it ({})",
+                        segment_path(path, 0).display()
+                    ),
+                ),
+            });
+        }
+        segments
+    };
+    let mut all = ReadBack {
+        messages: Vec::new(),
+        metadata: Vec::new(),
+        truncated: false,
+    };
+    for f in files {
+        let bytes = std::fs::read(&f).map_err(|source| ReadError::Io {
+            path: f.clone(),
+            source,
+        })?;
+        let back = read_messages(&bytes).map_err(|source| ReadError::NotMcap {
+            path: f.clone(),
+            source,
+        })?;
+        all.messages.extend(back.messages);
+        for m in back.metadata {
+            // Each segment repeats the metadata written before it.
+            if !all.metadata.contains(&m) {
+                all.metadata.push(m);
+            }
+        }
+        all.truncated |= back.truncated;
+    }
+    Ok(all)
 }
 
 /// What [`read_messages`] found.
@@ -517,6 +1022,234 @@ mod tests {
         let log = McapLog::<Num>::create(&path, vec![Channel::of::<u64>("/n")], 4).unwrap();
         assert_eq!(log.finish().unwrap().messages, 0);
         assert!(path.exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn rotation_keys_are_checked_by_name() {
+        let r = Rotation::from_keys(Some(1.5), Some(600.0), Some(3)).unwrap();
+        assert_eq!(r.max_bytes, Some(1_500_000));
+        assert_eq!(r.max_duration, Some(Duration::from_secs(600)));
+        assert!(Rotation::from_keys(None, None, None).unwrap() == Rotation::default());
+        for (mb, s, keep, key) in [
+            (Some(0.0), None, None, "logging.max_file_mb = 0"),
+            (None, Some(f64::NAN), None, "logging.max_file_s = NaN"),
+            (None, Some(-1.0), None, "logging.max_file_s = -1"),
+            (Some(1.0), None, Some(0), "logging.keep_last = 0"),
+            (None, None, Some(2), "logging.keep_last = 2: needs"),
+        ] {
+            let e = Rotation::from_keys(mb, s, keep).unwrap_err();
+            assert!(e.starts_with(key), "{e}");
+        }
+    }
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("mcap-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    /// Every segment opens on its own, complete, with the metadata; together they hold
+    /// every message once, in order.
+    fn read_segments(files: &[PathBuf]) -> Vec<u64> {
+        let mut times = Vec::new();
+        for f in files {
+            let back = read_messages(&std::fs::read(f).unwrap()).unwrap();
+            assert!(!back.truncated, "{} is complete", f.display());
+            assert_eq!(back.metadata[0].0, "config", "{}", f.display());
+            times.extend(back.messages.iter().map(|m| m.1));
+        }
+        times
+    }
+
+    #[test]
+    fn a_log_rotated_by_time_splits_at_the_bound_and_loses_nothing() {
+        let dir = scratch("rot-time");
+        let path = dir.join("r.mcap");
+        let rotation = Rotation {
+            max_duration: Some(Duration::from_millis(10)),
+            ..Rotation::default()
+        };
+        let log = McapLog::<Num>::create_rotating(
+            &path,
+            vec![Channel::of::<u64>("/n")],
+            1 << 12,
+            rotation,
+        )
+        .unwrap();
+        log.metadata("config", BTreeMap::new());
+        let s = log.sender().lossless();
+        // 100 ms of log time at 1 kHz: ten segments of 10 ms.
+        for i in 0..100 {
+            s.log(Num(i * 1_000_000));
+        }
+        drop(s);
+        let summary = log.finish().unwrap();
+        assert_eq!(summary.error, None);
+        assert_eq!(summary.messages, 100);
+        let expected: Vec<PathBuf> = (0..10).map(|n| segment_path(&path, n)).collect();
+        assert_eq!(summary.files, expected);
+        assert_eq!(segments_of(&path), expected);
+        assert!(!path.exists(), "with rotation the base name is not a file");
+        let times = read_segments(&summary.files);
+        assert_eq!(times, (0..100).map(|i| i * 1_000_000).collect::<Vec<_>>());
+        // Each segment spans less than the bound.
+        let first = read_messages(&std::fs::read(&expected[0]).unwrap()).unwrap();
+        assert_eq!(first.messages.len(), 10);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_rotated_log_reads_back_as_one() {
+        let dir = scratch("read-log");
+        let path = dir.join("r.mcap");
+        let rotation = Rotation {
+            max_duration: Some(Duration::from_millis(10)),
+            ..Rotation::default()
+        };
+        let log = McapLog::<Num>::create_rotating(
+            &path,
+            vec![Channel::of::<u64>("/n")],
+            1 << 12,
+            rotation,
+        )
+        .unwrap();
+        log.metadata("config", BTreeMap::new());
+        let s = log.sender().lossless();
+        for i in 0..50 {
+            s.log(Num(i * 1_000_000));
+        }
+        drop(s);
+        // Written at the end: only the last segment has it.
+        log.metadata(
+            "stop",
+            BTreeMap::from([("cause".into(), "duration".into())]),
+        );
+        assert_eq!(log.finish().unwrap().files.len(), 5);
+        let back = read_log(&path).unwrap();
+        assert!(!back.truncated);
+        assert_eq!(back.messages.len(), 50);
+        let names: Vec<&str> = back.metadata.iter().map(|m| m.0.as_str()).collect();
+        assert_eq!(names, ["config", "stop"]);
+        let e = read_log(&dir.join("none.mcap")).unwrap_err().to_string();
+        assert!(
+            e.contains("none.mcap") && e.contains("none.000.mcap"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_log_rotated_by_size_keeps_the_last_segments() {
+        let dir = scratch("rot-size");
+        let path = dir.join("s.mcap");
+        let rotation = Rotation {
+            max_bytes: Some(100_000),
+            keep_last: Some(2),
+            ..Rotation::default()
+        };
+        let log = McapLog::<Num>::create_rotating(
+            &path,
+            vec![Channel::of::<u64>("/n")],
+            1 << 12,
+            rotation,
+        )
+        .unwrap();
+        log.metadata("config", BTreeMap::new());
+        let s = log.sender().lossless();
+        // About 1.7 MB of messages, compressed to about 0.9 MB: several segments.
+        for i in 0..40_000 {
+            s.log(Num(i));
+        }
+        drop(s);
+        let summary = log.finish().unwrap();
+        assert_eq!(summary.error, None);
+        assert_eq!(summary.messages, 40_000);
+        assert_eq!(summary.files.len(), 2, "{summary:?}");
+        assert_eq!(segments_of(&path), summary.files);
+        assert!(!segment_path(&path, 0).exists(), "the oldest was deleted");
+        // A segment passes its bound by at most one chunk (256 KiB before compression).
+        let first = std::fs::metadata(&summary.files[0]).unwrap().len();
+        assert!(
+            (100_000..100_000 + 256 * 1024).contains(&first),
+            "{first} bytes"
+        );
+        let times = read_segments(&summary.files);
+        // The kept segments are the run's end, without a gap.
+        assert_eq!(times.last(), Some(&39_999));
+        assert!(times.windows(2).all(|w| w[1] == w[0] + 1));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_write_error_is_seen_by_the_health_and_named_in_the_summary() {
+        let dir = scratch("full");
+        let path = dir.join("f.mcap");
+        // A file whose writes fail past 64 kB, as on a full disk.
+        let log = McapLog::<Num>::start(
+            &path,
+            vec![Channel::of::<u64>("/n")],
+            1 << 12,
+            Rotation::default(),
+            64 * 1024,
+        )
+        .unwrap();
+        let health = log.health();
+        let s = log.sender().lossless();
+        let end = Instant::now() + Duration::from_secs(20);
+        let mut i = 0;
+        while !health.failed() {
+            assert!(Instant::now() < end, "the write error was never seen");
+            s.log(Num(i));
+            i += 1;
+        }
+        let error = health.error().unwrap();
+        assert!(
+            error.contains("f.mcap") && error.contains("No space left on device"),
+            "{error}"
+        );
+        // The writer goes on taking records after the error (a lossless producer never
+        // waits on a dead writer), counting them lost.
+        for _ in 0..10_000 {
+            s.log(Num(i));
+        }
+        drop(s);
+        let summary = log.finish().unwrap();
+        assert_eq!(summary.error.as_deref(), Some(error.as_str()));
+        assert!(summary.lost >= 10_000, "{summary:?}");
+        // What reached the file before the error reads back, and says it was cut.
+        let back = read_messages(&std::fs::read(&path).unwrap()).unwrap();
+        assert!(back.truncated);
+        assert!(!back.messages.is_empty());
+        assert!(
+            back.messages
+                .iter()
+                .enumerate()
+                .all(|(k, m)| m.1 == k as u64)
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn segments_of_ignores_other_files() {
+        let dir = scratch("seg-names");
+        for name in [
+            "a.000.mcap",
+            "a.002.mcap",
+            "a.001.mcap",
+            "a.mcap",
+            "ab.003.mcap",
+            "a.x01.mcap",
+            "a.01.mcap",
+        ] {
+            std::fs::write(dir.join(name), b"").unwrap();
+        }
+        let found: Vec<String> = segments_of(&dir.join("a.mcap"))
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(found, ["a.000.mcap", "a.001.mcap", "a.002.mcap"]);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -230,9 +230,11 @@ pub struct EmulatorFile {
     pub emulator: EmulatorConfig,
     /// Default communication cycle period (0x1006) [us], from `cycle.period_us` (or 1000).
     pub period_us: u32,
-    /// Log the CAN frames (`logging.frames`, default true; the rest of `[logging]` is the
-    /// daemon's).
+    /// Log the CAN frames (`logging.frames`, default true).
     pub log_frames: bool,
+    /// The MCAP's segments (`logging.max_file_mb`, `max_file_s`, `keep_last`; the rest of
+    /// `[logging]` is the daemon's).
+    pub log_rotation: hil_log::Rotation,
 }
 
 #[derive(Deserialize)]
@@ -286,12 +288,32 @@ impl EmulatorFile {
                 .as_bool()
                 .ok_or_else(|| format!("logging.frames = {v}: must be true or false"))?,
         };
+        let key = |k: &str| raw.logging.as_ref().and_then(|l| l.get(k));
+        let number = |k: &str| -> Result<Option<f64>, String> {
+            key(k)
+                .map(|v| {
+                    v.as_float()
+                        .or_else(|| v.as_integer().map(|i| i as f64))
+                        .ok_or_else(|| format!("logging.{k} = {v}: must be a number"))
+                })
+                .transpose()
+        };
+        let keep_last = key("keep_last")
+            .map(|v| {
+                v.as_integer()
+                    .and_then(|i| usize::try_from(i).ok())
+                    .ok_or_else(|| format!("logging.keep_last = {v}: must be a whole number"))
+            })
+            .transpose()?;
+        let log_rotation =
+            hil_log::Rotation::from_keys(number("max_file_mb")?, number("max_file_s")?, keep_last)?;
         Ok(Self {
             plant: raw.plant,
             drive: raw.drive,
             emulator: raw.emulator,
             period_us,
             log_frames,
+            log_rotation,
         })
     }
 }
@@ -321,5 +343,16 @@ mod tests {
         assert!(!off.log_frames);
         let e = EmulatorFile::parse("[logging]\nframes = \"no\"\n").unwrap_err();
         assert!(e.starts_with("logging.frames"), "{e}");
+        let r =
+            EmulatorFile::parse("[logging]\nmax_file_mb = 2\nmax_file_s = 0.5\nkeep_last = 3\n")
+                .unwrap()
+                .log_rotation;
+        assert_eq!(r.max_bytes, Some(2_000_000));
+        assert_eq!(r.max_duration, Some(std::time::Duration::from_millis(500)));
+        assert_eq!(r.keep_last, Some(3));
+        let e = EmulatorFile::parse("[logging]\nmax_file_s = \"x\"\n").unwrap_err();
+        assert!(e.starts_with("logging.max_file_s"), "{e}");
+        let e = EmulatorFile::parse("[logging]\nkeep_last = 2\n").unwrap_err();
+        assert!(e.starts_with("logging.keep_last = 2: needs"), "{e}");
     }
 }

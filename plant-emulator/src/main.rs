@@ -36,12 +36,17 @@ struct Cli {
     /// Plant clock: `sync` (each SYNC advances one period) or `wall` (monotonic clock).
     #[arg(long, value_name = "CLOCK")]
     clock: Option<Clock>,
-    /// Write plant truth, drive events and every frame to this MCAP file.
+    /// Write plant truth, drive events and every frame to this MCAP file (split into
+    /// `PATH.000.mcap`, ... by `logging.max_file_mb`/`max_file_s`).
     #[arg(long, value_name = "PATH")]
     mcap: Option<PathBuf>,
+    /// Replace an MCAP that exists at `--mcap` (otherwise refused: another run's log).
+    #[arg(long)]
+    overwrite: bool,
 }
 
 fn main() -> ExitCode {
+    hil_log::process::survive_file_size_limit();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -138,7 +143,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
     let log = match &cli.mcap {
         Some(p) => {
-            let log = McapLog::<EmulatorRecord>::create(p, runner::channels(), 1 << 16)?;
+            let taken = if p.exists() {
+                Some(p.clone())
+            } else {
+                hil_log::segments_of(p).into_iter().next()
+            };
+            if let Some(f) = taken
+                && !cli.overwrite
+            {
+                anyhow::bail!(
+                    "{} exists (another run's log?): pass --overwrite to replace it, or give another --mcap",
+                    f.display()
+                );
+            }
+            let log = McapLog::<EmulatorRecord>::create_rotating(
+                p,
+                runner::channels(),
+                1 << 16,
+                file.log_rotation,
+            )?;
             log.metadata(
                 "config",
                 BTreeMap::from([
@@ -181,9 +204,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     if let Some(log) = log {
         let s = log.finish()?;
         eprintln!(
-            "plant-emulator: MCAP {} messages ({} dropped), {} bytes",
-            s.messages, s.dropped, s.bytes
+            "plant-emulator: MCAP {} messages ({} dropped), {} bytes{}",
+            s.messages,
+            s.dropped,
+            s.bytes,
+            if s.files.len() > 1 {
+                format!(" in {} segments", s.files.len())
+            } else {
+                String::new()
+            }
         );
+        if let Some(e) = &s.error {
+            // The drive went on (a drive has no log to fail): only the record is short.
+            eprintln!(
+                "plant-emulator: error: {e}: the MCAP holds what was written before it ({} records lost)",
+                s.lost
+            );
+        }
     }
     eprintln!(
         "plant-emulator: {} SYNCs, {} RPDOs ({} wrong length, {} overwritten), final state {}",

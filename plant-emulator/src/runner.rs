@@ -14,7 +14,7 @@ use crate::drive::SyncSample;
 use crate::drive::{Drive, DriveStats, Record};
 use crate::emulator_config::EmulatorFile;
 use crate::physics::Event;
-use hil_log::cpu::thread_cpu_s;
+use hil_log::process::thread_cpu_s;
 use hil_log::{Channel, FrameMessage, LogClock, LogRecord, LogSender};
 
 /// The longest the loop blocks, so a stop request is seen promptly.

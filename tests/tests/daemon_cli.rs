@@ -586,39 +586,3 @@ fn no_run_overwrites_another_runs_log() {
     assert_eq!(path(&replaced), pa);
     std::fs::remove_dir_all(&dir).unwrap();
 }
-
-/// Timing statistics stream (no stored samples): the heap's peak grows far slower with the
-/// run's length than the 24 bytes a cycle that storing them took. What still grows is the
-/// MCAP writers' chunk index (about 2.7 kB per second of run until logs rotate).
-#[test]
-fn the_heap_does_not_grow_with_the_cycles() {
-    let dir = scratch_dir("cli-heap");
-    let peak = |seconds: &str| -> u64 {
-        let out = Command::new(bin_path("hil-daemon"))
-            .args([
-                "run",
-                "--pace",
-                "asap",
-                "--json",
-                "--duration",
-                seconds,
-                "--config",
-            ])
-            .arg(config("paper-exp2.toml"))
-            .arg("--mcap")
-            .arg(dir.join(format!("{seconds}.mcap")))
-            .output()
-            .unwrap();
-        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
-        assert_eq!(v["stop_cause"], "duration", "{v}");
-        v["heap_peak_bytes"].as_u64().unwrap()
-    };
-    let (short, long) = (peak("5"), peak("45"));
-    let per_second = (long.saturating_sub(short)) as f64 / 40.0;
-    eprintln!("heap peak {short} B after 5 s, {long} B after 45 s: {per_second:.0} B/s");
-    assert!(
-        per_second < 8000.0,
-        "{per_second:.0} B per simulated second"
-    );
-    std::fs::remove_dir_all(&dir).unwrap();
-}

@@ -38,6 +38,7 @@ fn emulator_file(c: &Config) -> EmulatorFile {
         emulator: c.emulator.clone(),
         period_us: c.cycle.period_us,
         log_frames: c.logging.frames,
+        log_rotation: c.logging.rotation().expect("a checked config"),
     }
 }
 

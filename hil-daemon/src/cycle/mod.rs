@@ -64,6 +64,9 @@ pub enum StopCause {
     BusOff,
     /// The controller went error-passive and `bus.stop_on_error_passive` is set.
     ErrorPassive,
+    /// An MCAP log could not be written (a full disk, a removed device) and
+    /// `logging.on_error` is `stop`.
+    LogFailed,
 }
 
 impl StopCause {
@@ -86,6 +89,7 @@ impl StopCause {
             Self::TxQueueFull => "tx_queue_full",
             Self::BusOff => "bus_off",
             Self::ErrorPassive => "error_passive",
+            Self::LogFailed => "log_failed",
         }
     }
 
@@ -120,6 +124,7 @@ fn stop_cause_names_are_the_report_s() {
         StopCause::TxQueueFull,
         StopCause::BusOff,
         StopCause::ErrorPassive,
+        StopCause::LogFailed,
     ] {
         assert_eq!(serde_json::to_value(c).unwrap(), c.name());
     }
@@ -905,7 +910,7 @@ pub fn run(
         limit: setup.max_tx_queue_full,
     };
     let start = Instant::now();
-    let cpu_start = hil_log::cpu::thread_cpu_s();
+    let cpu_start = hil_log::process::thread_cpu_s();
     let mut deadline = start;
     let cause = loop {
         if let Some(c) = shared.requested() {
@@ -1088,7 +1093,7 @@ pub fn run(
             compute: compute.stats(),
         },
         loop_wall_s,
-        cycle_cpu_s: hil_log::cpu::thread_cpu_s() - cpu_start,
+        cycle_cpu_s: hil_log::process::thread_cpu_s() - cpu_start,
         can_errors: std::mem::take(&mut lp.can_errors),
         error_counters_max: lp.error_counters_max,
         tx_dropped_frames: lp.tx_dropped.get(),

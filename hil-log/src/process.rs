@@ -1,0 +1,20 @@
+//! The process: CPU time for the run reports, and the set-up logging needs.
+
+/// Makes a file size limit (`ulimit -f`, systemd's `LimitFSIZE`) a write error (EFBIG),
+/// which the logs handle as a failed log, instead of SIGXFSZ, which kills the process
+/// (with a drive under torque). Call it first thing in `main`.
+pub fn survive_file_size_limit() {
+    // SAFETY: setting a signal's disposition to SIG_IGN installs no handler code.
+    unsafe { libc::signal(libc::SIGXFSZ, libc::SIG_IGN) };
+}
+
+/// CPU time of the calling thread [s].
+pub fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid out-pointer; CLOCK_THREAD_CPUTIME_ID always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
