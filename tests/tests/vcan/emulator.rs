@@ -114,3 +114,49 @@ fn emulator_refuses_a_missing_interface_and_writes_nothing() {
     assert!(!mcap.exists(), "no output left behind");
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
+
+/// Another run's MCAP at `--mcap` is refused, naming it, and left as it was; with
+/// `--overwrite` the emulator replaces it.
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn the_emulator_overwrites_no_log_without_being_told() {
+    let dir = scratch_dir("emu-no-overwrite");
+    let mcap = dir.join("taken.mcap");
+    std::fs::write(&mcap, b"another run's log").expect("write");
+    let config = hil_tests::repo_config("paper-exp2.toml");
+    let iface = vcan_iface();
+    let args = [
+        "--config",
+        &config,
+        "--iface",
+        &iface,
+        "--mcap",
+        mcap.to_str().expect("utf-8"),
+    ];
+    let out = Command::new(bin_path("plant-emulator"))
+        .args(args)
+        .output()
+        .expect("run the emulator");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("taken.mcap") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&mcap).expect("read"), b"another run's log");
+    use can_protocol::bus::{Bus, CanFilter};
+    let watch = SocketCanBus::open(&iface).expect("open");
+    watch
+        .set_filters(&[CanFilter::standard(0x701)])
+        .expect("filter");
+    let emu = hil_tests::emulator(&config, &mcap, &["--overwrite"]);
+    // Its boot-up message goes out once its log is open.
+    let boot = watch
+        .read_frame_deadline(Instant::now() + Duration::from_secs(10))
+        .expect("read");
+    assert!(boot.is_some(), "the emulator's boot-up message");
+    hil_tests::stop_emulator(emu);
+    let back = read_messages(&std::fs::read(&mcap).expect("read")).expect("an MCAP");
+    assert!(!back.truncated);
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
