@@ -135,6 +135,13 @@ pub enum State {
 }
 
 impl State {
+    /// The state as a number for plots, in CiA 402's order: 0 not ready to switch on,
+    /// 1 switch on disabled, 2 ready to switch on, 3 switched on, 4 operation enabled,
+    /// 5 quick stop active, 6 fault reaction active, 7 fault.
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+
     /// Statusword mask and value identifying the state (CiA 402-2 Table 39).
     pub fn mask_and_value(self) -> (u16, u16) {
         match self {

@@ -923,6 +923,7 @@ mod tests {
                 torque_actual_permille: 0,
                 statusword: 0x0237,
                 state: None,
+                state_code: -1,
                 feedback_ok: true,
             };
             tx.log(DaemonRecord::Cycle(rec, k as u64 * 1_000_000));
@@ -987,7 +988,10 @@ mod tests {
             }
         }
         let path = std::env::temp_dir().join(format!("analyze-{name}-{}.mcap", std::process::id()));
-        let ch = vec![Channel::of::<serde_json::Value>("/plant/sync")];
+        let ch = vec![Channel::of::<serde_json::Value>(
+            "/plant/sync",
+            "hil_can.PlantSample",
+        )];
         let mcap = McapLog::<Row>::create(&path, ch, 1 << 16).unwrap();
         let tx = mcap.sender();
         for (k, &(t, p)) in rows.iter().enumerate() {

@@ -2,7 +2,7 @@
 
 use can_protocol::CanFrame;
 use can_protocol::cia402::State;
-use hil_log::{Channel, FrameMessage, LogRecord};
+use hil_log::{Channel, FoxgloveLog, FoxgloveTime, FrameMessage, LogRecord};
 use serde::Serialize;
 
 use crate::controller::ControlOutput;
@@ -28,6 +28,8 @@ pub struct CycleRecord {
     pub statusword: u16,
     /// Drive state decoded from it.
     pub state: Option<State>,
+    /// `state` as a number (CiA 402 order: 4 operation enabled, 7 fault, ...; -1 none).
+    pub state_code: i8,
     /// Feedback arrived in time this cycle.
     pub feedback_ok: bool,
 }
@@ -56,6 +58,8 @@ pub enum DriveStateRecord {
     State {
         /// New state.
         state: Option<State>,
+        /// `state` as a number (CiA 402 order; -1 none).
+        state_code: i8,
         /// The statusword.
         statusword: u16,
     },
@@ -78,17 +82,6 @@ pub enum DriveStateRecord {
         /// `Stop`, `EnterPreOperational`, `ResetNode` or `ResetCommunication`.
         command: &'static str,
     },
-}
-
-/// A tracing event (`/log`).
-#[derive(Clone, Debug, PartialEq, Serialize, schemars::JsonSchema)]
-pub struct LogLine {
-    /// Level.
-    pub level: String,
-    /// Target (module).
-    pub target: String,
-    /// Message and fields.
-    pub message: String,
 }
 
 /// Received or sent.
@@ -118,19 +111,19 @@ pub enum DaemonRecord {
     Timing(TimingRecord, u64),
     /// A drive state change or EMCY.
     Drive(DriveStateRecord, u64),
-    /// A tracing event.
-    Log(LogLine, u64),
+    /// A tracing event, on `foxglove.Log` (its timestamp is the log time).
+    Log(FoxgloveLog, u64),
 }
 
 /// Topics, in [`LogRecord::channel`] order.
 pub fn channels() -> Vec<Channel> {
     vec![
-        Channel::of::<FrameMessage<'static>>("/daemon/can/rx"),
-        Channel::of::<FrameMessage<'static>>("/daemon/can/tx"),
-        Channel::of::<CycleRecord>("/control/cycle"),
-        Channel::of::<TimingRecord>("/loop/timing"),
-        Channel::of::<DriveStateRecord>("/drive/state"),
-        Channel::of::<LogLine>("/log"),
+        Channel::of::<FrameMessage<'static>>("/daemon/can/rx", "hil_can.CanFrame"),
+        Channel::of::<FrameMessage<'static>>("/daemon/can/tx", "hil_can.CanFrame"),
+        Channel::of::<CycleRecord>("/control/cycle", "hil_can.ControlCycle"),
+        Channel::of::<TimingRecord>("/loop/timing", "hil_can.LoopTiming"),
+        Channel::of::<DriveStateRecord>("/drive/state", "hil_can.DriveState"),
+        FoxgloveLog::channel("/log"),
     ]
 }
 
@@ -213,15 +206,21 @@ impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for McapLayer {
             let mut f = Fields(String::new());
             event.record(&mut f);
             let meta = event.metadata();
-            let line = LogLine {
-                level: meta.level().to_string(),
-                target: meta.target().to_owned(),
+            let at = self.clock.ns(std::time::Instant::now());
+            let line = FoxgloveLog {
+                timestamp: FoxgloveTime::from_ns(at),
+                level: match *meta.level() {
+                    tracing::Level::TRACE | tracing::Level::DEBUG => 1,
+                    tracing::Level::INFO => 2,
+                    tracing::Level::WARN => 3,
+                    tracing::Level::ERROR => 4,
+                },
                 message: f.0,
+                name: meta.target().to_owned(),
+                file: meta.file().unwrap_or_default().to_owned(),
+                line: meta.line().unwrap_or(0),
             };
-            sink.log(DaemonRecord::Log(
-                line,
-                self.clock.ns(std::time::Instant::now()),
-            ));
+            sink.log(DaemonRecord::Log(line, at));
         }
     }
 }

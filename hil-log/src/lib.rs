@@ -35,23 +35,33 @@ pub const BATCH_INTERVAL: Duration = Duration::from_millis(10);
 pub struct Channel {
     /// Topic, e.g. `/plant/sync`.
     pub topic: &'static str,
-    /// Schema name (the message type).
+    /// Schema name: stable and dotted (`hil_can.PlantSample`), never a Rust type's name.
     pub schema_name: &'static str,
     /// JSON Schema of the messages.
     pub schema: serde_json::Value,
 }
 
 impl Channel {
-    /// A channel whose schema is derived from `T`.
-    pub fn of<T: schemars::JsonSchema>(topic: &'static str) -> Self {
+    /// A channel named `schema_name` whose JSON Schema is derived from `T`.
+    pub fn of<T: schemars::JsonSchema>(topic: &'static str, schema_name: &'static str) -> Self {
         let schema =
             serde_json::to_value(schemars::schema_for!(T)).unwrap_or(serde_json::Value::Null);
         Self {
             topic,
-            schema_name: std::any::type_name::<T>()
-                .rsplit("::")
-                .next()
-                .unwrap_or("message"),
+            schema_name,
+            schema,
+        }
+    }
+
+    /// A channel with a schema given as JSON (a well-known one such as `foxglove.Log`).
+    pub fn with_schema(
+        topic: &'static str,
+        schema_name: &'static str,
+        schema: serde_json::Value,
+    ) -> Self {
+        Self {
+            topic,
+            schema_name,
             schema,
         }
     }
@@ -491,7 +501,8 @@ struct Writer {
     metadata: Vec<(String, BTreeMap<String, String>)>,
     messages: u64,
     bytes: u64,
-    seq: u32,
+    /// The next sequence number of each channel (per channel, as MCAP readers expect).
+    seq: Vec<u32>,
     /// Each file's size limit, past which writes fail (`u64::MAX` but in tests).
     limit: u64,
 }
@@ -559,13 +570,13 @@ impl Writer {
             self.close()?;
             self.open_next()?;
         }
-        let seq = self.seq;
         let Some(seg) = self.segment.as_mut() else {
             return Ok(());
         };
         let Some(&channel_id) = seg.ids.get(r.channel()) else {
             return Ok(());
         };
+        let seq = self.seq[r.channel()];
         seg.first_ns.get_or_insert(t);
         let header = mcap::records::MessageHeader {
             channel_id,
@@ -576,7 +587,7 @@ impl Writer {
         if let Err(e) = seg.writer.write_to_known_channel(&header, buf) {
             return Err(self.err(e));
         }
-        self.seq = self.seq.wrapping_add(1);
+        self.seq[r.channel()] = seq.wrapping_add(1);
         self.messages += 1;
         Ok(())
     }
@@ -654,6 +665,7 @@ impl<R: LogRecord> McapLog<R> {
     ) -> Result<Self, LogError> {
         let mut w = Writer {
             base: path.to_owned(),
+            seq: vec![0; channels.len()],
             channels,
             rotation,
             segment: None,
@@ -662,7 +674,6 @@ impl<R: LogRecord> McapLog<R> {
             metadata: Vec::new(),
             messages: 0,
             bytes: 0,
-            seq: 0,
             limit,
         };
         w.open_next()?;
@@ -925,6 +936,112 @@ pub fn read_log(path: &Path) -> Result<ReadBack, ReadError> {
     Ok(all)
 }
 
+/// What [`recover`] wrote.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct Recovered {
+    /// Messages copied: every whole message the input had.
+    pub messages: u64,
+    /// Metadata records copied.
+    pub metadata: u64,
+    /// The input was cut short (else it was complete already, and is copied as it is).
+    pub input_truncated: bool,
+    /// Size of the output [bytes].
+    pub bytes: u64,
+}
+
+/// Rewrites the MCAP `input`, cut short by a crash (SIGKILL, power loss), as a complete,
+/// indexed MCAP at `output`: every whole message it had, on its channels and schemas with
+/// their ids, log and publish times and sequence numbers, and its metadata. The output is
+/// created new: an existing file is an error.
+pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
+    let bytes = std::fs::read(input).map_err(|source| ReadError::Io {
+        path: input.to_owned(),
+        source,
+    })?;
+    let not_mcap = |source| ReadError::NotMcap {
+        path: input.to_owned(),
+        source,
+    };
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(not_mcap(mcap::McapError::BadMagic));
+    }
+    let out_err = |source: mcap::McapError| match source {
+        mcap::McapError::Io(source) => ReadError::Io {
+            path: output.to_owned(),
+            source,
+        },
+        source => ReadError::NotMcap {
+            path: output.to_owned(),
+            source,
+        },
+    };
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(output)
+        .map_err(|source| ReadError::Io {
+            path: output.to_owned(),
+            source,
+        })?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_level(1)
+        .chunk_size(Some(256 * 1024))
+        .library(concat!(
+            "hil-can ",
+            env!("CARGO_PKG_VERSION"),
+            " (recovered)"
+        ))
+        .create(BufWriter::new(file))
+        .map_err(out_err)?;
+    let mut truncated = bytes.len() < 8 || &bytes[bytes.len() - 8..] != mcap::MAGIC;
+    let mut messages = 0;
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(not_mcap)?;
+    for m in stream {
+        match m {
+            Ok(m) => {
+                w.write(&m).map_err(out_err)?;
+                messages += 1;
+            }
+            Err(_) => {
+                truncated = true;
+                break;
+            }
+        }
+    }
+    let mut metadata = 0;
+    let records = mcap::read::LinearReader::new_with_options(
+        &bytes,
+        mcap::read::Options::IgnoreEndMagic.into(),
+    )
+    .map_err(not_mcap)?;
+    for r in records {
+        match r {
+            Ok(mcap::records::Record::Metadata(m)) => {
+                w.write_metadata(&m).map_err(out_err)?;
+                metadata += 1;
+            }
+            Ok(_) => {}
+            Err(_) => break,
+        }
+    }
+    w.finish().map_err(out_err)?;
+    let mut file = w.into_inner();
+    file.flush().map_err(|source| ReadError::Io {
+        path: output.to_owned(),
+        source,
+    })?;
+    let size = file.get_ref().metadata().map_or(0, |m| m.len());
+    Ok(Recovered {
+        messages,
+        metadata,
+        input_truncated: truncated,
+        bytes: size,
+    })
+}
+
 /// What [`read_messages`] found.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ReadBack {
@@ -936,19 +1053,29 @@ pub struct ReadBack {
     pub truncated: bool,
 }
 
-/// A CAN frame as logged on `/can/rx` and `/can/tx`.
+/// A CAN frame as logged on the `.../can/rx` and `.../can/tx` topics (schema
+/// `hil_can.CanFrame`): the fields of ROS's `can_msgs/Frame`, and the CANopen meaning of
+/// the id where the predefined connection set gives one.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, schemars::JsonSchema)]
 pub struct FrameMessage<'a> {
-    /// The identifier.
+    /// The identifier (11 or 29 bits).
     pub id: u32,
-    /// 29-bit identifier.
-    pub extended: bool,
-    /// Remote frame.
-    pub rtr: bool,
+    /// A 29-bit identifier.
+    pub is_extended: bool,
+    /// A remote frame.
+    pub is_rtr: bool,
+    /// An error frame (never, on these topics: error frames are `can_errors`).
+    pub is_error: bool,
     /// Data length code.
     pub dlc: u8,
-    /// The data bytes.
+    /// The data bytes, as integers 0-255.
     pub data: &'a [u8],
+    /// The CANopen function of the id (`NMT`, `SYNC`, `EMCY`, `TIME`, `TPDO1`..`TPDO4`,
+    /// `RPDO1`..`RPDO4`, `SDO_TX`, `SDO_RX`, `HEARTBEAT`), or `null` outside the
+    /// predefined connection set.
+    pub function: Option<&'static str>,
+    /// The node the id belongs to (`null` for NMT, SYNC, TIME and other ids).
+    pub node: Option<u8>,
     /// The `cansend` form, e.g. `181#3706FEFFFFFF6400`.
     pub text: String,
 }
@@ -956,14 +1083,121 @@ pub struct FrameMessage<'a> {
 impl<'a> FrameMessage<'a> {
     /// The message for a frame.
     pub fn new(frame: &'a can_protocol::CanFrame) -> Self {
+        use can_protocol::cob::Function as F;
+        let meaning = frame.standard_id().and_then(can_protocol::cob::classify);
+        let (function, node) = match meaning {
+            Some(F::Nmt) => (Some("NMT"), None),
+            Some(F::Sync) => (Some("SYNC"), None),
+            Some(F::Time) => (Some("TIME"), None),
+            Some(F::Emcy(n)) => (Some("EMCY"), Some(n.get())),
+            Some(F::Tpdo(k, n)) => (
+                ["TPDO1", "TPDO2", "TPDO3", "TPDO4"]
+                    .get(usize::from(k) - 1)
+                    .copied(),
+                Some(n.get()),
+            ),
+            Some(F::Rpdo(k, n)) => (
+                ["RPDO1", "RPDO2", "RPDO3", "RPDO4"]
+                    .get(usize::from(k) - 1)
+                    .copied(),
+                Some(n.get()),
+            ),
+            Some(F::SdoTx(n)) => (Some("SDO_TX"), Some(n.get())),
+            Some(F::SdoRx(n)) => (Some("SDO_RX"), Some(n.get())),
+            Some(F::Heartbeat(n)) => (Some("HEARTBEAT"), Some(n.get())),
+            None => (None, None),
+        };
         Self {
             id: frame.id().raw(),
-            extended: frame.id().is_extended(),
-            rtr: frame.is_remote(),
+            is_extended: frame.id().is_extended(),
+            is_rtr: frame.is_remote(),
+            is_error: false,
             dlc: frame.dlc(),
             data: frame.data(),
+            function,
+            node,
             text: can_protocol::text::format_frame(frame),
         }
+    }
+}
+
+/// A log line on Foxglove's well-known `foxglove.Log` schema (its JSON encoding), so
+/// Foxglove's Log panel shows it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct FoxgloveLog {
+    /// When [seconds and nanoseconds since the Unix epoch].
+    pub timestamp: FoxgloveTime,
+    /// 1 debug, 2 info, 3 warning, 4 error, 5 fatal (0 unknown).
+    pub level: u8,
+    /// The message and its fields.
+    pub message: String,
+    /// The emitter (the module's path).
+    pub name: String,
+    /// The source file.
+    pub file: String,
+    /// The line in it.
+    pub line: u32,
+}
+
+/// `foxglove.Log`'s `timestamp`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct FoxgloveTime {
+    /// Whole seconds.
+    pub sec: u64,
+    /// Nanoseconds within the second.
+    pub nsec: u32,
+}
+
+impl FoxgloveTime {
+    /// From nanoseconds since the Unix epoch.
+    pub fn from_ns(ns: u64) -> Self {
+        Self {
+            sec: ns / 1_000_000_000,
+            nsec: (ns % 1_000_000_000) as u32,
+        }
+    }
+}
+
+impl FoxgloveLog {
+    /// The channel: topic `topic`, schema `foxglove.Log` (Foxglove's JSON Schema of it).
+    pub fn channel(topic: &'static str) -> Channel {
+        Channel::with_schema(
+            topic,
+            "foxglove.Log",
+            serde_json::json!({
+                "title": "foxglove.Log",
+                "description": "A log message",
+                "$comment": "Foxglove's well-known schema (foxglove/schemas, jsonschema)",
+                "type": "object",
+                "properties": {
+                    "timestamp": {
+                        "type": "object",
+                        "title": "time",
+                        "properties": {
+                            "sec": {"type": "integer", "minimum": 0},
+                            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}
+                        },
+                        "description": "Timestamp of log message"
+                    },
+                    "level": {
+                        "title": "foxglove.LogLevel",
+                        "description": "Log level",
+                        "oneOf": [
+                            {"title": "UNKNOWN", "const": 0},
+                            {"title": "DEBUG", "const": 1},
+                            {"title": "INFO", "const": 2},
+                            {"title": "WARNING", "const": 3},
+                            {"title": "ERROR", "const": 4},
+                            {"title": "FATAL", "const": 5}
+                        ]
+                    },
+                    "message": {"type": "string", "description": "Log message"},
+                    "name": {"type": "string", "description": "Process or node name"},
+                    "file": {"type": "string", "description": "Filename"},
+                    "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"}
+                }
+            }),
+        )
     }
 }
 
@@ -991,7 +1225,8 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("mcap-log-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("t.mcap");
-        let log = McapLog::<Num>::create(&path, vec![Channel::of::<u64>("/n")], 16).unwrap();
+        let log =
+            McapLog::<Num>::create(&path, vec![Channel::of::<u64>("/n", "test.N")], 16).unwrap();
         log.metadata("config", BTreeMap::from([("k".to_owned(), "v".to_owned())]));
         let s = log.sender();
         for i in 0..10 {
@@ -1016,10 +1251,50 @@ mod tests {
     }
 
     #[test]
+    fn a_cut_file_is_recovered_whole_up_to_its_last_message() {
+        let dir = scratch("recover");
+        let path = dir.join("r.mcap");
+        let log = McapLog::<Num>::create(&path, vec![Channel::of::<u64>("/n", "test.N")], 1 << 12)
+            .unwrap();
+        log.metadata("config", BTreeMap::from([("k".to_owned(), "v".to_owned())]));
+        let s = log.sender().lossless();
+        for i in 0..60_000 {
+            s.log(Num(i));
+        }
+        drop(s);
+        log.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let cut = dir.join("cut.mcap");
+        std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+        let before = read_messages(&std::fs::read(&cut).unwrap()).unwrap();
+        assert!(before.truncated);
+        let out = dir.join("whole.mcap");
+        let r = recover(&cut, &out).unwrap();
+        assert!(r.input_truncated);
+        assert_eq!(r.messages, before.messages.len() as u64);
+        assert_eq!(r.metadata, 1);
+        let after = read_messages(&std::fs::read(&out).unwrap()).unwrap();
+        assert!(!after.truncated);
+        assert_eq!(after.messages, before.messages);
+        assert_eq!(after.metadata, before.metadata);
+        // The output is new: never written over.
+        let e = recover(&cut, &out).unwrap_err().to_string();
+        assert!(e.contains("whole.mcap"), "{e}");
+        // Not an MCAP: named.
+        std::fs::write(dir.join("junk.mcap"), b"junk").unwrap();
+        let e = recover(&dir.join("junk.mcap"), &dir.join("o.mcap"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("junk.mcap") && e.contains("not an MCAP"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn missing_parent_directories_are_created() {
         let dir = std::env::temp_dir().join(format!("mcap-dirs-{}", std::process::id()));
         let path = dir.join("a/b/run.mcap");
-        let log = McapLog::<Num>::create(&path, vec![Channel::of::<u64>("/n")], 4).unwrap();
+        let log =
+            McapLog::<Num>::create(&path, vec![Channel::of::<u64>("/n", "test.N")], 4).unwrap();
         assert_eq!(log.finish().unwrap().messages, 0);
         assert!(path.exists());
         std::fs::remove_dir_all(&dir).unwrap();
@@ -1073,7 +1348,7 @@ mod tests {
         };
         let log = McapLog::<Num>::create_rotating(
             &path,
-            vec![Channel::of::<u64>("/n")],
+            vec![Channel::of::<u64>("/n", "test.N")],
             1 << 12,
             rotation,
         )
@@ -1110,7 +1385,7 @@ mod tests {
         };
         let log = McapLog::<Num>::create_rotating(
             &path,
-            vec![Channel::of::<u64>("/n")],
+            vec![Channel::of::<u64>("/n", "test.N")],
             1 << 12,
             rotation,
         )
@@ -1151,7 +1426,7 @@ mod tests {
         };
         let log = McapLog::<Num>::create_rotating(
             &path,
-            vec![Channel::of::<u64>("/n")],
+            vec![Channel::of::<u64>("/n", "test.N")],
             1 << 12,
             rotation,
         )
@@ -1189,7 +1464,7 @@ mod tests {
         // A file whose writes fail past 64 kB, as on a full disk.
         let log = McapLog::<Num>::start(
             &path,
-            vec![Channel::of::<u64>("/n")],
+            vec![Channel::of::<u64>("/n", "test.N")],
             1 << 12,
             Rotation::default(),
             64 * 1024,
@@ -1258,7 +1533,8 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("mcap-drop-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("d.mcap");
-        let log = McapLog::<Num>::create(&path, vec![Channel::of::<u64>("/n")], 1).unwrap();
+        let log =
+            McapLog::<Num>::create(&path, vec![Channel::of::<u64>("/n", "test.N")], 1).unwrap();
         let s = log.sender();
         for i in 0..100_000 {
             s.log(Num(i));

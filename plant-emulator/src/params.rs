@@ -257,7 +257,26 @@ pub enum Partition {
     ContactHigh,
 }
 
+impl BacklashMode {
+    /// For plots: 0 backlash, 1 contact.
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+}
+
+impl VelocityRegime {
+    /// For plots: 0 low, 1 high.
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+}
+
 impl Partition {
+    /// For plots, in the paper's order (11)-(14): 0 BM-low, 1 BM-high, 2 CM-low, 3 CM-high.
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+
     /// All four, in the paper's order (11)-(14).
     pub const ALL: [Partition; 4] = [
         Self::BacklashLow,

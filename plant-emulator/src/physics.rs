@@ -33,6 +33,14 @@ pub enum Side {
 }
 
 impl Side {
+    /// For plots: +1 positive, -1 negative (0 is no contact, in [`Truth::side_code`]).
+    pub fn code(self) -> i8 {
+        match self {
+            Self::Positive => 1,
+            Self::Negative => -1,
+        }
+    }
+
     fn sign(self) -> f64 {
         match self {
             Self::Positive => 1.0,
@@ -143,8 +151,12 @@ pub struct Truth {
     pub gap_rad: f64,
     /// Backlash or contact.
     pub mode: BacklashMode,
+    /// `mode` as a number: 0 backlash, 1 contact.
+    pub mode_code: u8,
     /// The face in contact (contact mode only).
     pub side: Option<Side>,
+    /// `side` as a number: +1 positive, -1 negative, 0 none (backlash).
+    pub side_code: i8,
     /// The motor is stuck (velocity exactly 0, friction balancing the torque).
     pub stuck: bool,
     /// Motor torque applied [Nm].
@@ -153,8 +165,12 @@ pub struct Truth {
     pub friction_nm: f64,
     /// Below or above qdot_Msw.
     pub regime: VelocityRegime,
+    /// `regime` as a number: 0 low, 1 high.
+    pub regime_code: u8,
     /// The paper's partition of this state.
     pub partition: Partition,
+    /// `partition` as a number: 0 BM-low, 1 BM-high, 2 CM-low, 3 CM-high.
+    pub partition_code: u8,
 }
 
 /// One located event and the state right after it.
@@ -162,6 +178,9 @@ pub struct Truth {
 pub struct Event {
     /// What happened.
     pub kind: EventKind,
+    /// `kind` as a number: 0 stick, 1 reversal, 2 breakaway, 3 impact, 4 separation,
+    /// 5 load stop.
+    pub kind_code: u8,
     /// The state after it.
     pub truth: Truth,
 }
@@ -491,12 +510,16 @@ impl Plant {
             qdot_l: wl,
             gap_rad: self.p.gear_ratio * ql - qm,
             mode,
+            mode_code: mode.code(),
             side,
+            side_code: side.map_or(0, Side::code),
             stuck: self.stuck,
             torque_nm: self.torque,
             friction_nm: friction,
             regime,
+            regime_code: regime.code(),
             partition: Partition::of(mode, regime),
+            partition_code: Partition::of(mode, regime).code(),
         }
     }
 
@@ -958,7 +981,11 @@ impl Plant {
 
     fn push(&mut self, kind: EventKind) {
         let truth = self.truth();
-        self.events.push(Event { kind, truth });
+        self.events.push(Event {
+            kind,
+            kind_code: kind as u8,
+            truth,
+        });
     }
 
     fn handle(&mut self, kind: EventKind, gap_low_face: bool) {

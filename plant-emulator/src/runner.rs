@@ -55,11 +55,11 @@ pub enum EmulatorRecord {
 /// Topics, in [`LogRecord::channel`] order.
 pub fn channels() -> Vec<Channel> {
     vec![
-        Channel::of::<FrameMessage<'static>>("/emulator/can/rx"),
-        Channel::of::<FrameMessage<'static>>("/emulator/can/tx"),
-        Channel::of::<SyncSample>("/plant/sync"),
-        Channel::of::<Event>("/plant/event"),
-        Channel::of::<Record>("/drive/event"),
+        Channel::of::<FrameMessage<'static>>("/emulator/can/rx", "hil_can.CanFrame"),
+        Channel::of::<FrameMessage<'static>>("/emulator/can/tx", "hil_can.CanFrame"),
+        Channel::of::<SyncSample>("/plant/sync", "hil_can.PlantSample"),
+        Channel::of::<Event>("/plant/event", "hil_can.PlantEvent"),
+        Channel::of::<Record>("/drive/event", "hil_can.DriveEvent"),
     ]
 }
 
@@ -245,6 +245,17 @@ impl InProcEmulator {
         file: &EmulatorFile,
         log: Option<LogSender<EmulatorRecord>>,
     ) -> std::io::Result<Self> {
+        Self::spawn_with(bus, file, log, || {})
+    }
+
+    /// [`InProcEmulator::spawn`], with `on_start` run first on the drive's thread (the
+    /// embedding program's thread plan: priority, CPU).
+    pub fn spawn_with(
+        bus: &InProcBus,
+        file: &EmulatorFile,
+        log: Option<LogSender<EmulatorRecord>>,
+        on_start: impl FnOnce() + Send + 'static,
+    ) -> std::io::Result<Self> {
         let endpoint = bus.endpoint();
         let mut drive = Drive::new(
             file.plant,
@@ -257,6 +268,7 @@ impl InProcEmulator {
         let handle = std::thread::Builder::new()
             .name("plant-emulator".into())
             .spawn(move || {
+                on_start();
                 let clock = LogClock::new();
                 serve(&endpoint, &mut drive, log.as_ref(), &clock, &flag)?;
                 Ok((drive, log, thread_cpu_s()))

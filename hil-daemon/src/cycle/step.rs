@@ -234,6 +234,7 @@ impl CycleState {
                 torque_actual_permille: fb.torque_permille,
                 statusword: fb.statusword,
                 state,
+                state_code: state.map_or(-1, |s| s.code() as i8),
                 feedback_ok: ok,
             },
             stop,

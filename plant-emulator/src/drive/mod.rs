@@ -18,7 +18,7 @@ use can_protocol::cia402::{self, Mode, PowerStateMachine, QuickStopOption, State
 use can_protocol::cob::NodeId;
 use can_protocol::emcy::{self, Emcy};
 use can_protocol::heartbeat::{
-    ConsumerEntry, HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer,
+    ConsumerEntry, Heartbeat, HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer,
 };
 use can_protocol::nmt::{NmtAction, NmtSlave, NmtState};
 use can_protocol::od::{ObjectDictionary, Value};
@@ -46,6 +46,8 @@ pub struct SyncSample {
     pub truth: Truth,
     /// Drive state after the latch.
     pub state: State,
+    /// `state` as a number (CiA 402 order: 4 operation enabled, 7 fault, ...).
+    pub state_code: u8,
     /// Statusword sent.
     pub statusword: u16,
     /// Position actual sent [counts].
@@ -348,8 +350,8 @@ impl Drive {
 
     /// Initialisation done: boot-up message, pre-operational, CiA 402 switch on disabled.
     pub fn boot(&mut self, now: Instant) {
-        let frame = self.nmt.boot();
-        self.out.push(frame);
+        self.nmt.boot();
+        self.out.push(Heartbeat::boot_up(self.node).encode());
         self.core.od.set_nmt_state(NmtState::PreOperational);
         self.records.push(Record::Nmt(NmtState::PreOperational));
         if let Some(t) = self.core.power.initialised() {
@@ -802,6 +804,7 @@ impl Drive {
             sync: self.stats.syncs,
             truth,
             state: self.core.power.state(),
+            state_code: self.core.power.state().code(),
             statusword,
             position_counts,
             velocity_units,
