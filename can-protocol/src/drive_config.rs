@@ -203,8 +203,8 @@ impl DriveConfig {
 
     /// The 0x60A9 value of an SI velocity unit with power of ten `prefix`; `None` for
     /// `factor` and `counts/s`.
-    pub fn si_velocity_unit(&self, prefix: i8) -> Option<can_protocol::profile::SiVelocityUnit> {
-        use can_protocol::profile::{SiVelocityUnit, UNIT_RADIAN, UNIT_SECOND};
+    pub fn si_velocity_unit(&self, prefix: i8) -> Option<crate::profile::SiVelocityUnit> {
+        use crate::profile::{SiVelocityUnit, UNIT_RADIAN, UNIT_SECOND};
         match self.velocity_unit {
             VelocityUnit::Rpm => Some(SiVelocityUnit::rpm(prefix)),
             VelocityUnit::RadPerS => Some(SiVelocityUnit {

@@ -170,14 +170,26 @@ impl CanFrame {
 
 impl fmt::Debug for CanFrame {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "CanFrame({})", crate::text::format_frame(self))
+        write!(f, "CanFrame({self})")
     }
 }
 
 impl fmt::Display for CanFrame {
-    /// The `cansend` form, e.g. `123#DEADBEEF`.
+    /// The `cansend` form, e.g. `123#DEADBEEF`, `123#R` (remote), `123#R8` (remote, DLC 8);
+    /// `crate::text` parses it.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&crate::text::format_frame(self))
+        write!(f, "{}#", self.id())?;
+        if self.is_remote() {
+            f.write_str("R")?;
+            if self.dlc() > 0 {
+                write!(f, "{:X}", self.dlc())?;
+            }
+            return Ok(());
+        }
+        for b in self.data() {
+            write!(f, "{b:02X}")?;
+        }
+        Ok(())
     }
 }
 

@@ -29,6 +29,7 @@ pub mod bus;
 pub mod cia402;
 pub mod cob;
 pub mod decode;
+pub mod drive_config;
 pub mod eds;
 pub mod emcy;
 pub mod frame;

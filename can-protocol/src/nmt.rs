@@ -6,7 +6,6 @@
 use crate::cob::{self, NodeId};
 use crate::decode::{DecodeError, expect};
 use crate::frame::CanFrame;
-use crate::heartbeat::Heartbeat;
 
 /// NMT command specifiers (CiA 301 7.2.8.3.1, Figure 44-48).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -178,10 +177,10 @@ impl NmtSlave {
         self.state
     }
 
-    /// Initialisation finished: enter pre-operational and return the boot-up message.
-    pub fn boot(&mut self) -> CanFrame {
+    /// Initialisation finished: enter pre-operational. The device then sends its boot-up
+    /// message (`heartbeat::Heartbeat::boot_up`: error control, a layer above this one).
+    pub fn boot(&mut self) {
         self.state = NmtState::PreOperational;
-        Heartbeat::boot_up(self.node).encode()
     }
 
     /// Handles a frame; anything that is not an NMT command for this node is ignored.
@@ -266,7 +265,7 @@ mod tests {
         let mut s = NmtSlave::new(node(5));
         // Commands are ignored until boot-up.
         assert_eq!(s.on_frame(&parse_frame("000#0105").unwrap()), None);
-        assert_eq!(s.boot(), parse_frame("705#00").unwrap());
+        s.boot();
         assert_eq!(s.state(), NmtState::PreOperational);
         assert_eq!(
             s.on_frame(&parse_frame("000#0105").unwrap()),

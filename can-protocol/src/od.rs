@@ -6,7 +6,6 @@ use std::borrow::Cow;
 use std::collections::BTreeMap;
 
 use crate::nmt::NmtState;
-use crate::pdo;
 use crate::sdo::{SdoAbortCode, SdoTarget};
 
 /// Basic data types (CiA 301 7.4.7.1, Table 44), with their data type index.
@@ -404,6 +403,11 @@ impl Entry {
     }
 }
 
+/// A device's own check of a write before it is stored (the PDO parameter rules of the
+/// `pdo` module above this one, for instance), given to the dictionary with
+/// [`ObjectDictionary::add_write_check`]: the generic dictionary knows no profile's rules.
+pub type WriteCheck = fn(&ObjectDictionary, u16, u8, &Value) -> Result<(), SdoAbortCode>;
+
 /// The object dictionary of one device.
 ///
 /// Writes through [`SdoTarget`] (or [`ObjectDictionary::write`]) are checked as a device
@@ -413,12 +417,19 @@ pub struct ObjectDictionary {
     entries: BTreeMap<(u16, u8), Entry>,
     object_names: BTreeMap<u16, Cow<'static, str>>,
     nmt_state: Option<NmtState>,
+    write_checks: Vec<WriteCheck>,
 }
 
 impl ObjectDictionary {
     /// An empty dictionary.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// Adds a check every checked write passes before it is stored, after the entry's own
+    /// access, type, range and device-state checks.
+    pub fn add_write_check(&mut self, check: WriteCheck) {
+        self.write_checks.push(check);
     }
 
     /// Adds or replaces an entry.
@@ -540,7 +551,9 @@ impl ObjectDictionary {
         {
             return Err(SdoAbortCode::DeviceState);
         }
-        pdo::check_parameter_write(self, index, sub, &value)?;
+        for check in &self.write_checks {
+            check(self, index, sub, &value)?;
+        }
         self.set(index, sub, value);
         Ok(())
     }

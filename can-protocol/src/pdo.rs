@@ -451,8 +451,9 @@ pub fn read_mapping(od: &ObjectDictionary, kind: PdoKind, n: u16) -> Option<PdoM
     PdoMapping::new(&entries?).ok()
 }
 
-/// The checks a device applies to a write of a PDO parameter, before storing it. Called
-/// by [`ObjectDictionary::write`] for every index; other objects pass.
+/// The checks a device applies to a write of a PDO parameter, before storing it: a
+/// [`crate::od::WriteCheck`], for [`ObjectDictionary::add_write_check`] (then
+/// [`ObjectDictionary::write`] calls it for every index; other objects pass).
 ///
 /// The abort codes follow CANopenNode (CO_PDO.c), a widely deployed stack: a mapping change
 /// while the PDO is valid, or of an entry while sub 0 is not 0, is "unsupported access".
@@ -615,6 +616,7 @@ mod tests {
 
     fn drive_od() -> ObjectDictionary {
         let mut od = ObjectDictionary::new();
+        od.add_write_check(check_parameter_write);
         od.insert(0x6041, 0, Entry::ro("statusword", Value::U16(0)).mappable());
         od.insert(
             0x6064,

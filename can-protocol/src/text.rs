@@ -7,7 +7,6 @@
 //! Both are parsed and written; writing uses upper-case hex as `candump -L` does, so a log
 //! written here replays with `canplayer` unchanged.
 
-use std::fmt::Write as _;
 use std::time::Duration;
 
 use crate::frame::{CanFrame, CanId, FrameError};
@@ -88,20 +87,7 @@ fn parse_id(text: &str) -> Result<CanId, TextError> {
 
 /// Writes the `cansend` form with upper-case hex and no separators.
 pub fn format_frame(frame: &CanFrame) -> String {
-    let mut out = String::with_capacity(26);
-    // Writing into a String cannot fail.
-    let _ = write!(out, "{}#", frame.id());
-    if frame.is_remote() {
-        out.push('R');
-        if frame.dlc() > 0 {
-            let _ = write!(out, "{:X}", frame.dlc());
-        }
-    } else {
-        for b in frame.data() {
-            let _ = write!(out, "{b:02X}");
-        }
-    }
-    out
+    frame.to_string()
 }
 
 /// One line of a candump log: when, on which interface, which frame.

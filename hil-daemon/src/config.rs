@@ -7,7 +7,8 @@
 
 use std::path::{Path, PathBuf};
 
-use plant_emulator::{DriveConfig, Partition, PlantParams};
+use can_protocol::drive_config::DriveConfig;
+use plant_emulator::{Partition, PlantParams};
 use serde::{Deserialize, Serialize};
 
 use crate::design::{Gains, Weights};
@@ -231,6 +232,11 @@ pub struct CycleConfig {
     /// absent: wherever the scheduler puts it.
     #[serde(default)]
     pub cpu: Option<usize>,
+    /// Pin the embedded emulated drive's thread to this CPU (it stands for a drive's own
+    /// processor, and the cycle waits on it); absent: wherever the scheduler puts it. With
+    /// `priority` it runs SCHED_FIFO one below the cycle thread.
+    #[serde(default)]
+    pub drive_cpu: Option<usize>,
 }
 
 fn default_true() -> bool {
@@ -437,11 +443,13 @@ impl Config {
             return Err("cycle.period_us = 0: must be positive".into());
         }
         self.logging.rotation()?;
-        if let Some(c) = self.cycle.cpu {
+        for (key, cpu) in [("cpu", self.cycle.cpu), ("drive_cpu", self.cycle.drive_cpu)] {
             let n = std::thread::available_parallelism().map_or(1, |n| n.get());
-            if c >= n {
+            if let Some(c) = cpu
+                && c >= n
+            {
                 return Err(format!(
-                    "cycle.cpu = {c}: this machine has CPUs 0..={}",
+                    "cycle.{key} = {c}: this machine has CPUs 0..={}",
                     n - 1
                 ));
             }

@@ -11,13 +11,13 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use can_protocol::cia402::{self, Mode};
 use can_protocol::cob::{self, NodeId};
+use can_protocol::drive_config::DriveConfig;
+use can_protocol::drive_config::{IdentityPolicy, VelocitySource, VelocityUnit};
 use can_protocol::eds::Eds;
 use can_protocol::heartbeat::ConsumerEntry;
 use can_protocol::od::Value;
 use can_protocol::pdo::{PdoCobId, PdoKind, PdoMapping, transmission};
 use can_protocol::profile::{self, SiVelocityUnit, index};
-use plant_emulator::DriveConfig;
-use plant_emulator::drive_config::{IdentityPolicy, VelocitySource, VelocityUnit};
 use serde::Serialize;
 
 /// What is known of one sub-entry of the drive.

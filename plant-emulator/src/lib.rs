@@ -21,15 +21,15 @@
 //! ```
 
 pub mod drive;
-pub mod drive_config;
+pub use can_protocol::drive_config;
 pub mod emulator_config;
 pub mod lockstep;
 pub mod params;
 pub mod physics;
 pub mod runner;
 
+pub use can_protocol::drive_config::{DriveConfig, DriveConfigError};
 pub use drive::{Drive, DriveStats, Record, SyncSample};
-pub use drive_config::{DriveConfig, DriveConfigError};
 pub use emulator_config::{Clock, EmulatorConfig, EmulatorFile, FaultInjection};
 pub use params::{
     BacklashMode, LinearisedFriction, Partition, PlantParams, Submodel, VelocityRegime,

@@ -19,6 +19,7 @@ fn node() -> NodeId {
 
 fn device() -> ObjectDictionary {
     let mut od = ObjectDictionary::new();
+    od.add_write_check(pdo::check_parameter_write);
     od.insert(
         0x1000,
         0,

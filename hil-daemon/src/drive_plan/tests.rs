@@ -1,6 +1,6 @@
 use super::*;
+use can_protocol::drive_config::ExpectedIdentity;
 use plant_emulator::drive::objects;
-use plant_emulator::drive_config::ExpectedIdentity;
 
 macro_rules! fixture {
     ($name:literal) => {

@@ -295,6 +295,8 @@ pub fn build(
                 .push(format!("emulator.values.\"{key}\" = {v:?}: not a {ty:?}")),
         }
     }
+    // A drive checks PDO parameter writes as CiA 301 devices do.
+    od.add_write_check(can_protocol::pdo::check_parameter_write);
     (od, report)
 }
 

@@ -1,0 +1,186 @@
+//! The layering ARCHITECTURE.md states, kept by a check over the source: can-protocol's
+//! modules import each other without a cycle, and hil-daemon uses plant-emulator only for
+//! the plant model and the embedded emulated drive.
+#![allow(clippy::unwrap_used)] // test code: a panic is the failure report
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+
+fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            rust_files(&p, out);
+        } else if p.extension().is_some_and(|x| x == "rs") {
+            out.push(p);
+        }
+    }
+}
+
+/// The code of a file without comments and without its `#[cfg(test)]` module (tests may
+/// reach anywhere).
+fn code(path: &Path) -> String {
+    let text = std::fs::read_to_string(path).unwrap();
+    let text = text.split("#[cfg(test)]").next().unwrap_or_default();
+    text.lines()
+        .map(|l| l.split("//").next().unwrap_or_default())
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// The paths after `prefix::` in `code`, with `use prefix::{a, b::c}` groups expanded
+/// (one level of braces).
+fn paths_after(code: &str, prefix: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let needle = format!("{prefix}::");
+    let mut rest = code;
+    while let Some(i) = rest.find(&needle) {
+        let before = rest[..i].chars().last();
+        rest = &rest[i + needle.len()..];
+        if before.is_some_and(|c| c.is_alphanumeric() || c == '_') {
+            continue; // `my_plant_emulator::`, not the crate
+        }
+        if let Some(group) = rest.strip_prefix('{') {
+            let end = group.find('}').unwrap();
+            out.extend(
+                group[..end]
+                    .split(',')
+                    .map(|s| s.trim().to_owned())
+                    .filter(|s| !s.is_empty()),
+            );
+        } else {
+            let end = rest
+                .find(|c: char| !(c.is_alphanumeric() || c == '_' || c == ':'))
+                .unwrap_or(rest.len());
+            out.push(rest[..end].trim_end_matches(':').to_owned());
+        }
+    }
+    out
+}
+
+#[test]
+fn can_protocol_modules_import_each_other_without_a_cycle() {
+    let src = Path::new(ROOT).join("can-protocol/src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let mut graph: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    for f in &files {
+        let rel = f.strip_prefix(&src).unwrap();
+        if rel.ends_with("tests.rs") || rel == Path::new("lib.rs") {
+            continue;
+        }
+        let module = rel
+            .components()
+            .next()
+            .unwrap()
+            .as_os_str()
+            .to_string_lossy()
+            .trim_end_matches(".rs")
+            .to_owned();
+        let deps = graph.entry(module.clone()).or_default();
+        for p in paths_after(&code(f), "crate") {
+            let top = p.split("::").next().unwrap().to_owned();
+            // Items re-exported at the crate root (`crate::CanFrame`) are frame's.
+            let top = if top.chars().next().is_some_and(char::is_uppercase) {
+                "frame".to_owned()
+            } else {
+                top
+            };
+            if top != module {
+                deps.insert(top);
+            }
+        }
+    }
+    // Depth-first: a module on the stack reached again is a cycle.
+    fn visit(
+        m: &str,
+        g: &BTreeMap<String, BTreeSet<String>>,
+        stack: &mut Vec<String>,
+        done: &mut BTreeSet<String>,
+    ) {
+        if done.contains(m) {
+            return;
+        }
+        if let Some(i) = stack.iter().position(|s| s == m) {
+            panic!(
+                "import cycle in can-protocol: {} -> {m}",
+                stack[i..].join(" -> ")
+            );
+        }
+        stack.push(m.to_owned());
+        for d in g.get(m).into_iter().flatten() {
+            visit(d, g, stack, done);
+        }
+        stack.pop();
+        done.insert(m.to_owned());
+    }
+    let mut done = BTreeSet::new();
+    for m in graph.keys() {
+        visit(m, &graph, &mut Vec::new(), &mut done);
+    }
+    // The pairs that once imported each other, now one way.
+    for (lower, upper) in [("frame", "text"), ("nmt", "heartbeat"), ("od", "pdo")] {
+        assert!(graph[upper].contains(lower), "{upper} uses {lower}");
+        assert!(
+            !graph[lower].contains(upper),
+            "{lower} must not use {upper}"
+        );
+    }
+    // The check sees imports at all.
+    assert!(graph["sdo"].contains("frame"), "{graph:?}");
+}
+
+/// What hil-daemon may use of plant-emulator: the plant model (for the design tools and
+/// the analysis) and the embedded emulated drive (for the run's wiring).
+const PLANT_MODEL: [&str; 8] = [
+    "PlantParams",
+    "Partition",
+    "LinearisedFriction",
+    "Submodel",
+    "BacklashMode",
+    "VelocityRegime",
+    "params",
+    "physics",
+];
+const EMBEDDED_DRIVE: [&str; 5] = [
+    "EmulatorFile",
+    "EmulatorConfig",
+    "runner",
+    "lockstep",
+    "drive::objects",
+];
+
+#[test]
+fn hil_daemon_uses_plant_emulator_only_for_the_plant_model_and_the_embedded_drive() {
+    let src = Path::new(ROOT).join("hil-daemon/src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let mut seen = BTreeSet::new();
+    for f in &files {
+        if f.ends_with("tests.rs") {
+            continue;
+        }
+        for p in paths_after(&code(f), "plant_emulator") {
+            let allowed = PLANT_MODEL
+                .iter()
+                .chain(&EMBEDDED_DRIVE)
+                .any(|a| p == *a || p.starts_with(&format!("{a}::")));
+            assert!(
+                allowed,
+                "{}: plant_emulator::{p} is neither the plant model nor the embedded drive",
+                f.display()
+            );
+            seen.insert(p);
+        }
+    }
+    // The check sees uses at all (the design uses the plant's parameters).
+    assert!(seen.contains("PlantParams"), "{seen:?}");
+    // And catches one that is not allowed.
+    let bad = paths_after(
+        "use plant_emulator::{Partition, drive_config::DriveConfig};",
+        "plant_emulator",
+    );
+    assert_eq!(bad, ["Partition", "drive_config::DriveConfig"]);
+}
