@@ -24,6 +24,8 @@ missing="$(tests/vm/vcan-suite.sh --missing)"
   || missing="$missing fonts-dejavu-core"
 # The systemd unit is checked with systemd-analyze verify.
 command -v systemd-analyze >/dev/null || missing="$missing systemd"
+# Foxglove's MCAP reader runs on Node (tests/tests/mcap_interop.rs).
+command -v npm >/dev/null || missing="$missing nodejs npm"
 missing=$(echo $missing)
 if [ -n "$missing" ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
@@ -44,6 +46,20 @@ if ! python3 -c "import canopen" 2>/dev/null; then
   echo "== installing python canopen (for the EDS interop test)"
   python3 -m pip install --quiet canopen \
     || { echo "tests/run.sh: python canopen is missing and pip could not install it: pip install canopen" >&2; exit 1; }
+fi
+
+# The MCAP interop test reads every file with the readers people use: Python's `mcap`
+# (and `jsonschema` for every message), and Foxglove's @mcap/core (pinned in
+# tests/interop/package-lock.json).
+if ! python3 -c "import mcap, jsonschema" 2>/dev/null; then
+  echo "== installing python mcap and jsonschema (for the MCAP interop test)"
+  python3 -m pip install --quiet mcap jsonschema \
+    || { echo "tests/run.sh: python mcap/jsonschema are missing and pip could not install them: pip install mcap jsonschema" >&2; exit 1; }
+fi
+if [ ! -d tests/interop/node_modules/@mcap/core ] || [ ! -d tests/interop/node_modules/@mcap/support ]; then
+  echo "== installing @mcap/core and @mcap/support (for the MCAP interop test)"
+  npm ci --prefix tests/interop --no-audit --no-fund --loglevel=error \
+    || { echo "tests/run.sh: could not install Foxglove's MCAP reader: npm ci --prefix tests/interop" >&2; exit 1; }
 fi
 
 echo "== building the binaries the cross-crate tests start"

@@ -23,6 +23,7 @@ pub mod controller;
 pub mod cycle;
 pub mod design;
 pub mod drive_plan;
+pub mod export;
 pub mod log;
 pub mod master;
 pub mod plot;

@@ -109,6 +109,36 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Writes a run's records as CSV files (header line, SI units in the column names):
+    /// cycles.csv, plant.csv and plant_events.csv (with the emulator's MCAP), events.csv.
+    Export {
+        /// The daemon's MCAP of the run (of a rotated log, its base name).
+        #[arg(value_name = "RUN.mcap")]
+        run: PathBuf,
+        /// The emulator's MCAP of the same run (the plant's truth).
+        #[arg(value_name = "EMULATOR.mcap")]
+        emulator: Option<PathBuf>,
+        /// The directory to write the CSV files into (created if missing).
+        #[arg(long, value_name = "DIR")]
+        csv: PathBuf,
+        /// Print what was written as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Rewrites a log cut short by a crash (SIGKILL, power loss) as a complete, indexed
+    /// MCAP holding every whole message it had.
+    Recover {
+        /// The log that ends early.
+        #[arg(value_name = "RUN.mcap")]
+        run: PathBuf,
+        /// The complete file to write (default: RUN-recovered.mcap beside it); never over
+        /// an existing file.
+        #[arg(short = 'o', long = "output", value_name = "OUT.mcap")]
+        output: Option<PathBuf>,
+        /// Print what was written as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Runs a grid of configs in lockstep, in parallel, classifies each run and writes
     /// sweep.csv, sweep.json and (for two keys) a sweep.png map with the rho = 1 lines.
     Sweep {
@@ -375,6 +405,61 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             }
             Ok(0)
         }
+        Command::Export {
+            run,
+            emulator,
+            csv,
+            json,
+        } => {
+            let e = hil_daemon::export::export(&run, emulator.as_deref(), &csv)?;
+            if e.truncated {
+                eprintln!(
+                    "hil-daemon: warning: a log ends early (crash?); exported up to where it ends (hil-daemon recover rewrites it as a complete file)"
+                );
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&e)?);
+            } else {
+                for t in &e.tables {
+                    println!(
+                        "{}: {} rows, {} columns",
+                        t.path.display(),
+                        t.rows,
+                        t.columns.len()
+                    );
+                }
+            }
+            Ok(0)
+        }
+        Command::Recover { run, output, json } => {
+            let output = output.unwrap_or_else(|| {
+                let stem = run
+                    .file_stem()
+                    .map_or_else(|| "run".into(), |s| s.to_string_lossy().into_owned());
+                run.with_file_name(format!("{stem}-recovered.mcap"))
+            });
+            let r = hil_log::recover(&run, &output)?;
+            if json {
+                let mut v = serde_json::to_value(&r)?;
+                v["output"] = serde_json::json!(output);
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!(
+                    "{}: {} messages and {} metadata records from {}{} ({} bytes)",
+                    output.display(),
+                    r.messages,
+                    r.metadata,
+                    run.display(),
+                    if r.input_truncated {
+                        ", which ended early"
+                    } else {
+                        ", which was complete already"
+                    },
+                    r.bytes
+                );
+            }
+            Ok(0)
+        }
         Command::Sweep {
             config,
             set,
@@ -455,7 +540,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             )?;
             if a.truncated {
                 eprintln!(
-                    "hil-daemon: warning: a log ends early (crash?); analysed up to where it ends"
+                    "hil-daemon: warning: a log ends early (crash?); analysed up to where it ends (hil-daemon recover rewrites it as a complete file)"
                 );
             }
             if let Some(out) = plot {
