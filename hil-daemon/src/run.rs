@@ -295,6 +295,12 @@ pub fn run_with(
     }
     cfg.validate().map_err(RunError::Invalid)?;
     let rotation = cfg.logging.rotation().map_err(RunError::Invalid)?;
+    if let Some(c) = cfg.cycle.cpu {
+        // The thread plan: everything started from here (tokio, the MCAP writers) stays
+        // off the cycle thread's core; the cycle thread and the drive thread pin
+        // themselves.
+        cycle::keep_off_cpu(c);
+    }
     if cfg.run.duration_s.is_infinite() && !rotation.splits() {
         tracing::warn!(
             "an open-ended run logs into one growing file: set logging.max_file_mb or logging.max_file_s to rotate it"
@@ -408,8 +414,17 @@ pub fn run_with(
             } else {
                 None
             };
+            // The drive stands for hardware with its own processor, and the cycle waits on
+            // it: just below the cycle thread.
+            let (priority, cpu) = (
+                cfg.cycle.priority.map(|p| (p - 1).max(1)),
+                cfg.cycle.drive_cpu,
+            );
             embedded = Some(
-                InProcEmulator::spawn(&bus, &file, sender).map_err(|source| RunError::Os {
+                InProcEmulator::spawn_with(&bus, &file, sender, move || {
+                    cycle::thread_plan("embedded drive thread", priority, cpu);
+                })
+                .map_err(|source| RunError::Os {
                     what: "starting the embedded emulator",
                     source,
                 })?,

@@ -419,6 +419,23 @@ impl Sleeper {
 }
 
 fn realtime_setup(priority: Option<i32>, lock_memory: bool, cpu: Option<usize>) {
+    thread_plan("cycle thread", priority, cpu);
+    if lock_memory {
+        // SAFETY: mlockall takes flags only.
+        let r = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if r != 0 {
+            tracing::warn!(
+                "mlockall failed ({}); memory may be paged",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+}
+
+/// The calling thread's place in the thread plan (ARCHITECTURE.md): pinned to `cpu`,
+/// SCHED_FIFO at `priority`, 1 ns timer slack; each part that cannot be had is a
+/// warning naming `who` and why, and the thread runs on without it.
+pub fn thread_plan(who: &str, priority: Option<i32>, cpu: Option<usize>) {
     if let Some(c) = cpu {
         // SAFETY: a zeroed cpu_set_t with one CPU set, for the calling thread (pid 0).
         let r = unsafe {
@@ -427,10 +444,10 @@ fn realtime_setup(priority: Option<i32>, lock_memory: bool, cpu: Option<usize>) 
             libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
         };
         if r == 0 {
-            tracing::info!("cycle thread pinned to CPU {c}");
+            tracing::info!("{who} pinned to CPU {c}");
         } else {
             tracing::warn!(
-                "cycle thread not pinned to CPU {c} ({})",
+                "{who} not pinned to CPU {c} ({})",
                 std::io::Error::last_os_error()
             );
         }
@@ -445,22 +462,41 @@ fn realtime_setup(priority: Option<i32>, lock_memory: bool, cpu: Option<usize>) 
         let param = libc::sched_param { sched_priority: p };
         // SAFETY: a valid sched_param for the calling thread (pid 0).
         let r = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
-        if r != 0 {
+        if r == 0 {
+            tracing::info!("{who} at SCHED_FIFO priority {p}");
+        } else {
             tracing::warn!(
-                "SCHED_FIFO priority {p} not set ({}); running with normal scheduling",
+                "{who}: SCHED_FIFO priority {p} not set ({}: needs root or CAP_SYS_NICE, or an rtprio limit); running with normal scheduling",
                 std::io::Error::last_os_error()
             );
         }
     }
-    if lock_memory {
-        // SAFETY: mlockall takes flags only.
-        let r = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
-        if r != 0 {
-            tracing::warn!(
-                "mlockall failed ({}); memory may be paged",
-                std::io::Error::last_os_error()
-            );
+}
+
+/// Keeps the calling thread, and every thread it starts from now on, off `cpu` (the cycle
+/// thread's core): the tokio side and the MCAP writers. A warning where that is not
+/// possible (one core).
+pub fn keep_off_cpu(cpu: usize) {
+    let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if n < 2 {
+        tracing::warn!(
+            "one CPU: the cycle thread shares it with the tokio side and the MCAP writers"
+        );
+        return;
+    }
+    // SAFETY: a zeroed cpu_set_t with every CPU but `cpu` set, for the calling thread.
+    let r = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for c in (0..n).filter(|&c| c != cpu) {
+            libc::CPU_SET(c, &mut set);
         }
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+    };
+    if r != 0 {
+        tracing::warn!(
+            "the tokio side and the MCAP writers not kept off CPU {cpu} ({})",
+            std::io::Error::last_os_error()
+        );
     }
 }
 
@@ -742,6 +778,7 @@ impl Loop<'_> {
                     l.log(DaemonRecord::Drive(
                         DriveStateRecord::State {
                             state,
+                            state_code: state.map_or(-1, |s| s.code() as i8),
                             statusword: fb.statusword,
                         },
                         self.clock.ns(Instant::now()),
