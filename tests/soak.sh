@@ -11,7 +11,7 @@
 # without it the daemon warns and runs with normal scheduling.
 #
 # Environment: HIL_SOAK_CONFIG (default configs/paper-exp2.toml; it must have no
-# [logging] table and none of the [cycle] keys set here), HIL_SOAK_DIR (default
+# [logging] or [limits] table and none of the [cycle] keys set here), HIL_SOAK_DIR (default
 # runs/soak), HIL_SOAK_PLAN=none (normal scheduling, no pinning).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,8 +28,12 @@ cfg="$dir/soak-$stamp.toml"
 last_cpu=$(( $(nproc) - 1 ))
 plan="priority = 80\nlock_memory = true\ncpu = $last_cpu\ndrive_cpu = $last_cpu"
 [ "${HIL_SOAK_PLAN:-}" = none ] && plan=""
-# Segments of 100 MB, all kept: the bytes written per hour are on disk to count.
-{ sed "/^\[cycle\]/a $plan" "$config"; printf '\n[logging]\nmax_file_mb = 100\n'; } > "$cfg"
+# Segments of 100 MB, all kept: the bytes written per hour are on disk to count. The run
+# stops after 50 missed feedbacks in a row, not 5: a shared VM stalls for milliseconds
+# (BENCHMARKS.md section 1), and what the soak measures is what an hour does to memory,
+# CPU and disk; the misses are counted and reported.
+{ sed "/^\[cycle\]/a $plan" "$config"
+  printf '\n[logging]\nmax_file_mb = 100\n\n[limits]\nmax_missed_feedback = 50\n'; } > "$cfg"
 
 cargo build --release -p hil-daemon --bin hil-daemon
 echo "== soak: $seconds s realtime at the config's period, $(nproc) cores, kernel $(uname -r), $(date -u +%FT%TZ)"

@@ -207,3 +207,59 @@ fn the_foxglove_layout_plots_what_the_logs_hold() {
     assert!(!has_path(s, s, &["truth", "no_such_field"]));
     assert!(has_path(s, s, &["truth", "side_code"]));
 }
+
+/// The bring-up's SDO exchange is in the daemon's log at the time it happened: before
+/// "drive enabled in CST" and before the first cycle, not stamped when the cycle thread
+/// first read its socket.
+#[test]
+fn the_bring_up_is_logged_when_it_happened() {
+    let dir = scratch_dir("mcap-bring-up");
+    let out = Command::new(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--pace",
+            "asap",
+            "--duration",
+            "0.2",
+            "--json",
+            "--config",
+        ])
+        .arg(repo_config("paper-exp2.toml"))
+        .arg("--mcap")
+        .arg(dir.join("b.mcap"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let back = hil_log::read_messages(&std::fs::read(dir.join("b.mcap")).unwrap()).unwrap();
+    let time_of = |topic: &str, needle: &str| {
+        back.messages
+            .iter()
+            .filter(|m| m.0 == topic && m.2.contains(needle))
+            .map(|m| m.1)
+            .min()
+            .unwrap_or_else(|| panic!("no {topic} message with {needle}"))
+    };
+    let enabled = time_of("/log", "drive enabled in CST");
+    let first_cycle = time_of("/control/cycle", "\"cycle\":0,");
+    let sdo: Vec<u64> = back
+        .messages
+        .iter()
+        .filter(|m| m.0 == "/daemon/can/rx" && m.2.contains("\"function\":\"SDO_"))
+        .map(|m| m.1)
+        .collect();
+    // Reads and writes of the plan, each answered.
+    assert!(sdo.len() > 50, "{} SDO frames", sdo.len());
+    assert!(
+        sdo.iter().all(|&t| t < enabled),
+        "every SDO frame before the enable"
+    );
+    assert!(enabled < first_cycle);
+    // Spread over the bring-up, not all at one instant.
+    let span = sdo.iter().max().unwrap() - sdo.iter().min().unwrap();
+    assert!(span > 100_000, "SDO frames over {span} ns");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,7 +1,8 @@
 //! The SocketCAN backend: a raw CAN socket on a Linux interface (`vcan0`, `can0`).
 
 use std::io;
-use std::time::Instant;
+use std::os::fd::AsRawFd;
+use std::time::{Duration, Instant, SystemTime};
 
 use socketcan::{CanSocket, Socket, SocketOptions};
 
@@ -19,6 +20,9 @@ pub struct SocketCanBus {
     /// Error frames read and not yet taken ([`Bus::take_error`]), at most
     /// [`ERROR_BACKLOG`].
     errors: std::sync::Mutex<std::collections::VecDeque<socketcan::CanError>>,
+    /// The kernel stamps each received frame (SO_TIMESTAMPNS): a frame's time is when it
+    /// arrived, not when a thread got round to reading it.
+    kernel_timestamps: bool,
 }
 
 /// Error frames kept for [`Bus::take_error`]; older ones beyond it are dropped (a bus
@@ -40,11 +44,46 @@ impl SocketCanBus {
                 iface: iface.to_owned(),
                 source,
             })?;
+        // Where the kernel cannot stamp frames, they are stamped when read.
+        let kernel_timestamps = socket.set_recv_timestamp(true).is_ok();
         Ok(Self {
             iface: iface.to_owned(),
             socket,
             errors: std::sync::Mutex::new(std::collections::VecDeque::new()),
+            kernel_timestamps,
         })
+    }
+
+    /// Waits until a frame can be read, up to `timeout` (microsecond resolution: ppoll).
+    fn readable(&self, timeout: Duration) -> io::Result<bool> {
+        let mut fd = libc::pollfd {
+            fd: self.socket.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ts = libc::timespec {
+            tv_sec: timeout.as_secs().min(i64::MAX as u64) as libc::time_t,
+            tv_nsec: libc::c_long::from(timeout.subsec_nanos() as i32),
+        };
+        // SAFETY: one valid pollfd and a valid timespec for the duration of the call; no
+        // signal mask is changed (null).
+        let r = unsafe { libc::ppoll(&mut fd, 1, &ts, std::ptr::null()) };
+        match r {
+            0 => Ok(false),
+            r if r > 0 => Ok(true),
+            _ => Err(io::Error::last_os_error()),
+        }
+    }
+
+    /// Reads the frame that is there, with the instant it arrived.
+    fn read_stamped(&self) -> io::Result<(socketcan::CanFrame, Instant)> {
+        if self.kernel_timestamps {
+            // A frame that came without its stamp is stamped now, never lost.
+            let (frame, ts) = self.socket.read_frame_with_timestamps()?;
+            return Ok((frame, ts.socket.map_or_else(Instant::now, instant_of)));
+        }
+        let frame = self.socket.read_frame()?;
+        Ok((frame, Instant::now()))
     }
 
     fn io(&self, op: &'static str, source: io::Error) -> BusError {
@@ -54,6 +93,16 @@ impl SocketCanBus {
             source,
         }
     }
+}
+
+/// A kernel receive time (CLOCK_REALTIME) as an instant of the monotonic clock: its age
+/// now, taken from now. A time in the future (the wall clock stepped) counts as now.
+fn instant_of(at: SystemTime) -> Instant {
+    let (now, wall) = (Instant::now(), SystemTime::now());
+    wall.duration_since(at)
+        .ok()
+        .and_then(|age| now.checked_sub(age))
+        .unwrap_or(now)
 }
 
 impl Bus for SocketCanBus {
@@ -80,9 +129,14 @@ impl Bus for SocketCanBus {
     fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
         loop {
             let timeout = deadline.saturating_duration_since(Instant::now());
-            match self.socket.read_frame_timeout(timeout) {
-                Ok(frame) => {
-                    let timestamp = Instant::now();
+            match self.readable(timeout) {
+                Ok(true) => {}
+                Ok(false) => return Ok(None),
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(self.io("poll", e)),
+            }
+            match self.read_stamped() {
+                Ok((frame, timestamp)) => {
                     if let socketcan::CanFrame::Error(e) = frame {
                         let mut q = self.errors.lock().unwrap_or_else(|p| p.into_inner());
                         if q.len() >= ERROR_BACKLOG {

@@ -914,10 +914,12 @@ pub fn run(
     // A follower waits for SYNC; a producer hears only others' (a second producer).
     filters.push(CanFilter::standard(SYNC));
     let _ = bus.set_filters(&filters);
-    // What queued up during the bring-up (the boot-up message, pre-operational heartbeats)
-    // is history, not news of a reboot.
+    // What queued up during the bring-up (the boot-up message, pre-operational heartbeats,
+    // the SDO exchange the tokio side's socket had) is history, not news of a reboot: it
+    // is logged with the time each frame arrived, not acted on.
     let mut discarded = 0;
-    while let Ok(Some(_)) = bus.read_frame_deadline(Instant::now()) {
+    while let Ok(Some(r)) = bus.read_frame_deadline(Instant::now()) {
+        lp.note_rx(&r.frame, r.timestamp);
         discarded += 1;
         if discarded > 10_000 {
             break;

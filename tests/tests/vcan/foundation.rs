@@ -140,3 +140,30 @@ fn our_frames_show_up_in_candump() {
     }
     assert_eq!(seen, frames);
 }
+
+/// A received frame carries the time the kernel received it (SO_TIMESTAMPNS), not the
+/// time a thread got round to reading it: read 200 ms after it was sent, it still says
+/// when it arrived.
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_frame_is_stamped_when_it_arrived_not_when_it_was_read() {
+    let (a, b) = (open(), open());
+    let frame = parse_frame("123#C0FFEE").expect("frame");
+    let before = Instant::now();
+    a.write_frame(&frame).expect("write");
+    let sent = Instant::now();
+    // The frame waits in b's queue while nobody reads: what is tested is the stamp.
+    std::thread::sleep(Duration::from_millis(200));
+    let r = b
+        .read_frame_deadline(Instant::now() + Duration::from_secs(2))
+        .expect("read")
+        .expect("the frame");
+    assert_eq!(r.frame, frame);
+    assert!(
+        r.timestamp + Duration::from_millis(1) >= before
+            && r.timestamp <= sent + Duration::from_millis(50),
+        "stamped {:?} after the write began, read {:?} after it",
+        r.timestamp.saturating_duration_since(before),
+        Instant::now().saturating_duration_since(before)
+    );
+}
