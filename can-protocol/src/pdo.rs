@@ -154,7 +154,7 @@ impl CommParams {
 }
 
 /// One mapping entry: `index << 16 | sub << 8 | bits` (CiA 301 Figure 73).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
 pub struct MapEntry {
     /// Mapped object index.
     pub index: u16,
@@ -214,10 +214,12 @@ pub enum PdoError {
     },
 }
 
-/// A PDO mapping: the objects carried, in order, least significant bit first.
-#[derive(Clone, Debug, PartialEq, Eq, Default)]
+/// A PDO mapping: the objects carried, in order, least significant bit first. Held
+/// inline (at most 8 entries): a copy costs no allocation, on the drive's per-PDO path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub struct PdoMapping {
-    entries: Vec<MapEntry>,
+    slots: [MapEntry; MAX_ENTRIES],
+    len: u8,
 }
 
 impl PdoMapping {
@@ -230,19 +232,22 @@ impl PdoMapping {
                 entries: entries.len(),
             });
         }
+        let mut slots = [MapEntry::default(); MAX_ENTRIES];
+        slots[..entries.len()].copy_from_slice(entries);
         Ok(Self {
-            entries: entries.to_vec(),
+            slots,
+            len: entries.len() as u8,
         })
     }
 
     /// The entries.
     pub fn entries(&self) -> &[MapEntry] {
-        &self.entries
+        &self.slots[..usize::from(self.len)]
     }
 
     /// Total mapped bits.
     pub fn bits(&self) -> u32 {
-        self.entries.iter().map(|e| u32::from(e.bits)).sum()
+        self.entries().iter().map(|e| u32::from(e.bits)).sum()
     }
 
     /// The PDO length in bytes.
@@ -253,15 +258,15 @@ impl PdoMapping {
     /// Packs one raw value per entry (low `bits` of each are used) into the PDO payload.
     /// Returns the bytes and the length.
     pub fn pack(&self, values: &[u64]) -> Result<([u8; 8], u8), PdoError> {
-        if values.len() != self.entries.len() {
+        if values.len() != self.entries().len() {
             return Err(PdoError::WrongValueCount {
-                expected: self.entries.len(),
+                expected: self.entries().len(),
                 got: values.len(),
             });
         }
         let mut acc: u64 = 0;
         let mut shift = 0u32;
-        for (e, &v) in self.entries.iter().zip(values) {
+        for (e, &v) in self.entries().iter().zip(values) {
             acc |= (v & mask(e.bits)) << shift;
             shift += u32::from(e.bits);
         }
@@ -277,16 +282,16 @@ impl PdoMapping {
                 got: data.len().min(255) as u8,
             });
         }
-        if out.len() != self.entries.len() {
+        if out.len() != self.entries().len() {
             return Err(PdoError::WrongValueCount {
-                expected: self.entries.len(),
+                expected: self.entries().len(),
                 got: out.len(),
             });
         }
         let mut b = [0u8; 8];
         b[..data.len()].copy_from_slice(data);
         let mut acc = u64::from_le_bytes(b);
-        for (e, slot) in self.entries.iter().zip(out.iter_mut()) {
+        for (e, slot) in self.entries().iter().zip(out.iter_mut()) {
             *slot = acc & mask(e.bits);
             acc = acc.checked_shr(u32::from(e.bits)).unwrap_or(0);
         }
@@ -295,7 +300,7 @@ impl PdoMapping {
 
     /// [`unpack_into`](Self::unpack_into) into a new vector.
     pub fn unpack(&self, data: &[u8]) -> Result<Vec<u64>, PdoError> {
-        let mut out = vec![0; self.entries.len()];
+        let mut out = vec![0; self.entries().len()];
         self.unpack_into(data, &mut out)?;
         Ok(out)
     }

@@ -242,6 +242,7 @@ unsafe impl std::alloc::GlobalAlloc for Counting {
         if !p.is_null() {
             let now = HEAP_NOW.fetch_add(layout.size(), Relaxed) + layout.size();
             HEAP_PEAK.fetch_max(now, Relaxed);
+            hil_daemon::cycle::alloc_watch::note_allocation();
         }
         p
     }
@@ -257,6 +258,7 @@ static ALLOCATOR: Counting = Counting;
 
 fn main() -> ExitCode {
     hil_log::process::survive_file_size_limit();
+    hil_daemon::cycle::alloc_watch::enable();
     let cli = Cli::parse();
     init_tracing(matches!(cli.command, Command::Sweep { .. }));
     match dispatch(cli) {
@@ -314,6 +316,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             if json {
                 let mut v = serde_json::to_value(&report).context("serialising the summary")?;
                 v["heap_peak_bytes"] = HEAP_PEAK.load(std::sync::atomic::Ordering::Relaxed).into();
+                v["cycle_allocations"] = hil_daemon::cycle::alloc_watch::count().into();
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
                 print!("{}", run::render(&report));

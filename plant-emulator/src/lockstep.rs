@@ -41,6 +41,8 @@ struct Inner {
     /// Answers for the cycle thread, filtered by its acceptance filters.
     queue: VecDeque<Received>,
     filters: Vec<CanFilter>,
+    /// The drive's output of one flush, its capacity kept: no allocation per cycle.
+    scratch: Vec<CanFrame>,
     /// Virtual time zero (the hand-over instant).
     base: Instant,
     /// Virtual time elapsed: the frames' wire times.
@@ -99,17 +101,19 @@ impl Inner {
     /// The drive's output: to the cycle thread's queue (as its filters pass), and
     /// everything but process data to the real bus.
     fn flush(&mut self, outside: &dyn Bus) {
-        let out: Vec<CanFrame> = self.drive.take_output().collect();
+        let mut out = std::mem::take(&mut self.scratch);
+        out.extend(self.drive.take_output());
         if self.log.is_none() {
             // Nothing to log them to: drop the drive's records now, so they never pile up
             // between flushes that send frames.
             self.drive.records().for_each(drop);
             if out.is_empty() {
+                self.scratch = out;
                 return;
             }
         }
         let now = Instant::now();
-        for f in out {
+        for &f in &out {
             self.on_wire(&f);
             self.log_frame(Direction::Tx, f);
             if accepts(Some(&self.filters), f.id()) {
@@ -126,6 +130,8 @@ impl Inner {
                 let _ = outside.write_frame(&f);
             }
         }
+        out.clear();
+        self.scratch = out;
         let at_ns = self.clock.ns(now);
         for record in self.drive.records() {
             if let Some(l) = &self.log {
@@ -155,6 +161,7 @@ impl LockstepDrive {
                 drive,
                 queue: VecDeque::with_capacity(64),
                 filters: Vec::new(),
+                scratch: Vec::with_capacity(16),
                 base: Instant::now(),
                 virtual_time: Duration::ZERO,
                 wire,

@@ -586,3 +586,44 @@ fn no_run_overwrites_another_runs_log() {
     assert_eq!(path(&replaced), pa);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The cycle path allocates nothing once its first cycle is done, in every pace (the
+/// binary's allocator counts the cycle thread's allocations; lockstep runs the drive on
+/// the cycle thread too).
+#[test]
+fn the_cycle_allocates_nothing_after_its_first_cycle() {
+    let dir = scratch_dir("cli-no-alloc");
+    for (pace, config_name) in [
+        ("asap", "paper-exp2.toml"),
+        ("lockstep", "paper-exp1.toml"),
+        ("realtime", "paper-exp2.toml"),
+    ] {
+        // Slack for a loaded machine: what is counted is allocations, not deadlines.
+        let text = std::fs::read_to_string(config(config_name)).unwrap();
+        let cfg = dir.join(format!("{pace}.toml"));
+        std::fs::write(
+            &cfg,
+            format!("{text}\n[limits]\nmax_missed_feedback = 1000000\n"),
+        )
+        .unwrap();
+        let out = Command::new(bin_path("hil-daemon"))
+            .args([
+                "run",
+                "--pace",
+                pace,
+                "--duration",
+                "0.4",
+                "--json",
+                "--config",
+            ])
+            .arg(&cfg)
+            .arg("--mcap")
+            .arg(dir.join(format!("{pace}.mcap")))
+            .output()
+            .unwrap();
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert!(v["cycles"].as_u64().unwrap() >= 300, "{pace}: {v}");
+        assert_eq!(v["cycle_allocations"], 0, "{pace}: {v}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -26,6 +26,44 @@ mod step;
 
 pub use step::{Absorbed, CycleState, Feedback, Step, Supervision};
 
+/// Allocations by the cycle thread once its first cycle is done, up to its stop: the
+/// cycle path allocates nothing in steady state, and this counts it. The binary's
+/// global allocator calls [`alloc_watch::note_allocation`]; without it (the library in
+/// tests, a sweep) nothing is counted and the report says `null`.
+pub mod alloc_watch {
+    use std::cell::Cell;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+    thread_local! {
+        static WATCHED: Cell<bool> = const { Cell::new(false) };
+    }
+    static COUNTING: AtomicBool = AtomicBool::new(false);
+    static COUNT: AtomicU64 = AtomicU64::new(0);
+
+    /// The global allocator counts (call once, at start).
+    pub fn enable() {
+        COUNTING.store(true, Ordering::Relaxed);
+    }
+
+    /// Called by the global allocator on every allocation; allocates nothing itself.
+    pub fn note_allocation() {
+        if WATCHED.with(Cell::get) {
+            COUNT.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    pub(super) fn watch(on: bool) {
+        WATCHED.with(|w| w.set(on));
+    }
+
+    /// Allocations counted so far, if the allocator counts.
+    pub fn count() -> Option<u64> {
+        COUNTING
+            .load(Ordering::Relaxed)
+            .then(|| COUNT.load(Ordering::Relaxed))
+    }
+}
+
 /// Why a run ended. Every cause goes through the same safe stop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
@@ -1072,6 +1110,10 @@ pub fn run(
             .store(u32::from(fb.statusword), Ordering::Relaxed);
         shared.missed.store(state.missed, Ordering::Relaxed);
         shared.overruns.store(overruns, Ordering::Relaxed);
+        if cycles == 1 {
+            // Steady state from here: every allocation of this thread is counted.
+            alloc_watch::watch(true);
+        }
         // Supervision, after the command for this cycle went out.
         if let Some(c) = step.stop {
             break c;
@@ -1090,6 +1132,7 @@ pub fn run(
             }
         }
     };
+    alloc_watch::watch(false);
     let loop_wall_s = start.elapsed().as_secs_f64();
     tracing::info!("stopping: {cause:?}");
     let (confirmed, heard) = if matches!(cause, StopCause::DriveRebooted | StopCause::ForeignNmt) {

@@ -720,7 +720,7 @@ impl Drive {
 
     fn apply_rpdo(&mut self, k: usize, bytes: &[u8; 8], len: u8) {
         self.stats.rpdos += 1;
-        let mapping = self.rpdos[k].mapping.clone();
+        let mapping = self.rpdos[k].mapping;
         let mut raw = [0u64; pdo::MAX_ENTRIES];
         let n = mapping.entries().len();
         if mapping
