@@ -24,6 +24,8 @@ missing="$(tests/vm/vcan-suite.sh --missing)"
   || missing="$missing fonts-dejavu-core"
 # The systemd unit is checked with systemd-analyze verify.
 command -v systemd-analyze >/dev/null || missing="$missing systemd"
+# The cycle thread's system calls are counted with strace (tests/tests/daemon_cli.rs).
+command -v strace >/dev/null || missing="$missing strace"
 # Foxglove's MCAP reader runs on Node (tests/tests/mcap_interop.rs).
 command -v npm >/dev/null || missing="$missing nodejs npm"
 missing=$(echo $missing)
@@ -68,6 +70,8 @@ cargo build --workspace --bins
 if ! $only_vcan; then
   echo "== cargo test --workspace"
   cargo test --workspace
+  # A figure, not a pass mark: the cycle thread's system calls per cycle.
+  cat target/tmp/cycle-syscalls.txt 2>/dev/null || true
 fi
 
 # The vcan0 suite runs optimised: in the VM (software emulation) a debug build is several

@@ -6,7 +6,9 @@
 //!
 //! Environment: `HIL_BENCH_SECONDS` (length of each realtime run, default 60),
 //! `HIL_BENCH_REPEATS` (latency repeats, default 2), `HIL_BENCH_ONLY` (comma-separated
-//! subset of latency,rate,sweep,speed,cost).
+//! subset of latency,fifo,rate,sweep,speed,cost). `fifo` needs SCHED_FIFO (root or
+//! CAP_SYS_NICE) and cyclictest (Debian's rt-tests); `HIL_BENCH_FIFO_SECONDS` (each of its
+//! alternating runs, default 20).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -26,7 +28,7 @@ const DAEMON: &str = env!("CARGO_BIN_EXE_hil-daemon");
 const CONFIGS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs");
 
 /// The sections `HIL_BENCH_ONLY` may name.
-const SECTIONS: [&str; 5] = ["latency", "rate", "sweep", "speed", "cost"];
+const SECTIONS: [&str; 6] = ["latency", "fifo", "rate", "sweep", "speed", "cost"];
 
 /// `$name` as a positive integer, `default` when unset; anything else stops the bench
 /// with the variable and the value named, rather than running with a figure nobody set.
@@ -108,15 +110,24 @@ fn percentiles(hist: &[u64], max: f64) -> (f64, f64, f64) {
 /// no mlockall, no /dev/cpu_dma_latency: `--default-system`), one thread, absolute
 /// clock_nanosleep. It keeps the default 50 us timer slack; the daemon sets 1 ns.
 fn cyclictest(period_us: u64, seconds: u64) -> Option<(f64, f64, f64)> {
-    let out = Command::new("cyclictest")
-        .args([
+    cyclictest_with(
+        &[
             "-q",
             "--default-system",
             "--policy=other",
             "-t1",
             "-h",
             "20000",
-        ])
+        ],
+        period_us,
+        seconds,
+    )
+}
+
+/// `cyclictest` with `args`, one thread at `period_us` for `seconds`: p50, p99, max [us].
+fn cyclictest_with(args: &[&str], period_us: u64, seconds: u64) -> Option<(f64, f64, f64)> {
+    let out = Command::new("cyclictest")
+        .args(args)
         .arg(format!("-i{period_us}"))
         .arg(format!("-D{seconds}"))
         .output()
@@ -159,6 +170,79 @@ fn latency(dir: &Path, seconds: u64, repeats: u64) {
         println!(
             "|   | missed {} overruns {} |",
             v["missed_feedback"], v["overruns"]
+        );
+    }
+}
+
+/// The thread plan of a bench PC (ARCHITECTURE.md): the cycle thread SCHED_FIFO 80 with
+/// its memory locked, on the last CPU with the embedded drive's thread (79), the rest
+/// kept off it; `period_us` the cycle period.
+fn fifo_config(dir: &Path, tag: &str, period_us: u64) -> PathBuf {
+    let last = std::thread::available_parallelism().map_or(1, |n| n.get()) - 1;
+    let text = std::fs::read_to_string(format!("{CONFIGS}/paper-exp2.toml")).expect("config");
+    let text = text.replace(
+        "[cycle]\n",
+        &format!("[cycle]\npriority = 80\nlock_memory = true\ncpu = {last}\ndrive_cpu = {last}\n"),
+    );
+    let text = text.replace("period_us = 1000", &format!("period_us = {period_us}"));
+    let path = dir.join(format!("paper-exp2-{tag}.toml"));
+    std::fs::write(&path, format!("{text}\n{RECORD}\n")).expect("write config");
+    path
+}
+
+/// Under SCHED_FIFO: the daemon (thread plan above) and `cyclictest -m -p80 --policy=fifo`
+/// on the same CPU, alternating three times for `seconds` each; then the highest cycle
+/// rate that runs 60 s with no missed feedback and no overrun.
+fn fifo(dir: &Path, seconds: u64) {
+    let last = std::thread::available_parallelism().map_or(1, |n| n.get()) - 1;
+    println!(
+        "\n## 1b. Wake-up latency under SCHED_FIFO 80, 1 kHz, {seconds} s each, alternating (CPU {last})"
+    );
+    println!(
+        "| run | daemon p50 | p99 | max | missed | overruns | cyclictest p50 | p99 | max | p99 ratio |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    let cfg = fifo_config(dir, "fifo", 1000);
+    let affinity = format!("-a{last}");
+    for k in 1..=3 {
+        let v = run(&cfg, &dir.join("fifo.mcap"), "realtime", seconds as f64);
+        let w = &v["timing_us"]["wake_latency"];
+        let (d50, d99, dmax) = (f(&w["p50"]), f(&w["p99"]), f(&w["max"]));
+        let (c50, c99, cmax) = cyclictest_with(
+            &[
+                "-q",
+                "-m",
+                "-p80",
+                "--policy=fifo",
+                "-t1",
+                &affinity,
+                "-h",
+                "20000",
+            ],
+            1000,
+            seconds,
+        )
+        .unwrap_or((f64::NAN, f64::NAN, f64::NAN));
+        println!(
+            "| {k} | {d50:.0} us | {d99:.0} us | {dmax:.0} us | {} | {} | {c50:.0} us | {c99:.0} us | {cmax:.0} us | {:.2} |",
+            v["missed_feedback"],
+            v["overruns"],
+            d99 / c99
+        );
+    }
+    println!("\n| rate (60 s, SCHED_FIFO) | missed feedback | overruns | wake p99 | max |");
+    println!("|---|---|---|---|---|");
+    for period_us in [1000, 500, 400] {
+        let cfg = fifo_config(dir, &format!("rate{period_us}"), period_us);
+        let v = run(&cfg, &dir.join("fifo-rate.mcap"), "realtime", 60.0);
+        let w = &v["timing_us"]["wake_latency"];
+        println!(
+            "| {:.1} kHz | {} | {} | {:.0} us | {:.0} us |",
+            1000.0 / period_us as f64,
+            v["missed_feedback"],
+            v["overruns"],
+            f(&w["p99"]),
+            f(&w["max"])
         );
     }
 }
@@ -388,6 +472,9 @@ fn main() {
     println!("# hil-can system benchmarks ({seconds} s realtime runs)");
     if want("latency") {
         latency(&dir, seconds, repeats);
+    }
+    if want("fifo") {
+        fifo(&dir, env_u64("HIL_BENCH_FIFO_SECONDS", 20));
     }
     if want("rate") {
         rate(&dir);

@@ -3,6 +3,7 @@
 #![allow(clippy::unwrap_used)] // test code: a panic is the failure report
 
 use std::io::{BufRead, BufReader};
+use std::path::Path;
 use std::process::{Command, Stdio};
 
 use hil_log::read_messages;
@@ -625,5 +626,105 @@ fn the_cycle_allocates_nothing_after_its_first_cycle() {
         assert!(v["cycles"].as_u64().unwrap() >= 300, "{pace}: {v}");
         assert_eq!(v["cycle_allocations"], 0, "{pace}: {v}");
     }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The cycle thread's system calls per cycle, counted with strace and printed (a figure,
+/// not a timing): in steady state only the clock's sleep and the frame I/O (on the
+/// in-process bus, its futex waits and wakes) come once a cycle or more; whatever else
+/// the thread calls is set-up, a handful in all.
+#[test]
+fn the_cycle_thread_makes_no_system_call_but_the_clock_and_the_frames() {
+    let dir = scratch_dir("cli-syscalls");
+    let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
+    let cfg = dir.join("s.toml");
+    // Traced, every call is slow: slack so the run goes to its end.
+    std::fs::write(
+        &cfg,
+        format!(
+            "{text}\n[limits]\nmax_missed_feedback = 1000000\n[logging]\ncycle_records = false\n"
+        ),
+    )
+    .unwrap();
+    let out = Command::new("strace")
+        .arg("-f")
+        .arg("-ff")
+        .arg("-o")
+        .arg(dir.join("t"))
+        .arg(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--pace",
+            "realtime",
+            "--duration",
+            "1",
+            "--json",
+            "--config",
+        ])
+        .arg(&cfg)
+        .arg("--mcap")
+        .arg(dir.join("s.mcap"))
+        .output()
+        .unwrap_or_else(|e| panic!("strace (tests/run.sh installs it): {e}"));
+    let v: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
+    let cycles = v["cycles"].as_u64().unwrap();
+    assert!(cycles > 100, "{v}");
+    // The cycle thread's trace: the one that named itself hil-cycle.
+    let trace = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("t."))
+        .map(|p| std::fs::read_to_string(p).unwrap())
+        .find(|t| t.contains("\"hil-cycle\""))
+        .expect("the cycle thread's trace");
+    let mut counts: std::collections::BTreeMap<String, u64> = Default::default();
+    for line in trace.lines() {
+        if let Some(name) = line
+            .split('(')
+            .next()
+            .filter(|n| n.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'))
+        {
+            *counts.entry(name.to_owned()).or_default() += 1;
+        }
+    }
+    let mut figure = String::new();
+    for (name, n) in &counts {
+        figure.push_str(&format!(
+            "  {name:<18} {n:>7}  {:.2} per cycle\n",
+            *n as f64 / cycles as f64
+        ));
+    }
+    let figure_text = format!(
+        "cycle thread, {cycles} cycles at 1 kHz (realtime, in-process bus, strace):\n{figure}"
+    );
+    eprintln!("{figure_text}");
+    // tests/run.sh prints it after the suite: a figure for the log, not a pass mark.
+    std::fs::write(
+        Path::new(env!("CARGO_TARGET_TMPDIR")).join("cycle-syscalls.txt"),
+        &figure_text,
+    )
+    .unwrap();
+    let allowed = [
+        "clock_nanosleep",
+        "futex",
+        "ppoll",
+        "recvmsg",
+        "recvfrom",
+        "read",
+        "sendto",
+        "write",
+        "sched_yield",
+    ];
+    for (name, n) in &counts {
+        assert!(
+            allowed.contains(&name.as_str()) || *n * 10 < cycles,
+            "{name} {n} times in {cycles} cycles: not the clock or the frames\n{figure}"
+        );
+    }
+    assert!(
+        counts.get("clock_nanosleep").copied().unwrap_or(0) * 10 >= cycles * 9,
+        "{figure}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

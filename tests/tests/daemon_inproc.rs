@@ -560,10 +560,16 @@ fn a_drive_power_cycled_mid_run_stops_the_run_and_gets_no_setpoint() {
     assert_eq!(r.exit_code, 1);
     assert!((1490..=1500).contains(&r.cycles), "{}", r.cycles);
     // No RPDO went out after its boot-up message arrived.
+    // Two boot-up messages: the one before the bring-up (logged with the bring-up's
+    // traffic) and the reboot's.
     let (rpdos, boot) = tx_and_rx_times(&mcap, "201", "701#00");
-    assert_eq!(boot.len(), 1, "one boot-up message");
+    assert_eq!(boot.len(), 2, "the first boot-up and the reboot's");
     assert!(rpdos.len() >= 1400);
-    let after = rpdos.iter().filter(|t| **t > boot[0]).count();
+    assert!(
+        rpdos.iter().all(|t| *t > boot[0]),
+        "no RPDO before the first boot-up"
+    );
+    let after = rpdos.iter().filter(|t| **t > boot[1]).count();
     assert_eq!(after, 0, "{after} RPDOs after the boot-up");
     cycles(&mcap);
     std::fs::remove_dir_all(&dir).unwrap();

@@ -28,6 +28,9 @@ struct Queue {
     filters: Option<Vec<CanFilter>>,
     dropped: u64,
     capacity: usize,
+    /// Readers blocked on `ready` now: a write wakes them only when there are some (a
+    /// wake is a system call, and a reader that spins or is busy needs none).
+    waiting: u32,
 }
 
 #[derive(Debug)]
@@ -130,6 +133,7 @@ impl InProcBus {
                 filters: None,
                 dropped: 0,
                 capacity,
+                waiting: 0,
             }),
             ready: Condvar::new(),
         });
@@ -203,9 +207,12 @@ impl Bus for InProcEndpoint {
                     } else {
                         q.frames.push_back(rx);
                         // Wake the reader after unlocking its queue, so it does not wake
-                        // into a held lock and spin on it.
+                        // into a held lock and spin on it; only a reader that waits.
+                        let waiting = q.waiting > 0;
                         drop(q);
-                        ep.ready.notify_all();
+                        if waiting {
+                            ep.ready.notify_all();
+                        }
                     }
                 }
             }
@@ -255,12 +262,14 @@ impl Bus for InProcEndpoint {
                 q = lock(&self.me.queue);
                 continue;
             }
+            q.waiting += 1;
             let (guard, _) = self
                 .me
                 .ready
                 .wait_timeout(q, wake.saturating_duration_since(now))
                 .unwrap_or_else(|e| e.into_inner());
             q = guard;
+            q.waiting -= 1;
         }
     }
 
