@@ -1318,6 +1318,19 @@ mod tests {
         }
     }
 
+    /// A rotating log of [`Num`] records on one channel, its `config` metadata written.
+    fn rotating(path: &Path, rotation: Rotation) -> McapLog<Num> {
+        let log = McapLog::<Num>::create_rotating(
+            path,
+            vec![Channel::of::<u64>("/n", "test.N")],
+            1 << 12,
+            rotation,
+        )
+        .unwrap();
+        log.metadata("config", BTreeMap::new());
+        log
+    }
+
     fn scratch(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("mcap-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
@@ -1346,14 +1359,7 @@ mod tests {
             max_duration: Some(Duration::from_millis(10)),
             ..Rotation::default()
         };
-        let log = McapLog::<Num>::create_rotating(
-            &path,
-            vec![Channel::of::<u64>("/n", "test.N")],
-            1 << 12,
-            rotation,
-        )
-        .unwrap();
-        log.metadata("config", BTreeMap::new());
+        let log = rotating(&path, rotation);
         let s = log.sender().lossless();
         // 100 ms of log time at 1 kHz: ten segments of 10 ms.
         for i in 0..100 {
@@ -1383,14 +1389,7 @@ mod tests {
             max_duration: Some(Duration::from_millis(10)),
             ..Rotation::default()
         };
-        let log = McapLog::<Num>::create_rotating(
-            &path,
-            vec![Channel::of::<u64>("/n", "test.N")],
-            1 << 12,
-            rotation,
-        )
-        .unwrap();
-        log.metadata("config", BTreeMap::new());
+        let log = rotating(&path, rotation);
         let s = log.sender().lossless();
         for i in 0..50 {
             s.log(Num(i * 1_000_000));
@@ -1424,14 +1423,7 @@ mod tests {
             keep_last: Some(2),
             ..Rotation::default()
         };
-        let log = McapLog::<Num>::create_rotating(
-            &path,
-            vec![Channel::of::<u64>("/n", "test.N")],
-            1 << 12,
-            rotation,
-        )
-        .unwrap();
-        log.metadata("config", BTreeMap::new());
+        let log = rotating(&path, rotation);
         let s = log.sender().lossless();
         // About 1.7 MB of messages, compressed to about 0.9 MB: several segments.
         for i in 0..40_000 {

@@ -36,6 +36,54 @@ pub fn repo_config(name: &str) -> String {
     format!("{}/../configs/{name}", env!("CARGO_MANIFEST_DIR"))
 }
 
+/// `configs/NAME` with `extra` TOML appended (a table the config does not have), written
+/// into `dir` as NAME: a test's own slack or keys, never the repository's defaults.
+pub fn config_with(dir: &Path, name: &str, extra: &str) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(repo_config(name)).expect("config");
+    let path = dir.join(name);
+    std::fs::write(&path, format!("{text}\n{extra}\n")).expect("write config");
+    path
+}
+
+/// Runs `hil-daemon ARGS...` to its end.
+pub fn hil_daemon<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> std::process::Output {
+    Command::new(bin_path("hil-daemon"))
+        .args(args)
+        .output()
+        .expect("run hil-daemon")
+}
+
+/// `hil-daemon run --json --config CONFIG --mcap MCAP EXTRA...` to its end: its output.
+pub fn daemon_run(config: &Path, mcap: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args: Vec<&std::ffi::OsStr> = ["run", "--json", "--config"]
+        .iter()
+        .map(std::ffi::OsStr::new)
+        .collect();
+    args.extend([config.as_os_str(), "--mcap".as_ref(), mcap.as_os_str()]);
+    args.extend(extra.iter().map(std::ffi::OsStr::new));
+    hil_daemon(&args)
+}
+
+/// A command's stdout as JSON; a panic naming its stderr if it printed none.
+pub fn json_of(out: &std::process::Output) -> Value {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "no JSON ({e}); stderr: {}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    })
+}
+
+/// [`json_of`] a command that must have succeeded.
+pub fn json_ok(out: &std::process::Output) -> Value {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    json_of(out)
+}
+
 /// A fresh empty directory for one test's files.
 pub fn scratch_dir(test: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("hil-{test}-{}", std::process::id()));

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 
 use hil_log::read_messages;
-use hil_tests::{bin_path, refused, run_tool, scratch_dir};
+use hil_tests::{bin_path, config_with, daemon_run, json_of, refused, run_tool, scratch_dir};
 use serde_json::Value;
 
 use hil_tests::repo_config as config;
@@ -600,29 +600,12 @@ fn the_cycle_allocates_nothing_after_its_first_cycle() {
         ("realtime", "paper-exp2.toml"),
     ] {
         // Slack for a loaded machine: what is counted is allocations, not deadlines.
-        let text = std::fs::read_to_string(config(config_name)).unwrap();
-        let cfg = dir.join(format!("{pace}.toml"));
-        std::fs::write(
+        let cfg = config_with(&dir, config_name, "[limits]\nmax_missed_feedback = 1000000");
+        let v = json_of(&daemon_run(
             &cfg,
-            format!("{text}\n[limits]\nmax_missed_feedback = 1000000\n"),
-        )
-        .unwrap();
-        let out = Command::new(bin_path("hil-daemon"))
-            .args([
-                "run",
-                "--pace",
-                pace,
-                "--duration",
-                "0.4",
-                "--json",
-                "--config",
-            ])
-            .arg(&cfg)
-            .arg("--mcap")
-            .arg(dir.join(format!("{pace}.mcap")))
-            .output()
-            .unwrap();
-        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+            &dir.join(format!("{pace}.mcap")),
+            &["--pace", pace, "--duration", "0.4"],
+        ));
         assert!(v["cycles"].as_u64().unwrap() >= 300, "{pace}: {v}");
         assert_eq!(v["cycle_allocations"], 0, "{pace}: {v}");
     }
@@ -636,16 +619,11 @@ fn the_cycle_allocates_nothing_after_its_first_cycle() {
 #[test]
 fn the_cycle_thread_makes_no_system_call_but_the_clock_and_the_frames() {
     let dir = scratch_dir("cli-syscalls");
-    let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
-    let cfg = dir.join("s.toml");
-    // Traced, every call is slow: slack so the run goes to its end.
-    std::fs::write(
-        &cfg,
-        format!(
-            "{text}\n[limits]\nmax_missed_feedback = 1000000\n[logging]\ncycle_records = false\n"
-        ),
-    )
-    .unwrap();
+    let cfg = config_with(
+        &dir,
+        "paper-exp2.toml",
+        "[limits]\nmax_missed_feedback = 1000000\n[logging]\ncycle_records = false",
+    );
     let out = Command::new("strace")
         .arg("-f")
         .arg("-ff")

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use hil_tests::{bin_path, repo_config, scratch_dir};
+use hil_tests::{bin_path, daemon_run, hil_daemon, json_ok, repo_config, scratch_dir};
 use serde_json::Value;
 
 const INTEROP: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/interop");
@@ -32,40 +32,24 @@ fn table(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
 }
 
 fn export(run: &Path, emu: Option<&Path>, dir: &Path) -> (Value, String) {
-    let mut c = Command::new(bin_path("hil-daemon"));
-    c.arg("export").arg(run);
-    if let Some(e) = emu {
-        c.arg(e);
-    }
-    let out = c.arg("--csv").arg(dir).arg("--json").output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "{err}");
-    (serde_json::from_slice(&out.stdout).unwrap(), err)
+    let mut args = vec![Path::new("export"), run];
+    args.extend(emu);
+    args.extend([Path::new("--csv"), dir, Path::new("--json")]);
+    let out = hil_daemon(&args);
+    (
+        json_ok(&out),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
 fn export_writes_one_row_per_record_with_si_column_names() {
     let dir = scratch_dir("export");
-    let out = Command::new(bin_path("hil-daemon"))
-        .args([
-            "run",
-            "--pace",
-            "lockstep",
-            "--duration",
-            "3",
-            "--json",
-            "--config",
-        ])
-        .arg(repo_config("paper-exp1.toml"))
-        .arg("--mcap")
-        .arg(dir.join("r.mcap"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    json_ok(&daemon_run(
+        Path::new(&repo_config("paper-exp1.toml")),
+        &dir.join("r.mcap"),
+        &["--pace", "lockstep", "--duration", "3"],
+    ));
     let run = hil_log::read_log(&dir.join("r.mcap")).unwrap();
     let emu = hil_log::read_log(&dir.join("r-emulator.mcap")).unwrap();
     let (rc, ec) = (counts(&run), counts(&emu));
@@ -175,18 +159,11 @@ fn a_log_cut_by_sigkill_is_recovered_for_every_reader() {
     child.wait().unwrap();
     let killed = hil_log::read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
     assert!(killed.truncated, "SIGKILL leaves no summary");
-    let out = Command::new(bin_path("hil-daemon"))
-        .arg("recover")
-        .arg(&mcap)
-        .arg("--json")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = json_ok(&hil_daemon(&[
+        Path::new("recover"),
+        &mcap,
+        Path::new("--json"),
+    ]));
     let recovered = PathBuf::from(v["output"].as_str().unwrap());
     assert_eq!(recovered, dir.join("killed-recovered.mcap"));
     assert_eq!(v["input_truncated"], true);
@@ -217,11 +194,7 @@ fn a_log_cut_by_sigkill_is_recovered_for_every_reader() {
         );
     }
     // Never over a file: a second recover to the same output is refused, naming it.
-    let again = Command::new(bin_path("hil-daemon"))
-        .arg("recover")
-        .arg(&mcap)
-        .output()
-        .unwrap();
+    let again = hil_daemon(&[Path::new("recover"), &mcap]);
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("killed-recovered.mcap"));
     std::fs::remove_dir_all(&dir).unwrap();

@@ -7,36 +7,25 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use hil_tests::{bin_path, repo_config, scratch_dir};
+use hil_tests::{bin_path, daemon_run, json_of as report, scratch_dir};
 use serde_json::Value;
 
 /// `configs/paper-exp2.toml` with `extra` appended (it has no `[logging]` of its own).
 fn config_with(dir: &Path, extra: &str) -> PathBuf {
-    let text = std::fs::read_to_string(repo_config("paper-exp2.toml")).expect("config");
-    let path = dir.join("exp2.toml");
-    std::fs::write(&path, format!("{text}\n{extra}\n")).expect("write config");
-    path
+    hil_tests::config_with(dir, "paper-exp2.toml", extra)
 }
 
+/// `hil-daemon run --json --config CONFIG --mcap MCAP ARGS...`, not started yet.
 fn daemon(config: &Path, mcap: &Path, args: &[&str]) -> Command {
     let mut c = Command::new(bin_path("hil-daemon"));
     c.arg("run")
+        .arg("--json")
         .arg("--config")
         .arg(config)
         .arg("--mcap")
         .arg(mcap)
-        .arg("--json")
         .args(args);
     c
-}
-
-fn report(out: &Output) -> Value {
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "a JSON report ({e}); stderr: {}",
-            String::from_utf8_lossy(&out.stderr)
-        )
-    })
 }
 
 /// Messages per topic, `/log` left out (its lines are not the same from run to run).
@@ -67,14 +56,10 @@ fn rotated_logs_add_up_to_the_unsplit_run() {
     let dir = scratch_dir("long-rotate-size");
     let args = ["--pace", "lockstep", "--duration", "20"];
     let whole_cfg = config_with(&dir, "");
-    let whole = daemon(&whole_cfg, &dir.join("whole.mcap"), &args)
-        .output()
-        .unwrap();
+    let whole = daemon_run(&whole_cfg, &dir.join("whole.mcap"), &args);
     assert!(whole.status.success(), "{}", report(&whole));
     let split_cfg = config_with(&dir, "[logging]\nmax_file_mb = 0.25");
-    let split = daemon(&split_cfg, &dir.join("split.mcap"), &args)
-        .output()
-        .unwrap();
+    let split = daemon_run(&split_cfg, &dir.join("split.mcap"), &args);
     let v = report(&split);
     assert!(split.status.success(), "{v}");
     assert!(
@@ -196,13 +181,11 @@ fn a_log_rotated_by_time_keeps_the_last_segments() {
         &dir,
         "[logging]\nmax_file_s = 0.5\nkeep_last = 3\n[limits]\nmax_missed_feedback = 1000000",
     );
-    let out = daemon(
+    let out = daemon_run(
         &cfg,
         &dir.join("t.mcap"),
         &["--pace", "realtime", "--duration", "3"],
-    )
-    .output()
-    .unwrap();
+    );
     let v = report(&out);
     assert!(out.status.success(), "{v}");
     let kept = files(&v, "mcap_files");
@@ -306,13 +289,11 @@ fn memory_does_not_grow_with_the_run() {
     let dir = scratch_dir("long-heap");
     let cfg = config_with(&dir, "[logging]\nmax_file_mb = 2\nkeep_last = 2");
     let peak = |seconds: &str| -> u64 {
-        let out = daemon(
+        let out = daemon_run(
             &cfg,
             &dir.join(format!("{seconds}.mcap")),
             &["--pace", "asap", "--duration", seconds],
-        )
-        .output()
-        .unwrap();
+        );
         let v = report(&out);
         assert_eq!(v["stop_cause"], "duration", "{v}");
         v["heap_peak_bytes"].as_u64().unwrap()

@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use hil_tests::{bin_path, repo_config, scratch_dir};
+use hil_tests::{config_with, daemon_run, json_ok, repo_config, scratch_dir};
 use serde_json::Value;
 
 const INTEROP: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/interop");
@@ -32,30 +32,15 @@ fn checker(program: &str, script: &str, files: &[PathBuf]) -> Vec<Value> {
 }
 
 fn run(dir: &Path, name: &str, extra_config: &str) -> Value {
-    let text = std::fs::read_to_string(repo_config("paper-exp2.toml")).unwrap();
-    let config = dir.join(format!("{name}.toml"));
-    std::fs::write(&config, format!("{text}\n{extra_config}\n")).unwrap();
-    let out = Command::new(bin_path("hil-daemon"))
-        .args([
-            "run",
-            "--pace",
-            "lockstep",
-            "--duration",
-            "2",
-            "--json",
-            "--config",
-        ])
-        .arg(&config)
-        .arg("--mcap")
-        .arg(dir.join(format!("{name}.mcap")))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    let sub = dir.join(name);
+    std::fs::create_dir_all(&sub).unwrap();
+    let config = config_with(&sub, "paper-exp2.toml", extra_config);
+    let mcap = dir.join(format!("{name}.mcap"));
+    json_ok(&daemon_run(
+        &config,
+        &mcap,
+        &["--pace", "lockstep", "--duration", "2"],
+    ))
 }
 
 #[test]
@@ -214,26 +199,11 @@ fn the_foxglove_layout_plots_what_the_logs_hold() {
 #[test]
 fn the_bring_up_is_logged_when_it_happened() {
     let dir = scratch_dir("mcap-bring-up");
-    let out = Command::new(bin_path("hil-daemon"))
-        .args([
-            "run",
-            "--pace",
-            "asap",
-            "--duration",
-            "0.2",
-            "--json",
-            "--config",
-        ])
-        .arg(repo_config("paper-exp2.toml"))
-        .arg("--mcap")
-        .arg(dir.join("b.mcap"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    json_ok(&daemon_run(
+        Path::new(&repo_config("paper-exp2.toml")),
+        &dir.join("b.mcap"),
+        &["--pace", "asap", "--duration", "0.2"],
+    ));
     let back = hil_log::read_messages(&std::fs::read(dir.join("b.mcap")).unwrap()).unwrap();
     let time_of = |topic: &str, needle: &str| {
         back.messages
