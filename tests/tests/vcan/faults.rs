@@ -378,3 +378,55 @@ fn interface_down_mid_run_the_daemon_stops_and_the_drive_faults() {
     );
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
+
+/// Unmounts the test's tmpfs when dropped, whatever the test's outcome.
+struct Unmount(std::path::PathBuf);
+
+impl Drop for Unmount {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).status();
+    }
+}
+
+/// A full disk, for real: the daemon's logs on a 3 MB tmpfs against the emulator on
+/// vcan0. The write error (ENOSPC) stops the run with `log_failed` through the safe stop
+/// (confirmed), the report is printed with the error, and the log reads back up to where
+/// the disk ran out.
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_full_disk_stops_the_run_with_log_failed() {
+    let dir = scratch_dir("fault-full-disk");
+    let small = dir.join("small");
+    std::fs::create_dir_all(&small).expect("mkdir");
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=3m", "tmpfs"])
+        .arg(&small)
+        .status()
+        .expect("mount");
+    assert!(
+        mounted.success(),
+        "mounting a tmpfs needs root (tests/run.sh runs the suite as root in its VM)"
+    );
+    let _unmount = Unmount(small.clone());
+    let emu = emulator(&dir.join("emu.mcap"));
+    let d = Daemon::spawn(
+        CONFIG,
+        &small.join("d.mcap"),
+        &["--pace", "asap", "--duration", "600"],
+    );
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(1), "{v}");
+    assert_eq!(v["stop_cause"], "log_failed", "{v}");
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    let e = v["log_error"].as_str().expect("the error in the report");
+    assert!(
+        e.contains("d.mcap") && e.contains("No space left on device"),
+        "{e}"
+    );
+    let back = readable(&small.join("d.mcap"));
+    assert!(back.truncated && !back.messages.is_empty());
+    stop_emulator(emu);
+    assert!(!readable(&dir.join("emu.mcap")).truncated);
+    drop(_unmount);
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
