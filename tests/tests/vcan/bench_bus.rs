@@ -63,12 +63,13 @@ fn a_drive_power_cycled_mid_run_gets_no_setpoint_and_is_read_by_sdo() {
             .map(|(_, at, _)| *at)
             .collect()
     };
+    // The reboot's boot-up is the last one (one from the bring-up, a reset communication,
+    // may be logged with the bring-up's traffic before it) and came mid-run.
     let boot = at("/daemon/can/rx", "\"text\":\"701#00\"");
-    assert_eq!(boot.len(), 1, "one boot-up message");
-    let late = at("/daemon/can/tx", "\"text\":\"201#")
-        .into_iter()
-        .filter(|t| *t > boot[0])
-        .count();
+    let rpdos = at("/daemon/can/tx", "\"text\":\"201#");
+    let reboot = *boot.last().expect("the reboot's boot-up message");
+    assert!(rpdos.iter().any(|t| *t < reboot), "the reboot came mid-run");
+    let late = rpdos.into_iter().filter(|t| *t > reboot).count();
     assert_eq!(late, 0, "{late} RPDOs went into the rebooted drive");
     let emu_log = complete(&dir.join("emu.mcap"));
     assert!(
