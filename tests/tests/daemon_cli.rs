@@ -685,6 +685,8 @@ fn the_cycle_thread_makes_no_system_call_but_the_clock_and_the_frames() {
     .unwrap();
     let allowed = [
         "clock_nanosleep",
+        // The clock: a system call only where the vDSO cannot read it (some VM clocksources).
+        "clock_gettime",
         "futex",
         "ppoll",
         "recvmsg",
