@@ -7,7 +7,8 @@
 #
 # It runs as on a bench PC (README, "Running on a bench PC"): the cycle thread SCHED_FIFO 80
 # with its memory locked, pinned to the last CPU with the embedded drive's thread (SCHED_FIFO
-# 79), the tokio side and the MCAP writers kept off that CPU. Needs root (or CAP_SYS_NICE);
+# 79), the tokio side and the MCAP writers kept off that CPU, the CPU wake-up latency held at
+# 0 (/dev/cpu_dma_latency). Needs root (or CAP_SYS_NICE);
 # without it the daemon warns and runs with normal scheduling.
 #
 # Environment: HIL_SOAK_CONFIG (default configs/paper-exp2.toml; it must have no
@@ -26,7 +27,7 @@ mkdir -p "$dir"
 stamp=$(date -u +%Y%m%dT%H%M%SZ)
 cfg="$dir/soak-$stamp.toml"
 last_cpu=$(( $(nproc) - 1 ))
-plan="priority = 80\nlock_memory = true\ncpu = $last_cpu\ndrive_cpu = $last_cpu"
+plan="priority = 80\nlock_memory = true\ncpu = $last_cpu\ndrive_cpu = $last_cpu\ncpu_dma_latency_us = 0"
 [ "${HIL_SOAK_PLAN:-}" = none ] && plan=""
 # Segments of 100 MB, all kept: the bytes written per hour are on disk to count. The run
 # stops after 50 missed feedbacks in a row, not 5: a shared VM stalls for milliseconds

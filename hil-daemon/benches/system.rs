@@ -176,13 +176,16 @@ fn latency(dir: &Path, seconds: u64, repeats: u64) {
 
 /// The thread plan of a bench PC (ARCHITECTURE.md): the cycle thread SCHED_FIFO 80 with
 /// its memory locked, on the last CPU with the embedded drive's thread (79), the rest
-/// kept off it; `period_us` the cycle period.
+/// kept off it, the CPU wake-up latency held at 0 (as cyclictest holds it); `period_us` the
+/// cycle period.
 fn fifo_config(dir: &Path, tag: &str, period_us: u64) -> PathBuf {
     let last = std::thread::available_parallelism().map_or(1, |n| n.get()) - 1;
     let text = std::fs::read_to_string(format!("{CONFIGS}/paper-exp2.toml")).expect("config");
     let text = text.replace(
         "[cycle]\n",
-        &format!("[cycle]\npriority = 80\nlock_memory = true\ncpu = {last}\ndrive_cpu = {last}\n"),
+        &format!(
+            "[cycle]\npriority = 80\nlock_memory = true\ncpu = {last}\ndrive_cpu = {last}\ncpu_dma_latency_us = 0\n"
+        ),
     );
     let text = text.replace("period_us = 1000", &format!("period_us = {period_us}"));
     let path = dir.join(format!("paper-exp2-{tag}.toml"));

@@ -237,6 +237,12 @@ pub struct CycleConfig {
     /// `priority` it runs SCHED_FIFO one below the cycle thread.
     #[serde(default)]
     pub drive_cpu: Option<usize>,
+    /// The CPU wake-up latency the run asks the kernel's power management for, held for the
+    /// whole run (`/dev/cpu_dma_latency`, as cyclictest does): 0 keeps the cores out of deep
+    /// idle states, whose exit delays every wake-up (on this kind of VM, by about 50 us at
+    /// the median). Absent: not asked (the machine's default).
+    #[serde(default)]
+    pub cpu_dma_latency_us: Option<u32>,
 }
 
 fn default_true() -> bool {

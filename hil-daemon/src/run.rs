@@ -301,6 +301,11 @@ pub fn run_with(
         // themselves.
         cycle::keep_off_cpu(c);
     }
+    // Held to the end of the run (dropped with this function's locals).
+    let _cpu_latency = cfg
+        .cycle
+        .cpu_dma_latency_us
+        .and_then(cycle::hold_cpu_latency);
     if cfg.run.duration_s.is_infinite() && !rotation.splits() {
         tracing::warn!(
             "an open-ended run logs into one growing file: set logging.max_file_mb or logging.max_file_s to rotate it"

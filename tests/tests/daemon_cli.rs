@@ -708,3 +708,73 @@ fn the_cycle_thread_makes_no_system_call_but_the_clock_and_the_frames() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `cycle.cpu_dma_latency_us = 0` holds the kernel's CPU latency request for the run: read
+/// back from `/dev/cpu_dma_latency` while it runs (root); without root the daemon says it
+/// could not, and runs on.
+#[test]
+fn the_cpu_latency_request_is_held_for_the_run() {
+    let dir = scratch_dir("cli-cpu-latency");
+    let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
+    let cfg = dir.join("l.toml");
+    std::fs::write(
+        &cfg,
+        text.replace("[cycle]\n", "[cycle]\ncpu_dma_latency_us = 0\n"),
+    )
+    .unwrap();
+    let mut child = Command::new(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--pace",
+            "realtime",
+            "--duration",
+            "600",
+            "--json",
+            "--config",
+        ])
+        .arg(&cfg)
+        .arg("--mcap")
+        .arg(dir.join("l.mcap"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let said = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .find(|l| l.contains("cpu_dma_latency") || l.contains("CPU wake-up latency"))
+        .expect("the daemon says what became of the request");
+    let read_back = || -> Option<i32> {
+        let b = std::fs::read("/dev/cpu_dma_latency").ok()?;
+        Some(i32::from_ne_bytes(b.get(..4)?.try_into().ok()?))
+    };
+    if said.contains("held at 0 us") {
+        assert_eq!(
+            read_back(),
+            Some(0),
+            "the kernel's latency target during the run"
+        );
+    } else {
+        assert!(said.contains("not held"), "{said}");
+        assert!(
+            read_back().is_none()
+                || std::fs::OpenOptions::new()
+                    .write(true)
+                    .open("/dev/cpu_dma_latency")
+                    .is_err()
+        );
+    }
+    // Stopped once in control (its signal handlers are in place by then).
+    assert!(
+        lines
+            .by_ref()
+            .map_while(Result::ok)
+            .any(|l| l.contains("the drive is under control"))
+    );
+    run_tool("kill", &["-INT", &child.id().to_string()]);
+    // Drain so the daemon never blocks on a full pipe while it stops.
+    for _ in lines.by_ref() {}
+    assert_eq!(child.wait().unwrap().code(), Some(130));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

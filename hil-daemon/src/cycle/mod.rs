@@ -511,6 +511,40 @@ pub fn thread_plan(who: &str, priority: Option<i32>, cpu: Option<usize>) {
     }
 }
 
+/// A CPU latency request held for as long as this lives (PM QoS: the kernel keeps the
+/// cores out of idle states slower to leave than the request while the file is open).
+#[derive(Debug)]
+pub struct CpuLatency {
+    _file: std::fs::File,
+}
+
+/// Asks for a CPU wake-up latency of at most `us` microseconds (`/dev/cpu_dma_latency`);
+/// `None`, with a warning naming why, if the kernel refuses (not root, no such device).
+pub fn hold_cpu_latency(us: u32) -> Option<CpuLatency> {
+    use std::io::Write;
+    let open = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency");
+    let result = open.and_then(|mut f| {
+        f.write_all(&(us.min(i32::MAX as u32) as i32).to_ne_bytes())?;
+        Ok(f)
+    });
+    match result {
+        Ok(f) => {
+            tracing::info!(
+                "CPU wake-up latency held at {us} us for the run (/dev/cpu_dma_latency)"
+            );
+            Some(CpuLatency { _file: f })
+        }
+        Err(e) => {
+            tracing::warn!(
+                "cycle.cpu_dma_latency_us = {us} not held ({e}: /dev/cpu_dma_latency needs root); wake-ups may wait for the cores to leave idle states"
+            );
+            None
+        }
+    }
+}
+
 /// Keeps the calling thread, and every thread it starts from now on, off `cpu` (the cycle
 /// thread's core): the tokio side and the MCAP writers. A warning where that is not
 /// possible (one core).
