@@ -26,7 +26,8 @@ mod step;
 
 pub use step::{Absorbed, CycleState, Feedback, Step, Supervision};
 
-/// Allocations by the cycle thread once its first cycle is done, up to its stop: the
+/// Allocations by the cycle thread once its first cycle with the drive's feedback is done
+/// (the line saying the drive is under control is its last allocation), up to its stop: the
 /// cycle path allocates nothing in steady state, and this counts it. The binary's
 /// global allocator calls [`alloc_watch::note_allocation`]; without it (the library in
 /// tests, a sweep) nothing is counted and the report says `null`.
@@ -1093,6 +1094,8 @@ pub fn run(
             tracing::info!(
                 "first cycle done with the drive's feedback: the drive is under control"
             );
+            // Steady state from here: every allocation of this thread is counted.
+            alloc_watch::watch(true);
         }
         let wake_us = if setup.pace == Pace::Realtime {
             woke.saturating_duration_since(deadline).as_secs_f64() * 1e6
@@ -1144,10 +1147,6 @@ pub fn run(
             .store(u32::from(fb.statusword), Ordering::Relaxed);
         shared.missed.store(state.missed, Ordering::Relaxed);
         shared.overruns.store(overruns, Ordering::Relaxed);
-        if cycles == 1 {
-            // Steady state from here: every allocation of this thread is counted.
-            alloc_watch::watch(true);
-        }
         // Supervision, after the command for this cycle went out.
         if let Some(c) = step.stop {
             break c;
