@@ -210,12 +210,7 @@ pub fn emulator_mcap_path(mcap: &Path) -> PathBuf {
 /// The first file of the run logging to `mcap` that exists already: the daemon's or the
 /// embedded emulator's, whole or as segments.
 fn log_files_taken(mcap: &Path) -> Option<PathBuf> {
-    let emulator = emulator_mcap_path(mcap);
-    [mcap, emulator.as_path()].into_iter().find_map(|p| {
-        p.exists()
-            .then(|| p.to_owned())
-            .or_else(|| hil_log::segments_of(p).into_iter().next())
-    })
+    hil_log::existing_file(mcap).or_else(|| hil_log::existing_file(&emulator_mcap_path(mcap)))
 }
 
 /// `runs/<config name>-<UTC start time>.mcap` (e.g. `runs/paper-exp2-20261215T143313Z.mcap`),

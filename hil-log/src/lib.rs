@@ -262,6 +262,15 @@ pub fn segments_of(path: &Path) -> Vec<PathBuf> {
     found.into_iter().map(|(_, p)| p).collect()
 }
 
+/// The first file of the log at `path` that exists already: the file itself or a segment
+/// of it (another run's log, which a new one must not replace unasked).
+pub fn existing_file(path: &Path) -> Option<PathBuf> {
+    if path.exists() {
+        return Some(path.to_owned());
+    }
+    segments_of(path).into_iter().next()
+}
+
 /// Whether a log still writes, shared by its writer thread and whoever supervises it: a
 /// write error (a full disk, a removed device) is seen here as soon as the writer meets it.
 #[derive(Clone, Debug, Default)]
@@ -419,6 +428,18 @@ struct Segment {
     first_ns: Option<u64>,
 }
 
+/// How every MCAP of hil-can is written, `library` naming the writer in its header.
+fn write_options(library: &str) -> mcap::WriteOptions {
+    mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        // Level 1: the same size as the default level 3 on these records (JSON of
+        // numbers) and a third less writer time, which a lockstep run waits for.
+        .compression_level(1)
+        .compression_threads(0)
+        .chunk_size(Some(256 * 1024))
+        .library(library)
+}
+
 /// Creates `path` (and its missing parent directories) as an MCAP with `channels`.
 fn open_segment(path: &Path, channels: &[Channel], limit: u64) -> Result<Segment, LogError> {
     if let Some(dir) = path
@@ -436,14 +457,7 @@ fn open_segment(path: &Path, channels: &[Channel], limit: u64) -> Result<Segment
     })?;
     let mcap_err = |source| LogError::mcap(path, source);
     let len = Arc::new(AtomicU64::new(0));
-    let mut writer = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        // Level 1: the same size as the default level 3 on these records (JSON of
-        // numbers) and a third less writer time, which a lockstep run waits for.
-        .compression_level(1)
-        .compression_threads(0)
-        .chunk_size(Some(256 * 1024))
-        .library(concat!("hil-can ", env!("CARGO_PKG_VERSION")))
+    let mut writer = write_options(concat!("hil-can ", env!("CARGO_PKG_VERSION")))
         .create(Counted {
             file: BufWriter::new(file),
             pos: 0,
@@ -605,18 +619,15 @@ impl Writer {
         Ok(())
     }
 
-    /// Finishes the chunk in progress (a crash keeps everything up to here), then starts
-    /// a new segment if this one has reached its size.
+    /// Finishes the chunk in progress: a crash keeps everything up to here. (A segment
+    /// that reached its size ends before the next message, in [`Writer::record`], so none
+    /// is left empty.)
     fn flush(&mut self) -> Result<(), LogError> {
         let Some(seg) = self.segment.as_mut() else {
             return Ok(());
         };
         if let Err(e) = seg.writer.flush() {
             return Err(self.err(e));
-        }
-        if self.full() {
-            self.close()?;
-            self.open_next()?;
         }
         Ok(())
     }
@@ -786,7 +797,7 @@ fn write_loop<R: LogRecord>(
                 lost += 1;
             }
         }
-        if failed.is_none() && (last_flush.elapsed() >= FLUSH_INTERVAL || w.full()) {
+        if failed.is_none() && last_flush.elapsed() >= FLUSH_INTERVAL {
             if let Err(e) = w.flush() {
                 health.fail(&e);
                 failed = Some(e);
@@ -983,17 +994,13 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
             path: output.to_owned(),
             source,
         })?;
-    let mut w = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        .compression_level(1)
-        .chunk_size(Some(256 * 1024))
-        .library(concat!(
-            "hil-can ",
-            env!("CARGO_PKG_VERSION"),
-            " (recovered)"
-        ))
-        .create(BufWriter::new(file))
-        .map_err(out_err)?;
+    let mut w = write_options(concat!(
+        "hil-can ",
+        env!("CARGO_PKG_VERSION"),
+        " (recovered)"
+    ))
+    .create(BufWriter::new(file))
+    .map_err(out_err)?;
     let mut truncated = bytes.len() < 8 || &bytes[bytes.len() - 8..] != mcap::MAGIC;
     let mut messages = 0;
     let stream =

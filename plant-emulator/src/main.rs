@@ -143,12 +143,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
     let log = match &cli.mcap {
         Some(p) => {
-            let taken = if p.exists() {
-                Some(p.clone())
-            } else {
-                hil_log::segments_of(p).into_iter().next()
-            };
-            if let Some(f) = taken
+            if let Some(f) = hil_log::existing_file(p)
                 && !cli.overwrite
             {
                 anyhow::bail!(
