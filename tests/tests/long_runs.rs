@@ -132,12 +132,11 @@ fn rotated_logs_add_up_to_the_unsplit_run() {
                 .collect()
         };
         assert_eq!(of(&parts), of(&one), "{base}");
-        for (topic, n) in &a {
-            assert!(
-                n.abs_diff(b[topic]) <= 10,
-                "{base} {topic}: {n} vs {}",
-                b[topic]
-            );
+        // Every other record is as many in both runs. The frame topics are not: the
+        // tokio side's heartbeats go out in wall time all through a lockstep run, and how
+        // many a run sees depends on how long it took (11 apart in a loaded CI run).
+        for (topic, n) in a.iter().filter(|(t, _)| !t.contains("/can/")) {
+            assert_eq!(*n, b[topic], "{base} {topic}");
         }
     }
     let analyze = |name: &str| -> Value {
