@@ -3,6 +3,10 @@
 //!
 //! Independent of the bus: `hil-daemon design` runs it before anything touches a drive.
 
+#[cfg(feature = "lmi")]
+pub mod certify;
+#[cfg(feature = "lmi")]
+pub mod lmi;
 pub mod lq;
 pub mod report;
 pub mod riccati;
