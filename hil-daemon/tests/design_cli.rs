@@ -116,3 +116,167 @@ fn bad_input_is_a_clear_error() {
     assert!(!ok && err.contains("bogus"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A matrix from the JSON's rows.
+#[cfg(feature = "lmi")]
+fn matrix(v: &Value) -> nalgebra::DMatrix<f64> {
+    let rows: Vec<Vec<f64>> = serde_json::from_value(v.clone()).unwrap();
+    nalgebra::DMatrix::from_fn(rows.len(), rows[0].len(), |i, j| rows[i][j])
+}
+
+#[cfg(feature = "lmi")]
+fn design_status(args: &[&str]) -> (Option<i32>, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_hil-daemon"))
+        .arg("design")
+        .args(args)
+        .output()
+        .expect("run hil-daemon");
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// The certified config's JSON is enough to check its certificate with a few lines of
+/// linear algebra: for each partition, the eigenvalues of P^-1 A'PA are at most lambda^2.
+#[cfg(feature = "lmi")]
+#[test]
+fn certify_json_carries_what_checks_the_certificate() {
+    let cfg = config("certified-2khz.toml");
+    let (code, out, err) =
+        design_status(&["--config", cfg.to_str().unwrap(), "--certify", "--json"]);
+    assert_eq!(code, Some(0), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let s = &v["sampled"];
+    assert_eq!(s["feasible"], true);
+    let lambda = s["rate"].as_f64().unwrap();
+    assert!(lambda < 1.0);
+    let p = matrix(&s["P"]);
+    let p_inv = p.clone().try_inverse().unwrap();
+    let parts = s["partitions"].as_array().unwrap();
+    assert_eq!(parts.len(), 4);
+    for part in parts {
+        let a = matrix(&part["closed_loop"]);
+        assert_eq!(a.shape(), (4, 4));
+        let m = &p_inv * a.transpose() * &p * &a;
+        for z in m.complex_eigenvalues().iter() {
+            assert!(
+                z.norm() <= lambda * lambda * (1.0 + 1e-6),
+                "{} {z}",
+                part["partition"]
+            );
+        }
+    }
+    // P is positive definite, and the continuous certificate is there too.
+    assert!(p.symmetric_eigenvalues().min() > 0.0);
+    assert_eq!(v["continuous"]["feasible"], true);
+    assert!(
+        v["covers"]
+            .as_str()
+            .unwrap()
+            .contains("arbitrary switching")
+    );
+}
+
+/// The robust gains are stable in each partition alone, yet no common quadratic V exists
+/// for the loop as it runs: exit 1, with a dual certificate that checks.
+#[cfg(feature = "lmi")]
+#[test]
+fn certify_says_no_for_the_robust_gains_with_a_certificate() {
+    let cfg = config("robust-1khz.toml");
+    let (code, out, err) = design_status(&["--config", cfg.to_str().unwrap(), "--certify"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        out.contains("NO common quadratic Lyapunov function"),
+        "{out}"
+    );
+    assert!(out.contains("valid, no P exists"), "{out}");
+    assert!(out.contains("Does not cover: stiction"), "{out}");
+}
+
+/// At 1 kHz no gain exists: exit 1 with the longest period; the config written at 2 kHz
+/// is the shipped one's gains, and an existing file is refused, untouched.
+#[cfg(feature = "lmi")]
+#[test]
+fn synthesize_at_1_khz_and_at_2_khz() {
+    let cfg = config("paper-exp2.toml");
+    let (code, out, err) = design_status(&["--config", cfg.to_str().unwrap(), "--synthesize"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        out.contains("at 1000 us with the one-period PDO delay"),
+        "{out}"
+    );
+    assert!(
+        out.contains("The longest period at which gains exist"),
+        "{out}"
+    );
+
+    let dir = std::env::temp_dir().join(format!("hil-synth-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let written = dir.join("certified.toml");
+    let _ = std::fs::remove_file(&written);
+    let args = [
+        "--config",
+        cfg.to_str().unwrap(),
+        "--synthesize",
+        "--period",
+        "500",
+        "--write-config",
+        written.to_str().unwrap(),
+    ];
+    let (code, _, err) = design_status(&args);
+    assert_eq!(code, Some(0), "{err}");
+    let ours = hil_daemon::Config::load(&written).unwrap();
+    let shipped = hil_daemon::Config::load(&config("certified-2khz.toml")).unwrap();
+    let (a, b) = (
+        ours.controller.gains.unwrap(),
+        shipped.controller.gains.unwrap(),
+    );
+    for (x, y) in [(a.kp, b.kp), (a.kv, b.kv), (a.ki, b.ki), (a.ku, b.ku)] {
+        assert!(
+            (x - y).abs() <= 1e-4 * y.abs(),
+            "{a:?} vs the shipped {b:?}"
+        );
+    }
+    assert_eq!(ours.cycle.period_us, 500);
+    let before = std::fs::read(&written).unwrap();
+    let (code, _, err) = design_status(&args);
+    assert_ne!(code, Some(0));
+    assert!(
+        err.contains("certified.toml") && err.contains("not replaced"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&written).unwrap(), before);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Flags that make no sense together are refused by name.
+#[test]
+fn certify_flag_errors_name_the_flag() {
+    let cfg = config("paper-exp2.toml");
+    let (ok, _, err) = design(&["--config", cfg.to_str().unwrap(), "--certify", "--discrete"]);
+    assert!(!ok && err.contains("--discrete"), "{err}");
+    let (ok, _, err) = design(&["--config", cfg.to_str().unwrap(), "--period", "500"]);
+    assert!(!ok && err.contains("--synthesize"), "{err}");
+    let (ok, _, err) = design(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--synthesize",
+        "--period",
+        "0",
+    ]);
+    assert!(!ok && err.contains("--period"), "{err}");
+}
+
+/// Built without the solver, the flags say what is missing.
+#[cfg(not(feature = "lmi"))]
+#[test]
+fn without_the_lmi_feature_certify_says_how_to_get_it() {
+    let cfg = config("paper-exp2.toml");
+    let (ok, _, err) = design(&["--config", cfg.to_str().unwrap(), "--certify"]);
+    assert!(
+        !ok && err.contains("--features lmi") && err.contains("libopenblas-dev"),
+        "{err}"
+    );
+}

@@ -10,6 +10,8 @@ pub mod lmi;
 pub mod lq;
 pub mod report;
 pub mod riccati;
+#[cfg(feature = "lmi")]
+pub mod synthesize;
 
 pub use lq::{Design, DesignError, DesignKind, Gains, Weights, design_continuous, design_discrete};
 pub use report::{Report, StabilityRow, render, report, report_gains};
