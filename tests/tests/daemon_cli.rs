@@ -604,8 +604,10 @@ fn the_cycle_allocates_nothing_after_its_first_cycle() {
         let v = json_of(&daemon_run(
             &cfg,
             &dir.join(format!("{pace}.mcap")),
-            &["--pace", pace, "--duration", "0.4"],
+            &["--pace", pace, "--duration", "0.6"],
         ));
+        // A few hundred cycles: realtime on a loaded machine skips the periods it overruns
+        // (278 cycles of 400 periods in a 0.4 s run once), so the floor is below the rate.
         assert!(v["cycles"].as_u64().unwrap() >= 300, "{pace}: {v}");
         assert_eq!(v["cycle_allocations"], 0, "{pace}: {v}");
     }
