@@ -3,6 +3,11 @@
 #
 #   tests/run.sh            unit, property, doc and in-process tests, then the vcan0 suite
 #   tests/run.sh --vcan     only the vcan0 suite
+#   tests/run.sh --install  only install what the tests need (CI runs it before clippy,
+#                           which builds every feature too)
+#
+# Everything is built and tested with every cargo feature (`lmi`, the SDP solver of
+# `design --certify/--synthesize`, links the system's OpenBLAS).
 #
 # The vcan0 suite runs natively where a vcan interface exists or can be created, and
 # otherwise inside a throwaway QEMU VM (tests/vm/vcan-suite.sh). If it cannot run at all,
@@ -11,10 +16,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 only_vcan=false
+only_install=false
 case "${1:-}" in
   "") ;;
   --vcan) only_vcan=true ;;
-  *) echo "tests/run.sh: unknown argument '$1' (only --vcan is accepted)" >&2; exit 2 ;;
+  --install) only_install=true ;;
+  *) echo "tests/run.sh: unknown argument '$1' (use --vcan or --install)" >&2; exit 2 ;;
 esac
 
 # The system packages the suite needs (the VM path's, or can-utils natively; the plot's
@@ -28,6 +35,10 @@ command -v systemd-analyze >/dev/null || missing="$missing systemd"
 command -v strace >/dev/null || missing="$missing strace"
 # Foxglove's MCAP reader runs on Node (tests/tests/mcap_interop.rs).
 command -v npm >/dev/null || missing="$missing nodejs npm"
+# The `lmi` feature's SDP solver links OpenBLAS and, through it, libgfortran.
+ldconfig -p 2>/dev/null | grep -q 'libopenblas\.so ' || missing="$missing libopenblas-dev"
+[ -f "$(gcc -print-file-name=libgfortran.so)" ] \
+  || missing="$missing libgfortran-$(gcc -dumpversion | cut -d. -f1)-dev"
 missing=$(echo $missing)
 if [ -n "$missing" ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
@@ -64,12 +75,18 @@ if [ ! -d tests/interop/node_modules/@mcap/core ] || [ ! -d tests/interop/node_m
     || { echo "tests/run.sh: could not install Foxglove's MCAP reader: npm ci --prefix tests/interop" >&2; exit 1; }
 fi
 
+$only_install && exit 0
+
 echo "== building the binaries the cross-crate tests start"
-cargo build --workspace --bins
+cargo build --workspace --bins --all-features
 
 if ! $only_vcan; then
-  echo "== cargo test --workspace"
-  cargo test --workspace
+  echo "== cargo test --workspace --all-features"
+  cargo test --workspace --all-features
+  # The one path a plain build has and the full one has not: design --certify naming the
+  # feature it lacks.
+  echo "== hil-daemon's design tests without the lmi feature"
+  cargo test -p hil-daemon --test design_cli
   # A figure, not a pass mark: the cycle thread's system calls per cycle.
   cat target/tmp/cycle-syscalls.txt 2>/dev/null || true
 fi
@@ -77,8 +94,8 @@ fi
 # The vcan0 suite runs optimised: in the VM (software emulation) a debug build is several
 # times slower and starves the 1 kHz loops.
 echo "== building the vcan0 suite and its binaries (release)"
-cargo build --release --workspace --bins
-suite=$(cargo test --release -p hil-tests --test vcan --no-run --message-format=json \
+cargo build --release --workspace --bins --all-features
+suite=$(cargo test --release -p hil-tests --features hil-daemon/lmi --test vcan --no-run --message-format=json \
   | grep -o '"executable":"[^"]*/vcan-[0-9a-f]*"' | sed 's/^"executable":"//; s/"$//' | tail -n 1)
 [ -n "$suite" ] || { echo "tests/run.sh: could not find the vcan suite binary" >&2; exit 1; }
 
