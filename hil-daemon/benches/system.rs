@@ -6,9 +6,10 @@
 //!
 //! Environment: `HIL_BENCH_SECONDS` (length of each realtime run, default 60),
 //! `HIL_BENCH_REPEATS` (latency repeats, default 2), `HIL_BENCH_ONLY` (comma-separated
-//! subset of latency,fifo,rate,sweep,speed,cost). `fifo` needs SCHED_FIFO (root or
-//! CAP_SYS_NICE) and cyclictest (Debian's rt-tests); `HIL_BENCH_FIFO_SECONDS` (each of its
-//! alternating runs, default 20).
+//! subset of latency,fifo,traces,rate,sweep,speed,cost). `fifo` and `traces` need
+//! SCHED_FIFO (root or CAP_SYS_NICE) and cyclictest (Debian's rt-tests);
+//! `HIL_BENCH_FIFO_SECONDS` (each of fifo's alternating runs, default 20; the length of
+//! the traces run, default 60). `traces` writes `target/bench/rt-traces.{csv,png}`.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -28,7 +29,9 @@ const DAEMON: &str = env!("CARGO_BIN_EXE_hil-daemon");
 const CONFIGS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs");
 
 /// The sections `HIL_BENCH_ONLY` may name.
-const SECTIONS: [&str; 6] = ["latency", "fifo", "rate", "sweep", "speed", "cost"];
+const SECTIONS: [&str; 7] = [
+    "latency", "fifo", "traces", "rate", "sweep", "speed", "cost",
+];
 
 /// `$name` as a positive integer, `default` when unset; anything else stops the bench
 /// with the variable and the value named, rather than running with a figure nobody set.
@@ -248,6 +251,154 @@ fn fifo(dir: &Path, seconds: u64) {
             f(&w["max"])
         );
     }
+}
+
+/// Now as Unix-epoch nanoseconds, the MCAP log time's clock.
+fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// The daemon and cyclictest at once, each on a core of its own at SCHED_FIFO 80: the
+/// daemon with the thread plan on the last CPU, `cyclictest -v` on CPU 0. Both wake-up
+/// series go to `target/bench/rt-traces.csv` and `.png`, and the table counts the late
+/// wake-ups of each: a stall that cyclictest sees too is the machine's, not the daemon's.
+/// cyclictest prints sample numbers, not times: its series is drawn against sample
+/// number x period, which drifts from wall time by the samples it loses.
+fn traces(dir: &Path, seconds: u64) {
+    let last = std::thread::available_parallelism().map_or(1, |n| n.get()) - 1;
+    println!(
+        "\n## 1c. Wake-up traces, daemon (CPU {last}) and cyclictest (CPU 0) at once, SCHED_FIFO 80, 1 kHz, {seconds} s"
+    );
+    if last == 0 {
+        println!("one CPU: not run");
+        return;
+    }
+    let cfg = fifo_config(dir, "traces", 1000);
+    let mcap = dir.join("traces.mcap");
+    let started = unix_ns();
+    let child = Command::new("cyclictest")
+        .args(["-m", "-p80", "--policy=fifo", "-t1", "-a0", "-i1000", "-v"])
+        .arg(format!("-D{seconds}"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn();
+    let Ok(child) = child else {
+        println!("cyclictest not run: install rt-tests");
+        return;
+    };
+    let v = run(&cfg, &mcap, "realtime", seconds as f64);
+    let out = child.wait_with_output().expect("cyclictest");
+    // cyclictest -v: "thread: sample: latency" per wake-up.
+    let ct: Vec<(f64, f64)> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| {
+            let mut it = l.split(':').map(str::trim);
+            let (_, k, lat) = (
+                it.next()?,
+                it.next()?.parse::<f64>().ok()?,
+                it.next()?.parse::<f64>().ok()?,
+            );
+            Some((k * 1e-3, lat))
+        })
+        .collect();
+    let back = read_messages(&std::fs::read(&mcap).expect("daemon MCAP")).expect("MCAP");
+    let dm: Vec<(f64, f64)> = back
+        .messages
+        .iter()
+        .filter(|(t, _, _)| t == "/loop/timing")
+        .filter_map(|(_, ns, json)| {
+            let j: Value = serde_json::from_str(json).ok()?;
+            Some((
+                (ns.saturating_sub(started)) as f64 * 1e-9,
+                j["wake_latency_us"].as_f64()?,
+            ))
+        })
+        .collect();
+    let max = |s: &[(f64, f64)]| s.iter().map(|p| p.1).fold(0.0, f64::max);
+    let over = |s: &[(f64, f64)], us: f64| s.iter().filter(|p| p.1 > us).count();
+    println!("| | wake-ups | > 200 us | > 500 us | > 1000 us (a period) | max |");
+    println!("|---|---|---|---|---|---|");
+    for (name, s) in [("daemon", &dm), ("cyclictest", &ct)] {
+        println!(
+            "| {name} | {} | {} | {} | {} | {:.0} us |",
+            s.len(),
+            over(s, 200.0),
+            over(s, 500.0),
+            over(s, 1000.0),
+            max(s)
+        );
+    }
+    println!(
+        "daemon: missed feedback {}, overruns {}",
+        v["missed_feedback"], v["overruns"]
+    );
+    let out_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/bench");
+    std::fs::create_dir_all(&out_dir).expect("target/bench");
+    let mut csv = String::from("source,t_s,wake_latency_us\n");
+    for (name, s) in [("daemon", &dm), ("cyclictest", &ct)] {
+        for (t, l) in s.iter() {
+            csv.push_str(&format!("{name},{t:.6},{l:.1}\n"));
+        }
+    }
+    std::fs::write(out_dir.join("rt-traces.csv"), csv).expect("write CSV");
+    if let Err(e) = draw_traces(&out_dir.join("rt-traces.png"), &dm, &ct, seconds as f64) {
+        println!("(no figure: {e})");
+    } else {
+        println!("figure: target/bench/rt-traces.png, series: target/bench/rt-traces.csv");
+    }
+}
+
+/// The two wake-up series, one above the other, on a log latency axis with the period
+/// marked.
+fn draw_traces(
+    path: &Path,
+    daemon: &[(f64, f64)],
+    cyclictest: &[(f64, f64)],
+    seconds: f64,
+) -> Result<(), Box<dyn std::error::Error>> {
+    use plotters::prelude::*;
+    hil_daemon::plot::font()?;
+    let root = BitMapBackend::new(path, (1400, 800)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let panels = root.split_evenly((2, 1));
+    for (area, (name, s, x, colour)) in panels.iter().zip([
+        (
+            "hil-daemon cycle thread (SCHED_FIFO 80, CPU 1)",
+            daemon,
+            "t [s]",
+            BLUE,
+        ),
+        (
+            "cyclictest (SCHED_FIFO 80, CPU 0), the same minute",
+            cyclictest,
+            "sample number x 1 ms [s]",
+            RED,
+        ),
+    ]) {
+        let mut chart = ChartBuilder::on(area)
+            .caption(name, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0f64..seconds, (1f64..20_000f64).log_scale())?;
+        chart
+            .configure_mesh()
+            .x_desc(x)
+            .y_desc("wake-up latency [us]")
+            .draw()?;
+        chart.draw_series(
+            s.iter()
+                .map(|&(t, l)| Circle::new((t, l.max(1.0)), 1, colour.filled())),
+        )?;
+        chart.draw_series(LineSeries::new(
+            [(0.0, 1000.0), (seconds, 1000.0)],
+            BLACK.stroke_width(1),
+        ))?;
+    }
+    root.present()?;
+    Ok(())
 }
 
 /// Bus time the model charges for every frame of a run (the embedded emulator sees them
@@ -478,6 +629,9 @@ fn main() {
     }
     if want("fifo") {
         fifo(&dir, env_u64("HIL_BENCH_FIFO_SECONDS", 20));
+    }
+    if want("traces") {
+        traces(&dir, env_u64("HIL_BENCH_FIFO_SECONDS", 60));
     }
     if want("rate") {
         rate(&dir);

@@ -68,8 +68,8 @@ pub fn truth(back: &ReadBack) -> Vec<(f64, f64, f64, f64, bool)> {
         .collect()
 }
 
-/// Registers the label font once (see [`FONT_PATHS`]).
-pub(crate) fn font() -> Result<(), PlotError> {
+/// Registers the label font once (see [`FONT_PATHS`]); for any figure drawn with plotters.
+pub fn font() -> Result<(), PlotError> {
     static REGISTERED: OnceLock<bool> = OnceLock::new();
     let ok = *REGISTERED.get_or_init(|| {
         let candidates = std::env::var("HIL_PLOT_FONT")
