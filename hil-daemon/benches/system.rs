@@ -318,18 +318,28 @@ fn traces(dir: &Path, seconds: u64) {
         .collect();
     let max = |s: &[(f64, f64)]| s.iter().map(|p| p.1).fold(0.0, f64::max);
     let over = |s: &[(f64, f64)], us: f64| s.iter().filter(|p| p.1 > us).count();
-    println!("| | wake-ups | > 200 us | > 500 us | > 1000 us (a period) | max |");
-    println!("|---|---|---|---|---|---|");
+    let pct = |s: &[(f64, f64)], q: f64| {
+        let mut v: Vec<f64> = s.iter().map(|p| p.1).collect();
+        v.sort_by(f64::total_cmp);
+        v.get(((q * v.len() as f64).ceil() as usize).saturating_sub(1))
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    println!("| | wake-ups | p50 | p99 | > 200 us | > 500 us | > 1000 us (a period) | max |");
+    println!("|---|---|---|---|---|---|---|---|");
     for (name, s) in [("daemon", &dm), ("cyclictest", &ct)] {
         println!(
-            "| {name} | {} | {} | {} | {} | {:.0} us |",
+            "| {name} | {} | {:.0} us | {:.0} us | {} | {} | {} | {:.0} us |",
             s.len(),
+            pct(s, 0.5),
+            pct(s, 0.99),
             over(s, 200.0),
             over(s, 500.0),
             over(s, 1000.0),
             max(s)
         );
     }
+    println!("p99 ratio {:.2}", pct(&dm, 0.99) / pct(&ct, 0.99));
     println!(
         "daemon: missed feedback {}, overruns {}",
         v["missed_feedback"], v["overruns"]
