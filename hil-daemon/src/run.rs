@@ -196,6 +196,22 @@ pub fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), desi
     ))
 }
 
+/// A log's sender for this pace. Records are dropped when the writer falls behind in real
+/// time, never in lockstep: there the cycle thread (and the drive on it) outruns the
+/// writer and waits for it, keeping the channel full, so every other producer (the tokio
+/// side, log lines) must wait too or find no room (a loaded 60 s lockstep run lost one
+/// record so). Waiting costs only wall time in virtual time.
+fn sender_for<R: hil_log::LogRecord>(
+    pace: Pace,
+    s: hil_log::LogSender<R>,
+) -> hil_log::LogSender<R> {
+    if pace == Pace::Lockstep {
+        s.lossless()
+    } else {
+        s
+    }
+}
+
 /// How long each side of the embedded bus spins for the other's frame in `asap` pace.
 const ASAP_IDLE_SPIN: Duration = Duration::from_micros(50);
 
@@ -401,14 +417,7 @@ pub fn run_with(
                         ("toml".to_owned(), config_text.to_owned()),
                     ]),
                 );
-                // In lockstep the drive runs in virtual time on the cycle thread: its
-                // records wait for the writer rather than being dropped.
-                let sender = if cfg.cycle.pace == Pace::Lockstep {
-                    log.sender().lossless()
-                } else {
-                    log.sender()
-                }
-                .frames(cfg.logging.frames);
+                let sender = sender_for(cfg.cycle.pace, log.sender()).frames(cfg.logging.frames);
                 emulator_log = Some(log);
                 Some(sender)
             } else {
@@ -470,7 +479,7 @@ pub fn run_with(
             ),
         ]),
     );
-    log::set_sink(Some(mcap.sender()));
+    log::set_sink(Some(sender_for(cfg.cycle.pace, mcap.sender())));
     let clock = LogClock::new();
     let mut emulator_cpu = None;
     let side = match (lockstep_bus, embedded.take()) {
@@ -719,14 +728,7 @@ fn supervise(
         let shared = Arc::new(Shared::default());
         let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
         let thread_shared = Arc::clone(&shared);
-        // The cycle's records: dropped when the writer falls behind in real time, never in
-        // lockstep (virtual time: waiting for the writer costs only wall time).
-        let sender = if cfg.cycle.pace == Pace::Lockstep {
-            mcap.sender().lossless()
-        } else {
-            mcap.sender()
-        }
-        .frames(cfg.logging.frames);
+        let sender = sender_for(cfg.cycle.pace, mcap.sender()).frames(cfg.logging.frames);
         let records = cfg.logging.cycle_records;
         let cycle_thread = std::thread::Builder::new()
             .name("hil-cycle".into())
@@ -746,7 +748,7 @@ fn supervise(
         let mut status = tokio::time::interval(Duration::from_millis(200));
         let tty = !json && std::io::stdout().is_terminal();
         let started = Instant::now();
-        let log_sender = mcap.sender();
+        let log_sender = sender_for(cfg.cycle.pace, mcap.sender());
         let mut log_failure_seen = false;
         loop {
             tokio::select! {
