@@ -13,13 +13,19 @@ fn config(name: &str) -> PathBuf {
 }
 
 fn design(args: &[&str]) -> (bool, String, String) {
+    let (code, out, err) = design_status(args);
+    (code == Some(0), out, err)
+}
+
+/// `hil-daemon design ARGS`: exit code, stdout, stderr.
+fn design_status(args: &[&str]) -> (Option<i32>, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_hil-daemon"))
         .arg("design")
         .args(args)
         .output()
         .expect("run hil-daemon");
     (
-        out.status.success(),
+        out.status.code(),
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
@@ -122,20 +128,6 @@ fn bad_input_is_a_clear_error() {
 fn matrix(v: &Value) -> nalgebra::DMatrix<f64> {
     let rows: Vec<Vec<f64>> = serde_json::from_value(v.clone()).unwrap();
     nalgebra::DMatrix::from_fn(rows.len(), rows[0].len(), |i, j| rows[i][j])
-}
-
-#[cfg(feature = "lmi")]
-fn design_status(args: &[&str]) -> (Option<i32>, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_hil-daemon"))
-        .arg("design")
-        .args(args)
-        .output()
-        .expect("run hil-daemon");
-    (
-        out.status.code(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
 }
 
 /// The certified config's JSON is enough to check its certificate with a few lines of
