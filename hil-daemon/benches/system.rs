@@ -9,7 +9,8 @@
 //! subset of latency,fifo,traces,rate,sweep,speed,cost). `fifo` and `traces` need
 //! SCHED_FIFO (root or CAP_SYS_NICE) and cyclictest (Debian's rt-tests);
 //! `HIL_BENCH_FIFO_SECONDS` (each of fifo's alternating runs, default 20; the length of
-//! the traces run, default 60). `traces` writes `target/bench/rt-traces.{csv,png}`.
+//! the traces run, default 60). `traces` writes `target/bench/rt-traces.{csv,png}`;
+//! `HIL_BENCH_TRACES_CPU` puts its daemon on that CPU (default the last).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -183,6 +184,11 @@ fn latency(dir: &Path, seconds: u64, repeats: u64) {
 /// cycle period.
 fn fifo_config(dir: &Path, tag: &str, period_us: u64) -> PathBuf {
     let last = std::thread::available_parallelism().map_or(1, |n| n.get()) - 1;
+    fifo_config_on(dir, tag, period_us, last)
+}
+
+/// [`fifo_config`] with the cycle and drive threads on CPU `cpu`.
+fn fifo_config_on(dir: &Path, tag: &str, period_us: u64, last: usize) -> PathBuf {
     let text = std::fs::read_to_string(format!("{CONFIGS}/paper-exp2.toml")).expect("config");
     let text = text.replace(
         "[cycle]\n",
@@ -261,25 +267,36 @@ fn unix_ns() -> u64 {
 }
 
 /// The daemon and cyclictest at once, each on a core of its own at SCHED_FIFO 80: the
-/// daemon with the thread plan on the last CPU, `cyclictest -v` on CPU 0. Both wake-up
-/// series go to `target/bench/rt-traces.csv` and `.png`, and the table counts the late
-/// wake-ups of each: a stall that cyclictest sees too is the machine's, not the daemon's.
-/// cyclictest prints sample numbers, not times: its series is drawn against sample
-/// number x period, which drifts from wall time by the samples it loses.
-fn traces(dir: &Path, seconds: u64) {
+/// daemon with the thread plan on CPU `daemon_cpu`, `cyclictest -v` on CPU 0 (the last
+/// when the daemon has 0). Both wake-up series go to `target/bench/rt-traces.csv` and
+/// `.png`, and the table counts the late wake-ups of each: a stall that cyclictest sees
+/// too is the machine's, not the daemon's. cyclictest prints sample numbers, not times:
+/// its series is drawn against sample number x period, which drifts from wall time by the
+/// samples it loses.
+fn traces(dir: &Path, seconds: u64, daemon_cpu: usize) {
     let last = std::thread::available_parallelism().map_or(1, |n| n.get()) - 1;
+    let ct_cpu = if daemon_cpu == 0 { last } else { 0 };
     println!(
-        "\n## 1c. Wake-up traces, daemon (CPU {last}) and cyclictest (CPU 0) at once, SCHED_FIFO 80, 1 kHz, {seconds} s"
+        "\n## 1c. Wake-up traces, daemon (CPU {daemon_cpu}) and cyclictest (CPU {ct_cpu}) at once, SCHED_FIFO 80, 1 kHz, {seconds} s"
     );
-    if last == 0 {
-        println!("one CPU: not run");
+    if last == 0 || daemon_cpu > last {
+        println!("needs two CPUs, the daemon's among them: not run");
         return;
     }
-    let cfg = fifo_config(dir, "traces", 1000);
+    let ct_affinity = format!("-a{ct_cpu}");
+    let cfg = fifo_config_on(dir, "traces", 1000, daemon_cpu);
     let mcap = dir.join("traces.mcap");
     let started = unix_ns();
     let child = Command::new("cyclictest")
-        .args(["-m", "-p80", "--policy=fifo", "-t1", "-a0", "-i1000", "-v"])
+        .args([
+            "-m",
+            "-p80",
+            "--policy=fifo",
+            "-t1",
+            &ct_affinity,
+            "-i1000",
+            "-v",
+        ])
         .arg(format!("-D{seconds}"))
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
@@ -353,7 +370,13 @@ fn traces(dir: &Path, seconds: u64) {
         }
     }
     std::fs::write(out_dir.join("rt-traces.csv"), csv).expect("write CSV");
-    if let Err(e) = draw_traces(&out_dir.join("rt-traces.png"), &dm, &ct, seconds as f64) {
+    if let Err(e) = draw_traces(
+        &out_dir.join("rt-traces.png"),
+        &dm,
+        &ct,
+        seconds as f64,
+        (daemon_cpu, ct_cpu),
+    ) {
         println!("(no figure: {e})");
     } else {
         println!("figure: target/bench/rt-traces.png, series: target/bench/rt-traces.csv");
@@ -367,6 +390,7 @@ fn draw_traces(
     daemon: &[(f64, f64)],
     cyclictest: &[(f64, f64)],
     seconds: f64,
+    cpus: (usize, usize),
 ) -> Result<(), Box<dyn std::error::Error>> {
     use plotters::prelude::*;
     hil_daemon::plot::font()?;
@@ -375,20 +399,23 @@ fn draw_traces(
     let panels = root.split_evenly((2, 1));
     for (area, (name, s, x, colour)) in panels.iter().zip([
         (
-            "hil-daemon cycle thread (SCHED_FIFO 80, CPU 1)",
+            format!("hil-daemon cycle thread (SCHED_FIFO 80, CPU {})", cpus.0),
             daemon,
             "t [s]",
             BLUE,
         ),
         (
-            "cyclictest (SCHED_FIFO 80, CPU 0), the same minute",
+            format!(
+                "cyclictest (SCHED_FIFO 80, CPU {}), the same minute",
+                cpus.1
+            ),
             cyclictest,
             "sample number x 1 ms [s]",
             RED,
         ),
     ]) {
         let mut chart = ChartBuilder::on(area)
-            .caption(name, ("sans-serif", 22))
+            .caption(&name, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(70)
@@ -641,7 +668,16 @@ fn main() {
         fifo(&dir, env_u64("HIL_BENCH_FIFO_SECONDS", 20));
     }
     if want("traces") {
-        traces(&dir, env_u64("HIL_BENCH_FIFO_SECONDS", 60));
+        let last = std::thread::available_parallelism().map_or(1, |n| n.get()) as u64 - 1;
+        // HIL_BENCH_TRACES_CPU: the daemon's CPU (cyclictest takes CPU 0, or the last
+        // when the daemon has 0): swapping them tells a noisy core from a noisy program.
+        let cpu = match std::env::var("HIL_BENCH_TRACES_CPU") {
+            Err(_) => last,
+            Ok(v) => v
+                .parse::<u64>()
+                .unwrap_or_else(|_| panic!("HIL_BENCH_TRACES_CPU={v:?}: expected a CPU number")),
+        };
+        traces(&dir, env_u64("HIL_BENCH_FIFO_SECONDS", 60), cpu as usize);
     }
     if want("rate") {
         rate(&dir);
