@@ -98,3 +98,24 @@ fn a_long_lockstep_run_loses_no_record() {
     assert!(truth.len() >= 60_000, "{}", truth.len());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Every producer of a lockstep run's log waits for the writer, not only the cycle thread:
+/// with a channel of 4 records the cycle thread keeps it full, and the tokio side's records
+/// (the bring-up's frames, the log lines) found no room (16 dropped in a 3 s run before).
+/// The heartbeats are widened: such a run is slower than real time, and the drive beats in
+/// virtual time while the daemon supervises it in wall time.
+#[test]
+fn a_lockstep_run_with_a_tiny_log_channel_loses_nothing() {
+    let dir = scratch_dir("lockstep-tiny-channel");
+    let cfg = hil_tests::config_with(
+        &dir,
+        "paper-exp1.toml",
+        "[logging]\nchannel_capacity = 4\n\n[limits]\ndrive_heartbeat_ms = 60000\nmaster_heartbeat_ms = 60000\n",
+    );
+    let mcap = dir.join("tiny.mcap");
+    let r = run(cfg.to_str().unwrap(), "lockstep", "1", &mcap);
+    assert_eq!(r["stop_cause"], "duration", "{r}");
+    assert_eq!(r["mcap_dropped"], 0, "{r}");
+    assert_eq!(records(&mcap, &["/control/cycle"]).len(), 1000);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
