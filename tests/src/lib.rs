@@ -194,7 +194,7 @@ pub fn stop_emulator(mut emu: LineProcess) {
 pub struct Daemon {
     child: Child,
     lines: mpsc::Receiver<String>,
-    stdout: std::thread::JoinHandle<String>,
+    stdout: Option<std::thread::JoinHandle<String>>,
 }
 
 impl Daemon {
@@ -228,7 +228,7 @@ impl Daemon {
         Self {
             child,
             lines,
-            stdout,
+            stdout: Some(stdout),
         }
     }
 
@@ -258,11 +258,24 @@ impl Daemon {
     /// Waits for the exit; its status and JSON summary.
     pub fn finish(mut self) -> (ExitStatus, Value) {
         let status = self.child.wait().expect("wait");
-        let out = self.stdout.join().expect("stdout reader");
+        let out = self
+            .stdout
+            .take()
+            .map(|h| h.join().expect("stdout reader"))
+            .unwrap_or_default();
         (
             status,
             serde_json::from_str(&out).unwrap_or_else(|e| panic!("no JSON summary ({e}): {out}")),
         )
+    }
+}
+
+/// A test that fails mid-run must not leave its daemon on the bus: its heartbeats and
+/// SDOs would reach every later test of the suite (they did once, after a timeout).
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 
