@@ -242,6 +242,13 @@ struct Solved {
     lmi_relative_min_eigs: Vec<f64>,
 }
 
+/// The step's cost under the discrete LQ design of CM-low alone, sum T (z'Qz + r tau^2)
+/// (the DARE runs on the weights per sample: times T, the same cost as the bound's).
+fn lq_step_cost(plant: &PlantParams, req: &Request, period_s: f64) -> Option<f64> {
+    let d = lq::design_discrete(plant, Partition::ContactLow, &req.weights, period_s).ok()?;
+    Some(d.riccati.p[(0, 0)] * req.step_rad * req.step_rad * period_s)
+}
+
 /// The guaranteed-cost synthesis at one period, with or without the torque LMI.
 fn guaranteed_cost(
     plant: &PlantParams,
@@ -255,9 +262,7 @@ fn guaranteed_cost(
     let dinv = DMatrix::from_diagonal(&sc.d.map(|x| 1.0 / x));
     // The cost normalised by the LQ design's own (so gamma is near 1 and the LMIs' entries
     // are of one size), and per sample times T.
-    let norm = lq::design_discrete(plant, Partition::ContactLow, &req.weights, period_s)
-        .map(|d| d.riccati.p[(0, 0)] * req.step_rad * req.step_rad * period_s)
-        .ok()
+    let norm = lq_step_cost(plant, req, period_s)
         .filter(|c| c.is_finite() && *c > 0.0)
         .unwrap_or(1.0);
     let mut v = Vars::default();
@@ -398,11 +403,7 @@ pub fn synthesize(plant: &PlantParams, req: &Request) -> Synthesis {
         .as_ref()
         .map(|s| s.gains)
         .or(stabilising.filter(|_| period.is_some()));
-    let lq_cost_contact_low = period.and_then(|t| {
-        let d = lq::design_discrete(plant, Partition::ContactLow, &req.weights, t).ok()?;
-        // The DARE ran on the weights per sample: times T, the same cost as the bound's.
-        Some(d.riccati.p[(0, 0)] * req.step_rad * req.step_rad * t)
-    });
+    let lq_cost_contact_low = period.and_then(|t| lq_step_cost(plant, req, t));
     let certification = gains
         .zip(period)
         .map(|(g, t)| certify::certify(plant, &g, t));
