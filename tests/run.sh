@@ -35,10 +35,8 @@ command -v systemd-analyze >/dev/null || missing="$missing systemd"
 command -v strace >/dev/null || missing="$missing strace"
 # Foxglove's MCAP reader runs on Node (tests/tests/mcap_interop.rs).
 command -v npm >/dev/null || missing="$missing nodejs npm"
-# The `lmi` feature's SDP solver links OpenBLAS and, through it, libgfortran.
+# The `lmi` feature's SDP solver links the system's OpenBLAS (hil-daemon/build.rs).
 ldconfig -p 2>/dev/null | grep -q 'libopenblas\.so ' || missing="$missing libopenblas-dev"
-[ -f "$(gcc -print-file-name=libgfortran.so)" ] \
-  || missing="$missing libgfortran-$(gcc -dumpversion | cut -d. -f1)-dev"
 missing=$(echo $missing)
 if [ -n "$missing" ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then

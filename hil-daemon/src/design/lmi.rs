@@ -13,9 +13,6 @@ use clarabel::solver::{
 };
 use nalgebra::DMatrix;
 
-// The BLAS and LAPACK clarabel's PSD cone calls, from the system's OpenBLAS.
-use openblas_src as _;
-
 /// An affine matrix expression `c + sum_j x_j coef[j]` in the decision vector x.
 #[derive(Clone, Debug)]
 pub struct Affine {
