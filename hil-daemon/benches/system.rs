@@ -6,11 +6,15 @@
 //!
 //! Environment: `HIL_BENCH_SECONDS` (length of each realtime run, default 60),
 //! `HIL_BENCH_REPEATS` (latency repeats, default 2), `HIL_BENCH_ONLY` (comma-separated
-//! subset of latency,fifo,traces,rate,sweep,speed,cost). `fifo` and `traces` need
-//! SCHED_FIFO (root or CAP_SYS_NICE) and cyclictest (Debian's rt-tests);
+//! subset of latency,fifo,traces,profile,rate,sweep,speed,cost). `fifo`, `traces` and
+//! `profile` need SCHED_FIFO (root or CAP_SYS_NICE) and cyclictest (Debian's rt-tests),
+//! `profile` also perf (Debian's linux-perf) and the kernel's tracepoints (root);
 //! `HIL_BENCH_FIFO_SECONDS` (each of fifo's alternating runs, default 20; the length of
-//! the traces run, default 60). `traces` writes `target/bench/rt-traces.{csv,png}`;
+//! the traces and profile runs, default 60). `traces` writes `target/bench/rt-traces.{csv,png}`;
 //! `HIL_BENCH_TRACES_CPU` puts its daemon on that CPU (default the last).
+
+#[path = "system/profile.rs"]
+mod profile;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -30,8 +34,8 @@ const DAEMON: &str = env!("CARGO_BIN_EXE_hil-daemon");
 const CONFIGS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs");
 
 /// The sections `HIL_BENCH_ONLY` may name.
-const SECTIONS: [&str; 7] = [
-    "latency", "fifo", "traces", "rate", "sweep", "speed", "cost",
+const SECTIONS: [&str; 8] = [
+    "latency", "fifo", "traces", "profile", "rate", "sweep", "speed", "cost",
 ];
 
 /// `$name` as a positive integer, `default` when unset; anything else stops the bench
@@ -68,7 +72,12 @@ fn config(dir: &Path, name: &str, tag: &str, extra: &str) -> PathBuf {
 
 /// One `hil-daemon run --json`: its summary.
 fn run(config: &Path, mcap: &Path, pace: &str, duration_s: f64) -> Value {
-    let out = Command::new(DAEMON)
+    run_command(Command::new(DAEMON), config, mcap, pace, duration_s)
+}
+
+/// [`run`] as the arguments of `cmd` (the daemon, or a wrapper's command line ending in it).
+fn run_command(mut cmd: Command, config: &Path, mcap: &Path, pace: &str, duration_s: f64) -> Value {
+    let out = cmd
         .args(["run", "--json", "--overwrite", "--pace", pace, "--duration"])
         .arg(duration_s.to_string())
         .arg("--config")
@@ -158,17 +167,23 @@ fn cyclictest_with(args: &[&str], period_us: u64, seconds: u64) -> Option<(f64, 
 
 fn latency(dir: &Path, seconds: u64, repeats: u64) {
     println!("\n## 1. Wake-up latency, realtime 1 kHz, {seconds} s each, in-process, sync clock");
-    println!("| run | daemon p50 | p99 | max | cyclictest p50 | p99 | max | p99 ratio |");
-    println!("|---|---|---|---|---|---|---|---|");
+    println!(
+        "| run | daemon p50 | p99 | max | steal, all CPUs | cyclictest p50 | p99 | max | steal, all CPUs | p99 ratio |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let cfg = config(dir, "paper-exp2", "latency", RECORD);
     for k in 1..=repeats {
+        let steal = profile::Steal::now();
         let v = run(&cfg, &dir.join("latency.mcap"), "realtime", seconds as f64);
+        let d_steal = steal.since_ms_all();
         let w = &v["timing_us"]["wake_latency"];
         let (d50, d99, dmax) = (f(&w["p50"]), f(&w["p99"]), f(&w["max"]));
+        let steal = profile::Steal::now();
         let (c50, c99, cmax) = cyclictest(1000, seconds).unwrap_or((f64::NAN, f64::NAN, f64::NAN));
+        let c_steal = steal.since_ms_all();
         println!(
-            "| {k} | {d50:.0} us | {d99:.0} us | {dmax:.0} us | {c50:.0} us | {c99:.0} us | \
-             {cmax:.0} us | {:.2} |",
+            "| {k} | {d50:.0} us | {d99:.0} us | {dmax:.0} us | {d_steal:.0} ms | {c50:.0} us | {c99:.0} us | \
+             {cmax:.0} us | {c_steal:.0} ms | {:.2} |",
             d99 / c99
         );
         println!(
@@ -211,13 +226,16 @@ fn fifo(dir: &Path, seconds: u64) {
         "\n## 1b. Wake-up latency under SCHED_FIFO 80, 1 kHz, {seconds} s each, alternating (CPU {last})"
     );
     println!(
-        "| run | daemon p50 | p99 | max | missed | overruns | cyclictest p50 | p99 | max | p99 ratio |"
+        "| run | daemon p50 | p99 | max | missed | overruns | steal | cyclictest p50 | p99 | max | steal | p99 ratio |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let cfg = fifo_config(dir, "fifo", 1000);
     let affinity = format!("-a{last}");
     for k in 1..=3 {
+        let steal = profile::Steal::now();
         let v = run(&cfg, &dir.join("fifo.mcap"), "realtime", seconds as f64);
+        let d_steal = steal.since_ms(last);
+        let steal = profile::Steal::now();
         let w = &v["timing_us"]["wake_latency"];
         let (d50, d99, dmax) = (f(&w["p50"]), f(&w["p99"]), f(&w["max"]));
         let (c50, c99, cmax) = cyclictest_with(
@@ -235,26 +253,31 @@ fn fifo(dir: &Path, seconds: u64) {
             seconds,
         )
         .unwrap_or((f64::NAN, f64::NAN, f64::NAN));
+        let c_steal = steal.since_ms(last);
         println!(
-            "| {k} | {d50:.0} us | {d99:.0} us | {dmax:.0} us | {} | {} | {c50:.0} us | {c99:.0} us | {cmax:.0} us | {:.2} |",
+            "| {k} | {d50:.0} us | {d99:.0} us | {dmax:.0} us | {} | {} | {d_steal:.0} ms | {c50:.0} us | {c99:.0} us | {cmax:.0} us | {c_steal:.0} ms | {:.2} |",
             v["missed_feedback"],
             v["overruns"],
             d99 / c99
         );
     }
-    println!("\n| rate (60 s, SCHED_FIFO) | missed feedback | overruns | wake p99 | max |");
-    println!("|---|---|---|---|---|");
+    println!(
+        "\n| rate (60 s, SCHED_FIFO) | missed feedback | overruns | wake p99 | max | steal on its CPU |"
+    );
+    println!("|---|---|---|---|---|---|");
     for period_us in [1000, 500, 400] {
         let cfg = fifo_config(dir, &format!("rate{period_us}"), period_us);
+        let steal = profile::Steal::now();
         let v = run(&cfg, &dir.join("fifo-rate.mcap"), "realtime", 60.0);
         let w = &v["timing_us"]["wake_latency"];
         println!(
-            "| {:.1} kHz | {} | {} | {:.0} us | {:.0} us |",
+            "| {:.1} kHz | {} | {} | {:.0} us | {:.0} us | {:.0} ms |",
             1000.0 / period_us as f64,
             v["missed_feedback"],
             v["overruns"],
             f(&w["p99"]),
-            f(&w["max"])
+            f(&w["max"]),
+            steal.since_ms(last)
         );
     }
 }
@@ -678,6 +701,15 @@ fn main() {
                 .unwrap_or_else(|_| panic!("HIL_BENCH_TRACES_CPU={v:?}: expected a CPU number")),
         };
         traces(&dir, env_u64("HIL_BENCH_FIFO_SECONDS", 60), cpu as usize);
+    }
+    if want("profile") {
+        let last = std::thread::available_parallelism().map_or(1, |n| n.get()) - 1;
+        if last == 0 {
+            println!("\n## 1d. needs two CPUs: not run");
+        } else {
+            let cfg = fifo_config_on(&dir, "profile", 1000, last);
+            profile::profile(&dir, &cfg, env_u64("HIL_BENCH_FIFO_SECONDS", 60), last, 0);
+        }
     }
     if want("rate") {
         rate(&dir);

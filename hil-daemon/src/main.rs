@@ -116,7 +116,7 @@ enum Command {
         json: bool,
     },
     /// What this machine offers the cycle thread: SCHED_FIFO, mlockall, a PREEMPT_RT
-    /// kernel, isolated CPUs, timer slack; with the fix for what is missing.
+    /// kernel, isolated CPUs, steal time, timer slack; with the fix for what is missing.
     RtCheck {
         /// The SCHED_FIFO priority to try (the config's cycle.priority).
         #[arg(long, value_name = "PRIORITY", default_value = "80", value_parser = clap::value_parser!(i32).range(1..=99))]

@@ -65,6 +65,89 @@ fn limit_text(v: Option<u64>) -> String {
     }
 }
 
+/// How long `rt-check` watches the steal time.
+const STEAL_WINDOW: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// The steal column (the 8th value) of each `cpuN` line of /proc/stat [clock ticks]: time
+/// a hypervisor ran something else while this CPU had work.
+pub fn steal_per_cpu(stat: &str) -> Vec<u64> {
+    stat.lines()
+        .filter(|l| l.starts_with("cpu") && l.as_bytes().get(3).is_some_and(u8::is_ascii_digit))
+        .map(|l| {
+            l.split_whitespace()
+                .nth(8)
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0)
+        })
+        .collect()
+}
+
+/// Every CPU's steal so far [clock ticks]; empty without /proc/stat.
+pub fn steal_now() -> Vec<u64> {
+    read("/proc/stat").map_or_else(Vec::new, |s| steal_per_cpu(&s))
+}
+
+/// Steal per CPU since `before` (from [`steal_now`]) [ms].
+pub fn steal_ms_since(before: &[u64]) -> Vec<f64> {
+    let tick = clock_tick().as_secs_f64() * 1e3;
+    steal_now()
+        .iter()
+        .zip(before)
+        .map(|(a, b)| a.saturating_sub(*b) as f64 * tick)
+        .collect()
+}
+
+/// One /proc/stat clock tick.
+fn clock_tick() -> std::time::Duration {
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    std::time::Duration::from_secs_f64(1.0 / if hz > 0 { hz as f64 } else { 100.0 })
+}
+
+/// The steal finding from two samples of every CPU's steal `window` apart.
+fn steal_finding(
+    samples: Option<(Vec<u64>, Vec<u64>)>,
+    window: std::time::Duration,
+    tick: std::time::Duration,
+) -> Finding {
+    let Some((before, after)) = samples else {
+        return Finding {
+            item: "steal time",
+            ok: true,
+            found: "unknown (no /proc/stat)".into(),
+            fix: None,
+        };
+    };
+    let stolen: Vec<std::time::Duration> = after
+        .iter()
+        .zip(&before)
+        .map(|(a, b)| tick * u32::try_from(a.saturating_sub(*b)).unwrap_or(u32::MAX))
+        .collect();
+    let ok = stolen.iter().all(|d| d.is_zero());
+    let per_cpu: Vec<String> = stolen
+        .iter()
+        .enumerate()
+        .map(|(k, d)| format!("cpu{k} {} ms", d.as_millis()))
+        .collect();
+    Finding {
+        item: "steal time",
+        ok,
+        found: format!(
+            "{} in {:.1} s{}",
+            per_cpu.join(", "),
+            window.as_secs_f64(),
+            if ok {
+                ""
+            } else {
+                " (a virtual machine whose host runs other work on its CPUs)"
+            }
+        ),
+        fix: (!ok).then(|| {
+            "run on the bench PC itself, or give the VM dedicated host cores: a stolen CPU delays every timer by as long as it is away, and no priority inside the guest helps".into()
+        }),
+    }
+}
+
 /// Runs the checks for a cycle thread at `priority`.
 pub fn check(priority: i32) -> Report {
     let mut f = Vec::new();
@@ -133,6 +216,16 @@ pub fn check(priority: i32) -> Report {
             )
         }),
     });
+    let before = read("/proc/stat").map(|s| steal_per_cpu(&s));
+    let started = std::time::Instant::now();
+    // The measurement is the interval: steal accrues only while time passes.
+    std::thread::sleep(STEAL_WINDOW);
+    let after = before.as_ref().map(|_| steal_now());
+    f.push(steal_finding(
+        before.zip(after),
+        started.elapsed(),
+        clock_tick(),
+    ));
     // SAFETY: PR_GET_TIMERSLACK takes no argument and returns this thread's slack [ns].
     let slack = unsafe { libc::prctl(libc::PR_GET_TIMERSLACK, 0, 0, 0, 0) };
     f.push(Finding {
@@ -176,6 +269,7 @@ mod tests {
                 "mlockall",
                 "PREEMPT_RT kernel",
                 "isolated CPUs",
+                "steal time",
                 "timer slack"
             ]
         );
@@ -183,6 +277,42 @@ mod tests {
             assert_eq!(f.fix.is_some(), !f.ok, "{f:?}");
         }
         let text = render(&r);
-        assert!(text.lines().count() >= 5, "{text}");
+        assert!(text.lines().count() >= 6, "{text}");
+    }
+
+    #[test]
+    fn steal_is_read_per_cpu_and_any_steal_is_a_no_with_its_fix() {
+        let stat = |s0: u64, s1: u64| {
+            format!(
+                "cpu  10 0 20 30 0 0 0 {} 0 0\ncpu0 5 0 10 15 0 0 0 {s0} 0 0\ncpu1 5 0 10 15 0 0 0 {s1} 0 0\nintr 1 2\n",
+                s0 + s1
+            )
+        };
+        assert_eq!(steal_per_cpu(&stat(7, 9)), [7, 9]);
+        let tick = std::time::Duration::from_millis(10);
+        let window = std::time::Duration::from_secs(1);
+        let quiet = steal_finding(
+            Some((steal_per_cpu(&stat(7, 9)), steal_per_cpu(&stat(7, 9)))),
+            window,
+            tick,
+        );
+        assert!(quiet.ok && quiet.fix.is_none(), "{quiet:?}");
+        assert_eq!(quiet.found, "cpu0 0 ms, cpu1 0 ms in 1.0 s");
+        let stolen = steal_finding(
+            Some((steal_per_cpu(&stat(7, 9)), steal_per_cpu(&stat(7, 12)))),
+            window,
+            tick,
+        );
+        assert!(!stolen.ok, "{stolen:?}");
+        assert!(
+            stolen.found.starts_with("cpu0 0 ms, cpu1 30 ms in 1.0 s"),
+            "{stolen:?}"
+        );
+        assert!(
+            stolen
+                .fix
+                .as_deref()
+                .is_some_and(|f| f.contains("dedicated host cores"))
+        );
     }
 }

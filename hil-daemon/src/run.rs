@@ -141,6 +141,10 @@ pub struct RunReport {
     pub loop_wall_s: f64,
     /// CPU time used [s].
     pub cpu_s: CpuTimes,
+    /// Time a hypervisor took from each CPU during the run, bring-up and stop included
+    /// [ms] (/proc/stat's steal; zero on bare metal): on a virtual machine, where late
+    /// cycles come from.
+    pub steal_ms: Vec<f64>,
     /// What the bring-up found and did: identity, device type, supported modes, the
     /// writes, fallbacks and warnings, the scale factors.
     pub drive: DriveInfo,
@@ -285,6 +289,7 @@ pub fn run_with(
     o: &Overrides,
     endpoints: Option<Endpoints>,
 ) -> Result<RunReport, RunError> {
+    let steal_before = crate::rt_check::steal_now();
     let mut cfg = cfg.clone();
     if let Some(n) = o.node_id {
         NodeId::new(n).map_err(|e| RunError::Invalid(format!("--node-id: {e}")))?;
@@ -577,6 +582,7 @@ pub fn run_with(
                     emulator_thread: emulator_cpu,
                     process: process_cpu_s(),
                 },
+                steal_ms: crate::rt_check::steal_ms_since(&steal_before),
                 drive,
                 exit_code,
             })
@@ -928,6 +934,18 @@ pub fn render(r: &RunReport) -> String {
     s.push_str(&row("wake latency", &t.wake_latency));
     s.push_str(&row("SYNC to feedback", &t.sync_to_feedback));
     s.push_str(&row("compute", &t.compute));
+    if r.steal_ms.iter().any(|&ms| ms > 0.0) {
+        let per_cpu: Vec<String> = r
+            .steal_ms
+            .iter()
+            .enumerate()
+            .map(|(k, ms)| format!("cpu{k} {ms:.0} ms"))
+            .collect();
+        s.push_str(&format!(
+            "host steal: {} (a hypervisor ran other work on these CPUs: late cycles follow)\n",
+            per_cpu.join(", ")
+        ));
+    }
     s.push_str(&format!(
         "MCAP {} ({} messages, {} dropped{})\n",
         r.mcap.display(),

@@ -53,6 +53,20 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
         assert!(v["cpu_s"][cpu].as_f64().unwrap() > 0.0, "cpu_s.{cpu}: {v}");
     }
     assert!(v["cpu_s"]["process"].as_f64() > v["cpu_s"]["cycle_thread"].as_f64());
+    // The host's steal over the run, one entry per CPU of /proc/stat (0 on bare metal).
+    let steal = v["steal_ms"].as_array().expect("steal_ms");
+    let cpus = std::fs::read_to_string("/proc/stat")
+        .unwrap()
+        .lines()
+        .filter(|l| l.starts_with("cpu") && l.as_bytes()[3].is_ascii_digit())
+        .count();
+    assert_eq!(steal.len(), cpus, "{v}");
+    assert!(
+        steal
+            .iter()
+            .all(|ms| ms.as_f64().is_some_and(|ms| ms >= 0.0)),
+        "{v}"
+    );
     let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
     assert!(!back.truncated);
     for topic in [
@@ -487,6 +501,7 @@ fn the_systemd_unit_verifies_and_rt_check_reports() {
             "mlockall",
             "PREEMPT_RT kernel",
             "isolated CPUs",
+            "steal time",
             "timer slack"
         ]
     );
