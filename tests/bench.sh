@@ -6,7 +6,8 @@
 #   tests/bench.sh --vcan     only the vcan0 turnaround (natively, or in the VM)
 #
 # Environment: HIL_BENCH_SECONDS (each realtime run, default 60), HIL_BENCH_REPEATS
-# (latency repeats, default 2), HIL_BENCH_ONLY (latency,rate,sweep,speed,cost).
+# (latency repeats, default 2), HIL_BENCH_ONLY (latency,fifo,traces,profile,rate,sweep,
+# speed,cost; fifo, traces and profile need root, rt-tests and, for profile, linux-perf).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
