@@ -408,13 +408,86 @@ impl Entry {
 /// [`ObjectDictionary::add_write_check`]: the generic dictionary knows no profile's rules.
 pub type WriteCheck = fn(&ObjectDictionary, u16, u8, &Value) -> Result<(), SdoAbortCode>;
 
+/// An entry's key: index and sub-index in one integer, ordered as the pair is.
+fn key(index: u16, sub: u8) -> u32 {
+    (u32::from(index) << 8) | u32::from(sub)
+}
+
+/// [`key`] taken apart.
+fn unkey(k: u32) -> (u16, u8) {
+    ((k >> 8) as u16, k as u8)
+}
+
+/// The entries: kept in the order they were added (so an entry stays where it is), found
+/// by a hash of the packed key, iterated in key order through a sorted view built when
+/// first asked for after a change.
+#[derive(Clone, Debug, Default)]
+struct Entries {
+    keys: Vec<u32>,
+    values: Vec<Entry>,
+    index: rustc_hash::FxHashMap<u32, usize>,
+    /// Positions in key order; reset by every insertion and removal.
+    order: std::sync::OnceLock<Vec<usize>>,
+}
+
+impl Entries {
+    fn insert(&mut self, k: u32, e: Entry) {
+        if let Some(&i) = self.index.get(&k) {
+            self.values[i] = e;
+            return;
+        }
+        self.index.insert(k, self.keys.len());
+        self.keys.push(k);
+        self.values.push(e);
+        self.order = std::sync::OnceLock::new();
+    }
+
+    fn get(&self, k: u32) -> Option<&Entry> {
+        self.index.get(&k).map(|&i| &self.values[i])
+    }
+
+    fn get_mut(&mut self, k: u32) -> Option<&mut Entry> {
+        self.index.get(&k).map(|&i| &mut self.values[i])
+    }
+
+    fn order(&self) -> &[usize] {
+        self.order.get_or_init(|| {
+            let mut o: Vec<usize> = (0..self.keys.len()).collect();
+            o.sort_unstable_by_key(|&i| self.keys[i]);
+            o
+        })
+    }
+
+    /// The entries with keys in `lo..=hi`, in key order.
+    fn range(&self, lo: u32, hi: u32) -> impl Iterator<Item = (&u32, &Entry)> {
+        let o = self.order();
+        let a = o.partition_point(|&i| self.keys[i] < lo);
+        let b = o.partition_point(|&i| self.keys[i] <= hi);
+        o[a..b].iter().map(|&i| (&self.keys[i], &self.values[i]))
+    }
+
+    fn retain(&mut self, keep: impl Fn(u32) -> bool) {
+        let (keys, values): (Vec<u32>, Vec<Entry>) = std::mem::take(&mut self.keys)
+            .into_iter()
+            .zip(std::mem::take(&mut self.values))
+            .filter(|(k, _)| keep(*k))
+            .unzip();
+        self.index = keys.iter().enumerate().map(|(i, &k)| (k, i)).collect();
+        self.keys = keys;
+        self.values = values;
+        self.order = std::sync::OnceLock::new();
+    }
+}
+
 /// The object dictionary of one device.
 ///
 /// Writes through [`SdoTarget`] (or [`ObjectDictionary::write`]) are checked as a device
 /// checks them; [`ObjectDictionary::set`] is the device's own, unchecked, update path.
 #[derive(Clone, Debug, Default)]
 pub struct ObjectDictionary {
-    entries: BTreeMap<(u16, u8), Entry>,
+    /// Found by a hash of the packed key (the drive looks entries up a dozen times a
+    /// cycle; a B-tree of tuple keys was a quarter of a lockstep cycle).
+    entries: Entries,
     object_names: BTreeMap<u16, Cow<'static, str>>,
     nmt_state: Option<NmtState>,
     write_checks: Vec<WriteCheck>,
@@ -434,7 +507,7 @@ impl ObjectDictionary {
 
     /// Adds or replaces an entry.
     pub fn insert(&mut self, index: u16, sub: u8, entry: Entry) {
-        self.entries.insert((index, sub), entry);
+        self.entries.insert(key(index, sub), entry);
     }
 
     /// Names an object (a record's or an array's own name, beside its sub-entries').
@@ -452,7 +525,11 @@ impl ObjectDictionary {
 
     /// The indices present, in order.
     pub fn indices(&self) -> Vec<u16> {
-        let mut v: Vec<u16> = self.entries.keys().map(|(i, _)| *i).collect();
+        let mut v: Vec<u16> = self
+            .entries
+            .range(0, u32::MAX)
+            .map(|(k, _)| unkey(*k).0)
+            .collect();
         v.dedup();
         v
     }
@@ -460,13 +537,13 @@ impl ObjectDictionary {
     /// The sub-entries of one object, in order.
     pub fn subs(&self, index: u16) -> impl Iterator<Item = (u8, &Entry)> {
         self.entries
-            .range((index, 0)..=(index, u8::MAX))
-            .map(|((_, s), e)| (*s, e))
+            .range(key(index, 0), key(index, u8::MAX))
+            .map(|(k, e)| (unkey(*k).1, e))
     }
 
     /// Removes an object with all its sub-entries.
     pub fn remove_object(&mut self, index: u16) {
-        self.entries.retain(|(i, _), _| *i != index);
+        self.entries.retain(|k| unkey(k).0 != index);
         self.object_names.remove(&index);
     }
 
@@ -477,13 +554,13 @@ impl ObjectDictionary {
 
     /// An entry, if present.
     pub fn entry(&self, index: u16, sub: u8) -> Option<&Entry> {
-        self.entries.get(&(index, sub))
+        self.entries.get(key(index, sub))
     }
 
     /// True if any sub-index of `index` exists.
     pub fn has_object(&self, index: u16) -> bool {
         self.entries
-            .range((index, 0)..=(index, u8::MAX))
+            .range(key(index, 0), key(index, u8::MAX))
             .next()
             .is_some()
     }
@@ -510,7 +587,7 @@ impl ObjectDictionary {
     /// Sets a value from the device side, bypassing access rights and limits. The type
     /// must match the entry's; returns false (and changes nothing) otherwise.
     pub fn set(&mut self, index: u16, sub: u8, value: Value) -> bool {
-        match self.entries.get_mut(&(index, sub)) {
+        match self.entries.get_mut(key(index, sub)) {
             Some(e) if e.data_type() == value.data_type() => {
                 e.value = value;
                 true
@@ -584,7 +661,7 @@ impl ObjectDictionary {
 
     /// Iterates over all entries in index order.
     pub fn iter(&self) -> impl Iterator<Item = ((u16, u8), &Entry)> {
-        self.entries.iter().map(|(k, v)| (*k, v))
+        self.entries.range(0, u32::MAX).map(|(k, v)| (unkey(*k), v))
     }
 }
 
@@ -619,6 +696,43 @@ impl SdoTarget for ObjectDictionary {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    proptest! {
+        /// Whatever the order entries are added, replaced and removed in, the dictionary
+        /// finds each by its key and lists them in key order, as a sorted map would.
+        #[test]
+        fn lookups_and_key_order_match_a_sorted_map(
+            ops in proptest::collection::vec((0x1000u16..0x1008, 0u8..4, 0u32..1000, any::<bool>()), 1..80)
+        ) {
+            let mut od = ObjectDictionary::new();
+            let mut model = std::collections::BTreeMap::new();
+            for (index, sub, v, remove) in ops {
+                if remove && v % 5 == 0 {
+                    od.remove_object(index);
+                    model.retain(|(i, _): &(u16, u8), _| *i != index);
+                } else {
+                    od.insert(index, sub, Entry::rw("x", Value::U32(v)));
+                    model.insert((index, sub), v);
+                }
+                let listed: Vec<((u16, u8), i64)> =
+                    od.iter().map(|(k, e)| (k, e.value.as_i64().unwrap())).collect();
+                let want: Vec<((u16, u8), i64)> =
+                    model.iter().map(|(k, v)| (*k, i64::from(*v))).collect();
+                prop_assert_eq!(listed, want);
+            }
+            for index in 0x1000u16..0x1008 {
+                for sub in 0u8..4 {
+                    prop_assert_eq!(od.get_i64(index, sub), model.get(&(index, sub)).map(|v| i64::from(*v)));
+                }
+                let subs: Vec<u8> = od.subs(index).map(|(s, _)| s).collect();
+                let want: Vec<u8> = model.keys().filter(|(i, _)| *i == index).map(|(_, s)| *s).collect();
+                prop_assert_eq!(subs, want);
+            }
+            let mut idx: Vec<u16> = model.keys().map(|(i, _)| *i).collect();
+            idx.dedup();
+            prop_assert_eq!(od.indices(), idx);
+        }
+    }
 
     fn od() -> ObjectDictionary {
         let mut od = ObjectDictionary::new();

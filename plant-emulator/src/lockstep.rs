@@ -36,6 +36,29 @@ pub struct MasterHeartbeat {
 /// How often (in virtual time) the real bus is looked at for frames to the drive.
 pub const OUTSIDE_POLL: Duration = Duration::from_micros(500);
 
+/// The wire time of the last frame of each of a few COB-ID classes: a cycle's frames
+/// often repeat the previous cycle's exactly (the SYNC always; a stuck motor's TPDOs), and
+/// the exact stuffed length (CRC and stuff bits) is a fifth of a lockstep cycle.
+#[derive(Default)]
+struct LengthCache {
+    slots: [Option<(CanFrame, Duration)>; 8],
+}
+
+impl LengthCache {
+    fn frame_time(&mut self, wire: &WireModel, f: &CanFrame) -> Duration {
+        // SYNC 0x080, TPDOn 0x180.. / RPDOn 0x200.. land in slots of their own.
+        let slot = &mut self.slots[(f.id().raw() >> 7) as usize & 7];
+        match slot {
+            Some((last, t)) if last == f => *t,
+            _ => {
+                let t = wire.frame_time(f);
+                *slot = Some((*f, t));
+                t
+            }
+        }
+    }
+}
+
 struct Inner {
     drive: Drive,
     /// Answers for the cycle thread, filtered by its acceptance filters.
@@ -48,6 +71,7 @@ struct Inner {
     /// Virtual time elapsed: the frames' wire times.
     virtual_time: Duration,
     wire: WireModel,
+    lengths: LengthCache,
     master: MasterHeartbeat,
     next_master_heartbeat: Duration,
     /// When the real bus is next looked at.
@@ -64,7 +88,7 @@ impl Inner {
 
     /// Charges a frame's wire time and returns the instant its last bit is through.
     fn on_wire(&mut self, f: &CanFrame) -> Instant {
-        self.virtual_time += self.wire.frame_time(f);
+        self.virtual_time += self.lengths.frame_time(&self.wire, f);
         self.frames += 1;
         self.now()
     }
@@ -165,6 +189,7 @@ impl LockstepDrive {
                 base: Instant::now(),
                 virtual_time: Duration::ZERO,
                 wire,
+                lengths: LengthCache::default(),
                 master,
                 next_master_heartbeat: Duration::ZERO,
                 next_outside_poll: Duration::ZERO,
