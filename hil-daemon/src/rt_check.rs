@@ -98,7 +98,7 @@ pub fn steal_ms_since(before: &[u64]) -> Vec<f64> {
 }
 
 /// One /proc/stat clock tick.
-fn clock_tick() -> std::time::Duration {
+pub fn clock_tick() -> std::time::Duration {
     // SAFETY: sysconf has no preconditions.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
     std::time::Duration::from_secs_f64(1.0 / if hz > 0 { hz as f64 } else { 100.0 })

@@ -206,23 +206,12 @@ impl Steal {
 
 /// One clock tick of /proc/stat [ns].
 fn tick_ns() -> f64 {
-    // SAFETY: sysconf has no preconditions.
-    1e9 / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64
+    hil_daemon::rt_check::clock_tick().as_secs_f64() * 1e9
 }
 
-/// The steal column of each `cpuN` line of /proc/stat, in clock ticks.
+/// Every CPU's steal so far [clock ticks].
 fn steal_ticks() -> Vec<u64> {
-    std::fs::read_to_string("/proc/stat")
-        .unwrap_or_default()
-        .lines()
-        .filter(|l| l.starts_with("cpu") && l.as_bytes().get(3).is_some_and(u8::is_ascii_digit))
-        .map(|l| {
-            l.split_whitespace()
-                .nth(8)
-                .and_then(|s| s.parse().ok())
-                .unwrap_or(0)
-        })
-        .collect()
+    hil_daemon::rt_check::steal_now()
 }
 
 fn pct(v: &mut [i64], q: f64) -> f64 {
