@@ -36,7 +36,8 @@ command -v strace >/dev/null || missing="$missing strace"
 # Foxglove's MCAP reader runs on Node (tests/tests/mcap_interop.rs).
 command -v npm >/dev/null || missing="$missing nodejs npm"
 # The `lmi` feature's SDP solver links the system's OpenBLAS (hil-daemon/build.rs).
-ldconfig -p 2>/dev/null | grep -q 'libopenblas\.so ' || missing="$missing libopenblas-dev"
+# (grep reads it all: with pipefail, `grep -q` quitting early fails the pipeline by SIGPIPE.)
+ldconfig -p 2>/dev/null | grep 'libopenblas\.so ' >/dev/null || missing="$missing libopenblas-dev"
 missing=$(echo $missing)
 if [ -n "$missing" ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
