@@ -201,15 +201,17 @@ pub fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), desi
 }
 
 /// A log's sender for this pace. Records are dropped when the writer falls behind in real
-/// time, never in lockstep: there the cycle thread (and the drive on it) outruns the
-/// writer and waits for it, keeping the channel full, so every other producer (the tokio
-/// side, log lines) must wait too or find no room (a loaded 60 s lockstep run lost one
-/// record so). Waiting costs only wall time in virtual time.
+/// time (a cycle must not wait for a disk), never in virtual time (`asap`, `lockstep`):
+/// there the loop outruns the writer and waits for it, which costs only wall time. Every
+/// producer waits, not only the cycle thread: one that keeps the channel full leaves the
+/// others (the tokio side, log lines) no room (a loaded 60 s lockstep run lost one record
+/// so). In `asap` a wait is at most the writer's batch interval (10 ms), well inside the
+/// pace's feedback window (100 periods) and the emulated drive's SYNC window.
 fn sender_for<R: hil_log::LogRecord>(
     pace: Pace,
     s: hil_log::LogSender<R>,
 ) -> hil_log::LogSender<R> {
-    if pace == Pace::Lockstep {
+    if pace != Pace::Realtime {
         s.lossless()
     } else {
         s

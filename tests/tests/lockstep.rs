@@ -119,3 +119,25 @@ fn a_lockstep_run_with_a_tiny_log_channel_loses_nothing() {
     assert_eq!(records(&mcap, &["/control/cycle"]).len(), 1000);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// An `asap` run is virtual time too: its producers wait for a writer that falls behind
+/// rather than drop (a 60 s asap run of experiment 1 on a loaded host once dropped 141 804
+/// records). A 64-record channel holds 6 ms of a 1 kHz loop's records and the writer takes
+/// them every 10 ms: every asap cycle outruns it.
+#[test]
+fn an_asap_run_that_outruns_its_writer_loses_nothing() {
+    let dir = scratch_dir("asap-small-channel");
+    let cfg = hil_tests::config_with(
+        &dir,
+        "paper-exp1.toml",
+        "[logging]\nchannel_capacity = 64\n",
+    );
+    let mcap = dir.join("small.mcap");
+    let r = run(cfg.to_str().unwrap(), "asap", "1", &mcap);
+    assert_eq!(r["stop_cause"], "duration", "{r}");
+    assert_eq!(r["mcap_dropped"], 0, "{r}");
+    assert_eq!(records(&mcap, &["/control/cycle"]).len(), 1000);
+    let truth = records(&dir.join("small-emulator.mcap"), &["/plant/sync"]);
+    assert!(truth.len() >= 1000, "{}", truth.len());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
