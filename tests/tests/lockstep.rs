@@ -99,6 +99,21 @@ fn a_long_lockstep_run_loses_no_record() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A 1 s run of experiment 1 in `pace` with `extra` config (a small log channel): it ends
+/// by its duration with no record dropped, every cycle record and the drive's truth kept.
+fn loses_nothing(tag: &str, pace: &str, extra: &str) {
+    let dir = scratch_dir(tag);
+    let cfg = hil_tests::config_with(&dir, "paper-exp1.toml", extra);
+    let mcap = dir.join("run.mcap");
+    let r = run(cfg.to_str().unwrap(), pace, "1", &mcap);
+    assert_eq!(r["stop_cause"], "duration", "{r}");
+    assert_eq!(r["mcap_dropped"], 0, "{r}");
+    assert_eq!(records(&mcap, &["/control/cycle"]).len(), 1000);
+    let truth = records(&dir.join("run-emulator.mcap"), &["/plant/sync"]);
+    assert!(truth.len() >= 1000, "{}", truth.len());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Every producer of a lockstep run's log waits for the writer, not only the cycle thread:
 /// with a channel of 4 records the cycle thread keeps it full, and the tokio side's records
 /// (the bring-up's frames, the log lines) found no room (16 dropped in a 3 s run before).
@@ -106,18 +121,11 @@ fn a_long_lockstep_run_loses_no_record() {
 /// virtual time while the daemon supervises it in wall time.
 #[test]
 fn a_lockstep_run_with_a_tiny_log_channel_loses_nothing() {
-    let dir = scratch_dir("lockstep-tiny-channel");
-    let cfg = hil_tests::config_with(
-        &dir,
-        "paper-exp1.toml",
+    loses_nothing(
+        "lockstep-tiny-channel",
+        "lockstep",
         "[logging]\nchannel_capacity = 4\n\n[limits]\ndrive_heartbeat_ms = 60000\nmaster_heartbeat_ms = 60000\n",
     );
-    let mcap = dir.join("tiny.mcap");
-    let r = run(cfg.to_str().unwrap(), "lockstep", "1", &mcap);
-    assert_eq!(r["stop_cause"], "duration", "{r}");
-    assert_eq!(r["mcap_dropped"], 0, "{r}");
-    assert_eq!(records(&mcap, &["/control/cycle"]).len(), 1000);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// An `asap` run is virtual time too: its producers wait for a writer that falls behind
@@ -126,18 +134,9 @@ fn a_lockstep_run_with_a_tiny_log_channel_loses_nothing() {
 /// them every 10 ms: every asap cycle outruns it.
 #[test]
 fn an_asap_run_that_outruns_its_writer_loses_nothing() {
-    let dir = scratch_dir("asap-small-channel");
-    let cfg = hil_tests::config_with(
-        &dir,
-        "paper-exp1.toml",
+    loses_nothing(
+        "asap-small-channel",
+        "asap",
         "[logging]\nchannel_capacity = 64\n",
     );
-    let mcap = dir.join("small.mcap");
-    let r = run(cfg.to_str().unwrap(), "asap", "1", &mcap);
-    assert_eq!(r["stop_cause"], "duration", "{r}");
-    assert_eq!(r["mcap_dropped"], 0, "{r}");
-    assert_eq!(records(&mcap, &["/control/cycle"]).len(), 1000);
-    let truth = records(&dir.join("small-emulator.mcap"), &["/plant/sync"]);
-    assert!(truth.len() >= 1000, "{}", truth.len());
-    std::fs::remove_dir_all(&dir).unwrap();
 }
