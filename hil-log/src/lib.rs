@@ -181,7 +181,9 @@ pub struct Rotation {
     /// A segment ends once its file holds this many bytes (checked as chunks are
     /// written: a segment may pass it by up to one compressed chunk).
     pub max_bytes: Option<u64>,
-    /// A segment ends before a message whose log time is this far past its first.
+    /// A segment ends before a message that would make the log times it holds span this
+    /// much or more (from its earliest to its latest: producers' records reach the writer
+    /// slightly out of time order).
     pub max_duration: Option<Duration>,
     /// Only the newest this many segments are kept; older ones are deleted.
     pub keep_last: Option<usize>,
@@ -424,8 +426,8 @@ struct Segment {
     ids: Vec<u16>,
     /// Bytes written to it so far (the chunk in progress not yet among them).
     len: Arc<AtomicU64>,
-    /// Log time of its first message [ns].
-    first_ns: Option<u64>,
+    /// The earliest and latest log times it holds [ns]; `None` while it holds none.
+    span_ns: Option<(u64, u64)>,
 }
 
 /// How every MCAP of hil-can is written, `library` naming the writer in its header.
@@ -482,7 +484,7 @@ fn open_segment(path: &Path, channels: &[Channel], limit: u64) -> Result<Segment
         writer,
         ids,
         len,
-        first_ns: None,
+        span_ns: None,
     })
 }
 
@@ -572,15 +574,17 @@ impl Writer {
             return Ok(());
         }
         let t = r.log_time_ns();
-        let first = self.segment.as_ref().and_then(|s| s.first_ns);
+        let span = self.segment.as_ref().and_then(|s| s.span_ns);
+        // Checked both ways: a record stamped before the segment's earliest (another
+        // producer's, queued a little later) widens the span as much as a late one.
         let late = matches!(
-            (self.rotation.max_duration, first),
-            (Some(max), Some(first)) if t.saturating_sub(first) >= max.as_nanos() as u64
+            (self.rotation.max_duration, span),
+            (Some(max), Some((lo, hi))) if hi.max(t) - lo.min(t) >= max.as_nanos() as u64
         );
         // The size is checked per message, not per batch: a producer that keeps the
         // channel full (a lockstep run) makes one batch of its whole run. A segment ends
         // before a message, so none is empty.
-        if first.is_some() && (late || self.full()) {
+        if span.is_some() && (late || self.full()) {
             self.close()?;
             self.open_next()?;
         }
@@ -591,7 +595,10 @@ impl Writer {
             return Ok(());
         };
         let seq = self.seq[r.channel()];
-        seg.first_ns.get_or_insert(t);
+        seg.span_ns = Some(
+            seg.span_ns
+                .map_or((t, t), |(lo, hi)| (lo.min(t), hi.max(t))),
+        );
         let header = mcap::records::MessageHeader {
             channel_id,
             sequence: seq,
@@ -1356,6 +1363,38 @@ mod tests {
             times.extend(back.messages.iter().map(|m| m.1));
         }
         times
+    }
+
+    /// Records reach the writer out of time order (several producers): one stamped before
+    /// a segment's earliest must not stretch it past the bound either (a 3 s realtime run
+    /// once had a 0.5 s segment span 500.04 ms).
+    #[test]
+    fn a_segment_by_time_spans_less_than_the_bound_whatever_the_arrival_order() {
+        let dir = scratch("rot-time-order");
+        let path = dir.join("r.mcap");
+        let rotation = Rotation {
+            max_duration: Some(Duration::from_millis(10)),
+            ..Rotation::default()
+        };
+        let log = rotating(&path, rotation);
+        let s = log.sender().lossless();
+        // 100 ms: 9.5 ms, then 0.6 ms earlier than the segment's first.
+        for t_us in [100_000, 109_500, 99_400, 105_000, 120_000] {
+            s.log(Num(t_us * 1_000));
+        }
+        drop(s);
+        let summary = log.finish().unwrap();
+        assert_eq!(summary.messages, 5);
+        for f in &summary.files {
+            let back = read_messages(&std::fs::read(f).unwrap()).unwrap();
+            let times: Vec<u64> = back.messages.iter().map(|m| m.1).collect();
+            let span = times.iter().max().unwrap() - times.iter().min().unwrap();
+            assert!(span < 10_000_000, "{}: {times:?}", f.display());
+        }
+        // 100 and 109.5 ms; 99.4 and 105 ms (99.4 would have made the first span 10.1 ms);
+        // 120 ms.
+        assert_eq!(summary.files.len(), 3);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
