@@ -1333,6 +1333,21 @@ mod tests {
     }
 
     /// A rotating log of [`Num`] records on one channel, its `config` metadata written.
+    /// A log rotated every 10 ms of log time with one record at each of `times_ns`, in
+    /// that order, its sender dropped.
+    fn every_10_ms(path: &Path, times_ns: impl IntoIterator<Item = u64>) -> McapLog<Num> {
+        let rotation = Rotation {
+            max_duration: Some(Duration::from_millis(10)),
+            ..Rotation::default()
+        };
+        let log = rotating(path, rotation);
+        let s = log.sender().lossless();
+        for t in times_ns {
+            s.log(Num(t));
+        }
+        log
+    }
+
     fn rotating(path: &Path, rotation: Rotation) -> McapLog<Num> {
         let log = McapLog::<Num>::create_rotating(
             path,
@@ -1372,18 +1387,9 @@ mod tests {
     fn a_segment_by_time_spans_less_than_the_bound_whatever_the_arrival_order() {
         let dir = scratch("rot-time-order");
         let path = dir.join("r.mcap");
-        let rotation = Rotation {
-            max_duration: Some(Duration::from_millis(10)),
-            ..Rotation::default()
-        };
-        let log = rotating(&path, rotation);
-        let s = log.sender().lossless();
         // 100 ms: 9.5 ms, then 0.6 ms earlier than the segment's first.
-        for t_us in [100_000, 109_500, 99_400, 105_000, 120_000] {
-            s.log(Num(t_us * 1_000));
-        }
-        drop(s);
-        let summary = log.finish().unwrap();
+        let times = [100_000, 109_500, 99_400, 105_000, 120_000].map(|t_us| t_us * 1_000);
+        let summary = every_10_ms(&path, times).finish().unwrap();
         assert_eq!(summary.messages, 5);
         for f in &summary.files {
             let back = read_messages(&std::fs::read(f).unwrap()).unwrap();
@@ -1401,18 +1407,10 @@ mod tests {
     fn a_log_rotated_by_time_splits_at_the_bound_and_loses_nothing() {
         let dir = scratch("rot-time");
         let path = dir.join("r.mcap");
-        let rotation = Rotation {
-            max_duration: Some(Duration::from_millis(10)),
-            ..Rotation::default()
-        };
-        let log = rotating(&path, rotation);
-        let s = log.sender().lossless();
         // 100 ms of log time at 1 kHz: ten segments of 10 ms.
-        for i in 0..100 {
-            s.log(Num(i * 1_000_000));
-        }
-        drop(s);
-        let summary = log.finish().unwrap();
+        let summary = every_10_ms(&path, (0..100).map(|i| i * 1_000_000))
+            .finish()
+            .unwrap();
         assert_eq!(summary.error, None);
         assert_eq!(summary.messages, 100);
         let expected: Vec<PathBuf> = (0..10).map(|n| segment_path(&path, n)).collect();
@@ -1431,16 +1429,7 @@ mod tests {
     fn a_rotated_log_reads_back_as_one() {
         let dir = scratch("read-log");
         let path = dir.join("r.mcap");
-        let rotation = Rotation {
-            max_duration: Some(Duration::from_millis(10)),
-            ..Rotation::default()
-        };
-        let log = rotating(&path, rotation);
-        let s = log.sender().lossless();
-        for i in 0..50 {
-            s.log(Num(i * 1_000_000));
-        }
-        drop(s);
+        let log = every_10_ms(&path, (0..50).map(|i| i * 1_000_000));
         // Written at the end: only the last segment has it.
         log.metadata(
             "stop",
