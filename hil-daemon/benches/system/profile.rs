@@ -190,17 +190,17 @@ impl Steal {
         Self(steal_ticks())
     }
 
-    /// Steal on all CPUs together since `self` [ms].
+    /// Steal on all CPUs together since `self` [ms] (one read of /proc/stat).
     pub fn since_ms_all(&self) -> f64 {
-        (0..self.0.len()).map(|k| self.since_ms(k)).sum()
+        hil_daemon::rt_check::steal_ms_since(&self.0).iter().sum()
     }
 
     /// Steal on `cpu` since `self` [ms].
     pub fn since_ms(&self, cpu: usize) -> f64 {
-        let now = steal_ticks();
-        let d = now.get(cpu).copied().unwrap_or(0) as f64
-            - self.0.get(cpu).copied().unwrap_or(0) as f64;
-        d * tick_ns() / 1e6
+        hil_daemon::rt_check::steal_ms_since(&self.0)
+            .get(cpu)
+            .copied()
+            .unwrap_or(0.0)
     }
 }
 
