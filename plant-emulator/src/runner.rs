@@ -19,7 +19,7 @@ use hil_log::{Channel, FrameMessage, LogClock, LogRecord, LogSender};
 
 /// The longest the loop blocks, so a stop request is seen promptly.
 const MAX_WAIT: Duration = Duration::from_millis(20);
-/// Frames handled back to back before the timers run at the current time.
+/// Frames handled back to back before the loop looks at the stop flag and error frames.
 const MAX_BATCH: usize = 256;
 
 /// Received or sent.
@@ -190,12 +190,20 @@ pub fn serve(
             .map_or(now + MAX_WAIT, |d| d.min(now + MAX_WAIT));
         // Timers run at each frame's arrival time: after a stall the watchdogs do not see
         // queued SYNCs as late, and a bus that is never idle still gets its heartbeats.
+        // After the frames they run at the instant the socket was last found empty, never
+        // later: a frame that arrives between that read and the timers is queued, and
+        // running them at the current time would put the watchdogs (and, on the wall
+        // clock, the plant) past it.
         let read = bus.read_frame_deadline(deadline);
         let failed = read.is_err();
         let mut next = outage.borrow_mut().ride(read)?.flatten();
+        let mut empty_at = None;
         if failed {
             // A failing socket may fail at once every time: wait out the timer slice.
             std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
+            empty_at = Some(Instant::now());
+        } else if next.is_none() {
+            empty_at = Some(deadline.min(Instant::now()));
         }
         let mut batch = 0;
         while let Some(rx) = next {
@@ -212,19 +220,27 @@ pub fn serve(
             flush(drive)?;
             batch += 1;
             next = if batch < MAX_BATCH {
-                outage
+                let at = Instant::now();
+                let read = outage
                     .borrow_mut()
-                    .ride(bus.read_frame_deadline(Instant::now()))?
-                    .flatten()
+                    .ride(bus.read_frame_deadline(at))?
+                    .flatten();
+                if read.is_none() {
+                    empty_at = Some(at);
+                }
+                read
             } else {
+                // Frames still queued: their own times run the timers, next round.
                 None
             };
         }
         while let Some(e) = bus.take_error() {
             drive.on_can_error(&e);
         }
-        drive.poll(Instant::now());
-        flush(drive)?;
+        if let Some(at) = empty_at {
+            drive.poll(at);
+            flush(drive)?;
+        }
     }
     Ok(())
 }
@@ -484,6 +500,110 @@ mod tests {
                 iface: "flaky".into(),
             })
         }
+    }
+
+    /// A bus that hands out a script, and when first found empty has two SYNCs arrive
+    /// just after that read (1 and 2 us later, read on the next call), while the reader
+    /// is still busy: it returns only once both are in the past.
+    struct LateArrivals {
+        frames: Mutex<VecDeque<Received>>,
+        empty_reads: Mutex<u32>,
+        stop: Arc<AtomicBool>,
+    }
+
+    impl Bus for LateArrivals {
+        fn name(&self) -> &str {
+            "late"
+        }
+        fn write_frame(&self, _: &CanFrame) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn read_frame_deadline(&self, _: Instant) -> Result<Option<Received>, BusError> {
+            let mut q = self.frames.lock().unwrap();
+            if let Some(rx) = q.pop_front() {
+                return Ok(Some(rx));
+            }
+            let mut empty = self.empty_reads.lock().unwrap();
+            *empty += 1;
+            if *empty == 1 {
+                let t = Instant::now();
+                for us in [1, 2] {
+                    q.push_back(Received {
+                        frame: CanFrame::standard(0x080, &[]),
+                        timestamp: t + Duration::from_micros(us),
+                    });
+                }
+                while Instant::now() <= t + Duration::from_micros(2) {
+                    std::hint::spin_loop();
+                }
+            } else {
+                self.stop.store(true, Ordering::Relaxed);
+            }
+            Ok(None)
+        }
+        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+            Err(BusError::Closed {
+                iface: "late".into(),
+            })
+        }
+    }
+
+    #[test]
+    fn on_the_wall_clock_frames_that_arrive_after_an_empty_read_are_sampled_at_their_arrival() {
+        let start = Instant::now();
+        let stop = Arc::new(AtomicBool::new(false));
+        let bus = LateArrivals {
+            frames: Mutex::new(
+                [
+                    CanFrame::standard(0x000, &[0x01, 0x01]),
+                    CanFrame::standard(0x080, &[]),
+                ]
+                .map(|frame| Received {
+                    frame,
+                    timestamp: start,
+                })
+                .into(),
+            ),
+            empty_reads: Mutex::new(0),
+            stop: Arc::clone(&stop),
+        };
+        let mut drive = Drive::new(
+            PlantParams::paper(),
+            DriveConfig::default(),
+            EmulatorConfig {
+                clock: crate::emulator_config::Clock::Wall,
+                ..EmulatorConfig::default()
+            },
+            1000,
+        );
+        let path = std::env::temp_dir().join(format!("late-arrivals-{}.mcap", std::process::id()));
+        let log = hil_log::McapLog::<EmulatorRecord>::create(&path, channels(), 1024).unwrap();
+        let sender = log.sender().lossless();
+        serve(&bus, &mut drive, Some(&sender), &LogClock::new(), &stop).unwrap();
+        drop(sender);
+        log.finish().unwrap();
+        let back = hil_log::read_log(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        let t: Vec<f64> = back
+            .messages
+            .iter()
+            .filter(|(topic, _, _)| topic == "/plant/sync")
+            .map(|(_, _, json)| {
+                let v: serde_json::Value = serde_json::from_str(json).unwrap();
+                v["truth"]["t_s"].as_f64().unwrap()
+            })
+            .collect();
+        assert_eq!(t.len(), 3, "three SYNCs: {t:?}");
+        // The plant is at each SYNC's arrival: 1 and 2 us after the empty read, 1 us
+        // apart; not both at the instant the loop next looked at the clock.
+        assert!(t[1] > t[0] && t[2] > t[1], "plant time grows: {t:?}");
+        assert!(
+            ((t[2] - t[1]) - 1e-6).abs() < 1e-9,
+            "the SYNCs 1 us apart are sampled 1 us apart: {t:?}"
+        );
     }
 
     #[test]
