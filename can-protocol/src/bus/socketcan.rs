@@ -98,7 +98,40 @@ impl SocketCanBus {
 /// A kernel receive time (CLOCK_REALTIME) as an instant of the monotonic clock: its age
 /// now, taken from now. A time in the future (the wall clock stepped) counts as now.
 fn instant_of(at: SystemTime) -> Instant {
-    let (now, wall) = (Instant::now(), SystemTime::now());
+    map_to_monotonic(at, || {
+        let before = Instant::now();
+        let wall = SystemTime::now();
+        (before, wall, Instant::now())
+    })
+}
+
+/// Readings of the two clocks closer than this map one onto the other.
+const CLOCK_PAIR_SPREAD: Duration = Duration::from_micros(20);
+
+/// How often a pair of clock readings is taken again when a preemption split it.
+const CLOCK_PAIR_TRIES: usize = 3;
+
+/// [`instant_of`] with the clocks read by `read` (a monotonic reading, the wall clock, a
+/// monotonic reading). The pair maps the clocks only if nothing ran between its readings:
+/// the thread preempted there for 5 ms would put every frame it stamps 5 ms early. So the
+/// wall reading is bracketed by two monotonic ones, read again when they are more than
+/// [`CLOCK_PAIR_SPREAD`] apart, and the tightest of [`CLOCK_PAIR_TRIES`] is used.
+fn map_to_monotonic(
+    at: SystemTime,
+    mut read: impl FnMut() -> (Instant, SystemTime, Instant),
+) -> Instant {
+    let mut best: Option<(Duration, Instant, SystemTime)> = None;
+    for _ in 0..CLOCK_PAIR_TRIES {
+        let (before, wall, after) = read();
+        let spread = after.saturating_duration_since(before);
+        if best.is_none_or(|(s, ..)| spread < s) {
+            best = Some((spread, before + spread / 2, wall));
+        }
+        if spread <= CLOCK_PAIR_SPREAD {
+            break;
+        }
+    }
+    let (_, now, wall) = best.expect("at least one reading");
     wall.duration_since(at)
         .ok()
         .and_then(|age| now.checked_sub(age))
@@ -199,6 +232,48 @@ impl Bus for SocketCanBus {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_clock_pair_split_by_a_preemption_is_read_again() {
+        // The first pair: the thread was off the CPU for 5 ms between its readings; the
+        // second is tight. The frame arrived 1 ms before the wall reading.
+        let t0 = Instant::now();
+        let w0 = SystemTime::now();
+        let mut pairs = vec![
+            (
+                t0 + Duration::from_millis(10),
+                w0 + Duration::from_millis(10),
+                t0 + Duration::from_millis(10) + Duration::from_micros(1),
+            ),
+            (
+                t0,
+                w0 + Duration::from_millis(5),
+                t0 + Duration::from_millis(5),
+            ),
+        ];
+        let at = w0 + Duration::from_millis(9);
+        let got = map_to_monotonic(at, || pairs.pop().expect("read at most twice"));
+        assert_eq!(pairs.len(), 0, "read again");
+        let want = t0 + Duration::from_millis(9);
+        let off = got.max(want) - got.min(want);
+        assert!(off < Duration::from_micros(2), "off by {off:?}");
+    }
+
+    #[test]
+    fn a_tight_clock_pair_is_read_once() {
+        let t0 = Instant::now();
+        let w0 = SystemTime::now();
+        let mut reads = 0;
+        let got = map_to_monotonic(w0 - Duration::from_millis(3), || {
+            reads += 1;
+            (t0, w0, t0 + Duration::from_micros(2))
+        });
+        assert_eq!(reads, 1);
+        assert_eq!(
+            got,
+            t0 + Duration::from_micros(1) - Duration::from_millis(3)
+        );
+    }
 
     #[test]
     fn a_missing_interface_is_named_in_the_error() {
