@@ -150,6 +150,7 @@ fn paper_experiments_in_asap_pace_are_the_in_process_loop_exactly() {
         ("discrete (CM-low)", DISCRETE),
     ] {
         let dir = scratch_dir("paper-asap");
+        let config = &heartbeat_slack(config, &dir);
         let run = on_vcan(config, &dir, &["--pace", "asap", "--duration", "10"], &[]);
         assert_clean_stop(&run.json);
         assert_eq!(run.json["cycles"], 10_000, "{}", run.json);
@@ -189,9 +190,26 @@ fn recording_config(config: &str, dir: &Path) -> String {
     assert!(text.contains("sync_loss_periods = 500"), "{config}");
     let text = text.replace("sync_loss_periods = 500", "sync_loss_periods = 60000")
         + "\n[limits]\nmax_missed_feedback = 4000000000\nmax_position_rad = 1e9\n\
-           max_velocity_rad_per_s = 1e9\ndrive_heartbeat_ms = 2000\nmaster_heartbeat_ms = 2000\n";
+           max_velocity_rad_per_s = 1e9\n"
+        + HEARTBEATS_2_S;
     let path = dir.join("recording.toml");
     std::fs::write(&path, text).expect("write config");
+    path.to_str().expect("utf-8").to_owned()
+}
+
+/// Both heartbeats every 2 s (each side times out after 6 s), for the VM: there a vCPU
+/// can stall for hundreds of ms while the other runs on, and a heartbeat timer due on
+/// the stalled one fires that late. With the defaults' 100 ms (300 ms timeouts) a CI run
+/// saw the drive fault with 0x8130 in an asap run whose cycles never waited 25 ms.
+const HEARTBEATS_2_S: &str = "drive_heartbeat_ms = 2000\nmaster_heartbeat_ms = 2000\n";
+
+/// `config` with [`HEARTBEATS_2_S`]: the loop's records are those of `config` (neither
+/// heartbeat is in them).
+fn heartbeat_slack(config: &str, dir: &Path) -> String {
+    let text = std::fs::read_to_string(config).expect("config");
+    assert!(!text.contains("[limits]"), "{config} has its own [limits]");
+    let path = dir.join("heartbeat-slack.toml");
+    std::fs::write(&path, text + "\n[limits]\n" + HEARTBEATS_2_S).expect("write config");
     path.to_str().expect("utf-8").to_owned()
 }
 
@@ -285,10 +303,17 @@ fn wall_clock_runs_record_their_timing() {
         })
         .collect();
     assert!(samples.len() > 100, "{} SYNC samples", samples.len());
-    assert!(
-        samples.windows(2).all(|w| w[1].1 > w[0].1),
-        "plant time grows"
-    );
+    if let Some(k) = (1..samples.len()).find(|&k| samples[k].1 <= samples[k - 1].1) {
+        panic!(
+            "plant time grows: SYNC samples {} and {k} (logged at {} and {} ns) both at \
+             {} s and {} s",
+            k - 1,
+            samples[k - 1].0,
+            samples[k].0,
+            samples[k - 1].1,
+            samples[k].1
+        );
+    }
     let (first, last) = (samples[0], samples[samples.len() - 1]);
     let plant_s = last.1 - first.1;
     let wall_s = (last.0 - first.0) as f64 / 1e9;
