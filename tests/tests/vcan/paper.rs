@@ -150,13 +150,13 @@ fn paper_experiments_in_asap_pace_are_the_in_process_loop_exactly() {
         ("discrete (CM-low)", DISCRETE),
     ] {
         let dir = scratch_dir("paper-asap");
-        let config = &heartbeat_slack(config, &dir);
-        let run = on_vcan(config, &dir, &["--pace", "asap", "--duration", "10"], &[]);
+        let slack = heartbeat_slack(config, &dir);
+        let run = on_vcan(&slack, &dir, &["--pace", "asap", "--duration", "10"], &[]);
         assert_clean_stop(&run.json);
         assert_eq!(run.json["cycles"], 10_000, "{}", run.json);
         assert_eq!(run.json["missed_feedback"], 0, "{}", run.json);
         // Sync clock, asap: vcan0 and two processes change nothing in the loop.
-        let reference = in_process(config, &dir, "10");
+        let reference = in_process(&slack, &dir, "10");
         let (ours, theirs) = (cycles(&run.daemon), cycles(&reference.daemon));
         assert_eq!(ours.len(), 10_000);
         if let Some(k) = (0..ours.len()).find(|&k| ours[k] != theirs[k]) {
