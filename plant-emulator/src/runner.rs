@@ -203,7 +203,9 @@ pub fn serve(
             std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
             empty_at = Some(Instant::now());
         } else if next.is_none() {
-            empty_at = Some(deadline.min(Instant::now()));
+            // Nothing came until the deadline, and nothing since: the timers run now, past
+            // the deadline (a watchdog due at it fires only once it has passed).
+            empty_at = Some(Instant::now());
         }
         let mut batch = 0;
         while let Some(rx) = next {
@@ -604,6 +606,89 @@ mod tests {
             ((t[2] - t[1]) - 1e-6).abs() < 1e-9,
             "the SYNCs 1 us apart are sampled 1 us apart: {t:?}"
         );
+    }
+
+    /// A bus that hands out a script, then is silent until `until` (each read waits for
+    /// its deadline, as a socket's does), then asks the loop to stop.
+    struct FallsSilent {
+        frames: Mutex<VecDeque<Received>>,
+        until: Instant,
+        stop: Arc<AtomicBool>,
+    }
+
+    impl Bus for FallsSilent {
+        fn name(&self) -> &str {
+            "silent"
+        }
+        fn write_frame(&self, _: &CanFrame) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
+            if let Some(rx) = self.frames.lock().unwrap().pop_front() {
+                return Ok(Some(rx));
+            }
+            if Instant::now() >= self.until {
+                self.stop.store(true, Ordering::Relaxed);
+                return Ok(None);
+            }
+            std::thread::sleep(
+                deadline
+                    .min(self.until)
+                    .saturating_duration_since(Instant::now()),
+            );
+            Ok(None)
+        }
+        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+            Err(BusError::Closed {
+                iface: "silent".into(),
+            })
+        }
+    }
+
+    #[test]
+    fn a_master_gone_silent_faults_the_drive_once_the_sync_window_has_passed() {
+        let now = Instant::now();
+        let at = |frame: CanFrame| Received {
+            frame,
+            timestamp: now,
+        };
+        let rpdo = |cw: u8| CanFrame::standard(0x201, &[cw, 0, 0, 0]);
+        let sync = CanFrame::standard(0x080, &[]);
+        let script = vec![
+            at(CanFrame::standard(
+                0x601,
+                &[0x2F, 0x60, 0x60, 0x00, 10, 0, 0, 0],
+            )),
+            at(CanFrame::standard(0x000, &[0x01, 0x01])),
+            at(rpdo(0x06)),
+            at(sync),
+            at(rpdo(0x07)),
+            at(sync),
+            at(rpdo(0x0F)),
+            at(sync),
+        ];
+        let stop = Arc::new(AtomicBool::new(false));
+        let bus = FallsSilent {
+            frames: Mutex::new(script.into()),
+            until: now + Duration::from_millis(200),
+            stop: Arc::clone(&stop),
+        };
+        // A 20 ms SYNC-loss window: due 20 ms after the last SYNC, well inside the 200 ms.
+        let mut drive = Drive::new(
+            PlantParams::paper(),
+            DriveConfig::default(),
+            EmulatorConfig {
+                sync_loss_periods: 20,
+                ..EmulatorConfig::default()
+            },
+            1000,
+        );
+        serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
+        assert_eq!(drive.stats().syncs, 3);
+        assert_eq!(drive.state(), State::Fault, "the SYNC-loss watchdog fired");
     }
 
     #[test]
