@@ -353,179 +353,273 @@ mod tests {
 
     use super::*;
     use crate::drive_config::DriveConfig;
-    use crate::emulator_config::EmulatorConfig;
+    use crate::emulator_config::{Clock, EmulatorConfig};
     use crate::params::PlantParams;
 
-    /// The paper's drive with default settings, 1 ms period.
-    fn paper_drive() -> Drive {
-        Drive::new(
-            PlantParams::paper(),
-            DriveConfig::default(),
-            EmulatorConfig::default(),
-            1000,
-        )
+    /// The paper's drive with these emulator settings, 1 ms period.
+    fn paper_drive(emu: EmulatorConfig) -> Drive {
+        Drive::new(PlantParams::paper(), DriveConfig::default(), emu, 1000)
     }
 
-    /// A bus that hands out a script of frames at once, as a socket does after the reader
-    /// stalled, then asks the loop to stop.
-    struct Script {
-        frames: Mutex<VecDeque<Received>>,
-        stop: Arc<AtomicBool>,
+    /// The paper's drive with a 20-period (20 ms) SYNC-loss window.
+    fn paper_drive_20_ms_sync_window() -> Drive {
+        paper_drive(EmulatorConfig {
+            sync_loss_periods: 20,
+            ..EmulatorConfig::default()
+        })
     }
 
-    impl Bus for Script {
+    /// A bus for the loop under test: its reads are `read` (given the deadline), its
+    /// writes `write`; filters are accepted, a sibling refused.
+    struct TestBus<R, W> {
+        read: R,
+        write: W,
+    }
+
+    impl<R, W> Bus for TestBus<R, W>
+    where
+        R: Fn(Instant) -> Result<Option<Received>, BusError> + Send + Sync,
+        W: Fn(&CanFrame) -> Result<(), BusError> + Send + Sync,
+    {
         fn name(&self) -> &str {
-            "script"
-        }
-        fn write_frame(&self, _: &CanFrame) -> Result<(), BusError> {
-            Ok(())
-        }
-        fn read_frame_deadline(&self, _: Instant) -> Result<Option<Received>, BusError> {
-            let next = self.frames.lock().unwrap().pop_front();
-            if next.is_none() {
-                self.stop.store(true, Ordering::Relaxed);
-            }
-            Ok(next)
-        }
-        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
-            Ok(())
-        }
-        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
-            Err(BusError::Closed {
-                iface: "script".into(),
-            })
-        }
-    }
-
-    /// A bus that always has a frame waiting (stamped as it is read) for 100 ms, after
-    /// one SDO write of 0x1017 = 10 ms; records what the drive sends.
-    struct Busy {
-        until: Instant,
-        first: Mutex<bool>,
-        stop: Arc<AtomicBool>,
-        sent: Mutex<Vec<CanFrame>>,
-    }
-
-    impl Bus for Busy {
-        fn name(&self) -> &str {
-            "busy"
+            "test"
         }
         fn write_frame(&self, f: &CanFrame) -> Result<(), BusError> {
-            self.sent.lock().unwrap().push(*f);
-            Ok(())
+            (self.write)(f)
         }
-        fn read_frame_deadline(&self, _: Instant) -> Result<Option<Received>, BusError> {
-            let now = Instant::now();
-            if now > self.until {
-                self.stop.store(true, Ordering::Relaxed);
-                return Ok(None);
-            }
-            let first = std::mem::replace(&mut *self.first.lock().unwrap(), false);
-            let frame = if first {
-                CanFrame::standard(0x601, &[0x2B, 0x17, 0x10, 0x00, 10, 0, 0, 0])
-            } else {
-                CanFrame::standard(0x123, &[])
-            };
-            Ok(Some(Received {
-                frame,
-                timestamp: now,
-            }))
+        fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
+            (self.read)(deadline)
         }
         fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
             Ok(())
         }
         fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
             Err(BusError::Closed {
-                iface: "busy".into(),
+                iface: "test".into(),
             })
         }
     }
 
-    /// A bus that is down (reads and writes fail, as on ENETDOWN) from 20 to 80 ms, then
-    /// up until 150 ms; records what the drive sent and when.
-    struct Flaky {
-        start: Instant,
-        first: Mutex<bool>,
-        stop: Arc<AtomicBool>,
-        sent: Mutex<Vec<(Duration, CanFrame)>>,
+    /// A bus that sends nowhere and reads by `read`.
+    fn reading<R>(read: R) -> TestBus<R, impl Fn(&CanFrame) -> Result<(), BusError>>
+    where
+        R: Fn(Instant) -> Result<Option<Received>, BusError> + Send + Sync,
+    {
+        TestBus {
+            read,
+            write: |_: &CanFrame| Ok(()),
+        }
     }
 
-    impl Flaky {
-        fn down(&self) -> Option<BusError> {
-            let t = self.start.elapsed();
-            (t > Duration::from_millis(20) && t < Duration::from_millis(80)).then(|| BusError::Io {
-                iface: "flaky".into(),
-                op: "write",
-                source: std::io::Error::from_raw_os_error(ENETDOWN),
-            })
+    /// CST by SDO, NMT start, then shutdown, switch on and enable (controlwords 6, 7, 15)
+    /// each with a SYNC; `at(ms, frame)` stamps them, the SYNCs at 1, 2 and 3 ms.
+    fn enabling(at: impl Fn(u64, CanFrame) -> Received) -> Vec<Received> {
+        let mut script = vec![
+            at(
+                0,
+                CanFrame::standard(0x601, &[0x2F, 0x60, 0x60, 0x00, 10, 0, 0, 0]),
+            ),
+            at(0, CanFrame::standard(0x000, &[0x01, 0x01])),
+        ];
+        for (ms, cw) in [(1, 0x06), (2, 0x07), (3, 0x0F)] {
+            script.push(at(ms, CanFrame::standard(0x201, &[cw, 0, 0, 0])));
+            script.push(at(ms, CanFrame::standard(0x080, &[])));
         }
+        script
+    }
+
+    /// The SDO write 0x1017 = 10 ms: a heartbeat every 10 ms.
+    fn heartbeat_10_ms() -> CanFrame {
+        CanFrame::standard(0x601, &[0x2B, 0x17, 0x10, 0x00, 10, 0, 0, 0])
     }
 
     /// ENETDOWN on Linux.
     const ENETDOWN: i32 = 100;
 
-    impl Bus for Flaky {
-        fn name(&self) -> &str {
-            "flaky"
+    #[test]
+    fn a_bus_that_goes_down_and_up_does_not_end_the_drive() {
+        // Down (reads and writes fail, as on ENETDOWN) from 20 to 80 ms, then up until
+        // 150 ms; each read waits for its deadline, as a socket's does.
+        let start = Instant::now();
+        let down = || {
+            let t = start.elapsed();
+            (t > Duration::from_millis(20) && t < Duration::from_millis(80)).then(|| BusError::Io {
+                iface: "flaky".into(),
+                op: "write",
+                source: std::io::Error::from_raw_os_error(ENETDOWN),
+            })
+        };
+        let (first, stop) = (Mutex::new(true), AtomicBool::new(false));
+        let sent = Mutex::new(Vec::new());
+        let bus = TestBus {
+            read: |deadline: Instant| {
+                if let Some(e) = down() {
+                    return Err(e);
+                }
+                if start.elapsed() > Duration::from_millis(150) {
+                    stop.store(true, Ordering::Relaxed);
+                    return Ok(None);
+                }
+                if std::mem::replace(&mut *first.lock().unwrap(), false) {
+                    return Ok(Some(Received {
+                        frame: heartbeat_10_ms(),
+                        timestamp: Instant::now(),
+                    }));
+                }
+                std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
+                Ok(None)
+            },
+            write: |f: &CanFrame| {
+                if let Some(e) = down() {
+                    return Err(e);
+                }
+                sent.lock().unwrap().push((start.elapsed(), *f));
+                Ok(())
+            },
+        };
+        let mut drive = paper_drive(EmulatorConfig::default());
+        serve(&bus, &mut drive, None, &LogClock::new(), &stop).expect("rides the outage");
+        let heartbeats_after = sent
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(t, f)| f.standard_id() == Some(0x701) && *t > Duration::from_millis(80))
+            .count();
+        assert!(
+            heartbeats_after >= 4,
+            "heartbeats resume once the bus is back: {heartbeats_after} in 70 ms"
+        );
+    }
+
+    #[test]
+    fn a_bus_that_is_never_idle_still_gets_heartbeats() {
+        // A frame always waiting (stamped as it is read) for 100 ms, after the heartbeat's
+        // SDO write.
+        let until = Instant::now() + Duration::from_millis(100);
+        let (first, stop) = (Mutex::new(true), AtomicBool::new(false));
+        let sent = Mutex::new(Vec::new());
+        let bus = TestBus {
+            read: |_: Instant| {
+                let now = Instant::now();
+                if now > until {
+                    stop.store(true, Ordering::Relaxed);
+                    return Ok(None);
+                }
+                let frame = if std::mem::replace(&mut *first.lock().unwrap(), false) {
+                    heartbeat_10_ms()
+                } else {
+                    CanFrame::standard(0x123, &[])
+                };
+                Ok(Some(Received {
+                    frame,
+                    timestamp: now,
+                }))
+            },
+            write: |f: &CanFrame| {
+                sent.lock().unwrap().push(*f);
+                Ok(())
+            },
+        };
+        let mut drive = paper_drive(EmulatorConfig::default());
+        serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
+        let heartbeats = sent
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|f| f.standard_id() == Some(0x701) && f.data() == [0x7F])
+            .count();
+        assert!(
+            heartbeats >= 8,
+            "one heartbeat per 10 ms while the bus is busy: {heartbeats}"
+        );
+    }
+
+    #[test]
+    fn queued_syncs_are_all_seen_before_the_watchdog_runs() {
+        // Everything happened over 30 ms while the emulator was not scheduled; SYNCs came
+        // every few ms, well inside a 20-period (20 ms) SYNC-loss window. The script is
+        // handed out at once, as a socket does after the reader stalled.
+        let base = Instant::now() - Duration::from_millis(30);
+        let at = |ms: u64, frame: CanFrame| Received {
+            frame,
+            timestamp: base + Duration::from_millis(ms),
+        };
+        let mut script = enabling(at);
+        for ms in [12, 21, 29] {
+            script.push(at(ms, CanFrame::standard(0x080, &[])));
         }
-        fn write_frame(&self, f: &CanFrame) -> Result<(), BusError> {
-            if let Some(e) = self.down() {
-                return Err(e);
+        let (frames, stop) = (Mutex::new(VecDeque::from(script)), AtomicBool::new(false));
+        let bus = reading(|_| {
+            let next = frames.lock().unwrap().pop_front();
+            if next.is_none() {
+                stop.store(true, Ordering::Relaxed);
             }
-            self.sent.lock().unwrap().push((self.start.elapsed(), *f));
-            Ok(())
-        }
-        fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
-            if let Some(e) = self.down() {
-                return Err(e);
+            Ok(next)
+        });
+        let mut drive = paper_drive_20_ms_sync_window();
+        serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
+        assert_eq!(drive.stats().syncs, 6);
+        assert_eq!(
+            drive.state(),
+            State::OperationEnabled,
+            "no false SYNC-loss fault"
+        );
+    }
+
+    #[test]
+    fn a_master_gone_silent_faults_the_drive_once_the_sync_window_has_passed() {
+        // The drive enabled, then nothing for 200 ms: each read waits for its deadline, as
+        // a socket's does. A 20 ms SYNC-loss window is due 20 ms after the last SYNC.
+        let now = Instant::now();
+        let until = now + Duration::from_millis(200);
+        let script = enabling(|_, frame| Received {
+            frame,
+            timestamp: now,
+        });
+        let (frames, stop) = (Mutex::new(VecDeque::from(script)), AtomicBool::new(false));
+        let bus = reading(|deadline: Instant| {
+            if let Some(rx) = frames.lock().unwrap().pop_front() {
+                return Ok(Some(rx));
             }
-            if self.start.elapsed() > Duration::from_millis(150) {
-                self.stop.store(true, Ordering::Relaxed);
+            if Instant::now() >= until {
+                stop.store(true, Ordering::Relaxed);
                 return Ok(None);
             }
-            if std::mem::replace(&mut *self.first.lock().unwrap(), false) {
-                // 0x1017 = 10 ms: a heartbeat every 10 ms.
-                let f = CanFrame::standard(0x601, &[0x2B, 0x17, 0x10, 0x00, 10, 0, 0, 0]);
-                return Ok(Some(Received {
-                    frame: f,
-                    timestamp: Instant::now(),
-                }));
-            }
-            std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
+            std::thread::sleep(
+                deadline
+                    .min(until)
+                    .saturating_duration_since(Instant::now()),
+            );
             Ok(None)
-        }
-        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
-            Ok(())
-        }
-        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
-            Err(BusError::Closed {
-                iface: "flaky".into(),
-            })
-        }
+        });
+        let mut drive = paper_drive_20_ms_sync_window();
+        serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
+        assert_eq!(drive.stats().syncs, 3);
+        assert_eq!(drive.state(), State::Fault, "the SYNC-loss watchdog fired");
     }
 
-    /// A bus that hands out a script, and when first found empty has two SYNCs arrive
-    /// just after that read (1 and 2 us later, read on the next call), while the reader
-    /// is still busy: it returns only once both are in the past.
-    struct LateArrivals {
-        frames: Mutex<VecDeque<Received>>,
-        empty_reads: Mutex<u32>,
-        stop: Arc<AtomicBool>,
-    }
-
-    impl Bus for LateArrivals {
-        fn name(&self) -> &str {
-            "late"
-        }
-        fn write_frame(&self, _: &CanFrame) -> Result<(), BusError> {
-            Ok(())
-        }
-        fn read_frame_deadline(&self, _: Instant) -> Result<Option<Received>, BusError> {
-            let mut q = self.frames.lock().unwrap();
+    #[test]
+    fn on_the_wall_clock_frames_that_arrive_after_an_empty_read_are_sampled_at_their_arrival() {
+        // NMT start and a SYNC; when the socket is first found empty two SYNCs arrive just
+        // after that read (1 and 2 us later, read on the next call) while the reader is
+        // still busy: the read returns only once both are in the past.
+        let start = Instant::now();
+        let script = [
+            CanFrame::standard(0x000, &[0x01, 0x01]),
+            CanFrame::standard(0x080, &[]),
+        ]
+        .map(|frame| Received {
+            frame,
+            timestamp: start,
+        });
+        let (frames, stop) = (Mutex::new(VecDeque::from(script)), AtomicBool::new(false));
+        let empty_reads = Mutex::new(0);
+        let bus = reading(|_| {
+            let mut q = frames.lock().unwrap();
             if let Some(rx) = q.pop_front() {
                 return Ok(Some(rx));
             }
-            let mut empty = self.empty_reads.lock().unwrap();
+            let mut empty = empty_reads.lock().unwrap();
             *empty += 1;
             if *empty == 1 {
                 let t = Instant::now();
@@ -539,48 +633,14 @@ mod tests {
                     std::hint::spin_loop();
                 }
             } else {
-                self.stop.store(true, Ordering::Relaxed);
+                stop.store(true, Ordering::Relaxed);
             }
             Ok(None)
-        }
-        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
-            Ok(())
-        }
-        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
-            Err(BusError::Closed {
-                iface: "late".into(),
-            })
-        }
-    }
-
-    #[test]
-    fn on_the_wall_clock_frames_that_arrive_after_an_empty_read_are_sampled_at_their_arrival() {
-        let start = Instant::now();
-        let stop = Arc::new(AtomicBool::new(false));
-        let bus = LateArrivals {
-            frames: Mutex::new(
-                [
-                    CanFrame::standard(0x000, &[0x01, 0x01]),
-                    CanFrame::standard(0x080, &[]),
-                ]
-                .map(|frame| Received {
-                    frame,
-                    timestamp: start,
-                })
-                .into(),
-            ),
-            empty_reads: Mutex::new(0),
-            stop: Arc::clone(&stop),
-        };
-        let mut drive = Drive::new(
-            PlantParams::paper(),
-            DriveConfig::default(),
-            EmulatorConfig {
-                clock: crate::emulator_config::Clock::Wall,
-                ..EmulatorConfig::default()
-            },
-            1000,
-        );
+        });
+        let mut drive = paper_drive(EmulatorConfig {
+            clock: Clock::Wall,
+            ..EmulatorConfig::default()
+        });
         let path = std::env::temp_dir().join(format!("late-arrivals-{}.mcap", std::process::id()));
         let log = hil_log::McapLog::<EmulatorRecord>::create(&path, channels(), 1024).unwrap();
         let sender = log.sender().lossless();
@@ -605,185 +665,6 @@ mod tests {
         assert!(
             ((t[2] - t[1]) - 1e-6).abs() < 1e-9,
             "the SYNCs 1 us apart are sampled 1 us apart: {t:?}"
-        );
-    }
-
-    /// A bus that hands out a script, then is silent until `until` (each read waits for
-    /// its deadline, as a socket's does), then asks the loop to stop.
-    struct FallsSilent {
-        frames: Mutex<VecDeque<Received>>,
-        until: Instant,
-        stop: Arc<AtomicBool>,
-    }
-
-    impl Bus for FallsSilent {
-        fn name(&self) -> &str {
-            "silent"
-        }
-        fn write_frame(&self, _: &CanFrame) -> Result<(), BusError> {
-            Ok(())
-        }
-        fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
-            if let Some(rx) = self.frames.lock().unwrap().pop_front() {
-                return Ok(Some(rx));
-            }
-            if Instant::now() >= self.until {
-                self.stop.store(true, Ordering::Relaxed);
-                return Ok(None);
-            }
-            std::thread::sleep(
-                deadline
-                    .min(self.until)
-                    .saturating_duration_since(Instant::now()),
-            );
-            Ok(None)
-        }
-        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
-            Ok(())
-        }
-        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
-            Err(BusError::Closed {
-                iface: "silent".into(),
-            })
-        }
-    }
-
-    #[test]
-    fn a_master_gone_silent_faults_the_drive_once_the_sync_window_has_passed() {
-        let now = Instant::now();
-        let at = |frame: CanFrame| Received {
-            frame,
-            timestamp: now,
-        };
-        let rpdo = |cw: u8| CanFrame::standard(0x201, &[cw, 0, 0, 0]);
-        let sync = CanFrame::standard(0x080, &[]);
-        let script = vec![
-            at(CanFrame::standard(
-                0x601,
-                &[0x2F, 0x60, 0x60, 0x00, 10, 0, 0, 0],
-            )),
-            at(CanFrame::standard(0x000, &[0x01, 0x01])),
-            at(rpdo(0x06)),
-            at(sync),
-            at(rpdo(0x07)),
-            at(sync),
-            at(rpdo(0x0F)),
-            at(sync),
-        ];
-        let stop = Arc::new(AtomicBool::new(false));
-        let bus = FallsSilent {
-            frames: Mutex::new(script.into()),
-            until: now + Duration::from_millis(200),
-            stop: Arc::clone(&stop),
-        };
-        // A 20 ms SYNC-loss window: due 20 ms after the last SYNC, well inside the 200 ms.
-        let mut drive = Drive::new(
-            PlantParams::paper(),
-            DriveConfig::default(),
-            EmulatorConfig {
-                sync_loss_periods: 20,
-                ..EmulatorConfig::default()
-            },
-            1000,
-        );
-        serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
-        assert_eq!(drive.stats().syncs, 3);
-        assert_eq!(drive.state(), State::Fault, "the SYNC-loss watchdog fired");
-    }
-
-    #[test]
-    fn a_bus_that_goes_down_and_up_does_not_end_the_drive() {
-        let stop = Arc::new(AtomicBool::new(false));
-        let bus = Flaky {
-            start: Instant::now(),
-            first: Mutex::new(true),
-            stop: Arc::clone(&stop),
-            sent: Mutex::new(Vec::new()),
-        };
-        let mut drive = paper_drive();
-        serve(&bus, &mut drive, None, &LogClock::new(), &stop).expect("rides the outage");
-        let sent = bus.sent.lock().unwrap();
-        let heartbeats_after = sent
-            .iter()
-            .filter(|(t, f)| f.standard_id() == Some(0x701) && *t > Duration::from_millis(80))
-            .count();
-        assert!(
-            heartbeats_after >= 4,
-            "heartbeats resume once the bus is back: {heartbeats_after} in 70 ms"
-        );
-    }
-
-    #[test]
-    fn a_bus_that_is_never_idle_still_gets_heartbeats() {
-        let stop = Arc::new(AtomicBool::new(false));
-        let bus = Busy {
-            until: Instant::now() + Duration::from_millis(100),
-            first: Mutex::new(true),
-            stop: Arc::clone(&stop),
-            sent: Mutex::new(Vec::new()),
-        };
-        let mut drive = paper_drive();
-        serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
-        let heartbeats = bus
-            .sent
-            .lock()
-            .unwrap()
-            .iter()
-            .filter(|f| f.standard_id() == Some(0x701) && f.data() == [0x7F])
-            .count();
-        assert!(
-            heartbeats >= 8,
-            "one heartbeat per 10 ms while the bus is busy: {heartbeats}"
-        );
-    }
-
-    #[test]
-    fn queued_syncs_are_all_seen_before_the_watchdog_runs() {
-        // Everything happened over 30 ms while the emulator was not scheduled; SYNCs came
-        // every few ms, well inside a 20-period (20 ms) SYNC-loss window.
-        let base = Instant::now() - Duration::from_millis(30);
-        let at = |ms: u64, frame: CanFrame| Received {
-            frame,
-            timestamp: base + Duration::from_millis(ms),
-        };
-        let rpdo = |cw: u8| CanFrame::standard(0x201, &[cw, 0, 0, 0]);
-        let sync = CanFrame::standard(0x080, &[]);
-        let script = vec![
-            at(
-                0,
-                CanFrame::standard(0x601, &[0x2F, 0x60, 0x60, 0x00, 10, 0, 0, 0]),
-            ),
-            at(0, CanFrame::standard(0x000, &[0x01, 0x01])),
-            at(1, rpdo(0x06)),
-            at(1, sync),
-            at(2, rpdo(0x07)),
-            at(2, sync),
-            at(3, rpdo(0x0F)),
-            at(3, sync),
-            at(12, sync),
-            at(21, sync),
-            at(29, sync),
-        ];
-        let stop = Arc::new(AtomicBool::new(false));
-        let bus = Script {
-            frames: Mutex::new(script.into()),
-            stop: Arc::clone(&stop),
-        };
-        let mut drive = Drive::new(
-            PlantParams::paper(),
-            DriveConfig::default(),
-            EmulatorConfig {
-                sync_loss_periods: 20,
-                ..EmulatorConfig::default()
-            },
-            1000,
-        );
-        serve(&bus, &mut drive, None, &LogClock::new(), &stop).unwrap();
-        assert_eq!(drive.stats().syncs, 6);
-        assert_eq!(
-            drive.state(),
-            State::OperationEnabled,
-            "no false SYNC-loss fault"
         );
     }
 }
