@@ -1332,7 +1332,6 @@ mod tests {
         }
     }
 
-    /// A rotating log of [`Num`] records on one channel, its `config` metadata written.
     /// A log rotated every 10 ms of log time with one record at each of `times_ns`, in
     /// that order, its sender dropped.
     fn every_10_ms(path: &Path, times_ns: impl IntoIterator<Item = u64>) -> McapLog<Num> {
@@ -1348,6 +1347,7 @@ mod tests {
         log
     }
 
+    /// A rotating log of [`Num`] records on one channel, its `config` metadata written.
     fn rotating(path: &Path, rotation: Rotation) -> McapLog<Num> {
         let log = McapLog::<Num>::create_rotating(
             path,
