@@ -197,16 +197,14 @@ pub fn serve(
         let read = bus.read_frame_deadline(deadline);
         let failed = read.is_err();
         let mut next = outage.borrow_mut().ride(read)?.flatten();
-        let mut empty_at = None;
         if failed {
             // A failing socket may fail at once every time: wait out the timer slice.
             std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
-            empty_at = Some(Instant::now());
-        } else if next.is_none() {
-            // Nothing came until the deadline, and nothing since: the timers run now, past
-            // the deadline (a watchdog due at it fires only once it has passed).
-            empty_at = Some(Instant::now());
         }
+        // Nothing came until the deadline (or the socket failed), and nothing since: the
+        // timers run now, past the deadline (a watchdog due at it fires only once it has
+        // passed).
+        let mut empty_at = next.is_none().then(Instant::now);
         let mut batch = 0;
         while let Some(rx) = next {
             outage.borrow_mut().back();
