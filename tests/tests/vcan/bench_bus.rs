@@ -30,9 +30,7 @@ fn enabled(dir: &std::path::Path, config: &str) -> (hil_tests::LineProcess, Daem
 }
 
 fn with(dir: &std::path::Path, extra: &str) -> String {
-    let text = std::fs::read_to_string(CONFIG).expect("config") + "\n" + extra + "\n";
-    let path = dir.join("bench.toml");
-    std::fs::write(&path, text).expect("write config");
+    let path = hil_tests::config_with(dir, "paper-exp2.toml", extra);
     path.to_str().expect("utf-8").to_owned()
 }
 
