@@ -597,7 +597,8 @@ fn speed(dir: &Path) {
     println!("|---|---|---|---|---|---|---|");
     for name in ["paper-exp1", "paper-exp2"] {
         for (method, label) in [
-            (Method::Adaptive, "adaptive (default)"),
+            (Method::Taylor, "Taylor order 16 (default)"),
+            (Method::Adaptive, "Dormand-Prince 5(4)"),
             (Method::Rk4, "RK4 0.1 ms"),
         ] {
             let (wall, events) = physics_alone(name, method);

@@ -6,14 +6,18 @@
 //! Between events the state follows a smooth ODE. What has a closed form is stepped in closed
 //! form: nothing moves while the motor is stuck and the load is at rest or in contact; a
 //! free load coasts across the gap at constant velocity to its impact, located exactly.
-//! The rest is integrated by the Dormand-Prince 5(4) embedded Runge-Kutta pair with error
-//! control (or, as a reference, classical RK4 at a fixed step). Events (velocity zero
-//! crossing, breakaway, gap closure, separation, load stop) are located inside the step by
-//! a safeguarded regula falsi (Illinois) on the step fraction, to well below a nanosecond,
-//! and the state is put on the event surface exactly. A gap closure that a long step
-//! would straddle (in and out again within the step) is caught from the cubic Hermite
-//! interpolant of the gap over the step. Work in, friction dissipation and impact losses
-//! are accumulated so the energy balance can be checked.
+//! The rest is integrated by default from the state's Taylor series, which the model's
+//! equations give to any order (the `taylor` module: one `exp` a step, steps of tens of
+//! microseconds through the Stribeck region where an embedded Runge-Kutta pair takes a few),
+//! or by the Dormand-Prince 5(4) pair with error control, or, as a reference, classical RK4
+//! at a fixed step. Events (velocity zero crossing, breakaway, gap closure, separation,
+//! load stop) are located inside the step to 1e-14 s, on the series itself or, for the
+//! Runge-Kutta methods, by a safeguarded regula falsi (Illinois) on the step fraction, and
+//! the state is put on the event surface exactly. A gap closure that a long step would
+//! straddle (in and out again within the step) is caught from the guard's minimum on the
+//! series, or from the cubic Hermite interpolant of the gap over a Runge-Kutta step. Work
+//! in, friction dissipation and impact losses are accumulated so the energy balance can be
+//! checked.
 //!
 //! Geometry: the gap coordinate is `d = K_G q_L - q_M`, |d| <= beta. The face at `d = -beta`
 //! ([`Side::Positive`]) is where the motor drives the load in the positive direction (seed
@@ -63,6 +67,10 @@ pub struct LoadFriction {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
+    /// The state's Taylor series to order 20 from the model's own equations, the step from
+    /// its last coefficients (`rel_tol`, `abs_tol`, `max_step_s`), events located on the
+    /// series (the default).
+    Taylor,
     /// Dormand-Prince 5(4) with error control (`rel_tol`, `abs_tol`, `max_step_s`).
     Adaptive,
     /// Classical RK4 at the fixed `step_s`: the reference the adaptive method is checked
@@ -74,7 +82,7 @@ pub enum Method {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IntegratorConfig {
-    /// Adaptive (the default) or fixed-step RK4.
+    /// Taylor (the default), Dormand-Prince or fixed-step RK4.
     pub method: Method,
     /// RK4 step [s] (method `rk4` only).
     pub step_s: f64,
@@ -91,7 +99,7 @@ pub struct IntegratorConfig {
 impl Default for IntegratorConfig {
     fn default() -> Self {
         Self {
-            method: Method::Adaptive,
+            method: Method::Taylor,
             step_s: 1e-4,
             rel_tol: 5e-12,
             abs_tol: 5e-12,
@@ -320,7 +328,7 @@ impl Plant {
             load,
             integrator,
             h: match integrator.method {
-                Method::Adaptive => integrator.max_step_s.min(1e-4),
+                Method::Adaptive | Method::Taylor => integrator.max_step_s.min(1e-4),
                 Method::Rk4 => integrator.step_s,
             },
             k1: None,
@@ -418,6 +426,10 @@ impl Plant {
                 continue;
             }
             let h = match self.integrator.method {
+                Method::Taylor => {
+                    self.taylor_step(remaining.min(self.integrator.max_step_s));
+                    continue;
+                }
                 Method::Adaptive => self.h.min(self.integrator.max_step_s),
                 Method::Rk4 => self.integrator.step_s,
             };
@@ -666,7 +678,7 @@ impl Plant {
     /// The state a step of `h` from `y` (with `k1 = f(y)`) reaches, by the configured method.
     fn trial(&self, y: &Y, k1: &Y, h: f64) -> Y {
         match self.integrator.method {
-            Method::Adaptive => self.dopri(y, k1, h).0,
+            Method::Adaptive | Method::Taylor => self.dopri(y, k1, h).0,
             Method::Rk4 => self.rk4(y, k1, h),
         }
     }
@@ -726,7 +738,7 @@ impl Plant {
         let k1 = self.k1.take().unwrap_or_else(|| self.derivative(&y0));
         let (h, y1, k7) = match self.integrator.method {
             Method::Rk4 => (dt, self.rk4(&y0, &k1, dt), None),
-            Method::Adaptive => {
+            Method::Adaptive | Method::Taylor => {
                 let (mut h, mut rejected, mut landed) = (dt, false, false);
                 loop {
                     let (y1, err, k7) = self.dopri(&y0, &k1, h);
@@ -968,7 +980,7 @@ impl Plant {
     /// A trial step and f at its end.
     fn trial_with_rate(&self, y: &Y, k1: &Y, h: f64) -> (Y, Y) {
         match self.integrator.method {
-            Method::Adaptive => {
+            Method::Adaptive | Method::Taylor => {
                 let (y1, _, k7) = self.dopri(y, k1, h);
                 (y1, k7)
             }
@@ -1089,6 +1101,8 @@ impl Plant {
         self.resolve_contact();
     }
 }
+
+mod taylor;
 
 #[cfg(test)]
 mod tests;

@@ -298,7 +298,17 @@ fn stiction_in_contact_uses_the_combined_body() {
 
 /// The paper's loop at 1 kHz with the one-period PDO delay and a torque limit.
 fn closed_loop(gains: (f64, f64, f64), seconds: f64, integrator: IntegratorConfig) -> Plant {
+    closed_loop_events(gains, seconds, integrator).0
+}
+
+/// [`closed_loop`] and every event on the way.
+fn closed_loop_events(
+    gains: (f64, f64, f64),
+    seconds: f64,
+    integrator: IntegratorConfig,
+) -> (Plant, Vec<Event>) {
     let p = PlantParams::paper();
+    let mut events = Vec::new();
     let mut plant = Plant::new(p, LoadFriction::default(), integrator);
     let (kp, kv, ki) = gains;
     let (period, mut integral, mut pending) = (1e-3, 0.0, 0.0);
@@ -312,10 +322,12 @@ fn closed_loop(gains: (f64, f64, f64), seconds: f64, integrator: IntegratorConfi
         let u = (kp * e + ki * integral - kv * s.qdot_m).clamp(-30.0, 30.0);
         integral += e * period;
         pending = u;
+        events.extend_from_slice(plant.events());
         plant.take_events();
     }
     plant.advance_to(seconds);
-    plant
+    events.extend_from_slice(plant.events());
+    (plant, events)
 }
 
 fn balance_error(plant: &Plant) -> f64 {
@@ -327,16 +339,19 @@ fn balance_error(plant: &Plant) -> f64 {
 #[test]
 fn energy_balance_over_10_s_of_the_papers_closed_loops() {
     // Experiment 1's gains (eq. 27) and experiment 2's (eq. 28), sampled and delayed.
-    for gains in [(11.54, 1.55, 10.0), (17.36, 19.98, 10.0)] {
-        let plant = closed_loop(gains, 10.0, IntegratorConfig::default());
+    for (gains, method) in [(11.54, 1.55, 10.0), (17.36, 19.98, 10.0)]
+        .into_iter()
+        .flat_map(|g| [(g, Method::Taylor), (g, Method::Adaptive)])
+    {
+        let plant = closed_loop(gains, 10.0, method_of(method));
         let err = balance_error(&plant);
         eprintln!(
-            "{gains:?}: relative energy balance error {err:e}, work in {} J",
+            "{gains:?} {method:?}: relative energy balance error {err:e}, work in {} J",
             plant.energy().work_in
         );
         assert!(
             err < 1e-9,
-            "{gains:?}: relative energy balance error {err:e}"
+            "{gains:?} {method:?}: relative energy balance error {err:e}"
         );
         assert!(plant.energy().work_in > 0.0);
     }
@@ -364,6 +379,14 @@ fn arbitrary_torque_sequences_keep_the_invariants() {
     });
 }
 
+/// The default tolerances with `method`.
+fn method_of(method: Method) -> IntegratorConfig {
+    IntegratorConfig {
+        method,
+        ..IntegratorConfig::default()
+    }
+}
+
 fn rk4(step_s: f64) -> IntegratorConfig {
     IntegratorConfig {
         method: Method::Rk4,
@@ -373,12 +396,17 @@ fn rk4(step_s: f64) -> IntegratorConfig {
 }
 
 #[test]
-fn adaptive_steps_agree_with_a_fine_fixed_step_reference_over_the_papers_loops() {
+fn taylor_and_dormand_prince_agree_with_a_fine_fixed_step_reference_over_the_papers_loops() {
     // The same loops integrated by RK4 at 10 us (ten times finer than the old default):
     // the same events, the same final state. Experiment 2 chatters across the gap, so
     // it is compared over 1 s, before small differences in event times compound.
-    for (gains, seconds) in [((11.54, 1.55, 10.0), 10.0), ((17.36, 19.98, 10.0), 1.0)] {
-        let adaptive = closed_loop(gains, seconds, IntegratorConfig::default());
+    for (gains, seconds, method) in [
+        ((11.54, 1.55, 10.0), 10.0, Method::Taylor),
+        ((17.36, 19.98, 10.0), 1.0, Method::Taylor),
+        ((11.54, 1.55, 10.0), 10.0, Method::Adaptive),
+        ((17.36, 19.98, 10.0), 1.0, Method::Adaptive),
+    ] {
+        let adaptive = closed_loop(gains, seconds, method_of(method));
         let reference = closed_loop(gains, seconds, rk4(1e-5));
         let (a, r) = (adaptive.truth(), reference.truth());
         eprintln!(
@@ -446,13 +474,20 @@ fn a_face_grazed_within_one_long_step_is_not_jumped_over() {
     // and falls again. Started 1.5 % short of the face's reach, the gap pokes past +beta
     // by about 20 urad for a fraction of a millisecond: an impact. The smooth, nearly
     // linear motion lets the error control take steps of milliseconds, both ends of which
-    // are inside the gap; only the interpolant's excursion shows the face was hit.
+    // are inside the gap; only the interpolant's excursion (Dormand-Prince) or the guard's
+    // minimum on the series (Taylor) shows the face was hit.
+    for method in [Method::Taylor, Method::Adaptive] {
+        grazed_face_is_hit(IntegratorConfig {
+            method,
+            rel_tol: 1e-6,
+            abs_tol: 1e-6,
+            ..IntegratorConfig::default()
+        });
+    }
+}
+
+fn grazed_face_is_hit(loose: IntegratorConfig) {
     let p = PlantParams::paper();
-    let loose = IntegratorConfig {
-        rel_tol: 1e-6,
-        abs_tol: 1e-6,
-        ..IntegratorConfig::default()
-    };
     // d(t) = d0 + int (K_G w_L - w_M) dt; w_M = -8 + a t with a ~ (30 + F_C + F_V 8) / J_M.
     let a = (30.0 + p.f_c_nm + p.f_v_nm_s_per_rad * 6.5) / p.j_m_kgm2;
     let t_turn = 3.0 / a;
@@ -477,4 +512,127 @@ fn a_face_grazed_within_one_long_step_is_not_jumped_over() {
         .unwrap();
     assert_eq!(impact.truth.side, Some(Side::Negative));
     assert!(impact.truth.t_s > 0.0 && impact.truth.t_s < t_turn);
+}
+
+/// Plants mid-motion in each regime the series covers: the motor sliding in the gap with
+/// the load coasting under its own friction, the same decelerating towards a stop, and
+/// motor and load sliding together in contact.
+fn moving_plants() -> Vec<Plant> {
+    let p = PlantParams::paper();
+    let load = LoadFriction {
+        f_c_nm: 0.2,
+        f_v_nm_s_per_rad: 0.05,
+    };
+    let gap = InitialState {
+        q_m: 0.3,
+        qdot_m: 0.25,
+        q_l: 0.3 / p.gear_ratio,
+        qdot_l: -0.1,
+        contact: None,
+    };
+    let contact = InitialState {
+        qdot_m: -0.4,
+        contact: Some(Side::Negative),
+        ..gap
+    };
+    let mut plants = Vec::new();
+    for (start, torque) in [(gap, 2.0), (gap, -1.0), (contact, -3.0)] {
+        let mut plant = Plant::with_initial(p, load, integ(), start);
+        plant.set_torque(torque);
+        assert!(!plant.stuck, "{start:?}");
+        plants.push(plant);
+    }
+    plants
+}
+
+#[test]
+fn the_taylor_series_follows_from_the_equations_of_motion() {
+    for plant in moving_plants() {
+        let s = plant.series();
+        let y = plant.y;
+        let f = plant.derivative(&y);
+        // f'(y) f(y), the second derivative, by central differences along f.
+        let eps = 1e-7;
+        let (up, down) = (
+            plant.derivative(&axpy(&y, eps, &f)),
+            plant.derivative(&axpy(&y, -eps, &f)),
+        );
+        for i in 0..6 {
+            let second = (up[i] - down[i]) / (2.0 * eps);
+            assert_eq!(s.c[i][0], y[i], "component {i}: the state");
+            assert!(
+                (s.c[i][1] - f[i]).abs() <= 1e-14 * f[i].abs().max(1.0),
+                "component {i}: {} vs f = {}",
+                s.c[i][1],
+                f[i]
+            );
+            assert!(
+                (2.0 * s.c[i][2] - second).abs() <= 1e-6 * second.abs().max(1.0),
+                "component {i}: {} vs f' f = {second}",
+                2.0 * s.c[i][2]
+            );
+        }
+    }
+}
+
+#[test]
+fn one_taylor_step_lands_where_a_fine_integration_does() {
+    // The series over the step it allows against RK4 at 1e-8 s over the same interval:
+    // every coefficient up to the last counts here, not only the first two.
+    for plant in moving_plants() {
+        let s = plant.series();
+        let h = s.step_limit(&plant.y, &plant.integrator).min(1e-3);
+        let end = s.state(h);
+        let (mut y, steps) = (plant.y, (h / 1e-8).ceil() as usize);
+        let dt = h / steps as f64;
+        for _ in 0..steps {
+            let k1 = plant.derivative(&y);
+            y = plant.rk4(&y, &k1, dt);
+        }
+        for i in 0..6 {
+            assert!(
+                (end[i] - y[i]).abs() <= 1e-11 * y[i].abs().max(1e-3),
+                "component {i} after {h:e} s: {} vs {}",
+                end[i],
+                y[i]
+            );
+        }
+        assert!(
+            h > 1e-6,
+            "{h:e} s: the step should be long where nothing happens"
+        );
+    }
+}
+
+#[test]
+fn taylor_and_dormand_prince_give_the_same_loops() {
+    // Two independent integrators at the default tolerance: the same events and the same
+    // state, to far below what the RK4 comparison above can resolve.
+    for (gains, seconds) in [((11.54, 1.55, 10.0), 10.0), ((17.36, 19.98, 10.0), 2.0)] {
+        let (mut a, mut b) = (
+            closed_loop_events(gains, seconds, method_of(Method::Taylor)),
+            closed_loop_events(gains, seconds, method_of(Method::Adaptive)),
+        );
+        let (ta, tb) = (a.0.truth(), b.0.truth());
+        eprintln!(
+            "{gains:?}: q_m {} vs {} ({:e}), {} events",
+            ta.q_m,
+            tb.q_m,
+            ta.q_m - tb.q_m,
+            a.1.len()
+        );
+        assert_eq!(a.1.len(), b.1.len(), "{gains:?}: event counts");
+        for (x, y) in a.1.drain(..).zip(b.1.drain(..)) {
+            assert_eq!(x.kind, y.kind);
+            assert!(
+                (x.truth.t_s - y.truth.t_s).abs() < 1e-9,
+                "{gains:?}: {:?} at {} vs {}",
+                x.kind,
+                x.truth.t_s,
+                y.truth.t_s
+            );
+        }
+        assert!((ta.q_m - tb.q_m).abs() < 1e-10, "{gains:?}");
+        assert!((ta.qdot_m - tb.qdot_m).abs() < 1e-8, "{gains:?}");
+    }
 }
