@@ -67,7 +67,7 @@ pub struct LoadFriction {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
-    /// The state's Taylor series to order 20 from the model's own equations, the step from
+    /// The state's Taylor series to order 16 from the model's own equations, the step from
     /// its last coefficients (`rel_tol`, `abs_tol`, `max_step_s`), events located on the
     /// series (the default).
     Taylor,

@@ -10,12 +10,13 @@
 //!
 //! The step is taken from the series' last two coefficients (the tail of a series that
 //! converges geometrically is below the tolerance when they are), so there is nothing to
-//! reject. Events are found on the series itself: a guard (the same functions as
-//! [`Plant::guards`](super::Plant)) whose bound over the step cannot reach zero is passed
-//! over at the cost of one Horner sum; otherwise it is sampled with its slope, a minimum
-//! between samples is found and checked (a face grazed inside the step), and the first
-//! crossing is located by regula falsi (Illinois) to `LOCATE_TOL_S` without another
-//! evaluation of the dynamics.
+//! reject. Events are found on the series itself, each guard (the same functions as
+//! `Plant::guards`) a polynomial over the step: one whose bound cannot reach zero over the
+//! step is passed over at the cost of one Horner sum; one whose slope cannot change sign is
+//! checked at the step's end; any other is sampled with its slope, and a minimum between
+//! samples is found and checked (a face grazed inside the step). The first crossing is
+//! located by regula falsi (Illinois) to `LOCATE_TOL_S`, without another evaluation of the
+//! dynamics.
 
 use super::{
     EventKind, FRICTION, GAP_TOLERANCE_RAD, IntegratorConfig, LOCATE_TOL_S,
