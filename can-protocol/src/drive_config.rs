@@ -69,7 +69,7 @@ fn default_policy() -> IdentityPolicy {
 pub struct DriveConfig {
     /// CANopen node id of the drive, 1..=127.
     pub node_id: u8,
-    /// Motor rated torque, object 0x6076 [mNm]; torques on the bus are per mille of it.
+    /// Motor rated torque, object 0x6076 \[mNm\]; torques on the bus are per mille of it.
     pub rated_torque_mnm: u32,
     /// Max torque, object 0x6072 [per mille of rated torque].
     pub max_torque_permille: u16,
@@ -216,17 +216,17 @@ impl DriveConfig {
         }
     }
 
-    /// Rated torque [Nm].
+    /// Rated torque \[Nm\].
     pub fn rated_torque_nm(&self) -> f64 {
         f64::from(self.rated_torque_mnm) / 1000.0
     }
 
-    /// Max torque [Nm].
+    /// Max torque \[Nm\].
     pub fn max_torque_nm(&self) -> f64 {
         self.rated_torque_nm() * f64::from(self.max_torque_permille) / 1000.0
     }
 
-    /// Motor position [rad] per count.
+    /// Motor position \[rad\] per count.
     pub fn rad_per_count(&self) -> f64 {
         std::f64::consts::TAU / f64::from(self.encoder_counts_per_rev)
     }

@@ -15,11 +15,11 @@ pub mod index {
     pub const ERROR_HISTORY: u16 = 0x1003;
     /// COB-ID SYNC.
     pub const COB_ID_SYNC: u16 = 0x1005;
-    /// Communication cycle period [us].
+    /// Communication cycle period \[us\].
     pub const CYCLE_PERIOD: u16 = 0x1006;
     /// Consumer heartbeat time.
     pub const CONSUMER_HEARTBEAT: u16 = 0x1016;
-    /// Producer heartbeat time [ms].
+    /// Producer heartbeat time \[ms\].
     pub const PRODUCER_HEARTBEAT: u16 = 0x1017;
     /// Identity object.
     pub const IDENTITY: u16 = 0x1018;
@@ -37,7 +37,7 @@ pub mod index {
     pub const MODES: u16 = 0x6060;
     /// Modes of operation display.
     pub const MODES_DISPLAY: u16 = 0x6061;
-    /// Position actual value [counts].
+    /// Position actual value \[counts\].
     pub const POSITION_ACTUAL: u16 = 0x6064;
     /// Velocity actual value [velocity units].
     pub const VELOCITY_ACTUAL: u16 = 0x606C;
@@ -45,7 +45,7 @@ pub mod index {
     pub const TARGET_TORQUE: u16 = 0x6071;
     /// Max torque [per mille of rated].
     pub const MAX_TORQUE: u16 = 0x6072;
-    /// Motor rated torque [mNm].
+    /// Motor rated torque \[mNm\].
     pub const RATED_TORQUE: u16 = 0x6076;
     /// Torque actual value [per mille of rated].
     pub const TORQUE_ACTUAL: u16 = 0x6077;
@@ -172,7 +172,7 @@ pub fn interpolation_period(period_us: u32) -> Option<(u8, i8)> {
     u8::try_from(v).ok().map(|v| (v, exp))
 }
 
-/// The period [us] that 0x60C2 (value, exponent) gives, if whole microseconds.
+/// The period \[us\] that 0x60C2 (value, exponent) gives, if whole microseconds.
 pub fn interpolation_period_us(value: u8, exponent: i8) -> Option<u32> {
     let e = i32::from(exponent) + 6;
     if !(0..=9).contains(&e) {

@@ -137,7 +137,7 @@ fn cyclictest(period_us: u64, seconds: u64) -> Option<(f64, f64, f64)> {
     )
 }
 
-/// `cyclictest` with `args`, one thread at `period_us` for `seconds`: p50, p99, max [us].
+/// `cyclictest` with `args`, one thread at `period_us` for `seconds`: p50, p99, max \[us\].
 fn cyclictest_with(args: &[&str], period_us: u64, seconds: u64) -> Option<(f64, f64, f64)> {
     let out = Command::new("cyclictest")
         .args(args)
@@ -462,7 +462,7 @@ fn draw_traces(
 }
 
 /// Bus time the model charges for every frame of a run (the embedded emulator sees them
-/// all), between the first and the last SYNC [s]; and the count of SYNCs.
+/// all), between the first and the last SYNC \[s\]; and the count of SYNCs.
 fn bus_time(emulator_mcap: &Path, bitrate: f64) -> (f64, u64) {
     let back = read_messages(&std::fs::read(emulator_mcap).expect("emulator MCAP")).expect("MCAP");
     let mut bits = 0u64;

@@ -42,7 +42,7 @@ fn echo() {
     }
 }
 
-/// Round trips through the echo process [us].
+/// Round trips through the echo process \[us\].
 fn echo_round_trips(n: usize) -> Vec<f64> {
     let exe = std::env::current_exe().expect("own path");
     let mut child = Command::new(exe)
@@ -77,7 +77,7 @@ fn echo_round_trips(n: usize) -> Vec<f64> {
     out
 }
 
-/// SYNC in to RPDO in, at the drive (from the emulator's MCAP) [us].
+/// SYNC in to RPDO in, at the drive (from the emulator's MCAP) \[us\].
 fn turnaround(emulator_mcap: &Path) -> Vec<f64> {
     let back = read_messages(&std::fs::read(emulator_mcap).expect("MCAP")).expect("MCAP");
     let mut last_sync = None;

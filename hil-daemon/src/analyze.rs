@@ -32,7 +32,7 @@ pub enum AnalyzeError {
     },
 }
 
-/// The smallest peak-to-peak swing reported as a limit cycle [rad].
+/// The smallest peak-to-peak swing reported as a limit cycle \[rad\].
 pub const MIN_LIMIT_CYCLE_PP_RAD: f64 = 1e-4;
 
 /// Analysis settings.
@@ -53,12 +53,12 @@ impl Default for Options {
 /// A sustained oscillation at the end of the run.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct LimitCycle {
-    /// Half the peak-to-peak position (detrended) [rad]; for a chatter seen only in the
+    /// Half the peak-to-peak position (detrended) \[rad\]; for a chatter seen only in the
     /// velocity, the estimate v P / 2 pi.
     pub amplitude_rad: f64,
-    /// Half the peak-to-peak velocity [rad/s].
+    /// Half the peak-to-peak velocity \[rad/s\].
     pub velocity_amplitude_rad_per_s: f64,
-    /// Period [s]: from one crossing of the swing's middle to the next in the same
+    /// Period \[s\]: from one crossing of the swing's middle to the next in the same
     /// direction (same-phase events), averaged; `None` with fewer than two periods seen.
     pub period_s: Option<f64>,
     /// Whole periods seen between the first and the last same-direction crossing.
@@ -83,29 +83,29 @@ pub struct Analysis {
     pub truncated: bool,
     /// Cycles analysed.
     pub cycles: usize,
-    /// Time covered [s].
+    /// Time covered \[s\].
     pub duration_s: f64,
-    /// Final reference minus the initial position [rad].
+    /// Final reference minus the initial position \[rad\].
     pub step_rad: f64,
-    /// 10 % to 90 % of the step [s]; `null` if never reached.
+    /// 10 % to 90 % of the step \[s\]; `null` if never reached.
     pub rise_time_s: Option<f64>,
     /// Peak beyond the reference, in % of the step.
     pub overshoot_percent: f64,
-    /// The settling band [rad].
+    /// The settling band \[rad\].
     pub band_rad: f64,
-    /// Time after which the error stays in the band [s]; `null` if it does not settle.
+    /// Time after which the error stays in the band \[s\]; `null` if it does not settle.
     pub settling_time_s: Option<f64>,
-    /// Error at the last cycle [rad].
+    /// Error at the last cycle \[rad\].
     pub final_error_rad: f64,
     /// A limit cycle at the end, if any.
     pub limit_cycle: Option<LimitCycle>,
     /// Time per partition, from the emulator's truth (`null` without its MCAP).
     pub partitions: Option<BTreeMap<String, PartitionTime>>,
-    /// Wake latency [us].
+    /// Wake latency \[us\].
     pub wake_latency_us: Stats,
-    /// SYNC to feedback [us].
+    /// SYNC to feedback \[us\].
     pub sync_to_feedback_us: Stats,
-    /// Compute [us].
+    /// Compute \[us\].
     pub compute_us: Stats,
     /// Missed-feedback cycles.
     pub missed_feedback: u64,
@@ -258,15 +258,15 @@ struct SyncRow {
 /// One cycle as analysed (also what `--plot` draws).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Sample {
-    /// Time [s].
+    /// Time \[s\].
     pub t_s: f64,
-    /// Reference [rad].
+    /// Reference \[rad\].
     pub reference_rad: f64,
-    /// Motor position [rad].
+    /// Motor position \[rad\].
     pub q_m: f64,
-    /// Motor velocity [rad/s].
+    /// Motor velocity \[rad/s\].
     pub qdot_m: f64,
-    /// Torque command [Nm].
+    /// Torque command \[Nm\].
     pub torque_nm: f64,
     /// The command was clamped at the torque limit.
     pub saturated: bool,
@@ -397,7 +397,7 @@ fn swing(r: &[(f64, f64)]) -> f64 {
     hi - lo
 }
 
-/// The smallest velocity swing reported as a limit cycle [rad/s]; above measurement noise.
+/// The smallest velocity swing reported as a limit cycle \[rad/s\]; above measurement noise.
 pub const MIN_LIMIT_CYCLE_VELOCITY_PP: f64 = 0.05;
 
 /// Detects a sustained oscillation from `from` (default: the last 30 % of the run, at

@@ -16,7 +16,7 @@ use crate::drive_plan::{self, DriveFacts, Plan};
 pub struct BusLoad {
     /// Bit rate [bit/s].
     pub bitrate: u32,
-    /// Cycle period [us].
+    /// Cycle period \[us\].
     pub period_us: u32,
     /// Frames per cycle: SYNC, RPDO1, TPDO1, TPDO2.
     pub frames_per_cycle: usize,
@@ -28,7 +28,7 @@ pub struct BusLoad {
     pub load: f64,
     /// Fraction of the bus, worst case.
     pub load_worst: f64,
-    /// The fastest cycle the bus carries, worst case [Hz].
+    /// The fastest cycle the bus carries, worst case \[Hz\].
     pub max_rate_hz_worst: f64,
 }
 

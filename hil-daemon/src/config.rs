@@ -55,27 +55,27 @@ pub struct Config {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LimitsConfig {
-    /// |q_M| above this stops the run [rad].
+    /// |q_M| above this stops the run \[rad\].
     pub max_position_rad: f64,
-    /// |qdot_M| above this stops the run [rad/s].
+    /// |qdot_M| above this stops the run \[rad/s\].
     pub max_velocity_rad_per_s: f64,
     /// This many consecutive cycles without feedback stop the run.
     pub max_missed_feedback: u32,
-    /// Torque command limit [Nm]; `None`: the drive's max torque (0x6072 x 0x6076).
+    /// Torque command limit \[Nm\]; `None`: the drive's max torque (0x6072 x 0x6076).
     pub torque_limit_nm: Option<f64>,
-    /// The drive's heartbeat period (0x1017) [ms]; lost after 3 periods.
+    /// The drive's heartbeat period (0x1017) \[ms\]; lost after 3 periods.
     pub drive_heartbeat_ms: u16,
-    /// The daemon's own heartbeat period [ms]; the drive's consumer (0x1016) times out
+    /// The daemon's own heartbeat period \[ms\]; the drive's consumer (0x1016) times out
     /// after 3 periods.
     pub master_heartbeat_ms: u16,
-    /// Each bring-up step waits at most this long [ms] (boot-up, each CiA 402 transition).
+    /// Each bring-up step waits at most this long \[ms\] (boot-up, each CiA 402 transition).
     pub bringup_timeout_ms: u32,
-    /// Each SDO answer is awaited this long [ms]: real drives answer within tens of ms,
+    /// Each SDO answer is awaited this long \[ms\]: real drives answer within tens of ms,
     /// slower just after a reset.
     pub sdo_timeout_ms: u32,
     /// An SDO transfer that timed out is tried again this many times.
     pub sdo_retries: u32,
-    /// The safe stop waits at most this long for the drive to confirm [ms].
+    /// The safe stop waits at most this long for the drive to confirm \[ms\].
     pub stop_timeout_ms: u32,
     /// This many cycles in a row losing a frame to a full transmit queue (ENOBUFS) stop
     /// the run (`tx_queue_full`); fewer are counted and ridden out.
@@ -149,7 +149,7 @@ pub struct LoggingConfig {
     /// Each MCAP goes on in a new numbered segment (`run.000.mcap`, `run.001.mcap`, ...)
     /// once its file reaches this size [MB, 10^6 bytes]. Absent: no size bound.
     pub max_file_mb: Option<f64>,
-    /// ... or once it spans this much log time [s]. Absent: no time bound; with neither
+    /// ... or once it spans this much log time \[s\]. Absent: no time bound; with neither
     /// bound, each log is one file.
     pub max_file_s: Option<f64>,
     /// Only the newest this many segments of each log are kept (for open-ended runs).
@@ -211,12 +211,12 @@ pub enum Pace {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CycleConfig {
-    /// Cycle (SYNC) period [us]; written to the drive's 0x1006.
+    /// Cycle (SYNC) period \[us\]; written to the drive's 0x1006.
     pub period_us: u32,
     /// Pacing (default `realtime`).
     #[serde(default = "default_pace")]
     pub pace: Pace,
-    /// How long after SYNC the feedback may arrive [us]; default 80 % of the period in
+    /// How long after SYNC the feedback may arrive \[us\]; default 80 % of the period in
     /// `realtime`, 100 periods in `asap` (virtual time: no reason to be strict). No SYNC goes
     /// out while the daemon waits, so this must stay inside the drive's SYNC-loss window.
     pub feedback_timeout_us: Option<u32>,
@@ -310,11 +310,11 @@ pub enum ReferenceKind {
 pub struct ReferenceConfig {
     /// Step or ramp.
     pub kind: ReferenceKind,
-    /// Final value [rad] (paper: 1).
+    /// Final value \[rad\] (paper: 1).
     pub target_rad: f64,
-    /// When it starts [s].
+    /// When it starts \[s\].
     pub start_s: f64,
-    /// Ramp rate [rad/s] (ramps only).
+    /// Ramp rate \[rad/s\] (ramps only).
     pub rate_rad_per_s: f64,
 }
 
@@ -333,7 +333,7 @@ impl Default for ReferenceConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
-    /// Duration of a run [s] (paper: 10); `"inf"`: until a signal or a fault.
+    /// Duration of a run \[s\] (paper: 10); `"inf"`: until a signal or a fault.
     #[serde(with = "plant_emulator::params::maybe_infinite")]
     pub duration_s: f64,
 }

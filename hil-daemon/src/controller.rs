@@ -13,24 +13,24 @@ use crate::design::Gains;
 /// What the controller measured this cycle, in SI units.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Measurement {
-    /// Motor position [rad].
+    /// Motor position \[rad\].
     pub q_m: f64,
-    /// Motor velocity [rad/s].
+    /// Motor velocity \[rad/s\].
     pub qdot_m: f64,
 }
 
 /// One controller step, for the cycle record.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct ControlOutput {
-    /// Reference [rad].
+    /// Reference \[rad\].
     pub reference_rad: f64,
-    /// Error q_ref - q_M [rad].
+    /// Error q_ref - q_M \[rad\].
     pub error_rad: f64,
     /// Integral of the error used in this step [rad s].
     pub integral_rad_s: f64,
-    /// Command before saturation [Nm].
+    /// Command before saturation \[Nm\].
     pub command_unsat_nm: f64,
-    /// Command sent [Nm].
+    /// Command sent \[Nm\].
     pub command_nm: f64,
     /// The command saturated.
     pub saturated: bool,

@@ -141,7 +141,7 @@ pub fn show(v: &Value) -> String {
 /// The scale factors the cycle uses, as the plan settled them.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct DriveScaling {
-    /// The torque 0x6071 and 0x6077 refer to [mNm].
+    /// The torque 0x6071 and 0x6077 refer to \[mNm\].
     pub rated_torque_mnm: u32,
     /// The drive's torque limit [per mille].
     pub max_torque_permille: u16,
@@ -190,13 +190,13 @@ pub struct PlanInput<'a> {
     pub drive: &'a DriveConfig,
     /// The `[drive]` keys the config sets explicitly (defaults are not a drive's data).
     pub drive_keys: &'a BTreeSet<String>,
-    /// The SYNC period [us].
+    /// The SYNC period \[us\].
     pub period_us: u32,
     /// The daemon produces SYNC.
     pub sync_producer: bool,
-    /// 0x1017 [ms].
+    /// 0x1017 \[ms\].
     pub drive_heartbeat_ms: u16,
-    /// The daemon's heartbeat [ms]; the drive's consumer waits 3x.
+    /// The daemon's heartbeat \[ms\]; the drive's consumer waits 3x.
     pub master_heartbeat_ms: u16,
 }
 

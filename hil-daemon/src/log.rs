@@ -12,11 +12,11 @@ use crate::controller::ControlOutput;
 pub struct CycleRecord {
     /// Cycle number from 0.
     pub cycle: u64,
-    /// Time since the first SYNC [s] (virtual time in `asap`: cycle x period).
+    /// Time since the first SYNC \[s\] (virtual time in `asap`: cycle x period).
     pub t_s: f64,
-    /// Measured motor position [rad].
+    /// Measured motor position \[rad\].
     pub q_m: f64,
-    /// Measured motor velocity [rad/s].
+    /// Measured motor velocity \[rad/s\].
     pub qdot_m: f64,
     /// The controller's step.
     pub control: ControlOutput,
@@ -39,11 +39,11 @@ pub struct CycleRecord {
 pub struct TimingRecord {
     /// Cycle number.
     pub cycle: u64,
-    /// Wake-up latency against the deadline [us] (0 in `asap`).
+    /// Wake-up latency against the deadline \[us\] (0 in `asap`).
     pub wake_latency_us: f64,
-    /// SYNC sent to the last feedback frame received [us].
+    /// SYNC sent to the last feedback frame received \[us\].
     pub sync_to_feedback_us: f64,
-    /// Feedback to RPDO sent [us].
+    /// Feedback to RPDO sent \[us\].
     pub compute_us: f64,
     /// Missed-feedback cycles so far.
     pub missed_feedback: u64,

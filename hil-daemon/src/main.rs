@@ -40,7 +40,7 @@ enum Command {
         /// partitions, a guaranteed cost and the drive's torque bound (needs `lmi`).
         #[arg(long, conflicts_with_all = ["partition", "discrete"])]
         synthesize: bool,
-        /// The cycle period to synthesise for [us] (default: the config's `cycle.period_us`).
+        /// The cycle period to synthesise for \[us\] (default: the config's `cycle.period_us`).
         #[arg(long, value_name = "US", requires = "synthesize",
               value_parser = clap::value_parser!(u32).range(1..))]
         period: Option<u32>,
@@ -105,10 +105,10 @@ enum Command {
         /// Find the nodes on the bus instead.
         #[arg(long)]
         scan: bool,
-        /// How long to listen for heartbeats [ms].
+        /// How long to listen for heartbeats \[ms\].
         #[arg(long, value_name = "MS", default_value = "1500")]
         listen_ms: u64,
-        /// Each SDO answer is awaited this long [ms] (with --scan, all answers together).
+        /// Each SDO answer is awaited this long \[ms\] (with --scan, all answers together).
         #[arg(long, value_name = "MS", default_value = "500")]
         sdo_timeout_ms: u64,
         /// Print JSON instead of the report.

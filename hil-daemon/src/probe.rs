@@ -64,13 +64,13 @@ pub struct ProbeReport {
     pub error_register: Option<u8>,
     /// 0x1003 sub 1.. (newest first).
     pub error_history: Vec<u32>,
-    /// 0x6076 [mNm].
+    /// 0x6076 \[mNm\].
     pub rated_torque_mnm: Option<u32>,
     /// 0x6072 [per mille].
     pub max_torque_permille: Option<u16>,
     /// 0x60A9.
     pub si_unit_velocity: Option<u32>,
-    /// 0x1006 [us].
+    /// 0x1006 \[us\].
     pub cycle_period_us: Option<u32>,
     /// Every PDO the drive has.
     pub pdos: Vec<ProbedPdo>,

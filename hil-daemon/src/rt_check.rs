@@ -87,7 +87,7 @@ pub fn steal_now() -> Vec<u64> {
     read("/proc/stat").map_or_else(Vec::new, |s| steal_per_cpu(&s))
 }
 
-/// Steal per CPU since `before` (from [`steal_now`]) [ms].
+/// Steal per CPU since `before` (from [`steal_now`]) \[ms\].
 pub fn steal_ms_since(before: &[u64]) -> Vec<f64> {
     let tick = clock_tick().as_secs_f64() * 1e3;
     steal_now()

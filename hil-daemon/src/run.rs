@@ -92,7 +92,7 @@ pub struct RunReport {
     pub overruns: u64,
     /// Wrong-length feedback frames rejected.
     pub rejected_frames: u64,
-    /// Reference minus position at the end [rad].
+    /// Reference minus position at the end \[rad\].
     pub final_error_rad: f64,
     /// Why the run ended.
     pub stop_cause: StopCause,
@@ -115,7 +115,7 @@ pub struct RunReport {
     pub can_errors: std::collections::BTreeMap<&'static str, u64>,
     /// The highest transmit and receive error counters the controller reported.
     pub error_counters_max: (u8, u8),
-    /// Timing statistics [us].
+    /// Timing statistics \[us\].
     pub timing_us: cycle::TimingSummary,
     /// The gains used.
     pub gains: Gains,
@@ -137,12 +137,12 @@ pub struct RunReport {
     /// The first write error of either log (a full disk, a removed device), naming the
     /// file; `null` when both were written whole.
     pub log_error: Option<String>,
-    /// Wall time of the cycle loop, bring-up and safe stop excluded [s].
+    /// Wall time of the cycle loop, bring-up and safe stop excluded \[s\].
     pub loop_wall_s: f64,
-    /// CPU time used [s].
+    /// CPU time used \[s\].
     pub cpu_s: CpuTimes,
     /// Time a hypervisor took from each CPU during the run, bring-up and stop included
-    /// [ms] (/proc/stat's steal; zero on bare metal): on a virtual machine, where late
+    /// \[ms\] (/proc/stat's steal; zero on bare metal): on a virtual machine, where late
     /// cycles come from.
     pub steal_ms: Vec<f64>,
     /// What the bring-up found and did: identity, device type, supported modes, the
@@ -152,7 +152,7 @@ pub struct RunReport {
     pub exit_code: u8,
 }
 
-/// CPU time (user + system) of a run [s].
+/// CPU time (user + system) of a run \[s\].
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct CpuTimes {
     /// The cycle thread, from its first cycle to the end of the safe stop.
@@ -163,7 +163,7 @@ pub struct CpuTimes {
     pub process: f64,
 }
 
-/// User + system CPU time of this process so far [s].
+/// User + system CPU time of this process so far \[s\].
 fn process_cpu_s() -> f64 {
     // SAFETY: an all-zero rusage is a valid value to overwrite.
     let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
@@ -605,7 +605,7 @@ enum CycleSide<'a> {
         bus: InProcBus,
         emulator: InProcEmulator,
         wire: WireModel,
-        /// The emulator thread's CPU time, up to the hand-over [s].
+        /// The emulator thread's CPU time, up to the hand-over \[s\].
         cpu: &'a mut Option<f64>,
     },
 }

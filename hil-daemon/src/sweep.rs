@@ -257,15 +257,15 @@ pub struct Row {
     pub class: String,
     /// Why it stopped.
     pub stop_cause: Option<String>,
-    /// Into the settling band and staying [s].
+    /// Into the settling band and staying \[s\].
     pub settling_time_s: Option<f64>,
-    /// Error at the end [rad].
+    /// Error at the end \[rad\].
     pub final_error_rad: Option<f64>,
-    /// Limit-cycle amplitude [rad] (none: no limit cycle).
+    /// Limit-cycle amplitude \[rad\] (none: no limit cycle).
     pub limit_cycle_amplitude_rad: Option<f64>,
-    /// Limit-cycle period [s] (none: fewer than two periods seen, or no limit cycle).
+    /// Limit-cycle period \[s\] (none: fewer than two periods seen, or no limit cycle).
     pub limit_cycle_period_s: Option<f64>,
-    /// Time per partition [s], from the emulated plant's truth.
+    /// Time per partition \[s\], from the emulated plant's truth.
     pub partition_s: BTreeMap<String, f64>,
     /// Spectral radius of the sampled, delayed loop per partition, for the run's gains
     /// and period (the design report's `rho(T,d=1)`).

@@ -426,7 +426,7 @@ struct Segment {
     ids: Vec<u16>,
     /// Bytes written to it so far (the chunk in progress not yet among them).
     len: Arc<AtomicU64>,
-    /// The earliest and latest log times it holds [ns]; `None` while it holds none.
+    /// The earliest and latest log times it holds \[ns\]; `None` while it holds none.
     span_ns: Option<(u64, u64)>,
 }
 
@@ -963,7 +963,7 @@ pub struct Recovered {
     pub metadata: u64,
     /// The input was cut short (else it was complete already, and is copied as it is).
     pub input_truncated: bool,
-    /// Size of the output [bytes].
+    /// Size of the output \[bytes\].
     pub bytes: u64,
 }
 

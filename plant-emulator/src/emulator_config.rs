@@ -71,11 +71,11 @@ pub struct EmulatorConfig {
     pub load_friction: LoadFriction,
     /// Initial state (default: at rest, gap centred).
     pub initial: InitialState,
-    /// Standard deviation of velocity measurement noise [rad/s] (0: none).
+    /// Standard deviation of velocity measurement noise \[rad/s\] (0: none).
     pub velocity_noise_rad_per_s: f64,
     /// Seed of the noise and fault-injection generator (runs are reproducible).
     pub seed: u64,
-    /// SDO server timeout for segmented transfers [ms].
+    /// SDO server timeout for segmented transfers \[ms\].
     pub sdo_timeout_ms: u32,
     /// Fault injection.
     pub faults: FaultInjection,
@@ -228,7 +228,7 @@ pub struct EmulatorFile {
     pub drive: DriveConfig,
     /// `[emulator]`.
     pub emulator: EmulatorConfig,
-    /// Default communication cycle period (0x1006) [us], from `cycle.period_us` (or 1000).
+    /// Default communication cycle period (0x1006) \[us\], from `cycle.period_us` (or 1000).
     pub period_us: u32,
     /// Log the CAN frames (`logging.frames`, default true).
     pub log_frames: bool,

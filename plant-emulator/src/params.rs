@@ -11,23 +11,23 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlantParams {
-    /// Motor-side inertia J_M [kg m^2] (paper: 0.01).
+    /// Motor-side inertia J_M \[kg m^2\] (paper: 0.01).
     pub j_m_kgm2: f64,
-    /// Load inertia J_L [kg m^2] (paper: 0.5).
+    /// Load inertia J_L \[kg m^2\] (paper: 0.5).
     pub j_l_kgm2: f64,
     /// Gear ratio K_G, qdot_L = qdot_M / K_G (paper: 5).
     pub gear_ratio: f64,
     /// Backlash half-gap beta [rad, motor side]: |K_G q_L - q_M| <= beta (paper: 0.001).
     pub backlash_rad: f64,
-    /// Coulomb friction F_C [Nm] (paper: 0.5; the paper's list calls it F_S twice).
+    /// Coulomb friction F_C \[Nm\] (paper: 0.5; the paper's list calls it F_S twice).
     pub f_c_nm: f64,
-    /// Static friction F_S [Nm] (paper: 1.5).
+    /// Static friction F_S \[Nm\] (paper: 1.5).
     pub f_s_nm: f64,
-    /// Viscous friction F_V [Nm s/rad] (paper: 0.1).
+    /// Viscous friction F_V \[Nm s/rad\] (paper: 0.1).
     pub f_v_nm_s_per_rad: f64,
-    /// Stribeck velocity qdot_S [rad/s] (paper: 0.1).
+    /// Stribeck velocity qdot_S \[rad/s\] (paper: 0.1).
     pub qdot_s_rad_per_s: f64,
-    /// Upper end of the linearisation domain qdot_Mmax [rad/s]; infinite in the paper.
+    /// Upper end of the linearisation domain qdot_Mmax \[rad/s\]; infinite in the paper.
     /// In TOML: a number, or the string "inf".
     #[serde(with = "maybe_infinite")]
     pub qdot_m_max_rad_per_s: f64,
@@ -360,11 +360,11 @@ impl FromStr for Partition {
 /// A linear submodel J qdd + b qd = tau - a sign(qd).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Submodel {
-    /// Inertia [kg m^2].
+    /// Inertia \[kg m^2\].
     pub j: f64,
-    /// Linear damping [Nm s/rad] (negative in the Stribeck regime).
+    /// Linear damping \[Nm s/rad\] (negative in the Stribeck regime).
     pub b: f64,
-    /// Friction offset [Nm].
+    /// Friction offset \[Nm\].
     pub a: f64,
 }
 

@@ -84,7 +84,7 @@ pub enum Method {
 pub struct IntegratorConfig {
     /// Taylor (the default), Dormand-Prince or fixed-step RK4.
     pub method: Method,
-    /// RK4 step [s] (method `rk4` only).
+    /// RK4 step \[s\] (method `rk4` only).
     pub step_s: f64,
     /// Relative tolerance of the adaptive step's local error, per state component. The
     /// default keeps the energy balance of the paper's 10 s closed-loop experiments within
@@ -92,7 +92,7 @@ pub struct IntegratorConfig {
     pub rel_tol: f64,
     /// Absolute tolerance of the adaptive step's local error [rad, rad/s, J].
     pub abs_tol: f64,
-    /// Longest adaptive step [s].
+    /// Longest adaptive step \[s\].
     pub max_step_s: f64,
 }
 
@@ -145,17 +145,17 @@ pub enum EventKind {
 /// The full truth of the plant at one instant.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, schemars::JsonSchema)]
 pub struct Truth {
-    /// Simulation time [s].
+    /// Simulation time \[s\].
     pub t_s: f64,
-    /// Motor position [rad].
+    /// Motor position \[rad\].
     pub q_m: f64,
-    /// Motor velocity [rad/s].
+    /// Motor velocity \[rad/s\].
     pub qdot_m: f64,
-    /// Load position [rad].
+    /// Load position \[rad\].
     pub q_l: f64,
-    /// Load velocity [rad/s].
+    /// Load velocity \[rad/s\].
     pub qdot_l: f64,
-    /// Gap coordinate d = K_G q_L - q_M [rad].
+    /// Gap coordinate d = K_G q_L - q_M \[rad\].
     pub gap_rad: f64,
     /// Backlash or contact.
     pub mode: BacklashMode,
@@ -167,9 +167,9 @@ pub struct Truth {
     pub side_code: i8,
     /// The motor is stuck (velocity exactly 0, friction balancing the torque).
     pub stuck: bool,
-    /// Motor torque applied [Nm].
+    /// Motor torque applied \[Nm\].
     pub torque_nm: f64,
-    /// Motor friction torque [Nm] (while stuck: the part of the torque it balances).
+    /// Motor friction torque \[Nm\] (while stuck: the part of the torque it balances).
     pub friction_nm: f64,
     /// Below or above qdot_Msw.
     pub regime: VelocityRegime,
@@ -193,7 +193,7 @@ pub struct Event {
     pub truth: Truth,
 }
 
-/// Accumulated energy terms since the start [J].
+/// Accumulated energy terms since the start \[J\].
 #[derive(Clone, Copy, Debug, PartialEq, Default, Serialize)]
 pub struct EnergyLedger {
     /// Work done by the motor torque, integral of tau qdot_M.
@@ -210,13 +210,13 @@ enum Mode {
     Contact(Side),
 }
 
-/// Penetration past a face before an impact registers [rad].
+/// Penetration past a face before an impact registers \[rad\].
 const GAP_TOLERANCE_RAD: f64 = 1e-12;
 /// Events at (nearly) the same instant before the step is taken without event handling.
 const MAX_ZERO_PROGRESS_EVENTS: u32 = 64;
-/// The adaptive step never goes below this [s] (it takes the step then, error or not).
+/// The adaptive step never goes below this \[s\] (it takes the step then, error or not).
 const MIN_STEP_S: f64 = 1e-12;
-/// Width of the time bracket at which an event counts as located [s] (the resolution of
+/// Width of the time bracket at which an event counts as located \[s\] (the resolution of
 /// the time itself after a minute is 7e-15 s).
 const LOCATE_TOL_S: f64 = 1e-14;
 
@@ -308,13 +308,13 @@ pub struct Plant {
 #[derive(Clone, Copy, Debug, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct InitialState {
-    /// Motor position [rad].
+    /// Motor position \[rad\].
     pub q_m: f64,
-    /// Motor velocity [rad/s].
+    /// Motor velocity \[rad/s\].
     pub qdot_m: f64,
-    /// Load position [rad]; the gap K_G q_L - q_M must be within +-beta.
+    /// Load position \[rad\]; the gap K_G q_L - q_M must be within +-beta.
     pub q_l: f64,
-    /// Load velocity [rad/s] (must equal qdot_m / K_G when in contact).
+    /// Load velocity \[rad/s\] (must equal qdot_m / K_G when in contact).
     pub qdot_l: f64,
     /// Start in contact on this face.
     pub contact: Option<Side>,
@@ -384,12 +384,12 @@ impl Plant {
         &self.p
     }
 
-    /// Simulation time [s].
+    /// Simulation time \[s\].
     pub fn time(&self) -> f64 {
         self.t
     }
 
-    /// The torque held from now on [Nm]. A stuck motor breaks away here if the torque
+    /// The torque held from now on \[Nm\]. A stuck motor breaks away here if the torque
     /// exceeds the static limit in its direction.
     pub fn set_torque(&mut self, torque_nm: f64) {
         self.k1 = None;
@@ -405,7 +405,7 @@ impl Plant {
         }
     }
 
-    /// The torque currently held [Nm].
+    /// The torque currently held \[Nm\].
     pub fn torque(&self) -> f64 {
         self.torque
     }
@@ -492,7 +492,7 @@ impl Plant {
         }
     }
 
-    /// Kinetic energy now [J].
+    /// Kinetic energy now \[J\].
     pub fn kinetic_energy(&self) -> f64 {
         0.5 * self.p.j_m_kgm2 * self.y[WM].powi(2) + 0.5 * self.p.j_l_kgm2 * self.y[WL].powi(2)
     }

@@ -251,7 +251,7 @@ pub struct InProcEmulator {
     handle: Option<JoinHandle<ThreadResult>>,
 }
 
-/// What the emulator thread hands back: the drive, its log, the thread's CPU time [s].
+/// What the emulator thread hands back: the drive, its log, the thread's CPU time \[s\].
 type ThreadResult = Result<(Drive, Option<LogSender<EmulatorRecord>>, f64), BusError>;
 
 impl InProcEmulator {
@@ -300,13 +300,13 @@ impl InProcEmulator {
         self.stop_timed().map(|(stats, _)| stats)
     }
 
-    /// Stops the drive thread; its counters and the CPU time it used [s].
+    /// Stops the drive thread; its counters and the CPU time it used \[s\].
     pub fn stop_timed(self) -> Result<(DriveStats, f64), BusError> {
         self.join().map(|(drive, _, cpu)| (drive.stats(), cpu))
     }
 
     /// Stops the drive thread and hands the drive over to `lockstep` on `bus` (its own
-    /// endpoint there), with its log; also the CPU time the thread used [s].
+    /// endpoint there), with its log; also the CPU time the thread used \[s\].
     pub fn into_lockstep(
         self,
         bus: &InProcBus,

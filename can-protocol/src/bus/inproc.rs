@@ -51,7 +51,7 @@ struct Shared {
     name: String,
     wire: Option<WireModel>,
     medium: Mutex<Medium>,
-    /// How long a reader of an empty queue spins before it blocks [ns]; 0: never.
+    /// How long a reader of an empty queue spins before it blocks \[ns\]; 0: never.
     idle_spin_ns: AtomicU64,
 }
 

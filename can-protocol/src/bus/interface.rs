@@ -18,7 +18,7 @@ pub struct InterfaceReport {
     /// Its error state (`error_active`, `error_warning`, `error_passive`, `bus_off`,
     /// `stopped`, `sleeping`), where the driver reports one.
     pub state: Option<&'static str>,
-    /// Its automatic restart after bus-off [ms] (0: none).
+    /// Its automatic restart after bus-off \[ms\] (0: none).
     pub restart_ms: Option<u32>,
     /// What was not checked, and warnings.
     pub notes: Vec<String>,

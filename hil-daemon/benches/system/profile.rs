@@ -190,12 +190,12 @@ impl Steal {
         Self(steal_ticks())
     }
 
-    /// Steal on all CPUs together since `self` [ms] (one read of /proc/stat).
+    /// Steal on all CPUs together since `self` \[ms\] (one read of /proc/stat).
     pub fn since_ms_all(&self) -> f64 {
         hil_daemon::rt_check::steal_ms_since(&self.0).iter().sum()
     }
 
-    /// Steal on `cpu` since `self` [ms].
+    /// Steal on `cpu` since `self` \[ms\].
     pub fn since_ms(&self, cpu: usize) -> f64 {
         hil_daemon::rt_check::steal_ms_since(&self.0)
             .get(cpu)
@@ -204,7 +204,7 @@ impl Steal {
     }
 }
 
-/// One clock tick of /proc/stat [ns].
+/// One clock tick of /proc/stat \[ns\].
 fn tick_ns() -> f64 {
     hil_daemon::rt_check::clock_tick().as_secs_f64() * 1e9
 }

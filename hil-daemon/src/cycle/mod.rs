@@ -176,11 +176,11 @@ pub struct Shared {
     cause: Mutex<Option<StopCause>>,
     /// Cycles done.
     pub cycles: AtomicU64,
-    /// Bits of the last reference [rad].
+    /// Bits of the last reference \[rad\].
     pub reference_bits: AtomicU64,
-    /// Bits of the last position [rad].
+    /// Bits of the last position \[rad\].
     pub position_bits: AtomicU64,
-    /// Bits of the last torque command [Nm].
+    /// Bits of the last torque command \[Nm\].
     pub torque_bits: AtomicU64,
     /// Last statusword.
     pub statusword: AtomicU32,
@@ -221,14 +221,14 @@ impl Shared {
 /// Unit conversions between the bus and SI.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Scaling {
-    /// Position [rad] per count.
+    /// Position \[rad\] per count.
     pub rad_per_count: f64,
     /// 0x606C units per rad/s.
     pub velocity_units_per_rad_s: f64,
     /// The controller's velocity is the position difference over the period (for a drive
     /// whose velocity unit is coarse), not 0x606C.
     pub velocity_from_position: bool,
-    /// 0x6076 [Nm].
+    /// 0x6076 \[Nm\].
     pub rated_torque_nm: f64,
     /// 0x6072 [per mille].
     pub max_torque_permille: u16,
@@ -247,13 +247,13 @@ pub struct CycleSetup {
     pub feedback_timeout: Duration,
     /// Send SYNC (or wait for another producer's).
     pub sync_producer: bool,
-    /// Run length [s].
+    /// Run length \[s\].
     pub duration_s: f64,
     /// Consecutive missed feedback that stops the run.
     pub max_missed: u32,
-    /// Position limit [rad].
+    /// Position limit \[rad\].
     pub max_position_rad: f64,
-    /// Velocity limit [rad/s].
+    /// Velocity limit \[rad/s\].
     pub max_velocity_rad_per_s: f64,
     /// Safe stop confirmation timeout.
     pub stop_timeout: Duration,
@@ -273,7 +273,7 @@ pub struct CycleSetup {
     pub cpu: Option<usize>,
 }
 
-/// Summary statistics of one timing quantity [us].
+/// Summary statistics of one timing quantity \[us\].
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Default, schemars::JsonSchema)]
 pub struct Stats {
     /// Smallest.
@@ -312,7 +312,7 @@ pub struct CycleSummary {
     pub rejected_frames: u64,
     /// Stale feedback frames (from an earlier cycle) discarded.
     pub stale_frames: u64,
-    /// Reference minus position at the end [rad].
+    /// Reference minus position at the end \[rad\].
     pub final_error_rad: f64,
     /// Why it ended.
     pub stop_cause: StopCause,
@@ -323,11 +323,11 @@ pub struct CycleSummary {
     /// Where `final_state` comes from: `tpdo` (its last TPDO1), `sdo` (read at the end,
     /// when the PDOs had stopped) or `none`.
     pub final_state_from: &'static str,
-    /// Timing [us].
+    /// Timing \[us\].
     pub timing_us: TimingSummary,
-    /// Wall time of the cycle loop, from the first cycle to the stop cause [s].
+    /// Wall time of the cycle loop, from the first cycle to the stop cause \[s\].
     pub loop_wall_s: f64,
-    /// CPU time of the cycle thread, bring-up excluded, safe stop included [s].
+    /// CPU time of the cycle thread, bring-up excluded, safe stop included \[s\].
     pub cycle_cpu_s: f64,
     /// Frames the transmit queue refused (ENOBUFS): dropped, never sent late.
     pub tx_dropped_frames: u64,
@@ -343,7 +343,7 @@ pub struct CycleSummary {
     pub error_counters_max: (u8, u8),
 }
 
-/// Streaming statistics of one timing series [us]: exact min, max and count, p50 and p99
+/// Streaming statistics of one timing series \[us\]: exact min, max and count, p50 and p99
 /// from an HDR histogram (3 significant digits, 1 ns to 100 s). Constant memory, however
 /// long the run: no sample is stored.
 struct Samples {

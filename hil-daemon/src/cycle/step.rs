@@ -18,7 +18,7 @@ use crate::log::CycleRecord;
 pub struct Feedback {
     /// Statusword (TPDO1).
     pub statusword: u16,
-    /// Position actual [counts] (TPDO1).
+    /// Position actual \[counts\] (TPDO1).
     pub position_raw: i32,
     /// Torque actual [per mille] (TPDO1).
     pub torque_permille: i16,
@@ -78,9 +78,9 @@ impl Feedback {
 pub struct Supervision {
     /// Consecutive missed feedback that stops the run.
     pub max_missed: u32,
-    /// |q_M| limit [rad].
+    /// |q_M| limit \[rad\].
     pub max_position_rad: f64,
-    /// |qdot_M| limit [rad/s].
+    /// |qdot_M| limit \[rad/s\].
     pub max_velocity_rad_per_s: f64,
 }
 
@@ -147,7 +147,7 @@ impl CycleState {
         (self.consecutive >= self.supervision.max_missed).then_some(StopCause::NoFeedback)
     }
 
-    /// The reference minus the position at the last step [rad].
+    /// The reference minus the position at the last step \[rad\].
     pub fn final_error_rad(&self) -> f64 {
         self.last_out.map_or(0.0, |o| o.error_rad)
     }

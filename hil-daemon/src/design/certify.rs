@@ -99,7 +99,7 @@ pub struct CommonLyapunov {
 pub struct Certification {
     /// The gains.
     pub gains: Gains,
-    /// Cycle period [s].
+    /// Cycle period \[s\].
     pub period_s: f64,
     /// The continuous loop of the paper (3 states; K_U not part of it).
     pub continuous: CommonLyapunov,

@@ -40,9 +40,9 @@ impl Weights {
 /// (seed eqs. 27/28 form; `K_U` is the delay-state gain of the discrete design, 0 otherwise).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct Gains {
-    /// Position gain [Nm/rad].
+    /// Position gain \[Nm/rad\].
     pub kp: f64,
-    /// Velocity gain [Nm s/rad].
+    /// Velocity gain \[Nm s/rad\].
     pub kv: f64,
     /// Integral gain [Nm/(rad s)].
     pub ki: f64,
@@ -77,7 +77,7 @@ pub struct Design {
     pub kind: DesignKind,
     /// The weights.
     pub weights: Weights,
-    /// Cycle period [s] (used by the discrete design and the sampled analysis).
+    /// Cycle period \[s\] (used by the discrete design and the sampled analysis).
     pub period_s: f64,
     /// The gains.
     pub gains: Gains,

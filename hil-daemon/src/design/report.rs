@@ -52,7 +52,7 @@ pub struct Report {
     pub partition: Option<Partition>,
     /// Continuous, discrete, or `None` for explicit gains.
     pub kind: Option<DesignKind>,
-    /// Cycle period [s].
+    /// Cycle period \[s\].
     pub period_s: f64,
     /// Weights (designs only).
     pub weights: Option<Weights>,

@@ -38,22 +38,22 @@ use super::lq::{self, Gains, Weights};
 /// What to synthesise for.
 #[derive(Clone, Debug)]
 pub struct Request {
-    /// Cycle period [s].
+    /// Cycle period \[s\].
     pub period_s: f64,
     /// The cost weights (Q on q_M, qdot_M, q_I; r on the torque).
     pub weights: Weights,
-    /// The torque the drive clamps at [Nm].
+    /// The torque the drive clamps at \[Nm\].
     pub max_torque_nm: f64,
-    /// The position step the cost and torque bounds are for [rad].
+    /// The position step the cost and torque bounds are for \[rad\].
     pub step_rad: f64,
-    /// The shortest cycle period to search down to [s] (the bus's limit).
+    /// The shortest cycle period to search down to \[s\] (the bus's limit).
     pub shortest_period_s: f64,
 }
 
 /// One period tried: is the switched loop quadratically stabilisable there at all?
 #[derive(Clone, Debug, Serialize)]
 pub struct Attempt {
-    /// Cycle period [s].
+    /// Cycle period \[s\].
     pub period_s: f64,
     /// Clarabel's status.
     pub status: String,
@@ -64,12 +64,12 @@ pub struct Attempt {
 /// The answer of `design --synthesize`.
 #[derive(Clone, Debug, Serialize)]
 pub struct Synthesis {
-    /// The period asked for [s].
+    /// The period asked for \[s\].
     pub requested_period_s: f64,
     /// At the requested period, when no gain has a common quadratic Lyapunov function
     /// there: the solver's dual certificate of that, checked against the LMIs.
     pub infeasibility: Option<FarkasCheck>,
-    /// The period the gains are for [s]: the requested one, or the longest (whole
+    /// The period the gains are for \[s\]: the requested one, or the longest (whole
     /// microseconds) below it at which gains exist; `None`: none down to the bus's limit.
     pub period_s: Option<f64>,
     /// Every period tried for stabilisability.
@@ -83,9 +83,9 @@ pub struct Synthesis {
     /// The discrete LQ design's own cost for the step in CM-low alone (one partition's
     /// optimum: no bound that holds for all four is below it).
     pub lq_cost_contact_low: Option<f64>,
-    /// The drive's max torque [Nm].
+    /// The drive's max torque \[Nm\].
     pub max_torque_nm: f64,
-    /// The step [rad].
+    /// The step \[rad\].
     pub step_rad: f64,
     /// The torque LMI (|tau| <= the drive's max over the whole response) was met; false:
     /// no gain meets it with a common Lyapunov function, and the gains are synthesised
@@ -96,12 +96,12 @@ pub struct Synthesis {
     pub torque_lmi_status: Option<String>,
     /// That certificate.
     pub torque_infeasibility: Option<FarkasCheck>,
-    /// |tau| in the first cycle of the step, |K_P| times the step [Nm].
+    /// |tau| in the first cycle of the step, |K_P| times the step \[Nm\].
     pub first_torque_nm: Option<f64>,
     /// The bound on |tau| over the whole response that V proves for these gains:
-    /// sqrt(z0'P z0 K P^-1 K') with P = X^-1 [Nm].
+    /// sqrt(z0'P z0 K P^-1 K') with P = X^-1 \[Nm\].
     pub proven_torque_bound_nm: Option<f64>,
-    /// The largest step whose proven torque bound stays within the drive's max [rad].
+    /// The largest step whose proven torque bound stays within the drive's max \[rad\].
     pub largest_step_within_torque_rad: Option<f64>,
     /// Smallest eigenvalue of each LMI at the solution over its largest |eigenvalue|
     /// (scaled states), checked outside the solver: per partition, then the torque (if

@@ -50,7 +50,7 @@ pub struct SyncSample {
     pub state_code: u8,
     /// Statusword sent.
     pub statusword: u16,
-    /// Position actual sent [counts].
+    /// Position actual sent \[counts\].
     pub position_counts: i32,
     /// Velocity actual sent [velocity units].
     pub velocity_units: i32,
@@ -426,7 +426,7 @@ impl Drive {
         Duration::from_micros(u64::from(ip.unwrap_or(self.default_period_us)))
     }
 
-    /// Rated torque [mNm]: 0x6076, else (a drive that scales torque otherwise, such as
+    /// Rated torque \[mNm\]: 0x6076, else (a drive that scales torque otherwise, such as
     /// Nanotec's to a rated current) the config's `drive.rated_torque_mnm`.
     fn rated_torque_mnm(&self) -> f64 {
         self.core

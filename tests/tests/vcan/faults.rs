@@ -14,7 +14,7 @@ fn readable(path: &std::path::Path) -> hil_log::ReadBack {
     read_messages(&std::fs::read(path).expect("MCAP exists")).expect("an MCAP, readable")
 }
 
-/// The drive's first fault in its MCAP: (error code, log time [ns]).
+/// The drive's first fault in its MCAP: (error code, log time \[ns\]).
 fn first_fault(log: &hil_log::ReadBack) -> (u64, u64) {
     let (_, at, json) = log
         .messages
