@@ -54,13 +54,38 @@ impl CanId {
     }
 }
 
+impl CanId {
+    /// The can-utils form into `out` (three hex digits for 11-bit ids, eight for 29-bit
+    /// ones); the digits written.
+    fn write_hex(self, out: &mut [u8; 8]) -> usize {
+        let digits = if self.is_extended() { 8 } else { 3 };
+        upper_hex(u64::from(self.raw()), &mut out[..digits]);
+        digits
+    }
+}
+
+/// `value`'s low `out.len()` nibbles as upper-case hex digits, most significant first.
+/// (The frame text of every logged frame goes through here; `write!` with `{:02X}` per
+/// byte was a tenth of a logged lockstep cycle.)
+fn upper_hex(value: u64, out: &mut [u8]) {
+    const DIGITS: &[u8; 16] = b"0123456789ABCDEF";
+    let n = out.len();
+    for (i, d) in out.iter_mut().enumerate() {
+        *d = DIGITS[((value >> (4 * (n - 1 - i))) & 0xF) as usize];
+    }
+}
+
+/// ASCII text as a `str` (it always is one).
+pub(crate) fn ascii(digits: &[u8]) -> Result<&str, fmt::Error> {
+    std::str::from_utf8(digits).map_err(|_| fmt::Error)
+}
+
 impl fmt::Display for CanId {
     /// can-utils style: three hex digits for 11-bit ids, eight for 29-bit ids.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::Standard(id) => write!(f, "{id:03X}"),
-            Self::Extended(id) => write!(f, "{id:08X}"),
-        }
+        let mut digits = [0u8; 8];
+        let n = self.write_hex(&mut digits);
+        f.write_str(ascii(&digits[..n])?)
     }
 }
 
@@ -174,22 +199,41 @@ impl fmt::Debug for CanFrame {
     }
 }
 
+/// The longest `cansend` form: eight id digits, '#', sixteen data digits.
+pub(crate) const TEXT_MAX: usize = 25;
+
+impl CanFrame {
+    /// The `cansend` form into `text`; the bytes written (all ASCII).
+    pub(crate) fn write_text(&self, text: &mut [u8; TEXT_MAX]) -> usize {
+        let mut id = [0u8; 8];
+        let n = self.id().write_hex(&mut id);
+        text[..n].copy_from_slice(&id[..n]);
+        text[n] = b'#';
+        let mut end = n + 1;
+        if self.is_remote() {
+            text[end] = b'R';
+            end += 1;
+            if self.dlc() > 0 {
+                upper_hex(u64::from(self.dlc()), &mut text[end..end + 1]);
+                end += 1;
+            }
+        } else {
+            for &b in self.data() {
+                upper_hex(u64::from(b), &mut text[end..end + 2]);
+                end += 2;
+            }
+        }
+        end
+    }
+}
+
 impl fmt::Display for CanFrame {
     /// The `cansend` form, e.g. `123#DEADBEEF`, `123#R` (remote), `123#R8` (remote, DLC 8);
     /// `crate::text` parses it.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}#", self.id())?;
-        if self.is_remote() {
-            f.write_str("R")?;
-            if self.dlc() > 0 {
-                write!(f, "{:X}", self.dlc())?;
-            }
-            return Ok(());
-        }
-        for b in self.data() {
-            write!(f, "{b:02X}")?;
-        }
-        Ok(())
+        let mut text = [0u8; TEXT_MAX];
+        let n = self.write_text(&mut text);
+        f.write_str(ascii(&text[..n])?)
     }
 }
 

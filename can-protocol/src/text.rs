@@ -87,7 +87,13 @@ fn parse_id(text: &str) -> Result<CanId, TextError> {
 
 /// Writes the `cansend` form with upper-case hex and no separators.
 pub fn format_frame(frame: &CanFrame) -> String {
-    frame.to_string()
+    // Not `to_string()`: this is every logged frame's text, and the formatting machinery
+    // cost as much again as the digits.
+    let mut text = [0u8; crate::frame::TEXT_MAX];
+    let n = frame.write_text(&mut text);
+    crate::frame::ascii(&text[..n])
+        .unwrap_or_default()
+        .to_owned()
 }
 
 /// One line of a candump log: when, on which interface, which frame.
@@ -164,6 +170,25 @@ mod tests {
         let rtr3 = parse_frame("701#R1").unwrap();
         assert!(rtr3.is_remote() && rtr3.dlc() == 1);
         assert!(parse_frame("080#").unwrap().data().is_empty());
+    }
+
+    #[test]
+    fn formats_the_cansend_form_in_upper_case() {
+        let tpdo = CanFrame::new(
+            CanId::Standard(0x181),
+            &[0x37, 0x06, 0xFE, 0xFF, 0xFF, 0xFF, 0x64, 0x00],
+        )
+        .unwrap();
+        assert_eq!(format_frame(&tpdo), "181#3706FEFFFFFF6400");
+        let ext = CanFrame::new(CanId::Extended(0x1F33_4455), &[0xAB]).unwrap();
+        assert_eq!(format_frame(&ext), "1F334455#AB");
+        assert_eq!(
+            format_frame(&CanFrame::new(CanId::Standard(0x80), &[]).unwrap()),
+            "080#"
+        );
+        assert_eq!(format_frame(&parse_frame("701#R1").unwrap()), "701#R1");
+        assert_eq!(format_frame(&parse_frame("123#R").unwrap()), "123#R");
+        assert_eq!(CanId::Standard(0x7FF).to_string(), "7FF");
     }
 
     #[test]
