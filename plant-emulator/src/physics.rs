@@ -220,6 +220,70 @@ const MIN_STEP_S: f64 = 1e-12;
 /// the time itself after a minute is 7e-15 s).
 const LOCATE_TOL_S: f64 = 1e-14;
 
+/// A guard's crossing bracketed in time (or step fraction): `g(lo) > 0 >= g(hi)`, narrowed
+/// by regula falsi with the Illinois modification (an end kept twice running has its value
+/// halved, so the secant cannot stall against it). Both integrators' event location uses
+/// it.
+#[derive(Clone, Copy, Debug)]
+struct Bracket {
+    lo: f64,
+    glo: f64,
+    hi: f64,
+    ghi: f64,
+    /// The end kept by the last narrowing: 1 `hi`, -1 `lo`, 0 none yet.
+    kept: i8,
+}
+
+impl Bracket {
+    fn new(lo: f64, glo: f64, hi: f64, ghi: f64) -> Self {
+        Self {
+            lo,
+            glo,
+            hi,
+            ghi,
+            kept: 0,
+        }
+    }
+
+    /// No wider than `tol`, or `hi` exactly on the root.
+    fn done(&self, tol: f64) -> bool {
+        self.hi - self.lo <= tol || self.ghi == 0.0
+    }
+
+    /// Strictly inside the bracket.
+    fn inside(&self, s: f64) -> bool {
+        s > self.lo && s < self.hi
+    }
+
+    fn midpoint(&self) -> f64 {
+        0.5 * (self.lo + self.hi)
+    }
+
+    /// The secant's root (not necessarily inside: see `inside`).
+    fn secant(&self) -> f64 {
+        (self.lo * self.ghi - self.hi * self.glo) / (self.ghi - self.glo)
+    }
+
+    /// Narrowed by the guard's value `g` at `s`; true when `s` became the triggered end.
+    fn narrow(&mut self, s: f64, g: f64) -> bool {
+        if g > 0.0 {
+            (self.lo, self.glo) = (s, g);
+            if self.kept == 1 {
+                self.ghi *= 0.5;
+            }
+            self.kept = 1;
+            false
+        } else {
+            (self.hi, self.ghi) = (s, g);
+            if self.kept == -1 {
+                self.glo *= 0.5;
+            }
+            self.kept = -1;
+            true
+        }
+    }
+}
+
 /// Dormand-Prince 5(4): the stage coefficients a_ij (rows 2..6), the fifth-order weights b
 /// and the error weights b - b* (seven, the last for the first-same-as-last stage).
 const DP_A: [[f64; 5]; 5] = [
@@ -926,15 +990,15 @@ impl Plant {
             return hi;
         }
         let tol = LOCATE_TOL_S / h;
-        let (mut lo, mut glo, mut hi, mut ghi) = (0.0f64, g0, hi, ghi);
-        let mut s = (lo * ghi - hi * glo) / (ghi - glo);
-        let (mut kept, mut closing) = (0i8, false);
+        let mut b = Bracket::new(0.0, g0, hi, ghi);
+        let mut s = b.secant();
+        let mut closing = false;
         for _ in 0..100 {
-            if hi - lo <= tol || ghi == 0.0 {
+            if b.done(tol) {
                 break;
             }
-            if !(s > lo && s < hi) {
-                s = 0.5 * (lo + hi);
+            if !b.inside(s) {
+                s = b.midpoint();
             }
             let (y, f) = self.trial_with_rate(y0, k1, s * h);
             let g = self.guards(&y)[i].1;
@@ -943,26 +1007,13 @@ impl Plant {
                 .filter(|r| *r < 0.0)
                 .map(|r| s - g / (r * h));
             let converged = newton.is_some_and(|n| (n - s).abs() <= tol);
-            if g > 0.0 {
-                (lo, glo) = (s, g);
-                if kept == 1 {
-                    ghi *= 0.5;
-                }
-                kept = 1;
-            } else {
-                (hi, ghi) = (s, g);
-                if kept == -1 {
-                    glo *= 0.5;
-                }
-                kept = -1;
-                if closing || converged {
-                    // On the triggered side, within the tolerance of the root.
-                    break;
-                }
+            if b.narrow(s, g) && (closing || converged) {
+                // On the triggered side, within the tolerance of the root.
+                break;
             }
             closing = false;
             s = match newton {
-                Some(next) if next > lo && next < hi => {
+                Some(next) if b.inside(next) => {
                     if converged {
                         // Step just past the root, to land on the triggered side.
                         closing = true;
@@ -971,10 +1022,10 @@ impl Plant {
                         next
                     }
                 }
-                _ => (lo * ghi - hi * glo) / (ghi - glo),
+                _ => b.secant(),
             };
         }
-        hi
+        b.hi
     }
 
     /// A trial step and f at its end.

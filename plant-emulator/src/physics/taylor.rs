@@ -19,7 +19,7 @@
 //! dynamics.
 
 use super::{
-    EventKind, FRICTION, GAP_TOLERANCE_RAD, IntegratorConfig, LOCATE_TOL_S,
+    Bracket, EventKind, FRICTION, GAP_TOLERANCE_RAD, IntegratorConfig, LOCATE_TOL_S,
     MAX_ZERO_PROGRESS_EVENTS, Mode, Plant, QL, QM, WL, WM, WORK, Y,
 };
 
@@ -190,32 +190,19 @@ fn minimum(g: &Poly, mut a: f64, mut b: f64) -> f64 {
 /// The root of `g` in `(lo, hi]` with `g(lo) > 0 >= g(hi)`: regula falsi with the
 /// Illinois modification, bisection where it would leave the bracket. Returns the
 /// triggered end of a bracket no wider than `LOCATE_TOL_S`.
-fn refine(g: &Poly, mut lo: f64, mut glo: f64, mut hi: f64, mut ghi: f64) -> f64 {
-    let mut kept = 0i8;
+fn refine(g: &Poly, lo: f64, glo: f64, hi: f64, ghi: f64) -> f64 {
+    let mut b = Bracket::new(lo, glo, hi, ghi);
     for _ in 0..200 {
-        if hi - lo <= LOCATE_TOL_S || ghi == 0.0 {
+        if b.done(LOCATE_TOL_S) {
             break;
         }
-        let mut s = (lo * ghi - hi * glo) / (ghi - glo);
-        if !(s > lo && s < hi) {
-            s = 0.5 * (lo + hi);
+        let mut s = b.secant();
+        if !b.inside(s) {
+            s = b.midpoint();
         }
-        let v = eval(g, s);
-        if v > 0.0 {
-            (lo, glo) = (s, v);
-            if kept == 1 {
-                ghi *= 0.5;
-            }
-            kept = 1;
-        } else {
-            (hi, ghi) = (s, v);
-            if kept == -1 {
-                glo *= 0.5;
-            }
-            kept = -1;
-        }
+        b.narrow(s, eval(g, s));
     }
-    hi
+    b.hi
 }
 
 impl Plant {
