@@ -188,7 +188,14 @@ fn certify_says_no_for_the_robust_gains_with_a_certificate() {
 }
 
 /// At 1 kHz no gain exists: exit 1 with the longest period; the config written at 2 kHz
-/// is the shipped one's gains, and an existing file is refused, untouched.
+/// carries gains that `--certify` proves, the source's weights and the period, and an
+/// existing file is refused, untouched.
+///
+/// Not the shipped file's gains to the digit: the SDP at 2 kHz ends "almost solved" on a
+/// flat optimum, and where on it depends on the machine's BLAS kernels (K_P 142.1 here
+/// against the shipped 144.9, with the same code; 97 to 145 with the solver's
+/// regularisation and equilibration settings alone). What holds on every machine is the
+/// certificate, which is checked afresh outside the solver.
 #[cfg(feature = "lmi")]
 #[test]
 fn synthesize_at_1_khz_and_at_2_khz() {
@@ -217,21 +224,30 @@ fn synthesize_at_1_khz_and_at_2_khz() {
         "--write-config",
         written.to_str().unwrap(),
     ];
-    let (code, _, err) = design_status(&args);
+    let (code, printed, err) = design_status(&args);
     assert_eq!(code, Some(0), "{err}");
     let ours = hil_daemon::Config::load(&written).unwrap();
-    let shipped = hil_daemon::Config::load(&config("certified-2khz.toml")).unwrap();
-    let (a, b) = (
-        ours.controller.gains.unwrap(),
-        shipped.controller.gains.unwrap(),
+    // The gains written are the ones the run reports as synthesised.
+    let g = ours.controller.gains.unwrap();
+    let reported = format!(
+        "Synthesised at 500 us: K_P = {}, K_V = {}, K_I = {}, K_U = {}",
+        g.kp, g.kv, g.ki, g.ku
     );
-    for (x, y) in [(a.kp, b.kp), (a.kv, b.kv), (a.ki, b.ki), (a.ku, b.ku)] {
-        assert!(
-            (x - y).abs() <= 1e-4 * y.abs(),
-            "{a:?} vs the shipped {b:?}"
-        );
-    }
+    assert!(printed.contains(&reported), "{reported}\n{printed}");
+    let source = hil_daemon::Config::load(&cfg).unwrap();
+    assert_eq!(
+        (ours.controller.q, ours.controller.r),
+        (source.controller.q, source.controller.r)
+    );
     assert_eq!(ours.cycle.period_us, 500);
+    let (code, out, err) = design_status(&["--config", written.to_str().unwrap(), "--certify"]);
+    assert_eq!(code, Some(0), "{out}{err}");
+    assert_eq!(
+        out.matches("common quadratic Lyapunov function FOUND")
+            .count(),
+        2,
+        "both the continuous and the sampled loop: {out}"
+    );
     let before = std::fs::read(&written).unwrap();
     let (code, _, err) = design_status(&args);
     assert_ne!(code, Some(0));
