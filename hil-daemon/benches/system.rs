@@ -618,6 +618,11 @@ fn speed(dir: &Path) {
             for (label, logging) in [
                 ("on", "cycle_records = true"),
                 ("on, frames off", "frames = false"),
+                // What a sweep's runs log.
+                (
+                    "on, frames off, uncompressed",
+                    "frames = false\ncompression = \"none\"",
+                ),
                 ("off", "cycle_records = false"),
             ] {
                 let cfg = config(

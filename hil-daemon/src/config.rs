@@ -159,6 +159,10 @@ pub struct LoggingConfig {
     /// default: cause `log_failed`, through the safe stop) or `continue` (the loop goes on
     /// without logs, and the report counts what was lost).
     pub on_error: OnLogError,
+    /// How the MCAPs' chunks are compressed: `zstd` (the default), `lz4` or `none` (files
+    /// about nine times the size for a third less writer time; what `sweep` uses for the
+    /// runs it reads once and deletes).
+    pub compression: hil_log::Compression,
 }
 
 /// `logging.on_error`.
@@ -190,6 +194,7 @@ impl Default for LoggingConfig {
             max_file_s: None,
             keep_last: None,
             on_error: OnLogError::Stop,
+            compression: hil_log::Compression::Zstd,
         }
     }
 }
@@ -635,6 +640,11 @@ mod tests {
         let e = Config::parse(&MINIMAL.replace("CM-low", "XM-low")).unwrap_err();
         assert!(
             matches!(&e, ParseError::Toml(m) if m.contains("XM-low")),
+            "{e:?}"
+        );
+        let e = Config::parse(&format!("{MINIMAL}[logging]\ncompression = \"zip\"\n")).unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Toml(m) if m.contains("compression") && m.contains("`zip`") && m.contains("`none`")),
             "{e:?}"
         );
     }

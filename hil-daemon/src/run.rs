@@ -406,15 +406,17 @@ pub fn run_with(
                 period_us: cfg.cycle.period_us,
                 log_frames: cfg.logging.frames,
                 log_rotation: rotation,
+                log_compression: cfg.logging.compression,
             };
             // The embedded emulator logs its truth beside the daemon's MCAP.
             let sender = if cfg.logging.cycle_records {
                 let path = emulator_mcap_path(&mcap_path);
-                let log = McapLog::<EmulatorRecord>::create_rotating(
+                let log = McapLog::<EmulatorRecord>::create_with(
                     &path,
                     plant_emulator::runner::channels(),
                     1 << 16,
                     rotation,
+                    cfg.logging.compression,
                 )?;
                 // What it ran, so the file (each segment) stands on its own.
                 log.metadata(
@@ -451,11 +453,12 @@ pub fn run_with(
             (Box::new(a), Box::new(c))
         }
     };
-    let mcap = McapLog::<DaemonRecord>::create_rotating(
+    let mcap = McapLog::<DaemonRecord>::create_with(
         &mcap_path,
         log::channels(),
         cfg.logging.channel_capacity,
         rotation,
+        cfg.logging.compression,
     )?;
     let mut healths = vec![mcap.health()];
     healths.extend(emulator_log.as_ref().map(McapLog::health));

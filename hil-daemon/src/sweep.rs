@@ -380,15 +380,28 @@ pub struct Outcome {
     pub no_map: Option<String>,
 }
 
+/// The logging of runs that are classified and deleted (not kept), where the config does
+/// not say otherwise: no frames (the classification needs the cycles and the plant's
+/// truth, not the frames: half of what logging costs; kept runs log them, as `run` would)
+/// and no compression (each MCAP is read once, here, and deleted: compressing it is a
+/// third of the writers' time for nothing).
+fn log_for_classification(base: &mut toml::Table) -> Result<(), String> {
+    for (key, value) in [
+        ("frames", toml::Value::Boolean(false)),
+        ("compression", toml::Value::String("none".into())),
+    ] {
+        if base.get("logging").and_then(|l| l.get(key)).is_none() {
+            set_key(base, &format!("logging.{key}"), value)?;
+        }
+    }
+    Ok(())
+}
+
 /// Runs the grid of `axes` over the config at `path` and writes the outputs to `o.out`.
 pub fn sweep(path: &Path, axes: &[Axis], o: &Options) -> Result<Outcome, SweepError> {
     let mut base = base_table(path, axes)?;
-    let frames_set = base.get("logging").and_then(|l| l.get("frames")).is_some();
-    if !o.keep_runs && !frames_set {
-        // The classification needs the cycles and the plant's truth, not the frames: half
-        // of what logging costs (kept runs log them, as `run` would).
-        set_key(&mut base, "logging.frames", toml::Value::Boolean(false))
-            .map_err(SweepError::Design)?;
+    if !o.keep_runs {
+        log_for_classification(&mut base).map_err(SweepError::Design)?;
     }
     let points = grid(axes);
     // Every point's config is checked before anything runs.

@@ -430,12 +430,32 @@ struct Segment {
     span_ns: Option<(u64, u64)>,
 }
 
+/// How an MCAP's chunks are compressed (`logging.compression`). Every MCAP reader reads
+/// all three.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compression {
+    /// zstd at level 1 (the default): the records' JSON in about a ninth of its size.
+    #[default]
+    Zstd,
+    /// LZ4: larger files than zstd's for about 5 % less writer time.
+    Lz4,
+    /// None: files about nine times the size, for a third less writer time (a sweep's
+    /// runs, each read once and deleted).
+    None,
+}
+
 /// How every MCAP of hil-can is written, `library` naming the writer in its header.
-fn write_options(library: &str) -> mcap::WriteOptions {
+fn write_options(library: &str, compression: Compression) -> mcap::WriteOptions {
     mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        // Level 1: the same size as the default level 3 on these records (JSON of
-        // numbers) and a third less writer time, which a lockstep run waits for.
+        .compression(match compression {
+            Compression::Zstd => Some(mcap::Compression::Zstd),
+            Compression::Lz4 => Some(mcap::Compression::Lz4),
+            Compression::None => None,
+        })
+        // Level 1 (zstd; LZ4's fastest too): the same size as zstd's default level 3 on
+        // these records (JSON of numbers) and a third less writer time, which a lockstep
+        // run waits for.
         .compression_level(1)
         .compression_threads(0)
         .chunk_size(Some(256 * 1024))
@@ -443,7 +463,12 @@ fn write_options(library: &str) -> mcap::WriteOptions {
 }
 
 /// Creates `path` (and its missing parent directories) as an MCAP with `channels`.
-fn open_segment(path: &Path, channels: &[Channel], limit: u64) -> Result<Segment, LogError> {
+fn open_segment(
+    path: &Path,
+    channels: &[Channel],
+    limit: u64,
+    compression: Compression,
+) -> Result<Segment, LogError> {
     if let Some(dir) = path
         .parent()
         .filter(|d| !d.as_os_str().is_empty() && !d.exists())
@@ -459,7 +484,7 @@ fn open_segment(path: &Path, channels: &[Channel], limit: u64) -> Result<Segment
     })?;
     let mcap_err = |source| LogError::mcap(path, source);
     let len = Arc::new(AtomicU64::new(0));
-    let mut writer = write_options(concat!("hil-can ", env!("CARGO_PKG_VERSION")))
+    let mut writer = write_options(concat!("hil-can ", env!("CARGO_PKG_VERSION")), compression)
         .create(Counted {
             file: BufWriter::new(file),
             pos: 0,
@@ -509,6 +534,7 @@ struct Writer {
     base: PathBuf,
     channels: Vec<Channel>,
     rotation: Rotation,
+    compression: Compression,
     segment: Option<Segment>,
     next_segment: u32,
     /// The segments kept (oldest first), the open one last.
@@ -538,7 +564,7 @@ impl Writer {
             self.base.clone()
         };
         self.next_segment += 1;
-        let mut seg = open_segment(&path, &self.channels, self.limit)?;
+        let mut seg = open_segment(&path, &self.channels, self.limit, self.compression)?;
         for (name, map) in &self.metadata {
             seg.writer
                 .write_metadata(&mcap::records::Metadata {
@@ -660,18 +686,26 @@ impl<R: LogRecord> McapLog<R> {
     /// Creates `path` and any missing parent directories (an error names it if that fails)
     /// and starts the writer thread: one file, never rotated.
     pub fn create(path: &Path, channels: Vec<Channel>, capacity: usize) -> Result<Self, LogError> {
-        Self::create_rotating(path, channels, capacity, Rotation::default())
+        Self::create_with(
+            path,
+            channels,
+            capacity,
+            Rotation::default(),
+            Compression::default(),
+        )
     }
 
-    /// [`McapLog::create`], split into segments by `rotation` (when it [`Rotation::splits`]):
-    /// the first segment is created now, so an unwritable place is an error here.
-    pub fn create_rotating(
+    /// [`McapLog::create`], split into segments by `rotation` (when it [`Rotation::splits`])
+    /// and its chunks compressed by `compression`: the first segment is created now, so an
+    /// unwritable place is an error here.
+    pub fn create_with(
         path: &Path,
         channels: Vec<Channel>,
         capacity: usize,
         rotation: Rotation,
+        compression: Compression,
     ) -> Result<Self, LogError> {
-        Self::start(path, channels, capacity, rotation, u64::MAX)
+        Self::start(path, channels, capacity, rotation, compression, u64::MAX)
     }
 
     fn start(
@@ -679,6 +713,7 @@ impl<R: LogRecord> McapLog<R> {
         channels: Vec<Channel>,
         capacity: usize,
         rotation: Rotation,
+        compression: Compression,
         limit: u64,
     ) -> Result<Self, LogError> {
         let mut w = Writer {
@@ -686,6 +721,7 @@ impl<R: LogRecord> McapLog<R> {
             seq: vec![0; channels.len()],
             channels,
             rotation,
+            compression,
             segment: None,
             next_segment: 0,
             files: std::collections::VecDeque::new(),
@@ -1001,11 +1037,10 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
             path: output.to_owned(),
             source,
         })?;
-    let mut w = write_options(concat!(
-        "hil-can ",
-        env!("CARGO_PKG_VERSION"),
-        " (recovered)"
-    ))
+    let mut w = write_options(
+        concat!("hil-can ", env!("CARGO_PKG_VERSION"), " (recovered)"),
+        Compression::default(),
+    )
     .create(BufWriter::new(file))
     .map_err(out_err)?;
     let mut truncated = bytes.len() < 8 || &bytes[bytes.len() - 8..] != mcap::MAGIC;
@@ -1264,6 +1299,42 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// Each `logging.compression` gives the chunks it names, and the same messages back.
+    #[test]
+    fn every_compression_reads_back_the_same_messages() {
+        let dir = scratch("compression");
+        let mut sizes = vec![];
+        for (c, name) in [
+            (Compression::Zstd, "zstd"),
+            (Compression::Lz4, "lz4"),
+            (Compression::None, ""),
+        ] {
+            let path = dir.join(format!("{c:?}.mcap"));
+            let ch = vec![Channel::of::<u64>("/n", "test.N")];
+            let log =
+                McapLog::<Num>::create_with(&path, ch, 1 << 12, Rotation::default(), c).unwrap();
+            let s = log.sender().lossless();
+            for i in 0..5_000 {
+                s.log(Num(i));
+            }
+            drop(s);
+            assert_eq!(log.finish().unwrap().messages, 5_000);
+            let bytes = std::fs::read(&path).unwrap();
+            let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
+            assert!(!summary.chunk_indexes.is_empty());
+            for chunk in &summary.chunk_indexes {
+                assert_eq!(chunk.compression, name, "{c:?}");
+            }
+            let back = read_messages(&bytes).unwrap();
+            assert_eq!(back.messages.len(), 5_000);
+            assert_eq!(back.messages[4_321].2, "{\"n\":4321}");
+            sizes.push(bytes.len());
+        }
+        // Compressed is smaller than not.
+        assert!(sizes[0] < sizes[2] && sizes[1] < sizes[2], "{sizes:?}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn a_cut_file_is_recovered_whole_up_to_its_last_message() {
         let dir = scratch("recover");
@@ -1349,11 +1420,12 @@ mod tests {
 
     /// A rotating log of [`Num`] records on one channel, its `config` metadata written.
     fn rotating(path: &Path, rotation: Rotation) -> McapLog<Num> {
-        let log = McapLog::<Num>::create_rotating(
+        let log = McapLog::<Num>::create_with(
             path,
             vec![Channel::of::<u64>("/n", "test.N")],
             1 << 12,
             rotation,
+            Compression::default(),
         )
         .unwrap();
         log.metadata("config", BTreeMap::new());
@@ -1494,6 +1566,7 @@ mod tests {
             vec![Channel::of::<u64>("/n", "test.N")],
             1 << 12,
             Rotation::default(),
+            Compression::default(),
             64 * 1024,
         )
         .unwrap();

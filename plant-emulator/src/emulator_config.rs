@@ -235,6 +235,8 @@ pub struct EmulatorFile {
     /// The MCAP's segments (`logging.max_file_mb`, `max_file_s`, `keep_last`; the rest of
     /// `[logging]` is the daemon's).
     pub log_rotation: hil_log::Rotation,
+    /// The MCAP's chunk compression (`logging.compression`: `zstd`, `lz4` or `none`).
+    pub log_compression: hil_log::Compression,
 }
 
 #[derive(Deserialize)]
@@ -307,6 +309,14 @@ impl EmulatorFile {
             .transpose()?;
         let log_rotation =
             hil_log::Rotation::from_keys(number("max_file_mb")?, number("max_file_s")?, keep_last)?;
+        let log_compression = key("compression")
+            .map(|v| {
+                v.clone()
+                    .try_into::<hil_log::Compression>()
+                    .map_err(|e| format!("logging.compression = {v}: {e}"))
+            })
+            .transpose()?
+            .unwrap_or_default();
         Ok(Self {
             plant: raw.plant,
             drive: raw.drive,
@@ -314,6 +324,7 @@ impl EmulatorFile {
             period_us,
             log_frames,
             log_rotation,
+            log_compression,
         })
     }
 }
@@ -350,6 +361,14 @@ mod tests {
         assert_eq!(r.max_bytes, Some(2_000_000));
         assert_eq!(r.max_duration, Some(std::time::Duration::from_millis(500)));
         assert_eq!(r.keep_last, Some(3));
+        assert_eq!(f.log_compression, hil_log::Compression::Zstd);
+        let none = EmulatorFile::parse("[logging]\ncompression = \"none\"\n").unwrap();
+        assert_eq!(none.log_compression, hil_log::Compression::None);
+        let e = EmulatorFile::parse("[logging]\ncompression = \"zip\"\n").unwrap_err();
+        assert!(
+            e.starts_with("logging.compression = \"zip\"") && e.contains("`none`"),
+            "{e}"
+        );
         let e = EmulatorFile::parse("[logging]\nmax_file_s = \"x\"\n").unwrap_err();
         assert!(e.starts_with("logging.max_file_s"), "{e}");
         let e = EmulatorFile::parse("[logging]\nkeep_last = 2\n").unwrap_err();

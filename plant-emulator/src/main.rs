@@ -151,11 +151,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     f.display()
                 );
             }
-            let log = McapLog::<EmulatorRecord>::create_rotating(
+            let log = McapLog::<EmulatorRecord>::create_with(
                 p,
                 runner::channels(),
                 1 << 16,
                 file.log_rotation,
+                file.log_compression,
             )?;
             log.metadata(
                 "config",

@@ -39,6 +39,7 @@ fn emulator_file(c: &Config) -> EmulatorFile {
         period_us: c.cycle.period_us,
         log_frames: c.logging.frames,
         log_rotation: c.logging.rotation().expect("a checked config"),
+        log_compression: c.logging.compression,
     }
 }
 

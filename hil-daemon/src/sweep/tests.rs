@@ -93,3 +93,19 @@ fn an_unknown_key_fails_before_anything_runs() {
     assert!(!dir.join("out").exists(), "nothing written");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Runs that are classified and deleted log no frames and are not compressed, unless the
+/// config says so; and the config they give is one `run` accepts.
+#[test]
+fn deleted_runs_log_for_the_classification_only() {
+    let mut base: toml::Table = "[logging]\ncompression = \"lz4\"\n".parse().unwrap();
+    log_for_classification(&mut base).unwrap();
+    let logging = base["logging"].as_table().unwrap();
+    assert_eq!(logging["frames"], toml::Value::Boolean(false));
+    assert_eq!(logging["compression"].as_str(), Some("lz4"));
+    let mut bare = toml::Table::new();
+    log_for_classification(&mut bare).unwrap();
+    let logging: crate::config::LoggingConfig = bare["logging"].clone().try_into().unwrap();
+    assert!(!logging.frames);
+    assert_eq!(logging.compression, hil_log::Compression::None);
+}
