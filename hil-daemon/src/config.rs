@@ -160,7 +160,7 @@ pub struct LoggingConfig {
     /// without logs, and the report counts what was lost).
     pub on_error: OnLogError,
     /// How the MCAPs' chunks are compressed: `zstd` (the default), `lz4` or `none` (files
-    /// about nine times the size for a third less writer time; what `sweep` uses for the
+    /// about twelve times the size for about 7 % less CPU; what `sweep` uses for the
     /// runs it reads once and deletes).
     pub compression: hil_log::Compression,
 }

@@ -383,8 +383,8 @@ pub struct Outcome {
 /// The logging of runs that are classified and deleted (not kept), where the config does
 /// not say otherwise: no frames (the classification needs the cycles and the plant's
 /// truth, not the frames: half of what logging costs; kept runs log them, as `run` would)
-/// and no compression (each MCAP is read once, here, and deleted: compressing it is a
-/// third of the writers' time for nothing).
+/// and no compression (each MCAP is read once, here, and deleted: compressing it costs
+/// about 7 % of a run's CPU for nothing).
 fn log_for_classification(base: &mut toml::Table) -> Result<(), String> {
     for (key, value) in [
         ("frames", toml::Value::Boolean(false)),

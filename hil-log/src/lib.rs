@@ -438,10 +438,11 @@ pub enum Compression {
     /// zstd at level 1 (the default): the records' JSON in about a ninth of its size.
     #[default]
     Zstd,
-    /// LZ4: larger files than zstd's for about 5 % less writer time.
+    /// LZ4: larger files than zstd's for about 5 % fewer writer instructions.
     Lz4,
-    /// None: files about nine times the size, for a third less writer time (a sweep's
-    /// runs, each read once and deleted).
+    /// None: files about twelve times the size for about 7 % less CPU a run (the writers'
+    /// instructions a third fewer, most of it taken back by the kernel copying the larger
+    /// files): for a sweep's runs, each read once and deleted.
     None,
 }
 
