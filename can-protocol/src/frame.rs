@@ -54,38 +54,55 @@ impl CanId {
     }
 }
 
+/// Short ASCII text built on the stack: a frame's `cansend` form (at most eight id
+/// digits, '#', sixteen data digits) or an id. The text of every logged frame is built
+/// here; `write!` with `{:02X}` per byte was a tenth of a logged lockstep cycle.
+pub(crate) struct Text {
+    bytes: [u8; 25],
+    len: usize,
+}
+
+impl Text {
+    fn new() -> Self {
+        Self {
+            bytes: [0; 25],
+            len: 0,
+        }
+    }
+
+    fn push(&mut self, byte: u8) {
+        self.bytes[self.len] = byte;
+        self.len += 1;
+    }
+
+    /// `value`'s low `digits` nibbles as upper-case hex, most significant first.
+    fn hex(&mut self, value: u64, digits: usize) {
+        const DIGITS: &[u8; 16] = b"0123456789ABCDEF";
+        for i in (0..digits).rev() {
+            self.push(DIGITS[((value >> (4 * i)) & 0xF) as usize]);
+        }
+    }
+
+    /// The text (only ASCII is ever pushed, so it is always a `str`).
+    pub(crate) fn as_str(&self) -> &str {
+        std::str::from_utf8(&self.bytes[..self.len]).unwrap_or_default()
+    }
+}
+
 impl CanId {
-    /// The can-utils form into `out` (three hex digits for 11-bit ids, eight for 29-bit
-    /// ones); the digits written.
-    fn write_hex(self, out: &mut [u8; 8]) -> usize {
+    /// can-utils style: three hex digits for 11-bit ids, eight for 29-bit ids.
+    fn push_to(self, text: &mut Text) {
         let digits = if self.is_extended() { 8 } else { 3 };
-        upper_hex(u64::from(self.raw()), &mut out[..digits]);
-        digits
+        text.hex(u64::from(self.raw()), digits);
     }
-}
-
-/// `value`'s low `out.len()` nibbles as upper-case hex digits, most significant first.
-/// (The frame text of every logged frame goes through here; `write!` with `{:02X}` per
-/// byte was a tenth of a logged lockstep cycle.)
-fn upper_hex(value: u64, out: &mut [u8]) {
-    const DIGITS: &[u8; 16] = b"0123456789ABCDEF";
-    let n = out.len();
-    for (i, d) in out.iter_mut().enumerate() {
-        *d = DIGITS[((value >> (4 * (n - 1 - i))) & 0xF) as usize];
-    }
-}
-
-/// ASCII text as a `str` (it always is one).
-pub(crate) fn ascii(digits: &[u8]) -> Result<&str, fmt::Error> {
-    std::str::from_utf8(digits).map_err(|_| fmt::Error)
 }
 
 impl fmt::Display for CanId {
     /// can-utils style: three hex digits for 11-bit ids, eight for 29-bit ids.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let mut digits = [0u8; 8];
-        let n = self.write_hex(&mut digits);
-        f.write_str(ascii(&digits[..n])?)
+        let mut text = Text::new();
+        self.push_to(&mut text);
+        f.write_str(text.as_str())
     }
 }
 
@@ -199,31 +216,23 @@ impl fmt::Debug for CanFrame {
     }
 }
 
-/// The longest `cansend` form: eight id digits, '#', sixteen data digits.
-pub(crate) const TEXT_MAX: usize = 25;
-
 impl CanFrame {
-    /// The `cansend` form into `text`; the bytes written (all ASCII).
-    pub(crate) fn write_text(&self, text: &mut [u8; TEXT_MAX]) -> usize {
-        let mut id = [0u8; 8];
-        let n = self.id().write_hex(&mut id);
-        text[..n].copy_from_slice(&id[..n]);
-        text[n] = b'#';
-        let mut end = n + 1;
+    /// The `cansend` form, e.g. `123#DEADBEEF`, `123#R` (remote), `123#R8` (remote, DLC 8).
+    pub(crate) fn text(&self) -> Text {
+        let mut text = Text::new();
+        self.id().push_to(&mut text);
+        text.push(b'#');
         if self.is_remote() {
-            text[end] = b'R';
-            end += 1;
+            text.push(b'R');
             if self.dlc() > 0 {
-                upper_hex(u64::from(self.dlc()), &mut text[end..end + 1]);
-                end += 1;
+                text.hex(u64::from(self.dlc()), 1);
             }
         } else {
             for &b in self.data() {
-                upper_hex(u64::from(b), &mut text[end..end + 2]);
-                end += 2;
+                text.hex(u64::from(b), 2);
             }
         }
-        end
+        text
     }
 }
 
@@ -231,9 +240,7 @@ impl fmt::Display for CanFrame {
     /// The `cansend` form, e.g. `123#DEADBEEF`, `123#R` (remote), `123#R8` (remote, DLC 8);
     /// `crate::text` parses it.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let mut text = [0u8; TEXT_MAX];
-        let n = self.write_text(&mut text);
-        f.write_str(ascii(&text[..n])?)
+        f.write_str(self.text().as_str())
     }
 }
 

@@ -89,11 +89,7 @@ fn parse_id(text: &str) -> Result<CanId, TextError> {
 pub fn format_frame(frame: &CanFrame) -> String {
     // Not `to_string()`: this is every logged frame's text, and the formatting machinery
     // cost as much again as the digits.
-    let mut text = [0u8; crate::frame::TEXT_MAX];
-    let n = frame.write_text(&mut text);
-    crate::frame::ascii(&text[..n])
-        .unwrap_or_default()
-        .to_owned()
+    frame.text().as_str().to_owned()
 }
 
 /// One line of a candump log: when, on which interface, which frame.
