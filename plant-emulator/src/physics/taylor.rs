@@ -115,17 +115,15 @@ impl Series {
             last = last.max(c[ORDER].abs() / scale);
             prev = prev.max(c[ORDER - 1].abs() / scale);
         }
-        let h_last = if last > 0.0 {
-            last.powf(-1.0 / ORDER as f64)
-        } else {
-            f64::INFINITY
+        // The h at which `m h^k` reaches 1 (none bounds it when `m` is zero).
+        let h_at = |m: f64, k: usize| {
+            if m > 0.0 {
+                m.powf(-1.0 / k as f64)
+            } else {
+                f64::INFINITY
+            }
         };
-        let h_prev = if prev > 0.0 {
-            prev.powf(-1.0 / (ORDER - 1) as f64)
-        } else {
-            f64::INFINITY
-        };
-        h_last.min(h_prev)
+        h_at(last, ORDER).min(h_at(prev, ORDER - 1))
     }
 }
 
@@ -151,7 +149,7 @@ fn first_crossing(g: &Poly, h: f64) -> Option<f64> {
         let gh = eval(g, h);
         return (gh <= 0.0).then(|| refine(g, 0.0, g[0], h, gh));
     }
-    let (mut a, mut ga, mut sa) = (0.0, g[0], eval_with_slope(g, 0.0).1);
+    let (mut a, mut ga, mut sa) = (0.0, g[0], g[1]);
     for j in 1..=SAMPLES {
         let b = h * j as f64 / SAMPLES as f64;
         let (gb, sb) = eval_with_slope(g, b);
