@@ -330,6 +330,8 @@ pub struct LogSender<R> {
     dropped: Arc<AtomicU64>,
     lossless: bool,
     frames: bool,
+    /// The writer thread, woken by a lossless sender that finds the channel full.
+    writer: std::thread::Thread,
 }
 
 impl<R> Clone for LogSender<R> {
@@ -339,6 +341,7 @@ impl<R> Clone for LogSender<R> {
             dropped: Arc::clone(&self.dropped),
             lossless: self.lossless,
             frames: self.frames,
+            writer: self.writer.clone(),
         }
     }
 }
@@ -366,7 +369,17 @@ impl<R: LogRecord> LogSender<R> {
             return;
         }
         if self.lossless {
-            if self.tx.send(Msg::Record(r)).is_err() {
+            let sent = match self.tx.try_send(Msg::Record(r)) {
+                Ok(()) => Ok(()),
+                Err(TrySendError::Full(m)) => {
+                    // The writer may be between batches: wake it rather than wait out
+                    // its interval with a full channel.
+                    self.writer.unpark();
+                    self.tx.send(m).map_err(|_| ())
+                }
+                Err(TrySendError::Disconnected(_)) => Err(()),
+            };
+            if sent.is_err() {
                 self.dropped.fetch_add(1, Ordering::Relaxed);
             }
             return;
@@ -706,7 +719,15 @@ impl<R: LogRecord> McapLog<R> {
         rotation: Rotation,
         compression: Compression,
     ) -> Result<Self, LogError> {
-        Self::start(path, channels, capacity, rotation, compression, u64::MAX)
+        Self::start(
+            path,
+            channels,
+            capacity,
+            rotation,
+            compression,
+            u64::MAX,
+            BATCH_INTERVAL,
+        )
     }
 
     fn start(
@@ -716,6 +737,7 @@ impl<R: LogRecord> McapLog<R> {
         rotation: Rotation,
         compression: Compression,
         limit: u64,
+        batch: Duration,
     ) -> Result<Self, LogError> {
         let mut w = Writer {
             base: path.to_owned(),
@@ -737,7 +759,7 @@ impl<R: LogRecord> McapLog<R> {
         let thread_health = health.clone();
         let handle = std::thread::Builder::new()
             .name("mcap-writer".into())
-            .spawn(move || write_loop(w, &rx, &thread_health))
+            .spawn(move || write_loop(w, &rx, &thread_health, batch))
             .map_err(|_| LogError::Thread {
                 path: path.to_owned(),
             })?;
@@ -748,6 +770,7 @@ impl<R: LogRecord> McapLog<R> {
                 dropped: Arc::new(AtomicU64::new(0)),
                 lossless: false,
                 frames: true,
+                writer: handle.thread().clone(),
             }),
             health,
             handle: Some(handle),
@@ -789,6 +812,8 @@ impl<R: LogRecord> McapLog<R> {
         let handle = self.handle.take().ok_or(LogError::Thread {
             path: self.path.clone(),
         })?;
+        // The writer need not sleep out its batch interval to see the channel closed.
+        handle.thread().unpark();
         let mut summary = handle.join().map_err(|_| LogError::Thread {
             path: self.path.clone(),
         })?;
@@ -797,7 +822,7 @@ impl<R: LogRecord> McapLog<R> {
     }
 }
 
-/// The writer thread: batches every [`BATCH_INTERVAL`], a chunk at least every
+/// The writer thread: batches every `batch` ([`BATCH_INTERVAL`]), a chunk at least every
 /// [`FLUSH_INTERVAL`], rotation between batches. After a write error it writes nothing
 /// more but goes on taking records (a lossless producer must never wait on a dead
 /// writer), counting them lost.
@@ -805,6 +830,7 @@ fn write_loop<R: LogRecord>(
     mut w: Writer,
     rx: &mpsc::Receiver<Msg<R>>,
     health: &LogHealth,
+    batch: Duration,
 ) -> LogSummary {
     let mut buf = Vec::with_capacity(1024);
     let mut last_flush = Instant::now();
@@ -813,9 +839,10 @@ fn write_loop<R: LogRecord>(
     // The writer wakes every BATCH_INTERVAL and writes what arrived. It is never parked on
     // the channel, so a producer's send is a plain store, not a wake-up (at 1 kHz that was
     // ~6000 context switches a second per log, competing with the loop for the cores).
+    // `finish` and a lossless sender facing a full channel unpark it early.
     let mut open = true;
     while open {
-        std::thread::sleep(BATCH_INTERVAL);
+        std::thread::park_timeout(batch);
         loop {
             let msg = match rx.try_recv() {
                 Ok(m) => m,
@@ -1557,6 +1584,52 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// A log whose writer takes a batch a minute unless woken.
+    fn slow_batches(path: &Path, capacity: usize) -> McapLog<Num> {
+        McapLog::<Num>::start(
+            path,
+            vec![Channel::of::<u64>("/n", "test.N")],
+            capacity,
+            Rotation::default(),
+            Compression::default(),
+            u64::MAX,
+            Duration::from_secs(60),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn finish_wakes_the_writer_instead_of_waiting_for_its_batch() {
+        let dir = scratch("finish-wakes");
+        let log = slow_batches(&dir.join("f.mcap"), 16);
+        let s = log.sender();
+        for i in 0..10 {
+            s.log(Num(i));
+        }
+        drop(s);
+        let t0 = Instant::now();
+        let summary = log.finish().unwrap();
+        assert_eq!(summary.messages, 10);
+        // Not woken, the writer would sleep out its minute.
+        assert!(t0.elapsed() < Duration::from_secs(30), "{:?}", t0.elapsed());
+    }
+
+    #[test]
+    fn a_lossless_sender_facing_a_full_channel_wakes_the_writer() {
+        let dir = scratch("full-wakes");
+        let log = slow_batches(&dir.join("f.mcap"), 4);
+        let s = log.sender().lossless();
+        let t0 = Instant::now();
+        // 25 channels' worth: without a wake each refill would wait a minute.
+        for i in 0..100 {
+            s.log(Num(i));
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "{:?}", t0.elapsed());
+        drop(s);
+        let summary = log.finish().unwrap();
+        assert_eq!((summary.messages, summary.dropped), (100, 0));
+    }
+
     #[test]
     fn a_write_error_is_seen_by_the_health_and_named_in_the_summary() {
         let dir = scratch("full");
@@ -1569,6 +1642,7 @@ mod tests {
             Rotation::default(),
             Compression::default(),
             64 * 1024,
+            BATCH_INTERVAL,
         )
         .unwrap();
         let health = log.health();

@@ -8,7 +8,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use can_protocol::CanFrame;
-use can_protocol::bus::{Bus, BusError, InProcBus};
+use can_protocol::bus::{Bus, BusError, InProcBus, ReaderWaker};
 
 use crate::drive::SyncSample;
 use crate::drive::{Drive, DriveStats, Record};
@@ -248,6 +248,8 @@ pub fn serve(
 /// The emulator on an in-process bus, in its own thread (the daemon's embedded default).
 pub struct InProcEmulator {
     stop: Arc<AtomicBool>,
+    /// Ends the drive thread's wait for a frame, so a stop need not wait out `MAX_WAIT`.
+    waker: Option<ReaderWaker>,
     handle: Option<JoinHandle<ThreadResult>>,
 }
 
@@ -273,6 +275,7 @@ impl InProcEmulator {
         on_start: impl FnOnce() + Send + 'static,
     ) -> std::io::Result<Self> {
         let endpoint = bus.endpoint();
+        let waker = endpoint.reader_waker();
         let mut drive = Drive::new(
             file.plant,
             file.drive,
@@ -291,6 +294,7 @@ impl InProcEmulator {
             })?;
         Ok(Self {
             stop,
+            waker,
             handle: Some(handle),
         })
     }
@@ -321,8 +325,16 @@ impl InProcEmulator {
         ))
     }
 
-    fn join(mut self) -> ThreadResult {
+    /// Asks the drive thread to stop and ends its wait for a frame.
+    fn halt(&self) {
         self.stop.store(true, Ordering::Relaxed);
+        if let Some(w) = &self.waker {
+            w.wake();
+        }
+    }
+
+    fn join(mut self) -> ThreadResult {
+        self.halt();
         match self.handle.take().map(JoinHandle::join) {
             Some(Ok(r)) => r,
             _ => Err(BusError::Closed {
@@ -334,7 +346,7 @@ impl InProcEmulator {
 
 impl Drop for InProcEmulator {
     fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
+        self.halt();
         if let Some(h) = self.handle.take() {
             let _ = h.join();
         }

@@ -14,7 +14,8 @@ use tokio::sync::mpsc;
 use super::{Bus, BusError, CanFilter, Received};
 use crate::frame::CanFrame;
 
-/// How often the reader thread checks whether it should stop.
+/// How often the reader thread checks whether it should stop, on an endpoint without a
+/// [`ReaderWaker`](super::ReaderWaker) (a socket). One with a waker is woken by the drop.
 const STOP_POLL: Duration = Duration::from_millis(20);
 /// Frames buffered between the reader thread and the async side.
 const CHANNEL_DEPTH: usize = 1024;
@@ -25,6 +26,7 @@ pub struct AsyncBus {
     rx: mpsc::Receiver<Result<Received, BusError>>,
     stop: Arc<AtomicBool>,
     reader: Option<JoinHandle<()>>,
+    waker: Option<super::ReaderWaker>,
 }
 
 impl std::fmt::Debug for AsyncBus {
@@ -41,6 +43,7 @@ impl AsyncBus {
         let bus: Arc<dyn Bus> = Arc::from(bus);
         let (tx, rx) = mpsc::channel(CHANNEL_DEPTH);
         let stop = Arc::new(AtomicBool::new(false));
+        let waker = bus.reader_waker();
         let (reader_bus, reader_stop) = (Arc::clone(&bus), Arc::clone(&stop));
         let reader = std::thread::Builder::new()
             .name(format!("{}-rx", bus.name()))
@@ -70,6 +73,7 @@ impl AsyncBus {
             rx,
             stop,
             reader: Some(reader),
+            waker,
         })
     }
 
@@ -119,6 +123,10 @@ impl Drop for AsyncBus {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
         self.rx.close();
+        // Without this the drop waits out the reader's poll (a run's end took 20 ms more).
+        if let Some(w) = &self.waker {
+            w.wake();
+        }
         if let Some(h) = self.reader.take() {
             let _ = h.join();
         }
@@ -128,7 +136,74 @@ impl Drop for AsyncBus {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bus::InProcBus;
+    use crate::bus::{InProcBus, ReaderWaker};
+    use std::sync::atomic::AtomicU64;
+    use std::sync::{Condvar, Mutex};
+
+    /// An endpoint whose reads ignore their deadline and return when woken, or after
+    /// 30 s, which they count: a drop that did not wake its reader would wait that long.
+    #[derive(Default)]
+    struct Wake {
+        woken: Mutex<bool>,
+        cv: Condvar,
+        reads: AtomicU64,
+        unwoken_reads: AtomicU64,
+    }
+
+    struct WakeOnly(Arc<Wake>);
+
+    impl Bus for WakeOnly {
+        fn name(&self) -> &str {
+            "wake-only"
+        }
+        fn write_frame(&self, _: &CanFrame) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn read_frame_deadline(&self, _: Instant) -> Result<Option<Received>, BusError> {
+            let s = &*self.0;
+            let w = s.woken.lock().unwrap();
+            s.reads.fetch_add(1, Ordering::Relaxed);
+            s.cv.notify_all();
+            let (mut w, timeout) =
+                s.cv.wait_timeout_while(w, Duration::from_secs(30), |w| !*w)
+                    .unwrap();
+            if timeout.timed_out() {
+                s.unwoken_reads.fetch_add(1, Ordering::Relaxed);
+            }
+            *w = false;
+            Ok(None)
+        }
+        fn set_filters(&self, _: &[CanFilter]) -> Result<(), BusError> {
+            Ok(())
+        }
+        fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+            Err(BusError::Closed {
+                iface: "wake-only".into(),
+            })
+        }
+        fn reader_waker(&self) -> Option<ReaderWaker> {
+            let s = Arc::clone(&self.0);
+            Some(ReaderWaker::new(move || {
+                *s.woken.lock().unwrap() = true;
+                s.cv.notify_all();
+            }))
+        }
+    }
+
+    #[test]
+    fn dropping_wakes_the_reader_instead_of_waiting_for_its_poll() {
+        let wake = Arc::new(Wake::default());
+        let bus = AsyncBus::new(Box::new(WakeOnly(Arc::clone(&wake)))).unwrap();
+        // Until the reader is in its read (it holds the lock until it waits on `cv`).
+        let mut w = wake.woken.lock().unwrap();
+        while wake.reads.load(Ordering::Relaxed) == 0 {
+            w = wake.cv.wait(w).unwrap();
+        }
+        drop(w);
+        // The drop joins the reader: quickly if it woke it, after 30 s if not.
+        drop(bus);
+        assert_eq!(wake.unwoken_reads.load(Ordering::Relaxed), 0);
+    }
 
     #[tokio::test]
     async fn frames_arrive_through_the_async_face() {

@@ -12,7 +12,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard, Weak};
 use std::time::{Duration, Instant};
 
 use super::wire::WireModel;
-use super::{Bus, BusError, CanFilter, Received, accepts};
+use super::{Bus, BusError, CanFilter, ReaderWaker, Received, accepts};
 use crate::frame::CanFrame;
 
 /// Waits for a frame still on the wire up to this long are spun, not slept.
@@ -31,6 +31,8 @@ struct Queue {
     /// Readers blocked on `ready` now: a write wakes them only when there are some (a
     /// wake is a system call, and a reader that spins or is busy needs none).
     waiting: u32,
+    /// A [`ReaderWaker`] asked the reader to return: its next wait ends at once.
+    woken: bool,
 }
 
 #[derive(Debug)]
@@ -134,6 +136,7 @@ impl InProcBus {
                 dropped: 0,
                 capacity,
                 waiting: 0,
+                woken: false,
             }),
             ready: Condvar::new(),
         });
@@ -232,7 +235,7 @@ impl Bus for InProcEndpoint {
                 Some(rx) => rx.timestamp.min(deadline),
                 None => deadline,
             };
-            if now >= deadline && wake <= now {
+            if (now >= deadline && wake <= now) || std::mem::take(&mut q.woken) {
                 return Ok(None);
             }
             // A frame's last bit is at most a frame time away (~135 us at 1 Mbit/s): a
@@ -280,6 +283,14 @@ impl Bus for InProcEndpoint {
 
     fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
         Ok(Box::new(self.bus.endpoint()))
+    }
+
+    fn reader_waker(&self) -> Option<ReaderWaker> {
+        let me = Arc::clone(&self.me);
+        Some(ReaderWaker::new(move || {
+            lock(&me.queue).woken = true;
+            me.ready.notify_all();
+        }))
     }
 }
 
@@ -444,6 +455,30 @@ mod tests {
         tx.write_frame(&f(0x123, &[9])).unwrap();
         let got = h.join().unwrap().unwrap().unwrap();
         assert_eq!(got.frame, f(0x123, &[9]));
+    }
+
+    #[test]
+    fn a_reader_waker_ends_the_wait_before_its_deadline() {
+        let bus = InProcBus::new("test");
+        let rx = bus.endpoint();
+        let waker = rx.reader_waker().unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let h = std::thread::spawn(move || {
+            let got = rx.read_frame_deadline(deadline);
+            // A frame sent after the wake is there for the next read.
+            (got, Instant::now(), rx)
+        });
+        // Waiting or not yet: either way this read ends (a wake before the wait ends the
+        // next one).
+        waker.wake();
+        let (got, at, rx) = h.join().unwrap();
+        assert_eq!(got.unwrap(), None);
+        assert!(at < deadline, "the read waited out its deadline");
+        // The wake is used up: the next read waits as usual, and frames still arrive.
+        assert_eq!(rx.read_frame_deadline(Instant::now()).unwrap(), None);
+        bus.endpoint().write_frame(&f(0x80, &[])).unwrap();
+        let next = rx.read_frame_deadline(soon()).unwrap();
+        assert_eq!(next.map(|r| r.frame), Some(f(0x80, &[])));
     }
 
     #[test]

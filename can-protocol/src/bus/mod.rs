@@ -155,6 +155,36 @@ pub trait Bus: Send + Sync {
     fn take_error(&self) -> Option<::socketcan::CanError> {
         None
     }
+
+    /// A handle that ends a wait in this endpoint's [`Bus::read_frame_deadline`] early (it
+    /// returns `Ok(None)` as at its deadline), for a thread that stops the reader and
+    /// would otherwise wait out the reader's poll. `None` where the endpoint has no such
+    /// thing (a socket): its reader sees its deadline.
+    fn reader_waker(&self) -> Option<ReaderWaker> {
+        None
+    }
+}
+
+/// Ends a reader's wait on one endpoint early: see [`Bus::reader_waker`].
+#[derive(Clone)]
+pub struct ReaderWaker(std::sync::Arc<dyn Fn() + Send + Sync>);
+
+impl ReaderWaker {
+    /// A waker that calls `wake`.
+    pub fn new(wake: impl Fn() + Send + Sync + 'static) -> Self {
+        Self(std::sync::Arc::new(wake))
+    }
+
+    /// Ends the reader's current wait, or its next one if it is not waiting.
+    pub fn wake(&self) {
+        (self.0)();
+    }
+}
+
+impl std::fmt::Debug for ReaderWaker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ReaderWaker")
+    }
 }
 
 /// What a CAN error frame means for a run, one class per cause the kernel set.
@@ -267,6 +297,9 @@ impl<B: Bus + ?Sized> Bus for Box<B> {
     fn take_error(&self) -> Option<::socketcan::CanError> {
         (**self).take_error()
     }
+    fn reader_waker(&self) -> Option<ReaderWaker> {
+        (**self).reader_waker()
+    }
 }
 
 impl<B: Bus + ?Sized> Bus for std::sync::Arc<B> {
@@ -287,6 +320,9 @@ impl<B: Bus + ?Sized> Bus for std::sync::Arc<B> {
     }
     fn take_error(&self) -> Option<::socketcan::CanError> {
         (**self).take_error()
+    }
+    fn reader_waker(&self) -> Option<ReaderWaker> {
+        (**self).reader_waker()
     }
 }
 
