@@ -611,8 +611,12 @@ fn speed(dir: &Path) {
         }
     }
     println!();
-    println!("| experiment | pace | logging | loop wall | simulated / wall | records dropped |");
-    println!("|---|---|---|---|---|---|");
+    // The cycle loop can end with records still queued for the writers: a run's speed is
+    // simulated time over the wall until both MCAPs are written whole.
+    println!(
+        "| experiment | pace | logging | loop wall | to MCAPs finished | simulated / wall | records dropped |"
+    );
+    println!("|---|---|---|---|---|---|---|");
     for name in ["paper-exp1", "paper-exp2"] {
         for pace in ["asap", "lockstep"] {
             for (label, logging) in [
@@ -633,10 +637,10 @@ fn speed(dir: &Path) {
                 );
                 let v = run(&cfg, &dir.join("speed.mcap"), pace, 60.0);
                 let sim = f(&v["cycles"]) * 1e-3;
-                let wall = f(&v["loop_wall_s"]);
+                let (wall, done) = (f(&v["loop_wall_s"]), f(&v["logs_finished_wall_s"]));
                 println!(
-                    "| {name} | {pace} | {label} | {wall:.3} s | {:.0}x | {} |",
-                    sim / wall,
+                    "| {name} | {pace} | {label} | {wall:.3} s | {done:.3} s | {:.0}x | {} |",
+                    sim / done,
                     v["mcap_dropped"]
                 );
             }

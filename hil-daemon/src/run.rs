@@ -139,6 +139,11 @@ pub struct RunReport {
     pub log_error: Option<String>,
     /// Wall time of the cycle loop, bring-up and safe stop excluded \[s\].
     pub loop_wall_s: f64,
+    /// Wall time from the first cycle to both MCAPs written whole, the safe stop and the
+    /// writers' backlog included \[s\]: what a run costs whoever waits for its records.
+    /// The cycle loop can end with records still queued, so with records this is the
+    /// figure a speed is measured by.
+    pub logs_finished_wall_s: f64,
     /// CPU time used \[s\].
     pub cpu_s: CpuTimes,
     /// Time a hypervisor took from each CPU during the run, bring-up and stop included
@@ -541,6 +546,7 @@ pub fn run_with(
         );
     }
     let summary_log: LogSummary = mcap.finish()?;
+    let logs_finished = Instant::now();
     let log_error = summary_log
         .error
         .clone()
@@ -582,6 +588,9 @@ pub fn run_with(
                 emulator_mcap_files: emulator_summary.map(|s| s.files).unwrap_or_default(),
                 log_error,
                 loop_wall_s: summary.loop_wall_s,
+                logs_finished_wall_s: logs_finished
+                    .saturating_duration_since(summary.loop_started)
+                    .as_secs_f64(),
                 cpu_s: CpuTimes {
                     cycle_thread: summary.cycle_cpu_s,
                     emulator_thread: emulator_cpu,

@@ -49,6 +49,11 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
     }
     // What the benchmarks read: loop wall time and CPU time per thread.
     assert!(v["loop_wall_s"].as_f64().unwrap() > 0.0, "{v}");
+    // ... and the wall until the logs were finished, which comes after the loop's end.
+    assert!(
+        v["logs_finished_wall_s"].as_f64() > v["loop_wall_s"].as_f64(),
+        "{v}"
+    );
     for cpu in ["cycle_thread", "emulator_thread", "process"] {
         assert!(v["cpu_s"][cpu].as_f64().unwrap() > 0.0, "cpu_s.{cpu}: {v}");
     }

@@ -327,6 +327,9 @@ pub struct CycleSummary {
     pub timing_us: TimingSummary,
     /// Wall time of the cycle loop, from the first cycle to the stop cause \[s\].
     pub loop_wall_s: f64,
+    /// When the first cycle began: the caller measures from it to the logs finished.
+    #[serde(skip)]
+    pub loop_started: Instant,
     /// CPU time of the cycle thread, bring-up excluded, safe stop included \[s\].
     pub cycle_cpu_s: f64,
     /// Frames the transmit queue refused (ENOBUFS): dropped, never sent late.
@@ -1208,6 +1211,7 @@ pub fn run(
             compute: compute.stats(),
         },
         loop_wall_s,
+        loop_started: start,
         cycle_cpu_s: hil_log::process::thread_cpu_s() - cpu_start,
         can_errors: std::mem::take(&mut lp.can_errors),
         error_counters_max: lp.error_counters_max,
