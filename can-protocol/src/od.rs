@@ -450,6 +450,26 @@ impl Entries {
         self.index.get(&k).map(|&i| &mut self.values[i])
     }
 
+    fn slot(&self, k: u32) -> Slot {
+        let pos = self.index.get(&k).map_or(u32::MAX, |&i| i as u32);
+        Slot { pos, key: k }
+    }
+
+    /// The entry at `s`, or found by its key if it moved (or was added since).
+    fn at(&self, s: Slot) -> Option<&Entry> {
+        match self.keys.get(s.pos as usize) {
+            Some(&k) if k == s.key => Some(&self.values[s.pos as usize]),
+            _ => self.get(s.key),
+        }
+    }
+
+    fn at_mut(&mut self, s: Slot) -> Option<&mut Entry> {
+        match self.keys.get(s.pos as usize) {
+            Some(&k) if k == s.key => Some(&mut self.values[s.pos as usize]),
+            _ => self.get_mut(s.key),
+        }
+    }
+
     fn order(&self) -> &[usize] {
         self.order.get_or_init(|| {
             let mut o: Vec<usize> = (0..self.keys.len()).collect();
@@ -476,6 +496,23 @@ impl Entries {
         self.keys = keys;
         self.values = values;
         self.order = std::sync::OnceLock::new();
+    }
+}
+
+/// Where an entry sits in an [`ObjectDictionary`], for code that reads or writes it every
+/// cycle (PDO mappings, a drive's actual values): found by its key once, then reached
+/// without hashing. A slot stays valid whatever changes: if its entry has moved (an object
+/// was removed) or did not exist when the slot was taken, the key finds it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Slot {
+    pos: u32,
+    key: u32,
+}
+
+impl Slot {
+    /// The entry's index and sub-index.
+    pub fn address(self) -> (u16, u8) {
+        unkey(self.key)
     }
 }
 
@@ -584,16 +621,43 @@ impl ObjectDictionary {
         self.get(index, sub).and_then(Value::as_i64)
     }
 
-    /// Sets a value from the device side, bypassing access rights and limits. The type
-    /// must match the entry's; returns false (and changes nothing) otherwise.
-    pub fn set(&mut self, index: u16, sub: u8, value: Value) -> bool {
-        match self.entries.get_mut(key(index, sub)) {
+    /// The [`Slot`] of `index:sub`, to be used with [`ObjectDictionary::entry_at`],
+    /// [`ObjectDictionary::get_i64_at`] and [`ObjectDictionary::set_at`].
+    pub fn slot(&self, index: u16, sub: u8) -> Slot {
+        self.entries.slot(key(index, sub))
+    }
+
+    /// [`ObjectDictionary::entry`] by slot.
+    pub fn entry_at(&self, slot: Slot) -> Option<&Entry> {
+        self.entries.at(slot)
+    }
+
+    /// [`ObjectDictionary::get_i64`] by slot.
+    pub fn get_i64_at(&self, slot: Slot) -> Option<i64> {
+        self.entries.at(slot).and_then(|e| e.value.as_i64())
+    }
+
+    /// [`ObjectDictionary::set`] by slot.
+    pub fn set_at(&mut self, slot: Slot, value: Value) -> bool {
+        match self.entries.at_mut(slot) {
             Some(e) if e.data_type() == value.data_type() => {
                 e.value = value;
                 true
             }
             _ => false,
         }
+    }
+
+    /// Sets a value from the device side, bypassing access rights and limits. The type
+    /// must match the entry's; returns false (and changes nothing) otherwise.
+    pub fn set(&mut self, index: u16, sub: u8, value: Value) -> bool {
+        self.set_at(
+            Slot {
+                pos: u32::MAX,
+                key: key(index, sub),
+            },
+            value,
+        )
     }
 
     /// Reads as an SDO client would: the write-only check applies.
@@ -706,6 +770,8 @@ mod tests {
         ) {
             let mut od = ObjectDictionary::new();
             let mut model = std::collections::BTreeMap::new();
+            // Slots taken along the way: removals move entries after them.
+            let mut slots = Vec::new();
             for (index, sub, v, remove) in ops {
                 if remove && v % 5 == 0 {
                     od.remove_object(index);
@@ -714,6 +780,8 @@ mod tests {
                     od.insert(index, sub, Entry::rw("x", Value::U32(v)));
                     model.insert((index, sub), v);
                 }
+                slots.push(od.slot(index, sub));
+                slots.push(od.slot(index ^ 1, sub));
                 let listed: Vec<((u16, u8), i64)> =
                     od.iter().map(|(k, e)| (k, e.value.as_i64().unwrap())).collect();
                 let want: Vec<((u16, u8), i64)> =
@@ -727,6 +795,17 @@ mod tests {
                 let subs: Vec<u8> = od.subs(index).map(|(s, _)| s).collect();
                 let want: Vec<u8> = model.keys().filter(|(i, _)| *i == index).map(|(_, s)| *s).collect();
                 prop_assert_eq!(subs, want);
+            }
+            for slot in slots {
+                let (index, sub) = slot.address();
+                let want = model.get(&(index, sub)).map(|v| i64::from(*v));
+                prop_assert_eq!(od.get_i64_at(slot), want);
+                prop_assert_eq!(od.set_at(slot, Value::U32(7777)), want.is_some());
+                prop_assert_eq!(od.set_at(slot, Value::U16(1)), false);
+                if want.is_some() {
+                    prop_assert_eq!(od.get_i64(index, sub), Some(7777));
+                    od.set(index, sub, Value::U32(model[&(index, sub)]));
+                }
             }
             let mut idx: Vec<u16> = model.keys().map(|(i, _)| *i).collect();
             idx.dedup();

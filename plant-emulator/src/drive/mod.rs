@@ -21,7 +21,7 @@ use can_protocol::heartbeat::{
     ConsumerEntry, Heartbeat, HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer,
 };
 use can_protocol::nmt::{NmtAction, NmtSlave, NmtState};
-use can_protocol::od::{ObjectDictionary, Value};
+use can_protocol::od::{ObjectDictionary, Slot, Value};
 use can_protocol::pdo::{self, PdoKind, PdoMapping, sign_extend, transmission};
 use can_protocol::sdo::{SdoAbortCode, SdoServer, SdoTarget};
 use can_protocol::sync::SyncMessage;
@@ -136,10 +136,57 @@ pub struct DriveStats {
     pub tpdo_corrupted: u64,
 }
 
+/// The [`Slot`]s of a mapping's entries, resolved when the PDOs are loaded: the drive
+/// reads or writes them every cycle.
+fn slots_of(od: &ObjectDictionary, m: &PdoMapping) -> [Slot; pdo::MAX_ENTRIES] {
+    let mut slots = [od.slot(0, 0); pdo::MAX_ENTRIES];
+    for (s, e) in slots.iter_mut().zip(m.entries()) {
+        *s = od.slot(e.index, e.sub);
+    }
+    slots
+}
+
+/// The slots of the objects the drive reads or writes at every SYNC.
+#[derive(Clone, Copy, Debug)]
+struct Hot {
+    cycle_period: Slot,
+    interpolation_value: Slot,
+    interpolation_exponent: Slot,
+    rated_torque: Slot,
+    max_torque: Slot,
+    si_velocity: Slot,
+    target_torque: Slot,
+    position_actual: Slot,
+    velocity_actual: Slot,
+    torque_actual: Slot,
+    statusword: Slot,
+    cob_id_sync: Slot,
+}
+
+impl Hot {
+    fn of(od: &ObjectDictionary) -> Self {
+        Self {
+            cycle_period: od.slot(index::CYCLE_PERIOD, 0),
+            interpolation_value: od.slot(index::INTERPOLATION_PERIOD, 1),
+            interpolation_exponent: od.slot(index::INTERPOLATION_PERIOD, 2),
+            rated_torque: od.slot(index::RATED_TORQUE, 0),
+            max_torque: od.slot(index::MAX_TORQUE, 0),
+            si_velocity: od.slot(index::SI_UNIT_VELOCITY, 0),
+            target_torque: od.slot(index::TARGET_TORQUE, 0),
+            position_actual: od.slot(index::POSITION_ACTUAL, 0),
+            velocity_actual: od.slot(index::VELOCITY_ACTUAL, 0),
+            torque_actual: od.slot(index::TORQUE_ACTUAL, 0),
+            statusword: od.slot(index::STATUSWORD, 0),
+            cob_id_sync: od.slot(index::COB_ID_SYNC, 0),
+        }
+    }
+}
+
 #[derive(Clone, Debug)]
 struct RxPdo {
     cob_id: u16,
     mapping: PdoMapping,
+    slots: [Slot; pdo::MAX_ENTRIES],
     synchronous: bool,
     pending: Option<([u8; 8], u8)>,
 }
@@ -148,6 +195,7 @@ struct RxPdo {
 struct TxPdo {
     cob_id: u16,
     mapping: PdoMapping,
+    slots: [Slot; pdo::MAX_ENTRIES],
     /// Transmission type (CiA 301 Table 67).
     tt: u8,
     counter: u8,
@@ -272,6 +320,8 @@ pub struct Drive {
     nmt: NmtSlave,
     sdo: SdoServer,
     core: Core,
+    /// Slots into `core.od` (valid whatever it becomes: a moved entry is found by key).
+    hot: Hot,
     hb_producer: HeartbeatProducer,
     hb_consumer: HeartbeatConsumer,
     plant: Plant,
@@ -302,7 +352,9 @@ impl Drive {
             .flatten();
         let (od, build) = objects::build(node, &drive, period_us, &emu);
         let mode = od.get_i64(index::MODES, 0).unwrap_or(0) as i8;
+        let hot = Hot::of(&od);
         let mut d = Self {
+            hot,
             node,
             drive,
             default_period_us: period_us,
@@ -414,13 +466,13 @@ impl Drive {
     /// (drives without 0x1006, such as maxon's EPOS4), else the config's.
     fn period(&self) -> Duration {
         let od = &self.core.od;
-        let us = od.get_i64(index::CYCLE_PERIOD, 0).unwrap_or(0) as u64;
+        let us = od.get_i64_at(self.hot.cycle_period).unwrap_or(0) as u64;
         if us != 0 {
             return Duration::from_micros(us);
         }
         let ip = od
-            .get_i64(index::INTERPOLATION_PERIOD, 1)
-            .zip(od.get_i64(index::INTERPOLATION_PERIOD, 2))
+            .get_i64_at(self.hot.interpolation_value)
+            .zip(od.get_i64_at(self.hot.interpolation_exponent))
             .and_then(|(v, e)| can_protocol::profile::interpolation_period_us(v as u8, e as i8))
             .filter(|us| *us > 0);
         Duration::from_micros(u64::from(ip.unwrap_or(self.default_period_us)))
@@ -431,7 +483,7 @@ impl Drive {
     fn rated_torque_mnm(&self) -> f64 {
         self.core
             .od
-            .get_i64(index::RATED_TORQUE, 0)
+            .get_i64_at(self.hot.rated_torque)
             .map_or(f64::from(self.drive.rated_torque_mnm), |v| v as f64)
     }
 
@@ -439,7 +491,7 @@ impl Drive {
     fn max_torque_permille(&self) -> i64 {
         self.core
             .od
-            .get_i64(index::MAX_TORQUE, 0)
+            .get_i64_at(self.hot.max_torque)
             .unwrap_or(i64::from(self.drive.max_torque_permille))
     }
 
@@ -448,7 +500,7 @@ impl Drive {
     fn velocity_units_per_rad_s(&self) -> f64 {
         self.core
             .od
-            .get_i64(index::SI_UNIT_VELOCITY, 0)
+            .get_i64_at(self.hot.si_velocity)
             .and_then(|raw| {
                 can_protocol::profile::SiVelocityUnit::from_u32(raw as u32).units_per_rad_s()
             })
@@ -456,7 +508,12 @@ impl Drive {
     }
 
     fn sync_cob_id(&self) -> u16 {
-        (self.core.od.get_i64(index::COB_ID_SYNC, 0).unwrap_or(0x80) as u32 & 0x7FF) as u16
+        (self
+            .core
+            .od
+            .get_i64_at(self.hot.cob_id_sync)
+            .unwrap_or(0x80) as u32
+            & 0x7FF) as u16
     }
 
     /// When [`Drive::poll`] next has something to do.
@@ -571,6 +628,7 @@ impl Drive {
     fn reset(&mut self, keep_application: bool, now: Instant) {
         let (fresh, _) = objects::build(self.node, &self.drive, self.default_period_us, &self.emu);
         let old = std::mem::replace(&mut self.core.od, fresh);
+        self.hot = Hot::of(&self.core.od);
         if keep_application {
             for ((i, s), e) in old.iter().filter(|((i, _), _)| *i >= 0x2000) {
                 self.core.od.set(i, s, e.value.clone());
@@ -655,6 +713,7 @@ impl Drive {
             {
                 self.rpdos.push(RxPdo {
                     cob_id: c.cob_id.can_id as u16,
+                    slots: slots_of(od, &m),
                     mapping: m,
                     synchronous: transmission::is_synchronous(c.transmission_type),
                     pending: None,
@@ -672,6 +731,7 @@ impl Drive {
             {
                 self.tpdos.push(TxPdo {
                     cob_id: c.cob_id.can_id as u16,
+                    slots: slots_of(od, &m),
                     mapping: m,
                     tt: c.transmission_type,
                     counter: 0,
@@ -720,7 +780,7 @@ impl Drive {
 
     fn apply_rpdo(&mut self, k: usize, bytes: &[u8; 8], len: u8) {
         self.stats.rpdos += 1;
-        let mapping = self.rpdos[k].mapping;
+        let (mapping, slots) = (self.rpdos[k].mapping, self.rpdos[k].slots);
         let mut raw = [0u64; pdo::MAX_ENTRIES];
         let n = mapping.entries().len();
         if mapping
@@ -729,8 +789,8 @@ impl Drive {
         {
             return;
         }
-        for (e, &v) in mapping.entries().iter().zip(&raw[..n]) {
-            let Some(ty) = self.core.od.entry(e.index, e.sub).map(|x| x.data_type()) else {
+        for ((e, &v), &slot) in mapping.entries().iter().zip(&raw[..n]).zip(&slots) {
+            let Some(ty) = self.core.od.entry_at(slot).map(|x| x.data_type()) else {
                 continue;
             };
             let signed = if ty.is_signed() {
@@ -739,7 +799,7 @@ impl Drive {
                 v as i64
             };
             if let Some(value) = Value::from_i64(ty, signed) {
-                self.core.od.set(e.index, e.sub, value);
+                self.core.od.set_at(slot, value);
             }
             if e.index == index::CONTROLWORD {
                 self.core.apply_controlword(v as u16);
@@ -794,9 +854,10 @@ impl Drive {
             .clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
         let torque_permille = self.torque_permille_applied();
         let od = &mut self.core.od;
-        od.set(index::POSITION_ACTUAL, 0, Value::I32(position_counts));
-        od.set(index::VELOCITY_ACTUAL, 0, Value::I32(velocity_units));
-        od.set(index::TORQUE_ACTUAL, 0, Value::I16(torque_permille));
+        let hot = self.hot;
+        od.set_at(hot.position_actual, Value::I32(position_counts));
+        od.set_at(hot.velocity_actual, Value::I32(velocity_units));
+        od.set_at(hot.torque_actual, Value::I16(torque_permille));
         let statusword = self.update_statusword();
         self.send_sync_tpdos();
         self.send_event_tpdos(now);
@@ -816,8 +877,8 @@ impl Drive {
     fn tpdo_data(&self, k: usize) -> Option<([u8; 8], u8)> {
         let t = &self.tpdos[k];
         let mut raw = [0u64; pdo::MAX_ENTRIES];
-        for (slot, e) in raw.iter_mut().zip(t.mapping.entries()) {
-            *slot = self.core.od.get_i64(e.index, e.sub).unwrap_or(0) as u64;
+        for (v, &slot) in raw.iter_mut().zip(&t.slots[..t.mapping.entries().len()]) {
+            *v = self.core.od.get_i64_at(slot).unwrap_or(0) as u64;
         }
         let n = t.mapping.entries().len();
         t.mapping.pack(&raw[..n]).ok()
@@ -940,7 +1001,7 @@ impl Drive {
             let target = self
                 .core
                 .od
-                .get_i64(index::TARGET_TORQUE, 0)
+                .get_i64_at(self.hot.target_torque)
                 .unwrap_or(0)
                 .clamp(-max, max);
             let rated_nm = self.rated_torque_mnm() / 1000.0;
@@ -956,7 +1017,7 @@ impl Drive {
 
     fn update_statusword(&mut self) -> u16 {
         let word = self.core.power.state().statusword_bits() | cia402::sw::REMOTE;
-        self.core.od.set(index::STATUSWORD, 0, Value::U16(word));
+        self.core.od.set_at(self.hot.statusword, Value::U16(word));
         word
     }
 
