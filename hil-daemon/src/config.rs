@@ -146,6 +146,11 @@ pub struct LoggingConfig {
     /// `/emulator/can/rx`, `/emulator/can/tx`): most of a cycle's records. Off, the rest is kept: for long
     /// runs and sweeps, where what a cycle did matters more than its frames.
     pub frames: bool,
+    /// The embedded emulator's plant events (`/plant/event`: stick, breakaway, impact,
+    /// separation, ...): some 1 500 a second when the plant chatters across the gap
+    /// (experiment 2). Off, the rest is kept: what `sweep` logs for the runs it classifies
+    /// and deletes (the classification reads the cycles and the plant's SYNC samples).
+    pub plant_events: bool,
     /// Each MCAP goes on in a new numbered segment (`run.000.mcap`, `run.001.mcap`, ...)
     /// once its file reaches this size [MB, 10^6 bytes]. Absent: no size bound.
     pub max_file_mb: Option<f64>,
@@ -190,6 +195,7 @@ impl Default for LoggingConfig {
             channel_capacity: 1 << 16,
             cycle_records: true,
             frames: true,
+            plant_events: true,
             max_file_mb: None,
             max_file_s: None,
             keep_last: None,

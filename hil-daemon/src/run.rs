@@ -410,6 +410,7 @@ pub fn run_with(
                 emulator: cfg.emulator.clone(),
                 period_us: cfg.cycle.period_us,
                 log_frames: cfg.logging.frames,
+                log_plant_events: cfg.logging.plant_events,
                 log_rotation: rotation,
                 log_compression: cfg.logging.compression,
             };
@@ -431,7 +432,11 @@ pub fn run_with(
                         ("toml".to_owned(), config_text.to_owned()),
                     ]),
                 );
-                let sender = sender_for(cfg.cycle.pace, log.sender()).frames(cfg.logging.frames);
+                let sender = plant_emulator::runner::keeping(
+                    sender_for(cfg.cycle.pace, log.sender()),
+                    file.log_frames,
+                    file.log_plant_events,
+                );
                 emulator_log = Some(log);
                 Some(sender)
             } else {

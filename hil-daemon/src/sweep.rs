@@ -388,6 +388,7 @@ pub struct Outcome {
 fn log_for_classification(base: &mut toml::Table) -> Result<(), String> {
     for (key, value) in [
         ("frames", toml::Value::Boolean(false)),
+        ("plant_events", toml::Value::Boolean(false)),
         ("compression", toml::Value::String("none".into())),
     ] {
         if base.get("logging").and_then(|l| l.get(key)).is_none() {

@@ -330,6 +330,8 @@ pub struct LogSender<R> {
     dropped: Arc<AtomicU64>,
     lossless: bool,
     frames: bool,
+    /// Channels whose records this sender leaves out, one bit each.
+    left_out: u64,
     /// The writer thread, woken by a lossless sender that finds the channel full.
     writer: std::thread::Thread,
 }
@@ -341,6 +343,7 @@ impl<R> Clone for LogSender<R> {
             dropped: Arc::clone(&self.dropped),
             lossless: self.lossless,
             frames: self.frames,
+            left_out: self.left_out,
             writer: self.writer.clone(),
         }
     }
@@ -361,11 +364,25 @@ impl<R: LogRecord> LogSender<R> {
         self
     }
 
+    /// A sender that leaves the records of `channel` (an index into the channel list the
+    /// log was created with) out, as [`LogSender::frames`] does frames: a topic that is
+    /// not wanted (`logging.plant_events = false`) costs nothing to write.
+    pub fn leave_out(mut self, channel: usize) -> Self {
+        assert!(
+            channel < 64,
+            "channel {channel}: at most 64 channels can be left out"
+        );
+        self.left_out |= 1 << channel;
+        self
+    }
+
     /// Hands a record to the writer; drops and counts it if the channel is full (unless
     /// [`LogSender::lossless`]: then it waits). Frame records of a sender without
-    /// [`LogSender::frames`] are left out, not counted.
+    /// [`LogSender::frames`], and records of a channel it leaves out
+    /// ([`LogSender::leave_out`]), are left out, not counted.
     pub fn log(&self, r: R) {
-        if !self.frames && r.is_frame() {
+        let c = r.channel();
+        if (!self.frames && r.is_frame()) || (c < 64 && self.left_out & (1 << c) != 0) {
             return;
         }
         if self.lossless {
@@ -770,6 +787,7 @@ impl<R: LogRecord> McapLog<R> {
                 dropped: Arc::new(AtomicU64::new(0)),
                 lossless: false,
                 frames: true,
+                left_out: 0,
                 writer: handle.thread().clone(),
             }),
             health,
@@ -1596,6 +1614,46 @@ mod tests {
             Duration::from_secs(60),
         )
         .unwrap()
+    }
+
+    /// A record on the channel it names.
+    struct On(usize, u64);
+
+    impl LogRecord for On {
+        fn channel(&self) -> usize {
+            self.0
+        }
+        fn log_time_ns(&self) -> u64 {
+            self.1
+        }
+        fn write_json(&self, out: &mut Vec<u8>) -> serde_json::Result<()> {
+            serde_json::to_writer(out, &self.1)
+        }
+    }
+
+    #[test]
+    fn a_sender_leaves_out_the_channels_it_is_told_to() {
+        let dir = scratch("leave-out");
+        let path = dir.join("l.mcap");
+        let channels = ["/a", "/b", "/c"].map(|t| Channel::of::<u64>(t, "test.N"));
+        let log = McapLog::<On>::create(&path, channels.to_vec(), 64).unwrap();
+        let all = log.sender();
+        let some = log.sender().leave_out(1);
+        for i in 0..3 {
+            some.log(On(i, 10 + i as u64));
+        }
+        all.log(On(1, 20));
+        drop((all, some));
+        let summary = log.finish().unwrap();
+        assert_eq!((summary.messages, summary.dropped), (3, 0));
+        let back = read_messages(&std::fs::read(&path).unwrap()).unwrap();
+        let got: Vec<(&str, u64)> = back
+            .messages
+            .iter()
+            .map(|(t, at, _)| (t.as_str(), *at))
+            .collect();
+        // The other sender's record on /b is written: the filter is the sender's.
+        assert_eq!(got, [("/a", 10), ("/c", 12), ("/b", 20)]);
     }
 
     #[test]

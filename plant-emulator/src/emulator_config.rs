@@ -232,6 +232,8 @@ pub struct EmulatorFile {
     pub period_us: u32,
     /// Log the CAN frames (`logging.frames`, default true).
     pub log_frames: bool,
+    /// Log the plant's events, `/plant/event` (`logging.plant_events`, default true).
+    pub log_plant_events: bool,
     /// The MCAP's segments (`logging.max_file_mb`, `max_file_s`, `keep_last`; the rest of
     /// `[logging]` is the daemon's).
     pub log_rotation: hil_log::Rotation,
@@ -284,13 +286,14 @@ impl EmulatorFile {
             return Err("cycle.period_us = 0: must be positive".into());
         }
         raw.emulator.validate()?;
-        let log_frames = match raw.logging.as_ref().and_then(|l| l.get("frames")) {
-            None => true,
-            Some(v) => v
-                .as_bool()
-                .ok_or_else(|| format!("logging.frames = {v}: must be true or false"))?,
-        };
         let key = |k: &str| raw.logging.as_ref().and_then(|l| l.get(k));
+        let switch = |k: &str| -> Result<bool, String> {
+            key(k).map_or(Ok(true), |v| {
+                v.as_bool()
+                    .ok_or_else(|| format!("logging.{k} = {v}: must be true or false"))
+            })
+        };
+        let (log_frames, log_plant_events) = (switch("frames")?, switch("plant_events")?);
         let number = |k: &str| -> Result<Option<f64>, String> {
             key(k)
                 .map(|v| {
@@ -323,6 +326,7 @@ impl EmulatorFile {
             emulator: raw.emulator,
             period_us,
             log_frames,
+            log_plant_events,
             log_rotation,
             log_compression,
         })
@@ -354,6 +358,11 @@ mod tests {
         assert!(!off.log_frames);
         let e = EmulatorFile::parse("[logging]\nframes = \"no\"\n").unwrap_err();
         assert!(e.starts_with("logging.frames"), "{e}");
+        assert!(f.log_plant_events && off.log_plant_events);
+        let quiet = EmulatorFile::parse("[logging]\nplant_events = false\n").unwrap();
+        assert!(!quiet.log_plant_events && quiet.log_frames);
+        let e = EmulatorFile::parse("[logging]\nplant_events = 0\n").unwrap_err();
+        assert!(e.starts_with("logging.plant_events"), "{e}");
         let r =
             EmulatorFile::parse("[logging]\nmax_file_mb = 2\nmax_file_s = 0.5\nkeep_last = 3\n")
                 .unwrap()

@@ -193,7 +193,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 p.display()
             ))
     );
-    let sender = log.as_ref().map(|l| l.sender().frames(file.log_frames));
+    let sender = log
+        .as_ref()
+        .map(|l| runner::keeping(l.sender(), file.log_frames, file.log_plant_events));
     let result = runner::serve(&bus, &mut drive, sender.as_ref(), &LogClock::new(), &stop);
     drop(sender);
     let stats = drive.stats();

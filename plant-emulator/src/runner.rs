@@ -52,6 +52,24 @@ pub enum EmulatorRecord {
     },
 }
 
+/// The index of `/plant/event` in [`channels`].
+pub const PLANT_EVENTS: usize = 3;
+
+/// `sender` keeping what `[logging]` asks of the emulator's log: its CAN frames (`frames`)
+/// and the plant's events (`plant_events`, `/plant/event`).
+pub fn keeping(
+    sender: LogSender<EmulatorRecord>,
+    frames: bool,
+    plant_events: bool,
+) -> LogSender<EmulatorRecord> {
+    let s = sender.frames(frames);
+    if plant_events {
+        s
+    } else {
+        s.leave_out(PLANT_EVENTS)
+    }
+}
+
 /// Topics, in [`LogRecord::channel`] order.
 pub fn channels() -> Vec<Channel> {
     vec![
@@ -79,7 +97,7 @@ impl LogRecord for EmulatorRecord {
             Self::Drive {
                 record: Record::Plant(_),
                 ..
-            } => 3,
+            } => PLANT_EVENTS,
             Self::Drive { .. } => 4,
         }
     }

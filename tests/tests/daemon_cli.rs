@@ -278,8 +278,10 @@ fn cycle_records_off_leaves_an_mcap_without_per_cycle_records() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `logging.frames = false` and `logging.plant_events = false` each leave out their
+/// topics, and only those: every other topic has the same count as with everything on.
 #[test]
-fn frames_off_keeps_every_record_but_the_frames_in_both_mcaps() {
+fn frames_and_plant_events_off_leave_out_only_their_topics() {
     let dir = scratch_dir("cli-no-frames");
     let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
     let topics = |mcap: &std::path::Path| -> std::collections::BTreeMap<String, usize> {
@@ -291,11 +293,10 @@ fn frames_off_keeps_every_record_but_the_frames_in_both_mcaps() {
         }
         n
     };
-    let mut seen = Vec::new();
-    for frames in [true, false] {
-        let cfg = dir.join(format!("frames-{frames}.toml"));
-        std::fs::write(&cfg, format!("{text}\n[logging]\nframes = {frames}\n")).unwrap();
-        let mcap = dir.join(format!("frames-{frames}.mcap"));
+    let run = |name: &str, logging: &str| {
+        let cfg = dir.join(format!("{name}.toml"));
+        std::fs::write(&cfg, format!("{text}\n[logging]\n{logging}\n")).unwrap();
+        let mcap = dir.join(format!("{name}.mcap"));
         let out = Command::new(bin_path("hil-daemon"))
             .args([
                 "run",
@@ -314,24 +315,45 @@ fn frames_off_keeps_every_record_but_the_frames_in_both_mcaps() {
         let v: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["stop_cause"], "duration", "{v}");
         let emulator = std::path::PathBuf::from(v["emulator_mcap"].as_str().unwrap());
-        seen.push((topics(&mcap), topics(&emulator)));
-    }
-    let ((d_on, e_on), (d_off, e_off)) = (&seen[0], &seen[1]);
-    for t in ["/daemon/can/rx", "/daemon/can/tx"] {
-        assert!(d_on[t] >= 1000, "{t}: {d_on:?}");
-        assert!(!d_off.contains_key(t), "{t} in {d_off:?}");
-    }
-    for t in ["/emulator/can/rx", "/emulator/can/tx"] {
-        assert!(e_on[t] >= 1000, "{t}: {e_on:?}");
-        assert!(!e_off.contains_key(t), "{t} in {e_off:?}");
-    }
-    // Everything else is as it was: the same count on every other topic.
-    for (on, off) in [(d_on, d_off), (e_on, e_off)] {
-        for (t, n) in on
-            .iter()
-            .filter(|(t, _)| !t.contains("/can/") && *t != "/log")
-        {
-            assert_eq!(off.get(t), Some(n), "{t}");
+        (topics(&mcap), topics(&emulator))
+    };
+    let (d_on, e_on) = run("all", "frames = true\nplant_events = true");
+    // Experiment 2 chatters across the gap: some 750 plant events in 0.5 s.
+    assert!(e_on["/plant/event"] >= 500, "{e_on:?}");
+    for (name, logging, left_out) in [
+        (
+            "frames-off",
+            "frames = false",
+            &[
+                "/daemon/can/rx",
+                "/daemon/can/tx",
+                "/emulator/can/rx",
+                "/emulator/can/tx",
+            ][..],
+        ),
+        ("events-off", "plant_events = false", &["/plant/event"][..]),
+    ] {
+        let (d_off, e_off) = run(name, logging);
+        for t in left_out {
+            let on = if t.starts_with("/daemon") {
+                &d_on
+            } else {
+                &e_on
+            };
+            assert!(on[*t] >= 500, "{name}: {t}: {on:?}");
+            assert!(
+                !d_off.contains_key(*t) && !e_off.contains_key(*t),
+                "{name}: {t}"
+            );
+        }
+        // Everything else is as it was: the same count on every other topic (but the
+        // frames, which include the tokio side's heartbeats, sent by the wall clock).
+        for (on, off) in [(&d_on, &d_off), (&e_on, &e_off)] {
+            for (t, n) in on.iter().filter(|(t, _)| {
+                !left_out.contains(&t.as_str()) && !t.contains("/can/") && *t != "/log"
+            }) {
+                assert_eq!(off.get(t), Some(n), "{name}: {t}");
+            }
         }
     }
     std::fs::remove_dir_all(&dir).unwrap();

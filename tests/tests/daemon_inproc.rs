@@ -38,6 +38,7 @@ fn emulator_file(c: &Config) -> EmulatorFile {
         emulator: c.emulator.clone(),
         period_us: c.cycle.period_us,
         log_frames: c.logging.frames,
+        log_plant_events: c.logging.plant_events,
         log_rotation: c.logging.rotation().expect("a checked config"),
         log_compression: c.logging.compression,
     }

@@ -102,10 +102,11 @@ fn deleted_runs_log_for_the_classification_only() {
     log_for_classification(&mut base).unwrap();
     let logging = base["logging"].as_table().unwrap();
     assert_eq!(logging["frames"], toml::Value::Boolean(false));
+    assert_eq!(logging["plant_events"], toml::Value::Boolean(false));
     assert_eq!(logging["compression"].as_str(), Some("lz4"));
     let mut bare = toml::Table::new();
     log_for_classification(&mut bare).unwrap();
     let logging: crate::config::LoggingConfig = bare["logging"].clone().try_into().unwrap();
-    assert!(!logging.frames);
+    assert!(!logging.frames && !logging.plant_events);
     assert_eq!(logging.compression, hil_log::Compression::None);
 }
