@@ -6,7 +6,7 @@
 //! linear friction. So the whole state's Taylor series about the step's start follows from
 //! the model's equations by the usual recurrences of automatic differentiation: one `exp`
 //! per step, then sums of products of coefficients (the exponential's own recurrence
-//! `E' = -(dir / qdot_S) w' E`, and the products `E w`, `w w` of the friction power).
+//! `E' = -(dir / qdot_S) w' E`, and the friction power `f(w) w`).
 //!
 //! The step is taken from the series' last two coefficients (the tail of a series that
 //! converges geometrically is below the tolerance when they are), so there is nothing to
@@ -238,13 +238,18 @@ impl Plant {
                 // E' = k w_M' E.
                 e[n + 1] = k * dot_reversed(&wd[..n + 1], &e[..n + 1]) * INV[n];
             }
+            // The motor's friction f = dir (fc + df E) + fv w_M, coefficient by coefficient,
+            // so that its power f w_M is one product of series.
+            let mut f = [0.0; N1];
+            for ((fn_, en), wn) in f.iter_mut().zip(&e).zip(&c[WM]) {
+                *fn_ = dir * df * en + fv * wn;
+            }
+            f[0] += dir * fc;
             for n in 0..ORDER {
                 c[QM][n + 1] = c[WM][n] * INV[n];
                 c[WORK][n + 1] = tau * c[QM][n + 1];
-                // The friction power f w_M = dir (fc w + df E w) + fv w^2, coefficient n.
-                let w = &c[WM][..n + 1];
-                let (ew, ww) = (dot_reversed(&e[..n + 1], w), dot_reversed(w, w));
-                let mut power = dir * (fc * c[WM][n] + df * ew) + fv * ww;
+                // The friction power f w_M, coefficient n.
+                let mut power = dot_reversed(&f[..n + 1], &c[WM][..n + 1]);
                 if contact {
                     c[QL][n + 1] = c[WL][n] * INV[n];
                     power += load_power(fcl * dir, fvl, &c[WL], n);
