@@ -144,6 +144,11 @@ pub struct RunReport {
     /// The cycle loop can end with records still queued, so with records this is the
     /// figure a speed is measured by.
     pub logs_finished_wall_s: f64,
+    /// Plant time the run covered in virtual time \[s\]: cycles x period, for `asap` and
+    /// `lockstep` runs of an emulated drive on its `sync` clock; `null` otherwise (in
+    /// realtime, or on a real drive, plant time is the wall's). Over
+    /// `logs_finished_wall_s`, the run's speed.
+    pub simulated_s: Option<f64>,
     /// CPU time used \[s\].
     pub cpu_s: CpuTimes,
     /// Time a hypervisor took from each CPU during the run, bring-up and stop included
@@ -596,6 +601,10 @@ pub fn run_with(
                 logs_finished_wall_s: logs_finished
                     .saturating_duration_since(summary.loop_started)
                     .as_secs_f64(),
+                simulated_s: (cfg.cycle.pace != Pace::Realtime
+                    && cfg.bus.iface.is_none()
+                    && cfg.emulator.clock == plant_emulator::Clock::Sync)
+                    .then(|| summary.cycles as f64 * cfg.cycle.period_s()),
                 cpu_s: CpuTimes {
                     cycle_thread: summary.cycle_cpu_s,
                     emulator_thread: emulator_cpu,
@@ -963,6 +972,13 @@ pub fn render(r: &RunReport) -> String {
         s.push_str(&format!(
             "host steal: {} (a hypervisor ran other work on these CPUs: late cycles follow)\n",
             per_cpu.join(", ")
+        ));
+    }
+    if let Some(sim) = r.simulated_s {
+        s.push_str(&format!(
+            "speed: {sim:.3} s simulated in {:.3} s to the MCAPs finished: {:.0}x real time\n",
+            r.logs_finished_wall_s,
+            sim / r.logs_finished_wall_s
         ));
     }
     s.push_str(&format!(

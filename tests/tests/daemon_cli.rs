@@ -54,6 +54,9 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
         v["logs_finished_wall_s"].as_f64() > v["loop_wall_s"].as_f64(),
         "{v}"
     );
+    // Virtual time: 2000 cycles of 1 ms.
+    let sim = v["simulated_s"].as_f64().unwrap();
+    assert!((sim - 2.0).abs() < 1e-9, "{v}");
     for cpu in ["cycle_thread", "emulator_thread", "process"] {
         assert!(v["cpu_s"][cpu].as_f64().unwrap() > 0.0, "cpu_s.{cpu}: {v}");
     }
@@ -152,6 +155,28 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("not an MCAP file"));
+    // The text report says how fast a virtual-time run went.
+    let out = Command::new(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--config",
+            &config("paper-exp2.toml"),
+            "--pace",
+            "lockstep",
+            "--duration",
+            "0.25",
+            "--overwrite",
+            "--mcap",
+        ])
+        .arg(&mcap)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    assert!(
+        text.contains("speed: 0.250 s simulated in") && text.contains("x real time"),
+        "{text}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -200,6 +225,8 @@ fn sigint_and_sigterm_end_in_the_safe_stop() {
         let v: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["stop_cause"], cause);
         assert_eq!(v["stop_confirmed"], true);
+        // Realtime: plant time is the wall's, no speed to report.
+        assert_eq!(v["simulated_s"], Value::Null, "{v}");
         assert!(
             !read_messages(&std::fs::read(&mcap).unwrap())
                 .unwrap()
