@@ -156,21 +156,20 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("not an MCAP file"));
     // The text report says how fast a virtual-time run went.
-    let out = Command::new(bin_path("hil-daemon"))
-        .args([
-            "run",
-            "--config",
-            &config("paper-exp2.toml"),
-            "--pace",
-            "lockstep",
-            "--duration",
-            "0.25",
-            "--overwrite",
-            "--mcap",
-        ])
-        .arg(&mcap)
-        .output()
-        .unwrap();
+    let cfg = config("paper-exp2.toml");
+    let mcap = mcap.to_str().unwrap();
+    let out = hil_tests::hil_daemon(&[
+        "run",
+        "--config",
+        &cfg,
+        "--pace",
+        "lockstep",
+        "--duration",
+        "0.25",
+        "--overwrite",
+        "--mcap",
+        mcap,
+    ]);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}");
     assert!(
