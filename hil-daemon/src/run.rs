@@ -603,8 +603,8 @@ pub fn run_with(
                     .as_secs_f64(),
                 simulated_s: (cfg.cycle.pace != Pace::Realtime
                     && cfg.bus.iface.is_none()
-                    && cfg.emulator.clock == plant_emulator::Clock::Sync)
-                    .then(|| summary.cycles as f64 * cfg.cycle.period_s()),
+                    && cfg.emulator.virtual_time())
+                .then(|| summary.cycles as f64 * cfg.cycle.period_s()),
                 cpu_s: CpuTimes {
                     cycle_thread: summary.cycle_cpu_s,
                     emulator_thread: emulator_cpu,

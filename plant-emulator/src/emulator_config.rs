@@ -130,6 +130,12 @@ pub fn parse_object_key(key: &str) -> Option<(u16, u8)> {
 }
 
 impl EmulatorConfig {
+    /// The plant advances by the period at each SYNC ([`Clock::Sync`]): its time is virtual,
+    /// not the wall's.
+    pub fn virtual_time(&self) -> bool {
+        self.clock == Clock::Sync
+    }
+
     /// Checks every value of `[emulator]`; the message names `emulator.key` and the value.
     pub fn validate(&self) -> Result<(), String> {
         let e = self;
