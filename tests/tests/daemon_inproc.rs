@@ -565,7 +565,16 @@ fn a_drive_power_cycled_mid_run_stops_the_run_and_gets_no_setpoint() {
     // Two boot-up messages: the one before the bring-up (logged with the bring-up's
     // traffic) and the reboot's.
     let (rpdos, boot) = tx_and_rx_times(&mcap, "201", "701#00");
-    assert_eq!(boot.len(), 2, "the first boot-up and the reboot's");
+    assert_eq!(
+        boot.len(),
+        2,
+        "the first boot-up and the reboot's: boot-ups at {boot:?}, {} RPDOs from {:?} to \
+         {:?}, {} cycles",
+        rpdos.len(),
+        rpdos.first(),
+        rpdos.last(),
+        r.cycles
+    );
     assert!(rpdos.len() >= 1400);
     assert!(
         rpdos.iter().all(|t| *t > boot[0]),
