@@ -44,12 +44,22 @@ fn emulator_file(c: &Config) -> EmulatorFile {
     }
 }
 
-/// The daemon on two endpoints of `master_bus`, logging to `mcap`.
-fn run_daemon_on(master_bus: &InProcBus, cfg: &Config, mcap: &Path) -> RunReport {
-    let endpoints = Endpoints {
+/// The daemon's two endpoints of `master_bus`. Opened before a drive on that bus boots,
+/// both hear its boot-up message; opened while it boots, one of them may miss it.
+fn daemon_endpoints(master_bus: &InProcBus) -> Endpoints {
+    Endpoints {
         tokio_side: Box::new(master_bus.endpoint()),
         cycle_side: Box::new(master_bus.endpoint()),
-    };
+    }
+}
+
+/// The daemon on two endpoints of `master_bus`, logging to `mcap`.
+fn run_daemon_on(master_bus: &InProcBus, cfg: &Config, mcap: &Path) -> RunReport {
+    run_daemon_with(daemon_endpoints(master_bus), cfg, mcap)
+}
+
+/// The daemon on `endpoints`, logging to `mcap`.
+fn run_daemon_with(endpoints: Endpoints, cfg: &Config, mcap: &Path) -> RunReport {
     let o = Overrides {
         mcap: Some(mcap.to_owned()),
         json: true,
@@ -551,8 +561,11 @@ fn a_drive_power_cycled_mid_run_stops_the_run_and_gets_no_setpoint() {
     cfg.emulator.faults.power_cycle_at_sync = 1500;
     let mcap = dir.join("p.mcap");
     let master_bus = InProcBus::new("bench");
+    // The daemon's endpoints first: the test counts the drive's first boot-up message in
+    // the cycle side's log, which a boot-up between the two endpoints' opening would miss.
+    let endpoints = daemon_endpoints(&master_bus);
     let emu = InProcEmulator::spawn(&master_bus, &emulator_file(&cfg), None).unwrap();
-    let r = run_daemon_on(&master_bus, &cfg, &mcap);
+    let r = run_daemon_with(endpoints, &cfg, &mcap);
     emu.stop().unwrap();
     assert_eq!(r.stop_cause, StopCause::DriveRebooted, "{r:#?}");
     // The PDOs stopped with the reboot: the final state is the drive's own word, by SDO.
