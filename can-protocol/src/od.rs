@@ -455,19 +455,22 @@ impl Entries {
         Slot { pos, key: k }
     }
 
-    /// The entry at `s`, or found by its key if it moved (or was added since).
-    fn at(&self, s: Slot) -> Option<&Entry> {
-        match self.keys.get(s.pos as usize) {
-            Some(&k) if k == s.key => Some(&self.values[s.pos as usize]),
-            _ => self.get(s.key),
+    /// Where the entry of `s` is: at its position, or found by its key if it moved (or
+    /// was added since).
+    fn position(&self, s: Slot) -> Option<usize> {
+        let pos = s.pos as usize;
+        match self.keys.get(pos) {
+            Some(&k) if k == s.key => Some(pos),
+            _ => self.index.get(&s.key).copied(),
         }
     }
 
+    fn at(&self, s: Slot) -> Option<&Entry> {
+        self.position(s).map(|i| &self.values[i])
+    }
+
     fn at_mut(&mut self, s: Slot) -> Option<&mut Entry> {
-        match self.keys.get(s.pos as usize) {
-            Some(&k) if k == s.key => Some(&mut self.values[s.pos as usize]),
-            _ => self.get_mut(s.key),
-        }
+        self.position(s).map(|i| &mut self.values[i])
     }
 
     fn order(&self) -> &[usize] {
@@ -513,6 +516,17 @@ impl Slot {
     /// The entry's index and sub-index.
     pub fn address(self) -> (u16, u8) {
         unkey(self.key)
+    }
+}
+
+/// `value` into `entry` if there is one of its type (the device's own, unchecked write).
+fn assign(entry: Option<&mut Entry>, value: Value) -> bool {
+    match entry {
+        Some(e) if e.data_type() == value.data_type() => {
+            e.value = value;
+            true
+        }
+        _ => false,
     }
 }
 
@@ -639,25 +653,13 @@ impl ObjectDictionary {
 
     /// [`ObjectDictionary::set`] by slot.
     pub fn set_at(&mut self, slot: Slot, value: Value) -> bool {
-        match self.entries.at_mut(slot) {
-            Some(e) if e.data_type() == value.data_type() => {
-                e.value = value;
-                true
-            }
-            _ => false,
-        }
+        assign(self.entries.at_mut(slot), value)
     }
 
     /// Sets a value from the device side, bypassing access rights and limits. The type
     /// must match the entry's; returns false (and changes nothing) otherwise.
     pub fn set(&mut self, index: u16, sub: u8, value: Value) -> bool {
-        self.set_at(
-            Slot {
-                pos: u32::MAX,
-                key: key(index, sub),
-            },
-            value,
-        )
+        assign(self.entries.get_mut(key(index, sub)), value)
     }
 
     /// Reads as an SDO client would: the write-only check applies.

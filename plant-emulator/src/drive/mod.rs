@@ -876,11 +876,11 @@ impl Drive {
     /// The current data of TPDO `k`.
     fn tpdo_data(&self, k: usize) -> Option<([u8; 8], u8)> {
         let t = &self.tpdos[k];
+        let n = t.mapping.entries().len();
         let mut raw = [0u64; pdo::MAX_ENTRIES];
-        for (v, &slot) in raw.iter_mut().zip(&t.slots[..t.mapping.entries().len()]) {
+        for (v, &slot) in raw.iter_mut().zip(&t.slots[..n]) {
             *v = self.core.od.get_i64_at(slot).unwrap_or(0) as u64;
         }
-        let n = t.mapping.entries().len();
         t.mapping.pack(&raw[..n]).ok()
     }
 
