@@ -382,9 +382,10 @@ pub struct Outcome {
 
 /// The logging of runs that are classified and deleted (not kept), where the config does
 /// not say otherwise: no frames (the classification needs the cycles and the plant's
-/// truth, not the frames: half of what logging costs; kept runs log them, as `run` would)
-/// and no compression (each MCAP is read once, here, and deleted: compressing it costs
-/// about 7 % of a run's CPU for nothing).
+/// truth, not the frames: half of what logging costs; kept runs log them, as `run` would),
+/// no plant events (it reads the plant's SYNC samples, not its events: 60 % of experiment
+/// 2's emulator messages) and no compression (each MCAP is read once, here, and deleted:
+/// compressing it costs about 7 % of a run's CPU for nothing).
 fn log_for_classification(base: &mut toml::Table) -> Result<(), String> {
     for (key, value) in [
         ("frames", toml::Value::Boolean(false)),

@@ -94,8 +94,8 @@ fn an_unknown_key_fails_before_anything_runs() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Runs that are classified and deleted log no frames and are not compressed, unless the
-/// config says so; and the config they give is one `run` accepts.
+/// Runs that are classified and deleted log no frames and no plant events and are not
+/// compressed, unless the config says so; and the config they give is one `run` accepts.
 #[test]
 fn deleted_runs_log_for_the_classification_only() {
     let mut base: toml::Table = "[logging]\ncompression = \"lz4\"\n".parse().unwrap();
