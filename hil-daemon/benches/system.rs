@@ -1,6 +1,7 @@
 //! The loop against the machine's and the bus's limits: whole `hil-daemon run`s with the
-//! embedded emulator, measured and printed as a table (BENCHMARKS.md). Nothing here
-//! asserts on a time.
+//! embedded emulator, measured and printed as a table (BENCHMARKS.md), and beside the
+//! emulation speed the MCAP writers' floor (`system/floor.rs`). Nothing here asserts on a
+//! time.
 //!
 //!   cargo bench -p hil-daemon --bench system
 //!
@@ -13,6 +14,8 @@
 //! the traces and profile runs, default 60). `traces` writes `target/bench/rt-traces.{csv,png}`;
 //! `HIL_BENCH_TRACES_CPU` puts its daemon on that CPU (default the last).
 
+#[path = "system/floor.rs"]
+mod floor;
 #[path = "system/profile.rs"]
 mod profile;
 
@@ -646,6 +649,15 @@ fn speed(dir: &Path) {
             }
         }
     }
+    // What the writers alone take for a logged run's messages: the bound on any logged run.
+    let cfg = config(dir, "paper-exp1", "floor", "[logging]\nframes = false\n");
+    let v = run(&cfg, &dir.join("floor-run.mcap"), "lockstep", 60.0);
+    floor::writer_floor(
+        dir,
+        &dir.join("floor-run.mcap"),
+        &dir.join("floor-run-emulator.mcap"),
+        f(&v["cycles"]) * 1e-3,
+    );
 }
 
 fn cost(dir: &Path, seconds: u64) {

@@ -1,0 +1,182 @@
+//! The MCAP writers' floor: a lockstep run's own messages written again by the product's
+//! writer (`hil_log::McapLog`, its channel, thread and MCAP options), with nothing else to
+//! do: no cycle, no physics, no serialising (each message is its recorded JSON, copied).
+//! It bounds what a logged run can reach on this machine whatever the cycle costs.
+//!
+//! Three payloads: the messages as logged, compressed (the default) and not; and each
+//! message cut to 8 bytes per number or boolean in its JSON, uncompressed, about the size a
+//! binary encoding (CDR, protobuf) would give it, to bound what one could gain.
+
+use std::path::Path;
+use std::time::Instant;
+
+use hil_log::{Channel, Compression, LogRecord, McapLog, Rotation, read_messages};
+use serde_json::Value;
+
+/// One recorded message, replayed.
+struct Replay {
+    channel: usize,
+    at_ns: u64,
+    payload: Vec<u8>,
+}
+
+impl LogRecord for Replay {
+    fn channel(&self) -> usize {
+        self.channel
+    }
+    fn log_time_ns(&self) -> u64 {
+        self.at_ns
+    }
+    fn write_json(&self, out: &mut Vec<u8>) -> serde_json::Result<()> {
+        out.extend_from_slice(&self.payload);
+        Ok(())
+    }
+}
+
+/// The numbers and booleans in a JSON value.
+fn scalars(v: &Value) -> usize {
+    match v {
+        Value::Number(_) | Value::Bool(_) => 1,
+        Value::Array(a) => a.iter().map(scalars).sum(),
+        Value::Object(o) => o.values().map(scalars).sum(),
+        Value::Null | Value::String(_) => 0,
+    }
+}
+
+/// One log's messages: its channels (one per topic, in order of first appearance) and the
+/// records, `binary` cutting each payload to 8 bytes per scalar.
+fn records(mcap: &Path, binary: bool) -> (Vec<Channel>, Vec<Replay>) {
+    let back = read_messages(&std::fs::read(mcap).expect("MCAP of the run")).expect("MCAP");
+    let mut topics: Vec<String> = Vec::new();
+    let mut out = Vec::with_capacity(back.messages.len());
+    for (topic, at_ns, json) in back.messages {
+        let channel = topics.iter().position(|t| *t == topic).unwrap_or_else(|| {
+            topics.push(topic);
+            topics.len() - 1
+        });
+        let payload = if binary {
+            let v: Value = serde_json::from_str(&json).expect("message JSON");
+            vec![0u8; 8 * scalars(&v)]
+        } else {
+            json.into_bytes()
+        };
+        out.push(Replay {
+            channel,
+            at_ns,
+            payload,
+        });
+    }
+    let channels = topics
+        .into_iter()
+        .map(|t| {
+            let topic: &'static str = Box::leak(t.into_boxed_str());
+            Channel::with_schema(topic, "hil_can.Replay", serde_json::json!({}))
+        })
+        .collect();
+    (channels, out)
+}
+
+/// Process CPU time (user + system, every thread) \[s\].
+fn process_cpu_s() -> f64 {
+    // SAFETY: an all-zero rusage is a valid out-value; getrusage only writes to it.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: `ru` is a valid out-pointer; RUSAGE_SELF always exists.
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
+    let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    s(ru.ru_utime) + s(ru.ru_stime)
+}
+
+/// What [`replay`] measured.
+struct Replayed {
+    /// From the first message to both logs finished \[s\].
+    wall: f64,
+    /// Each log's own wall to finished, in the order given \[s\].
+    each: Vec<f64>,
+    /// Process CPU in `wall` \[s\].
+    cpu: f64,
+    messages: usize,
+    bytes: u64,
+}
+
+/// Both logs written at once, each from its own producer thread as in a run (lossless
+/// senders, as in lockstep).
+fn replay(
+    dir: &Path,
+    logs: Vec<(Vec<Channel>, Vec<Replay>)>,
+    compression: Compression,
+) -> Replayed {
+    let messages = logs.iter().map(|(_, r)| r.len()).sum();
+    let opened: Vec<_> = logs
+        .into_iter()
+        .enumerate()
+        .map(|(i, (channels, recs))| {
+            let path = dir.join(format!("floor-{i}.mcap"));
+            let log =
+                McapLog::create_with(&path, channels, 65_536, Rotation::default(), compression)
+                    .expect("open the floor MCAP");
+            (path, log, recs)
+        })
+        .collect();
+    let (cpu0, t0) = (process_cpu_s(), Instant::now());
+    let done: Vec<(u64, f64)> = std::thread::scope(|s| {
+        let handles: Vec<_> = opened
+            .into_iter()
+            .map(|(path, log, recs)| {
+                s.spawn(move || {
+                    let tx = log.sender().lossless();
+                    for r in recs {
+                        tx.log(r);
+                    }
+                    drop(tx);
+                    let summary = log.finish().expect("finish the floor MCAP");
+                    assert_eq!(summary.error, None, "floor MCAP {}", path.display());
+                    let bytes = std::fs::metadata(&path).map_or(0, |m| m.len());
+                    (bytes, t0.elapsed().as_secs_f64())
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("producer"))
+            .collect()
+    });
+    Replayed {
+        wall: t0.elapsed().as_secs_f64(),
+        each: done.iter().map(|&(_, t)| t).collect(),
+        cpu: process_cpu_s() - cpu0,
+        messages,
+        bytes: done.iter().map(|&(b, _)| b).sum(),
+    }
+}
+
+/// The table: `daemon` and `emulator` are the two MCAPs of one 60 s run.
+pub fn writer_floor(dir: &Path, daemon: &Path, emulator: &Path, simulated_s: f64) {
+    println!();
+    println!(
+        "| the writers alone, a 60 s exp1 lockstep run's messages (frames off) | messages | MCAP bytes | wall to both finished (daemon's log, emulator's) | process CPU | CPU per message | simulated / wall, if the run did nothing else |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for (label, binary, compression) in [
+        ("as logged, zstd (the default)", false, Compression::Zstd),
+        ("as logged, uncompressed", false, Compression::None),
+        (
+            "8 bytes per number, uncompressed (a binary encoding's size)",
+            true,
+            Compression::None,
+        ),
+    ] {
+        let logs = vec![records(daemon, binary), records(emulator, binary)];
+        let r = replay(dir, logs, compression);
+        println!(
+            "| {label} | {} | {} | {:.1} ms ({:.1}, {:.1}) | {:.1} ms | {:.2} us | {:.0}x |",
+            r.messages,
+            r.bytes,
+            r.wall * 1e3,
+            r.each[0] * 1e3,
+            r.each[1] * 1e3,
+            r.cpu * 1e3,
+            r.cpu / r.messages as f64 * 1e6,
+            simulated_s / r.wall
+        );
+    }
+}
