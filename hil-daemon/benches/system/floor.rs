@@ -3,9 +3,9 @@
 //! do: no cycle, no physics, no serialising (each message is its recorded JSON, copied).
 //! It bounds what a logged run can reach on this machine whatever the cycle costs.
 //!
-//! Three payloads: the messages as logged, compressed (the default) and not; and each
-//! message cut to 8 bytes per number or boolean in its JSON, uncompressed, about the size a
-//! binary encoding (CDR, protobuf) would give it, to bound what one could gain.
+//! Two payloads, each compressed (the default) and not: the messages as logged; and each
+//! message's numbers and booleans as 8-byte floats, about what a binary encoding (CDR,
+//! protobuf) would hold, to bound what one could gain.
 
 use std::path::Path;
 use std::time::Instant;
@@ -13,11 +13,12 @@ use std::time::Instant;
 use hil_log::{Channel, Compression, LogRecord, McapLog, Rotation, read_messages};
 use serde_json::Value;
 
-/// One recorded message, replayed.
+/// One recorded message, replayed: its payload a slice of one buffer of them all, so the
+/// replay allocates and frees nothing per message and reads memory in order.
 struct Replay {
     channel: usize,
     at_ns: u64,
-    payload: Vec<u8>,
+    payload: &'static [u8],
 }
 
 impl LogRecord for Replay {
@@ -28,44 +29,53 @@ impl LogRecord for Replay {
         self.at_ns
     }
     fn write_json(&self, out: &mut Vec<u8>) -> serde_json::Result<()> {
-        out.extend_from_slice(&self.payload);
+        out.extend_from_slice(self.payload);
         Ok(())
     }
 }
 
-/// The numbers and booleans in a JSON value.
-fn scalars(v: &Value) -> usize {
+/// The numbers and booleans of a JSON value, in order, each as 8 bytes (an `f64`): about
+/// what a binary encoding of the message would hold.
+fn scalars(v: &Value, out: &mut Vec<u8>) {
     match v {
-        Value::Number(_) | Value::Bool(_) => 1,
-        Value::Array(a) => a.iter().map(scalars).sum(),
-        Value::Object(o) => o.values().map(scalars).sum(),
-        Value::Null | Value::String(_) => 0,
+        Value::Number(n) => out.extend_from_slice(&n.as_f64().unwrap_or(0.0).to_le_bytes()),
+        Value::Bool(b) => out.extend_from_slice(&f64::from(u8::from(*b)).to_le_bytes()),
+        Value::Array(a) => a.iter().for_each(|x| scalars(x, out)),
+        Value::Object(o) => o.values().for_each(|x| scalars(x, out)),
+        Value::Null | Value::String(_) => {}
     }
 }
 
 /// One log's messages: its channels (one per topic, in order of first appearance) and the
-/// records, `binary` cutting each payload to 8 bytes per scalar.
+/// records, `binary` making each payload its numbers as `f64`s.
 fn records(mcap: &Path, binary: bool) -> (Vec<Channel>, Vec<Replay>) {
     let back = read_messages(&std::fs::read(mcap).expect("MCAP of the run")).expect("MCAP");
     let mut topics: Vec<String> = Vec::new();
-    let mut out = Vec::with_capacity(back.messages.len());
+    let mut all = Vec::new();
+    let mut spans = Vec::with_capacity(back.messages.len());
     for (topic, at_ns, json) in back.messages {
         let channel = topics.iter().position(|t| *t == topic).unwrap_or_else(|| {
             topics.push(topic);
             topics.len() - 1
         });
-        let payload = if binary {
+        let start = all.len();
+        if binary {
             let v: Value = serde_json::from_str(&json).expect("message JSON");
-            vec![0u8; 8 * scalars(&v)]
+            scalars(&v, &mut all);
         } else {
-            json.into_bytes()
-        };
-        out.push(Replay {
+            all.extend_from_slice(json.as_bytes());
+        }
+        spans.push((channel, at_ns, start..all.len()));
+    }
+    let all: &'static [u8] = Vec::leak(all);
+    let out = spans
+        .into_iter()
+        .map(|(channel, at_ns, span)| Replay {
             channel,
             at_ns,
-            payload,
-        });
-    }
+            payload: &all[span],
+        })
+        .collect();
     let channels = topics
         .into_iter()
         .map(|t| {
@@ -111,9 +121,14 @@ fn replay(
         .enumerate()
         .map(|(i, (channels, recs))| {
             let path = dir.join(format!("floor-{i}.mcap"));
-            let log =
-                McapLog::create_with(&path, channels, 65_536, Rotation::default(), compression)
-                    .expect("open the floor MCAP");
+            let log = McapLog::create_with(
+                &path,
+                channels,
+                recs.len() + 16,
+                Rotation::default(),
+                compression,
+            )
+            .expect("open the floor MCAP");
             (path, log, recs)
         })
         .collect();
@@ -160,10 +175,11 @@ pub fn writer_floor(dir: &Path, daemon: &Path, emulator: &Path, simulated_s: f64
         ("as logged, zstd (the default)", false, Compression::Zstd),
         ("as logged, uncompressed", false, Compression::None),
         (
-            "8 bytes per number, uncompressed (a binary encoding's size)",
+            "its numbers as f64, zstd (a binary encoding)",
             true,
-            Compression::None,
+            Compression::Zstd,
         ),
+        ("its numbers as f64, uncompressed", true, Compression::None),
     ] {
         let logs = vec![records(daemon, binary), records(emulator, binary)];
         let r = replay(dir, logs, compression);
