@@ -26,7 +26,7 @@ use can_protocol::bus::wire::{Stuffing, frame_bits};
 use can_protocol::text::parse_frame;
 use hil_daemon::config::Config;
 use hil_daemon::controller::{Controller, Measurement, reference};
-use hil_daemon::run::gains_and_report;
+use hil_daemon::run::gains_of;
 use hil_log::read_messages;
 use plant_emulator::physics::{IntegratorConfig, Method, Plant};
 use serde_json::Value;
@@ -556,7 +556,7 @@ fn sweep(dir: &Path, seconds: u64) {
 /// delay, no bus, drive or records; 60 s simulated. Returns (wall s, events).
 fn physics_alone(name: &str, method: Method) -> (f64, usize) {
     let cfg = Config::load(Path::new(&format!("{CONFIGS}/{name}.toml"))).expect("config");
-    let (gains, _) = gains_and_report(&cfg).expect("design");
+    let gains = gains_of(&cfg).expect("design");
     let d = &cfg.drive;
     let drive_max = f64::from(d.rated_torque_mnm) * f64::from(d.max_torque_permille) * 1e-6;
     let limit = cfg

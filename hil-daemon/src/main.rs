@@ -625,7 +625,7 @@ fn design_lmi(cfg: &Config, config_path: &std::path::Path, req: LmiRequest) -> a
         }
     };
     if req.certify {
-        let (gains, _) = run::gains_and_report(cfg)?;
+        let gains = run::gains_of(cfg)?;
         let c = certify::certify(&cfg.plant, &gains, cfg.cycle.period_s());
         print(serde_json::to_string_pretty(&c)?, certify::render(&c));
         return Ok(if c.sampled.feasible { 0 } else { 1 });

@@ -183,16 +183,18 @@ fn process_cpu_s() -> f64 {
     tv(ru.ru_utime) + tv(ru.ru_stime)
 }
 
-/// The gains a run of `cfg` uses (given, or designed from the weights) and the design
-/// report for them (the run report's `design`).
-pub fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), design::DesignError> {
-    let period = cfg.cycle.period_s();
-    if let Some(g) = cfg.controller.gains {
-        return Ok((
-            g,
-            serde_json::to_value(design::report_gains(&cfg.plant, &g, period)).unwrap_or_default(),
-        ));
+/// The gains a run of `cfg` uses: given, or designed from the weights. Without the design
+/// report, which costs as much again (a sweep's map asks this for every point of its grid).
+pub fn gains_of(cfg: &Config) -> Result<Gains, design::DesignError> {
+    match cfg.controller.gains {
+        Some(g) => Ok(g),
+        None => Ok(designed(cfg)?.gains),
     }
+}
+
+/// The design from `cfg`'s weights, on its partition (contact, low speed by default).
+fn designed(cfg: &Config) -> Result<design::Design, design::DesignError> {
+    let period = cfg.cycle.period_s();
     let p = cfg
         .controller
         .design
@@ -204,6 +206,17 @@ pub fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), desi
         design::design_continuous(&cfg.plant, p, &w, period)?
     };
     debug_assert!(d.kind == DesignKind::Discrete || !cfg.controller.discrete);
+    Ok(d)
+}
+
+/// The gains a run of `cfg` uses (as [`gains_of`]) and the design report for them (the run
+/// report's `design`).
+pub fn gains_and_report(cfg: &Config) -> Result<(Gains, serde_json::Value), design::DesignError> {
+    if let Some(g) = cfg.controller.gains {
+        let report = design::report_gains(&cfg.plant, &g, cfg.cycle.period_s());
+        return Ok((g, serde_json::to_value(report).unwrap_or_default()));
+    }
+    let d = designed(cfg)?;
     Ok((
         d.gains,
         serde_json::to_value(design::report(&cfg.plant, &d)).unwrap_or_default(),
@@ -1002,4 +1015,31 @@ pub fn render(r: &RunReport) -> String {
         ));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The configs of the repository, by name.
+    fn config(name: &str) -> Config {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../configs")
+            .join(name);
+        let text = std::fs::read_to_string(&path).expect("config");
+        Config::from_text(&path, &text).expect("a valid config")
+    }
+
+    #[test]
+    fn gains_of_gives_the_gains_a_run_reports() {
+        // Designed (continuous, discrete) and given.
+        for name in ["paper-exp1.toml", "discrete-1khz.toml", "robust-1khz.toml"] {
+            let cfg = config(name);
+            let (reported, design) = gains_and_report(&cfg).expect("design");
+            assert_eq!(gains_of(&cfg).expect("design"), reported, "{name}");
+            assert!(design.is_object(), "{name}: a design report");
+        }
+        assert!(config("robust-1khz.toml").controller.gains.is_some());
+        assert!(config("paper-exp1.toml").controller.gains.is_none());
+    }
 }

@@ -16,7 +16,7 @@ use serde::Serialize;
 use crate::analyze::{self, Class, Options as AnalyzeOptions};
 use crate::config::{Config, Pace};
 use crate::design;
-use crate::run::{self, Overrides, gains_and_report};
+use crate::run::{self, Overrides, gains_of};
 
 mod map;
 
@@ -205,7 +205,7 @@ fn base_table(path: &Path, axes: &[Axis]) -> Result<toml::Table, SweepError> {
         })?;
     if axes.iter().any(|a| a.key.starts_with("controller.gains.")) && cfg.controller.gains.is_none()
     {
-        let (g, _) = gains_and_report(&cfg).map_err(|e| SweepError::Design(e.to_string()))?;
+        let g = gains_of(&cfg).map_err(|e| SweepError::Design(e.to_string()))?;
         // The designed gains replace the design (a config gives one or the other).
         if let Some(c) = table
             .get_mut("controller")
@@ -276,7 +276,7 @@ pub struct Row {
 
 /// The design report's spectral radius per partition for `cfg`'s gains and period.
 fn spectral_radii(cfg: &Config) -> Result<BTreeMap<String, f64>, String> {
-    let (g, _) = gains_and_report(cfg).map_err(|e| e.to_string())?;
+    let g = gains_of(cfg).map_err(|e| e.to_string())?;
     let r = design::report_gains(&cfg.plant, &g, cfg.cycle.period_s());
     Ok(r.stability
         .iter()
