@@ -150,7 +150,7 @@ fn paper_experiments_in_asap_pace_are_the_in_process_loop_exactly() {
         ("discrete (CM-low)", DISCRETE),
     ] {
         let dir = scratch_dir("paper-asap");
-        let slack = heartbeat_slack(config, &dir);
+        let slack = vm_slack(config, &dir);
         let run = on_vcan(&slack, &dir, &["--pace", "asap", "--duration", "10"], &[]);
         assert_clean_stop(&run.json);
         assert_eq!(run.json["cycles"], 10_000, "{}", run.json);
@@ -203,12 +203,29 @@ fn recording_config(config: &str, dir: &Path) -> String {
 /// saw the drive fault with 0x8130 in an asap run whose cycles never waited 25 ms.
 const HEARTBEATS_2_S: &str = "drive_heartbeat_ms = 2000\nmaster_heartbeat_ms = 2000\n";
 
-/// `config` with [`HEARTBEATS_2_S`]: the loop's records are those of `config` (neither
-/// heartbeat is in them).
-fn heartbeat_slack(config: &str, dir: &Path) -> String {
+/// `config` with the VM's slack: [`HEARTBEATS_2_S`], a feedback window of 2 s where asap's
+/// default is 100 periods, and a SYNC-loss window of 60 s. A vCPU stall of hundreds of ms
+/// would otherwise cost a cycle its feedback (a CI run of the asap test below saw one miss
+/// in 10 000 cycles whose answered feedback never took 20 ms) and the exact identity with
+/// the in-process run with it. The loop's records are those of `config`: none of the
+/// windows is in them while nothing is missed.
+fn vm_slack(config: &str, dir: &Path) -> String {
     let text = std::fs::read_to_string(config).expect("config");
     assert!(!text.contains("[limits]"), "{config} has its own [limits]");
-    let path = dir.join("heartbeat-slack.toml");
+    assert_eq!(
+        text.matches("[cycle]\n").count(),
+        1,
+        "{config}: one [cycle] table"
+    );
+    assert!(
+        !text.contains("feedback_timeout_us"),
+        "{config} sets its own feedback window"
+    );
+    assert!(text.contains("sync_loss_periods = 500"), "{config}");
+    let text = text
+        .replace("[cycle]\n", "[cycle]\nfeedback_timeout_us = 2000000\n")
+        .replace("sync_loss_periods = 500", "sync_loss_periods = 60000");
+    let path = dir.join("vm-slack.toml");
     std::fs::write(&path, text + "\n[limits]\n" + HEARTBEATS_2_S).expect("write config");
     path.to_str().expect("utf-8").to_owned()
 }
