@@ -173,16 +173,6 @@ pub struct CpuTimes {
     pub process: f64,
 }
 
-/// User + system CPU time of this process so far \[s\].
-fn process_cpu_s() -> f64 {
-    // SAFETY: an all-zero rusage is a valid value to overwrite.
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: `ru` is a valid out-pointer.
-    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
-    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    tv(ru.ru_utime) + tv(ru.ru_stime)
-}
-
 /// The gains a run of `cfg` uses: given, or designed from the weights. Without the design
 /// report, which costs as much again (a sweep's map asks this for every point of its grid).
 pub fn gains_of(cfg: &Config) -> Result<Gains, design::DesignError> {
@@ -621,7 +611,7 @@ pub fn run_with(
                 cpu_s: CpuTimes {
                     cycle_thread: summary.cycle_cpu_s,
                     emulator_thread: emulator_cpu,
-                    process: process_cpu_s(),
+                    process: hil_log::process::process_cpu_s(),
                 },
                 steal_ms: crate::rt_check::steal_ms_since(&steal_before),
                 drive,

@@ -10,7 +10,8 @@
 use std::path::Path;
 use std::time::Instant;
 
-use hil_log::{Channel, Compression, LogRecord, McapLog, Rotation, read_messages};
+use hil_log::process::process_cpu_s;
+use hil_log::{Channel, Compression, LogRecord, McapLog, Rotation, read_log};
 use serde_json::Value;
 
 /// One recorded message, replayed: its payload a slice of one buffer of them all, so the
@@ -49,7 +50,7 @@ fn scalars(v: &Value, out: &mut Vec<u8>) {
 /// One log's messages: its channels (one per topic, in order of first appearance) and the
 /// records, `binary` making each payload its numbers as `f64`s.
 fn records(mcap: &Path, binary: bool) -> (Vec<Channel>, Vec<Replay>) {
-    let back = read_messages(&std::fs::read(mcap).expect("MCAP of the run")).expect("MCAP");
+    let back = read_log(mcap).expect("the MCAP of the run");
     let mut topics: Vec<String> = Vec::new();
     let mut all = Vec::new();
     let mut spans = Vec::with_capacity(back.messages.len());
@@ -84,16 +85,6 @@ fn records(mcap: &Path, binary: bool) -> (Vec<Channel>, Vec<Replay>) {
         })
         .collect();
     (channels, out)
-}
-
-/// Process CPU time (user + system, every thread) \[s\].
-fn process_cpu_s() -> f64 {
-    // SAFETY: an all-zero rusage is a valid out-value; getrusage only writes to it.
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: `ru` is a valid out-pointer; RUSAGE_SELF always exists.
-    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
-    let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    s(ru.ru_utime) + s(ru.ru_stime)
 }
 
 /// What [`replay`] measured.
