@@ -186,15 +186,20 @@ fn paper_experiments_in_asap_pace_are_the_in_process_loop_exactly() {
 /// a lost heartbeat or SYNC is the fault tests' business.
 fn recording_config(config: &str, dir: &Path) -> String {
     let text = std::fs::read_to_string(config).expect("config");
-    // The paper's configs already widen the SYNC-loss window; widen it further.
-    assert!(text.contains("sync_loss_periods = 500"), "{config}");
-    let text = text.replace("sync_loss_periods = 500", "sync_loss_periods = 60000")
+    let text = wide_sync_loss(config, &text)
         + "\n[limits]\nmax_missed_feedback = 4000000000\nmax_position_rad = 1e9\n\
            max_velocity_rad_per_s = 1e9\n"
         + HEARTBEATS_2_S;
     let path = dir.join("recording.toml");
     std::fs::write(&path, text).expect("write config");
     path.to_str().expect("utf-8").to_owned()
+}
+
+/// `text`, the config at `config`, with its SYNC-loss window widened from the 500 periods
+/// the paper's configs already give it to 60 000 (a minute at 1 kHz).
+fn wide_sync_loss(config: &str, text: &str) -> String {
+    assert!(text.contains("sync_loss_periods = 500"), "{config}");
+    text.replace("sync_loss_periods = 500", "sync_loss_periods = 60000")
 }
 
 /// Both heartbeats every 2 s (each side times out after 6 s), for the VM: there a vCPU
@@ -221,10 +226,8 @@ fn vm_slack(config: &str, dir: &Path) -> String {
         !text.contains("feedback_timeout_us"),
         "{config} sets its own feedback window"
     );
-    assert!(text.contains("sync_loss_periods = 500"), "{config}");
-    let text = text
-        .replace("[cycle]\n", "[cycle]\nfeedback_timeout_us = 2000000\n")
-        .replace("sync_loss_periods = 500", "sync_loss_periods = 60000");
+    let text = wide_sync_loss(config, &text)
+        .replace("[cycle]\n", "[cycle]\nfeedback_timeout_us = 2000000\n");
     let path = dir.join("vm-slack.toml");
     std::fs::write(&path, text + "\n[limits]\n" + HEARTBEATS_2_S).expect("write config");
     path.to_str().expect("utf-8").to_owned()
