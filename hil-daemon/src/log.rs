@@ -165,19 +165,19 @@ impl LogRecord for DaemonRecord {
     }
 }
 
-static SINK: std::sync::Mutex<Option<hil_log::LogSender<DaemonRecord>>> =
-    std::sync::Mutex::new(None);
+type Sink = (hil_log::LogSender<DaemonRecord>, hil_log::LeadClock);
 
-/// Routes tracing events into this sender's MCAP (`None`: stop, so the log can finish).
-pub fn set_sink(sender: Option<hil_log::LogSender<DaemonRecord>>) {
-    *SINK.lock().unwrap_or_else(|e| e.into_inner()) = sender;
+static SINK: std::sync::Mutex<Option<Sink>> = std::sync::Mutex::new(None);
+
+/// Routes tracing events into this sender's MCAP, stamped by this clock (the run's, moved
+/// on by a lockstep run's lead); `None`: stop, so the log can finish.
+pub fn set_sink(sink: Option<(hil_log::LogSender<DaemonRecord>, hil_log::LeadClock)>) {
+    *SINK.lock().unwrap_or_else(|e| e.into_inner()) = sink;
 }
 
 /// A tracing layer that writes events to `/log` of the current MCAP.
 #[derive(Debug, Default)]
-pub struct McapLayer {
-    clock: hil_log::LogClock,
-}
+pub struct McapLayer;
 
 struct Fields(String);
 
@@ -202,11 +202,11 @@ impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for McapLayer {
         _ctx: tracing_subscriber::layer::Context<'_, S>,
     ) {
         let guard = SINK.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(sink) = guard.as_ref() {
+        if let Some((sink, clock)) = guard.as_ref() {
             let mut f = Fields(String::new());
             event.record(&mut f);
             let meta = event.metadata();
-            let at = self.clock.ns(std::time::Instant::now());
+            let at = clock.ns(std::time::Instant::now());
             let line = FoxgloveLog {
                 timestamp: FoxgloveTime::from_ns(at),
                 level: match *meta.level() {

@@ -237,7 +237,7 @@ fn init_tracing(sweep: bool) {
     } else {
         tracing_subscriber::registry()
             .with(fmt)
-            .with(hil_daemon::log::McapLayer::default())
+            .with(hil_daemon::log::McapLayer)
             .try_init()
     };
 }

@@ -14,7 +14,7 @@ use can_protocol::cob::NodeId;
 use can_protocol::emcy::{self, Emcy};
 use can_protocol::heartbeat::{ConsumerEntry, Heartbeat, HeartbeatConsumer, HeartbeatEvent};
 use can_protocol::nmt::{NmtCommand, NmtMessage, NmtState};
-use hil_log::{LogClock, LogSummary, McapLog};
+use hil_log::{LeadClock, LogClock, LogSummary, McapLog};
 use plant_emulator::EmulatorFile;
 use plant_emulator::runner::{EmulatorRecord, InProcEmulator};
 use serde::Serialize;
@@ -507,8 +507,13 @@ pub fn run_with(
             ),
         ]),
     );
-    log::set_sink(Some(sender_for(cfg.cycle.pace, mcap.sender())));
     let clock = LogClock::new();
+    // Wall-clock records (log lines, the tokio side's) move with a lockstep run's timeline.
+    let lead = hil_log::Lead::default();
+    log::set_sink(Some((
+        sender_for(cfg.cycle.pace, mcap.sender()),
+        LeadClock::new(clock, lead.clone()),
+    )));
     let mut emulator_cpu = None;
     let side = match (lockstep_bus, embedded.take()) {
         (Some(bus), Some(emulator)) => CycleSide::Lockstep {
@@ -535,6 +540,7 @@ pub fn run_with(
         &mcap,
         &healths,
         clock,
+        lead,
         o.json,
     );
     log::set_sink(None);
@@ -669,8 +675,11 @@ fn supervise(
     mcap: &McapLog<DaemonRecord>,
     logs: &[hil_log::LogHealth],
     clock: LogClock,
+    lead: hil_log::Lead,
     json: bool,
 ) -> Result<(CycleSummary, DriveInfo), Supervise> {
+    // The tokio side stamps by the wall clock; the cycle thread by its bus's.
+    let wall_clock = LeadClock::new(clock, lead.clone());
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -762,7 +771,7 @@ fn supervise(
             }
         };
         let controller = Controller::new(gains, l.torque_limit_nm.unwrap_or(drive_max_nm).min(drive_max_nm));
-        let shared = Arc::new(Shared::default());
+        let shared = Arc::new(Shared::with_lead(lead));
         let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
         let thread_shared = Arc::clone(&shared);
         let sender = sender_for(cfg.cycle.pace, mcap.sender()).frames(cfg.logging.frames);
@@ -812,13 +821,13 @@ fn supervise(
                             tracing::error!("NMT {:?} to {} from another master mid-run: the drive is no longer under this run's control", m.command, m.target.map_or("every node".to_owned(), |n| format!("node {n}")));
                             if cfg.cycle.pace == Pace::Lockstep {
                                 // Elsewhere the cycle sees it first and logs it.
-                                log_sender.log(DaemonRecord::Drive(DriveStateRecord::ForeignNmt { command: cycle::nmt_name(m.command) }, clock.ns(now)));
+                                log_sender.log(DaemonRecord::Drive(DriveStateRecord::ForeignNmt { command: cycle::nmt_name(m.command) }, wall_clock.ns(now)));
                             }
                             shared.request_stop(StopCause::ForeignNmt);
                         }
                         if let Ok(e) = Emcy::decode(f) && e.node == node && e.error_code != emcy::code::NO_ERROR {
                             tracing::error!("EMCY from node {node}: {}", emcy::explain(&e, info.identity[0]));
-                            log_sender.log(DaemonRecord::Drive(DriveStateRecord::Emcy { code: e.error_code, register: e.error_register, meaning: emcy::describe(e.error_code) }, clock.ns(now)));
+                            log_sender.log(DaemonRecord::Drive(DriveStateRecord::Emcy { code: e.error_code, register: e.error_register, meaning: emcy::describe(e.error_code) }, wall_clock.ns(now)));
                             shared.request_stop(StopCause::Emcy);
                         }
                     }

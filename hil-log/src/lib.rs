@@ -112,6 +112,55 @@ impl Default for LogClock {
     }
 }
 
+/// How far a simulation's clock runs ahead of the wall clock. A lockstep run stamps its
+/// cycle's and its drive's records in virtual time, which runs far ahead of the wall
+/// clock; what others stamp by the wall clock meanwhile (log lines, the tokio side's
+/// records) is moved on by the lead its cycle last set, so that it falls in its place on
+/// the run's timeline, and what comes after the run after its end. Zero until set: in
+/// wall time a [`LeadClock`] is its [`LogClock`].
+#[derive(Clone, Debug, Default)]
+pub struct Lead(Arc<AtomicU64>);
+
+impl Lead {
+    /// The simulation's clock is now `lead` ahead of the wall clock.
+    pub fn set(&self, lead: Duration) {
+        self.0.store(
+            lead.as_nanos().min(u128::from(u64::MAX)) as u64,
+            Ordering::Relaxed,
+        );
+    }
+
+    /// The lead last set.
+    pub fn get(&self) -> Duration {
+        Duration::from_nanos(self.0.load(Ordering::Relaxed))
+    }
+}
+
+/// A [`LogClock`] for wall-clock instants, moved on by a simulation's [`Lead`].
+#[derive(Clone, Debug)]
+pub struct LeadClock {
+    clock: LogClock,
+    lead: Lead,
+}
+
+impl LeadClock {
+    /// `clock`, moved on by `lead`.
+    pub fn new(clock: LogClock, lead: Lead) -> Self {
+        Self { clock, lead }
+    }
+
+    /// The wall-clock instant `t` on the log's timeline \[ns since the Unix epoch\].
+    pub fn ns(&self, t: Instant) -> u64 {
+        self.clock.ns(t) + self.lead.get().as_nanos() as u64
+    }
+}
+
+impl Default for LeadClock {
+    fn default() -> Self {
+        Self::new(LogClock::new(), Lead::default())
+    }
+}
+
 /// Why logging failed.
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
@@ -1541,6 +1590,19 @@ mod tests {
         let first = read_messages(&std::fs::read(&expected[0]).unwrap()).unwrap();
         assert_eq!(first.messages.len(), 10);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_lead_clock_is_its_log_clock_moved_on_by_the_lead_last_set() {
+        let clock = LogClock::new();
+        let lead = Lead::default();
+        let wall = LeadClock::new(clock, lead.clone());
+        let t = Instant::now() + Duration::from_millis(3);
+        assert_eq!(wall.ns(t), clock.ns(t));
+        lead.set(Duration::from_secs(59));
+        assert_eq!(wall.ns(t), clock.ns(t) + 59_000_000_000);
+        lead.set(Duration::from_micros(5));
+        assert_eq!(wall.ns(t), clock.ns(t) + 5_000);
     }
 
     #[test]

@@ -1,7 +1,11 @@
 //! The emulated drive as a [`Bus`] the daemon's cycle thread writes to directly: lockstep
 //! simulation, one thread, no hand-over. A frame written is handled by the drive at once,
 //! its answers are queued for the next read, and virtual time advances by each frame's
-//! wire time at the bus's bit rate (the bus load is accounted, as on a real bus).
+//! wire time at the bus's bit rate (the bus load is accounted, as on a real bus) and, when
+//! the cycle waits for its next period ([`Bus::idle_until`]), by the bus's idle time. Every
+//! frame's timestamp, the drive's heartbeats and watchdogs, and the log times of both
+//! logs' records are on this clock ([`Bus::now`]): a lockstep run's MCAPs have the run's
+//! simulated timeline, each frame at the instant its last bit is through.
 //!
 //! The drive keeps one foot on the real (in-process) bus: frames from other endpoints
 //! (the daemon's tokio side: SDO, NMT) reach it, and its heartbeats, EMCYs and SDO answers
@@ -68,8 +72,10 @@ struct Inner {
     scratch: Vec<CanFrame>,
     /// Virtual time zero (the hand-over instant).
     base: Instant,
-    /// Virtual time elapsed: the frames' wire times.
+    /// Virtual time elapsed: the frames' wire times and the idle time between periods.
     virtual_time: Duration,
+    /// The frames' wire times alone.
+    busy: Duration,
     wire: WireModel,
     lengths: LengthCache,
     master: MasterHeartbeat,
@@ -88,17 +94,19 @@ impl Inner {
 
     /// Charges a frame's wire time and returns the instant its last bit is through.
     fn on_wire(&mut self, f: &CanFrame) -> Instant {
-        self.virtual_time += self.lengths.frame_time(&self.wire, f);
+        let t = self.lengths.frame_time(&self.wire, f);
+        self.virtual_time += t;
+        self.busy += t;
         self.frames += 1;
         self.now()
     }
 
-    fn log_frame(&self, dir: Direction, frame: CanFrame) {
+    fn log_frame(&self, dir: Direction, frame: CanFrame, at: Instant) {
         if let Some(l) = &self.log {
             l.log(EmulatorRecord::Frame {
                 dir,
                 frame,
-                at_ns: self.clock.ns(Instant::now()),
+                at_ns: self.clock.ns(at),
             });
         }
     }
@@ -106,7 +114,7 @@ impl Inner {
     /// One frame into the drive at its virtual arrival time, then the drive's answers.
     fn deliver(&mut self, frame: &CanFrame, outside: &dyn Bus) {
         let at = self.on_wire(frame);
-        self.log_frame(Direction::Rx, *frame);
+        self.log_frame(Direction::Rx, *frame, at);
         while self.next_master_heartbeat <= self.virtual_time {
             let hb = Heartbeat {
                 node: self.master.node,
@@ -119,12 +127,13 @@ impl Inner {
         }
         self.drive.on_frame(frame, at);
         self.drive.poll(at);
-        self.flush(outside);
+        self.flush(outside, at);
     }
 
     /// The drive's output: to the cycle thread's queue (as its filters pass), and
-    /// everything but process data to the real bus.
-    fn flush(&mut self, outside: &dyn Bus) {
+    /// everything but process data to the real bus. Each frame is timestamped when its
+    /// last bit is through; the drive's records at `at`, when it handled what made them.
+    fn flush(&mut self, outside: &dyn Bus, at: Instant) {
         let mut out = std::mem::take(&mut self.scratch);
         out.extend(self.drive.take_output());
         if self.log.is_none() {
@@ -136,14 +145,13 @@ impl Inner {
                 return;
             }
         }
-        let now = Instant::now();
         for &f in &out {
-            self.on_wire(&f);
-            self.log_frame(Direction::Tx, f);
+            let sent = self.on_wire(&f);
+            self.log_frame(Direction::Tx, f, sent);
             if accepts(Some(&self.filters), f.id()) {
                 self.queue.push_back(Received {
                     frame: f,
-                    timestamp: now,
+                    timestamp: sent,
                 });
             }
             let process_data = f
@@ -156,7 +164,7 @@ impl Inner {
         }
         out.clear();
         self.scratch = out;
-        let at_ns = self.clock.ns(now);
+        let at_ns = self.clock.ns(at);
         for record in self.drive.records() {
             if let Some(l) = &self.log {
                 l.log(EmulatorRecord::Drive { record, at_ns });
@@ -188,6 +196,7 @@ impl LockstepDrive {
                 scratch: Vec::with_capacity(16),
                 base: Instant::now(),
                 virtual_time: Duration::ZERO,
+                busy: Duration::ZERO,
                 wire,
                 lengths: LengthCache::default(),
                 master,
@@ -215,16 +224,17 @@ impl LockstepDrive {
             return Ok(());
         }
         inner.next_outside_poll = inner.virtual_time + OUTSIDE_POLL;
-        while let Some(r) = self.outside.read_frame_deadline(Instant::now())? {
+        // A deadline past: a look, no wait.
+        while let Some(r) = self.outside.read_frame_deadline(inner.base)? {
             inner.deliver(&r.frame, self.outside.as_ref());
         }
         Ok(())
     }
 
-    /// Virtual time so far (the wire time of every frame) and the frames carried.
+    /// The bus's busy time so far (the wire time of every frame) and the frames carried.
     pub fn bus_time(&self) -> (Duration, u64) {
         let i = self.lock();
-        (i.virtual_time, i.frames)
+        (i.busy, i.frames)
     }
 }
 
@@ -261,16 +271,30 @@ impl Bus for LockstepDrive {
     fn take_error(&self) -> Option<socketcan::CanError> {
         self.outside.take_error()
     }
+
+    /// Virtual time.
+    fn now(&self) -> Instant {
+        self.lock().now()
+    }
+
+    fn idle_until(&self, t: Instant) {
+        let mut inner = self.lock();
+        let since_base = t.saturating_duration_since(inner.base);
+        if since_base > inner.virtual_time {
+            inner.virtual_time = since_base;
+        }
+    }
 }
 
 impl Drop for LockstepDrive {
     fn drop(&mut self) {
         let i = self.lock();
         tracing::info!(
-            "lockstep: {} frames, {:.3} s of bus time at {} bit/s",
+            "lockstep: {} frames, {:.3} s of bus time at {} bit/s in {:.3} s of virtual time",
             i.frames,
-            i.virtual_time.as_secs_f64(),
-            i.wire.bitrate
+            i.busy.as_secs_f64(),
+            i.wire.bitrate,
+            i.virtual_time.as_secs_f64()
         );
     }
 }

@@ -140,3 +140,78 @@ fn an_asap_run_that_outruns_its_writer_loses_nothing() {
         "[logging]\nchannel_capacity = 64\n",
     );
 }
+
+/// A lockstep run's logs are on its simulated timeline, not on the host's wall clock
+/// (which a 2 s run passes in milliseconds): the cycle's records one period apart (a
+/// heartbeat on the bus moves a cycle's frames by its wire time), the drive's truth
+/// beside them in the other file, the feedback's latency the wire model's, and the log
+/// lines stamped by the wall clock in their place: the stop after the last cycle.
+#[test]
+fn a_lockstep_run_s_logs_are_on_its_simulated_timeline() {
+    let dir = scratch_dir("lockstep-timeline");
+    let mcap = dir.join("run.mcap");
+    let r = run(&config("paper-exp1.toml"), "lockstep", "2", &mcap);
+    assert_eq!(r["stop_cause"], "duration", "{r}");
+    let read = |p: &Path| read_messages(&std::fs::read(p).unwrap()).unwrap().messages;
+    let (daemon, drive) = (read(&mcap), read(&dir.join("run-emulator.mcap")));
+    let times = |msgs: &[(String, u64, String)], topic: &str| -> Vec<i64> {
+        msgs.iter()
+            .filter(|(t, _, _)| t == topic)
+            .map(|&(_, ns, _)| ns as i64)
+            .collect()
+    };
+    let period = 1_000_000i64;
+    let cycles = times(&daemon, "/control/cycle");
+    assert_eq!(cycles.len(), 2000);
+    // A heartbeat frame is about 50 us on the wire at 1 Mbit/s.
+    for (k, w) in cycles.windows(2).enumerate() {
+        assert!(
+            (w[1] - w[0] - period).abs() < 100_000,
+            "cycles {k} and {} are {} ns apart",
+            k + 1,
+            w[1] - w[0]
+        );
+    }
+    let span = cycles[cycles.len() - 1] - cycles[0];
+    assert!((span - 1999 * period).abs() < 100_000, "{span} ns");
+    // The drive samples at each SYNC, before the cycle's record is made of its answer.
+    let syncs = times(&drive, "/plant/sync");
+    let first = syncs.iter().position(|&t| t > cycles[0] - period).unwrap();
+    for (k, (&s, &c)) in syncs[first..].iter().zip(&cycles).enumerate() {
+        assert!(
+            s <= c && c - s < period / 2,
+            "cycle {k}: the truth at {s} ns, the record at {c} ns"
+        );
+    }
+    // SYNC, TPDO1 (8 bytes) and TPDO2 (4) at 1 Mbit/s: about 250 us.
+    let s2f: Vec<f64> = daemon
+        .iter()
+        .filter(|(t, _, _)| t == "/loop/timing")
+        .map(|(_, _, j)| {
+            serde_json::from_str::<Value>(j).unwrap()["sync_to_feedback_us"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    assert!(
+        s2f.iter().all(|&us| (200.0..320.0).contains(&us)),
+        "SYNC to feedback {:?} .. {:?} us",
+        s2f.iter().copied().reduce(f64::min),
+        s2f.iter().copied().reduce(f64::max)
+    );
+    let stop = daemon
+        .iter()
+        .find(|(t, _, j)| t == "/log" && j.contains("stopping: Duration"))
+        .map(|&(_, ns, _)| ns as i64)
+        .unwrap();
+    assert!(
+        stop >= cycles[cycles.len() - 1] - LEAD_SLACK_NS,
+        "the stop's log line at {} ns before the last cycle",
+        cycles[cycles.len() - 1] - stop
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// How far behind the run's timeline a log line stamped by the wall clock may fall: the
+/// lead is set every 10 cycles, and the stop's line after the last.
+const LEAD_SLACK_NS: i64 = 1_000_000;

@@ -163,6 +163,17 @@ pub trait Bus: Send + Sync {
     fn reader_waker(&self) -> Option<ReaderWaker> {
         None
     }
+
+    /// The bus's clock, which its frames' timestamps are on: the monotonic clock, or for a
+    /// simulated bus (lockstep) its virtual time.
+    fn now(&self) -> Instant {
+        Instant::now()
+    }
+
+    /// A simulated bus: its clock on to `t` if it is behind, the bus idle until then (how
+    /// a lockstep run waits for its next period). A real bus's time passes by itself:
+    /// nothing.
+    fn idle_until(&self, _t: Instant) {}
 }
 
 /// Ends a reader's wait on one endpoint early: see [`Bus::reader_waker`].
@@ -300,6 +311,12 @@ impl<B: Bus + ?Sized> Bus for Box<B> {
     fn reader_waker(&self) -> Option<ReaderWaker> {
         (**self).reader_waker()
     }
+    fn now(&self) -> Instant {
+        (**self).now()
+    }
+    fn idle_until(&self, t: Instant) {
+        (**self).idle_until(t)
+    }
 }
 
 impl<B: Bus + ?Sized> Bus for std::sync::Arc<B> {
@@ -323,6 +340,12 @@ impl<B: Bus + ?Sized> Bus for std::sync::Arc<B> {
     }
     fn reader_waker(&self) -> Option<ReaderWaker> {
         (**self).reader_waker()
+    }
+    fn now(&self) -> Instant {
+        (**self).now()
+    }
+    fn idle_until(&self, t: Instant) {
+        (**self).idle_until(t)
     }
 }
 

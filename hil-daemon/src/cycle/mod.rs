@@ -190,9 +190,20 @@ pub struct Shared {
     pub overruns: AtomicU64,
     /// The cycle thread has finished its safe stop.
     pub finished: AtomicBool,
+    /// How far the bus's clock runs ahead of the wall clock: set by a lockstep run, for
+    /// what others stamp by the wall clock.
+    pub lead: hil_log::Lead,
 }
 
 impl Shared {
+    /// Nothing done yet; a lockstep run's lead goes to `lead`.
+    pub fn with_lead(lead: hil_log::Lead) -> Self {
+        Self {
+            lead,
+            ..Self::default()
+        }
+    }
+
     /// Asks the cycle to stop; the first cause wins.
     pub fn request_stop(&self, cause: StopCause) {
         let mut c = self.cause.lock().unwrap_or_else(|e| e.into_inner());
@@ -620,6 +631,11 @@ pub fn nmt_name(c: NmtCommand) -> &'static str {
 /// SYNCs from another producer before the run stops with `second_sync_producer`.
 const FOREIGN_SYNCS: u32 = 3;
 
+/// Cycles between two updates of a lockstep run's [`Shared::lead`]: a wall-clock read
+/// each (a lockstep cycle makes none otherwise); what others stamp by the wall clock
+/// lands within as many periods of its place on the run's timeline.
+const LEAD_EVERY: u64 = 10;
+
 /// Cycles that lost a frame to a full transmit queue: in all, and in a row.
 struct QueueFullCount {
     cycles: u64,
@@ -673,7 +689,7 @@ impl Loop<'_> {
             l.log(DaemonRecord::Frame {
                 dir: Direction::Tx,
                 frame: *f,
-                at_ns: self.clock.ns(Instant::now()),
+                at_ns: self.clock.ns(self.bus.now()),
             });
         }
         Ok(())
@@ -687,7 +703,7 @@ impl Loop<'_> {
 
     /// Discards feedback frames left over from an earlier cycle.
     fn drain(&mut self) -> Result<(), ()> {
-        let past = Instant::now();
+        let past = self.bus.now();
         while let Some(r) = self
             .bus
             .read_frame_deadline(past)
@@ -724,7 +740,7 @@ impl Loop<'_> {
                 if let Some(l) = self.log {
                     l.log(DaemonRecord::Drive(
                         DriveStateRecord::CanError { class: c.name() },
-                        self.clock.ns(Instant::now()),
+                        self.clock.ns(self.bus.now()),
                     ));
                 }
                 match c {
@@ -786,7 +802,7 @@ impl Loop<'_> {
                     DriveStateRecord::ForeignNmt {
                         command: nmt_name(m.command),
                     },
-                    self.clock.ns(Instant::now()),
+                    self.clock.ns(self.bus.now()),
                 ));
             }
             self.lost_control = Some(StopCause::ForeignNmt);
@@ -857,7 +873,7 @@ impl Loop<'_> {
                             state_code: state.map_or(-1, |s| s.code() as i8),
                             statusword: fb.statusword,
                         },
-                        self.clock.ns(Instant::now()),
+                        self.clock.ns(self.bus.now()),
                     ));
                 }
                 self.last_state = state;
@@ -867,9 +883,22 @@ impl Loop<'_> {
         Ok(fb)
     }
 
+    /// Waits for `deadline`: realtime sleeps to it; in virtual time a simulated bus's
+    /// clock moves on to it (lockstep), another's time is the host's (asap).
     fn pace(&self, sleeper: &Sleeper, deadline: Instant) {
         if self.setup.pace == Pace::Realtime {
             sleeper.sleep_until(deadline);
+        } else {
+            self.bus.idle_until(deadline);
+        }
+    }
+
+    /// A lockstep run's bus clock against the wall clock, for what others stamp by it.
+    fn publish_lead(&self, shared: &Shared) {
+        if self.setup.pace == Pace::Lockstep {
+            shared
+                .lead
+                .set(self.bus.now().saturating_duration_since(Instant::now()));
         }
     }
 
@@ -1026,7 +1055,8 @@ pub fn run(
     };
     let start = Instant::now();
     let cpu_start = hil_log::process::thread_cpu_s();
-    let mut deadline = start;
+    // On the bus's clock: the wall clock, or a lockstep run's virtual time.
+    let mut deadline = bus.now();
     let cause = loop {
         if let Some(c) = shared.requested() {
             break c;
@@ -1036,13 +1066,13 @@ pub fn run(
         }
         // I/O: wait for the deadline, SYNC out (or in), feedback in.
         lp.pace(&sleeper, deadline);
-        let woke = Instant::now();
+        let woke = bus.now();
         if lp.drain().is_err() {
             break StopCause::BusError;
         }
         let t_sync = if setup.sync_producer {
             let f = lp.sync.next_frame();
-            let t = Instant::now();
+            let t = bus.now();
             match lp.send(&f) {
                 Ok(()) => t,
                 Err(SendFail::Bus) => break StopCause::BusError,
@@ -1087,8 +1117,11 @@ pub fn run(
             Err(SendFail::QueueFull) if queue_full.hit() => break StopCause::TxQueueFull,
             Err(SendFail::QueueFull) => {}
         }
-        let sent = Instant::now();
+        let sent = bus.now();
         cycles += 1;
+        if cycles.is_multiple_of(LEAD_EVERY) {
+            lp.publish_lead(shared);
+        }
         let ok = step.record.feedback_ok;
         if ok && !under_control {
             // Said once, for an operator (and the tests) to know control has begun: the
@@ -1170,6 +1203,7 @@ pub fn run(
     };
     alloc_watch::watch(false);
     let loop_wall_s = start.elapsed().as_secs_f64();
+    lp.publish_lead(shared);
     tracing::info!("stopping: {cause:?}");
     let (confirmed, heard) = if matches!(cause, StopCause::DriveRebooted | StopCause::ForeignNmt) {
         // The drive is not in the state the run put it in: no setpoint goes into it, not
@@ -1188,6 +1222,8 @@ pub fn run(
             setup.stop_timeout
         );
     }
+    // What comes after the safe stop, after it on the run's timeline.
+    lp.publish_lead(shared);
     shared.finished.store(true, Ordering::Release);
     let final_error_rad = state.final_error_rad();
     CycleSummary {
