@@ -76,6 +76,8 @@ struct Inner {
     virtual_time: Duration,
     /// The frames' wire times alone.
     busy: Duration,
+    /// `base + virtual_time`, kept: the cycle asks for it several times a cycle.
+    now: Instant,
     wire: WireModel,
     lengths: LengthCache,
     master: MasterHeartbeat,
@@ -89,13 +91,18 @@ struct Inner {
 
 impl Inner {
     fn now(&self) -> Instant {
-        self.base + self.virtual_time
+        self.now
+    }
+
+    fn advance(&mut self, by: Duration) {
+        self.virtual_time += by;
+        self.now += by;
     }
 
     /// Charges a frame's wire time and returns the instant its last bit is through.
     fn on_wire(&mut self, f: &CanFrame) -> Instant {
         let t = self.lengths.frame_time(&self.wire, f);
-        self.virtual_time += t;
+        self.advance(t);
         self.busy += t;
         self.frames += 1;
         self.now()
@@ -188,15 +195,17 @@ impl LockstepDrive {
         master: MasterHeartbeat,
         log: Option<LogSender<EmulatorRecord>>,
     ) -> Self {
+        let base = Instant::now();
         Self {
             inner: Mutex::new(Inner {
                 drive,
                 queue: VecDeque::with_capacity(64),
                 filters: Vec::new(),
                 scratch: Vec::with_capacity(16),
-                base: Instant::now(),
+                base,
                 virtual_time: Duration::ZERO,
                 busy: Duration::ZERO,
+                now: base,
                 wire,
                 lengths: LengthCache::default(),
                 master,
@@ -279,9 +288,9 @@ impl Bus for LockstepDrive {
 
     fn idle_until(&self, t: Instant) {
         let mut inner = self.lock();
-        let since_base = t.saturating_duration_since(inner.base);
-        if since_base > inner.virtual_time {
-            inner.virtual_time = since_base;
+        let idle = t.saturating_duration_since(inner.now);
+        if !idle.is_zero() {
+            inner.advance(idle);
         }
     }
 }
