@@ -90,6 +90,9 @@ pub struct RunReport {
     pub missed_feedback: u64,
     /// Periods skipped by late cycles.
     pub overruns: u64,
+    /// Lockstep: SYNCs sent after their period began, the modeled bus still carrying
+    /// earlier frames (the period too short for a cycle's frames at `bus.bitrate`).
+    pub late_syncs: u64,
     /// Wrong-length feedback frames rejected.
     pub rejected_frames: u64,
     /// Reference minus position at the end \[rad\].
@@ -585,6 +588,7 @@ pub fn run_with(
                 cycles: summary.cycles,
                 missed_feedback: summary.missed_feedback,
                 overruns: summary.overruns,
+                late_syncs: summary.late_syncs,
                 rejected_frames: summary.rejected_frames,
                 final_error_rad: summary.final_error_rad,
                 stop_cause: summary.stop_cause,
@@ -974,6 +978,12 @@ pub fn render(r: &RunReport) -> String {
     s.push_str(&row("wake latency", &t.wake_latency));
     s.push_str(&row("SYNC to feedback", &t.sync_to_feedback));
     s.push_str(&row("compute", &t.compute));
+    if r.late_syncs > 0 {
+        s.push_str(&format!(
+            "late SYNCs {}: the modeled bus was still carrying earlier frames when their period began\n",
+            r.late_syncs
+        ));
+    }
     if r.steal_ms.iter().any(|&ms| ms > 0.0) {
         let per_cpu: Vec<String> = r
             .steal_ms

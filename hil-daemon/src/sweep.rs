@@ -257,6 +257,9 @@ pub struct Row {
     pub class: String,
     /// Why it stopped.
     pub stop_cause: Option<String>,
+    /// SYNCs sent late because the modeled bus could not carry a cycle's frames in the
+    /// period (the run report's `late_syncs`): such a point is not realisable on that bus.
+    pub late_syncs: Option<u64>,
     /// Into the settling band and staying \[s\].
     pub settling_time_s: Option<f64>,
     /// Error at the end \[rad\].
@@ -297,6 +300,7 @@ fn run_point(
         keys: point.iter().cloned().collect(),
         class: "failed".into(),
         stop_cause: None,
+        late_syncs: None,
         settling_time_s: None,
         final_error_rad: None,
         limit_cycle_amplitude_rad: None,
@@ -326,6 +330,7 @@ fn run_point(
         }
     };
     row.stop_cause = Some(report.stop_cause.name().to_owned());
+    row.late_syncs = Some(report.late_syncs);
     let analysed = (|| -> Result<analyze::Analysis, String> {
         let name = mcap.display().to_string();
         let back = analyze::read_path(&mcap).map_err(|e| e.to_string())?;
@@ -502,6 +507,7 @@ fn write_csv(out: &Path, axes: &[Axis], rows: &[Row]) -> Result<PathBuf, SweepEr
         [
             "class",
             "stop_cause",
+            "late_syncs",
             "settling_time_s",
             "final_error_rad",
             "limit_cycle_amplitude_rad",
@@ -522,6 +528,7 @@ fn write_csv(out: &Path, axes: &[Axis], rows: &[Row]) -> Result<PathBuf, SweepEr
         rec.extend([
             r.class.clone(),
             r.stop_cause.clone().unwrap_or_default(),
+            r.late_syncs.map(|n| n.to_string()).unwrap_or_default(),
             opt(r.settling_time_s),
             opt(r.final_error_rad),
             opt(r.limit_cycle_amplitude_rad),

@@ -286,12 +286,13 @@ impl Bus for LockstepDrive {
         self.lock().now()
     }
 
-    fn idle_until(&self, t: Instant) {
+    fn idle_until(&self, t: Instant) -> Duration {
         let mut inner = self.lock();
         let idle = t.saturating_duration_since(inner.now);
         if !idle.is_zero() {
             inner.advance(idle);
         }
+        inner.now.saturating_duration_since(t)
     }
 }
 

@@ -215,3 +215,32 @@ fn a_lockstep_run_s_logs_are_on_its_simulated_timeline() {
 /// How far behind the run's timeline a log line stamped by the wall clock may fall: the
 /// lead is set every 10 cycles, and the stop's line after the last.
 const LEAD_SLACK_NS: i64 = 1_000_000;
+
+/// A period the modeled bus cannot carry is not hidden: at 4 kHz a cycle's SYNC, TPDO1,
+/// TPDO2 and RPDO take about 350 us of its 250 us at 1 Mbit/s, so every SYNC after the
+/// first goes out late, counted and reported; at 1 kHz none does.
+#[test]
+fn a_lockstep_period_too_short_for_the_bus_is_counted() {
+    let dir = scratch_dir("lockstep-late-syncs");
+    let text = std::fs::read_to_string(config("paper-exp1.toml")).unwrap();
+    assert!(text.contains("period_us = 1000"));
+    let cfg = dir.join("4khz.toml");
+    std::fs::write(&cfg, text.replace("period_us = 1000", "period_us = 250")).unwrap();
+    let r = run(
+        cfg.to_str().unwrap(),
+        "lockstep",
+        "0.2",
+        &dir.join("4khz.mcap"),
+    );
+    assert_eq!(r["cycles"], 800, "{r}");
+    assert_eq!(r["late_syncs"], 799, "{r}");
+    let r = run(
+        &config("paper-exp1.toml"),
+        "lockstep",
+        "1",
+        &dir.join("1khz.mcap"),
+    );
+    assert_eq!(r["cycles"], 1000, "{r}");
+    assert_eq!(r["late_syncs"], 0, "{r}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -17,7 +17,7 @@ pub mod interface;
 mod socketcan;
 pub mod wire;
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 pub use asynchronous::AsyncBus;
 pub use inproc::{InProcBus, InProcEndpoint};
@@ -171,9 +171,12 @@ pub trait Bus: Send + Sync {
     }
 
     /// A simulated bus: its clock on to `t` if it is behind, the bus idle until then (how
-    /// a lockstep run waits for its next period). A real bus's time passes by itself:
-    /// nothing.
-    fn idle_until(&self, _t: Instant) {}
+    /// a lockstep run waits for its next period); how far its clock was past `t` already
+    /// (the bus still busy at `t`), else zero. A real bus's time passes by itself: nothing,
+    /// zero.
+    fn idle_until(&self, _t: Instant) -> Duration {
+        Duration::ZERO
+    }
 }
 
 /// Ends a reader's wait on one endpoint early: see [`Bus::reader_waker`].
@@ -314,7 +317,7 @@ impl<B: Bus + ?Sized> Bus for Box<B> {
     fn now(&self) -> Instant {
         (**self).now()
     }
-    fn idle_until(&self, t: Instant) {
+    fn idle_until(&self, t: Instant) -> Duration {
         (**self).idle_until(t)
     }
 }
@@ -344,7 +347,7 @@ impl<B: Bus + ?Sized> Bus for std::sync::Arc<B> {
     fn now(&self) -> Instant {
         (**self).now()
     }
-    fn idle_until(&self, t: Instant) {
+    fn idle_until(&self, t: Instant) -> Duration {
         (**self).idle_until(t)
     }
 }

@@ -319,6 +319,11 @@ pub struct CycleSummary {
     pub missed_feedback: u64,
     /// Periods skipped because a cycle ran late.
     pub overruns: u64,
+    /// Lockstep: SYNCs that went out after their period began because the modeled bus was
+    /// still carrying earlier frames (a cycle's frames, with whatever else was on the bus,
+    /// longer than the period at `bus.bitrate`). Zero in the other paces, where the bus's
+    /// time is the host's.
+    pub late_syncs: u64,
     /// Frames on the feedback ids with the wrong length, rejected and not used.
     pub rejected_frames: u64,
     /// Stale feedback frames (from an earlier cycle) discarded.
@@ -884,12 +889,14 @@ impl Loop<'_> {
     }
 
     /// Waits for `deadline`: realtime sleeps to it; in virtual time a simulated bus's
-    /// clock moves on to it (lockstep), another's time is the host's (asap).
-    fn pace(&self, sleeper: &Sleeper, deadline: Instant) {
+    /// clock moves on to it (lockstep), another's time is the host's (asap). Returns how
+    /// far a simulated bus was past it already, still busy with earlier frames.
+    fn pace(&self, sleeper: &Sleeper, deadline: Instant) -> Duration {
         if self.setup.pace == Pace::Realtime {
             sleeper.sleep_until(deadline);
+            Duration::ZERO
         } else {
-            self.bus.idle_until(deadline);
+            self.bus.idle_until(deadline)
         }
     }
 
@@ -1048,6 +1055,7 @@ pub fn run(
     let mut cycles: u64 = 0;
     let mut under_control = false;
     let mut overruns = 0u64;
+    let mut late_syncs = 0u64;
     let mut queue_full = QueueFullCount {
         cycles: 0,
         in_a_row: 0,
@@ -1065,7 +1073,16 @@ pub fn run(
             break StopCause::Duration;
         }
         // I/O: wait for the deadline, SYNC out (or in), feedback in.
-        lp.pace(&sleeper, deadline);
+        let late = lp.pace(&sleeper, deadline);
+        if !late.is_zero() {
+            late_syncs += 1;
+            if late_syncs == 1 {
+                tracing::warn!(
+                    "cycle {slot}: its SYNC goes out {} us after its period began: the modeled bus is still carrying earlier frames, so this period cannot carry a cycle's frames at bus.bitrate (counted as late_syncs)",
+                    late.as_micros()
+                );
+            }
+        }
         let woke = bus.now();
         if lp.drain().is_err() {
             break StopCause::BusError;
@@ -1230,6 +1247,7 @@ pub fn run(
         cycles,
         missed_feedback: state.missed,
         overruns,
+        late_syncs,
         rejected_frames: lp.rejected,
         stale_frames: lp.stale,
         final_error_rad,

@@ -110,3 +110,31 @@ fn deleted_runs_log_for_the_classification_only() {
     assert!(!logging.frames && !logging.plant_events);
     assert_eq!(logging.compression, hil_log::Compression::None);
 }
+
+/// A point whose period the modeled bus cannot carry says so in its row: at 4 kHz every
+/// SYNC after the first goes out late (a cycle's four frames take about 350 us at 1
+/// Mbit/s), at 1 kHz none.
+#[test]
+fn a_row_counts_the_syncs_its_bus_could_not_carry_in_time() {
+    let dir = std::env::temp_dir().join(format!("hil-sweep-late-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper-exp1.toml");
+    let o = Options {
+        jobs: 1,
+        out: dir.join("out"),
+        duration_s: Some(0.1),
+        keep_runs: false,
+        band_fraction: 0.02,
+        progress: false,
+    };
+    let out = sweep(&cfg, &[parse_set("cycle.period_us=250,1000").unwrap()], &o).unwrap();
+    let late: Vec<Option<u64>> = out.rows.iter().map(|r| r.late_syncs).collect();
+    assert_eq!(late, [Some(399), Some(0)]);
+    let csv = std::fs::read_to_string(dir.join("out/sweep.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "late_syncs").unwrap();
+    let values: Vec<&str> = lines.map(|l| l.split(',').nth(col).unwrap()).collect();
+    assert_eq!(values, ["399", "0"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
