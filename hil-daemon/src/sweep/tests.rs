@@ -66,6 +66,18 @@ fn keys_are_set_in_nested_tables_and_a_value_is_not_a_table() {
     assert!(e.contains("cycle.period_us is a value"), "{e}");
 }
 
+/// One job, 0.1 s runs, not kept, no progress bar, written to `out`.
+fn short_runs_into(out: &Path) -> Options {
+    Options {
+        jobs: 1,
+        out: out.to_owned(),
+        duration_s: Some(0.1),
+        keep_runs: false,
+        band_fraction: 0.02,
+        progress: false,
+    }
+}
+
 #[test]
 fn an_unknown_key_fails_before_anything_runs() {
     let dir = std::env::temp_dir().join(format!("hil-sweep-unit-{}", std::process::id()));
@@ -76,14 +88,7 @@ fn an_unknown_key_fails_before_anything_runs() {
         "[cycle]\nperiod_us = 1000\n[controller]\ndesign = \"CM-low\"\n",
     )
     .unwrap();
-    let o = Options {
-        jobs: 1,
-        out: dir.join("out"),
-        duration_s: Some(0.1),
-        keep_runs: false,
-        band_fraction: 0.02,
-        progress: false,
-    };
+    let o = short_runs_into(&dir.join("out"));
     let e = sweep(&cfg, &[parse_set("plant.no_such_key=1,2").unwrap()], &o).unwrap_err();
     let msg = e.to_string();
     assert!(
@@ -119,14 +124,7 @@ fn a_row_counts_the_syncs_its_bus_could_not_carry_in_time() {
     let dir = std::env::temp_dir().join(format!("hil-sweep-late-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper-exp1.toml");
-    let o = Options {
-        jobs: 1,
-        out: dir.join("out"),
-        duration_s: Some(0.1),
-        keep_runs: false,
-        band_fraction: 0.02,
-        progress: false,
-    };
+    let o = short_runs_into(&dir.join("out"));
     let out = sweep(&cfg, &[parse_set("cycle.period_us=250,1000").unwrap()], &o).unwrap();
     let late: Vec<Option<u64>> = out.rows.iter().map(|r| r.late_syncs).collect();
     assert_eq!(late, [Some(399), Some(0)]);
