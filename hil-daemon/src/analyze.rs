@@ -111,6 +111,9 @@ pub struct Analysis {
     pub missed_feedback: u64,
     /// Overrun periods.
     pub overruns: u64,
+    /// Lockstep: SYNCs sent after their period began, the modeled bus still carrying
+    /// earlier frames (the period too short for a cycle's frames at the bus's bit rate).
+    pub late_syncs: u64,
     /// Why the run stopped (`duration` for its normal end; `null` in logs that do not say).
     pub stop_cause: Option<String>,
     /// Fraction of the cycles of the run's last 30 % (at least 1 s) whose command was
@@ -242,6 +245,9 @@ struct Timing {
     compute_us: f64,
     missed_feedback: u64,
     overruns: u64,
+    /// Logs written before it was recorded have none.
+    #[serde(default)]
+    late_syncs: u64,
 }
 
 #[derive(Deserialize)]
@@ -591,6 +597,7 @@ pub fn analyze(
         compute_us: Stats::of(timing.iter().map(|t| t.compute_us).collect()),
         missed_feedback: timing.last().map_or(0, |t| t.missed_feedback),
         overruns: timing.last().map_or(0, |t| t.overruns),
+        late_syncs: timing.last().map_or(0, |t| t.late_syncs),
         stop_cause,
         saturated_fraction,
         class,
@@ -686,6 +693,12 @@ pub fn render(a: &Analysis) -> String {
     s.push_str(&row("wake latency", &a.wake_latency_us));
     s.push_str(&row("SYNC to feedback", &a.sync_to_feedback_us));
     s.push_str(&row("compute", &a.compute_us));
+    if a.late_syncs > 0 {
+        s.push_str(&format!(
+            "late SYNCs {}: the modeled bus was still carrying earlier frames when their period began (the period is too short for a cycle's frames on that bus)\n",
+            a.late_syncs
+        ));
+    }
     s
 }
 
@@ -833,6 +846,7 @@ mod tests {
             compute_us: Stats::default(),
             missed_feedback: 0,
             overruns: 0,
+            late_syncs: 0,
             stop_cause: Some("duration".into()),
             saturated_fraction: 0.0,
             class: Class::StickSlip,

@@ -95,6 +95,7 @@ const TIMING: Columns = &[
     ("compute_us", "/compute_us"),
     ("missed_feedback", "/missed_feedback"),
     ("overruns", "/overruns"),
+    ("late_syncs", "/late_syncs"),
 ];
 
 const TRUTH: Columns = &[

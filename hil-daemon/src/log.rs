@@ -49,6 +49,9 @@ pub struct TimingRecord {
     pub missed_feedback: u64,
     /// Overrun periods so far.
     pub overruns: u64,
+    /// Lockstep: SYNCs so far that went out after their period began, the modeled bus
+    /// still carrying earlier frames (0 in the other paces).
+    pub late_syncs: u64,
 }
 
 /// A drive state change or EMCY (`/drive/state`).

@@ -234,6 +234,39 @@ fn a_lockstep_period_too_short_for_the_bus_is_counted() {
     );
     assert_eq!(r["cycles"], 800, "{r}");
     assert_eq!(r["late_syncs"], 799, "{r}");
+    // The MCAP says so too: analyze and export read it from /loop/timing.
+    let daemon = |args: &[&std::ffi::OsStr]| {
+        let out = Command::new(bin_path("hil-daemon"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        out.stdout
+    };
+    let mcap = dir.join("4khz.mcap");
+    let a: Value = serde_json::from_slice(&daemon(&[
+        "analyze".as_ref(),
+        mcap.as_ref(),
+        "--json".as_ref(),
+    ]))
+    .unwrap();
+    assert_eq!(a["late_syncs"], 799, "{a}");
+    let csv = dir.join("csv");
+    daemon(&[
+        "export".as_ref(),
+        mcap.as_ref(),
+        "--csv".as_ref(),
+        csv.as_ref(),
+    ]);
+    let cycles = std::fs::read_to_string(csv.join("cycles.csv")).unwrap();
+    let header: Vec<&str> = cycles.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "late_syncs").unwrap();
+    let last = cycles.lines().last().unwrap().split(',').nth(col).unwrap();
+    assert_eq!(last, "799");
     let r = run(
         &config("paper-exp1.toml"),
         "lockstep",

@@ -1180,6 +1180,7 @@ pub fn run(
                     compute_us: comp_us,
                     missed_feedback: state.missed,
                     overruns,
+                    late_syncs,
                 },
                 at,
             ));
