@@ -235,33 +235,25 @@ fn a_lockstep_period_too_short_for_the_bus_is_counted() {
     assert_eq!(r["cycles"], 800, "{r}");
     assert_eq!(r["late_syncs"], 799, "{r}");
     // The MCAP says so too: analyze and export read it from /loop/timing.
-    let daemon = |args: &[&std::ffi::OsStr]| {
-        let out = Command::new(bin_path("hil-daemon"))
-            .args(args)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        out.stdout
-    };
     let mcap = dir.join("4khz.mcap");
-    let a: Value = serde_json::from_slice(&daemon(&[
+    let a = hil_tests::json_of(&hil_tests::hil_daemon(&[
         "analyze".as_ref(),
-        mcap.as_ref(),
+        mcap.as_os_str(),
         "--json".as_ref(),
-    ]))
-    .unwrap();
+    ]));
     assert_eq!(a["late_syncs"], 799, "{a}");
     let csv = dir.join("csv");
-    daemon(&[
+    let out = hil_tests::hil_daemon(&[
         "export".as_ref(),
-        mcap.as_ref(),
+        mcap.as_os_str(),
         "--csv".as_ref(),
-        csv.as_ref(),
+        csv.as_os_str(),
     ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let cycles = std::fs::read_to_string(csv.join("cycles.csv")).unwrap();
     let header: Vec<&str> = cycles.lines().next().unwrap().split(',').collect();
     let col = header.iter().position(|h| *h == "late_syncs").unwrap();
