@@ -72,40 +72,29 @@ struct Inner {
     scratch: Vec<CanFrame>,
     /// Virtual time zero (the hand-over instant).
     base: Instant,
-    /// Virtual time elapsed: the frames' wire times and the idle time between periods.
-    virtual_time: Duration,
+    /// Virtual time: `base` on by the frames' wire times and the idle time between periods.
+    now: Instant,
     /// The frames' wire times alone.
     busy: Duration,
-    /// `base + virtual_time`, kept: the cycle asks for it several times a cycle.
-    now: Instant,
     wire: WireModel,
     lengths: LengthCache,
     master: MasterHeartbeat,
-    next_master_heartbeat: Duration,
+    next_master_heartbeat: Instant,
     /// When the real bus is next looked at.
-    next_outside_poll: Duration,
+    next_outside_poll: Instant,
     frames: u64,
     log: Option<LogSender<EmulatorRecord>>,
     clock: LogClock,
 }
 
 impl Inner {
-    fn now(&self) -> Instant {
-        self.now
-    }
-
-    fn advance(&mut self, by: Duration) {
-        self.virtual_time += by;
-        self.now += by;
-    }
-
     /// Charges a frame's wire time and returns the instant its last bit is through.
     fn on_wire(&mut self, f: &CanFrame) -> Instant {
         let t = self.lengths.frame_time(&self.wire, f);
-        self.advance(t);
+        self.now += t;
         self.busy += t;
         self.frames += 1;
-        self.now()
+        self.now
     }
 
     fn log_frame(&self, dir: Direction, frame: CanFrame, at: Instant) {
@@ -122,14 +111,13 @@ impl Inner {
     fn deliver(&mut self, frame: &CanFrame, outside: &dyn Bus) {
         let at = self.on_wire(frame);
         self.log_frame(Direction::Rx, *frame, at);
-        while self.next_master_heartbeat <= self.virtual_time {
+        while self.next_master_heartbeat <= self.now {
             let hb = Heartbeat {
                 node: self.master.node,
                 state: NmtState::Operational,
             }
             .encode();
-            self.drive
-                .on_frame(&hb, self.base + self.next_master_heartbeat);
+            self.drive.on_frame(&hb, self.next_master_heartbeat);
             self.next_master_heartbeat += self.master.period;
         }
         self.drive.on_frame(frame, at);
@@ -203,14 +191,13 @@ impl LockstepDrive {
                 filters: Vec::new(),
                 scratch: Vec::with_capacity(16),
                 base,
-                virtual_time: Duration::ZERO,
-                busy: Duration::ZERO,
                 now: base,
+                busy: Duration::ZERO,
                 wire,
                 lengths: LengthCache::default(),
                 master,
-                next_master_heartbeat: Duration::ZERO,
-                next_outside_poll: Duration::ZERO,
+                next_master_heartbeat: base,
+                next_outside_poll: base,
                 frames: 0,
                 log,
                 clock: LogClock::new(),
@@ -229,10 +216,10 @@ impl LockstepDrive {
     /// (the bring-up is over before lockstep starts), and polling it at every frame was a
     /// tenth of a lockstep cycle.
     fn take_outside(&self, inner: &mut Inner) -> Result<(), BusError> {
-        if inner.virtual_time < inner.next_outside_poll {
+        if inner.now < inner.next_outside_poll {
             return Ok(());
         }
-        inner.next_outside_poll = inner.virtual_time + OUTSIDE_POLL;
+        inner.next_outside_poll = inner.now + OUTSIDE_POLL;
         // A deadline past: a look, no wait.
         while let Some(r) = self.outside.read_frame_deadline(inner.base)? {
             inner.deliver(&r.frame, self.outside.as_ref());
@@ -283,16 +270,14 @@ impl Bus for LockstepDrive {
 
     /// Virtual time.
     fn now(&self) -> Instant {
-        self.lock().now()
+        self.lock().now
     }
 
     fn idle_until(&self, t: Instant) -> Duration {
         let mut inner = self.lock();
-        let idle = t.saturating_duration_since(inner.now);
-        if !idle.is_zero() {
-            inner.advance(idle);
-        }
-        inner.now.saturating_duration_since(t)
+        let late = inner.now.saturating_duration_since(t);
+        inner.now = inner.now.max(t);
+        late
     }
 }
 
@@ -304,7 +289,7 @@ impl Drop for LockstepDrive {
             i.frames,
             i.busy.as_secs_f64(),
             i.wire.bitrate,
-            i.virtual_time.as_secs_f64()
+            (i.now - i.base).as_secs_f64()
         );
     }
 }
