@@ -512,10 +512,10 @@ pub fn run_with(
     );
     let clock = LogClock::new();
     // Wall-clock records (log lines, the tokio side's) move with a lockstep run's timeline.
-    let lead = hil_log::Lead::default();
+    let wall_clock = LeadClock::new(clock, hil_log::Lead::default());
     log::set_sink(Some((
         sender_for(cfg.cycle.pace, mcap.sender()),
-        LeadClock::new(clock, lead.clone()),
+        wall_clock.clone(),
     )));
     let mut emulator_cpu = None;
     let side = match (lockstep_bus, embedded.take()) {
@@ -543,7 +543,7 @@ pub fn run_with(
         &mcap,
         &healths,
         clock,
-        lead,
+        wall_clock,
         o.json,
     );
     log::set_sink(None);
@@ -679,11 +679,11 @@ fn supervise(
     mcap: &McapLog<DaemonRecord>,
     logs: &[hil_log::LogHealth],
     clock: LogClock,
-    lead: hil_log::Lead,
+    wall_clock: LeadClock,
     json: bool,
 ) -> Result<(CycleSummary, DriveInfo), Supervise> {
-    // The tokio side stamps by the wall clock; the cycle thread by its bus's.
-    let wall_clock = LeadClock::new(clock, lead.clone());
+    // The tokio side stamps by the wall clock (`wall_clock`); the cycle thread by its bus's
+    // (`clock`), and sets the lead that moves the other on.
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -775,7 +775,7 @@ fn supervise(
             }
         };
         let controller = Controller::new(gains, l.torque_limit_nm.unwrap_or(drive_max_nm).min(drive_max_nm));
-        let shared = Arc::new(Shared::with_lead(lead));
+        let shared = Arc::new(Shared::with_lead(wall_clock.lead().clone()));
         let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
         let thread_shared = Arc::clone(&shared);
         let sender = sender_for(cfg.cycle.pace, mcap.sender()).frames(cfg.logging.frames);

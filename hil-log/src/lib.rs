@@ -153,11 +153,10 @@ impl LeadClock {
     pub fn ns(&self, t: Instant) -> u64 {
         self.clock.ns(t) + self.lead.get().as_nanos() as u64
     }
-}
 
-impl Default for LeadClock {
-    fn default() -> Self {
-        Self::new(LogClock::new(), Lead::default())
+    /// The lead it moves by (for the simulation to set).
+    pub fn lead(&self) -> &Lead {
+        &self.lead
     }
 }
 
