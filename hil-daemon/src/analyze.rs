@@ -693,12 +693,7 @@ pub fn render(a: &Analysis) -> String {
     s.push_str(&row("wake latency", &a.wake_latency_us));
     s.push_str(&row("SYNC to feedback", &a.sync_to_feedback_us));
     s.push_str(&row("compute", &a.compute_us));
-    if a.late_syncs > 0 {
-        s.push_str(&format!(
-            "late SYNCs {}: the modeled bus was still carrying earlier frames when their period began (the period is too short for a cycle's frames on that bus)\n",
-            a.late_syncs
-        ));
-    }
+    s.extend(crate::cycle::late_syncs_line(a.late_syncs));
     s
 }
 

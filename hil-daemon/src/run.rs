@@ -978,12 +978,7 @@ pub fn render(r: &RunReport) -> String {
     s.push_str(&row("wake latency", &t.wake_latency));
     s.push_str(&row("SYNC to feedback", &t.sync_to_feedback));
     s.push_str(&row("compute", &t.compute));
-    if r.late_syncs > 0 {
-        s.push_str(&format!(
-            "late SYNCs {}: the modeled bus was still carrying earlier frames when their period began\n",
-            r.late_syncs
-        ));
-    }
+    s.extend(cycle::late_syncs_line(r.late_syncs));
     if r.steal_ms.iter().any(|&ms| ms > 0.0) {
         let per_cpu: Vec<String> = r
             .steal_ms

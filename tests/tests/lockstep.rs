@@ -242,6 +242,9 @@ fn a_lockstep_period_too_short_for_the_bus_is_counted() {
         "--json".as_ref(),
     ]));
     assert_eq!(a["late_syncs"], 799, "{a}");
+    let text = hil_tests::hil_daemon(&["analyze".as_ref(), mcap.as_os_str()]);
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("late SYNCs 799: "), "{text}");
     let csv = dir.join("csv");
     let out = hil_tests::hil_daemon(&[
         "export".as_ref(),

@@ -636,6 +636,15 @@ pub fn nmt_name(c: NmtCommand) -> &'static str {
 /// SYNCs from another producer before the run stops with `second_sync_producer`.
 const FOREIGN_SYNCS: u32 = 3;
 
+/// The reports' line for `late` late SYNCs ([`CycleSummary::late_syncs`]); none for none.
+pub fn late_syncs_line(late: u64) -> Option<String> {
+    (late > 0).then(|| {
+        format!(
+            "late SYNCs {late}: the modeled bus was still carrying earlier frames when their period began (the period is too short for a cycle's frames on that bus)\n"
+        )
+    })
+}
+
 /// Cycles between two updates of a lockstep run's [`Shared::lead`]: a wall-clock read
 /// each (a lockstep cycle makes none otherwise); what others stamp by the wall clock
 /// lands within as many periods of its place on the run's timeline.
