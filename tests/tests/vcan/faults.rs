@@ -300,6 +300,10 @@ fn next_frame(bus: &dyn can_protocol::bus::Bus, id: u16, what: &str) -> can_prot
     }
 }
 
+/// The emulator and a daemon run whose cycle has closed the loop: what a test does to the
+/// bus from here happens mid-run. (Enabled is not enough: frames that reach the cycle
+/// before its first period are the bring-up's history, logged and not acted on, and a
+/// frame injected then was once never rejected.)
 fn enabled_run(dir: &std::path::Path, duration: &str) -> (LineProcess, Daemon) {
     let emu = emulator(&dir.join("emu.mcap"));
     let d = Daemon::spawn(
@@ -308,6 +312,7 @@ fn enabled_run(dir: &std::path::Path, duration: &str) -> (LineProcess, Daemon) {
         &["--pace", "asap", "--duration", duration],
     );
     d.wait_for("drive enabled in CST");
+    d.wait_for("the drive is under control");
     (emu, d)
 }
 
