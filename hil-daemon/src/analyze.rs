@@ -159,6 +159,11 @@ enum DriveStateRow {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Class {
+    /// Lockstep: the SYNC went out late in more than half of the cycles, the modeled bus
+    /// still carrying the earlier cycle's frames. The period is too short for a cycle's
+    /// frames at the bus's bit rate; the plant still advanced one period a SYNC, so what
+    /// else the run did is what no such bus can give.
+    Overbooked,
     /// Stopped before its end by a limit or a fault (`stop_cause` says which): diverged.
     Diverged,
     /// A stick-slip limit cycle: hunting around the target, stuck a tenth of the time
@@ -178,7 +183,8 @@ pub enum Class {
 
 impl Class {
     /// All classes, in precedence order.
-    pub const ALL: [Class; 6] = [
+    pub const ALL: [Class; 7] = [
+        Class::Overbooked,
         Class::Diverged,
         Class::StickSlip,
         Class::Chatter,
@@ -190,6 +196,7 @@ impl Class {
     /// The name in JSON and CSV.
     pub fn name(self) -> &'static str {
         match self {
+            Self::Overbooked => "overbooked",
             Self::Diverged => "diverged",
             Self::Saturated => "saturated",
             Self::StickSlip => "stick_slip",
@@ -200,15 +207,20 @@ impl Class {
     }
 }
 
-/// The class of a run, first match wins: stopped by anything but its duration or a
-/// signal: diverged; a limit cycle: stick-slip or chatter by its kind; saturated in half
+/// The class of a run, first match wins: its SYNC late in more than half of its
+/// `cycles`: overbooked; stopped by anything but its duration or a signal: diverged; a limit cycle: stick-slip or chatter by its kind; saturated in half
 /// of the final cycles: saturated; in the band: settled; else not settled.
 pub fn classify(
+    late_syncs: u64,
+    cycles: usize,
     stop_cause: Option<&str>,
     saturated_fraction: f64,
     limit_cycle: Option<&LimitCycle>,
     settling_time_s: Option<f64>,
 ) -> Class {
+    if late_syncs.saturating_mul(2) > cycles as u64 {
+        return Class::Overbooked;
+    }
     if stop_cause.is_some_and(|c| !matches!(c, "duration" | "sigint" | "sigterm")) {
         return Class::Diverged;
     }
@@ -574,7 +586,10 @@ pub fn analyze(
     let tail: Vec<&Sample> = s.iter().filter(|x| x.t_s >= tail_from).collect();
     let saturated_fraction =
         tail.iter().filter(|x| x.saturated).count() as f64 / tail.len().max(1) as f64;
+    let late_syncs = timing.last().map_or(0, |t| t.late_syncs);
     let class = classify(
+        late_syncs,
+        s.len(),
         stop_cause.as_deref(),
         saturated_fraction,
         limit_cycle.as_ref(),
@@ -597,7 +612,7 @@ pub fn analyze(
         compute_us: Stats::of(timing.iter().map(|t| t.compute_us).collect()),
         missed_feedback: timing.last().map_or(0, |t| t.missed_feedback),
         overruns: timing.last().map_or(0, |t| t.overruns),
-        late_syncs: timing.last().map_or(0, |t| t.late_syncs),
+        late_syncs,
         stop_cause,
         saturated_fraction,
         class,
@@ -876,7 +891,15 @@ mod tests {
             kind,
         };
         let (stick, osc) = (lc("stick-slip"), lc("oscillation"));
-        let c = classify;
+        let c = |stop, sat, lc, settled| classify(0, 1000, stop, sat, lc, settled);
+        assert_eq!(
+            classify(501, 1000, Some("position_limit"), 0.0, None, Some(1.0)),
+            Class::Overbooked
+        );
+        assert_eq!(
+            classify(500, 1000, Some("duration"), 0.0, None, Some(1.0)),
+            Class::Settled
+        );
         assert_eq!(
             c(Some("position_limit"), 0.0, None, Some(1.0)),
             Class::Diverged

@@ -218,7 +218,8 @@ const LEAD_SLACK_NS: i64 = 1_000_000;
 
 /// A period the modeled bus cannot carry is not hidden: at 4 kHz a cycle's SYNC, TPDO1,
 /// TPDO2 and RPDO take about 350 us of its 250 us at 1 Mbit/s, so every SYNC after the
-/// first goes out late, counted and reported; at 1 kHz none does.
+/// first goes out late, counted and reported, and `analyze` classes the run overbooked;
+/// at 1 kHz none does.
 #[test]
 fn a_lockstep_period_too_short_for_the_bus_is_counted() {
     let dir = scratch_dir("lockstep-late-syncs");
@@ -242,6 +243,7 @@ fn a_lockstep_period_too_short_for_the_bus_is_counted() {
         "--json".as_ref(),
     ]));
     assert_eq!(a["late_syncs"], 799, "{a}");
+    assert_eq!(a["class"], "overbooked", "{a}");
     let text = hil_tests::hil_daemon(&["analyze".as_ref(), mcap.as_os_str()]);
     let text = String::from_utf8_lossy(&text.stdout);
     assert!(text.contains("late SYNCs 799: "), "{text}");

@@ -29,6 +29,7 @@ fn colour(class: &str) -> RGBColor {
         "saturated" => RGBColor(204, 121, 167),
         "diverged" => RGBColor(213, 94, 0),
         "not_settled" => RGBColor(240, 228, 66),
+        "overbooked" => RGBColor(60, 60, 60),
         _ => RGBColor(128, 128, 128),
     }
 }
@@ -241,4 +242,29 @@ pub(crate) fn draw(
     }
     root.present().map_err(|e| fail(&e))?;
     Ok(png.to_owned())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every class, and `failed`, has a colour of its own on the map.
+    #[test]
+    fn each_class_has_its_own_colour() {
+        let names: Vec<&str> = Class::ALL
+            .iter()
+            .map(|c| c.name())
+            .chain(["failed"])
+            .collect();
+        let mut colours: Vec<(u8, u8, u8)> = names
+            .iter()
+            .map(|n| {
+                let RGBColor(r, g, b) = colour(n);
+                (r, g, b)
+            })
+            .collect();
+        colours.sort_unstable();
+        colours.dedup();
+        assert_eq!(colours.len(), names.len(), "{names:?}");
+    }
 }
