@@ -189,7 +189,7 @@ fn describe(point: &Point) -> String {
 
 /// The base config as a TOML table, with the designed gains made explicit when gains are
 /// swept.
-fn base_table(path: &Path, axes: &[Axis]) -> Result<toml::Table, SweepError> {
+fn base_table(path: &Path, axes: &[Axis]) -> Result<(toml::Table, Config), SweepError> {
     let text = std::fs::read_to_string(path).map_err(|source| {
         SweepError::Config(crate::config::ConfigError::Read {
             path: path.to_owned(),
@@ -224,7 +224,56 @@ fn base_table(path: &Path, axes: &[Axis]) -> Result<toml::Table, SweepError> {
             .map_err(SweepError::Design)?;
         }
     }
-    Ok(table)
+    Ok((table, cfg))
+}
+
+/// The axes with the values of a key the config holds as an integer (`cycle.period_us`,
+/// ...) made integers, so that a range such as `200:1600:8` sets them; a value with a
+/// fraction there is an error naming the key and the value.
+fn integers_where_the_config_has_them(
+    cfg: &Config,
+    axes: &[Axis],
+) -> Result<Vec<Axis>, SweepError> {
+    // A config the TOML serializer cannot write leaves every axis as it is.
+    let schema = toml::Table::try_from(cfg).unwrap_or_default();
+    axes.iter()
+        .map(|a| {
+            let mut t = &schema;
+            let mut held = None;
+            for part in a.key.split('.') {
+                held = t.get(part);
+                match held {
+                    Some(toml::Value::Table(inner)) => t = inner,
+                    _ => break,
+                }
+            }
+            if !held.is_some_and(toml::Value::is_integer) {
+                return Ok(a.clone());
+            }
+            let values = a
+                .values
+                .iter()
+                .map(|v| match v {
+                    toml::Value::Float(f) if f.fract() == 0.0 && f.abs() < 9.0e15 => {
+                        Ok(toml::Value::Integer(*f as i64))
+                    }
+                    toml::Value::Float(f) => Err(SweepError::BadSet {
+                        arg: format!("{}={}", a.key, value_text(v)),
+                        reason: format!(
+                            "{} takes integers, and {f} is not one (a START:STOP:COUNT range \
+                             of it needs whole steps)",
+                            a.key
+                        ),
+                    }),
+                    other => Ok(other.clone()),
+                })
+                .collect::<Result<_, _>>()?;
+            Ok(Axis {
+                key: a.key.clone(),
+                values,
+            })
+        })
+        .collect()
 }
 
 /// The config of one point, checked as `run` would check it.
@@ -406,7 +455,8 @@ fn log_for_classification(base: &mut toml::Table) -> Result<(), String> {
 
 /// Runs the grid of `axes` over the config at `path` and writes the outputs to `o.out`.
 pub fn sweep(path: &Path, axes: &[Axis], o: &Options) -> Result<Outcome, SweepError> {
-    let mut base = base_table(path, axes)?;
+    let (mut base, cfg) = base_table(path, axes)?;
+    let axes = &integers_where_the_config_has_them(&cfg, axes)?;
     if !o.keep_runs {
         log_for_classification(&mut base).map_err(SweepError::Design)?;
     }

@@ -42,6 +42,35 @@ fn a_bad_set_names_what_is_wrong() {
     }
 }
 
+/// A range over a key the config holds as an integer sets integers (a float would not
+/// parse there); a step with a fraction is an error naming the key; other keys keep
+/// their values as written.
+#[test]
+fn a_range_over_an_integer_key_gives_integers() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper-exp1.toml");
+    let cfg = Config::from_text(&path, &std::fs::read_to_string(&path).unwrap()).unwrap();
+    let axes = [
+        parse_set("cycle.period_us=200:1600:8").unwrap(),
+        parse_set("plant.f_s_nm=1:2:3").unwrap(),
+    ];
+    let typed = integers_where_the_config_has_them(&cfg, &axes).unwrap();
+    assert_eq!(
+        typed[0].values,
+        [200, 400, 600, 800, 1000, 1200, 1400, 1600]
+            .map(toml::Value::Integer)
+            .to_vec()
+    );
+    assert_eq!(typed[1], axes[1]);
+    let odd = [parse_set("cycle.period_us=200:1000:4").unwrap()];
+    let e = integers_where_the_config_has_them(&cfg, &odd)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("cycle.period_us takes integers") && e.contains("466.66"),
+        "{e}"
+    );
+}
+
 #[test]
 fn the_grid_varies_the_first_key_slowest() {
     let axes = [
@@ -118,21 +147,30 @@ fn deleted_runs_log_for_the_classification_only() {
 
 /// A point whose period the modeled bus cannot carry says so in its row: at 4 kHz every
 /// SYNC after the first goes out late (a cycle's four frames take about 350 us at 1
-/// Mbit/s), at 1 kHz none.
+/// Mbit/s) and the point is overbooked, at 2 kHz and slower none.
 #[test]
 fn a_row_counts_the_syncs_its_bus_could_not_carry_in_time() {
     let dir = std::env::temp_dir().join(format!("hil-sweep-late-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper-exp1.toml");
     let o = short_runs_into(&dir.join("out"));
-    let out = sweep(&cfg, &[parse_set("cycle.period_us=250,1000").unwrap()], &o).unwrap();
+    // A range: 250, 500, 750 and 1000 us, set as the integers the key takes.
+    let out = sweep(
+        &cfg,
+        &[parse_set("cycle.period_us=250:1000:4").unwrap()],
+        &o,
+    )
+    .unwrap();
     let late: Vec<Option<u64>> = out.rows.iter().map(|r| r.late_syncs).collect();
-    assert_eq!(late, [Some(399), Some(0)]);
+    assert_eq!(late, [Some(399), Some(0), Some(0), Some(0)]);
+    let classes: Vec<&str> = out.rows.iter().map(|r| r.class.as_str()).collect();
+    assert_eq!(classes[0], "overbooked");
+    assert!(!classes[1..].contains(&"overbooked"), "{classes:?}");
     let csv = std::fs::read_to_string(dir.join("out/sweep.csv")).unwrap();
     let mut lines = csv.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let col = header.iter().position(|h| *h == "late_syncs").unwrap();
     let values: Vec<&str> = lines.map(|l| l.split(',').nth(col).unwrap()).collect();
-    assert_eq!(values, ["399", "0"]);
+    assert_eq!(values, ["399", "0", "0", "0"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
