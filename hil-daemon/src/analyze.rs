@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use hil_log::{ReadBack, read_messages};
+use hil_log::{Visited, visit_messages};
 use plant_emulator::Partition;
 use serde::{Deserialize, Serialize};
 
@@ -140,7 +140,7 @@ pub struct EmcySeen {
     pub meaning: String,
 }
 
-#[derive(Deserialize)]
+#[derive(Debug, Deserialize)]
 enum DriveStateRow {
     Emcy {
         code: u16,
@@ -250,7 +250,7 @@ struct Cycle {
     feedback_ok: bool,
 }
 
-#[derive(Deserialize)]
+#[derive(Debug, Deserialize)]
 struct Timing {
     wake_latency_us: f64,
     sync_to_feedback_us: f64,
@@ -262,10 +262,16 @@ struct Timing {
     late_syncs: u64,
 }
 
-#[derive(Deserialize)]
+/// The emulator's truth at a SYNC: what the partition times need, and what the plot
+/// draws where the log has it.
+#[derive(Clone, Copy, Debug, Deserialize)]
 struct TruthRow {
     t_s: f64,
     partition: Partition,
+    q_m: Option<f64>,
+    q_l: Option<f64>,
+    gap_rad: Option<f64>,
+    mode: Option<plant_emulator::BacklashMode>,
 }
 
 #[derive(Deserialize)]
@@ -290,43 +296,117 @@ pub struct Sample {
     pub saturated: bool,
 }
 
+/// What [`analyze`] and the plot read of a run's logs, parsed as each log is read: a
+/// long log's messages are not held, only what is kept of them (a 60 s run with every
+/// record logged is about 0.7 M messages, an hour 40 M). Both logs of a run, the
+/// daemon's and the emulator's, are read into one each.
+#[derive(Debug, Default)]
+pub struct Recorded {
+    /// `/control/cycle` with feedback, in order.
+    samples: Vec<Sample>,
+    /// Log time of the first `/control/cycle`, feedback or not.
+    first_cycle_ns: Option<u64>,
+    /// `/loop/timing`.
+    timing: Vec<Timing>,
+    /// `/drive/state`'s EMCYs and error frames, with their log times.
+    drive_state: Vec<(u64, DriveStateRow)>,
+    /// `/plant/sync`'s truth.
+    truth: Vec<TruthRow>,
+    /// The metadata records.
+    metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// The log ends early (a crash): what it holds was read.
+    pub truncated: bool,
+}
+
+impl Recorded {
+    /// Keeps what the analysis reads of one message; a record that does not parse is
+    /// left out, as a reader of a crashed log must.
+    fn push(&mut self, topic: &str, at: u64, data: &[u8]) {
+        match topic {
+            "/control/cycle" => {
+                self.first_cycle_ns.get_or_insert(at);
+                if let Ok(c) = serde_json::from_slice::<Cycle>(data)
+                    && c.feedback_ok
+                {
+                    self.samples.push(Sample {
+                        t_s: c.t_s,
+                        reference_rad: c.control.reference_rad,
+                        q_m: c.q_m,
+                        qdot_m: c.qdot_m,
+                        torque_nm: c.control.command_nm,
+                        saturated: c.control.saturated,
+                    });
+                }
+            }
+            "/loop/timing" => self.timing.extend(serde_json::from_slice(data).ok()),
+            "/drive/state" => {
+                if let Ok(r @ (DriveStateRow::Emcy { .. } | DriveStateRow::CanError { .. })) =
+                    serde_json::from_slice::<DriveStateRow>(data)
+                {
+                    self.drive_state.push((at, r));
+                }
+            }
+            "/plant/sync" => self.truth.extend(
+                serde_json::from_slice::<SyncRow>(data)
+                    .ok()
+                    .map(|r| r.truth),
+            ),
+            _ => {}
+        }
+    }
+
+    fn finish(mut self, v: Visited) -> Self {
+        self.metadata = v.metadata;
+        self.truncated = v.truncated;
+        self
+    }
+
+    /// The emulator's truth at every SYNC, where the log has it: (t, q_M, q_L, gap d, in
+    /// contact).
+    pub fn truth(&self) -> Vec<(f64, f64, f64, f64, bool)> {
+        self.truth
+            .iter()
+            .filter_map(|r| {
+                Some((
+                    r.t_s,
+                    r.q_m?,
+                    r.q_l?,
+                    r.gap_rad?,
+                    r.mode? == plant_emulator::BacklashMode::Contact,
+                ))
+            })
+            .collect()
+    }
+}
+
 /// Reads an MCAP (a truncated one up to where it ends); `path` names it in the error.
-pub fn read(path: &str, bytes: &[u8]) -> Result<ReadBack, AnalyzeError> {
-    read_messages(bytes).map_err(|e| AnalyzeError::NotMcap {
-        path: path.to_owned(),
-        reason: e.to_string(),
-    })
+pub fn read(path: &str, bytes: &[u8]) -> Result<Recorded, AnalyzeError> {
+    let mut r = Recorded::default();
+    let v = visit_messages(bytes, &mut |t, at, d| r.push(t, at, d)).map_err(|e| {
+        AnalyzeError::NotMcap {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        }
+    })?;
+    Ok(r.finish(v))
 }
 
 /// Reads the log at `path` as one run: the file, or where it does not exist its
 /// segments (`path.000.mcap`, ... of a rotated log), a truncated one up to where it ends.
-pub fn read_path(path: &std::path::Path) -> Result<ReadBack, AnalyzeError> {
-    Ok(hil_log::read_log(path)?)
+pub fn read_path(path: &std::path::Path) -> Result<Recorded, AnalyzeError> {
+    let mut r = Recorded::default();
+    let v = hil_log::visit_log(path, &mut |t, at, d| r.push(t, at, d))?;
+    Ok(r.finish(v))
 }
 
-/// The cycle samples of a daemon MCAP read by [`read`] from `path`.
-pub fn samples(path: &str, back: &ReadBack) -> Result<Vec<Sample>, AnalyzeError> {
-    let s: Vec<Sample> = back
-        .messages
-        .iter()
-        .filter(|(t, _, _)| t == "/control/cycle")
-        .filter_map(|(_, _, j)| serde_json::from_str::<Cycle>(j).ok())
-        .filter(|c| c.feedback_ok)
-        .map(|c| Sample {
-            t_s: c.t_s,
-            reference_rad: c.control.reference_rad,
-            q_m: c.q_m,
-            qdot_m: c.qdot_m,
-            torque_nm: c.control.command_nm,
-            saturated: c.control.saturated,
-        })
-        .collect();
-    if s.is_empty() {
+/// The cycle samples (those with feedback) of a daemon log read from `path`.
+pub fn samples<'a>(path: &str, r: &'a Recorded) -> Result<&'a [Sample], AnalyzeError> {
+    if r.samples.is_empty() {
         return Err(AnalyzeError::NoCycles {
             path: path.to_owned(),
         });
     }
-    Ok(s)
+    Ok(&r.samples)
 }
 
 /// An oscillation found in one series: its swing, and its period from same-phase events.
@@ -457,8 +537,8 @@ pub fn limit_cycle(s: &[Sample], min_pp: f64, from: Option<f64>) -> Option<Limit
 
 /// Analyses a daemon MCAP, and the emulator's when given.
 pub fn analyze(
-    daemon: (&str, &ReadBack),
-    emulator: Option<&ReadBack>,
+    daemon: (&str, &Recorded),
+    emulator: Option<&Recorded>,
     o: Options,
 ) -> Result<Analysis, AnalyzeError> {
     let (path, back) = daemon;
@@ -497,12 +577,7 @@ pub fn analyze(
         Some(i) if i + 1 < s.len() => Some(s[i + 1].t_s),
         Some(_) => None,
     };
-    let timing: Vec<Timing> = back
-        .messages
-        .iter()
-        .filter(|(t, _, _)| t == "/loop/timing")
-        .filter_map(|(_, _, j)| serde_json::from_str(j).ok())
-        .collect();
+    let timing = &back.timing;
     let period = if s.len() > 1 {
         (last.t_s - first.t_s) / (s.len() - 1) as f64
     } else {
@@ -514,13 +589,7 @@ pub fn analyze(
             // Each SYNC sample's partition holds until the next sample, in the plant's
             // own time (a skipped or late SYNC does not stretch or shrink it); the last
             // sample holds as long as the one before it.
-            let rows: Vec<TruthRow> = e
-                .messages
-                .iter()
-                .filter(|(t, _, _)| t == "/plant/sync")
-                .filter_map(|(_, _, j)| serde_json::from_str::<SyncRow>(j).ok())
-                .map(|r| r.truth)
-                .collect();
+            let rows = &e.truth;
             let mut seconds: BTreeMap<String, f64> = Partition::ALL
                 .iter()
                 .map(|p| (p.name().to_owned(), 0.0))
@@ -553,33 +622,31 @@ pub fn analyze(
     // 0.1 mrad: a tenth of the paper's backlash gap, so chatter inside the gap counts.
     // From the first crossing of the reference, where hunting can start: a stick-slip
     // hunt can take tens of seconds a period.
-    let limit_cycle = limit_cycle(&s, MIN_LIMIT_CYCLE_PP_RAD, first_crossing);
+    let limit_cycle = limit_cycle(s, MIN_LIMIT_CYCLE_PP_RAD, first_crossing);
     let stop_cause = back
         .metadata
         .iter()
         .rev()
         .find(|(name, _)| name == "stop")
         .and_then(|(_, m)| m.get("cause").cloned());
-    let t0_ns = back
-        .messages
-        .iter()
-        .find(|(t, _, _)| t == "/control/cycle")
-        .map_or(0, |(_, at, _)| *at);
+    let t0_ns = back.first_cycle_ns.unwrap_or(0);
     let (mut emcys, mut can_errors) = (Vec::new(), BTreeMap::new());
-    for (_, at, j) in back.messages.iter().filter(|(t, _, _)| t == "/drive/state") {
-        match serde_json::from_str::<DriveStateRow>(j) {
-            Ok(DriveStateRow::Emcy {
+    for (at, row) in &back.drive_state {
+        match row {
+            DriveStateRow::Emcy {
                 code,
                 register,
                 meaning,
-            }) => emcys.push(EmcySeen {
+            } => emcys.push(EmcySeen {
                 t_s: (*at as f64 - t0_ns as f64) * 1e-9,
-                code,
-                register,
-                meaning,
+                code: *code,
+                register: *register,
+                meaning: meaning.clone(),
             }),
-            Ok(DriveStateRow::CanError { class }) => *can_errors.entry(class).or_insert(0) += 1,
-            _ => {}
+            DriveStateRow::CanError { class } => {
+                *can_errors.entry(class.clone()).or_insert(0) += 1;
+            }
+            DriveStateRow::Other => {}
         }
     }
     let tail_from = last.t_s - ((last.t_s - first.t_s) * 0.3).max(1.0);

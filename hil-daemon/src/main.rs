@@ -579,7 +579,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 let samples = hil_daemon::analyze::samples(&run_name, &run_back)?;
                 let truth = emu_back
                     .as_ref()
-                    .map(hil_daemon::plot::truth)
+                    .map(hil_daemon::analyze::Recorded::truth)
                     .unwrap_or_default();
                 let title = format!(
                     "{}{}",
@@ -589,7 +589,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                         .map(|e| format!(" + {}", e.display()))
                         .unwrap_or_default()
                 );
-                hil_daemon::plot::plot(&out, &title, &samples, &truth)?;
+                hil_daemon::plot::plot(&out, &title, samples, &truth)?;
             }
             if json {
                 println!(

@@ -5,9 +5,7 @@
 use std::path::Path;
 use std::sync::OnceLock;
 
-use hil_log::ReadBack;
 use plotters::prelude::*;
-use serde::Deserialize;
 
 use crate::analyze::Sample;
 
@@ -34,38 +32,6 @@ pub enum PlotError {
         /// What failed.
         message: String,
     },
-}
-
-#[derive(Deserialize)]
-struct TruthRow {
-    t_s: f64,
-    q_m: f64,
-    q_l: f64,
-    gap_rad: f64,
-    mode: plant_emulator::BacklashMode,
-}
-
-#[derive(Deserialize)]
-struct SyncRow {
-    truth: TruthRow,
-}
-
-/// The emulator's truth at every SYNC: (t, q_M, q_L, gap d, in contact).
-pub fn truth(back: &ReadBack) -> Vec<(f64, f64, f64, f64, bool)> {
-    back.messages
-        .iter()
-        .filter(|(t, _, _)| t == "/plant/sync")
-        .filter_map(|(_, _, j)| serde_json::from_str::<SyncRow>(j).ok())
-        .map(|r| {
-            (
-                r.truth.t_s,
-                r.truth.q_m,
-                r.truth.q_l,
-                r.truth.gap_rad,
-                r.truth.mode == plant_emulator::BacklashMode::Contact,
-            )
-        })
-        .collect()
 }
 
 /// Registers the label font once (see [`FONT_PATHS`]); for any figure drawn with plotters.

@@ -970,20 +970,49 @@ fn write_loop<R: LogRecord>(
 /// Reads every message of an MCAP file: (topic, log time, JSON). A file cut short (a
 /// crash) is read up to its last complete record, and `truncated` says so.
 pub fn read_messages(bytes: &[u8]) -> Result<ReadBack, mcap::McapError> {
+    let mut messages = Vec::new();
+    let Visited {
+        metadata,
+        truncated,
+    } = visit_messages(bytes, &mut |topic, at, data| {
+        messages.push((
+            topic.to_owned(),
+            at,
+            String::from_utf8_lossy(data).into_owned(),
+        ));
+    })?;
+    Ok(ReadBack {
+        messages,
+        metadata,
+        truncated,
+    })
+}
+
+/// What [`visit_messages`] and [`visit_log`] found besides the messages.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Visited {
+    /// (name, key-value pairs) of the metadata records, in file order.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// The file does not end with the MCAP footer magic, or a record was cut.
+    pub truncated: bool,
+}
+
+/// Hands every message of an MCAP file to `each` (topic, log time, data), in file order,
+/// holding none of them: a reader that keeps what it parses of a long log, not its JSON.
+/// A file cut short is read up to its last complete record, and `truncated` says so.
+pub fn visit_messages(
+    bytes: &[u8],
+    each: &mut dyn FnMut(&str, u64, &[u8]),
+) -> Result<Visited, mcap::McapError> {
     if !bytes.starts_with(mcap::MAGIC) {
         return Err(mcap::McapError::BadMagic);
     }
-    let mut out = Vec::new();
     let mut truncated = false;
     let stream =
         mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
     for m in stream {
         match m {
-            Ok(m) => out.push((
-                m.channel.topic.clone(),
-                m.log_time,
-                String::from_utf8_lossy(&m.data).into_owned(),
-            )),
+            Ok(m) => each(&m.channel.topic, m.log_time, &m.data),
             Err(_) => {
                 truncated = true;
                 break;
@@ -1006,8 +1035,7 @@ pub fn read_messages(bytes: &[u8]) -> Result<ReadBack, mcap::McapError> {
             Err(_) => break,
         }
     }
-    Ok(ReadBack {
-        messages: out,
+    Ok(Visited {
         metadata,
         truncated,
     })
@@ -1040,48 +1068,71 @@ pub enum ReadError {
 /// segments ([`segments_of`]) in order, their messages one after the other and each
 /// metadata record once. `truncated` if any file was cut short.
 pub fn read_log(path: &Path) -> Result<ReadBack, ReadError> {
-    let files = if path.exists() {
-        vec![path.to_owned()]
-    } else {
-        let segments = segments_of(path);
-        if segments.is_empty() {
-            return Err(ReadError::Io {
-                path: path.to_owned(),
-                source: std::io::Error::new(
-                    std::io::ErrorKind::NotFound,
-                    format!(
-                        "no such file, nor segments of it ({})",
-                        segment_path(path, 0).display()
-                    ),
-                ),
-            });
-        }
-        segments
-    };
-    let mut all = ReadBack {
-        messages: Vec::new(),
-        metadata: Vec::new(),
-        truncated: false,
-    };
-    for f in files {
+    let mut messages = Vec::new();
+    let Visited {
+        metadata,
+        truncated,
+    } = visit_log(path, &mut |topic, at, data| {
+        messages.push((
+            topic.to_owned(),
+            at,
+            String::from_utf8_lossy(data).into_owned(),
+        ));
+    })?;
+    Ok(ReadBack {
+        messages,
+        metadata,
+        truncated,
+    })
+}
+
+/// [`read_log`] as [`visit_messages`]: each message of the log at `path` (the file, or its
+/// segments one after the other) handed to `each`, one file in memory at a time.
+pub fn visit_log(
+    path: &Path,
+    each: &mut dyn FnMut(&str, u64, &[u8]),
+) -> Result<Visited, ReadError> {
+    let mut all = Visited::default();
+    for f in log_files(path)? {
         let bytes = std::fs::read(&f).map_err(|source| ReadError::Io {
             path: f.clone(),
             source,
         })?;
-        let back = read_messages(&bytes).map_err(|source| ReadError::NotMcap {
+        let one = visit_messages(&bytes, each).map_err(|source| ReadError::NotMcap {
             path: f.clone(),
             source,
         })?;
-        all.messages.extend(back.messages);
-        for m in back.metadata {
+        for m in one.metadata {
             // Each segment repeats the metadata written before it.
             if !all.metadata.contains(&m) {
                 all.metadata.push(m);
             }
         }
-        all.truncated |= back.truncated;
+        all.truncated |= one.truncated;
     }
     Ok(all)
+}
+
+/// The files of the log at `path`: the file itself, or where it does not exist its
+/// segments in order; neither is an error naming the file.
+pub fn log_files(path: &Path) -> Result<Vec<PathBuf>, ReadError> {
+    if path.exists() {
+        return Ok(vec![path.to_owned()]);
+    }
+    let segments = segments_of(path);
+    if segments.is_empty() {
+        return Err(ReadError::Io {
+            path: path.to_owned(),
+            source: std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!(
+                    "no such file, nor segments of it ({})",
+                    segment_path(path, 0).display()
+                ),
+            ),
+        });
+    }
+    Ok(segments)
 }
 
 /// What [`recover`] wrote.
