@@ -7,7 +7,7 @@
 //!
 //! Environment: `HIL_BENCH_SECONDS` (length of each realtime run, default 60),
 //! `HIL_BENCH_REPEATS` (latency repeats, default 2), `HIL_BENCH_ONLY` (comma-separated
-//! subset of latency,fifo,traces,profile,rate,sweep,speed,cost). `fifo`, `traces` and
+//! subset of latency,fifo,traces,profile,rate,sweep,speed,cost,readers). `fifo`, `traces` and
 //! `profile` need SCHED_FIFO (root or CAP_SYS_NICE) and cyclictest (Debian's rt-tests),
 //! `profile` also perf (Debian's linux-perf) and the kernel's tracepoints (root);
 //! `HIL_BENCH_FIFO_SECONDS` (each of fifo's alternating runs, default 20; the length of
@@ -37,8 +37,8 @@ const DAEMON: &str = env!("CARGO_BIN_EXE_hil-daemon");
 const CONFIGS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs");
 
 /// The sections `HIL_BENCH_ONLY` may name.
-const SECTIONS: [&str; 8] = [
-    "latency", "fifo", "traces", "profile", "rate", "sweep", "speed", "cost",
+const SECTIONS: [&str; 9] = [
+    "latency", "fifo", "traces", "profile", "rate", "sweep", "speed", "cost", "readers",
 ];
 
 /// `$name` as a positive integer, `default` when unset; anything else stops the bench
@@ -691,6 +691,87 @@ fn cost(dir: &Path, seconds: u64) {
     }
 }
 
+/// Wall time and peak RSS of `hil-daemon ARGS` (its output discarded).
+fn wall_and_peak_rss(args: &[&std::ffi::OsStr]) -> (f64, f64) {
+    let t0 = Instant::now();
+    // Waited for by wait4 below, which std's Child does not know of: wait4 gives the
+    // child's own peak RSS.
+    #[allow(clippy::zombie_processes)]
+    let child = Command::new(DAEMON)
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("start hil-daemon");
+    let mut status = 0;
+    // SAFETY: an all-zero rusage is a valid value for wait4 to fill in.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: waits for our own child, whose pid std just gave us, and fills two locals.
+    let pid = unsafe { libc::wait4(child.id() as libc::pid_t, &mut status, 0, &mut usage) };
+    let wall = t0.elapsed().as_secs_f64();
+    assert!(
+        pid > 0 && libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0,
+        "hil-daemon {args:?} failed (status {status})"
+    );
+    // ru_maxrss is in KiB on Linux.
+    (wall, usage.ru_maxrss as f64 / 1024.0)
+}
+
+/// Reading a run back: `analyze` (with and without the plot) and `export` of a 60 s
+/// lockstep run of experiment 1 with every record logged.
+fn readers(dir: &Path) {
+    println!("\n## 3h. Reading a 60 s run back (paper-exp1, lockstep, every record logged)");
+    let cfg = PathBuf::from(format!("{CONFIGS}/paper-exp1.toml"));
+    let mcap = dir.join("readers.mcap");
+    let v = run(&cfg, &mcap, "lockstep", 60.0);
+    let emu = PathBuf::from(v["emulator_mcap"].as_str().expect("the emulator's MCAP"));
+    let size = |p: &Path| std::fs::metadata(p).map_or(0.0, |m| m.len() as f64 / 1e6);
+    println!(
+        "{} cycles; daemon MCAP {:.1} MB ({} messages), emulator MCAP {:.1} MB",
+        v["cycles"],
+        size(&mcap),
+        v["mcap_messages"],
+        size(&emu)
+    );
+    println!("| command | wall | peak RSS |");
+    println!("|---|---|---|");
+    let (png, csv) = (dir.join("readers.png"), dir.join("readers-csv"));
+    let os = |s: &'static str| std::ffi::OsStr::new(s);
+    for (what, args) in [
+        (
+            "analyze RUN EMU --json",
+            vec![
+                os("analyze"),
+                mcap.as_os_str(),
+                emu.as_os_str(),
+                os("--json"),
+            ],
+        ),
+        (
+            "analyze RUN EMU --plot PNG",
+            vec![
+                os("analyze"),
+                mcap.as_os_str(),
+                emu.as_os_str(),
+                os("--plot"),
+                png.as_os_str(),
+            ],
+        ),
+        (
+            "export RUN EMU --csv DIR",
+            vec![
+                os("export"),
+                mcap.as_os_str(),
+                emu.as_os_str(),
+                os("--csv"),
+                csv.as_os_str(),
+            ],
+        ),
+    ] {
+        let (wall, rss) = wall_and_peak_rss(&args);
+        println!("| {what} | {wall:.2} s | {rss:.1} MB |");
+    }
+}
+
 fn main() {
     // `cargo bench` passes `--bench`; filters are not used here.
     let seconds = env_u64("HIL_BENCH_SECONDS", 60);
@@ -744,6 +825,9 @@ fn main() {
     }
     if want("cost") {
         cost(&dir, seconds);
+    }
+    if want("readers") {
+        readers(&dir);
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -12,7 +12,6 @@
 
 use std::path::{Path, PathBuf};
 
-use hil_log::ReadBack;
 use serde::Serialize;
 use serde_json::Value;
 
@@ -140,23 +139,110 @@ fn field(v: Option<&Value>) -> String {
     }
 }
 
-fn messages<'a>(
-    path: &'a str,
-    back: &'a ReadBack,
-    topic: &'a str,
-) -> impl Iterator<Item = Result<(u64, Value), ExportError>> + 'a {
-    back.messages
-        .iter()
-        .filter(move |m| m.0 == topic)
-        .map(move |(t, at, json)| {
-            serde_json::from_str(json)
-                .map(|v| (*at, v))
-                .map_err(|source| ExportError::BadMessage {
-                    path: path.to_owned(),
-                    topic: t.clone(),
-                    source,
-                })
-        })
+/// A message's JSON, or the error naming its log and topic.
+fn parse(path: &str, topic: &str, data: &[u8]) -> Result<Value, ExportError> {
+    serde_json::from_slice(data).map_err(|source| ExportError::BadMessage {
+        path: path.to_owned(),
+        topic: topic.to_owned(),
+        source,
+    })
+}
+
+/// Cycles waiting for their `/loop/timing` (logged right after each cycle) before they
+/// are written; a cycle whose timing is not among the next this many messages of either
+/// kind is written without it.
+const TIMING_WINDOW: usize = 64;
+
+/// `cycles.csv`, written as the daemon's log is read: each `/control/cycle` joined with
+/// the `/loop/timing` of the same cycle number, so that a long log's messages are not
+/// held. The file (and the directory) are made at the first cycle.
+struct Cycles<'a> {
+    dir: &'a Path,
+    w: Option<Writer>,
+    /// (log time, cycle number, the cycle, its timing), in log order.
+    pending: std::collections::VecDeque<(u64, Option<u64>, Value, Option<Value>)>,
+    /// Timings that came before their cycle.
+    early: std::collections::VecDeque<(u64, Value)>,
+}
+
+impl<'a> Cycles<'a> {
+    fn new(dir: &'a Path) -> Self {
+        Self {
+            dir,
+            w: None,
+            pending: std::collections::VecDeque::new(),
+            early: std::collections::VecDeque::new(),
+        }
+    }
+
+    fn cycle(&mut self, at: u64, v: Value) -> Result<(), ExportError> {
+        if self.w.is_none() {
+            std::fs::create_dir_all(self.dir).map_err(|e| ExportError::Write {
+                path: self.dir.to_owned(),
+                source: e.into(),
+            })?;
+            let columns = names(&["log_time_ns"], &[CYCLE, TIMING]);
+            self.w = Some(Writer::create(self.dir, "cycles.csv", columns)?);
+        }
+        let n = v["cycle"].as_u64();
+        let timing = n
+            .and_then(|n| self.early.iter().position(|(c, _)| *c == n))
+            .and_then(|i| self.early.remove(i))
+            .map(|(_, t)| t);
+        self.pending.push_back((at, n, v, timing));
+        self.flush(TIMING_WINDOW)
+    }
+
+    fn timing(&mut self, v: Value) -> Result<(), ExportError> {
+        let Some(n) = v["cycle"].as_u64() else {
+            return Ok(());
+        };
+        match self
+            .pending
+            .iter_mut()
+            .rev()
+            .find(|p| p.1 == Some(n) && p.3.is_none())
+        {
+            Some(p) => p.3 = Some(v),
+            None => {
+                self.early.push_back((n, v));
+                if self.early.len() > TIMING_WINDOW {
+                    self.early.pop_front();
+                }
+            }
+        }
+        self.flush(TIMING_WINDOW)
+    }
+
+    /// Writes the cycles at the front that have their timing, and any beyond `keep`.
+    fn flush(&mut self, keep: usize) -> Result<(), ExportError> {
+        let Some(w) = self.w.as_mut() else {
+            return Ok(());
+        };
+        while let Some(front) = self.pending.front() {
+            if front.3.is_none() && self.pending.len() <= keep {
+                break;
+            }
+            let Some((at, _, v, t)) = self.pending.pop_front() else {
+                break;
+            };
+            let mut row = vec![at.to_string()];
+            row.extend(pick(&v, "", CYCLE));
+            row.extend(
+                TIMING
+                    .iter()
+                    .map(|(_, p)| field(t.as_ref().and_then(|t| t.pointer(p)))),
+            );
+            w.row(row)?;
+        }
+        Ok(())
+    }
+
+    /// The table, or `None` if the log had no cycles.
+    fn finish(mut self) -> Result<Option<Table>, ExportError> {
+        self.flush(0)?;
+        self.w.map(Writer::finish).transpose()
+    }
 }
 
 struct Writer {
@@ -227,72 +313,81 @@ fn pick(v: &Value, base: &str, cols: Columns) -> impl Iterator<Item = String> {
 
 /// Writes the CSV files of a run into `dir` (created if missing): the daemon's log
 /// `run`, and the emulator's `emulator` for the plant's files (they are left out without
-/// it). Each log is read with [`hil_log::read_log`]: a file, or a rotated log's segments.
+/// it). Each log is read with [`hil_log::visit_log`] (a file, or a rotated log's
+/// segments) and written as it is read: what is held is the drive's events, not the log.
+/// A daemon log without cycles is an error, and nothing is written.
 pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export, ExportError> {
     let run_name = run.display().to_string();
-    let back = hil_log::read_log(run)?;
-    let emu = emulator.map(hil_log::read_log).transpose()?;
-    let emu_name = emulator
-        .map(|p| p.display().to_string())
-        .unwrap_or_default();
-    if !back.messages.iter().any(|m| m.0 == "/control/cycle") {
-        return Err(ExportError::NoCycles(run_name));
+    // A missing log is an error before anything is written.
+    hil_log::log_files(run)?;
+    if let Some(e) = emulator {
+        hil_log::log_files(e)?;
     }
-    std::fs::create_dir_all(dir).map_err(|e| ExportError::Write {
-        path: dir.to_owned(),
-        source: e.into(),
-    })?;
     let mut tables = Vec::new();
+    let mut events: Vec<(u64, &str, Value)> = Vec::new();
+    let mut failed = None;
 
     // Cycles, with their timing (the same cycle number; logged right after the cycle).
-    let mut timing = std::collections::HashMap::new();
-    for m in messages(&run_name, &back, "/loop/timing") {
-        let (_, v) = m?;
-        if let Some(c) = v["cycle"].as_u64() {
-            timing.insert(c, v);
+    let mut cycles = Cycles::new(dir);
+    let run_read = hil_log::visit_log(run, &mut |topic, at, data| {
+        if failed.is_some() {
+            return;
         }
+        let done = match topic {
+            "/control/cycle" => parse(&run_name, topic, data).and_then(|v| cycles.cycle(at, v)),
+            "/loop/timing" => parse(&run_name, topic, data).and_then(|v| cycles.timing(v)),
+            "/drive/state" => parse(&run_name, topic, data).map(|v| events.push((at, "daemon", v))),
+            _ => Ok(()),
+        };
+        failed = done.err();
+    })?;
+    if let Some(e) = failed.take() {
+        return Err(e);
     }
-    let mut w = Writer::create(dir, "cycles.csv", names(&["log_time_ns"], &[CYCLE, TIMING]))?;
-    for m in messages(&run_name, &back, "/control/cycle") {
-        let (at, v) = m?;
-        let t = v["cycle"].as_u64().and_then(|c| timing.get(&c));
-        let mut row = vec![at.to_string()];
-        row.extend(pick(&v, "", CYCLE));
-        row.extend(
-            TIMING
-                .iter()
-                .map(|(_, p)| field(t.and_then(|t| t.pointer(p)))),
-        );
-        w.row(row)?;
-    }
-    tables.push(w.finish()?);
+    tables.push(cycles.finish()?.ok_or(ExportError::NoCycles(run_name))?);
 
-    if let Some(emu) = &emu {
-        let mut w = Writer::create(dir, "plant.csv", names(&["log_time_ns"], &[TRUTH, SYNC]))?;
-        for m in messages(&emu_name, emu, "/plant/sync") {
-            let (at, v) = m?;
-            let mut row = vec![at.to_string()];
-            row.extend(pick(&v, "/truth", TRUTH));
-            row.extend(pick(&v, "", SYNC));
-            w.row(row)?;
-        }
-        tables.push(w.finish()?);
-        let mut w = Writer::create(
+    let mut emu_truncated = false;
+    if let Some(emulator) = emulator {
+        let emu_name = emulator.display().to_string();
+        let mut sync = Writer::create(dir, "plant.csv", names(&["log_time_ns"], &[TRUTH, SYNC]))?;
+        let mut plant_events = Writer::create(
             dir,
             "plant_events.csv",
             names(&["log_time_ns", "kind", "kind_code"], &[TRUTH]),
         )?;
-        for m in messages(&emu_name, emu, "/plant/event") {
-            let (at, v) = m?;
-            let mut row = vec![
-                at.to_string(),
-                field(v.get("kind")),
-                field(v.get("kind_code")),
-            ];
-            row.extend(pick(&v, "/truth", TRUTH));
-            w.row(row)?;
+        let read = hil_log::visit_log(emulator, &mut |topic, at, data| {
+            if failed.is_some() {
+                return;
+            }
+            let done = match topic {
+                "/plant/sync" => parse(&emu_name, topic, data).and_then(|v| {
+                    let mut row = vec![at.to_string()];
+                    row.extend(pick(&v, "/truth", TRUTH));
+                    row.extend(pick(&v, "", SYNC));
+                    sync.row(row)
+                }),
+                "/plant/event" => parse(&emu_name, topic, data).and_then(|v| {
+                    let mut row = vec![
+                        at.to_string(),
+                        field(v.get("kind")),
+                        field(v.get("kind_code")),
+                    ];
+                    row.extend(pick(&v, "/truth", TRUTH));
+                    plant_events.row(row)
+                }),
+                "/drive/event" => {
+                    parse(&emu_name, topic, data).map(|v| events.push((at, "emulator", v)))
+                }
+                _ => Ok(()),
+            };
+            failed = done.err();
+        })?;
+        if let Some(e) = failed.take() {
+            return Err(e);
         }
-        tables.push(w.finish()?);
+        tables.push(sync.finish()?);
+        tables.push(plant_events.finish()?);
+        emu_truncated = read.truncated;
     }
 
     let mut w = Writer::create(
@@ -305,17 +400,6 @@ pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export,
             "json".into(),
         ],
     )?;
-    let mut events: Vec<(u64, &str, Value)> = Vec::new();
-    for m in messages(&run_name, &back, "/drive/state") {
-        let (at, v) = m?;
-        events.push((at, "daemon", v));
-    }
-    if let Some(emu) = &emu {
-        for m in messages(&emu_name, emu, "/drive/event") {
-            let (at, v) = m?;
-            events.push((at, "emulator", v));
-        }
-    }
     events.sort_by_key(|e| e.0);
     for (at, source, v) in events {
         // Externally tagged enums: {"Kind": {...}} or "Kind".
@@ -329,6 +413,65 @@ pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export,
     tables.push(w.finish()?);
     Ok(Export {
         tables,
-        truncated: back.truncated || emu.is_some_and(|e| e.truncated),
+        truncated: run_read.truncated || emu_truncated,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("hil-export-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    /// Each cycle gets the timing of its own number, logged after it or before it; one
+    /// whose timing never comes is written without it, in its place.
+    #[test]
+    fn cycles_are_joined_with_their_own_timing() {
+        let dir = scratch("join");
+        let mut c = Cycles::new(&dir);
+        let cycle = |n: u64| serde_json::json!({ "cycle": n, "t_s": n as f64 * 1e-3 });
+        let timing = |n: u64| serde_json::json!({ "cycle": n, "compute_us": n * 10 });
+        c.cycle(1, cycle(1)).unwrap();
+        c.timing(timing(1)).unwrap();
+        c.timing(timing(2)).unwrap(); // before its cycle
+        c.cycle(2, cycle(2)).unwrap();
+        c.cycle(3, cycle(3)).unwrap(); // its timing never comes
+        for n in 4..200 {
+            c.cycle(n, cycle(n)).unwrap();
+            c.timing(timing(n)).unwrap();
+        }
+        let t = c.finish().unwrap().unwrap();
+        assert_eq!(t.rows, 199);
+        let mut r = csv::Reader::from_path(dir.join("cycles.csv")).unwrap();
+        let col = |name: &str| t.columns.iter().position(|c| c == name).unwrap();
+        let (cy, cu) = (col("cycle"), col("compute_us"));
+        let rows: Vec<(String, String)> = r
+            .records()
+            .map(|x| {
+                let x = x.unwrap();
+                (x[cy].to_owned(), x[cu].to_owned())
+            })
+            .collect();
+        assert_eq!(rows[0], ("1".into(), "10".into()));
+        assert_eq!(rows[1], ("2".into(), "20".into()));
+        assert_eq!(rows[2], ("3".into(), String::new()));
+        assert_eq!(rows[198], ("199".into(), "1990".into()));
+        let numbers: Vec<u64> = rows.iter().map(|r| r.0.parse().unwrap()).collect();
+        assert_eq!(numbers, (1..200).collect::<Vec<_>>());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// No cycle, no file and no directory.
+    #[test]
+    fn no_cycles_write_nothing() {
+        let dir = scratch("none");
+        let mut c = Cycles::new(&dir);
+        c.timing(serde_json::json!({ "cycle": 1 })).unwrap();
+        assert!(c.finish().unwrap().is_none());
+        assert!(!dir.exists());
+    }
 }

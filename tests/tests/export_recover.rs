@@ -123,6 +123,26 @@ fn export_writes_one_row_per_record_with_si_column_names() {
         !dir.join("cut-csv/plant.csv").exists(),
         "no emulator log, no plant table"
     );
+
+    // Not a run log (the emulator's given as the daemon's), or a missing emulator log: an
+    // error naming it, and nothing written.
+    for (run, emu, says) in [
+        (dir.join("r-emulator.mcap"), None, "no /control/cycle"),
+        (
+            dir.join("r.mcap"),
+            Some(dir.join("nope.mcap")),
+            "nope.mcap: no such file",
+        ),
+    ] {
+        let out_dir = dir.join("not-written");
+        let mut args = vec![Path::new("export"), &run];
+        args.extend(emu.as_deref());
+        args.extend([Path::new("--csv"), &out_dir]);
+        let out = hil_daemon(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(says), "{err}");
+        assert!(!out_dir.exists(), "{err}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
