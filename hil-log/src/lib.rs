@@ -970,11 +970,18 @@ fn write_loop<R: LogRecord>(
 /// Reads every message of an MCAP file: (topic, log time, JSON). A file cut short (a
 /// crash) is read up to its last complete record, and `truncated` says so.
 pub fn read_messages(bytes: &[u8]) -> Result<ReadBack, mcap::McapError> {
+    read_back(|each| visit_messages(bytes, each))
+}
+
+/// Every message a visit hands over, kept as a [`ReadBack`].
+fn read_back<E>(
+    visit: impl FnOnce(&mut dyn FnMut(&str, u64, &[u8])) -> Result<Visited, E>,
+) -> Result<ReadBack, E> {
     let mut messages = Vec::new();
     let Visited {
         metadata,
         truncated,
-    } = visit_messages(bytes, &mut |topic, at, data| {
+    } = visit(&mut |topic, at, data| {
         messages.push((
             topic.to_owned(),
             at,
@@ -1068,22 +1075,7 @@ pub enum ReadError {
 /// segments ([`segments_of`]) in order, their messages one after the other and each
 /// metadata record once. `truncated` if any file was cut short.
 pub fn read_log(path: &Path) -> Result<ReadBack, ReadError> {
-    let mut messages = Vec::new();
-    let Visited {
-        metadata,
-        truncated,
-    } = visit_log(path, &mut |topic, at, data| {
-        messages.push((
-            topic.to_owned(),
-            at,
-            String::from_utf8_lossy(data).into_owned(),
-        ));
-    })?;
-    Ok(ReadBack {
-        messages,
-        metadata,
-        truncated,
-    })
+    read_back(|each| visit_log(path, each))
 }
 
 /// [`read_log`] as [`visit_messages`]: each message of the log at `path` (the file, or its
