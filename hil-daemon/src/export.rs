@@ -231,7 +231,7 @@ impl<'a> Cycles<'a> {
             row.extend(
                 TIMING
                     .iter()
-                    .map(|(_, p)| field(t.as_ref().and_then(|t| t.pointer(p)))),
+                    .map(|(_, p)| field(t.as_ref().and_then(|t| at_path(t, p)))),
             );
             w.row(row)?;
         }
@@ -304,11 +304,18 @@ fn names(prefix: &[&str], cols: &[Columns]) -> Vec<String> {
         .collect()
 }
 
+/// The value at `path` (`/a/b`; "" is `v` itself) of `v`: a JSON pointer whose tokens
+/// are plain keys, as the columns' are, looked up without `Value::pointer`'s allocations
+/// for its escapes (most of an export's time went into them).
+fn at_path<'v>(v: &'v Value, path: &str) -> Option<&'v Value> {
+    path.split('/').skip(1).try_fold(v, |v, key| v.get(key))
+}
+
+/// The fields of `cols` under the object at `base` of `v` ("" for `v` itself).
 fn pick(v: &Value, base: &str, cols: Columns) -> impl Iterator<Item = String> {
+    let under = at_path(v, base);
     cols.iter()
-        .map(move |(_, p)| field(v.pointer(&format!("{base}{p}"))))
-        .collect::<Vec<_>>()
-        .into_iter()
+        .map(move |(_, p)| field(under.and_then(|u| at_path(u, p))))
 }
 
 /// Writes the CSV files of a run into `dir` (created if missing): the daemon's log
@@ -463,6 +470,15 @@ mod tests {
         let numbers: Vec<u64> = rows.iter().map(|r| r.0.parse().unwrap()).collect();
         assert_eq!(numbers, (1..200).collect::<Vec<_>>());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_path_is_a_json_pointer_of_plain_keys() {
+        let v = serde_json::json!({ "a": { "b": 1 }, "c": [2] });
+        assert_eq!(at_path(&v, ""), Some(&v));
+        assert_eq!(at_path(&v, "/a/b"), v.pointer("/a/b"));
+        assert_eq!(at_path(&v, "/a/x"), None);
+        assert_eq!(at_path(&v, "/a/b/c"), None);
     }
 
     /// No cycle, no file and no directory.
