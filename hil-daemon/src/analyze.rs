@@ -208,8 +208,9 @@ impl Class {
 }
 
 /// The class of a run, first match wins: its SYNC late in more than half of its
-/// `cycles`: overbooked; stopped by anything but its duration or a signal: diverged; a limit cycle: stick-slip or chatter by its kind; saturated in half
-/// of the final cycles: saturated; in the band: settled; else not settled.
+/// `cycles`: overbooked; stopped by anything but its duration or a signal: diverged; a
+/// limit cycle: stick-slip or chatter by its kind; saturated in half of the final
+/// cycles: saturated; in the band: settled; else not settled.
 pub fn classify(
     late_syncs: u64,
     cycles: usize,
@@ -298,8 +299,8 @@ pub struct Sample {
 
 /// What [`analyze`] and the plot read of a run's logs, parsed as each log is read: a
 /// long log's messages are not held, only what is kept of them (a 60 s run with every
-/// record logged is about 0.7 M messages, an hour 40 M). Both logs of a run, the
-/// daemon's and the emulator's, are read into one each.
+/// record logged is about 0.7 M messages, an hour 40 M). Each of a run's two logs (the
+/// daemon's, the emulator's) is read into one.
 #[derive(Debug, Default)]
 pub struct Recorded {
     /// `/control/cycle` with feedback, in order.

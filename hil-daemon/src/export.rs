@@ -149,8 +149,8 @@ fn parse(path: &str, topic: &str, data: &[u8]) -> Result<Value, ExportError> {
 }
 
 /// Cycles waiting for their `/loop/timing` (logged right after each cycle) before they
-/// are written; a cycle whose timing is not among the next this many messages of either
-/// kind is written without it.
+/// are written: a cycle whose timing has not come while this many cycles wait behind it
+/// is written without it; as many timings that came before their cycle are kept.
 const TIMING_WINDOW: usize = 64;
 
 /// `cycles.csv`, written as the daemon's log is read: each `/control/cycle` joined with
