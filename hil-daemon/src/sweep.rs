@@ -259,11 +259,7 @@ fn integers_where_the_config_has_them(
                     }
                     toml::Value::Float(f) => Err(SweepError::BadSet {
                         arg: format!("{}={}", a.key, value_text(v)),
-                        reason: format!(
-                            "{} takes integers, and {f} is not one (a START:STOP:COUNT range \
-                             of it needs whole steps)",
-                            a.key
-                        ),
+                        reason: format!("{} takes integers, and {f} is not one", a.key),
                     }),
                     other => Ok(other.clone()),
                 })
