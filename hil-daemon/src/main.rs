@@ -280,7 +280,10 @@ fn main() -> ExitCode {
     match dispatch(cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("hil-daemon: error: {e:#}");
+            eprintln!(
+                "hil-daemon: error: {}",
+                hil_log::process::error_line(e.as_ref())
+            );
             ExitCode::FAILURE
         }
     }

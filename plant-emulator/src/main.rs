@@ -50,7 +50,10 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("plant-emulator: error: {e:#}");
+            eprintln!(
+                "plant-emulator: error: {}",
+                hil_log::process::error_line(e.as_ref())
+            );
             ExitCode::FAILURE
         }
     }

@@ -154,7 +154,14 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
         .output()
         .unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not an MCAP file"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("not an MCAP file"), "{err}");
+    // Each cause said once, though the error also carries it as its source.
+    assert_eq!(err.matches("Bad magic number").count(), 1, "{err}");
+    let out = hil_tests::hil_daemon(&["analyze".as_ref(), dir.join("nope.mcap").as_os_str()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("nope.mcap"), "{err}");
+    assert_eq!(err.matches("no such file").count(), 1, "{err}");
     // The text report says how fast a virtual-time run went.
     let cfg = config("paper-exp2.toml");
     let mcap = mcap.to_str().unwrap();
