@@ -559,6 +559,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             plot,
         } => {
             let run_name = run.display().to_string();
+            if let Some(out) = &plot {
+                hil_daemon::plot::check_out(out)?;
+            }
             // Each log is read (decompressed, parsed) once, for the analysis and the plot;
             // a rotated log's segments as one.
             let run_back = hil_daemon::analyze::read_path(&run)?;

@@ -107,6 +107,24 @@ fn range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
 /// One line of a panel: legend, colour, points.
 type Trace<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
 
+/// Whether a figure can be written at `out`: its directory exists. Checked before the
+/// logs are read, so that a mistyped path is said at once rather than after the analysis
+/// (whose error from the PNG encoder would not name the cause plainly).
+pub fn check_out(out: &Path) -> Result<(), PlotError> {
+    let dir = match out.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if dir.is_dir() {
+        Ok(())
+    } else {
+        Err(PlotError::Draw {
+            path: out.display().to_string(),
+            message: format!("no such directory {}", dir.display()),
+        })
+    }
+}
+
 /// Draws the figure to `out` (PNG).
 pub fn plot(
     out: &Path,

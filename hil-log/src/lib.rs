@@ -1060,6 +1060,15 @@ pub enum ReadError {
         #[source]
         source: std::io::Error,
     },
+    /// An output file (a recovered log) could not be written.
+    #[error("cannot write {}: {source}", path.display())]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
     /// The file is not an MCAP.
     #[error("{} is not an MCAP file: {source}", path.display())]
     NotMcap {
@@ -1156,24 +1165,19 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
     if !bytes.starts_with(mcap::MAGIC) {
         return Err(not_mcap(mcap::McapError::BadMagic));
     }
+    let write_err = |source| ReadError::Write {
+        path: output.to_owned(),
+        source,
+    };
     let out_err = |source: mcap::McapError| match source {
-        mcap::McapError::Io(source) => ReadError::Io {
-            path: output.to_owned(),
-            source,
-        },
-        source => ReadError::NotMcap {
-            path: output.to_owned(),
-            source,
-        },
+        mcap::McapError::Io(source) => write_err(source),
+        other => write_err(std::io::Error::other(other)),
     };
     let file = std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)
         .open(output)
-        .map_err(|source| ReadError::Io {
-            path: output.to_owned(),
-            source,
-        })?;
+        .map_err(write_err)?;
     let mut w = write_options(
         concat!("hil-can ", env!("CARGO_PKG_VERSION"), " (recovered)"),
         Compression::default(),
@@ -1215,10 +1219,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
     }
     w.finish().map_err(out_err)?;
     let mut file = w.into_inner();
-    file.flush().map_err(|source| ReadError::Io {
-        path: output.to_owned(),
-        source,
-    })?;
+    file.flush().map_err(write_err)?;
     let size = file.get_ref().metadata().map_or(0, |m| m.len());
     Ok(Recovered {
         messages,

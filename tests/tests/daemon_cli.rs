@@ -146,6 +146,19 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
         bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 10_000,
         "a real PNG"
     );
+    // A plot into a directory that does not exist: said at once, naming it.
+    let nowhere = dir.join("no-such-dir").join("run.png");
+    let out = hil_tests::hil_daemon(&[
+        "analyze".as_ref(),
+        mcap.as_os_str(),
+        "--plot".as_ref(),
+        nowhere.as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("no such directory") && err.contains("no-such-dir"),
+        "{err}"
+    );
     let junk = dir.join("junk.mcap");
     std::fs::write(&junk, b"not an mcap").unwrap();
     let out = Command::new(bin_path("hil-daemon"))

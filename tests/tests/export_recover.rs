@@ -216,6 +216,10 @@ fn a_log_cut_by_sigkill_is_recovered_for_every_reader() {
     // Never over a file: a second recover to the same output is refused, naming it.
     let again = hil_daemon(&[Path::new("recover"), &mcap]);
     assert!(!again.status.success());
-    assert!(String::from_utf8_lossy(&again.stderr).contains("killed-recovered.mcap"));
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        err.contains("cannot write") && err.contains("killed-recovered.mcap: File exists"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
