@@ -166,6 +166,59 @@ fn rotated_logs_add_up_to_the_unsplit_run() {
     ] {
         assert_eq!(a[key], b[key], "{key}: {a} vs {b}");
     }
+    // `export` reads the segments one after the other as one log: the same rows as the
+    // unsplit run's, but for the log times and the loop timing (wall-clock heartbeats
+    // shift a lockstep run's frames, above).
+    let export = |name: &str| -> PathBuf {
+        let csv = dir.join(format!("{name}-csv"));
+        let out = Command::new(bin_path("hil-daemon"))
+            .arg("export")
+            .arg(dir.join(format!("{name}.mcap")))
+            .arg(dir.join(format!("{name}-emulator.mcap")))
+            .arg("--csv")
+            .arg(&csv)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        csv
+    };
+    let (a, b) = (export("whole"), export("split"));
+    let rows = |csv: &Path, file: &str, skip: &[&str]| -> Vec<Vec<String>> {
+        let mut r = csv::Reader::from_path(csv.join(file)).unwrap();
+        let header: Vec<String> = r.headers().unwrap().iter().map(str::to_owned).collect();
+        r.records()
+            .map(|rec| {
+                let rec = rec.unwrap();
+                header
+                    .iter()
+                    .zip(rec.iter())
+                    .filter(|(h, _)| !skip.contains(&h.as_str()))
+                    .map(|(_, v)| v.to_owned())
+                    .collect()
+            })
+            .collect()
+    };
+    let timing = [
+        "log_time_ns",
+        "wake_latency_us",
+        "sync_to_feedback_us",
+        "compute_us",
+        "missed_feedback",
+        "overruns",
+        "late_syncs",
+    ];
+    let cycles = rows(&a, "cycles.csv", &timing);
+    assert_eq!(cycles.len(), 20_000);
+    assert_eq!(cycles, rows(&b, "cycles.csv", &timing));
+    for file in ["plant.csv", "plant_events.csv"] {
+        let whole = rows(&a, file, &["log_time_ns"]);
+        assert!(!whole.is_empty(), "{file}");
+        assert_eq!(whole, rows(&b, file, &["log_time_ns"]), "{file}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
