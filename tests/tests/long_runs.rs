@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use hil_tests::{bin_path, daemon_run, json_of as report, scratch_dir};
+use hil_tests::{bin_path, daemon_run, hil_daemon, json_of as report, json_ok, scratch_dir};
 use serde_json::Value;
 
 /// `configs/paper-exp2.toml` with `extra` appended (it has no `[logging]` of its own).
@@ -139,21 +139,18 @@ fn rotated_logs_add_up_to_the_unsplit_run() {
             assert_eq!(*n, b[topic], "{base} {topic}");
         }
     }
-    let analyze = |name: &str| -> Value {
-        let out = Command::new(bin_path("hil-daemon"))
-            .arg("analyze")
-            .arg(dir.join(format!("{name}.mcap")))
-            .arg(dir.join(format!("{name}-emulator.mcap")))
-            .arg("--json")
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+    // `hil-daemon COMMAND NAME.mcap NAME-emulator.mcap EXTRA... --json`, which must succeed.
+    let both = |command: &str, name: &str, extra: &[&std::ffi::OsStr]| -> Value {
+        let (run, emu) = (
+            dir.join(format!("{name}.mcap")),
+            dir.join(format!("{name}-emulator.mcap")),
         );
-        serde_json::from_slice(&out.stdout).unwrap()
+        let mut args = vec![command.as_ref(), run.as_os_str(), emu.as_os_str()];
+        args.extend_from_slice(extra);
+        args.push("--json".as_ref());
+        json_ok(&hil_daemon(&args))
     };
+    let analyze = |name: &str| both("analyze", name, &[]);
     let (a, b) = (analyze("whole"), analyze("split"));
     for key in [
         "class",
@@ -171,19 +168,7 @@ fn rotated_logs_add_up_to_the_unsplit_run() {
     // shift a lockstep run's frames, above).
     let export = |name: &str| -> PathBuf {
         let csv = dir.join(format!("{name}-csv"));
-        let out = Command::new(bin_path("hil-daemon"))
-            .arg("export")
-            .arg(dir.join(format!("{name}.mcap")))
-            .arg(dir.join(format!("{name}-emulator.mcap")))
-            .arg("--csv")
-            .arg(&csv)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        both("export", name, &["--csv".as_ref(), csv.as_os_str()]);
         csv
     };
     let (a, b) = (export("whole"), export("split"));
