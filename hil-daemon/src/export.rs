@@ -148,6 +148,21 @@ fn parse(path: &str, topic: &str, data: &[u8]) -> Result<Value, ExportError> {
     })
 }
 
+/// [`hil_log::visit_log`] with a handler that can fail: the first error is the export's,
+/// and the messages after it are not handled.
+fn visit(
+    path: &Path,
+    mut each: impl FnMut(&str, u64, &[u8]) -> Result<(), ExportError>,
+) -> Result<hil_log::Visited, ExportError> {
+    let mut failed = None;
+    let read = hil_log::visit_log(path, &mut |topic, at, data| {
+        if failed.is_none() {
+            failed = each(topic, at, data).err();
+        }
+    })?;
+    failed.map_or(Ok(read), Err)
+}
+
 /// Cycles waiting for their `/loop/timing` (logged right after each cycle) before they
 /// are written: a cycle whose timing has not come while this many cycles wait behind it
 /// is written without it; as many timings that came before their cycle are kept.
@@ -332,25 +347,15 @@ pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export,
     }
     let mut tables = Vec::new();
     let mut events: Vec<(u64, &str, Value)> = Vec::new();
-    let mut failed = None;
 
     // Cycles, with their timing (the same cycle number; logged right after the cycle).
     let mut cycles = Cycles::new(dir);
-    let run_read = hil_log::visit_log(run, &mut |topic, at, data| {
-        if failed.is_some() {
-            return;
-        }
-        let done = match topic {
-            "/control/cycle" => parse(&run_name, topic, data).and_then(|v| cycles.cycle(at, v)),
-            "/loop/timing" => parse(&run_name, topic, data).and_then(|v| cycles.timing(v)),
-            "/drive/state" => parse(&run_name, topic, data).map(|v| events.push((at, "daemon", v))),
-            _ => Ok(()),
-        };
-        failed = done.err();
+    let run_read = visit(run, |topic, at, data| match topic {
+        "/control/cycle" => parse(&run_name, topic, data).and_then(|v| cycles.cycle(at, v)),
+        "/loop/timing" => parse(&run_name, topic, data).and_then(|v| cycles.timing(v)),
+        "/drive/state" => parse(&run_name, topic, data).map(|v| events.push((at, "daemon", v))),
+        _ => Ok(()),
     })?;
-    if let Some(e) = failed.take() {
-        return Err(e);
-    }
     tables.push(cycles.finish()?.ok_or(ExportError::NoCycles(run_name))?);
 
     let mut emu_truncated = false;
@@ -362,36 +367,27 @@ pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export,
             "plant_events.csv",
             names(&["log_time_ns", "kind", "kind_code"], &[TRUTH]),
         )?;
-        let read = hil_log::visit_log(emulator, &mut |topic, at, data| {
-            if failed.is_some() {
-                return;
+        let read = visit(emulator, |topic, at, data| match topic {
+            "/plant/sync" => parse(&emu_name, topic, data).and_then(|v| {
+                let mut row = vec![at.to_string()];
+                row.extend(pick(&v, "/truth", TRUTH));
+                row.extend(pick(&v, "", SYNC));
+                sync.row(row)
+            }),
+            "/plant/event" => parse(&emu_name, topic, data).and_then(|v| {
+                let mut row = vec![
+                    at.to_string(),
+                    field(v.get("kind")),
+                    field(v.get("kind_code")),
+                ];
+                row.extend(pick(&v, "/truth", TRUTH));
+                plant_events.row(row)
+            }),
+            "/drive/event" => {
+                parse(&emu_name, topic, data).map(|v| events.push((at, "emulator", v)))
             }
-            let done = match topic {
-                "/plant/sync" => parse(&emu_name, topic, data).and_then(|v| {
-                    let mut row = vec![at.to_string()];
-                    row.extend(pick(&v, "/truth", TRUTH));
-                    row.extend(pick(&v, "", SYNC));
-                    sync.row(row)
-                }),
-                "/plant/event" => parse(&emu_name, topic, data).and_then(|v| {
-                    let mut row = vec![
-                        at.to_string(),
-                        field(v.get("kind")),
-                        field(v.get("kind_code")),
-                    ];
-                    row.extend(pick(&v, "/truth", TRUTH));
-                    plant_events.row(row)
-                }),
-                "/drive/event" => {
-                    parse(&emu_name, topic, data).map(|v| events.push((at, "emulator", v)))
-                }
-                _ => Ok(()),
-            };
-            failed = done.err();
+            _ => Ok(()),
         })?;
-        if let Some(e) = failed.take() {
-            return Err(e);
-        }
         tables.push(sync.finish()?);
         tables.push(plant_events.finish()?);
         emu_truncated = read.truncated;
