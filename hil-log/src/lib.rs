@@ -315,10 +315,7 @@ pub fn segments_of(path: &Path) -> Vec<PathBuf> {
 /// The first file of the log at `path` that exists already: the file itself or a segment
 /// of it (another run's log, which a new one must not replace unasked).
 pub fn existing_file(path: &Path) -> Option<PathBuf> {
-    if path.exists() {
-        return Some(path.to_owned());
-    }
-    segments_of(path).into_iter().next()
+    log_files(path).ok()?.into_iter().next()
 }
 
 /// Whether a log still writes, shared by its writer thread and whoever supervises it: a
