@@ -2,8 +2,12 @@
 
 use std::io;
 use std::os::fd::AsRawFd;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime};
 
+use socketcan::timestamp::{
+    SOF_TIMESTAMPING_OPT_CMSG, SOF_TIMESTAMPING_RX_SOFTWARE, SOF_TIMESTAMPING_SOFTWARE,
+};
 use socketcan::{CanSocket, Socket, SocketOptions};
 
 use super::{Bus, BusError, CanFilter, Received};
@@ -20,9 +24,12 @@ pub struct SocketCanBus {
     /// Error frames read and not yet taken ([`Bus::take_error`]), at most
     /// [`ERROR_BACKLOG`].
     errors: std::sync::Mutex<std::collections::VecDeque<socketcan::CanError>>,
-    /// The kernel stamps each received frame (SO_TIMESTAMPNS): a frame's time is when it
-    /// arrived, not when a thread got round to reading it.
+    /// The kernel stamps each received frame as it enters the network stack
+    /// (SO_TIMESTAMPING, software receive stamps): a frame's time is when it arrived, not
+    /// when a thread got round to reading it.
     kernel_timestamps: bool,
+    /// Frames read without the kernel's arrival stamp, and so stamped when read.
+    stamped_on_read: AtomicU64,
 }
 
 /// Error frames kept for [`Bus::take_error`]; older ones beyond it are dropped (a bus
@@ -44,14 +51,33 @@ impl SocketCanBus {
                 iface: iface.to_owned(),
                 source,
             })?;
-        // Where the kernel cannot stamp frames, they are stamped when read.
-        let kernel_timestamps = socket.set_recv_timestamp(true).is_ok();
+        // SO_TIMESTAMPING rather than SO_TIMESTAMPNS: a frame that entered the stack before
+        // the kernel's stamping was on (the first socket to ask turns it on from a work
+        // queue, a little later) comes without a stamp, where SO_TIMESTAMPNS gives it the
+        // time it is read, indistinguishable from a real arrival stamp. Where the kernel
+        // cannot stamp frames at all, they are stamped when read.
+        let kernel_timestamps = socket
+            .set_timestamping(
+                SOF_TIMESTAMPING_RX_SOFTWARE
+                    | SOF_TIMESTAMPING_SOFTWARE
+                    | SOF_TIMESTAMPING_OPT_CMSG,
+            )
+            .is_ok();
         Ok(Self {
             iface: iface.to_owned(),
             socket,
             errors: std::sync::Mutex::new(std::collections::VecDeque::new()),
             kernel_timestamps,
+            stamped_on_read: AtomicU64::new(0),
         })
+    }
+
+    /// How many frames this socket has read without the kernel's arrival stamp, which it
+    /// stamped when it read them: all of them where the kernel cannot stamp frames, and
+    /// otherwise those that arrived before the kernel's stamping was on, in the moments
+    /// after the first socket of the system asked for it.
+    pub fn frames_stamped_on_read(&self) -> u64 {
+        self.stamped_on_read.load(Ordering::Relaxed)
     }
 
     /// Waits until a frame can be read, up to `timeout` (microsecond resolution: ppoll).
@@ -77,13 +103,23 @@ impl SocketCanBus {
 
     /// Reads the frame that is there, with the instant it arrived.
     fn read_stamped(&self) -> io::Result<(socketcan::CanFrame, Instant)> {
-        if self.kernel_timestamps {
-            // A frame that came without its stamp is stamped now, never lost.
+        let (frame, arrived) = if self.kernel_timestamps {
             let (frame, ts) = self.socket.read_frame_with_timestamps()?;
-            return Ok((frame, ts.socket.map_or_else(Instant::now, instant_of)));
-        }
-        let frame = self.socket.read_frame()?;
-        Ok((frame, Instant::now()))
+            (frame, ts.sw)
+        } else {
+            (self.socket.read_frame()?, None)
+        };
+        // A frame that came without its stamp is stamped now, and counted, never lost.
+        Ok((
+            frame,
+            arrived.map_or_else(
+                || {
+                    self.stamped_on_read.fetch_add(1, Ordering::Relaxed);
+                    Instant::now()
+                },
+                instant_of,
+            ),
+        ))
     }
 
     fn io(&self, op: &'static str, source: io::Error) -> BusError {

@@ -141,24 +141,41 @@ fn our_frames_show_up_in_candump() {
     assert_eq!(seen, frames);
 }
 
-/// A received frame carries the time the kernel received it (SO_TIMESTAMPNS), not the
-/// time a thread got round to reading it: read 200 ms after it was sent, it still says
-/// when it arrived.
+/// A received frame carries the time the kernel received it (SO_TIMESTAMPING, software
+/// receive stamps), not the time a thread got round to reading it: read 200 ms after it
+/// was sent, it still says when it arrived.
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_frame_is_stamped_when_it_arrived_not_when_it_was_read() {
     let (a, b) = (open(), open());
+    // The kernel turns its receive stamps on from a work queue after the first socket asks
+    // for them; a frame that arrives before has no stamp. Probes, read at once, until one
+    // comes with the kernel's stamp: from then on every frame to b has one.
+    let probe = parse_frame("122#01").expect("frame");
+    let stamped = (0..1000).any(|_| {
+        let unstamped = b.frames_stamped_on_read();
+        a.write_frame(&probe).expect("write");
+        assert_eq!(read(&b), Some(probe));
+        b.frames_stamped_on_read() == unstamped
+    });
+    assert!(stamped, "no frame of 1000 came with the kernel's stamp");
     let frame = parse_frame("123#C0FFEE").expect("frame");
     let before = Instant::now();
     a.write_frame(&frame).expect("write");
     let sent = Instant::now();
     // The frame waits in b's queue while nobody reads: what is tested is the stamp.
     std::thread::sleep(Duration::from_millis(200));
+    let unstamped = b.frames_stamped_on_read();
     let r = b
         .read_frame_deadline(Instant::now() + Duration::from_secs(2))
         .expect("read")
         .expect("the frame");
     assert_eq!(r.frame, frame);
+    assert_eq!(
+        b.frames_stamped_on_read(),
+        unstamped,
+        "the kernel stamped it"
+    );
     assert!(
         r.timestamp + Duration::from_millis(1) >= before
             && r.timestamp <= sent + Duration::from_millis(50),
