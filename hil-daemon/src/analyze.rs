@@ -4,11 +4,15 @@
 
 use std::collections::BTreeMap;
 
-use hil_log::{Visited, visit_messages};
+use std::sync::{Arc, Mutex};
+
+use hil_log::{Tap, Visited, visit_messages};
 use plant_emulator::Partition;
+use plant_emulator::runner::EmulatorRecord;
 use serde::{Deserialize, Serialize};
 
 use crate::cycle::Stats;
+use crate::log::{DaemonRecord, DriveStateRecord};
 
 /// Why a file could not be analysed.
 #[derive(Debug, thiserror::Error)]
@@ -325,11 +329,10 @@ impl Recorded {
     fn push(&mut self, topic: &str, at: u64, data: &[u8]) {
         match topic {
             "/control/cycle" => {
-                self.first_cycle_ns.get_or_insert(at);
-                if let Ok(c) = serde_json::from_slice::<Cycle>(data)
-                    && c.feedback_ok
-                {
-                    self.samples.push(Sample {
+                let sample = serde_json::from_slice::<Cycle>(data)
+                    .ok()
+                    .filter(|c| c.feedback_ok)
+                    .map(|c| Sample {
                         t_s: c.t_s,
                         reference_rad: c.control.reference_rad,
                         q_m: c.q_m,
@@ -337,14 +340,12 @@ impl Recorded {
                         torque_nm: c.control.command_nm,
                         saturated: c.control.saturated,
                     });
-                }
+                self.cycle(at, sample);
             }
             "/loop/timing" => self.timing.extend(serde_json::from_slice(data).ok()),
             "/drive/state" => {
-                if let Ok(r @ (DriveStateRow::Emcy { .. } | DriveStateRow::CanError { .. })) =
-                    serde_json::from_slice::<DriveStateRow>(data)
-                {
-                    self.drive_state.push((at, r));
+                if let Ok(r) = serde_json::from_slice::<DriveStateRow>(data) {
+                    self.drive_state(at, r);
                 }
             }
             "/plant/sync" => self.truth.extend(
@@ -353,6 +354,22 @@ impl Recorded {
                     .map(|r| r.truth),
             ),
             _ => {}
+        }
+    }
+
+    /// A `/control/cycle` at `at`: its sample if it had feedback.
+    fn cycle(&mut self, at: u64, sample: Option<Sample>) {
+        self.first_cycle_ns.get_or_insert(at);
+        self.samples.extend(sample);
+    }
+
+    /// A `/drive/state` record at `at`: the EMCYs and error frames are kept.
+    fn drive_state(&mut self, at: u64, r: DriveStateRow) {
+        if matches!(
+            r,
+            DriveStateRow::Emcy { .. } | DriveStateRow::CanError { .. }
+        ) {
+            self.drive_state.push((at, r));
         }
     }
 
@@ -398,6 +415,112 @@ pub fn read_path(path: &std::path::Path) -> Result<Recorded, AnalyzeError> {
     let mut r = Recorded::default();
     let v = hil_log::visit_log(path, &mut |t, at, d| r.push(t, at, d))?;
     Ok(r.finish(v))
+}
+
+/// Where a run's records go in place of its two MCAPs when nothing else will read them
+/// (a sweep's runs): each side's [`Recorded`], filled from the records as they are made,
+/// as reading their logs back would fill it, without serialising, writing, reading and
+/// parsing them (about half of a sweep's instructions).
+#[derive(Clone, Debug, Default)]
+pub struct Taps {
+    daemon: Arc<Mutex<Recorded>>,
+    emulator: Arc<Mutex<Recorded>>,
+}
+
+impl Taps {
+    /// The daemon's log's tap.
+    pub fn daemon(&self) -> Box<dyn Tap<DaemonRecord>> {
+        Box::new(DaemonTap(Arc::clone(&self.daemon)))
+    }
+
+    /// The emulator's log's tap.
+    pub fn emulator(&self) -> Box<dyn Tap<EmulatorRecord>> {
+        Box::new(EmulatorTap(Arc::clone(&self.emulator)))
+    }
+
+    /// What each side recorded (the daemon's, the emulator's), taken out: call it when the
+    /// run's logs are finished.
+    pub fn take(&self) -> (Recorded, Recorded) {
+        let take =
+            |m: &Mutex<Recorded>| std::mem::take(&mut *m.lock().unwrap_or_else(|p| p.into_inner()));
+        (take(&self.daemon), take(&self.emulator))
+    }
+}
+
+struct DaemonTap(Arc<Mutex<Recorded>>);
+
+impl Tap<DaemonRecord> for DaemonTap {
+    fn record(&mut self, r: &DaemonRecord) {
+        let mut rec = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        match r {
+            DaemonRecord::Cycle(c, at) => rec.cycle(
+                *at,
+                c.feedback_ok.then_some(Sample {
+                    t_s: c.t_s,
+                    reference_rad: c.control.reference_rad,
+                    q_m: c.q_m,
+                    qdot_m: c.qdot_m,
+                    torque_nm: c.control.command_nm,
+                    saturated: c.control.saturated,
+                }),
+            ),
+            DaemonRecord::Timing(t, _) => rec.timing.push(Timing {
+                wake_latency_us: t.wake_latency_us,
+                sync_to_feedback_us: t.sync_to_feedback_us,
+                compute_us: t.compute_us,
+                missed_feedback: t.missed_feedback,
+                overruns: t.overruns,
+                late_syncs: t.late_syncs,
+            }),
+            DaemonRecord::Drive(d, at) => {
+                let row = match d {
+                    DriveStateRecord::Emcy {
+                        code,
+                        register,
+                        meaning,
+                    } => DriveStateRow::Emcy {
+                        code: *code,
+                        register: *register,
+                        meaning: (*meaning).to_owned(),
+                    },
+                    DriveStateRecord::CanError { class } => DriveStateRow::CanError {
+                        class: (*class).to_owned(),
+                    },
+                    _ => DriveStateRow::Other,
+                };
+                rec.drive_state(*at, row);
+            }
+            DaemonRecord::Frame { .. } | DaemonRecord::Log(..) => {}
+        }
+    }
+
+    fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) {
+        let mut rec = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        rec.metadata.push((name.to_owned(), map.clone()));
+    }
+}
+
+struct EmulatorTap(Arc<Mutex<Recorded>>);
+
+impl Tap<EmulatorRecord> for EmulatorTap {
+    fn record(&mut self, r: &EmulatorRecord) {
+        if let Some(t) = r.sync_truth() {
+            let mut rec = self.0.lock().unwrap_or_else(|p| p.into_inner());
+            rec.truth.push(TruthRow {
+                t_s: t.t_s,
+                partition: t.partition,
+                q_m: Some(t.q_m),
+                q_l: Some(t.q_l),
+                gap_rad: Some(t.gap_rad),
+                mode: Some(t.mode),
+            });
+        }
+    }
+
+    fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) {
+        let mut rec = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        rec.metadata.push((name.to_owned(), map.clone()));
+    }
 }
 
 /// The cycle samples (those with feedback) of a daemon log read from `path`.

@@ -343,6 +343,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 mcap,
                 json,
                 overwrite,
+                taps: None,
             };
             let report = run::run(&cfg, &config, &text, &o)?;
             if json {

@@ -44,6 +44,10 @@ pub struct Overrides {
     pub json: bool,
     /// `--overwrite`: an explicit MCAP path that exists may be replaced.
     pub overwrite: bool,
+    /// Not a flag: the run's records go to these taps and no MCAP is written (a sweep's
+    /// runs that are classified and not kept). The report names the paths the logs would
+    /// have had.
+    pub taps: Option<crate::analyze::Taps>,
 }
 
 /// Why a run could not start or finish.
@@ -428,13 +432,16 @@ pub fn run_with(
             // The embedded emulator logs its truth beside the daemon's MCAP.
             let sender = if cfg.logging.cycle_records {
                 let path = emulator_mcap_path(&mcap_path);
-                let log = McapLog::<EmulatorRecord>::create_with(
-                    &path,
-                    plant_emulator::runner::channels(),
-                    1 << 16,
-                    rotation,
-                    cfg.logging.compression,
-                )?;
+                let log = match &o.taps {
+                    Some(taps) => McapLog::tap(&path, 1 << 16, taps.emulator())?,
+                    None => McapLog::<EmulatorRecord>::create_with(
+                        &path,
+                        plant_emulator::runner::channels(),
+                        1 << 16,
+                        rotation,
+                        cfg.logging.compression,
+                    )?,
+                };
                 // What it ran, so the file (each segment) stands on its own.
                 log.metadata(
                     "config",
@@ -474,13 +481,16 @@ pub fn run_with(
             (Box::new(a), Box::new(c))
         }
     };
-    let mcap = McapLog::<DaemonRecord>::create_with(
-        &mcap_path,
-        log::channels(),
-        cfg.logging.channel_capacity,
-        rotation,
-        cfg.logging.compression,
-    )?;
+    let mcap = match &o.taps {
+        Some(taps) => McapLog::tap(&mcap_path, cfg.logging.channel_capacity, taps.daemon())?,
+        None => McapLog::<DaemonRecord>::create_with(
+            &mcap_path,
+            log::channels(),
+            cfg.logging.channel_capacity,
+            rotation,
+            cfg.logging.compression,
+        )?,
+    };
     let mut healths = vec![mcap.health()];
     healths.extend(emulator_log.as_ref().map(McapLog::health));
     mcap.metadata(

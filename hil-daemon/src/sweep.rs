@@ -359,12 +359,16 @@ fn run_point(
         Err(e) => row.error = Some(format!("design report: {e}")),
     }
     let mcap = o.out.join("runs").join(format!("{index:05}.mcap"));
+    // A run that is not kept hands its records to the analysis as they are made: no MCAP
+    // is written, read back and deleted.
+    let taps = (!o.keep_runs).then(analyze::Taps::default);
     let overrides = Overrides {
         pace: Some(Pace::Lockstep),
         duration_s: o.duration_s,
         mcap: Some(mcap.clone()),
         json: true,
         overwrite: true,
+        taps: taps.clone(),
         ..Overrides::default()
     };
     let report = match run::run(cfg, path, text, &overrides) {
@@ -378,13 +382,21 @@ fn run_point(
     row.late_syncs = Some(report.late_syncs);
     let analysed = (|| -> Result<analyze::Analysis, String> {
         let name = mcap.display().to_string();
-        let back = analyze::read_path(&mcap).map_err(|e| e.to_string())?;
-        let emu = report
-            .emulator_mcap
-            .as_deref()
-            .map(analyze::read_path)
-            .transpose()
-            .map_err(|e| e.to_string())?;
+        let (back, emu) = match &taps {
+            Some(t) => {
+                let (daemon, emulator) = t.take();
+                (daemon, report.emulator_mcap.is_some().then_some(emulator))
+            }
+            None => (
+                analyze::read_path(&mcap).map_err(|e| e.to_string())?,
+                report
+                    .emulator_mcap
+                    .as_deref()
+                    .map(analyze::read_path)
+                    .transpose()
+                    .map_err(|e| e.to_string())?,
+            ),
+        };
         analyze::analyze(
             (&name, &back),
             emu.as_ref(),
@@ -394,12 +406,6 @@ fn run_point(
         )
         .map_err(|e| e.to_string())
     })();
-    if !o.keep_runs {
-        let _ = std::fs::remove_file(&mcap);
-        if let Some(p) = &report.emulator_mcap {
-            let _ = std::fs::remove_file(p);
-        }
-    }
     match analysed {
         Ok(a) => {
             row.class = a.class.name().to_owned();
@@ -430,20 +436,16 @@ pub struct Outcome {
     pub no_map: Option<String>,
 }
 
-/// The logging of runs that are classified and deleted (not kept), where the config does
-/// not say otherwise: no frames (the classification needs the cycles and the plant's
-/// truth, not the frames: half of what logging costs; kept runs log them, as `run` would),
-/// no plant events (it reads the plant's SYNC samples, not its events: 60 % of experiment
-/// 2's emulator messages) and no compression (each MCAP is read once, here, and deleted:
-/// compressing it costs about 7 % of a run's CPU for nothing).
+/// The logging of runs that are classified and not kept, where the config does not say
+/// otherwise: no frames (the classification needs the cycles and the plant's truth, not
+/// the frames: half of a cycle's records; kept runs log them, as `run` would) and no plant
+/// events (it reads the plant's SYNC samples, not its events: 60 % of experiment 2's
+/// emulator records). Such runs write no MCAP: their records go to the analysis
+/// ([`analyze::Taps`]).
 fn log_for_classification(base: &mut toml::Table) -> Result<(), String> {
-    for (key, value) in [
-        ("frames", toml::Value::Boolean(false)),
-        ("plant_events", toml::Value::Boolean(false)),
-        ("compression", toml::Value::String("none".into())),
-    ] {
+    for key in ["frames", "plant_events"] {
         if base.get("logging").and_then(|l| l.get(key)).is_none() {
-            set_key(base, &format!("logging.{key}"), value)?;
+            set_key(base, &format!("logging.{key}"), toml::Value::Boolean(false))?;
         }
     }
     Ok(())
@@ -462,9 +464,15 @@ pub fn sweep(path: &Path, axes: &[Axis], o: &Options) -> Result<Outcome, SweepEr
         .iter()
         .map(|p| point_config(path, &base, p))
         .collect::<Result<_, _>>()?;
-    let runs = o.out.join("runs");
-    std::fs::create_dir_all(&runs).map_err(|e| SweepError::Write {
-        path: runs.clone(),
+    // The output directory (with `runs/` for the kept runs) before anything runs: an
+    // unwritable place fails now, not after the grid.
+    let dir = if o.keep_runs {
+        o.out.join("runs")
+    } else {
+        o.out.clone()
+    };
+    std::fs::create_dir_all(&dir).map_err(|e| SweepError::Write {
+        path: dir.clone(),
         message: e.to_string(),
     })?;
     let bar = if o.progress {
@@ -498,9 +506,6 @@ pub fn sweep(path: &Path, axes: &[Axis], o: &Options) -> Result<Outcome, SweepEr
             .collect()
     });
     bar.finish_and_clear();
-    if !o.keep_runs {
-        let _ = std::fs::remove_dir(&runs);
-    }
     let mut files = vec![
         write_csv(&o.out, axes, &rows)?,
         write_json(&o.out, path, axes, &rows)?,

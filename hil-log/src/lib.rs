@@ -81,6 +81,17 @@ pub trait LogRecord: Send + 'static {
     }
 }
 
+/// Where a log's records go in place of a file ([`McapLog::tap`]): each record and each
+/// metadata record, handed over on the writer thread as it takes them, unserialised. For
+/// records used where they are made and by nothing else (a sweep's runs, classified and
+/// dropped), which would otherwise be serialised, written, read back and parsed.
+pub trait Tap<R>: Send {
+    /// One record.
+    fn record(&mut self, r: &R);
+    /// One metadata record.
+    fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>);
+}
+
 /// Monotonic instants as Unix-epoch nanoseconds, anchored once at start.
 #[derive(Clone, Copy, Debug)]
 pub struct LogClock {
@@ -816,12 +827,34 @@ impl<R: LogRecord> McapLog<R> {
             limit,
         };
         w.open_next()?;
+        Self::spawn(path, Dest::File(Box::new(w)), capacity, batch)
+    }
+
+    /// A log that writes no file: its records and metadata go to `tap`, on the writer
+    /// thread, with everything else as for a file (senders, `lossless`, `frames`,
+    /// `leave_out`, `finish` with its counts; no bytes, no files). `name` names it in
+    /// errors.
+    pub fn tap(name: &Path, capacity: usize, tap: Box<dyn Tap<R>>) -> Result<Self, LogError> {
+        Self::spawn(
+            name,
+            Dest::Tap { tap, messages: 0 },
+            capacity,
+            BATCH_INTERVAL,
+        )
+    }
+
+    fn spawn(
+        path: &Path,
+        dest: Dest<R>,
+        capacity: usize,
+        batch: Duration,
+    ) -> Result<Self, LogError> {
         let (tx, rx) = mpsc::sync_channel::<Msg<R>>(capacity);
         let health = LogHealth::default();
         let thread_health = health.clone();
         let handle = std::thread::Builder::new()
             .name("mcap-writer".into())
-            .spawn(move || write_loop(w, &rx, &thread_health, batch))
+            .spawn(move || write_loop(dest, &rx, &thread_health, batch))
             .map_err(|_| LogError::Thread {
                 path: path.to_owned(),
             })?;
@@ -890,7 +923,7 @@ impl<R: LogRecord> McapLog<R> {
 /// more but goes on taking records (a lossless producer must never wait on a dead
 /// writer), counting them lost.
 fn write_loop<R: LogRecord>(
-    mut w: Writer,
+    mut w: Dest<R>,
     rx: &mpsc::Receiver<Msg<R>>,
     health: &LogHealth,
     batch: Duration,
@@ -945,22 +978,71 @@ fn write_loop<R: LogRecord>(
         health.fail(&e);
         failed = Some(e);
     }
-    if failed.is_some() {
-        // As far as the filesystem allows: the summary may not fit, the chunks before
-        // the error stay readable.
-        if let Some(seg) = w.segment.take() {
-            let len = Arc::clone(&seg.len);
-            let _ = seg.finish();
-            w.bytes += len.load(Ordering::Relaxed);
+    let (messages, bytes, files) = match w {
+        Dest::File(mut w) => {
+            if failed.is_some() {
+                // As far as the filesystem allows: the summary may not fit, the chunks
+                // before the error stay readable.
+                if let Some(seg) = w.segment.take() {
+                    let len = Arc::clone(&seg.len);
+                    let _ = seg.finish();
+                    w.bytes += len.load(Ordering::Relaxed);
+                }
+            }
+            (w.messages, w.bytes, w.files.into_iter().collect())
         }
-    }
+        Dest::Tap { messages, .. } => (messages, 0, Vec::new()),
+    };
     LogSummary {
-        messages: w.messages,
+        messages,
         dropped: 0,
         lost,
-        bytes: w.bytes,
-        files: w.files.into_iter().collect(),
+        bytes,
+        files,
         error: failed.map(|e| e.to_string()),
+    }
+}
+
+/// Where the writer thread puts what it takes: a file (its segments), or a [`Tap`].
+enum Dest<R> {
+    File(Box<Writer>),
+    Tap { tap: Box<dyn Tap<R>>, messages: u64 },
+}
+
+impl<R: LogRecord> Dest<R> {
+    fn record(&mut self, r: &R, buf: &mut Vec<u8>) -> Result<(), LogError> {
+        match self {
+            Self::File(w) => w.record(r, buf),
+            Self::Tap { tap, messages } => {
+                tap.record(r);
+                *messages += 1;
+                Ok(())
+            }
+        }
+    }
+
+    fn metadata(&mut self, name: String, map: BTreeMap<String, String>) -> Result<(), LogError> {
+        match self {
+            Self::File(w) => w.metadata(name, map),
+            Self::Tap { tap, .. } => {
+                tap.metadata(&name, &map);
+                Ok(())
+            }
+        }
+    }
+
+    fn flush(&mut self) -> Result<(), LogError> {
+        match self {
+            Self::File(w) => w.flush(),
+            Self::Tap { .. } => Ok(()),
+        }
+    }
+
+    fn close(&mut self) -> Result<(), LogError> {
+        match self {
+            Self::File(w) => w.close(),
+            Self::Tap { .. } => Ok(()),
+        }
     }
 }
 
@@ -1756,6 +1838,50 @@ mod tests {
             .collect();
         // The other sender's record on /b is written: the filter is the sender's.
         assert_eq!(got, [("/a", 10), ("/c", 12), ("/b", 20)]);
+    }
+
+    /// A tap that keeps what it is handed.
+    struct Kept(Arc<std::sync::Mutex<Vec<String>>>);
+
+    impl Tap<On> for Kept {
+        fn record(&mut self, r: &On) {
+            self.0.lock().unwrap().push(format!("{} {}", r.0, r.1));
+        }
+        fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) {
+            self.0.lock().unwrap().push(format!("{name} {map:?}"));
+        }
+    }
+
+    #[test]
+    fn a_tap_takes_the_records_and_metadata_in_order_and_writes_no_file() {
+        let dir = scratch("tap");
+        let path = dir.join("t.mcap");
+        let kept = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let log = McapLog::<On>::tap(&path, 4, Box::new(Kept(Arc::clone(&kept)))).unwrap();
+        log.metadata("config", BTreeMap::from([("k".to_owned(), "v".to_owned())]));
+        let s = log.sender().lossless().leave_out(2);
+        for i in 0..100 {
+            s.log(On(i % 3, i as u64));
+        }
+        drop(s);
+        let summary = log.finish().unwrap();
+        let kept = kept.lock().unwrap();
+        assert_eq!(kept[0], r#"config {"k": "v"}"#);
+        let want: Vec<String> = (0..100)
+            .filter(|i| i % 3 != 2)
+            .map(|i| format!("{} {i}", i % 3))
+            .collect();
+        assert_eq!(kept[1..], want[..]);
+        assert_eq!(
+            (
+                summary.messages,
+                summary.dropped,
+                summary.lost,
+                summary.bytes
+            ),
+            (want.len() as u64, 0, 0, 0)
+        );
+        assert!(summary.files.is_empty() && !path.exists());
     }
 
     #[test]

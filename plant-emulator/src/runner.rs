@@ -52,6 +52,19 @@ pub enum EmulatorRecord {
     },
 }
 
+impl EmulatorRecord {
+    /// The plant's truth at a SYNC, if this is a SYNC's record (`/plant/sync`).
+    pub fn sync_truth(&self) -> Option<&crate::physics::Truth> {
+        match self {
+            Self::Drive {
+                record: Record::Sync(s),
+                ..
+            } => Some(&s.truth),
+            _ => None,
+        }
+    }
+}
+
 /// The index of `/plant/event` in [`channels`].
 pub const PLANT_EVENTS: usize = 3;
 

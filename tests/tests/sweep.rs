@@ -1,6 +1,7 @@
 //! `hil-daemon sweep`: a 3x3 grid of experiment 2's gains gives, point for point, the class
-//! that a plain `hil-daemon run` of that point's config and `hil-daemon analyze` of its
-//! MCAPs give; the CSV, the JSON and the map are written.
+//! and the figures that a plain `hil-daemon run` of that point's config and `hil-daemon
+//! analyze` of its MCAPs give (the sweep's runs write none: their records go to the
+//! analysis as they are made); the CSV, the JSON and the map are written.
 #![allow(clippy::unwrap_used)] // test code: a panic is the failure report
 
 use std::path::Path;
@@ -28,8 +29,8 @@ fn json(out: &std::process::Output) -> Value {
     })
 }
 
-/// The class of one plain run of experiment 2 with these gains.
-fn individual_class(dir: &Path, i: usize, gains: (f64, f64, f64, f64)) -> String {
+/// The analysis of one plain run of experiment 2 with these gains.
+fn individual_analysis(dir: &Path, i: usize, gains: (f64, f64, f64, f64)) -> Value {
     let base = std::fs::read_to_string(repo_config("paper-exp2.toml")).unwrap();
     // The same file with the design replaced by the explicit gains.
     let start = base.find("[controller]").unwrap();
@@ -64,7 +65,16 @@ fn individual_class(dir: &Path, i: usize, gains: (f64, f64, f64, f64)) -> String
         "--json",
     ]));
     assert_eq!(analysis["stop_cause"], report["stop_cause"]);
-    analysis["class"].as_str().unwrap().to_owned()
+    analysis
+}
+
+/// Two figures agree: both absent, or equal to a few parts in 1e12 (a log's JSON is
+/// parsed back to within an ulp or so; the sweep's records are not serialised).
+fn agree(a: &Value, b: &Value) -> bool {
+    match (a.as_f64(), b.as_f64()) {
+        (Some(a), Some(b)) => (a - b).abs() <= 1e-12 * a.abs().max(1.0),
+        _ => a.is_null() && b.is_null(),
+    }
 }
 
 #[test]
@@ -114,11 +124,27 @@ fn a_3x3_sweep_classifies_each_point_as_its_own_run_does() {
         let kp = row["keys"]["controller.gains.kp"].as_f64().unwrap();
         let kv = row["keys"]["controller.gains.kv"].as_f64().unwrap();
         let class = row["class"].as_str().unwrap();
-        assert_eq!(
-            class,
-            individual_class(&dir, i, (kp, kv, ki, ku)),
-            "point {i}: kp {kp}, kv {kv}"
-        );
+        let own = individual_analysis(&dir, i, (kp, kv, ki, ku));
+        assert_eq!(class, own["class"], "point {i}: kp {kp}, kv {kv}");
+        let lc = &own["limit_cycle"];
+        for (key, want) in [
+            ("settling_time_s", &own["settling_time_s"]),
+            ("final_error_rad", &own["final_error_rad"]),
+            ("limit_cycle_amplitude_rad", &lc["amplitude_rad"]),
+            ("limit_cycle_period_s", &lc["period_s"]),
+        ] {
+            assert!(
+                agree(&row[key], want),
+                "point {i} {key}: {} against {want}",
+                row[key]
+            );
+        }
+        for (p, t) in own["partitions"].as_object().unwrap() {
+            assert!(
+                agree(&row["partition_s"][p], &t["seconds"]),
+                "point {i} {p}: {row}"
+            );
+        }
         assert_eq!(row["stop_cause"], "duration");
         for p in ["BM-low", "BM-high", "CM-low", "CM-high"] {
             assert!(row["rho"][p].as_f64().unwrap() > 0.0, "{row}");
@@ -145,7 +171,14 @@ fn a_3x3_sweep_classifies_each_point_as_its_own_run_does() {
     assert!(csv.starts_with("index,controller.gains.kp,controller.gains.kv,class,"));
     let png = std::fs::read(out.join("sweep.png")).unwrap();
     assert!(png.starts_with(b"\x89PNG"));
-    assert!(!out.join("runs").exists(), "the runs' MCAPs are removed");
+    let written: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert!(
+        written.iter().all(|f| f.starts_with("sweep.")),
+        "the runs write no MCAP: {written:?}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

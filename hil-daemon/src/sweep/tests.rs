@@ -128,8 +128,9 @@ fn an_unknown_key_fails_before_anything_runs() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Runs that are classified and deleted log no frames and no plant events and are not
-/// compressed, unless the config says so; and the config they give is one `run` accepts.
+/// Runs that are classified and not kept log no frames and no plant events, unless the
+/// config says so, and leave the rest of `[logging]` alone; the config they give is one
+/// `run` accepts.
 #[test]
 fn deleted_runs_log_for_the_classification_only() {
     let mut base: toml::Table = "[logging]\ncompression = \"lz4\"\n".parse().unwrap();
@@ -142,7 +143,7 @@ fn deleted_runs_log_for_the_classification_only() {
     log_for_classification(&mut bare).unwrap();
     let logging: crate::config::LoggingConfig = bare["logging"].clone().try_into().unwrap();
     assert!(!logging.frames && !logging.plant_events);
-    assert_eq!(logging.compression, hil_log::Compression::None);
+    assert_eq!(bare["logging"].as_table().unwrap().len(), 2);
 }
 
 /// A point whose period the modeled bus cannot carry says so in its row: at 4 kHz every
