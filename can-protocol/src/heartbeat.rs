@@ -89,6 +89,12 @@ impl HeartbeatProducer {
         };
     }
 
+    /// Starts the grid again at `now`: the next heartbeat one period after it. For a node
+    /// whose clock changes under it (an emulated drive handed over to virtual time).
+    pub fn restart(&mut self, now: Instant) {
+        self.next = self.period.map(|p| now + p);
+    }
+
     /// When the next heartbeat is due, if enabled and scheduled.
     pub fn next_deadline(&self) -> Option<Instant> {
         self.next
@@ -315,6 +321,21 @@ mod tests {
         assert_eq!(p.next_deadline(), Some(t0 + ms(1100)));
         p.set_period_ms(0, Some(t0));
         assert!(p.poll(t0 + ms(5000), st).is_none());
+    }
+
+    #[test]
+    fn a_restarted_producer_keeps_its_period_from_the_restart() {
+        let t0 = Instant::now();
+        let mut p = HeartbeatProducer::new(node(3), 100);
+        let st = NmtState::Operational;
+        assert!(p.poll(t0, st).is_some());
+        p.restart(t0 + ms(30));
+        assert_eq!(p.next_deadline(), Some(t0 + ms(130)));
+        assert!(p.poll(t0 + ms(100), st).is_none());
+        assert!(p.poll(t0 + ms(130), st).is_some());
+        let mut off = HeartbeatProducer::new(node(3), 0);
+        off.restart(t0);
+        assert_eq!(off.next_deadline(), None, "a disabled producer stays off");
     }
 
     #[test]

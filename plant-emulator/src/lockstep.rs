@@ -11,7 +11,10 @@
 //! (the daemon's tokio side: SDO, NMT) reach it, and its heartbeats, EMCYs and SDO answers
 //! go out there, so supervision works as in the threaded run. The master's heartbeat is
 //! fed to it in virtual time (the tokio side's wall-clock heartbeats are far too slow for
-//! a clock that runs a thousand times faster).
+//! a clock that runs a thousand times faster); those from the tokio side are dropped, not
+//! delivered: on the modeled wire each would land at whatever cycle the wall clock had
+//! reached, and delay that cycle's frames (a SYNC late, or not, by chance), so that two
+//! runs of one config would differ.
 
 use std::collections::VecDeque;
 use std::sync::Mutex;
@@ -177,13 +180,14 @@ pub struct LockstepDrive {
 impl LockstepDrive {
     /// The drive from now on in lockstep; `outside` is its endpoint on the real bus.
     pub fn new(
-        drive: Drive,
+        mut drive: Drive,
         outside: Box<dyn Bus>,
         wire: WireModel,
         master: MasterHeartbeat,
         log: Option<LogSender<EmulatorRecord>>,
     ) -> Self {
         let base = Instant::now();
+        drive.restart_heartbeat(base);
         Self {
             inner: Mutex::new(Inner {
                 drive,
@@ -221,8 +225,12 @@ impl LockstepDrive {
         }
         inner.next_outside_poll = inner.now + OUTSIDE_POLL;
         // A deadline past: a look, no wait.
+        let master = cob::heartbeat(inner.master.node);
         while let Some(r) = self.outside.read_frame_deadline(inner.base)? {
-            inner.deliver(&r.frame, self.outside.as_ref());
+            // The master's heartbeat comes in virtual time (`deliver`), not by the wall clock.
+            if r.frame.standard_id() != Some(master) {
+                inner.deliver(&r.frame, self.outside.as_ref());
+            }
         }
         Ok(())
     }

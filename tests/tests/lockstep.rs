@@ -274,3 +274,35 @@ fn a_lockstep_period_too_short_for_the_bus_is_counted() {
     assert_eq!(r["late_syncs"], 0, "{r}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Two lockstep runs of one config are the same run, bus timing included. At 400 us a
+/// cycle's frames leave the bus about 55 us idle, so a heartbeat there makes a SYNC late or
+/// not, and two things made that chance: the tokio side's heartbeats, sent by the wall
+/// clock (here every 10 ms of it, tens in a run), reached the modeled wire at whatever
+/// cycle the wall clock had reached; and the drive's own heartbeats kept the phase the
+/// wall clock gave them before the hand-over.
+#[test]
+fn two_lockstep_runs_of_one_config_are_the_same_record_for_record() {
+    let dir = scratch_dir("lockstep-twice");
+    let text = std::fs::read_to_string(config("paper-exp1.toml")).unwrap();
+    assert!(text.contains("period_us = 1000"));
+    let cfg = dir.join("2500hz.toml");
+    std::fs::write(
+        &cfg,
+        text.replace("period_us = 1000", "period_us = 400")
+            + "\n[limits]\nmaster_heartbeat_ms = 10\n",
+    )
+    .unwrap();
+    let topics = ["/control/cycle", "/loop/timing"];
+    let mut runs = Vec::new();
+    for i in 0..2 {
+        let mcap = dir.join(format!("run-{i}.mcap"));
+        let r = run(cfg.to_str().unwrap(), "lockstep", "5", &mcap);
+        assert_eq!(r["cycles"], 12_500, "{r}");
+        runs.push((r["late_syncs"].clone(), records(&mcap, &topics)));
+    }
+    assert_eq!(runs[0].0, runs[1].0, "late SYNCs");
+    assert_eq!(runs[0].1.len(), 25_000);
+    assert!(runs[0].1 == runs[1].1, "the same cycles and timing");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -578,6 +578,14 @@ impl Drive {
         }
     }
 
+    /// Starts the heartbeat's grid again at `now`, the next one a period after it: for the
+    /// hand-over to lockstep, whose virtual time begins there. Otherwise the heartbeats
+    /// would keep the phase the wall clock gave them, and fall at a different point of the
+    /// cycle in each run.
+    pub fn restart_heartbeat(&mut self, now: Instant) {
+        self.hb_producer.restart(now);
+    }
+
     /// Timers: heartbeat production, consumer timeout, SYNC loss, SDO timeout.
     pub fn poll(&mut self, now: Instant) {
         if let Some(f) = self.sdo.poll(now) {
