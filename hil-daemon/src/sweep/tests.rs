@@ -175,3 +175,59 @@ fn a_row_counts_the_syncs_its_bus_could_not_carry_in_time() {
     assert_eq!(values, ["399", "0", "0", "0"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Two JSON values agree: numbers to a few parts in 1e12 (a log's JSON is parsed back to
+/// within an ulp or so), everything else exactly.
+fn agree(a: &serde_json::Value, b: &serde_json::Value) -> bool {
+    use serde_json::Value::{Array, Object};
+    match (a, b) {
+        (Array(x), Array(y)) => x.len() == y.len() && x.iter().zip(y).all(|(a, b)| agree(a, b)),
+        (Object(x), Object(y)) => {
+            x.len() == y.len() && x.iter().all(|(k, a)| y.get(k).is_some_and(|b| agree(a, b)))
+        }
+        _ => match (a.as_f64(), b.as_f64()) {
+            (Some(x), Some(y)) => (x - y).abs() <= 1e-12 * x.abs().max(1.0),
+            _ => a == b,
+        },
+    }
+}
+
+/// Kept runs are written to `runs/` and classified from their MCAPs; runs not kept write
+/// nothing and are classified from their records as they are made: the rows agree.
+#[test]
+fn kept_runs_are_written_and_give_the_rows_of_runs_not_kept() {
+    let dir = std::env::temp_dir().join(format!("hil-sweep-kept-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper-exp2.toml");
+    let axes = [parse_set("controller.gains.kv=4,20").unwrap()];
+    let mut o = short_runs_into(&dir.join("tapped"));
+    o.duration_s = Some(1.0);
+    let tapped = sweep(&cfg, &axes, &o).unwrap();
+    assert!(!dir.join("tapped/runs").exists());
+    o.out = dir.join("kept");
+    o.keep_runs = true;
+    let kept = sweep(&cfg, &axes, &o).unwrap();
+    let mut files: Vec<String> = std::fs::read_dir(dir.join("kept/runs"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    files.sort();
+    assert_eq!(
+        files,
+        [
+            "00000-emulator.mcap",
+            "00000.mcap",
+            "00001-emulator.mcap",
+            "00001.mcap"
+        ]
+    );
+    for (t, k) in tapped.rows.iter().zip(&kept.rows) {
+        let (t, k) = (
+            serde_json::to_value(t).unwrap(),
+            serde_json::to_value(k).unwrap(),
+        );
+        assert!(t["error"].is_null(), "{t}");
+        assert!(agree(&t, &k), "not kept: {t}\nkept: {k}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
