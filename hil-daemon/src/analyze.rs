@@ -423,35 +423,49 @@ pub fn read_path(path: &std::path::Path) -> Result<Recorded, AnalyzeError> {
 /// parsing them (about half of a sweep's instructions).
 #[derive(Clone, Debug, Default)]
 pub struct Taps {
-    daemon: Arc<Mutex<Recorded>>,
-    emulator: Arc<Mutex<Recorded>>,
+    daemon: Shared,
+    emulator: Shared,
 }
 
 impl Taps {
     /// The daemon's log's tap.
     pub fn daemon(&self) -> Box<dyn Tap<DaemonRecord>> {
-        Box::new(DaemonTap(Arc::clone(&self.daemon)))
+        Box::new(self.daemon.clone())
     }
 
     /// The emulator's log's tap.
     pub fn emulator(&self) -> Box<dyn Tap<EmulatorRecord>> {
-        Box::new(EmulatorTap(Arc::clone(&self.emulator)))
+        Box::new(self.emulator.clone())
     }
 
     /// What each side recorded (the daemon's, the emulator's), taken out: call it when the
     /// run's logs are finished.
     pub fn take(&self) -> (Recorded, Recorded) {
-        let take =
-            |m: &Mutex<Recorded>| std::mem::take(&mut *m.lock().unwrap_or_else(|p| p.into_inner()));
-        (take(&self.daemon), take(&self.emulator))
+        (
+            std::mem::take(&mut *self.daemon.lock()),
+            std::mem::take(&mut *self.emulator.lock()),
+        )
     }
 }
 
-struct DaemonTap(Arc<Mutex<Recorded>>);
+/// One side's [`Recorded`], shared by its log's writer thread (the [`Tap`]) and the
+/// [`Taps`] that take it out.
+#[derive(Clone, Debug, Default)]
+struct Shared(Arc<Mutex<Recorded>>);
 
-impl Tap<DaemonRecord> for DaemonTap {
+impl Shared {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Recorded> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn metadata(&self, name: &str, map: &BTreeMap<String, String>) {
+        self.lock().metadata.push((name.to_owned(), map.clone()));
+    }
+}
+
+impl Tap<DaemonRecord> for Shared {
     fn record(&mut self, r: &DaemonRecord) {
-        let mut rec = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let mut rec = self.lock();
         match r {
             DaemonRecord::Cycle(c, at) => rec.cycle(
                 *at,
@@ -495,18 +509,14 @@ impl Tap<DaemonRecord> for DaemonTap {
     }
 
     fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) {
-        let mut rec = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        rec.metadata.push((name.to_owned(), map.clone()));
+        Shared::metadata(self, name, map);
     }
 }
 
-struct EmulatorTap(Arc<Mutex<Recorded>>);
-
-impl Tap<EmulatorRecord> for EmulatorTap {
+impl Tap<EmulatorRecord> for Shared {
     fn record(&mut self, r: &EmulatorRecord) {
         if let Some(t) = r.sync_truth() {
-            let mut rec = self.0.lock().unwrap_or_else(|p| p.into_inner());
-            rec.truth.push(TruthRow {
+            self.lock().truth.push(TruthRow {
                 t_s: t.t_s,
                 partition: t.partition,
                 q_m: Some(t.q_m),
@@ -518,8 +528,7 @@ impl Tap<EmulatorRecord> for EmulatorTap {
     }
 
     fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) {
-        let mut rec = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        rec.metadata.push((name.to_owned(), map.clone()));
+        Shared::metadata(self, name, map);
     }
 }
 
