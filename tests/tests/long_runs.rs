@@ -164,8 +164,8 @@ fn rotated_logs_add_up_to_the_unsplit_run() {
         assert_eq!(a[key], b[key], "{key}: {a} vs {b}");
     }
     // `export` reads the segments one after the other as one log: the same rows as the
-    // unsplit run's, but for the log times and the loop timing (wall-clock heartbeats
-    // shift a lockstep run's frames, above).
+    // unsplit run's, the loop timing included (a lockstep run's bus is on its own
+    // timeline), but for the log times.
     let export = |name: &str| -> PathBuf {
         let csv = dir.join(format!("{name}-csv"));
         both("export", name, &["--csv".as_ref(), csv.as_os_str()]);
@@ -187,18 +187,9 @@ fn rotated_logs_add_up_to_the_unsplit_run() {
             })
             .collect()
     };
-    let timing = [
-        "log_time_ns",
-        "wake_latency_us",
-        "sync_to_feedback_us",
-        "compute_us",
-        "missed_feedback",
-        "overruns",
-        "late_syncs",
-    ];
-    let cycles = rows(&a, "cycles.csv", &timing);
+    let cycles = rows(&a, "cycles.csv", &["log_time_ns"]);
     assert_eq!(cycles.len(), 20_000);
-    assert_eq!(cycles, rows(&b, "cycles.csv", &timing));
+    assert_eq!(cycles, rows(&b, "cycles.csv", &["log_time_ns"]));
     for file in ["plant.csv", "plant_events.csv"] {
         let whole = rows(&a, file, &["log_time_ns"]);
         assert!(!whole.is_empty(), "{file}");
