@@ -117,6 +117,12 @@ pub struct RunReport {
     /// What the interface check found (a real interface: its bit rate, state,
     /// restart-ms; vcan: that the bit rate was not checked); `null` in-process.
     pub interface: Option<can_protocol::bus::interface::InterfaceReport>,
+    /// On an interface: frames the daemon's sockets read without the kernel's arrival
+    /// stamp and so stamped when read, whose SYNC-to-feedback time is a read time, not an
+    /// arrival time. The few that arrive before the kernel's stamping is on, at the start;
+    /// a count that grows through the run means the kernel does not stamp this interface's
+    /// frames. `null` in-process.
+    pub frames_stamped_on_read: Option<u64>,
     /// CAN error frames of the cycle's socket by class (`bus_off`, `error_passive`,
     /// `error_warning`, `no_ack`, `lost_arbitration`, ...).
     pub can_errors: std::collections::BTreeMap<&'static str, u64>,
@@ -376,6 +382,7 @@ pub fn run_with(
     let mut emulator_log = None;
     let mut lockstep_bus = None;
     let mut interface = None;
+    let mut stamped_on_read = None;
     let (tokio_side, cycle_side): (Box<dyn Bus>, Box<dyn Bus>) = match (endpoints, &cfg.bus.iface) {
         (Some(_), _) if cfg.cycle.pace == Pace::Lockstep => {
             return Err(RunError::Invalid(
@@ -397,6 +404,7 @@ pub fn run_with(
             }
             interface = Some(report);
             let b = SocketCanBus::open(iface)?;
+            stamped_on_read = Some(b.stamped_on_read());
             let sibling = b.open_sibling()?;
             (Box::new(b), sibling)
         }
@@ -609,6 +617,7 @@ pub fn run_with(
                 tx_queue_full_cycles: summary.tx_queue_full_cycles,
                 can_errors: summary.can_errors.clone(),
                 interface,
+                frames_stamped_on_read: stamped_on_read.as_ref().map(|c| c.get()),
                 error_counters_max: summary.error_counters_max,
                 timing_us: summary.timing_us,
                 gains,
@@ -949,6 +958,15 @@ fn draw_status(s: &Shared, started: Instant) {
     let _ = out.flush();
 }
 
+/// The summary's line for [`RunReport::frames_stamped_on_read`]; none for none.
+fn stamped_on_read_line(n: Option<u64>) -> Option<String> {
+    n.filter(|&n| n > 0).map(|n| {
+        format!(
+            "frames stamped on read {n}: they came without the kernel's arrival stamp, so their times are when they were read\n"
+        )
+    })
+}
+
 /// The human-readable summary.
 pub fn render(r: &RunReport) -> String {
     let t = &r.timing_us;
@@ -989,6 +1007,7 @@ pub fn render(r: &RunReport) -> String {
     s.push_str(&row("SYNC to feedback", &t.sync_to_feedback));
     s.push_str(&row("compute", &t.compute));
     s.extend(cycle::late_syncs_line(r.late_syncs));
+    s.extend(stamped_on_read_line(r.frames_stamped_on_read));
     if r.steal_ms.iter().any(|&ms| ms > 0.0) {
         let per_cpu: Vec<String> = r
             .steal_ms
@@ -1034,6 +1053,14 @@ pub fn render(r: &RunReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_summary_names_frames_stamped_on_read_only_when_there_were_any() {
+        assert_eq!(stamped_on_read_line(None), None);
+        assert_eq!(stamped_on_read_line(Some(0)), None);
+        let line = stamped_on_read_line(Some(3)).expect("a line");
+        assert!(line.starts_with("frames stamped on read 3:"), "{line}");
+    }
 
     /// The configs of the repository, by name.
     fn config(name: &str) -> Config {

@@ -206,6 +206,8 @@ fn papers_experiments_run_to_completion_deterministically() {
         assert_safe(&ra, StopCause::Duration);
         assert_eq!(ra.cycles, 10_000, "{name}: 10 s at 1 kHz");
         assert_eq!((ra.missed_feedback, ra.exit_code), (0, 0));
+        // No socket, no kernel stamps to miss.
+        assert_eq!(ra.frames_stamped_on_read, None);
         assert_eq!((rb.missed_feedback, rb.exit_code), (0, 0));
         let (ca, cb) = (cycles(&a), cycles(&b));
         assert_eq!(ca.len(), 10_000);

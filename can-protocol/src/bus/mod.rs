@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 pub use asynchronous::AsyncBus;
 pub use inproc::{InProcBus, InProcEndpoint};
-pub use socketcan::SocketCanBus;
+pub use socketcan::{SocketCanBus, StampedOnRead};
 
 use crate::frame::{CanFrame, CanId};
 

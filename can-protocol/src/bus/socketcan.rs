@@ -2,6 +2,7 @@
 
 use std::io;
 use std::os::fd::AsRawFd;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime};
 
@@ -28,8 +29,26 @@ pub struct SocketCanBus {
     /// (SO_TIMESTAMPING, software receive stamps): a frame's time is when it arrived, not
     /// when a thread got round to reading it.
     kernel_timestamps: bool,
-    /// Frames read without the kernel's arrival stamp, and so stamped when read.
-    stamped_on_read: AtomicU64,
+    /// Frames read without the kernel's arrival stamp, and so stamped when read: shared
+    /// with the siblings of this socket ([`Bus::open_sibling`]).
+    stamped_on_read: StampedOnRead,
+}
+
+/// How many frames a socket and its siblings read without the kernel's arrival stamp, and
+/// so stamped when they read them. A handle: it goes on counting after the socket has been
+/// handed on as a `dyn Bus`.
+#[derive(Clone, Debug, Default)]
+pub struct StampedOnRead(Arc<AtomicU64>);
+
+impl StampedOnRead {
+    /// The count so far.
+    pub fn get(&self) -> u64 {
+        self.0.load(Ordering::Relaxed)
+    }
+
+    fn add_one(&self) {
+        self.0.fetch_add(1, Ordering::Relaxed);
+    }
 }
 
 /// Error frames kept for [`Bus::take_error`]; older ones beyond it are dropped (a bus
@@ -39,6 +58,11 @@ const ERROR_BACKLOG: usize = 256;
 impl SocketCanBus {
     /// Opens a raw socket on `iface`. A missing interface is an [`BusError::Open`] naming it.
     pub fn open(iface: &str) -> Result<Self, BusError> {
+        Self::open_counting(iface, StampedOnRead::default())
+    }
+
+    /// [`Self::open`], counting its frames stamped on read in `stamped_on_read`.
+    fn open_counting(iface: &str, stamped_on_read: StampedOnRead) -> Result<Self, BusError> {
         let socket = CanSocket::open(iface).map_err(|source| BusError::Open {
             iface: iface.to_owned(),
             source,
@@ -68,7 +92,7 @@ impl SocketCanBus {
             socket,
             errors: std::sync::Mutex::new(std::collections::VecDeque::new()),
             kernel_timestamps,
-            stamped_on_read: AtomicU64::new(0),
+            stamped_on_read,
         })
     }
 
@@ -76,8 +100,15 @@ impl SocketCanBus {
     /// stamped when it read them: all of them where the kernel cannot stamp frames, and
     /// otherwise those that arrived before the kernel's stamping was on, in the moments
     /// after the first socket of the system asked for it.
+    /// Its siblings' frames are counted with its own.
     pub fn frames_stamped_on_read(&self) -> u64 {
-        self.stamped_on_read.load(Ordering::Relaxed)
+        self.stamped_on_read.get()
+    }
+
+    /// The counter of [`Self::frames_stamped_on_read`], to read after the socket has been
+    /// handed on.
+    pub fn stamped_on_read(&self) -> StampedOnRead {
+        self.stamped_on_read.clone()
     }
 
     /// Waits until a frame can be read, up to `timeout` (microsecond resolution: ppoll).
@@ -114,7 +145,7 @@ impl SocketCanBus {
             frame,
             arrived.map_or_else(
                 || {
-                    self.stamped_on_read.fetch_add(1, Ordering::Relaxed);
+                    self.stamped_on_read.add_one();
                     Instant::now()
                 },
                 instant_of,
@@ -254,7 +285,10 @@ impl Bus for SocketCanBus {
     }
 
     fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
-        Ok(Box::new(Self::open(&self.iface)?))
+        Ok(Box::new(Self::open_counting(
+            &self.iface,
+            self.stamped_on_read.clone(),
+        )?))
     }
 
     fn take_error(&self) -> Option<socketcan::CanError> {

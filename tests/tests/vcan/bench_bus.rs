@@ -130,6 +130,7 @@ fn a_second_sync_producer_stops_the_run_safely() {
     assert_eq!(v["stop_cause"], "second_sync_producer", "{v}");
     // The interface check ran: vcan0 is virtual, so its bit rate was not checked.
     assert_eq!(v["interface"]["virtual_interface"], true, "{v}");
+    assert!(v["frames_stamped_on_read"].is_u64(), "{v}");
     assert!(
         v["interface"]["notes"][0]
             .as_str()

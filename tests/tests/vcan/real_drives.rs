@@ -28,6 +28,26 @@ fn json_of(args: &[&str]) -> (i32, Value, String) {
     )
 }
 
+/// Starts the emulated drive with `start` and waits for its NMT boot-up (0x700 + `node`,
+/// one byte 0), as a master waits for a drive's: from then on it answers SDOs.
+fn booted<T>(node: u8, start: impl FnOnce() -> T) -> T {
+    use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
+    let id = 0x700 + u16::from(node);
+    let bus = SocketCanBus::open(&vcan_iface()).expect("open");
+    bus.set_filters(&[CanFilter::standard(id)]).expect("filter");
+    let process = start();
+    let end = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    loop {
+        let r = bus.read_frame_deadline(end).expect("read");
+        let f = r
+            .unwrap_or_else(|| panic!("node {node} sent no boot-up in 10 s"))
+            .frame;
+        if f.data() == [0] {
+            return process;
+        }
+    }
+}
+
 /// `check` against each EDS: EPOS4 and C5-E usable with their fallbacks, iPOS not (0x6502).
 fn check(drive: &str, eds: &str) -> Value {
     let (code, v, err) = json_of(&[
@@ -84,8 +104,7 @@ fn probe(node: u8, pdos: usize) -> Value {
 fn run_and_analyze(drive: &str, node: u8, dir: &std::path::Path) -> (Value, Value) {
     let emu_mcap = dir.join(format!("{drive}-emu.mcap"));
     let mcap = dir.join(format!("{drive}.mcap"));
-    let emu = emulator(&config(drive), &emu_mcap, &[]);
-    std::thread::sleep(std::time::Duration::from_millis(300));
+    let emu = booted(node, || emulator(&config(drive), &emu_mcap, &[]));
     let p = probe(node, if drive == "c5e" { 16 } else { 8 });
     assert_eq!(p["state"], "switch on disabled", "{p}");
     let d = Daemon::spawn(&config(drive), &mcap, &["--pace", "asap"]);
@@ -95,6 +114,13 @@ fn run_and_analyze(drive: &str, node: u8, dir: &std::path::Path) -> (Value, Valu
     assert_eq!(report["stop_cause"], "duration");
     assert_eq!(report["cycles"], 40_000);
     assert_eq!(report["final_state"], "SwitchOnDisabled");
+    // The emulator's sockets turned the kernel's receive stamps on before the daemon
+    // opened its own: every feedback frame's time is its arrival.
+    let unstamped = report["frames_stamped_on_read"].as_u64();
+    assert!(
+        unstamped.is_some_and(|n| n < 100),
+        "{drive}: {unstamped:?} of 40 000 cycles' frames stamped on read"
+    );
     (report, analyze(&mcap, Some(&emu_mcap)))
 }
 
@@ -182,8 +208,7 @@ fn vendor_drives_checked_probed_and_run_like_the_default_drive() {
 
     // iPOS: refused before anything is enabled, naming 0x6502; the drive stays disabled.
     let emu_mcap = dir.join("ipos-emu.mcap");
-    let emu = emulator(&config("ipos"), &emu_mcap, &[]);
-    std::thread::sleep(std::time::Duration::from_millis(300));
+    let emu = booted(1, || emulator(&config("ipos"), &emu_mcap, &[]));
     probe(1, 8);
     let out = Command::new(bin_path("hil-daemon"))
         .args([
