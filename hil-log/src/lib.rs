@@ -1090,40 +1090,121 @@ pub fn visit_messages(
     bytes: &[u8],
     each: &mut dyn FnMut(&str, u64, &[u8]),
 ) -> Result<Visited, mcap::McapError> {
-    if !bytes.starts_with(mcap::MAGIC) {
-        return Err(mcap::McapError::BadMagic);
-    }
-    let mut truncated = false;
-    let stream =
-        mcap::MessageStream::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())?;
-    for m in stream {
-        match m {
-            Ok(m) => each(&m.channel.topic, m.log_time, &m.data),
-            Err(_) => {
-                truncated = true;
-                break;
-            }
+    let streamed = match stream_messages(&mut &bytes[..], each) {
+        Ok(s) => s,
+        Err(StreamError::Mcap(e)) => return Err(e),
+        Err(StreamError::Io(_)) => unreachable!("a slice reads without error"),
+    };
+    Ok(streamed.visited(bytes.ends_with(mcap::MAGIC)))
+}
+
+/// Why [`stream_messages`] stopped before its input's end.
+#[derive(Debug)]
+enum StreamError {
+    /// The input could not be read.
+    Io(std::io::Error),
+    /// It is not an MCAP: it does not begin with the magic.
+    Mcap(mcap::McapError),
+}
+
+/// What [`stream_messages`] found besides the messages.
+struct Streamed {
+    metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// The data section ended with its data end record, every record before it whole.
+    data_end: bool,
+}
+
+impl Streamed {
+    /// With whether the file ends with the footer's magic, which the stream does not read.
+    fn visited(self, end_magic: bool) -> Visited {
+        Visited {
+            metadata: self.metadata,
+            truncated: !(self.data_end && end_magic),
         }
     }
-    if bytes.len() < 8 || &bytes[bytes.len() - 8..] != mcap::MAGIC {
-        truncated = true;
+}
+
+/// Reads the data section of the MCAP in `input` as it comes (a buffer of a chunk or so,
+/// never the file), handing each message to `each` and keeping the metadata records.
+/// Schemas and channels are checked as `mcap::MessageStream` checks them. A record cut
+/// short or malformed ends the stream there: `data_end` is false.
+fn stream_messages(
+    input: &mut dyn std::io::Read,
+    each: &mut dyn FnMut(&str, u64, &[u8]),
+) -> Result<Streamed, StreamError> {
+    use mcap::records::{Record, op};
+    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let mut magic = [0u8; 8];
+    let mut got = 0;
+    while got < magic.len() {
+        match input.read(&mut magic[got..]) {
+            Ok(0) => break,
+            Ok(n) => got += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(StreamError::Io(e)),
+        }
     }
-    // Metadata records sit between the chunks, outside them: a linear pass finds them.
+    if magic[..got] != *mcap::MAGIC {
+        return Err(StreamError::Mcap(mcap::McapError::BadMagic));
+    }
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_start_magic(true)
+            .with_skip_end_magic(true),
+    );
+    let mut channels = mcap::read::ChannelAccumulator::default();
     let mut metadata = Vec::new();
-    let records = mcap::read::LinearReader::new_with_options(
-        bytes,
-        mcap::read::Options::IgnoreEndMagic.into(),
-    )?;
-    for r in records {
-        match r {
-            Ok(mcap::records::Record::Metadata(m)) => metadata.push((m.name, m.metadata)),
-            Ok(_) => {}
-            Err(_) => break,
+    while let Some(event) = reader.next_event() {
+        let record = match event {
+            Ok(LinearReadEvent::ReadRequest(need)) => {
+                let n = loop {
+                    match input.read(reader.insert(need)) {
+                        Ok(n) => break n,
+                        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                        Err(e) => return Err(StreamError::Io(e)),
+                    }
+                };
+                reader.notify_read(n);
+                continue;
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => {
+                if opcode == op::DATA_END {
+                    return Ok(Streamed {
+                        metadata,
+                        data_end: true,
+                    });
+                }
+                mcap::parse_record(opcode, data)
+            }
+            Err(e) => Err(e),
+        };
+        // A record cut short or malformed: what came before it stands.
+        let ok = match record {
+            Ok(Record::Schema { header, data }) => {
+                channels.add_schema_from_slice(header, &data).is_ok()
+            }
+            Ok(Record::Channel(c)) => channels.add_channel(c).is_ok(),
+            Ok(Record::Message { header, data }) => match channels.get(header.channel_id) {
+                Some(c) => {
+                    each(&c.topic, header.log_time, &data);
+                    true
+                }
+                None => false,
+            },
+            Ok(Record::Metadata(m)) => {
+                metadata.push((m.name, m.metadata));
+                true
+            }
+            Ok(_) => true,
+            Err(_) => false,
+        };
+        if !ok {
+            break;
         }
     }
-    Ok(Visited {
+    Ok(Streamed {
         metadata,
-        truncated,
+        data_end: false,
     })
 }
 
@@ -1167,21 +1248,32 @@ pub fn read_log(path: &Path) -> Result<ReadBack, ReadError> {
 }
 
 /// [`read_log`] as [`visit_messages`]: each message of the log at `path` (the file, or its
-/// segments one after the other) handed to `each`, one file in memory at a time.
+/// segments one after the other) handed to `each`, each file read as a stream: about a
+/// megabyte of it in memory at a time, however long the log.
 pub fn visit_log(
     path: &Path,
     each: &mut dyn FnMut(&str, u64, &[u8]),
 ) -> Result<Visited, ReadError> {
     let mut all = Visited::default();
     for f in log_files(path)? {
-        let bytes = std::fs::read(&f).map_err(|source| ReadError::Io {
+        let io = |source| ReadError::Io {
             path: f.clone(),
             source,
-        })?;
-        let one = visit_messages(&bytes, each).map_err(|source| ReadError::NotMcap {
-            path: f.clone(),
-            source,
-        })?;
+        };
+        let mut file = File::open(&f).map_err(io)?;
+        // A chunk or so in memory at a time, not the file.
+        let streamed =
+            match stream_messages(&mut std::io::BufReader::with_capacity(1 << 20, &file), each) {
+                Ok(s) => s,
+                Err(StreamError::Io(source)) => return Err(io(source)),
+                Err(StreamError::Mcap(source)) => {
+                    return Err(ReadError::NotMcap {
+                        path: f.clone(),
+                        source,
+                    });
+                }
+            };
+        let one = streamed.visited(ends_with_magic(&mut file).map_err(io)?);
         for m in one.metadata {
             // Each segment repeats the metadata written before it.
             if !all.metadata.contains(&m) {
@@ -1191,6 +1283,19 @@ pub fn visit_log(
         all.truncated |= one.truncated;
     }
     Ok(all)
+}
+
+/// Whether `file` ends with the MCAP magic (its last 8 bytes).
+fn ends_with_magic(file: &mut File) -> std::io::Result<bool> {
+    use std::io::Read;
+    let len = file.metadata()?.len();
+    if len < 16 {
+        return Ok(false);
+    }
+    file.seek(SeekFrom::Start(len - 8))?;
+    let mut tail = [0u8; 8];
+    file.read_exact(&mut tail)?;
+    Ok(tail == *mcap::MAGIC)
 }
 
 /// The files of the log at `path`: the file itself, or where it does not exist its
@@ -1513,6 +1618,89 @@ mod tests {
         let cut = &bytes[..bytes.len() / 2];
         let partial = read_messages(cut);
         assert!(partial.map(|p| p.truncated).unwrap_or(true));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// What the mcap crate's reader of a whole file in memory finds in `bytes`: the messages
+    /// up to the first error, the top-level metadata records, and whether it was cut.
+    fn read_whole(bytes: &[u8]) -> Option<ReadBack> {
+        if !bytes.starts_with(mcap::MAGIC) {
+            return None;
+        }
+        let opts = mcap::read::Options::IgnoreEndMagic.into();
+        let mut back = ReadBack {
+            messages: vec![],
+            metadata: vec![],
+            truncated: !bytes.ends_with(mcap::MAGIC),
+        };
+        for m in mcap::MessageStream::new_with_options(bytes, opts).unwrap() {
+            let Ok(m) = m else {
+                back.truncated = true;
+                break;
+            };
+            let text = String::from_utf8(m.data.to_vec()).unwrap();
+            back.messages
+                .push((m.channel.topic.clone(), m.log_time, text));
+        }
+        for r in mcap::read::LinearReader::new_with_options(bytes, opts).unwrap() {
+            match r {
+                Ok(mcap::records::Record::Metadata(m)) => back.metadata.push((m.name, m.metadata)),
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+        Some(back)
+    }
+
+    /// A log read from its file as a stream finds what reading the whole file into memory
+    /// finds, whole and cut anywhere: the same messages, metadata and truncation.
+    #[test]
+    fn a_log_streamed_from_its_file_reads_as_the_whole_file_does() {
+        let dir = scratch("stream");
+        for c in [Compression::Zstd, Compression::None] {
+            let path = dir.join("whole.mcap");
+            let ch = vec![
+                Channel::of::<u64>("/n", "test.N"),
+                Channel::of::<u64>("/m", "test.M"),
+            ];
+            let log =
+                McapLog::<Num>::create_with(&path, ch, 1 << 12, Rotation::default(), c).unwrap();
+            log.metadata("config", BTreeMap::from([("k".to_owned(), "v".to_owned())]));
+            let s = log.sender().lossless();
+            for i in 0..3_000 {
+                s.log(Num(i));
+            }
+            drop(s);
+            log.finish().unwrap();
+            let bytes = std::fs::read(&path).unwrap();
+            let whole = read_log(&path).unwrap();
+            assert!(!whole.truncated);
+            assert_eq!(whole.messages.len(), 3_000);
+            assert_eq!(whole.metadata.len(), 1);
+            let cut_path = dir.join("cut.mcap");
+            let step = bytes.len() / 97;
+            for cut in (0..=bytes.len())
+                .step_by(step)
+                .chain([bytes.len() - 1, bytes.len()])
+            {
+                let part = &bytes[..cut];
+                std::fs::write(&cut_path, part).unwrap();
+                let streamed = read_log(&cut_path);
+                match read_whole(part) {
+                    None => assert!(
+                        matches!(streamed, Err(ReadError::NotMcap { .. })),
+                        "{c:?} cut at {cut}"
+                    ),
+                    Some(expected) => {
+                        let got = streamed.unwrap();
+                        assert_eq!(got.messages, expected.messages, "{c:?} cut at {cut}");
+                        assert_eq!(got.metadata, expected.metadata, "{c:?} cut at {cut}");
+                        assert_eq!(got.truncated, expected.truncated, "{c:?} cut at {cut}");
+                        assert_eq!(got.truncated, cut < bytes.len(), "{c:?} cut at {cut}");
+                    }
+                }
+            }
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
