@@ -11,7 +11,8 @@
 //! (the daemon's tokio side: SDO, NMT) reach it, and its heartbeats, EMCYs and SDO answers
 //! go out there, so supervision works as in the threaded run. The master's heartbeat is
 //! fed to it in virtual time (the tokio side's wall-clock heartbeats are far too slow for
-//! a clock that runs a thousand times faster); those from the tokio side are dropped, not
+//! a clock that runs a thousand times faster), on the modeled wire like the cycle's frames
+//! (`Inner::master_heartbeats`); those from the tokio side are dropped, not
 //! delivered: on the modeled wire each would land at whatever cycle the wall clock had
 //! reached, and delay that cycle's frames (a SYNC late, or not, by chance), so that two
 //! runs of one config would differ.
@@ -110,22 +111,36 @@ impl Inner {
         }
     }
 
-    /// One frame into the drive at its virtual arrival time, then the drive's answers.
+    /// One frame into the drive at its virtual arrival time, then the drive's answers, then
+    /// the master's heartbeats that fell due while the bus carried them.
     fn deliver(&mut self, frame: &CanFrame, outside: &dyn Bus) {
         let at = self.on_wire(frame);
         self.log_frame(Direction::Rx, *frame, at);
-        while self.next_master_heartbeat <= self.now {
+        self.drive.on_frame(frame, at);
+        self.drive.poll(at);
+        self.flush(outside, at);
+        self.master_heartbeats(|due, now| due <= now);
+    }
+
+    /// The master's heartbeats for which `due(its due time, now)` holds, onto the wire: each
+    /// when it is due or, the bus busy then, as soon as it is free (a heartbeat that fell
+    /// due during a cycle's frames goes out after the drive's answers, as from the master's
+    /// transmit queue while it computes), its wire time charged like any frame's, and into
+    /// the drive when its last bit is through.
+    fn master_heartbeats(&mut self, due: impl Fn(Instant, Instant) -> bool) {
+        // A zero period: no heartbeat (the daemon's config refuses one).
+        while !self.master.period.is_zero() && due(self.next_master_heartbeat, self.now) {
             let hb = Heartbeat {
                 node: self.master.node,
                 state: NmtState::Operational,
             }
             .encode();
-            self.drive.on_frame(&hb, self.next_master_heartbeat);
+            self.now = self.now.max(self.next_master_heartbeat);
+            let at = self.on_wire(&hb);
+            self.log_frame(Direction::Rx, hb, at);
+            self.drive.on_frame(&hb, at);
             self.next_master_heartbeat += self.master.period;
         }
-        self.drive.on_frame(frame, at);
-        self.drive.poll(at);
-        self.flush(outside, at);
     }
 
     /// The drive's output: to the cycle thread's queue (as its filters pass), and
@@ -281,8 +296,12 @@ impl Bus for LockstepDrive {
         self.lock().now
     }
 
+    /// The bus idles to `t`, but for the master's heartbeats that fall due before it: one
+    /// due just before `t` can still be on the wire at `t`, and the SYNC is late by what
+    /// is left of it, as on a real bus.
     fn idle_until(&self, t: Instant) -> Duration {
         let mut inner = self.lock();
+        inner.master_heartbeats(|due, _| due < t);
         let late = inner.now.saturating_duration_since(t);
         inner.now = inner.now.max(t);
         late
@@ -299,5 +318,85 @@ impl Drop for LockstepDrive {
             i.wire.bitrate,
             (i.now - i.base).as_secs_f64()
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use can_protocol::bus::InProcBus;
+
+    use super::*;
+    use crate::drive_config::DriveConfig;
+    use crate::emulator_config::EmulatorConfig;
+    use crate::params::PlantParams;
+
+    /// The paper's drive in lockstep on a 1 Mbit/s wire, the master (node 0x7F) beating
+    /// every `period`.
+    fn lockstep(period: Duration) -> LockstepDrive {
+        let drive = Drive::new(
+            PlantParams::paper(),
+            DriveConfig::default(),
+            EmulatorConfig::default(),
+            1000,
+        );
+        let outside = Box::new(InProcBus::new("outside").endpoint());
+        let master = MasterHeartbeat {
+            node: NodeId::new(0x7F).expect("node"),
+            period,
+        };
+        LockstepDrive::new(drive, outside, WireModel::one_megabit(), master, None)
+    }
+
+    fn master_heartbeat() -> CanFrame {
+        Heartbeat {
+            node: NodeId::new(0x7F).expect("node"),
+            state: NmtState::Operational,
+        }
+        .encode()
+    }
+
+    /// `periods` SYNCs, one at the start of each 1 ms period; how late each went out.
+    fn syncs(bus: &LockstepDrive, periods: u32) -> Vec<Duration> {
+        let start = bus.now();
+        let sync = CanFrame::standard(0x080, &[]);
+        (0..periods)
+            .map(|k| {
+                let late = bus.idle_until(start + Duration::from_millis(k.into()));
+                bus.write_frame(&sync).expect("write");
+                late
+            })
+            .collect()
+    }
+
+    /// The master's heartbeats take their wire time, as the cycle's frames do: 100 ms of
+    /// SYNCs with a heartbeat every 10 ms carry 9 heartbeats more than with one an hour.
+    #[test]
+    fn the_masters_heartbeats_take_wire_time() {
+        let (often, rarely) = (
+            lockstep(Duration::from_millis(10)),
+            lockstep(Duration::from_secs(3600)),
+        );
+        syncs(&often, 100);
+        syncs(&rarely, 100);
+        let ((busy_often, n_often), (busy_rarely, n_rarely)) =
+            (often.bus_time(), rarely.bus_time());
+        assert_eq!(n_often - n_rarely, 9);
+        let hb = WireModel::one_megabit().frame_time(&master_heartbeat());
+        assert_eq!(busy_often - busy_rarely, 9 * hb);
+    }
+
+    /// A heartbeat due just before a period begins is still on the wire when it does: that
+    /// period's SYNC goes out late by the rest of it. Due at a period's start, the SYNC
+    /// wins and the heartbeat follows it, so no SYNC is late.
+    #[test]
+    fn a_heartbeat_on_the_wire_at_a_periods_start_makes_its_sync_late() {
+        let hb = WireModel::one_megabit().frame_time(&master_heartbeat());
+        let before = Duration::from_micros(10);
+        assert!(hb > before, "a heartbeat frame lasts {hb:?}");
+        let late = syncs(&lockstep(Duration::from_millis(1) - before), 5);
+        assert_eq!(late[0], Duration::ZERO);
+        assert_eq!(late[1], hb - before, "{late:?}");
+        let aligned = syncs(&lockstep(Duration::from_millis(1)), 5);
+        assert!(aligned.iter().all(|l| l.is_zero()), "{aligned:?}");
     }
 }

@@ -145,7 +145,8 @@ fn an_asap_run_that_outruns_its_writer_loses_nothing() {
 /// (which a 2 s run passes in milliseconds): the cycle's records one period apart (a
 /// heartbeat on the bus moves a cycle's frames by its wire time), the drive's truth
 /// beside them in the other file, the feedback's latency the wire model's, and the log
-/// lines stamped by the wall clock in their place: the stop after the last cycle.
+/// lines stamped by the wall clock in their place: the stop after the last cycle. (Every
+/// 100 ms both the drive's and the master's heartbeats are on the wire in one cycle.)
 #[test]
 fn a_lockstep_run_s_logs_are_on_its_simulated_timeline() {
     let dir = scratch_dir("lockstep-timeline");
@@ -163,17 +164,18 @@ fn a_lockstep_run_s_logs_are_on_its_simulated_timeline() {
     let period = 1_000_000i64;
     let cycles = times(&daemon, "/control/cycle");
     assert_eq!(cycles.len(), 2000);
-    // A heartbeat frame is about 50 us on the wire at 1 Mbit/s.
+    // A heartbeat frame is about 60 us on the wire at 1 Mbit/s; the drive's and the
+    // master's fall due in the same cycle.
     for (k, w) in cycles.windows(2).enumerate() {
         assert!(
-            (w[1] - w[0] - period).abs() < 100_000,
+            (w[1] - w[0] - period).abs() < 130_000,
             "cycles {k} and {} are {} ns apart",
             k + 1,
             w[1] - w[0]
         );
     }
     let span = cycles[cycles.len() - 1] - cycles[0];
-    assert!((span - 1999 * period).abs() < 100_000, "{span} ns");
+    assert!((span - 1999 * period).abs() < 130_000, "{span} ns");
     // The drive samples at each SYNC, before the cycle's record is made of its answer.
     let syncs = times(&drive, "/plant/sync");
     let first = syncs.iter().position(|&t| t > cycles[0] - period).unwrap();
