@@ -1090,7 +1090,7 @@ pub fn visit_messages(
     bytes: &[u8],
     each: &mut dyn FnMut(&str, u64, &[u8]),
 ) -> Result<Visited, mcap::McapError> {
-    let streamed = match stream_messages(&mut &bytes[..], each) {
+    let streamed = match stream_messages(&mut &bytes[..], bytes.len(), each) {
         Ok(s) => s,
         Err(StreamError::Mcap(e)) => return Err(e),
         Err(StreamError::Io(_)) => unreachable!("a slice reads without error"),
@@ -1127,9 +1127,12 @@ impl Streamed {
 /// Reads the data section of the MCAP in `input` as it comes (a buffer of a chunk or so,
 /// never the file), handing each message to `each` and keeping the metadata records.
 /// Schemas and channels are checked as `mcap::MessageStream` checks them. A record cut
-/// short or malformed ends the stream there: `data_end` is false.
+/// short or malformed ends the stream there: `data_end` is false. No record is longer
+/// than the input's `len` bytes: a corrupt length is such a malformed record, not an
+/// allocation of what it claims.
 fn stream_messages(
     input: &mut dyn std::io::Read,
+    len: usize,
     each: &mut dyn FnMut(&str, u64, &[u8]),
 ) -> Result<Streamed, StreamError> {
     use mcap::records::{Record, op};
@@ -1150,20 +1153,28 @@ fn stream_messages(
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default()
             .with_skip_start_magic(true)
-            .with_skip_end_magic(true),
+            .with_skip_end_magic(true)
+            .with_record_length_limit(len),
     );
     let mut channels = mcap::read::ChannelAccumulator::default();
     let mut metadata = Vec::new();
+    let mut left = len.saturating_sub(got);
     while let Some(event) = reader.next_event() {
         let record = match event {
             Ok(LinearReadEvent::ReadRequest(need)) => {
+                // Never a buffer beyond what the input has left (a corrupt length's need).
+                let want = need.min(left);
                 let n = loop {
-                    match input.read(reader.insert(need)) {
+                    if want == 0 {
+                        break 0;
+                    }
+                    match input.read(reader.insert(want)) {
                         Ok(n) => break n,
                         Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
                         Err(e) => return Err(StreamError::Io(e)),
                     }
                 };
+                left -= n.min(left);
                 reader.notify_read(n);
                 continue;
             }
@@ -1261,18 +1272,20 @@ pub fn visit_log(
             source,
         };
         let mut file = File::open(&f).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len();
+        let len = usize::try_from(len).unwrap_or(usize::MAX);
         // A chunk or so in memory at a time, not the file.
-        let streamed =
-            match stream_messages(&mut std::io::BufReader::with_capacity(1 << 20, &file), each) {
-                Ok(s) => s,
-                Err(StreamError::Io(source)) => return Err(io(source)),
-                Err(StreamError::Mcap(source)) => {
-                    return Err(ReadError::NotMcap {
-                        path: f.clone(),
-                        source,
-                    });
-                }
-            };
+        let mut input = std::io::BufReader::with_capacity(1 << 20, &file);
+        let streamed = match stream_messages(&mut input, len, each) {
+            Ok(s) => s,
+            Err(StreamError::Io(source)) => return Err(io(source)),
+            Err(StreamError::Mcap(source)) => {
+                return Err(ReadError::NotMcap {
+                    path: f.clone(),
+                    source,
+                });
+            }
+        };
         let one = streamed.visited(ends_with_magic(&mut file).map_err(io)?);
         for m in one.metadata {
             // Each segment repeats the metadata written before it.
@@ -1700,6 +1713,58 @@ mod tests {
                     }
                 }
             }
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A record whose length field is corrupt (claiming more than the file holds, up to
+    /// 2^63 bytes) ends the reading there, as a cut does: the records before it are read,
+    /// the log is truncated, and nothing tries to allocate what the length claims.
+    #[test]
+    fn a_corrupt_record_length_reads_as_a_cut_not_as_an_allocation() {
+        let dir = scratch("corrupt-length");
+        let path = dir.join("whole.mcap");
+        let ch = vec![Channel::of::<u64>("/n", "test.N")];
+        let log =
+            McapLog::<Num>::create_with(&path, ch, 1 << 12, Rotation::default(), Compression::None)
+                .unwrap();
+        let s = log.sender().lossless();
+        for i in 0..20_000 {
+            s.log(Num(i));
+        }
+        drop(s);
+        log.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        // The top-level records: opcode, u64 length, body.
+        let mut chunks = vec![];
+        let mut at = 8;
+        while at + 9 <= bytes.len() - 8 {
+            let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+            if bytes[at] == 0x06 {
+                chunks.push(at);
+            }
+            at += 9 + len;
+        }
+        assert!(chunks.len() >= 2, "{} chunks", chunks.len());
+        let whole = read_log(&path).unwrap();
+        let in_first = whole.messages.len();
+        let cut = dir.join("corrupt.mcap");
+        for claim in [bytes.len() as u64 + 1, 1 << 40, 1 << 63] {
+            let mut b = bytes.clone();
+            b[chunks[1] + 1..chunks[1] + 9].copy_from_slice(&claim.to_le_bytes());
+            std::fs::write(&cut, &b).unwrap();
+            let got = read_log(&cut).unwrap();
+            assert!(got.truncated, "{claim}");
+            assert!(
+                !got.messages.is_empty() && got.messages.len() < in_first,
+                "{claim}: {}",
+                got.messages.len()
+            );
+            assert_eq!(
+                got.messages[..],
+                whole.messages[..got.messages.len()],
+                "{claim}"
+            );
         }
         std::fs::remove_dir_all(&dir).unwrap();
     }
