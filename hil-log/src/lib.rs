@@ -1090,21 +1090,22 @@ pub fn visit_messages(
     bytes: &[u8],
     each: &mut dyn FnMut(&str, u64, &[u8]),
 ) -> Result<Visited, mcap::McapError> {
-    let streamed = match stream_messages(&mut &bytes[..], bytes.len(), each) {
-        Ok(s) => s,
-        Err(StreamError::Mcap(e)) => return Err(e),
-        Err(StreamError::Io(_)) => unreachable!("a slice reads without error"),
-    };
+    let streamed = stream_messages(&mut &bytes[..], bytes.len(), each).map_err(|e| match e {
+        StreamError::Io(e) => mcap::McapError::Io(e),
+        StreamError::Mcap(e) | StreamError::Sink(e) => e,
+    })?;
     Ok(streamed.visited(bytes.ends_with(mcap::MAGIC)))
 }
 
-/// Why [`stream_messages`] stopped before its input's end.
+/// Why [`stream_records`] stopped before its input's end.
 #[derive(Debug)]
 enum StreamError {
     /// The input could not be read.
     Io(std::io::Error),
     /// It is not an MCAP: it does not begin with the magic.
     Mcap(mcap::McapError),
+    /// What the records were handed to failed (a recovered log's writer).
+    Sink(mcap::McapError),
 }
 
 /// What [`stream_messages`] found besides the messages.
@@ -1124,17 +1125,44 @@ impl Streamed {
     }
 }
 
-/// Reads the data section of the MCAP in `input` as it comes (a buffer of a chunk or so,
-/// never the file), handing each message to `each` and keeping the metadata records.
-/// Schemas and channels are checked as `mcap::MessageStream` checks them. A record cut
-/// short or malformed ends the stream there: `data_end` is false. No record is longer
-/// than the input's `len` bytes: a corrupt length is such a malformed record, not an
-/// allocation of what it claims.
+/// [`stream_records`]' messages handed to `each` (topic, log time, data), its metadata
+/// kept.
 fn stream_messages(
     input: &mut dyn std::io::Read,
     len: usize,
     each: &mut dyn FnMut(&str, u64, &[u8]),
 ) -> Result<Streamed, StreamError> {
+    let mut metadata = Vec::new();
+    let data_end = stream_records(input, len, &mut |item| {
+        match item {
+            Item::Message(m) => each(&m.channel.topic, m.log_time, &m.data),
+            Item::Metadata(m) => metadata.push((m.name, m.metadata)),
+        }
+        Ok(())
+    })?;
+    Ok(Streamed { metadata, data_end })
+}
+
+/// A record of an MCAP's data section that [`stream_records`] hands on.
+enum Item<'a> {
+    /// A message, with its channel (and the channel's schema).
+    Message(mcap::Message<'a>),
+    /// A metadata record.
+    Metadata(mcap::records::Metadata),
+}
+
+/// Reads the data section of the MCAP in `input` as it comes (a buffer of a chunk or so,
+/// never the file), handing each message and metadata record to `each` in file order.
+/// Schemas and channels are checked as `mcap::MessageStream` checks them. A record cut
+/// short or malformed ends the stream there; whether the data section ended whole, with
+/// its data end record, is returned. No record is longer than the input's `len` bytes and
+/// no read asks for more than is left of them: a corrupt length is a malformed record,
+/// not an allocation of what it claims.
+fn stream_records(
+    input: &mut dyn std::io::Read,
+    len: usize,
+    each: &mut dyn FnMut(Item<'_>) -> Result<(), mcap::McapError>,
+) -> Result<bool, StreamError> {
     use mcap::records::{Record, op};
     use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
     let mut magic = [0u8; 8];
@@ -1157,12 +1185,10 @@ fn stream_messages(
             .with_record_length_limit(len),
     );
     let mut channels = mcap::read::ChannelAccumulator::default();
-    let mut metadata = Vec::new();
     let mut left = len.saturating_sub(got);
     while let Some(event) = reader.next_event() {
         let record = match event {
             Ok(LinearReadEvent::ReadRequest(need)) => {
-                // Never a buffer beyond what the input has left (a corrupt length's need).
                 let want = need.min(left);
                 let n = loop {
                     if want == 0 {
@@ -1180,43 +1206,41 @@ fn stream_messages(
             }
             Ok(LinearReadEvent::Record { opcode, data }) => {
                 if opcode == op::DATA_END {
-                    return Ok(Streamed {
-                        metadata,
-                        data_end: true,
-                    });
+                    return Ok(true);
                 }
                 mcap::parse_record(opcode, data)
             }
             Err(e) => Err(e),
         };
         // A record cut short or malformed: what came before it stands.
-        let ok = match record {
+        let item = match record {
             Ok(Record::Schema { header, data }) => {
-                channels.add_schema_from_slice(header, &data).is_ok()
-            }
-            Ok(Record::Channel(c)) => channels.add_channel(c).is_ok(),
-            Ok(Record::Message { header, data }) => match channels.get(header.channel_id) {
-                Some(c) => {
-                    each(&c.topic, header.log_time, &data);
-                    true
+                match channels.add_schema_from_slice(header, &data) {
+                    Ok(()) => continue,
+                    Err(_) => break,
                 }
-                None => false,
-            },
-            Ok(Record::Metadata(m)) => {
-                metadata.push((m.name, m.metadata));
-                true
             }
-            Ok(_) => true,
-            Err(_) => false,
+            Ok(Record::Channel(c)) => match channels.add_channel(c) {
+                Ok(()) => continue,
+                Err(_) => break,
+            },
+            Ok(Record::Message { header, data }) => match channels.get(header.channel_id) {
+                Some(channel) => Item::Message(mcap::Message {
+                    channel,
+                    sequence: header.sequence,
+                    log_time: header.log_time,
+                    publish_time: header.publish_time,
+                    data,
+                }),
+                None => break,
+            },
+            Ok(Record::Metadata(m)) => Item::Metadata(m),
+            Ok(_) => continue,
+            Err(_) => break,
         };
-        if !ok {
-            break;
-        }
+        each(item).map_err(StreamError::Sink)?;
     }
-    Ok(Streamed {
-        metadata,
-        data_end: false,
-    })
+    Ok(false)
 }
 
 /// Why [`read_log`] could not read a log.
@@ -1276,16 +1300,13 @@ pub fn visit_log(
         let len = usize::try_from(len).unwrap_or(usize::MAX);
         // A chunk or so in memory at a time, not the file.
         let mut input = std::io::BufReader::with_capacity(1 << 20, &file);
-        let streamed = match stream_messages(&mut input, len, each) {
-            Ok(s) => s,
-            Err(StreamError::Io(source)) => return Err(io(source)),
-            Err(StreamError::Mcap(source)) => {
-                return Err(ReadError::NotMcap {
-                    path: f.clone(),
-                    source,
-                });
-            }
-        };
+        let streamed = stream_messages(&mut input, len, each).map_err(|e| match e {
+            StreamError::Io(source) => io(source),
+            StreamError::Mcap(source) | StreamError::Sink(source) => ReadError::NotMcap {
+                path: f.clone(),
+                source,
+            },
+        })?;
         let one = streamed.visited(ends_with_magic(&mut file).map_err(io)?);
         for m in one.metadata {
             // Each segment repeats the metadata written before it.
@@ -1351,17 +1372,22 @@ pub struct Recovered {
 /// their ids, log and publish times and sequence numbers, and its metadata. The output is
 /// created new: an existing file is an error.
 pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
-    let bytes = std::fs::read(input).map_err(|source| ReadError::Io {
+    let in_err = |source| ReadError::Io {
         path: input.to_owned(),
         source,
-    })?;
+    };
     let not_mcap = |source| ReadError::NotMcap {
         path: input.to_owned(),
         source,
     };
-    if !bytes.starts_with(mcap::MAGIC) {
+    let mut source = File::open(input).map_err(in_err)?;
+    let len = source.metadata().map_err(in_err)?.len();
+    // Not an MCAP: an error before an output exists.
+    let mut magic = [0u8; 8];
+    if std::io::Read::read_exact(&mut source, &mut magic).is_err() || magic != *mcap::MAGIC {
         return Err(not_mcap(mcap::McapError::BadMagic));
     }
+    source.seek(SeekFrom::Start(0)).map_err(in_err)?;
     let write_err = |source| ReadError::Write {
         path: output.to_owned(),
         source,
@@ -1381,39 +1407,29 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
     )
     .create(BufWriter::new(file))
     .map_err(out_err)?;
-    let mut truncated = bytes.len() < 8 || &bytes[bytes.len() - 8..] != mcap::MAGIC;
-    let mut messages = 0;
-    let stream =
-        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(not_mcap)?;
-    for m in stream {
-        match m {
-            Ok(m) => {
-                w.write(&m).map_err(out_err)?;
+    let (mut messages, mut metadata) = (0, 0);
+    // Read as a stream, a chunk or so at a time: a long run's log is not held.
+    let mut reader = std::io::BufReader::with_capacity(1 << 20, &source);
+    let len = usize::try_from(len).unwrap_or(usize::MAX);
+    let data_end = stream_records(&mut reader, len, &mut |item| {
+        match item {
+            Item::Message(m) => {
+                w.write(&m)?;
                 messages += 1;
             }
-            Err(_) => {
-                truncated = true;
-                break;
-            }
-        }
-    }
-    let mut metadata = 0;
-    let records = mcap::read::LinearReader::new_with_options(
-        &bytes,
-        mcap::read::Options::IgnoreEndMagic.into(),
-    )
-    .map_err(not_mcap)?;
-    for r in records {
-        match r {
-            Ok(mcap::records::Record::Metadata(m)) => {
-                w.write_metadata(&m).map_err(out_err)?;
+            Item::Metadata(m) => {
+                w.write_metadata(&m)?;
                 metadata += 1;
             }
-            Ok(_) => {}
-            Err(_) => break,
         }
-    }
+        Ok(())
+    })
+    .map_err(|e| match e {
+        StreamError::Io(e) => in_err(e),
+        StreamError::Mcap(e) => not_mcap(e),
+        StreamError::Sink(e) => out_err(e),
+    })?;
+    let truncated = !(data_end && ends_with_magic(&mut source).map_err(in_err)?);
     w.finish().map_err(out_err)?;
     let mut file = w.into_inner();
     file.flush().map_err(write_err)?;
@@ -1765,6 +1781,13 @@ mod tests {
                 whole.messages[..got.messages.len()],
                 "{claim}"
             );
+            // `recover` reads the same stream: the same messages, rewritten whole.
+            let out = dir.join(format!("recovered-{claim}.mcap"));
+            let r = recover(&cut, &out).unwrap();
+            assert!(r.input_truncated, "{claim}");
+            let after = read_log(&out).unwrap();
+            assert!(!after.truncated, "{claim}");
+            assert_eq!(after.messages, got.messages, "{claim}");
         }
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -1823,6 +1846,10 @@ mod tests {
         std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
         let before = read_messages(&std::fs::read(&cut).unwrap()).unwrap();
         assert!(before.truncated);
+        // What the mcap crate's own reader finds in the cut file, to the message.
+        let whole_reader = read_whole(&std::fs::read(&cut).unwrap()).unwrap();
+        assert_eq!(before.messages, whole_reader.messages);
+        assert!(before.messages.len() > 30_000, "{}", before.messages.len());
         let out = dir.join("whole.mcap");
         let r = recover(&cut, &out).unwrap();
         assert!(r.input_truncated);
@@ -1832,6 +1859,15 @@ mod tests {
         assert!(!after.truncated);
         assert_eq!(after.messages, before.messages);
         assert_eq!(after.metadata, before.metadata);
+        // A whole file is copied whole, and says it was not cut.
+        let copy = dir.join("copy.mcap");
+        let r = recover(&path, &copy).unwrap();
+        assert!(!r.input_truncated);
+        assert_eq!((r.messages, r.metadata), (60_000, 1));
+        assert_eq!(
+            read_log(&copy).unwrap().messages,
+            read_log(&path).unwrap().messages
+        );
         // The output is new: never written over.
         let e = recover(&cut, &out).unwrap_err().to_string();
         assert!(e.contains("whole.mcap"), "{e}");
