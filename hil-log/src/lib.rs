@@ -1151,6 +1151,17 @@ enum Item<'a> {
     Metadata(mcap::records::Metadata),
 }
 
+/// Reads the MCAP magic that begins `input`: anything else, a shorter input included, is
+/// not an MCAP.
+fn expect_magic(input: &mut dyn std::io::Read) -> Result<(), StreamError> {
+    let mut magic = [0u8; 8];
+    match input.read_exact(&mut magic) {
+        Ok(()) if magic == *mcap::MAGIC => Ok(()),
+        Err(e) if e.kind() != std::io::ErrorKind::UnexpectedEof => Err(StreamError::Io(e)),
+        _ => Err(StreamError::Mcap(mcap::McapError::BadMagic)),
+    }
+}
+
 /// Reads the data section of the MCAP in `input` as it comes (a buffer of a chunk or so,
 /// never the file), handing each message and metadata record to `each` in file order.
 /// Schemas and channels are checked as `mcap::MessageStream` checks them. A record cut
@@ -1165,19 +1176,7 @@ fn stream_records(
 ) -> Result<bool, StreamError> {
     use mcap::records::{Record, op};
     use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
-    let mut magic = [0u8; 8];
-    let mut got = 0;
-    while got < magic.len() {
-        match input.read(&mut magic[got..]) {
-            Ok(0) => break,
-            Ok(n) => got += n,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(StreamError::Io(e)),
-        }
-    }
-    if magic[..got] != *mcap::MAGIC {
-        return Err(StreamError::Mcap(mcap::McapError::BadMagic));
-    }
+    expect_magic(input)?;
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default()
             .with_skip_start_magic(true)
@@ -1185,7 +1184,7 @@ fn stream_records(
             .with_record_length_limit(len),
     );
     let mut channels = mcap::read::ChannelAccumulator::default();
-    let mut left = len.saturating_sub(got);
+    let mut left = len.saturating_sub(mcap::MAGIC.len());
     while let Some(event) = reader.next_event() {
         let record = match event {
             Ok(LinearReadEvent::ReadRequest(need)) => {
@@ -1200,7 +1199,7 @@ fn stream_records(
                         Err(e) => return Err(StreamError::Io(e)),
                     }
                 };
-                left -= n.min(left);
+                left -= n;
                 reader.notify_read(n);
                 continue;
             }
@@ -1297,17 +1296,19 @@ pub fn visit_log(
         };
         let mut file = File::open(&f).map_err(io)?;
         let len = file.metadata().map_err(io)?.len();
-        let len = usize::try_from(len).unwrap_or(usize::MAX);
         // A chunk or so in memory at a time, not the file.
         let mut input = std::io::BufReader::with_capacity(1 << 20, &file);
-        let streamed = stream_messages(&mut input, len, each).map_err(|e| match e {
-            StreamError::Io(source) => io(source),
-            StreamError::Mcap(source) | StreamError::Sink(source) => ReadError::NotMcap {
-                path: f.clone(),
-                source,
-            },
-        })?;
-        let one = streamed.visited(ends_with_magic(&mut file).map_err(io)?);
+        let streamed =
+            stream_messages(&mut input, usize::try_from(len).unwrap_or(usize::MAX), each).map_err(
+                |e| match e {
+                    StreamError::Io(source) => io(source),
+                    StreamError::Mcap(source) | StreamError::Sink(source) => ReadError::NotMcap {
+                        path: f.clone(),
+                        source,
+                    },
+                },
+            )?;
+        let one = streamed.visited(ends_with_magic(&mut file, len).map_err(io)?);
         for m in one.metadata {
             // Each segment repeats the metadata written before it.
             if !all.metadata.contains(&m) {
@@ -1319,10 +1320,9 @@ pub fn visit_log(
     Ok(all)
 }
 
-/// Whether `file` ends with the MCAP magic (its last 8 bytes).
-fn ends_with_magic(file: &mut File) -> std::io::Result<bool> {
+/// Whether `file`, `len` bytes long, ends with the MCAP magic (its last 8 bytes).
+fn ends_with_magic(file: &mut File, len: u64) -> std::io::Result<bool> {
     use std::io::Read;
-    let len = file.metadata()?.len();
     if len < 16 {
         return Ok(false);
     }
@@ -1380,14 +1380,6 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
         path: input.to_owned(),
         source,
     };
-    let mut source = File::open(input).map_err(in_err)?;
-    let len = source.metadata().map_err(in_err)?.len();
-    // Not an MCAP: an error before an output exists.
-    let mut magic = [0u8; 8];
-    if std::io::Read::read_exact(&mut source, &mut magic).is_err() || magic != *mcap::MAGIC {
-        return Err(not_mcap(mcap::McapError::BadMagic));
-    }
-    source.seek(SeekFrom::Start(0)).map_err(in_err)?;
     let write_err = |source| ReadError::Write {
         path: output.to_owned(),
         source,
@@ -1396,6 +1388,16 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
         mcap::McapError::Io(source) => write_err(source),
         other => write_err(std::io::Error::other(other)),
     };
+    let stream_err = |e| match e {
+        StreamError::Io(e) => in_err(e),
+        StreamError::Mcap(e) => not_mcap(e),
+        StreamError::Sink(e) => out_err(e),
+    };
+    let mut source = File::open(input).map_err(in_err)?;
+    let len = source.metadata().map_err(in_err)?.len();
+    // Not an MCAP: an error before an output exists.
+    expect_magic(&mut source).map_err(stream_err)?;
+    source.seek(SeekFrom::Start(0)).map_err(in_err)?;
     let file = std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)
@@ -1410,26 +1412,25 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
     let (mut messages, mut metadata) = (0, 0);
     // Read as a stream, a chunk or so at a time: a long run's log is not held.
     let mut reader = std::io::BufReader::with_capacity(1 << 20, &source);
-    let len = usize::try_from(len).unwrap_or(usize::MAX);
-    let data_end = stream_records(&mut reader, len, &mut |item| {
-        match item {
-            Item::Message(m) => {
-                w.write(&m)?;
-                messages += 1;
+    let data_end = stream_records(
+        &mut reader,
+        usize::try_from(len).unwrap_or(usize::MAX),
+        &mut |item| {
+            match item {
+                Item::Message(m) => {
+                    w.write(&m)?;
+                    messages += 1;
+                }
+                Item::Metadata(m) => {
+                    w.write_metadata(&m)?;
+                    metadata += 1;
+                }
             }
-            Item::Metadata(m) => {
-                w.write_metadata(&m)?;
-                metadata += 1;
-            }
-        }
-        Ok(())
-    })
-    .map_err(|e| match e {
-        StreamError::Io(e) => in_err(e),
-        StreamError::Mcap(e) => not_mcap(e),
-        StreamError::Sink(e) => out_err(e),
-    })?;
-    let truncated = !(data_end && ends_with_magic(&mut source).map_err(in_err)?);
+            Ok(())
+        },
+    )
+    .map_err(stream_err)?;
+    let truncated = !(data_end && ends_with_magic(&mut source, len).map_err(in_err)?);
     w.finish().map_err(out_err)?;
     let mut file = w.into_inner();
     file.flush().map_err(write_err)?;
