@@ -214,6 +214,17 @@ fn a_lockstep_run_s_logs_are_on_its_simulated_timeline() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Experiment 1's config with a cycle period of `period_us` and `extra` TOML appended,
+/// written into `dir`.
+fn exp1_every(dir: &Path, period_us: u32, extra: &str) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(config("paper-exp1.toml")).unwrap();
+    assert!(text.contains("period_us = 1000"));
+    let cfg = dir.join(format!("exp1-{period_us}us.toml"));
+    let text = text.replace("period_us = 1000", &format!("period_us = {period_us}"));
+    std::fs::write(&cfg, format!("{text}\n{extra}")).unwrap();
+    cfg
+}
+
 /// How far behind the run's timeline a log line stamped by the wall clock may fall: the
 /// lead is set every 10 cycles, and the stop's line after the last.
 const LEAD_SLACK_NS: i64 = 1_000_000;
@@ -225,10 +236,7 @@ const LEAD_SLACK_NS: i64 = 1_000_000;
 #[test]
 fn a_lockstep_period_too_short_for_the_bus_is_counted() {
     let dir = scratch_dir("lockstep-late-syncs");
-    let text = std::fs::read_to_string(config("paper-exp1.toml")).unwrap();
-    assert!(text.contains("period_us = 1000"));
-    let cfg = dir.join("4khz.toml");
-    std::fs::write(&cfg, text.replace("period_us = 1000", "period_us = 250")).unwrap();
+    let cfg = exp1_every(&dir, 250, "");
     let r = run(
         cfg.to_str().unwrap(),
         "lockstep",
@@ -286,15 +294,7 @@ fn a_lockstep_period_too_short_for_the_bus_is_counted() {
 #[test]
 fn two_lockstep_runs_of_one_config_are_the_same_record_for_record() {
     let dir = scratch_dir("lockstep-twice");
-    let text = std::fs::read_to_string(config("paper-exp1.toml")).unwrap();
-    assert!(text.contains("period_us = 1000"));
-    let cfg = dir.join("2500hz.toml");
-    std::fs::write(
-        &cfg,
-        text.replace("period_us = 1000", "period_us = 400")
-            + "\n[limits]\nmaster_heartbeat_ms = 10\n",
-    )
-    .unwrap();
+    let cfg = exp1_every(&dir, 400, "[limits]\nmaster_heartbeat_ms = 10\n");
     let topics = ["/control/cycle", "/loop/timing"];
     let mut runs = Vec::new();
     for i in 0..2 {
