@@ -96,17 +96,11 @@ impl SocketCanBus {
         })
     }
 
-    /// How many frames this socket has read without the kernel's arrival stamp, which it
-    /// stamped when it read them: all of them where the kernel cannot stamp frames, and
-    /// otherwise those that arrived before the kernel's stamping was on, in the moments
-    /// after the first socket of the system asked for it.
-    /// Its siblings' frames are counted with its own.
-    pub fn frames_stamped_on_read(&self) -> u64 {
-        self.stamped_on_read.get()
-    }
-
-    /// The counter of [`Self::frames_stamped_on_read`], to read after the socket has been
-    /// handed on.
+    /// The count of frames this socket and its siblings read without the kernel's arrival
+    /// stamp, which they stamped when they read them: all of them where the kernel cannot
+    /// stamp frames, and otherwise those that arrived before the kernel's stamping was on,
+    /// in the moments after the first socket of the system asked for it. A handle, to read
+    /// after the socket has been handed on.
     pub fn stamped_on_read(&self) -> StampedOnRead {
         self.stamped_on_read.clone()
     }

@@ -153,10 +153,10 @@ fn a_frame_is_stamped_when_it_arrived_not_when_it_was_read() {
     // comes with the kernel's stamp: from then on every frame to b has one.
     let probe = parse_frame("122#01").expect("frame");
     let stamped = (0..1000).any(|_| {
-        let unstamped = b.frames_stamped_on_read();
+        let unstamped = b.stamped_on_read().get();
         a.write_frame(&probe).expect("write");
         assert_eq!(read(&b), Some(probe));
-        b.frames_stamped_on_read() == unstamped
+        b.stamped_on_read().get() == unstamped
     });
     assert!(stamped, "no frame of 1000 came with the kernel's stamp");
     let frame = parse_frame("123#C0FFEE").expect("frame");
@@ -165,14 +165,14 @@ fn a_frame_is_stamped_when_it_arrived_not_when_it_was_read() {
     let sent = Instant::now();
     // The frame waits in b's queue while nobody reads: what is tested is the stamp.
     std::thread::sleep(Duration::from_millis(200));
-    let unstamped = b.frames_stamped_on_read();
+    let unstamped = b.stamped_on_read().get();
     let r = b
         .read_frame_deadline(Instant::now() + Duration::from_secs(2))
         .expect("read")
         .expect("the frame");
     assert_eq!(r.frame, frame);
     assert_eq!(
-        b.frames_stamped_on_read(),
+        b.stamped_on_read().get(),
         unstamped,
         "the kernel stamped it"
     );
