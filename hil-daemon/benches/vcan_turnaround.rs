@@ -137,8 +137,17 @@ fn main() {
     let v: Value = serde_json::from_slice(&out.stdout).expect("JSON summary");
     let t = Stats::of(turnaround(&emu_mcap));
     let e = Stats::of(echo_round_trips(5000));
-    let (t50, t99, tn) = (t.p50, t.p99, t.count);
-    let (e50, e99, en) = (e.p50, e.p99, e.count);
+    // NaN (printed as such) where a series had no samples.
+    let (t50, t99, tn) = (
+        t.p50.unwrap_or(f64::NAN),
+        t.p99.unwrap_or(f64::NAN),
+        t.count,
+    );
+    let (e50, e99, en) = (
+        e.p50.unwrap_or(f64::NAN),
+        e.p99.unwrap_or(f64::NAN),
+        e.count,
+    );
     let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
     println!(
         "\n## 6. On {} (kernel {}{}), asap, 5 s",

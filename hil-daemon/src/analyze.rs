@@ -257,9 +257,10 @@ struct Cycle {
 
 #[derive(Debug, Deserialize)]
 struct Timing {
-    wake_latency_us: f64,
-    sync_to_feedback_us: f64,
-    compute_us: f64,
+    /// `null` where nothing was measured: no deadline (asap, lockstep), no feedback.
+    wake_latency_us: Option<f64>,
+    sync_to_feedback_us: Option<f64>,
+    compute_us: Option<f64>,
     missed_feedback: u64,
     overruns: u64,
     /// Logs written before it was recorded have none.
@@ -807,9 +808,14 @@ pub fn analyze(
         final_error_rad: last.reference_rad - last.q_m,
         limit_cycle,
         partitions,
-        wake_latency_us: Stats::of(timing.iter().map(|t| t.wake_latency_us).collect()),
-        sync_to_feedback_us: Stats::of(timing.iter().map(|t| t.sync_to_feedback_us).collect()),
-        compute_us: Stats::of(timing.iter().map(|t| t.compute_us).collect()),
+        wake_latency_us: Stats::of(timing.iter().filter_map(|t| t.wake_latency_us).collect()),
+        sync_to_feedback_us: Stats::of(
+            timing
+                .iter()
+                .filter_map(|t| t.sync_to_feedback_us)
+                .collect(),
+        ),
+        compute_us: Stats::of(timing.iter().filter_map(|t| t.compute_us).collect()),
         missed_feedback: timing.last().map_or(0, |t| t.missed_feedback),
         overruns: timing.last().map_or(0, |t| t.overruns),
         late_syncs,
@@ -895,11 +901,11 @@ pub fn render(a: &Analysis) -> String {
         }
         s.push('\n');
     }
-    let row = |n: &str, t: &Stats| {
-        format!(
-            "  {n:<17} p50 {:>8.1}  p99 {:>8.1}  max {:>8.1} us\n",
-            t.p50, t.p99, t.max
-        )
+    let row = |n: &str, t: &Stats| match t.figures() {
+        Some((_, p50, p99, max)) => {
+            format!("  {n:<17} p50 {p50:>8.1}  p99 {p99:>8.1}  max {max:>8.1} us\n")
+        }
+        None => format!("  {n:<17} none\n"),
     };
     s.push_str(&format!(
         "timing (missed feedback {}, overruns {}):\n",

@@ -39,12 +39,14 @@ pub struct CycleRecord {
 pub struct TimingRecord {
     /// Cycle number.
     pub cycle: u64,
-    /// Wake-up latency against the deadline \[us\] (0 in `asap`).
-    pub wake_latency_us: f64,
-    /// SYNC sent to the last feedback frame received \[us\].
-    pub sync_to_feedback_us: f64,
-    /// Feedback to RPDO sent \[us\].
-    pub compute_us: f64,
+    /// Wake-up latency against the deadline \[us\]; `null` in `asap` and `lockstep`
+    /// pace, which wait for no deadline.
+    pub wake_latency_us: Option<f64>,
+    /// SYNC sent to the last feedback frame received \[us\]; `null` in a cycle that
+    /// received none.
+    pub sync_to_feedback_us: Option<f64>,
+    /// Feedback to RPDO sent \[us\]; `null` in a cycle that received no feedback frame.
+    pub compute_us: Option<f64>,
     /// Missed-feedback cycles so far.
     pub missed_feedback: u64,
     /// Overrun periods so far.

@@ -970,11 +970,12 @@ fn stamped_on_read_line(n: Option<u64>) -> Option<String> {
 /// The human-readable summary.
 pub fn render(r: &RunReport) -> String {
     let t = &r.timing_us;
-    let row = |name: &str, s: &cycle::Stats| {
-        format!(
-            "  {name:<17} min {:>9.1}  p50 {:>9.1}  p99 {:>9.1}  max {:>9.1}  (n = {})\n",
-            s.min, s.p50, s.p99, s.max, s.count
-        )
+    let row = |name: &str, s: &cycle::Stats| match s.figures() {
+        Some((min, p50, p99, max)) => format!(
+            "  {name:<17} min {min:>9.1}  p50 {p50:>9.1}  p99 {p99:>9.1}  max {max:>9.1}  (n = {})\n",
+            s.count
+        ),
+        None => format!("  {name:<17} none (n = 0)\n"),
     };
     let mut s = format!(
         "stop cause: {} (drive {} the stop; final state {}, from its {})\ncycles {}, missed feedback {}, overruns {}, rejected frames {}, frames refused by a full transmit queue {} (in {} cycles)\nfinal error {:+.6} rad\ngains K_P {:.4} K_V {:.4} K_I {:.4} K_U {:.4}\ntiming [us]:\n",

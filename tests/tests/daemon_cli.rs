@@ -42,10 +42,18 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
     for key in ["missed_feedback", "overruns", "final_error_rad", "mcap"] {
         assert!(v.get(key).is_some(), "{key}");
     }
-    for t in ["wake_latency", "sync_to_feedback", "compute"] {
-        for s in ["p50", "p99", "max"] {
-            assert!(v["timing_us"][t][s].is_number(), "{t}.{s}");
+    // Every cycle had its feedback: each timed. An asap cycle waits for no deadline, so
+    // no wake-up latency was measured, and none is reported as 0.
+    let timing = &v["timing_us"];
+    for t in ["sync_to_feedback", "compute"] {
+        assert_eq!(timing[t]["count"], 2000, "{t}: {v}");
+        for s in ["min", "p50", "p99", "max"] {
+            assert!(timing[t][s].is_number(), "{t}.{s}: {v}");
         }
+    }
+    assert_eq!(timing["wake_latency"]["count"], 0, "{v}");
+    for s in ["min", "p50", "p99", "max"] {
+        assert!(timing["wake_latency"][s].is_null(), "wake_latency.{s}: {v}");
     }
     // What the benchmarks read: loop wall time and CPU time per thread.
     assert!(v["loop_wall_s"].as_f64().unwrap() > 0.0, "{v}");
@@ -117,6 +125,10 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
     ] {
         assert!(a.get(key).is_some(), "{key}");
     }
+    // Read back from /loop/timing: the same, no wake-up measured.
+    assert_eq!(a["wake_latency_us"]["count"], 0, "{a}");
+    assert!(a["wake_latency_us"]["p99"].is_null(), "{a}");
+    assert_eq!(a["sync_to_feedback_us"]["count"], 2000, "{a}");
     // The embedded emulator's truth sits beside it; with it, analyze gives the time per
     // partition and the plot the load and the gap.
     let emu = dir.join("run-emulator.mcap");

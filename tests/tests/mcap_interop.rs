@@ -46,7 +46,14 @@ fn run(dir: &Path, name: &str, extra_config: &str) -> Value {
 #[test]
 fn every_file_the_binaries_write_reads_in_python_and_foxglove() {
     let dir = scratch_dir("mcap-interop");
-    let whole = run(&dir, "whole", "");
+    // Two SYNCs whose TPDOs the drive drops: cycles without feedback, whose timing record
+    // has no time to feedback (`null`), must meet their schema too.
+    let whole = run(
+        &dir,
+        "whole",
+        "[emulator.faults]\ndrop_burst_start = 500\ndrop_burst_len = 2",
+    );
+    assert_eq!(whole["missed_feedback"], 2, "{whole}");
     let split = run(&dir, "split", "[logging]\nmax_file_mb = 0.3");
     let mut files: Vec<PathBuf> = Vec::new();
     for v in [&whole, &split] {
@@ -75,6 +82,23 @@ fn every_file_the_binaries_write_reads_in_python_and_foxglove() {
         .iter()
         .map(|f| hil_log::read_messages(&std::fs::read(f).unwrap()).unwrap())
         .collect();
+    // Those two cycles are in the log, with `null` where nothing was measured (a lockstep
+    // cycle waits for no deadline: no wake-up latency in any of them).
+    assert!(files[0].ends_with("whole.mcap"), "{files:?}");
+    let timing: Vec<Value> = ours[0]
+        .messages
+        .iter()
+        .filter(|m| m.0 == "/loop/timing")
+        .map(|m| serde_json::from_str(&m.2).unwrap())
+        .collect();
+    assert_eq!(
+        timing
+            .iter()
+            .filter(|t| t["sync_to_feedback_us"].is_null() && t["compute_us"].is_null())
+            .count(),
+        2
+    );
+    assert!(timing.iter().all(|t| t["wake_latency_us"].is_null()));
     let python = checker("python3", "mcap_check.py", &files);
     let node = checker("node", "mcap_check.mjs", &files);
     assert_eq!(python.len(), files.len());

@@ -284,17 +284,19 @@ pub struct CycleSetup {
     pub cpu: Option<usize>,
 }
 
-/// Summary statistics of one timing quantity \[us\].
+/// Summary statistics of one timing quantity \[us\]. Without samples (`count` 0: the
+/// wake-ups of a run that waits for no deadline) each figure is `None`, never a 0 that
+/// was not measured.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Default, schemars::JsonSchema)]
 pub struct Stats {
     /// Smallest.
-    pub min: f64,
+    pub min: Option<f64>,
     /// Median.
-    pub p50: f64,
+    pub p50: Option<f64>,
     /// 99th percentile.
-    pub p99: f64,
+    pub p99: Option<f64>,
     /// Largest.
-    pub max: f64,
+    pub max: Option<f64>,
     /// Samples.
     pub count: u64,
 }
@@ -302,7 +304,8 @@ pub struct Stats {
 /// Timing statistics of a run.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Default, schemars::JsonSchema)]
 pub struct TimingSummary {
-    /// Wake-up latency against the deadline.
+    /// Wake-up latency against the deadline (realtime pace only: none in `asap` and
+    /// `lockstep`, which wait for no deadline).
     pub wake_latency: Stats,
     /// SYNC to the last feedback frame.
     pub sync_to_feedback: Stats,
@@ -397,18 +400,26 @@ impl Samples {
         if self.count == 0 {
             return Stats::default();
         }
-        let q = |p: f64| self.hist.value_at_quantile(p) as f64 * 1e-3;
+        let q = |p: f64| {
+            let v = self.hist.value_at_quantile(p) as f64 * 1e-3;
+            Some(v.clamp(self.min, self.max))
+        };
         Stats {
-            min: self.min,
-            p50: q(0.5).clamp(self.min, self.max),
-            p99: q(0.99).clamp(self.min, self.max),
-            max: self.max,
+            min: Some(self.min),
+            p50: q(0.5),
+            p99: q(0.99),
+            max: Some(self.max),
             count: self.count,
         }
     }
 }
 
 impl Stats {
+    /// Min, median, 99th percentile and max, where there were samples.
+    pub fn figures(&self) -> Option<(f64, f64, f64, f64)> {
+        Some((self.min?, self.p50?, self.p99?, self.max?))
+    }
+
     /// Min, median, 99th percentile (nearest rank) and max of the finite values.
     pub fn of(mut v: Vec<f64>) -> Self {
         v.retain(|x| x.is_finite());
@@ -416,12 +427,12 @@ impl Stats {
             return Self::default();
         }
         v.sort_by(f64::total_cmp);
-        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        let q = |p: f64| Some(v[((v.len() - 1) as f64 * p).round() as usize]);
         Self {
-            min: v[0],
+            min: q(0.0),
             p50: q(0.5),
             p99: q(0.99),
-            max: v[v.len() - 1],
+            max: q(1.0),
             count: v.len() as u64,
         }
     }
@@ -1159,24 +1170,20 @@ pub fn run(
             // Steady state from here: every allocation of this thread is counted.
             alloc_watch::watch(true);
         }
-        let wake_us = if setup.pace == Pace::Realtime {
-            woke.saturating_duration_since(deadline).as_secs_f64() * 1e6
-        } else {
-            0.0
+        // Only a realtime cycle waits for a deadline; only a cycle with a feedback frame
+        // has a time from SYNC to feedback and from feedback to command.
+        let us = |later: Instant, earlier: Instant| {
+            later.saturating_duration_since(earlier).as_secs_f64() * 1e6
         };
-        let s2f_us = fb.last_at.map_or(f64::NAN, |t| {
-            t.saturating_duration_since(t_sync).as_secs_f64() * 1e6
-        });
-        let comp_us = sent
-            .saturating_duration_since(fb.last_at.unwrap_or(t_sync))
-            .as_secs_f64()
-            * 1e6;
-        if setup.pace == Pace::Realtime {
-            wake.push(wake_us);
+        let wake_us = (setup.pace == Pace::Realtime).then(|| us(woke, deadline));
+        let s2f_us = fb.last_at.map(|t| us(t, t_sync));
+        let comp_us = fb.last_at.map(|t| us(sent, t));
+        if let Some(w) = wake_us {
+            wake.push(w);
         }
-        if ok {
-            s2f.push(s2f_us);
-            compute.push(comp_us);
+        if ok && let (Some(s), Some(c)) = (s2f_us, comp_us) {
+            s2f.push(s);
+            compute.push(c);
         }
         if let Some(l) = log {
             let at = lp.clock.ns(sent);
