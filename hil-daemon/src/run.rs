@@ -8,9 +8,11 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use can_protocol::bus::{AsyncBus, Bus, BusError, InProcBus, SocketCanBus, wire::WireModel};
+use can_protocol::bus::{
+    AsyncBus, Bus, BusError, CanFilter, InProcBus, SocketCanBus, wire::WireModel,
+};
 use can_protocol::cia402::State;
-use can_protocol::cob::NodeId;
+use can_protocol::cob::{self, NodeId};
 use can_protocol::emcy::{self, Emcy};
 use can_protocol::heartbeat::{ConsumerEntry, Heartbeat, HeartbeatConsumer, HeartbeatEvent};
 use can_protocol::nmt::{NmtCommand, NmtMessage, NmtState};
@@ -805,7 +807,8 @@ fn supervise(
                 let log = records.then_some(&sender);
                 let s = cycle::run(cycle_side.as_ref(), &setup, controller, &thread_shared, log, clock);
                 let _ = done_tx.send(());
-                s
+                // Handed back: a lockstep drive is reachable only through it.
+                (s, cycle_side)
             })
             .map_err(|e| Supervise::Os("cycle thread", e))?;
         // Supervision until the cycle thread has finished its safe stop.
@@ -888,14 +891,26 @@ fn supervise(
             println!();
         }
         heartbeat.abort();
-        let mut summary = cycle_thread
+        let (mut summary, cycle_side) = cycle_thread
             .join()
             .map_err(|_| Supervise::Os("cycle thread", std::io::Error::other("panicked")))?;
-        if summary.pdos_stopped && cfg.cycle.pace != Pace::Lockstep {
+        if summary.pdos_stopped {
             // No TPDO during the safe stop (the drive rebooted, was stopped or reset, or
-            // its PDOs died): its last TPDO is not its state now. Ask it.
+            // its PDOs died): its last TPDO is not its state now. Ask it: on the bus, or
+            // in lockstep on the cycle side, where the drive is (its answers come at
+            // once, on the modeled wire and in both logs like every frame).
+            let mut lockstep = match cfg.cycle.pace {
+                Pace::Lockstep => {
+                    // Its filters passed the feedback; now the SDO answers.
+                    let os = |e: BusError| Supervise::Os("lockstep bus", std::io::Error::other(e.to_string()));
+                    cycle_side.set_filters(&[CanFilter::standard(cob::sdo_tx(node))]).map_err(os)?;
+                    Some(AsyncBus::new(cycle_side).map_err(os)?)
+                }
+                _ => None,
+            };
+            let sdo_bus = lockstep.as_mut().unwrap_or(&mut bus);
             let timeout = Duration::from_millis(l.sdo_timeout_ms.into());
-            let mut sdo = master::Sdo::new(&mut bus, node, timeout).with_retries(l.sdo_retries);
+            let mut sdo = master::Sdo::new(sdo_bus, node, timeout).with_retries(l.sdo_retries);
             match sdo.read_uint(can_protocol::profile::index::STATUSWORD, 0, 2).await {
                 Ok(sw) => {
                     let mut state = State::from_statusword(sw as u16);

@@ -226,7 +226,8 @@ impl LockstepDrive {
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
-        // Only the cycle thread uses it: never contended, never poisoned by another.
+        // The cycle thread's (and after the run the final SDO's): never contended in a
+        // cycle, never poisoned by another.
         self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 

@@ -308,3 +308,41 @@ fn two_lockstep_runs_of_one_config_are_the_same_record_for_record() {
     assert!(runs[0].1 == runs[1].1, "the same cycles and timing");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A drive that reboots mid-run (a supply dip) ends a lockstep run as it ends a threaded
+/// one: its PDOs stopped with the reboot, so its state now is asked by SDO, in lockstep
+/// through the cycle side, where the drive is, rather than taken from its last TPDO.
+#[test]
+fn a_drive_rebooted_in_lockstep_is_asked_its_state_as_in_asap() {
+    let dir = scratch_dir("lockstep-reboot");
+    let config = hil_tests::config_with(
+        &dir,
+        "paper-exp2.toml",
+        "[emulator.faults]\npower_cycle_at_sync = 500",
+    );
+    for pace in ["lockstep", "asap"] {
+        let mcap = dir.join(format!("{pace}.mcap"));
+        let r = hil_tests::json_of(&hil_tests::daemon_run(
+            &config,
+            &mcap,
+            &["--pace", pace, "--duration", "2"],
+        ));
+        assert_eq!(r["stop_cause"], "drive_rebooted", "{pace}: {r}");
+        assert_eq!(r["exit_code"], 1, "{pace}: {r}");
+        assert_eq!(r["final_state_from"], "sdo", "{pace}: {r}");
+        assert_eq!(r["final_state"], "SwitchOnDisabled", "{pace}: {r}");
+        assert_eq!(r["stop_confirmed"], true, "{pace}: {r}");
+        // The drive heard the statusword's upload and answered it (0x0240: switch on
+        // disabled), on the bus as its log has it.
+        let emu = records(
+            &dir.join(format!("{pace}-emulator.mcap")),
+            &["/emulator/can/tx"],
+        );
+        assert!(
+            emu.iter()
+                .any(|(_, j)| j.contains("\"581#4B41600040020000\"")),
+            "{pace}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1239,7 +1239,8 @@ pub fn run(
     let loop_wall_s = start.elapsed().as_secs_f64();
     lp.publish_lead(shared);
     tracing::info!("stopping: {cause:?}");
-    let (confirmed, heard) = if matches!(cause, StopCause::DriveRebooted | StopCause::ForeignNmt) {
+    let stopped_itself = matches!(cause, StopCause::DriveRebooted | StopCause::ForeignNmt);
+    let (confirmed, heard) = if stopped_itself {
         // The drive is not in the state the run put it in: no setpoint goes into it, not
         // even the safe stop's; the caller asks its state by SDO.
         (false, false)
@@ -1250,7 +1251,9 @@ pub fn run(
     if lp.bus_errors.get() > 1 {
         tracing::error!("{} bus operations failed in all", lp.bus_errors.get());
     }
-    if !confirmed {
+    if stopped_itself {
+        tracing::warn!("no safe stop sent: the drive left the state the run put it in ({cause:?})");
+    } else if !confirmed {
         tracing::error!(
             "the drive did not confirm the safe stop within {:?}",
             setup.stop_timeout
