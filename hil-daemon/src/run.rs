@@ -542,6 +542,7 @@ pub fn run_with(
         (Some(bus), Some(emulator)) => CycleSide::Lockstep {
             bus,
             emulator,
+            heard: cycle_side,
             wire: WireModel {
                 bitrate: cfg.bus.bitrate,
                 ..WireModel::one_megabit()
@@ -664,6 +665,8 @@ enum CycleSide<'a> {
     Lockstep {
         bus: InProcBus,
         emulator: InProcEmulator,
+        /// The cycle's endpoint during the bring-up: what it heard goes into the log.
+        heard: Box<dyn Bus>,
         wire: WireModel,
         /// The emulator thread's CPU time, up to the hand-over \[s\].
         cpu: &'a mut Option<f64>,
@@ -782,7 +785,7 @@ fn supervise(
         };
         let cycle_side: Box<dyn Bus> = match cycle_side {
             CycleSide::Bus(b) => b,
-            CycleSide::Lockstep { bus, emulator, wire, cpu } => {
+            CycleSide::Lockstep { bus, emulator, heard, wire, cpu } => {
                 let master = plant_emulator::lockstep::MasterHeartbeat {
                     node: master_node,
                     period: Duration::from_millis(l.master_heartbeat_ms.into()),
@@ -791,6 +794,9 @@ fn supervise(
                     .into_lockstep(&bus, master, wire)
                     .map_err(|e| Supervise::Os("lockstep hand-over", std::io::Error::other(e.to_string())))?;
                 *cpu = Some(thread_cpu);
+                // A deadline past: what is there, no wait.
+                let now = Instant::now();
+                drive.heard_before(std::iter::from_fn(|| heard.read_frame_deadline(now).ok().flatten()));
                 tracing::info!("lockstep: the drive runs on the cycle thread from here");
                 Box::new(drive)
             }

@@ -251,6 +251,13 @@ impl LockstepDrive {
         Ok(())
     }
 
+    /// Frames the cycle thread's endpoint heard before the hand-over (the bring-up's
+    /// traffic), first in its queue with the times they arrived, as a socket that had
+    /// heard them would hold them: the cycle logs them before its first SYNC.
+    pub fn heard_before(&self, frames: impl IntoIterator<Item = Received>) {
+        self.lock().queue.extend(frames);
+    }
+
     /// The bus's busy time so far (the wire time of every frame) and the frames carried.
     pub fn bus_time(&self) -> (Duration, u64) {
         let i = self.lock();

@@ -346,3 +346,25 @@ fn a_drive_rebooted_in_lockstep_is_asked_its_state_as_in_asap() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A lockstep run's daemon log holds the bring-up's traffic, as a threaded run's does:
+/// the cycle's endpoint heard it before the hand-over, and the drive on the cycle thread
+/// starts its queue with it. The same exchange, frame for frame, in both paces.
+#[test]
+fn a_lockstep_run_logs_the_bring_up_as_an_asap_run_does() {
+    let dir = scratch_dir("lockstep-bring-up");
+    let bring_up = |pace: &str| -> Vec<String> {
+        let mcap = dir.join(format!("{pace}.mcap"));
+        run(&config("paper-exp2.toml"), pace, "0.2", &mcap);
+        records(&mcap, &["/daemon/can/rx", "/daemon/can/tx"])
+            .into_iter()
+            .map(|(_, j)| serde_json::from_str::<Value>(&j).unwrap())
+            .filter(|f| ["SDO_RX", "SDO_TX", "NMT"].contains(&f["function"].as_str().unwrap_or("")))
+            .map(|f| f["text"].as_str().unwrap().to_owned())
+            .collect()
+    };
+    let (asap, lockstep) = (bring_up("asap"), bring_up("lockstep"));
+    assert!(asap.len() > 100, "{asap:?}");
+    assert_eq!(lockstep, asap);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
