@@ -1,8 +1,11 @@
 //! What the daemon logs to MCAP, one topic per kind.
 
+use std::time::{Duration, Instant};
+
 use can_protocol::CanFrame;
+use can_protocol::bus::{Bus, BusError, CanFilter, ReaderWaker, Received};
 use can_protocol::cia402::State;
-use hil_log::{Channel, FoxgloveLog, FoxgloveTime, FrameMessage, LogRecord};
+use hil_log::{Channel, FoxgloveLog, FoxgloveTime, FrameMessage, LogClock, LogRecord, LogSender};
 use serde::Serialize;
 
 use crate::controller::ControlOutput;
@@ -130,6 +133,67 @@ pub fn channels() -> Vec<Channel> {
         Channel::of::<DriveStateRecord>("/drive/state", "hil_can.DriveState"),
         FoxgloveLog::channel("/log"),
     ]
+}
+
+/// A bus endpoint whose frames go into the daemon's log as the cycle's do
+/// (`/daemon/can/tx` when written, `/daemon/can/rx` when read, on the cycle's `clock`):
+/// for what the supervisor says to the drive once the cycle has ended (its final state,
+/// by SDO), which the cycle's socket is no longer there to log.
+pub struct LoggedBus {
+    bus: Box<dyn Bus>,
+    log: LogSender<DaemonRecord>,
+    clock: LogClock,
+}
+
+impl LoggedBus {
+    /// `bus`, its frames logged to `log`.
+    pub fn new(bus: Box<dyn Bus>, log: LogSender<DaemonRecord>, clock: LogClock) -> Self {
+        Self { bus, log, clock }
+    }
+
+    fn note(&self, dir: Direction, frame: CanFrame, at: Instant) {
+        self.log.log(DaemonRecord::Frame {
+            dir,
+            frame,
+            at_ns: self.clock.ns(at),
+        });
+    }
+}
+
+impl Bus for LoggedBus {
+    fn name(&self) -> &str {
+        self.bus.name()
+    }
+    fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
+        self.bus.write_frame(frame)?;
+        self.note(Direction::Tx, *frame, self.bus.now());
+        Ok(())
+    }
+    fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
+        let r = self.bus.read_frame_deadline(deadline)?;
+        if let Some(r) = &r {
+            self.note(Direction::Rx, r.frame, r.timestamp);
+        }
+        Ok(r)
+    }
+    fn set_filters(&self, filters: &[CanFilter]) -> Result<(), BusError> {
+        self.bus.set_filters(filters)
+    }
+    fn open_sibling(&self) -> Result<Box<dyn Bus>, BusError> {
+        self.bus.open_sibling()
+    }
+    fn take_error(&self) -> Option<socketcan::CanError> {
+        self.bus.take_error()
+    }
+    fn reader_waker(&self) -> Option<ReaderWaker> {
+        self.bus.reader_waker()
+    }
+    fn now(&self) -> Instant {
+        self.bus.now()
+    }
+    fn idle_until(&self, t: Instant) -> Duration {
+        self.bus.idle_until(t)
+    }
 }
 
 impl LogRecord for DaemonRecord {

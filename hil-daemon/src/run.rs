@@ -806,6 +806,7 @@ fn supervise(
         let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
         let thread_shared = Arc::clone(&shared);
         let sender = sender_for(cfg.cycle.pace, mcap.sender()).frames(cfg.logging.frames);
+        let final_sender = sender.clone();
         let records = cfg.logging.cycle_records;
         let cycle_thread = std::thread::Builder::new()
             .name("hil-cycle".into())
@@ -902,54 +903,98 @@ fn supervise(
             .map_err(|_| Supervise::Os("cycle thread", std::io::Error::other("panicked")))?;
         if summary.pdos_stopped {
             // No TPDO during the safe stop (the drive rebooted, was stopped or reset, or
-            // its PDOs died): its last TPDO is not its state now. Ask it: on the bus, or
-            // in lockstep on the cycle side, where the drive is (its answers come at
-            // once, on the modeled wire and in both logs like every frame).
-            let mut lockstep = match cfg.cycle.pace {
-                Pace::Lockstep => {
-                    // Its filters passed the feedback; now the SDO answers.
-                    let os = |e: BusError| Supervise::Os("lockstep bus", std::io::Error::other(e.to_string()));
-                    cycle_side.set_filters(&[CanFilter::standard(cob::sdo_tx(node))]).map_err(os)?;
-                    Some(AsyncBus::new(cycle_side).map_err(os)?)
-                }
-                _ => None,
+            // its PDOs died): its last TPDO is not its state now. Ask it, over an endpoint
+            // of its own that hears only its SDO answers, and log the exchange as the
+            // cycle logged its frames: on the bus, or in lockstep on the cycle side,
+            // where the drive is (its answers come at once, on the modeled wire).
+            let side = || -> Result<AsyncBus, BusError> {
+                let side = match cfg.cycle.pace {
+                    Pace::Lockstep => cycle_side,
+                    _ => raw.open_sibling()?,
+                };
+                side.set_filters(&[CanFilter::standard(cob::sdo_tx(node))])?;
+                AsyncBus::new(match records {
+                    true => Box::new(log::LoggedBus::new(side, final_sender, clock)),
+                    false => side,
+                })
             };
-            let sdo_bus = lockstep.as_mut().unwrap_or(&mut bus);
-            let timeout = Duration::from_millis(l.sdo_timeout_ms.into());
-            let mut sdo = master::Sdo::new(sdo_bus, node, timeout).with_retries(l.sdo_retries);
-            match sdo.read_uint(can_protocol::profile::index::STATUSWORD, 0, 2).await {
-                Ok(sw) => {
-                    let mut state = State::from_statusword(sw as u16);
-                    tracing::info!("no PDOs at the end: statusword 0x{sw:04X} by SDO ({state:?})");
-                    if matches!(state, Some(State::OperationEnabled | State::QuickStopActive | State::SwitchedOn | State::FaultReactionActive)) {
-                        // Still powered and the PDOs gone: the safe stop by SDO, disable
-                        // voltage (torque off at once), then its state again.
-                        tracing::warn!("the drive is still {state:?}: disabling it by SDO (0x6040 = 0)");
-                        let disabled = sdo.write(can_protocol::profile::index::CONTROLWORD, 0, &can_protocol::od::Value::U16(0)).await;
-                        if let Err(e) = &disabled {
-                            tracing::error!("disable by SDO failed: {e}");
-                        }
-                        if let Ok(sw) = sdo.read_uint(can_protocol::profile::index::STATUSWORD, 0, 2).await {
-                            state = State::from_statusword(sw as u16);
-                        }
-                    }
-                    summary.final_state = state;
-                    summary.final_state_from = "sdo";
-                    // Not producing torque, whatever brought it there.
-                    summary.stop_confirmed = matches!(
-                        state,
-                        Some(State::SwitchOnDisabled | State::ReadyToSwitchOn | State::NotReadyToSwitchOn | State::Fault)
-                    );
-                }
-                Err(e) => {
-                    // Nothing newer than its last TPDO: that stays the report's state (and
-                    // says so), nothing later is invented.
-                    tracing::error!("no PDOs at the end and no answer to an SDO read of the statusword: {e}; the state reported is the drive's last TPDO's");
-                }
+            match side() {
+                Ok(mut side) => final_state_by_sdo(&mut side, node, l, &mut summary).await,
+                // Nothing newer than its last TPDO: that stays the report's state.
+                Err(e) => tracing::error!("no PDOs at the end and no endpoint to ask the drive's state by SDO: {e}; the state reported is the drive's last TPDO's"),
             }
         }
         Ok((summary, info))
     })
+}
+
+/// The drive's state by SDO at the end of a run whose PDOs stopped, into `summary`; a
+/// drive found still powered is disabled by SDO first.
+async fn final_state_by_sdo(
+    bus: &mut AsyncBus,
+    node: NodeId,
+    l: &crate::config::LimitsConfig,
+    summary: &mut CycleSummary,
+) {
+    let timeout = Duration::from_millis(l.sdo_timeout_ms.into());
+    let mut sdo = master::Sdo::new(bus, node, timeout).with_retries(l.sdo_retries);
+    match sdo
+        .read_uint(can_protocol::profile::index::STATUSWORD, 0, 2)
+        .await
+    {
+        Ok(sw) => {
+            let mut state = State::from_statusword(sw as u16);
+            tracing::info!("no PDOs at the end: statusword 0x{sw:04X} by SDO ({state:?})");
+            if matches!(
+                state,
+                Some(
+                    State::OperationEnabled
+                        | State::QuickStopActive
+                        | State::SwitchedOn
+                        | State::FaultReactionActive
+                )
+            ) {
+                // Still powered and the PDOs gone: the safe stop by SDO, disable
+                // voltage (torque off at once), then its state again.
+                tracing::warn!("the drive is still {state:?}: disabling it by SDO (0x6040 = 0)");
+                let disabled = sdo
+                    .write(
+                        can_protocol::profile::index::CONTROLWORD,
+                        0,
+                        &can_protocol::od::Value::U16(0),
+                    )
+                    .await;
+                if let Err(e) = &disabled {
+                    tracing::error!("disable by SDO failed: {e}");
+                }
+                if let Ok(sw) = sdo
+                    .read_uint(can_protocol::profile::index::STATUSWORD, 0, 2)
+                    .await
+                {
+                    state = State::from_statusword(sw as u16);
+                }
+            }
+            summary.final_state = state;
+            summary.final_state_from = "sdo";
+            // Not producing torque, whatever brought it there.
+            summary.stop_confirmed = matches!(
+                state,
+                Some(
+                    State::SwitchOnDisabled
+                        | State::ReadyToSwitchOn
+                        | State::NotReadyToSwitchOn
+                        | State::Fault
+                )
+            );
+        }
+        Err(e) => {
+            // Nothing newer than its last TPDO: that stays the report's state (and
+            // says so), nothing later is invented.
+            tracing::error!(
+                "no PDOs at the end and no answer to an SDO read of the statusword: {e}; the state reported is the drive's last TPDO's"
+            );
+        }
+    }
 }
 
 fn draw_status(s: &Shared, started: Instant) {

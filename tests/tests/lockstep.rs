@@ -332,17 +332,36 @@ fn a_drive_rebooted_in_lockstep_is_asked_its_state_as_in_asap() {
         assert_eq!(r["final_state_from"], "sdo", "{pace}: {r}");
         assert_eq!(r["final_state"], "SwitchOnDisabled", "{pace}: {r}");
         assert_eq!(r["stop_confirmed"], true, "{pace}: {r}");
-        // The drive heard the statusword's upload and answered it (0x0240: switch on
-        // disabled), on the bus as its log has it.
-        let emu = records(
-            &dir.join(format!("{pace}-emulator.mcap")),
-            &["/emulator/can/tx"],
-        );
-        assert!(
-            emu.iter()
-                .any(|(_, j)| j.contains("\"581#4B41600040020000\"")),
-            "{pace}"
-        );
+        // After the last SYNC (the bring-up read the statusword too), the statusword's
+        // upload and the drive's answer (0x0240: switch on disabled), in the daemon's
+        // log as the cycle's frames are, and in the drive's.
+        let after_the_run = |log: &Path, side: &str| -> Vec<String> {
+            let (rx, tx) = (format!("/{side}/can/rx"), format!("/{side}/can/tx"));
+            let frames = records(log, &[&rx, &tx]);
+            let last_sync = frames
+                .iter()
+                .rposition(|(_, j)| j.contains("\"text\":\"080#\""))
+                .unwrap();
+            frames[last_sync + 1..]
+                .iter()
+                .map(|(t, j)| format!("{t} {}", serde_json::from_str::<Value>(j).unwrap()["text"]))
+                .collect()
+        };
+        let (request, answer) = ("\"601#4041600000000000\"", "\"581#4B41600040020000\"");
+        let daemon = after_the_run(&mcap, "daemon");
+        for f in [
+            format!("/daemon/can/tx {request}"),
+            format!("/daemon/can/rx {answer}"),
+        ] {
+            assert!(daemon.contains(&f), "{pace}: {f} in {daemon:?}");
+        }
+        let drive = after_the_run(&dir.join(format!("{pace}-emulator.mcap")), "emulator");
+        for f in [
+            format!("/emulator/can/rx {request}"),
+            format!("/emulator/can/tx {answer}"),
+        ] {
+            assert!(drive.contains(&f), "{pace}: {f} in {drive:?}");
+        }
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
