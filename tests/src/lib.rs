@@ -111,10 +111,12 @@ pub fn run_tool(program: &str, args: &[&str]) {
     );
 }
 
-/// A child process whose stdout lines arrive on a channel; killed on drop.
+/// A child process whose stdout lines arrive on a channel, and whose stderr is echoed and
+/// kept; killed on drop.
 pub struct LineProcess {
     child: Child,
     lines: mpsc::Receiver<String>,
+    stderr: Option<std::thread::JoinHandle<String>>,
 }
 
 impl LineProcess {
@@ -125,10 +127,21 @@ impl LineProcess {
             .arg(program)
             .args(args)
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(Stdio::piped())
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start `{program}`: {e}"));
         let stdout = child.stdout.take().expect("piped stdout");
+        let err = child.stderr.take().expect("piped stderr");
+        let stderr = std::thread::spawn(move || {
+            let mut kept = String::new();
+            for line in BufReader::new(err).lines() {
+                let Ok(line) = line else { break };
+                eprintln!("{line}");
+                kept.push_str(&line);
+                kept.push('\n');
+            }
+            kept
+        });
         let (tx, lines) = mpsc::channel();
         std::thread::spawn(move || {
             for line in BufReader::new(stdout).lines() {
@@ -138,7 +151,11 @@ impl LineProcess {
                 }
             }
         });
-        Self { child, lines }
+        Self {
+            child,
+            lines,
+            stderr: Some(stderr),
+        }
     }
 
     /// The process id.
@@ -154,6 +171,14 @@ impl LineProcess {
     /// The next line, or `None` after `timeout`.
     pub fn next_line(&self, timeout: Duration) -> Option<String> {
         self.lines.recv_timeout(timeout).ok()
+    }
+
+    /// Everything it wrote to stderr, once it has exited.
+    pub fn stderr(&mut self) -> String {
+        self.stderr
+            .take()
+            .and_then(|h| h.join().ok())
+            .unwrap_or_default()
     }
 }
 
@@ -179,14 +204,16 @@ pub fn emulator(config: &str, mcap: &Path, extra: &[&str]) -> LineProcess {
     LineProcess::spawn(bin_path("plant-emulator").to_str().expect("utf-8"), &args)
 }
 
-/// Ends an emulator with SIGTERM and asserts it finished cleanly (its MCAP is complete).
-pub fn stop_emulator(mut emu: LineProcess) {
+/// Ends an emulator with SIGTERM and asserts it finished cleanly (its MCAP is complete);
+/// what it wrote to stderr (its summary is the last line).
+pub fn stop_emulator(mut emu: LineProcess) -> String {
     run_tool("kill", &["-TERM", &emu.pid().to_string()]);
     // stdbuf execs the emulator, so this is its exit: the MCAP is finished after it.
     assert!(
         emu.wait().is_some_and(|s| s.success()),
         "the emulator ends cleanly on SIGTERM"
     );
+    emu.stderr()
 }
 
 /// A `hil-daemon run --iface <suite's> --json` process: its stderr lines on a channel

@@ -109,7 +109,7 @@ fn run_and_analyze(drive: &str, node: u8, dir: &std::path::Path) -> (Value, Valu
     assert_eq!(p["state"], "switch on disabled", "{p}");
     let d = Daemon::spawn(&config(drive), &mcap, &["--pace", "asap"]);
     let (status, report) = d.finish();
-    stop_emulator(emu);
+    let emulator_said = stop_emulator(emu);
     assert!(status.success(), "{drive}: {report}");
     assert_eq!(report["stop_cause"], "duration");
     assert_eq!(report["cycles"], 40_000);
@@ -120,6 +120,16 @@ fn run_and_analyze(drive: &str, node: u8, dir: &std::path::Path) -> (Value, Valu
     assert!(
         unstamped.is_some_and(|n| n < 100),
         "{drive}: {unstamped:?} of 40 000 cycles' frames stamped on read"
+    );
+    // Likewise the emulator's own (its summary says how many): it opened its socket
+    // before the daemon sent anything.
+    let unstamped: Option<u64> = emulator_said.lines().rev().find_map(|l| {
+        let (_, tail) = l.split_once("; ")?;
+        tail.split_once(" frames stamped on read")?.0.parse().ok()
+    });
+    assert!(
+        unstamped.is_some_and(|n| n < 100),
+        "{drive}: the emulator's {unstamped:?} frames stamped on read: {emulator_said}"
     );
     (report, analyze(&mcap, Some(&emu_mcap)))
 }
