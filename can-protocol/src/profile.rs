@@ -17,6 +17,9 @@ pub mod index {
     pub const COB_ID_SYNC: u16 = 0x1005;
     /// Communication cycle period \[us\].
     pub const CYCLE_PERIOD: u16 = 0x1006;
+    /// Synchronous window length \[us\] (0: not used): synchronous RPDOs that come later
+    /// after SYNC are discarded.
+    pub const SYNC_WINDOW: u16 = 0x1007;
     /// Consumer heartbeat time.
     pub const CONSUMER_HEARTBEAT: u16 = 0x1016;
     /// Producer heartbeat time \[ms\].

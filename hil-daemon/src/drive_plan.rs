@@ -43,7 +43,7 @@ pub struct DriveFacts {
 }
 
 /// The entries the plan reads (beside the PDO parameters).
-pub const QUERIED: [(u16, u8); 17] = [
+pub const QUERIED: [(u16, u8); 18] = [
     (index::DEVICE_TYPE, 0),
     (index::IDENTITY, 1),
     (index::IDENTITY, 2),
@@ -51,6 +51,7 @@ pub const QUERIED: [(u16, u8); 17] = [
     (index::IDENTITY, 4),
     (index::SUPPORTED_MODES, 0),
     (index::CYCLE_PERIOD, 0),
+    (index::SYNC_WINDOW, 0),
     (index::INTERPOLATION_PERIOD, 1),
     (index::INTERPOLATION_PERIOD, 2),
     (index::CONSUMER_HEARTBEAT, 0),
@@ -520,6 +521,32 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
         if !has_1006 && !has_60c2 {
             p.warnings
                 .push("neither 0x1006 nor 0x60C2: the drive is not told the SYNC period".into());
+        }
+    }
+
+    // The synchronous window: a drive discards a synchronous RPDO that comes later after
+    // SYNC than 0x1007 (0: no window). The command goes out once the feedback is in, at
+    // the latest just before the next SYNC: a window shorter than the period drops the
+    // commands of slow cycles, silently, and the drive holds the one before.
+    if let Some(window) = facts.value(index::SYNC_WINDOW, 0)
+        && window > 0
+        && window < i64::from(input.period_us)
+    {
+        if facts.writable(index::SYNC_WINDOW, 0) == Some(false) {
+            p.warnings.push(format!(
+                "0x1007 synchronous window {window} us is read-only and shorter than the {} us period: the drive discards every command that comes later after SYNC",
+                input.period_us
+            ));
+        } else {
+            w(
+                &mut p,
+                index::SYNC_WINDOW,
+                0,
+                Value::U32(input.period_us),
+                &format!(
+                    "synchronous window ({window} us) = the period: the command may come up to the next SYNC"
+                ),
+            );
         }
     }
 

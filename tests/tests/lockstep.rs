@@ -387,3 +387,41 @@ fn a_lockstep_run_logs_the_bring_up_as_an_asap_run_does() {
     assert_eq!(lockstep, asap);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A drive whose synchronous window (0x1007) was left at 200 us, shorter than the time
+/// its command takes to come (the SYNC's and TPDOs' wire time, then the RPDO's: about
+/// 330 us at 1 Mbit/s), would discard every command; the bring-up widens it to the
+/// period, and the run is the one without a window, record for record.
+#[test]
+fn a_drive_with_a_short_sync_window_runs_as_one_without() {
+    let dir = scratch_dir("lockstep-sync-window");
+    let windowed = hil_tests::config_with(
+        &dir,
+        "paper-exp2.toml",
+        "[emulator.values]\n\"0x1007\" = 200",
+    );
+    let (a, b) = (dir.join("windowed.mcap"), dir.join("plain.mcap"));
+    let r = run(windowed.to_str().unwrap(), "lockstep", "1", &a);
+    run(&config("paper-exp2.toml"), "lockstep", "1", &b);
+    let writes = r["drive"]["plan"]["writes"].as_array().unwrap();
+    assert!(
+        writes
+            .iter()
+            .any(|w| w["index"] == 0x1007 && w["value"] == "0x3E8"),
+        "{writes:?}"
+    );
+    let cycles = |m: &Path| records(m, &["/control/cycle"]);
+    assert_eq!(cycles(&a).len(), 1000);
+    assert_eq!(cycles(&a), cycles(&b));
+    let (a, b) = (
+        dir.join("windowed-emulator.mcap"),
+        dir.join("plain-emulator.mcap"),
+    );
+    assert_eq!(records(&a, &["/plant/sync"]), records(&b, &["/plant/sync"]));
+    let events = records(&a, &["/drive/event"]);
+    assert!(
+        !events.iter().any(|(_, j)| j.contains("RpdoOutsideWindow")),
+        "{events:?}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -292,3 +292,45 @@ fn velocity_from_position_and_coarse_units() {
     assert!(p.scaling.velocity_from_position);
     assert!(!p.warnings.iter().any(|w| w.contains("coarse")));
 }
+
+#[test]
+fn a_sync_window_shorter_than_the_period_is_widened_to_it() {
+    let d = DriveConfig::default();
+    let k = keys(&[]);
+    let with_window = |us: i64, writable: bool| {
+        let mut f = builtin_facts();
+        f.entries.insert(
+            (0x1007, 0),
+            Fact {
+                value: Some(us),
+                writable: Some(writable),
+            },
+        );
+        plan(&input(&d, &k), &f)
+    };
+    let sync_window = |p: &Plan| {
+        p.writes
+            .iter()
+            .filter(|w| w.index == 0x1007)
+            .map(|w| w.value.clone())
+            .collect::<Vec<_>>()
+    };
+    // The built-in drive's window is 0 (none), as a drive leaves its factory: untouched.
+    assert!(sync_window(&plan(&input(&d, &k), &builtin_facts())).is_empty());
+    // 200 us (a commissioning tool's): the period, 1000 us.
+    let p = with_window(200, true);
+    assert_eq!(sync_window(&p), [Value::U32(1000)]);
+    assert!(p.warnings.is_empty(), "{:?}", p.warnings);
+    // Already the period or longer: untouched.
+    assert!(sync_window(&with_window(1000, true)).is_empty());
+    // Read-only: said, not written.
+    let p = with_window(200, false);
+    assert!(sync_window(&p).is_empty());
+    assert!(
+        p.warnings
+            .iter()
+            .any(|w| w.contains("0x1007") && w.contains("200 us")),
+        "{:?}",
+        p.warnings
+    );
+}

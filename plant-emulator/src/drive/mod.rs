@@ -98,6 +98,16 @@ pub enum Record {
         /// Its COB-ID.
         cob_id: u16,
     },
+    /// A synchronous RPDO came after the synchronous window (0x1007) had closed and was
+    /// discarded (CiA 301): the drive keeps its previous command for the next SYNC.
+    RpdoOutsideWindow {
+        /// Its COB-ID.
+        cob_id: u16,
+        /// When it came, after the SYNC \[us\].
+        after_us: u64,
+        /// The window \[us\].
+        window_us: u32,
+    },
     /// A CAN error frame of the drive's controller (its socket), one per class.
     CanError {
         /// `bus_off`, `error_passive`, `error_warning`, `no_ack`, ...
@@ -130,6 +140,8 @@ pub struct DriveStats {
     pub rpdo_bad_length: u64,
     /// RPDOs overwritten before a SYNC (more than one per cycle).
     pub rpdo_overwrites: u64,
+    /// Synchronous RPDOs discarded for coming after the synchronous window (0x1007).
+    pub rpdo_outside_window: u64,
     /// TPDOs dropped by fault injection.
     pub tpdo_dropped: u64,
     /// TPDOs corrupted by fault injection.
@@ -161,6 +173,7 @@ struct Hot {
     torque_actual: Slot,
     statusword: Slot,
     cob_id_sync: Slot,
+    sync_window: Slot,
 }
 
 impl Hot {
@@ -178,6 +191,7 @@ impl Hot {
             torque_actual: od.slot(index::TORQUE_ACTUAL, 0),
             statusword: od.slot(index::STATUSWORD, 0),
             cob_id_sync: od.slot(index::COB_ID_SYNC, 0),
+            sync_window: od.slot(index::SYNC_WINDOW, 0),
         }
     }
 }
@@ -757,6 +771,17 @@ impl Drive {
     }
 
     fn on_rpdo(&mut self, k: usize, frame: &CanFrame, now: Instant) {
+        if self.rpdos[k].synchronous
+            && let Some((after_us, window_us)) = self.outside_sync_window(now)
+        {
+            self.stats.rpdo_outside_window += 1;
+            self.records.push(Record::RpdoOutsideWindow {
+                cob_id: self.rpdos[k].cob_id,
+                after_us,
+                window_us,
+            });
+            return;
+        }
         let r = &mut self.rpdos[k];
         let expected = r.mapping.byte_len();
         if frame.is_remote() || frame.dlc() != expected {
@@ -784,6 +809,15 @@ impl Drive {
             self.apply_rpdo(k, &bytes, frame.dlc());
             self.after_change(now);
         }
+    }
+
+    /// How long after the last SYNC `now` is, and the window, if the synchronous window
+    /// (0x1007, where the drive has one and it is not 0) has closed.
+    fn outside_sync_window(&self, now: Instant) -> Option<(u64, u32)> {
+        let window = u32::try_from(self.core.od.get_i64_at(self.hot.sync_window)?).ok()?;
+        let after = now.saturating_duration_since(self.last_sync?);
+        (window > 0 && after > Duration::from_micros(window.into()))
+            .then_some((after.as_micros() as u64, window))
     }
 
     fn apply_rpdo(&mut self, k: usize, bytes: &[u8; 8], len: u8) {

@@ -524,3 +524,38 @@ fn a_stopped_node_answers_no_sdo() {
     m.nmt(NmtCommand::EnterPreOperational);
     assert_eq!(m.read(0x1000, 0).unwrap().len(), 4);
 }
+
+#[test]
+fn a_synchronous_rpdo_after_the_sync_window_is_discarded() {
+    let mut m = Master::new();
+    m.enable();
+    m.write(0x1007, 0, &200u32.to_le_bytes()).unwrap();
+    // 150 us after the SYNC: inside the 200 us window, applied at the next SYNC.
+    m.now += Duration::from_micros(150);
+    m.rpdo(0x0F, 200);
+    m.sync();
+    assert!((m.drive.plant().torque() - 2.0).abs() < 1e-12);
+    // 250 us after: discarded (CiA 301), the command before it stays.
+    m.drive.records().for_each(drop);
+    m.now += Duration::from_micros(250);
+    m.rpdo(0x0F, -300);
+    let records: Vec<Record> = m.drive.records().collect();
+    m.sync();
+    assert!((m.drive.plant().torque() - 2.0).abs() < 1e-12);
+    assert_eq!(m.drive.stats().rpdo_outside_window, 1);
+    assert_eq!(
+        records,
+        [Record::RpdoOutsideWindow {
+            cob_id: 0x201,
+            after_us: 250,
+            window_us: 200
+        }]
+    );
+    // A window of 0 is none: the same late RPDO is applied.
+    m.write(0x1007, 0, &0u32.to_le_bytes()).unwrap();
+    m.now += Duration::from_micros(250);
+    m.rpdo(0x0F, -300);
+    m.sync();
+    assert!((m.drive.plant().torque() + 3.0).abs() < 1e-12);
+    assert_eq!(m.drive.stats().rpdo_outside_window, 1);
+}
