@@ -820,7 +820,10 @@ fn supervise(
             .map_err(|e| Supervise::Os("cycle thread", e))?;
         // Supervision until the cycle thread has finished its safe stop.
         let mut consumer = HeartbeatConsumer::new();
-        if info.plan.drive_heartbeat {
+        // Not in lockstep: the drive is on the cycle thread and beats in its virtual time,
+        // which a stall of the host (steal, a debugger, a loaded machine) holds still while
+        // the wall clock runs on; by the wall clock its beats would look lost.
+        if info.plan.drive_heartbeat && cfg.cycle.pace != Pace::Lockstep {
             consumer.watch(ConsumerEntry { node, timeout: Duration::from_millis(u64::from(l.drive_heartbeat_ms) * 3) });
         }
         let mut poll = tokio::time::interval(Duration::from_millis(5));

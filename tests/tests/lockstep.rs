@@ -425,3 +425,59 @@ fn a_drive_with_a_short_sync_window_runs_as_one_without() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A lockstep run the host holds still (here SIGSTOP for 600 ms of wall time, as a debugger,
+/// a loaded machine or a hypervisor's steal can) goes on where it was: the drive is on
+/// the cycle thread and beats in the run's virtual time, so no wall-clock watch takes its
+/// heartbeat for lost (3 periods, 300 ms). The run ends by the SIGTERM that follows.
+#[test]
+fn a_lockstep_run_held_still_by_the_host_goes_on_where_it_was() {
+    use std::io::BufRead;
+    use std::time::Duration;
+    let dir = scratch_dir("lockstep-stall");
+    let config =
+        hil_tests::config_with(&dir, "paper-exp2.toml", "[logging]\ncycle_records = false");
+    let mut child = Command::new(bin_path("hil-daemon"))
+        .args([
+            "run",
+            "--config",
+            config.to_str().unwrap(),
+            "--pace",
+            "lockstep",
+        ])
+        .args(["--duration", "inf", "--json", "--mcap"])
+        .arg(dir.join("s.mcap"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id() as libc::pid_t;
+    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
+    // The hand-over: from here the cycle thread runs the drive.
+    assert!(
+        stderr
+            .by_ref()
+            .map_while(Result::ok)
+            .any(|l| l.contains("the drive runs on the cycle thread")),
+        "no lockstep hand-over"
+    );
+    let drain = std::thread::spawn(move || stderr.map_while(Result::ok).collect::<Vec<_>>());
+    let signal = |s: libc::c_int| {
+        // SAFETY: a signal to the child this test started and has not waited for yet.
+        assert_eq!(unsafe { libc::kill(pid, s) }, 0);
+    };
+    // Running: the supervisor has its heartbeats (one every 100 ms of the run's time,
+    // which passes faster than the wall's). Then held still, and let go again; the
+    // supervisor polls every 5 ms, so 300 ms is long enough for it to act on a loss.
+    std::thread::sleep(Duration::from_millis(300));
+    signal(libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(600));
+    signal(libc::SIGCONT);
+    std::thread::sleep(Duration::from_millis(300));
+    signal(libc::SIGTERM);
+    let out = child.wait_with_output().unwrap();
+    let said = drain.join().unwrap().join("\n");
+    let r: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["stop_cause"], "sigterm", "{r}\n{said}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
