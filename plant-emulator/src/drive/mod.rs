@@ -815,9 +815,11 @@ impl Drive {
     /// (0x1007, where the drive has one and it is not 0) has closed.
     fn outside_sync_window(&self, now: Instant) -> Option<(u64, u32)> {
         let window = u32::try_from(self.core.od.get_i64_at(self.hot.sync_window)?).ok()?;
+        if window == 0 {
+            return None;
+        }
         let after = now.saturating_duration_since(self.last_sync?);
-        (window > 0 && after > Duration::from_micros(window.into()))
-            .then_some((after.as_micros() as u64, window))
+        (after > Duration::from_micros(window.into())).then_some((after.as_micros() as u64, window))
     }
 
     fn apply_rpdo(&mut self, k: usize, bytes: &[u8; 8], len: u8) {
