@@ -616,6 +616,70 @@ mod tests {
         );
     }
 
+    /// Every table of a config refuses a key it does not know, naming it: the tables of a
+    /// config that has them all (explicit gains, the emulator's, the limits', ...), each
+    /// given one stray key in turn.
+    #[test]
+    fn every_table_names_a_key_it_does_not_know() {
+        let full = format!(
+            "{}\n[controller.gains]\nkp = 1.0\nkv = 1.0\nki = 1.0\n",
+            MINIMAL.replace("design = \"CM-low\"\n", "")
+        );
+        let cfg = Config::parse(&full).unwrap();
+        let table = toml::Table::try_from(&cfg).unwrap();
+        fn tables(t: &toml::Table, at: &str, out: &mut Vec<String>) {
+            out.push(at.to_owned());
+            for (k, v) in t {
+                if let toml::Value::Table(inner) = v {
+                    let path = if at.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{at}.{k}")
+                    };
+                    tables(inner, &path, out);
+                }
+            }
+        }
+        let mut paths = Vec::new();
+        tables(&table, "", &mut paths);
+        // The sections a controls engineer writes, at least.
+        for must in [
+            "plant",
+            "drive",
+            "emulator.faults",
+            "controller.gains",
+            "limits",
+            "logging",
+        ] {
+            assert!(paths.iter().any(|p| p == must), "{must} not in {paths:?}");
+        }
+        let lenient: Vec<String> = paths
+            .iter()
+            // Object indices, not field names: checked against the dictionary.
+            .filter(|at| *at != "emulator.values")
+            .filter(|at| {
+                let mut t = table.clone();
+                let mut inner = &mut t;
+                for part in at.split('.').filter(|p| !p.is_empty()) {
+                    inner = inner
+                        .get_mut(part)
+                        .and_then(toml::Value::as_table_mut)
+                        .unwrap();
+                }
+                inner.insert("stray_key".into(), toml::Value::Integer(1));
+                !matches!(
+                    Config::parse(&toml::to_string(&t).unwrap()),
+                    Err(ParseError::Toml(m)) if m.contains("stray_key")
+                )
+            })
+            .cloned()
+            .collect();
+        assert!(
+            lenient.is_empty(),
+            "tables that took an unknown key: {lenient:?}"
+        );
+    }
+
     #[test]
     fn missing_and_out_of_range_values_are_named() {
         let e = Config::parse("[controller]\ndesign = \"CM-low\"\n").unwrap_err();

@@ -39,6 +39,7 @@ impl Weights {
 /// `tau_k = K_P e_k + K_I sum(e) T - K_V qdot_M,k - K_U tau_{k-1}` with `e = q_ref - q_M`
 /// (seed eqs. 27/28 form; `K_U` is the delay-state gain of the discrete design, 0 otherwise).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Gains {
     /// Position gain \[Nm/rad\].
     pub kp: f64,
