@@ -34,6 +34,20 @@ pub enum AnalyzeError {
         /// The file.
         path: String,
     },
+    /// The emulator's log holds no SYNC of the run: another run's log.
+    #[error(
+        "{emulator}: its /plant/sync records ({emulator_span}) are not from the run in {run} ({run_span}): is it another run's log?"
+    )]
+    OtherRun {
+        /// The emulator's file.
+        emulator: String,
+        /// The daemon's file.
+        run: String,
+        /// When the emulator's SYNC records are (UTC).
+        emulator_span: String,
+        /// When the run's cycles are (UTC).
+        run_span: String,
+    },
 }
 
 /// The smallest peak-to-peak swing reported as a limit cycle \[rad\].
@@ -272,6 +286,9 @@ struct Timing {
 /// draws where the log has it.
 #[derive(Clone, Copy, Debug, Deserialize)]
 struct TruthRow {
+    /// Its log time [ns since the Unix epoch] (not in the message: set as it is read).
+    #[serde(skip)]
+    at_ns: u64,
     t_s: f64,
     partition: Partition,
     q_m: Option<f64>,
@@ -312,6 +329,8 @@ pub struct Recorded {
     samples: Vec<Sample>,
     /// Log time of the first `/control/cycle`, feedback or not.
     first_cycle_ns: Option<u64>,
+    /// Log time of the last `/control/cycle`.
+    last_cycle_ns: Option<u64>,
     /// `/loop/timing`.
     timing: Vec<Timing>,
     /// `/drive/state`'s EMCYs and error frames, with their log times.
@@ -349,11 +368,16 @@ impl Recorded {
                     self.drive_state(at, r);
                 }
             }
-            "/plant/sync" => self.truth.extend(
-                serde_json::from_slice::<SyncRow>(data)
-                    .ok()
-                    .map(|r| r.truth),
-            ),
+            "/plant/sync" => {
+                self.truth.extend(
+                    serde_json::from_slice::<SyncRow>(data)
+                        .ok()
+                        .map(|r| TruthRow {
+                            at_ns: at,
+                            ..r.truth
+                        }),
+                )
+            }
             _ => {}
         }
     }
@@ -361,6 +385,7 @@ impl Recorded {
     /// A `/control/cycle` at `at`: its sample if it had feedback.
     fn cycle(&mut self, at: u64, sample: Option<Sample>) {
         self.first_cycle_ns.get_or_insert(at);
+        self.last_cycle_ns = Some(at);
         self.samples.extend(sample);
     }
 
@@ -516,8 +541,9 @@ impl Tap<DaemonRecord> for Shared {
 
 impl Tap<EmulatorRecord> for Shared {
     fn record(&mut self, r: &EmulatorRecord) {
-        if let Some(t) = r.sync_truth() {
+        if let (Some(t), EmulatorRecord::Drive { at_ns, .. }) = (r.sync_truth(), r) {
             self.lock().truth.push(TruthRow {
+                at_ns: *at_ns,
                 t_s: t.t_s,
                 partition: t.partition,
                 q_m: Some(t.q_m),
@@ -531,6 +557,46 @@ impl Tap<EmulatorRecord> for Shared {
     fn metadata(&mut self, name: &str, map: &BTreeMap<String, String>) {
         Shared::metadata(self, name, map);
     }
+}
+
+/// How far outside the run's cycles the emulator's SYNC records may lie and still be the
+/// same run's: the safe stop's SYNCs come after the last cycle (up to its timeout), and two
+/// processes' log clocks are each anchored to the Unix epoch once, at their start.
+const SAME_RUN_SLACK_NS: u64 = 2_000_000_000;
+
+/// The emulator's log is the run's: some of its SYNC records fall in the run's cycles
+/// (within [`SAME_RUN_SLACK_NS`]), or it has none to judge by.
+fn same_run(run: (&str, &Recorded), emulator: (&str, &Recorded)) -> Result<(), AnalyzeError> {
+    let ((run_path, r), (emulator_path, e)) = (run, emulator);
+    let (Some(first), Some(last)) = (r.first_cycle_ns, r.last_cycle_ns) else {
+        return Ok(());
+    };
+    let (Some(e0), Some(e1)) = (
+        e.truth.iter().map(|t| t.at_ns).min(),
+        e.truth.iter().map(|t| t.at_ns).max(),
+    ) else {
+        return Ok(());
+    };
+    let (from, to) = (
+        first.saturating_sub(SAME_RUN_SLACK_NS),
+        last.saturating_add(SAME_RUN_SLACK_NS),
+    );
+    if e.truth.iter().any(|t| (from..=to).contains(&t.at_ns)) {
+        return Ok(());
+    }
+    let span = |a: u64, b: u64| format!("{} to {}", utc(a), utc(b));
+    Err(AnalyzeError::OtherRun {
+        emulator: emulator_path.to_owned(),
+        run: run_path.to_owned(),
+        emulator_span: span(e0, e1),
+        run_span: span(first, last),
+    })
+}
+
+/// A log time as UTC, to the millisecond.
+fn utc(ns: u64) -> String {
+    let t = std::time::UNIX_EPOCH + std::time::Duration::from_nanos(ns);
+    humantime::format_rfc3339_millis(t).to_string()
 }
 
 /// The cycle samples (those with feedback) of a daemon log read from `path`.
@@ -672,11 +738,15 @@ pub fn limit_cycle(s: &[Sample], min_pp: f64, from: Option<f64>) -> Option<Limit
 /// Analyses a daemon MCAP, and the emulator's when given.
 pub fn analyze(
     daemon: (&str, &Recorded),
-    emulator: Option<&Recorded>,
+    emulator: Option<(&str, &Recorded)>,
     o: Options,
 ) -> Result<Analysis, AnalyzeError> {
     let (path, back) = daemon;
     let s = samples(path, back)?;
+    if let Some((emulator_path, e)) = emulator {
+        same_run((path, back), (emulator_path, e))?;
+    }
+    let emulator = emulator.map(|(_, e)| e);
     let truncated = back.truncated || emulator.is_some_and(|e| e.truncated);
     let first = s[0];
     let last = s[s.len() - 1];
@@ -1211,6 +1281,11 @@ mod tests {
 
     /// An emulator MCAP with `/plant/sync` rows `(plant time, partition)`.
     fn emulator_mcap_of(rows: &[(f64, &'static str)], name: &str) -> Vec<u8> {
+        emulator_mcap_from(rows, name, 0)
+    }
+
+    /// [`emulator_mcap_of`] with its log times from `from_ns` on.
+    fn emulator_mcap_from(rows: &[(f64, &'static str)], name: &str, from_ns: u64) -> Vec<u8> {
         use hil_log::{Channel, LogRecord, McapLog};
         struct Row(f64, &'static str, u64);
         impl LogRecord for Row {
@@ -1233,7 +1308,7 @@ mod tests {
         let mcap = McapLog::<Row>::create(&path, ch, 1 << 16).unwrap();
         let tx = mcap.sender();
         for (k, &(t, p)) in rows.iter().enumerate() {
-            tx.log(Row(t, p, k as u64 * 1_000_000));
+            tx.log(Row(t, p, from_ns + k as u64 * 1_000_000));
         }
         drop(tx);
         mcap.finish().unwrap();
@@ -1265,7 +1340,7 @@ mod tests {
         let emu = emulator_mcap_of(&rows, "skipped-emu");
         let a = analyze(
             ("run.mcap", &read("run.mcap", &bytes).unwrap()),
-            Some(&read("emu.mcap", &emu).unwrap()),
+            Some(("emu.mcap", &read("emu.mcap", &emu).unwrap())),
             Options::default(),
         )
         .unwrap();
@@ -1274,6 +1349,57 @@ mod tests {
         assert!((p["CM-low"].seconds - 0.700).abs() < 1e-9, "{p:?}");
         assert!((p["BM-high"].fraction + p["CM-low"].fraction - 1.0).abs() < 1e-12);
         assert_eq!(p["BM-low"].seconds, 0.0);
+    }
+
+    #[test]
+    fn an_emulator_log_of_another_run_is_refused_naming_both() {
+        // The run's cycles are in its first second; an emulator log of the same length
+        // an hour later is another run's, and a wrong time per partition would follow.
+        let daemon: Vec<Sample> = (0..1000)
+            .map(|k| Sample {
+                t_s: k as f64 * 0.001,
+                reference_rad: 1.0,
+                q_m: 1.0,
+                qdot_m: 0.0,
+                torque_nm: 0.0,
+                saturated: false,
+            })
+            .collect();
+        let (path, bytes) = mcap_of(&daemon, "other-run");
+        std::fs::remove_file(&path).unwrap();
+        let run = read("run.mcap", &bytes).unwrap();
+        let rows: Vec<(f64, &'static str)> =
+            (0..1000).map(|k| (k as f64 * 0.001, "BM-high")).collect();
+        let hour = 3_600_000_000_000;
+        let later = read("later.mcap", &emulator_mcap_from(&rows, "later", hour)).unwrap();
+        let e = analyze(
+            ("run.mcap", &run),
+            Some(("later.mcap", &later)),
+            Options::default(),
+        )
+        .unwrap_err();
+        assert!(matches!(e, AnalyzeError::OtherRun { .. }), "{e}");
+        let text = e.to_string();
+        assert!(
+            text.starts_with("later.mcap: ")
+                && text.contains("run.mcap")
+                && text.contains("1970-01-01T01:00:00.000Z"),
+            "{text}"
+        );
+        // Its safe stop's SYNCs, a second after the last cycle, are the run's.
+        let stop = read(
+            "stop.mcap",
+            &emulator_mcap_from(&rows, "stop", 1_999_000_000),
+        )
+        .unwrap();
+        assert!(
+            analyze(
+                ("run.mcap", &run),
+                Some(("stop.mcap", &stop)),
+                Options::default()
+            )
+            .is_ok()
+        );
     }
 
     #[test]

@@ -570,9 +570,13 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 .as_deref()
                 .map(hil_daemon::analyze::read_path)
                 .transpose()?;
+            let emu_name = emulator
+                .as_ref()
+                .map(|e| e.display().to_string())
+                .unwrap_or_default();
             let a = hil_daemon::analyze::analyze(
                 (&run_name, &run_back),
-                emu_back.as_ref(),
+                emu_back.as_ref().map(|e| (emu_name.as_str(), e)),
                 hil_daemon::analyze::Options {
                     band_fraction: band,
                 },

@@ -397,9 +397,14 @@ fn run_point(
                     .map_err(|e| e.to_string())?,
             ),
         };
+        let emu_name = report
+            .emulator_mcap
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
         analyze::analyze(
             (&name, &back),
-            emu.as_ref(),
+            emu.as_ref().map(|e| (emu_name.as_str(), e)),
             AnalyzeOptions {
                 band_fraction: o.band_fraction,
             },
