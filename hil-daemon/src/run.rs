@@ -246,6 +246,10 @@ fn sender_for<R: hil_log::LogRecord>(
     }
 }
 
+/// The most frames of the bring-up a refused one logs (a busy bus's, beside it, are not
+/// the bring-up's).
+const HEARD_AT_MOST: usize = 10_000;
+
 /// How long each side of the embedded bus spins for the other's frame in `asap` pace.
 const ASAP_IDLE_SPIN: Duration = Duration::from_micros(50);
 
@@ -740,6 +744,20 @@ fn supervise(
             Ok(i) => i,
             Err(e) => {
                 heartbeat.abort();
+                // What the cycle's endpoint heard of the bring-up goes into the log, as
+                // the first cycle would have logged it: for a drive that refused it, the
+                // SDO exchange up to the refusal.
+                if cfg.logging.cycle_records {
+                    let heard = match cycle_side {
+                        CycleSide::Bus(b) => b,
+                        CycleSide::Lockstep { heard, .. } => heard,
+                    };
+                    let sender = sender_for(cfg.cycle.pace, mcap.sender()).frames(cfg.logging.frames);
+                    let heard = log::LoggedBus::new(heard, sender, clock);
+                    let now = Instant::now();
+                    let frames = std::iter::from_fn(|| heard.read_frame_deadline(now).ok().flatten());
+                    frames.take(HEARD_AT_MOST).for_each(drop);
+                }
                 return Err(Supervise::BringUp(e));
             }
         };

@@ -880,3 +880,41 @@ fn the_cpu_latency_request_is_held_for_the_run() {
     assert_eq!(child.wait().unwrap().code(), Some(130));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A drive that refuses the bring-up (no CST in 0x6502) leaves a complete log holding the
+/// SDO exchange up to the refusal, as a run's log holds its bring-up: on a real drive the
+/// only record of what it answered.
+#[test]
+fn a_refused_bring_up_leaves_its_sdo_exchange_in_the_log() {
+    let dir = scratch_dir("cli-refused-bring-up");
+    let cfg = config_with(
+        &dir,
+        "paper-exp2.toml",
+        "[emulator.values]\n\"0x6502\" = 0x1",
+    );
+    let mcap = dir.join("refused.mcap");
+    let out = daemon_run(&cfg, &mcap, &["--pace", "lockstep"]);
+    assert_eq!(out.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("does not support cyclic synchronous torque"),
+        "{stderr}"
+    );
+    let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
+    assert!(!back.truncated);
+    let heard: Vec<&str> = back
+        .messages
+        .iter()
+        .filter(|(t, _, _)| t == "/daemon/can/rx")
+        .map(|(_, _, j)| j.as_str())
+        .collect();
+    // The read of 0x6502 and the drive's answer: 0x00000001, no bit 9.
+    for frame in ["601#4002650000000000", "581#4302650001000000"] {
+        let text = format!("\"text\":\"{frame}\"");
+        assert!(
+            heard.iter().any(|j| j.contains(&text)),
+            "{frame} in {heard:?}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
