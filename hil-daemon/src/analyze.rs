@@ -34,6 +34,12 @@ pub enum AnalyzeError {
         /// The file.
         path: String,
     },
+    /// The emulator's log holds no `/plant/sync` record at all.
+    #[error("{path}: no /plant/sync messages: is this the emulator's log of the run?")]
+    NoTruth {
+        /// The file.
+        path: String,
+    },
     /// The emulator's log holds no SYNC of the run: another run's log.
     #[error(
         "{emulator}: its /plant/sync records ({emulator_span}) are not from the run in {run} ({run_span}): is it another run's log?"
@@ -565,7 +571,7 @@ impl Tap<EmulatorRecord> for Shared {
 const SAME_RUN_SLACK_NS: u64 = 2_000_000_000;
 
 /// The emulator's log is the run's: some of its SYNC records fall in the run's cycles
-/// (within [`SAME_RUN_SLACK_NS`]), or it has none to judge by.
+/// (within [`SAME_RUN_SLACK_NS`]). One with no SYNC record is no emulator log to analyse.
 fn same_run(run: (&str, &Recorded), emulator: (&str, &Recorded)) -> Result<(), AnalyzeError> {
     let ((run_path, r), (emulator_path, e)) = (run, emulator);
     let (Some(first), Some(last)) = (r.first_cycle_ns, r.last_cycle_ns) else {
@@ -575,7 +581,9 @@ fn same_run(run: (&str, &Recorded), emulator: (&str, &Recorded)) -> Result<(), A
         e.truth.iter().map(|t| t.at_ns).min(),
         e.truth.iter().map(|t| t.at_ns).max(),
     ) else {
-        return Ok(());
+        return Err(AnalyzeError::NoTruth {
+            path: emulator_path.to_owned(),
+        });
     };
     let (from, to) = (
         first.saturating_sub(SAME_RUN_SLACK_NS),
@@ -1386,6 +1394,14 @@ mod tests {
                 && text.contains("1970-01-01T01:00:00.000Z"),
             "{text}"
         );
+        // A log without SYNC records (the daemon's own, given twice) is no emulator log.
+        let e = analyze(
+            ("run.mcap", &run),
+            Some(("run.mcap", &run)),
+            Options::default(),
+        )
+        .unwrap_err();
+        assert!(matches!(e, AnalyzeError::NoTruth { .. }), "{e}");
         // Its safe stop's SYNCs, a second after the last cycle, are the run's.
         let stop = read(
             "stop.mcap",
