@@ -87,7 +87,7 @@ pub fn accepts(filters: Option<&[CanFilter]>, id: CanId) -> bool {
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
     /// The interface could not be opened (missing, not a CAN interface, no permission).
-    #[error("cannot open CAN interface `{iface}`: {source}")]
+    #[error("cannot open CAN interface `{iface}`: {source}{}", open_hint(.iface, .source))]
     Open {
         /// Interface name.
         iface: String,
@@ -120,6 +120,20 @@ pub enum BusError {
         /// Bus name.
         iface: String,
     },
+}
+
+/// What to do about an interface that cannot be opened, where the error says.
+fn open_hint(iface: &str, e: &std::io::Error) -> String {
+    match e.raw_os_error() {
+        Some(libc::ENODEV) if iface.starts_with("vcan") => format!(
+            " (no such interface; a virtual one: `ip link add dev {iface} type vcan && ip link set up {iface}`)"
+        ),
+        Some(libc::ENODEV) => " (no such interface: `ip -details link show` lists them)".into(),
+        Some(libc::EAFNOSUPPORT) => {
+            " (this kernel has no SocketCAN: `modprobe can_raw`, and `modprobe vcan` for a virtual bus)".into()
+        }
+        _ => String::new(),
+    }
 }
 
 impl BusError {
@@ -418,6 +432,30 @@ mod error_frame_tests {
         let boxed: Box<dyn Bus> = Box::new(bus.endpoint());
         bus.report_error(CanErrorFrame::new_error(0x020, &[]).unwrap());
         assert!(boxed.take_error().is_some());
+    }
+
+    #[test]
+    fn an_interface_that_cannot_be_opened_is_said_with_the_fix() {
+        // No such interface, whatever this kernel has.
+        let e = SocketCanBus::open("vcannosuch9").expect_err("no such interface");
+        assert!(
+            e.to_string().ends_with(
+                "(no such interface; a virtual one: `ip link add dev vcannosuch9 type vcan && ip link set up vcannosuch9`)"
+            ),
+            "{e}"
+        );
+        let e = SocketCanBus::open("cannosuch9").expect_err("no such interface");
+        assert!(
+            e.to_string()
+                .ends_with("(no such interface: `ip -details link show` lists them)"),
+            "{e}"
+        );
+        // A kernel without SocketCAN at all.
+        let e = BusError::Open {
+            iface: "can0".into(),
+            source: std::io::Error::from_raw_os_error(libc::EAFNOSUPPORT),
+        };
+        assert!(e.to_string().contains("`modprobe can_raw`"), "{e}");
     }
 
     proptest! {
