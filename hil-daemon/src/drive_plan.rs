@@ -525,16 +525,16 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
     }
 
     // The synchronous window: a drive discards a synchronous RPDO that comes later after
-    // SYNC than 0x1007 (0: no window). The command goes out once the feedback is in, at
-    // the latest just before the next SYNC: a window shorter than the period drops the
-    // commands of slow cycles, silently, and the drive holds the one before.
+    // SYNC than 0x1007 (0: no window) and holds the command before, silently. A cycle's
+    // command goes out once the feedback is in, the safe stop's just before the next SYNC
+    // (to act at it), a period after the last: any window would drop some, the safe
+    // stop's first. So none.
     if let Some(window) = facts.value(index::SYNC_WINDOW, 0)
-        && window > 0
-        && window < i64::from(input.period_us)
+        && window != 0
     {
         if facts.writable(index::SYNC_WINDOW, 0) == Some(false) {
             p.warnings.push(format!(
-                "0x1007 synchronous window {window} us is read-only and shorter than the {} us period: the drive discards every command that comes later after SYNC",
+                "0x1007 synchronous window {window} us is read-only: the drive discards a command that comes later after SYNC, as the safe stop's do (just before the next SYNC, {} us after the last)",
                 input.period_us
             ));
         } else {
@@ -542,9 +542,9 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
                 &mut p,
                 index::SYNC_WINDOW,
                 0,
-                Value::U32(input.period_us),
+                Value::U32(0),
                 &format!(
-                    "synchronous window ({window} us) = the period: the command may come up to the next SYNC"
+                    "no synchronous window (was {window} us): the safe stop's command comes just before the next SYNC"
                 ),
             );
         }

@@ -165,9 +165,12 @@ impl Bus for LoggedBus {
         self.bus.name()
     }
     fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
-        self.bus.write_frame(frame)?;
-        self.note(Direction::Tx, *frame, self.bus.now());
-        Ok(())
+        self.send_frame(frame).map(drop)
+    }
+    fn send_frame(&self, frame: &CanFrame) -> Result<Instant, BusError> {
+        let sent = self.bus.send_frame(frame)?;
+        self.note(Direction::Tx, *frame, sent);
+        Ok(sent)
     }
     fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
         let r = self.bus.read_frame_deadline(deadline)?;

@@ -113,13 +113,15 @@ impl Inner {
 
     /// One frame into the drive at its virtual arrival time, then the drive's answers, then
     /// the master's heartbeats that fell due while the bus carried them.
-    fn deliver(&mut self, frame: &CanFrame, outside: &dyn Bus) {
+    /// Returns when its last bit was through.
+    fn deliver(&mut self, frame: &CanFrame, outside: &dyn Bus) -> Instant {
         let at = self.on_wire(frame);
         self.log_frame(Direction::Rx, *frame, at);
         self.drive.on_frame(frame, at);
         self.drive.poll(at);
         self.flush(outside, at);
         self.master_heartbeats(|due, now| due <= now);
+        at
     }
 
     /// The master's heartbeats for which `due(its due time, now)` holds, onto the wire: each
@@ -271,10 +273,15 @@ impl Bus for LockstepDrive {
     }
 
     fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
+        self.send_frame(frame).map(drop)
+    }
+
+    /// When the frame's last bit was through: its answers, which the clock has moved on
+    /// past, come after it.
+    fn send_frame(&self, frame: &CanFrame) -> Result<Instant, BusError> {
         let mut inner = self.lock();
         self.take_outside(&mut inner)?;
-        inner.deliver(frame, self.outside.as_ref());
-        Ok(())
+        Ok(inner.deliver(frame, self.outside.as_ref()))
     }
 
     /// Never waits: what the drive answered is there already.

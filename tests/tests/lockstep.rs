@@ -185,6 +185,31 @@ fn a_lockstep_run_s_logs_are_on_its_simulated_timeline() {
             "cycle {k}: the truth at {s} ns, the record at {c} ns"
         );
     }
+    // Each frame at the instant its last bit is through, on both sides: every SYNC in the
+    // daemon's log at the time the drive's has it, before the TPDOs it brought (the two
+    // logs' clocks are each anchored to the epoch once: a constant offset of under 10 us).
+    let syncs_on = |msgs: &[(String, u64, String)], topic: &str| -> Vec<i64> {
+        msgs.iter()
+            .filter(|(t, _, j)| t == topic && j.contains("\"text\":\"080#\""))
+            .map(|&(_, ns, _)| ns as i64)
+            .collect()
+    };
+    let (sent, heard) = (
+        syncs_on(&daemon, "/daemon/can/tx"),
+        syncs_on(&drive, "/emulator/can/rx"),
+    );
+    assert!(
+        sent.len() > 2000 && sent.len() == heard.len(),
+        "{} SYNCs",
+        sent.len()
+    );
+    let offsets: Vec<i64> = sent.iter().zip(&heard).map(|(s, h)| s - h).collect();
+    assert!(
+        offsets[0].abs() < 10_000 && offsets.iter().all(|&o| o == offsets[0]),
+        "the SYNCs' times differ between the two logs by {:?} .. {:?} ns",
+        offsets.iter().min(),
+        offsets.iter().max()
+    );
     // SYNC, TPDO1 (8 bytes) and TPDO2 (4) at 1 Mbit/s: about 250 us.
     let s2f: Vec<f64> = daemon
         .iter()
@@ -390,8 +415,9 @@ fn a_lockstep_run_logs_the_bring_up_as_an_asap_run_does() {
 
 /// A drive whose synchronous window (0x1007) was left at 200 us, shorter than the time
 /// its command takes to come (the SYNC's and TPDOs' wire time, then the RPDO's: about
-/// 330 us at 1 Mbit/s), would discard every command; the bring-up widens it to the
-/// period, and the run is the one without a window, record for record.
+/// 330 us at 1 Mbit/s), would discard every command; the bring-up turns the window off,
+/// and the run is the one without a window, record for record, its safe stop included
+/// (whose commands come just before the next SYNC, after any window).
 #[test]
 fn a_drive_with_a_short_sync_window_runs_as_one_without() {
     let dir = scratch_dir("lockstep-sync-window");
@@ -407,7 +433,7 @@ fn a_drive_with_a_short_sync_window_runs_as_one_without() {
     assert!(
         writes
             .iter()
-            .any(|w| w["index"] == 0x1007 && w["value"] == "0x3E8"),
+            .any(|w| w["index"] == 0x1007 && w["value"] == "0x0"),
         "{writes:?}"
     );
     let cycles = |m: &Path| records(m, &["/control/cycle"]);
@@ -479,5 +505,58 @@ fn a_lockstep_run_held_still_by_the_host_goes_on_where_it_was() {
     let said = drain.join().unwrap().join("\n");
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["stop_cause"], "sigterm", "{r}\n{said}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A safe stop the drive never confirms (its every TPDO one byte short) lasts the stop
+/// timeout of the run's own time in lockstep, as every other wait there does: 1000
+/// periods of SYNC and 2 rejected TPDOs each, after the 5 cycles without feedback that
+/// stopped the run; the same in two runs, however fast the host runs them.
+#[test]
+fn an_unconfirmed_safe_stop_in_lockstep_lasts_its_timeout_in_virtual_time() {
+    let dir = scratch_dir("lockstep-unconfirmed-stop");
+    let config = hil_tests::config_with(
+        &dir,
+        "paper-exp2.toml",
+        "[emulator.faults]\ncorrupt_tpdo_fraction = 1.0",
+    );
+    // The frames from the first SYNC on, each at its time after it (the bring-up before
+    // it is on the wall clock), in time order: the final SDO's request and answer are
+    // logged by two threads, in either order.
+    let frames = |mcap: &Path| -> Vec<(u64, String, String)> {
+        let back = read_messages(&std::fs::read(mcap).unwrap()).unwrap();
+        let frames: Vec<_> = back
+            .messages
+            .into_iter()
+            .filter(|(t, _, _)| t.starts_with("/daemon/can/"))
+            .collect();
+        let first = frames
+            .iter()
+            .position(|(_, _, j)| j.contains("\"text\":\"080#\""))
+            .unwrap();
+        let t0 = frames[first].1;
+        let mut after: Vec<_> = frames[first..]
+            .iter()
+            .map(|(t, at, j)| (at - t0, t.clone(), j.clone()))
+            .collect();
+        after.sort();
+        after
+    };
+    let runs: Vec<_> = (0..2)
+        .map(|i| {
+            let mcap = dir.join(format!("run-{i}.mcap"));
+            let r = hil_tests::json_of(&hil_tests::daemon_run(
+                &config,
+                &mcap,
+                &["--pace", "lockstep", "--duration", "1"],
+            ));
+            (r, frames(&mcap))
+        })
+        .collect();
+    for (r, _) in &runs {
+        assert_eq!(r["stop_cause"], "no_feedback", "{r}");
+        assert_eq!(r["rejected_frames"], 2 * (5 + 1000), "{r}");
+    }
+    assert!(runs[0].1 == runs[1].1, "the same frames at the same times");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -152,6 +152,14 @@ pub trait Bus: Send + Sync {
     /// Sends a frame to every other endpoint.
     fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError>;
 
+    /// [`Bus::write_frame`], and when the frame went out, on the bus's clock: for a real
+    /// bus the time the write returned; for a simulated one (lockstep) the instant its last
+    /// bit was through, which the answers it brought come after.
+    fn send_frame(&self, frame: &CanFrame) -> Result<Instant, BusError> {
+        self.write_frame(frame)?;
+        Ok(self.now())
+    }
+
     /// Waits until a frame arrives or `deadline` passes (`Ok(None)`). A deadline in the
     /// past polls without blocking.
     fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError>;
@@ -313,6 +321,9 @@ impl<B: Bus + ?Sized> Bus for Box<B> {
     fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
         (**self).write_frame(frame)
     }
+    fn send_frame(&self, frame: &CanFrame) -> Result<Instant, BusError> {
+        (**self).send_frame(frame)
+    }
     fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
         (**self).read_frame_deadline(deadline)
     }
@@ -342,6 +353,9 @@ impl<B: Bus + ?Sized> Bus for std::sync::Arc<B> {
     }
     fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
         (**self).write_frame(frame)
+    }
+    fn send_frame(&self, frame: &CanFrame) -> Result<Instant, BusError> {
+        (**self).send_frame(frame)
     }
     fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
         (**self).read_frame_deadline(deadline)

@@ -697,8 +697,9 @@ impl Loop<'_> {
     }
 
     fn send(&self, f: &CanFrame) -> Result<(), SendFail> {
-        if let Err(e) = self.bus.write_frame(f) {
-            if e.is_queue_full() {
+        let sent = match self.bus.send_frame(f) {
+            Ok(at) => at,
+            Err(e) if e.is_queue_full() => {
                 let n = self.tx_dropped.get();
                 if n == 0 {
                     tracing::warn!("{e} (counted from here on)");
@@ -706,15 +707,16 @@ impl Loop<'_> {
                 self.tx_dropped.set(n + 1);
                 return Err(SendFail::QueueFull);
             }
-            self.bus_failed(&e);
-            return Err(SendFail::Bus);
-        }
-
+            Err(e) => {
+                self.bus_failed(&e);
+                return Err(SendFail::Bus);
+            }
+        };
         if let Some(l) = self.log {
             l.log(DaemonRecord::Frame {
                 dir: Direction::Tx,
                 frame: *f,
-                at_ns: self.clock.ns(self.bus.now()),
+                at_ns: self.clock.ns(sent),
             });
         }
         Ok(())
@@ -935,15 +937,19 @@ impl Loop<'_> {
     /// back in time the stop is still confirmed; otherwise the drive's own watchdogs act.
     /// The safe stop: torque 0, quick stop, disable, until the drive confirms or the
     /// stop timeout. Returns (confirmed, last torque actual, a TPDO1 came at all).
+    ///
+    /// On the bus's clock, as the cycle is: in lockstep its timeout is virtual time, so the
+    /// stop is the same however fast the host runs it.
     fn safe_stop(&mut self, sleeper: &Sleeper) -> (bool, i16, bool) {
         let s = self.setup;
-        let end = Instant::now() + s.stop_timeout;
-        let quick_stop_until = Instant::now() + s.stop_timeout / 2;
-        let mut deadline = Instant::now();
+        let now = || self.bus.now();
+        let end = now() + s.stop_timeout;
+        let quick_stop_until = now() + s.stop_timeout / 2;
+        let mut deadline = now();
         let mut torque = i16::MAX;
         let mut phase = 0u8;
         let mut heard = false;
-        while Instant::now() < end {
+        while self.bus.now() < end {
             deadline += s.period;
             self.pace(sleeper, deadline);
             // Counted during the stop too (a bus-off controller restarting, say).
@@ -963,9 +969,13 @@ impl Loop<'_> {
             });
             let fb = sent
                 .ok()
-                .and_then(|()| self.feedback(Instant::now() + s.feedback_timeout).ok());
+                .and_then(|()| self.feedback(self.bus.now() + s.feedback_timeout).ok());
             let Some(fb) = fb else {
-                sleeper.sleep_until(deadline);
+                // The next period's wait: the wall's, or lockstep's (its clock moves on to
+                // the deadline at the next `pace`).
+                if s.pace != Pace::Lockstep {
+                    sleeper.sleep_until(deadline);
+                }
                 continue;
             };
             if fb.got_tpdo1 {
@@ -978,7 +988,7 @@ impl Loop<'_> {
                 1 if !matches!(
                     state,
                     Some(State::OperationEnabled | State::QuickStopActive)
-                ) || Instant::now() > quick_stop_until =>
+                ) || self.bus.now() > quick_stop_until =>
                 {
                     2
                 }

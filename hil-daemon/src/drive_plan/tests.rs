@@ -294,7 +294,7 @@ fn velocity_from_position_and_coarse_units() {
 }
 
 #[test]
-fn a_sync_window_shorter_than_the_period_is_widened_to_it() {
+fn a_sync_window_is_turned_off() {
     let d = DriveConfig::default();
     let k = keys(&[]);
     let with_window = |us: i64, writable: bool| {
@@ -317,12 +317,13 @@ fn a_sync_window_shorter_than_the_period_is_widened_to_it() {
     };
     // The built-in drive's window is 0 (none), as a drive leaves its factory: untouched.
     assert!(sync_window(&plan(&input(&d, &k), &builtin_facts())).is_empty());
-    // 200 us (a commissioning tool's): the period, 1000 us.
-    let p = with_window(200, true);
-    assert_eq!(sync_window(&p), [Value::U32(1000)]);
-    assert!(p.warnings.is_empty(), "{:?}", p.warnings);
-    // Already the period or longer: untouched.
-    assert!(sync_window(&with_window(1000, true)).is_empty());
+    // 200 us (a commissioning tool's), or as long as the period (1000 us): 0, none (the
+    // safe stop's command comes just before the next SYNC, after either).
+    for us in [200, 1000] {
+        let p = with_window(us, true);
+        assert_eq!(sync_window(&p), [Value::U32(0)], "{us} us");
+        assert!(p.warnings.is_empty(), "{:?}", p.warnings);
+    }
     // Read-only: said, not written.
     let p = with_window(200, false);
     assert!(sync_window(&p).is_empty());
