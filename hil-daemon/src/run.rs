@@ -965,7 +965,13 @@ async fn final_state_by_sdo(
     {
         Ok(sw) => {
             let mut state = State::from_statusword(sw as u16);
-            tracing::info!("no PDOs at the end: statusword 0x{sw:04X} by SDO ({state:?})");
+            let name = |s: Option<State>| {
+                s.map_or_else(|| "no CiA 402 state".to_owned(), |s| s.to_string())
+            };
+            tracing::info!(
+                "no PDOs at the end: statusword 0x{sw:04X} by SDO ({})",
+                name(state)
+            );
             if matches!(
                 state,
                 Some(
@@ -977,7 +983,10 @@ async fn final_state_by_sdo(
             ) {
                 // Still powered and the PDOs gone: the safe stop by SDO, disable
                 // voltage (torque off at once), then its state again.
-                tracing::warn!("the drive is still {state:?}: disabling it by SDO (0x6040 = 0)");
+                tracing::warn!(
+                    "the drive is still {}: disabling it by SDO (0x6040 = 0)",
+                    name(state)
+                );
                 let disabled = sdo
                     .write(
                         can_protocol::profile::index::CONTROLWORD,
