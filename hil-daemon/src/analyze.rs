@@ -1325,14 +1325,12 @@ mod tests {
         bytes
     }
 
-    #[test]
-    fn partition_time_is_plant_time_even_when_cycles_were_skipped() {
-        // The daemon logged every third slot (a late host skips periods); the drive,
-        // clocked by SYNC, sampled the plant every 1 ms of its own time: 0.3 s in BM-high,
-        // then 0.7 s in CM-low. The daemon's sample spacing (3 ms) must not scale it.
-        let daemon: Vec<Sample> = (0..334)
+    /// A daemon MCAP of `n` cycles `every_s` apart (logged 1 ms apart), the motor at rest
+    /// on its 1 rad target.
+    fn at_rest_on_target(n: usize, every_s: f64, name: &str) -> Vec<u8> {
+        let samples: Vec<Sample> = (0..n)
             .map(|k| Sample {
-                t_s: k as f64 * 0.003,
+                t_s: k as f64 * every_s,
                 reference_rad: 1.0,
                 q_m: 1.0,
                 qdot_m: 0.0,
@@ -1340,8 +1338,17 @@ mod tests {
                 saturated: false,
             })
             .collect();
-        let (path, bytes) = mcap_of(&daemon, "skipped");
+        let (path, bytes) = mcap_of(&samples, name);
         std::fs::remove_file(&path).unwrap();
+        bytes
+    }
+
+    #[test]
+    fn partition_time_is_plant_time_even_when_cycles_were_skipped() {
+        // The daemon logged every third slot (a late host skips periods); the drive,
+        // clocked by SYNC, sampled the plant every 1 ms of its own time: 0.3 s in BM-high,
+        // then 0.7 s in CM-low. The daemon's sample spacing (3 ms) must not scale it.
+        let bytes = at_rest_on_target(334, 0.003, "skipped");
         let rows: Vec<(f64, &'static str)> = (0..1000)
             .map(|k| (k as f64 * 0.001, if k < 300 { "BM-high" } else { "CM-low" }))
             .collect();
@@ -1363,19 +1370,7 @@ mod tests {
     fn an_emulator_log_of_another_run_is_refused_naming_both() {
         // The run's cycles are in its first second; an emulator log of the same length
         // an hour later is another run's, and a wrong time per partition would follow.
-        let daemon: Vec<Sample> = (0..1000)
-            .map(|k| Sample {
-                t_s: k as f64 * 0.001,
-                reference_rad: 1.0,
-                q_m: 1.0,
-                qdot_m: 0.0,
-                torque_nm: 0.0,
-                saturated: false,
-            })
-            .collect();
-        let (path, bytes) = mcap_of(&daemon, "other-run");
-        std::fs::remove_file(&path).unwrap();
-        let run = read("run.mcap", &bytes).unwrap();
+        let run = read("run.mcap", &at_rest_on_target(1000, 0.001, "other-run")).unwrap();
         let rows: Vec<(f64, &'static str)> =
             (0..1000).map(|k| (k as f64 * 0.001, "BM-high")).collect();
         let hour = 3_600_000_000_000;
