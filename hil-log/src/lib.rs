@@ -21,7 +21,10 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+pub mod config;
 pub mod process;
+
+pub use config::{LoggingConfig, OnLogError};
 
 /// The longest a message waits in an unfinished chunk.
 pub const FLUSH_INTERVAL: Duration = Duration::from_secs(1);

@@ -263,7 +263,9 @@ struct Raw {
     run: Option<toml::Value>,
     limits: Option<toml::Value>,
     bus: Option<toml::Value>,
-    logging: Option<toml::Value>,
+    /// Read whole, as the daemon reads it: a key `[logging]` does not have is refused.
+    #[serde(default)]
+    logging: hil_log::LoggingConfig,
 }
 
 impl EmulatorFile {
@@ -276,7 +278,6 @@ impl EmulatorFile {
             &raw.run,
             &raw.limits,
             &raw.bus,
-            &raw.logging,
         );
         raw.plant.validate().map_err(|e| e.to_string())?;
         raw.drive.validate().map_err(|e| e.to_string())?;
@@ -292,49 +293,17 @@ impl EmulatorFile {
             return Err("cycle.period_us = 0: must be positive".into());
         }
         raw.emulator.validate()?;
-        let key = |k: &str| raw.logging.as_ref().and_then(|l| l.get(k));
-        let switch = |k: &str| -> Result<bool, String> {
-            key(k).map_or(Ok(true), |v| {
-                v.as_bool()
-                    .ok_or_else(|| format!("logging.{k} = {v}: must be true or false"))
-            })
-        };
-        let (log_frames, log_plant_events) = (switch("frames")?, switch("plant_events")?);
-        let number = |k: &str| -> Result<Option<f64>, String> {
-            key(k)
-                .map(|v| {
-                    v.as_float()
-                        .or_else(|| v.as_integer().map(|i| i as f64))
-                        .ok_or_else(|| format!("logging.{k} = {v}: must be a number"))
-                })
-                .transpose()
-        };
-        let keep_last = key("keep_last")
-            .map(|v| {
-                v.as_integer()
-                    .and_then(|i| usize::try_from(i).ok())
-                    .ok_or_else(|| format!("logging.keep_last = {v}: must be a whole number"))
-            })
-            .transpose()?;
-        let log_rotation =
-            hil_log::Rotation::from_keys(number("max_file_mb")?, number("max_file_s")?, keep_last)?;
-        let log_compression = key("compression")
-            .map(|v| {
-                v.clone()
-                    .try_into::<hil_log::Compression>()
-                    .map_err(|e| format!("logging.compression = {v}: {e}"))
-            })
-            .transpose()?
-            .unwrap_or_default();
+        let logging = &raw.logging;
+        let log_rotation = logging.rotation()?;
         Ok(Self {
             plant: raw.plant,
             drive: raw.drive,
             emulator: raw.emulator,
             period_us,
-            log_frames,
-            log_plant_events,
+            log_frames: logging.frames,
+            log_plant_events: logging.plant_events,
             log_rotation,
-            log_compression,
+            log_compression: logging.compression,
         })
     }
 }
@@ -362,13 +331,25 @@ mod tests {
         assert!(f.log_frames);
         let off = EmulatorFile::parse("[logging]\nframes = false\n").unwrap();
         assert!(!off.log_frames);
+        // The TOML error shows the line, naming the key.
         let e = EmulatorFile::parse("[logging]\nframes = \"no\"\n").unwrap_err();
-        assert!(e.starts_with("logging.frames"), "{e}");
+        assert!(
+            e.contains("frames = \"no\"") && e.contains("a boolean"),
+            "{e}"
+        );
         assert!(f.log_plant_events && off.log_plant_events);
         let quiet = EmulatorFile::parse("[logging]\nplant_events = false\n").unwrap();
         assert!(!quiet.log_plant_events && quiet.log_frames);
         let e = EmulatorFile::parse("[logging]\nplant_events = 0\n").unwrap_err();
-        assert!(e.starts_with("logging.plant_events"), "{e}");
+        assert!(e.contains("plant_events = 0"), "{e}");
+        // A key [logging] does not have, as the daemon refuses it.
+        let e = EmulatorFile::parse("[logging]\nplant_event = false\n").unwrap_err();
+        assert!(e.contains("unknown field `plant_event`"), "{e}");
+        // The daemon's own keys are [logging]'s too.
+        assert!(
+            EmulatorFile::parse("[logging]\non_error = \"continue\"\nchannel_capacity = 64\n")
+                .is_ok()
+        );
         let r =
             EmulatorFile::parse("[logging]\nmax_file_mb = 2\nmax_file_s = 0.5\nkeep_last = 3\n")
                 .unwrap()
@@ -381,11 +362,11 @@ mod tests {
         assert_eq!(none.log_compression, hil_log::Compression::None);
         let e = EmulatorFile::parse("[logging]\ncompression = \"zip\"\n").unwrap_err();
         assert!(
-            e.starts_with("logging.compression = \"zip\"") && e.contains("`none`"),
+            e.contains("compression = \"zip\"") && e.contains("`none`"),
             "{e}"
         );
         let e = EmulatorFile::parse("[logging]\nmax_file_s = \"x\"\n").unwrap_err();
-        assert!(e.starts_with("logging.max_file_s"), "{e}");
+        assert!(e.contains("max_file_s = \"x\""), "{e}");
         let e = EmulatorFile::parse("[logging]\nkeep_last = 2\n").unwrap_err();
         assert!(e.starts_with("logging.keep_last = 2: needs"), "{e}");
     }
