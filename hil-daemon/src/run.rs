@@ -246,10 +246,6 @@ fn sender_for<R: hil_log::LogRecord>(
     }
 }
 
-/// The most frames of the bring-up a refused one logs (a busy bus's, beside it, are not
-/// the bring-up's).
-const HEARD_AT_MOST: usize = 10_000;
-
 /// How long each side of the embedded bus spins for the other's frame in `asap` pace.
 const ASAP_IDLE_SPIN: Duration = Duration::from_micros(50);
 
@@ -754,9 +750,7 @@ fn supervise(
                     };
                     let sender = sender_for(cfg.cycle.pace, mcap.sender()).frames(cfg.logging.frames);
                     let heard = log::LoggedBus::new(heard, sender, clock);
-                    let now = Instant::now();
-                    let frames = std::iter::from_fn(|| heard.read_frame_deadline(now).ok().flatten());
-                    frames.take(HEARD_AT_MOST).for_each(drop);
+                    can_protocol::bus::queued(&heard).take(cycle::HEARD_AT_MOST).for_each(drop);
                 }
                 return Err(Supervise::BringUp(e));
             }
@@ -812,9 +806,7 @@ fn supervise(
                     .into_lockstep(&bus, master, wire)
                     .map_err(|e| Supervise::Os("lockstep hand-over", std::io::Error::other(e.to_string())))?;
                 *cpu = Some(thread_cpu);
-                // A deadline past: what is there, no wait.
-                let now = Instant::now();
-                drive.heard_before(std::iter::from_fn(|| heard.read_frame_deadline(now).ok().flatten()));
+                drive.heard_before(can_protocol::bus::queued(heard.as_ref()));
                 tracing::info!("lockstep: the drive runs on the cycle thread from here");
                 Box::new(drive)
             }

@@ -77,6 +77,13 @@ impl CanFilter {
     }
 }
 
+/// The frames `bus` holds already, oldest first, without waiting (a deadline past): up to
+/// the first read that finds none or fails.
+pub fn queued(bus: &dyn Bus) -> impl Iterator<Item = Received> + '_ {
+    let now = Instant::now();
+    std::iter::from_fn(move || bus.read_frame_deadline(now).ok().flatten())
+}
+
 /// True if `id` passes any of `filters`; an empty slice receives nothing, and `None`
 /// (no filters set) receives everything, as on a fresh raw socket.
 pub fn accepts(filters: Option<&[CanFilter]>, id: CanId) -> bool {

@@ -942,10 +942,10 @@ impl Loop<'_> {
     /// stop is the same however fast the host runs it.
     fn safe_stop(&mut self, sleeper: &Sleeper) -> (bool, i16, bool) {
         let s = self.setup;
-        let now = || self.bus.now();
-        let end = now() + s.stop_timeout;
-        let quick_stop_until = now() + s.stop_timeout / 2;
-        let mut deadline = now();
+        let start = self.bus.now();
+        let end = start + s.stop_timeout;
+        let quick_stop_until = start + s.stop_timeout / 2;
+        let mut deadline = start;
         let mut torque = i16::MAX;
         let mut phase = 0u8;
         let mut heard = false;
@@ -1011,6 +1011,10 @@ impl Loop<'_> {
     }
 }
 
+/// The most frames of the bring-up logged from what the cycle's endpoint heard (a busy
+/// bus's, beside it, are not the bring-up's).
+pub const HEARD_AT_MOST: usize = 10_000;
+
 /// Runs the cycle on `bus` until a stop cause, then the safe stop. Blocks; run it on its
 /// own thread.
 pub fn run(
@@ -1059,13 +1063,8 @@ pub fn run(
     // What queued up during the bring-up (the boot-up message, pre-operational heartbeats,
     // the SDO exchange the tokio side's socket had) is history, not news of a reboot: it
     // is logged with the time each frame arrived, not acted on.
-    let mut discarded = 0;
-    while let Ok(Some(r)) = bus.read_frame_deadline(Instant::now()) {
+    for r in can_protocol::bus::queued(bus).take(HEARD_AT_MOST) {
         lp.note_rx(&r.frame, r.timestamp);
-        discarded += 1;
-        if discarded > 10_000 {
-            break;
-        }
     }
     let period_s = setup.period.as_secs_f64();
     let (mut wake, mut s2f, mut compute) = (Samples::new(), Samples::new(), Samples::new());
