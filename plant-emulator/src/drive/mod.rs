@@ -771,23 +771,14 @@ impl Drive {
     }
 
     fn on_rpdo(&mut self, k: usize, frame: &CanFrame, now: Instant) {
-        if self.rpdos[k].synchronous
-            && let Some((after_us, window_us)) = self.outside_sync_window(now)
-        {
-            self.stats.rpdo_outside_window += 1;
-            self.records.push(Record::RpdoOutsideWindow {
-                cob_id: self.rpdos[k].cob_id,
-                after_us,
-                window_us,
-            });
-            return;
-        }
-        let r = &mut self.rpdos[k];
-        let expected = r.mapping.byte_len();
+        let (cob_id, expected, synchronous) = {
+            let r = &self.rpdos[k];
+            (r.cob_id, r.mapping.byte_len(), r.synchronous)
+        };
         if frame.is_remote() || frame.dlc() != expected {
             self.stats.rpdo_bad_length += 1;
             self.records.push(Record::RpdoLength {
-                cob_id: r.cob_id,
+                cob_id,
                 got: frame.dlc(),
                 expected,
             });
@@ -796,13 +787,23 @@ impl Drive {
             self.fault(emcy::code::PDO_LENGTH, now);
             return;
         }
+        // CiA 301: a synchronous PDO after the window is discarded until the next SYNC.
+        if synchronous && let Some((after_us, window_us)) = self.outside_sync_window(now) {
+            self.stats.rpdo_outside_window += 1;
+            self.records.push(Record::RpdoOutsideWindow {
+                cob_id,
+                after_us,
+                window_us,
+            });
+            return;
+        }
         let mut bytes = [0u8; 8];
         bytes[..frame.data().len()].copy_from_slice(frame.data());
-        if r.synchronous {
+        if synchronous {
+            let r = &mut self.rpdos[k];
             if r.pending.is_some() {
                 self.stats.rpdo_overwrites += 1;
-                self.records
-                    .push(Record::RpdoOverwrite { cob_id: r.cob_id });
+                self.records.push(Record::RpdoOverwrite { cob_id });
             }
             r.pending = Some((bytes, frame.dlc()));
         } else {
