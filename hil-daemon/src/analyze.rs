@@ -574,16 +574,13 @@ const SAME_RUN_SLACK_NS: u64 = 2_000_000_000;
 /// (within [`SAME_RUN_SLACK_NS`]). One with no SYNC record is no emulator log to analyse.
 fn same_run(run: (&str, &Recorded), emulator: (&str, &Recorded)) -> Result<(), AnalyzeError> {
     let ((run_path, r), (emulator_path, e)) = (run, emulator);
-    let (Some(first), Some(last)) = (r.first_cycle_ns, r.last_cycle_ns) else {
-        return Ok(());
-    };
-    let (Some(e0), Some(e1)) = (
-        e.truth.iter().map(|t| t.at_ns).min(),
-        e.truth.iter().map(|t| t.at_ns).max(),
-    ) else {
+    if e.truth.is_empty() {
         return Err(AnalyzeError::NoTruth {
             path: emulator_path.to_owned(),
         });
+    }
+    let (Some(first), Some(last)) = (r.first_cycle_ns, r.last_cycle_ns) else {
+        return Ok(());
     };
     let (from, to) = (
         first.saturating_sub(SAME_RUN_SLACK_NS),
@@ -592,6 +589,9 @@ fn same_run(run: (&str, &Recorded), emulator: (&str, &Recorded)) -> Result<(), A
     if e.truth.iter().any(|t| (from..=to).contains(&t.at_ns)) {
         return Ok(());
     }
+    // Only for the message: when the emulator's records are.
+    let times = || e.truth.iter().map(|t| t.at_ns);
+    let (e0, e1) = (times().min().unwrap_or(0), times().max().unwrap_or(0));
     let span = |a: u64, b: u64| format!("{} to {}", utc(a), utc(b));
     Err(AnalyzeError::OtherRun {
         emulator: emulator_path.to_owned(),
