@@ -558,4 +558,11 @@ fn a_synchronous_rpdo_after_the_sync_window_is_discarded() {
     m.sync();
     assert!((m.drive.plant().torque() + 3.0).abs() < 1e-12);
     assert_eq!(m.drive.stats().rpdo_outside_window, 1);
+    // A wrong-length one after the window is still the length fault it is.
+    m.write(0x1007, 0, &200u32.to_le_bytes()).unwrap();
+    m.now += Duration::from_micros(250);
+    m.send(CanFrame::standard(0x201, &[0x0F, 0x00, 0x00]));
+    assert_eq!(m.drive.stats().rpdo_bad_length, 1);
+    assert_eq!(m.drive.stats().rpdo_outside_window, 1);
+    assert!(m.emcy_codes().contains(&0x8210), "{:?}", m.emcy_codes());
 }
