@@ -511,6 +511,7 @@ pub enum ParseError {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use plant_emulator::EmulatorFile;
 
     const MINIMAL: &str = "[cycle]\nperiod_us = 1000\n[controller]\ndesign = \"CM-low\"\n";
 
@@ -547,12 +548,32 @@ mod tests {
     /// given one stray key in turn.
     #[test]
     fn every_table_names_a_key_it_does_not_know() {
+        // Every key of `[cycle]` set, the optional ones too (the emulator keeps its own list
+        // of them).
         let full = format!(
             "{}\n[controller.gains]\nkp = 1.0\nkv = 1.0\nki = 1.0\n",
-            MINIMAL.replace("design = \"CM-low\"\n", "")
+            MINIMAL.replace("design = \"CM-low\"\n", "").replace(
+                "period_us = 1000\n",
+                "period_us = 1000\nfeedback_timeout_us = 800\npriority = 80\ncpu = 1\n\
+                 drive_cpu = 0\ncpu_dma_latency_us = 0\n"
+            )
         );
         let cfg = Config::parse(&full).unwrap();
         let table = toml::Table::try_from(&cfg).unwrap();
+        let cycle = table["cycle"].as_table().unwrap();
+        let unset: Vec<&String> = cycle
+            .keys()
+            .filter(|k| !full.contains(&format!("{k} =")))
+            .collect();
+        assert!(
+            unset
+                .iter()
+                .all(|k| ["pace", "sync_producer", "lock_memory"].contains(&k.as_str())),
+            "{unset:?}"
+        );
+        // The emulated drive reads the same file: it takes the daemon's whole config...
+        let emulator = |t: &toml::Table| EmulatorFile::parse(&toml::to_string(t).unwrap());
+        emulator(&table).unwrap();
         fn tables(t: &toml::Table, at: &str, out: &mut Vec<String>) {
             out.push(at.to_owned());
             for (k, v) in t {
@@ -603,6 +624,30 @@ mod tests {
         assert!(
             lenient.is_empty(),
             "tables that took an unknown key: {lenient:?}"
+        );
+        // ...and refuses a stray key in every table it reads (the daemon's own sections but
+        // `[cycle]` it accepts by name and leaves to the daemon).
+        let daemons = ["controller", "reference", "run", "limits", "bus"];
+        let lenient: Vec<&String> = paths
+            .iter()
+            .filter(|at| *at != "emulator.values")
+            .filter(|at| !daemons.iter().any(|d| at.split('.').next() == Some(d)))
+            .filter(|at| {
+                let mut t = table.clone();
+                let mut inner = &mut t;
+                for part in at.split('.').filter(|p| !p.is_empty()) {
+                    inner = inner
+                        .get_mut(part)
+                        .and_then(toml::Value::as_table_mut)
+                        .unwrap();
+                }
+                inner.insert("stray_key".into(), toml::Value::Integer(1));
+                !matches!(emulator(&t), Err(m) if m.contains("stray_key"))
+            })
+            .collect();
+        assert!(
+            lenient.is_empty(),
+            "tables the emulator took an unknown key in: {lenient:?}"
         );
     }
 

@@ -2,14 +2,15 @@
 //!
 //! The emulator reads the same file as the daemon (`configs/paper-exp1.toml` works as is):
 //! `[plant]`, `[drive]` and `[emulator]` are its own and fully checked; the daemon's sections
-//! are accepted by name, and of them only `cycle.period_us` is used (the default of 0x1006).
-//! Any other top-level key is an error.
+//! are accepted by name, and of them only `cycle.period_us` is used (the default of 0x1006);
+//! `[cycle]` refuses a key the daemon's does not have. Any other top-level key is an error.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use can_protocol::eds::Eds;
+use serde::de::IgnoredAny;
 use serde::{Deserialize, Serialize};
 
 use crate::drive_config::DriveConfig;
@@ -219,10 +220,30 @@ impl Default for EmulatorConfig {
     }
 }
 
-/// The daemon's `[cycle]` as the emulator sees it: only the period matters here.
-#[derive(Clone, Debug, PartialEq, Deserialize)]
+/// The daemon's `[cycle]` as the emulator sees it: only the period matters here, but a key
+/// the daemon's `[cycle]` does not have is refused, as the daemon refuses it (a typo such
+/// as `period_uss` would otherwise leave the emulator at 1000 us). The daemon's test
+/// `every_table_names_a_key_it_does_not_know` holds this list to the daemon's keys.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct CyclePeriod {
     period_us: Option<u32>,
+    #[serde(rename = "pace")]
+    _pace: Option<IgnoredAny>,
+    #[serde(rename = "feedback_timeout_us")]
+    _feedback_timeout_us: Option<IgnoredAny>,
+    #[serde(rename = "sync_producer")]
+    _sync_producer: Option<IgnoredAny>,
+    #[serde(rename = "priority")]
+    _priority: Option<IgnoredAny>,
+    #[serde(rename = "lock_memory")]
+    _lock_memory: Option<IgnoredAny>,
+    #[serde(rename = "cpu")]
+    _cpu: Option<IgnoredAny>,
+    #[serde(rename = "drive_cpu")]
+    _drive_cpu: Option<IgnoredAny>,
+    #[serde(rename = "cpu_dma_latency_us")]
+    _cpu_dma_latency_us: Option<IgnoredAny>,
 }
 
 /// Everything the emulator takes from a config file.
@@ -322,6 +343,9 @@ mod tests {
         assert_eq!(f.plant, PlantParams::paper());
         let e = EmulatorFile::parse("[bogus]\nx = 1\n").unwrap_err();
         assert!(e.contains("bogus"), "{e}");
+        // A typo in `[cycle]` is not the default period.
+        let e = EmulatorFile::parse("[cycle]\nperiod_uss = 500\n").unwrap_err();
+        assert!(e.starts_with("cycle:") && e.contains("period_uss"), "{e}");
         let e = EmulatorFile::parse("[emulator]\nclok = \"sync\"\n").unwrap_err();
         assert!(e.contains("clok"), "{e}");
         let e = EmulatorFile::parse("[emulator.faults]\ndrop_tpdo_fraction = 2.0\n").unwrap_err();
