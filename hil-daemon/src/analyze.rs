@@ -34,6 +34,14 @@ pub enum AnalyzeError {
         /// The file.
         path: String,
     },
+    /// The emulator's log is not the run's.
+    #[error(transparent)]
+    NotTheRun(#[from] NotTheRun),
+}
+
+/// Why an emulator's log given beside a run's is not that run's (`analyze`, `export`).
+#[derive(Debug, thiserror::Error)]
+pub enum NotTheRun {
     /// The emulator's log holds no `/plant/sync` record at all.
     #[error("{path}: no /plant/sync messages: is this the emulator's log of the run?")]
     NoTruth {
@@ -570,35 +578,71 @@ impl Tap<EmulatorRecord> for Shared {
 /// processes' log clocks are each anchored to the Unix epoch once, at their start.
 const SAME_RUN_SLACK_NS: u64 = 2_000_000_000;
 
-/// The emulator's log is the run's: some of its SYNC records fall in the run's cycles
-/// (within [`SAME_RUN_SLACK_NS`]). One with no SYNC record is no emulator log to analyse.
-fn same_run(run: (&str, &Recorded), emulator: (&str, &Recorded)) -> Result<(), AnalyzeError> {
+/// Whether an emulator's log is the run's: some of its SYNC records fall in the run's
+/// cycles (within [`SAME_RUN_SLACK_NS`]). The records' log times are seen one by one as the
+/// log is read, and not held. One with no SYNC record is no emulator log to analyse.
+#[derive(Clone, Debug)]
+pub(crate) struct SameRun {
+    /// The run's first and last cycle's log times.
+    cycles: Option<(u64, u64)>,
+    /// The emulator's first and last SYNC record's log times.
+    syncs: Option<(u64, u64)>,
+    inside: bool,
+}
+
+impl SameRun {
+    /// For a run whose cycles were logged from `first` to `last` (`None`: no cycles, any
+    /// emulator log with SYNC records is taken).
+    pub(crate) fn new(cycles: Option<(u64, u64)>) -> Self {
+        Self {
+            cycles,
+            syncs: None,
+            inside: false,
+        }
+    }
+
+    /// The emulator logged a `/plant/sync` record at `at_ns`.
+    pub(crate) fn sync(&mut self, at_ns: u64) {
+        let (a, b) = self.syncs.unwrap_or((at_ns, at_ns));
+        self.syncs = Some((a.min(at_ns), b.max(at_ns)));
+        if let Some((first, last)) = self.cycles {
+            let from = first.saturating_sub(SAME_RUN_SLACK_NS);
+            let to = last.saturating_add(SAME_RUN_SLACK_NS);
+            self.inside |= (from..=to).contains(&at_ns);
+        }
+    }
+
+    /// The verdict, naming both files.
+    pub(crate) fn check(&self, run: &str, emulator: &str) -> Result<(), NotTheRun> {
+        let Some((e0, e1)) = self.syncs else {
+            return Err(NotTheRun::NoTruth {
+                path: emulator.to_owned(),
+            });
+        };
+        let Some((first, last)) = self.cycles else {
+            return Ok(());
+        };
+        if self.inside {
+            return Ok(());
+        }
+        let span = |a: u64, b: u64| format!("{} to {}", utc(a), utc(b));
+        Err(NotTheRun::OtherRun {
+            emulator: emulator.to_owned(),
+            run: run.to_owned(),
+            emulator_span: span(e0, e1),
+            run_span: span(first, last),
+        })
+    }
+}
+
+/// [`SameRun`] over the records read back.
+fn same_run(run: (&str, &Recorded), emulator: (&str, &Recorded)) -> Result<(), NotTheRun> {
     let ((run_path, r), (emulator_path, e)) = (run, emulator);
-    if e.truth.is_empty() {
-        return Err(AnalyzeError::NoTruth {
-            path: emulator_path.to_owned(),
-        });
+    let mut same = SameRun::new(r.first_cycle_ns.zip(r.last_cycle_ns));
+    for t in &e.truth {
+        same.sync(t.at_ns);
     }
-    let (Some(first), Some(last)) = (r.first_cycle_ns, r.last_cycle_ns) else {
-        return Ok(());
-    };
-    let (from, to) = (
-        first.saturating_sub(SAME_RUN_SLACK_NS),
-        last.saturating_add(SAME_RUN_SLACK_NS),
-    );
-    if e.truth.iter().any(|t| (from..=to).contains(&t.at_ns)) {
-        return Ok(());
-    }
-    // Only for the message: when the emulator's records are.
-    let times = || e.truth.iter().map(|t| t.at_ns);
-    let (e0, e1) = (times().min().unwrap_or(0), times().max().unwrap_or(0));
-    let span = |a: u64, b: u64| format!("{} to {}", utc(a), utc(b));
-    Err(AnalyzeError::OtherRun {
-        emulator: emulator_path.to_owned(),
-        run: run_path.to_owned(),
-        emulator_span: span(e0, e1),
-        run_span: span(first, last),
-    })
+    same.check(run_path, emulator_path)
 }
 
 /// A log time as UTC, to the millisecond.
@@ -997,7 +1041,7 @@ pub fn render(a: &Analysis) -> String {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn second_order(zeta: f64, wn: f64, n: usize, dt: f64) -> Vec<Sample> {
@@ -1293,7 +1337,11 @@ mod tests {
     }
 
     /// [`emulator_mcap_of`] with its log times from `from_ns` on.
-    fn emulator_mcap_from(rows: &[(f64, &'static str)], name: &str, from_ns: u64) -> Vec<u8> {
+    pub(crate) fn emulator_mcap_from(
+        rows: &[(f64, &'static str)],
+        name: &str,
+        from_ns: u64,
+    ) -> Vec<u8> {
         use hil_log::{Channel, LogRecord, McapLog};
         struct Row(f64, &'static str, u64);
         impl LogRecord for Row {
@@ -1327,7 +1375,7 @@ mod tests {
 
     /// A daemon MCAP of `n` cycles `every_s` apart (logged 1 ms apart), the motor at rest
     /// on its 1 rad target.
-    fn at_rest_on_target(n: usize, every_s: f64, name: &str) -> Vec<u8> {
+    pub(crate) fn at_rest_on_target(n: usize, every_s: f64, name: &str) -> Vec<u8> {
         let samples: Vec<Sample> = (0..n)
             .map(|k| Sample {
                 t_s: k as f64 * every_s,
@@ -1381,7 +1429,10 @@ mod tests {
             Options::default(),
         )
         .unwrap_err();
-        assert!(matches!(e, AnalyzeError::OtherRun { .. }), "{e}");
+        assert!(
+            matches!(e, AnalyzeError::NotTheRun(NotTheRun::OtherRun { .. })),
+            "{e}"
+        );
         let text = e.to_string();
         assert!(
             text.starts_with("later.mcap: ")
@@ -1396,7 +1447,10 @@ mod tests {
             Options::default(),
         )
         .unwrap_err();
-        assert!(matches!(e, AnalyzeError::NoTruth { .. }), "{e}");
+        assert!(
+            matches!(e, AnalyzeError::NotTheRun(NotTheRun::NoTruth { .. })),
+            "{e}"
+        );
         // Its safe stop's SYNCs, a second after the last cycle, are the run's.
         let stop = read(
             "stop.mcap",

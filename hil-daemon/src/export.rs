@@ -9,6 +9,10 @@
 //!
 //! Booleans are written 0/1 and a missing value as an empty field, which MATLAB's
 //! `readtable` reads as NaN.
+//!
+//! Each file is written under a temporary name (`NAME.partial`) and takes its own only when
+//! the whole export has succeeded: an export that fails (a bad message, the emulator log of
+//! another run) leaves the directory's files as they were.
 
 use std::path::{Path, PathBuf};
 
@@ -35,6 +39,9 @@ pub enum ExportError {
         #[source]
         source: serde_json::Error,
     },
+    /// The emulator's log is not the run's.
+    #[error(transparent)]
+    NotTheRun(#[from] crate::analyze::NotTheRun),
     /// Writing a CSV file failed.
     #[error("cannot write {}: {source}", path.display())]
     Write {
@@ -173,6 +180,7 @@ const TIMING_WINDOW: usize = 64;
 /// held. The file (and the directory) are made at the first cycle.
 struct Cycles<'a> {
     dir: &'a Path,
+    staged: &'a Staged,
     w: Option<Writer>,
     /// (log time, cycle number, the cycle, its timing), in log order.
     pending: std::collections::VecDeque<(u64, Option<u64>, Value, Option<Value>)>,
@@ -181,9 +189,10 @@ struct Cycles<'a> {
 }
 
 impl<'a> Cycles<'a> {
-    fn new(dir: &'a Path) -> Self {
+    fn new(dir: &'a Path, staged: &'a Staged) -> Self {
         Self {
             dir,
+            staged,
             w: None,
             pending: std::collections::VecDeque::new(),
             early: std::collections::VecDeque::new(),
@@ -192,12 +201,14 @@ impl<'a> Cycles<'a> {
 
     fn cycle(&mut self, at: u64, v: Value) -> Result<(), ExportError> {
         if self.w.is_none() {
-            std::fs::create_dir_all(self.dir).map_err(|e| ExportError::Write {
-                path: self.dir.to_owned(),
-                source: e.into(),
-            })?;
+            self.staged.make_dir(self.dir)?;
             let columns = names(&["log_time_ns"], &[CYCLE, TIMING]);
-            self.w = Some(Writer::create(self.dir, "cycles.csv", columns)?);
+            self.w = Some(Writer::create(
+                self.staged,
+                self.dir,
+                "cycles.csv",
+                columns,
+            )?);
         }
         let n = v["cycle"].as_u64();
         let timing = n
@@ -260,6 +271,62 @@ impl<'a> Cycles<'a> {
     }
 }
 
+/// The export's files under their temporary names, and the directory if the export made it:
+/// [`Staged::commit`] gives each file its own name; dropped uncommitted (the export failed),
+/// it removes them, and the directory if it made it.
+#[derive(Default)]
+struct Staged {
+    /// (temporary, final) names.
+    files: std::cell::RefCell<Vec<(PathBuf, PathBuf)>>,
+    made_dir: std::cell::RefCell<Option<PathBuf>>,
+}
+
+impl Staged {
+    /// Makes `dir` (and its parents) if missing.
+    fn make_dir(&self, dir: &Path) -> Result<(), ExportError> {
+        if !dir.is_dir() {
+            std::fs::create_dir_all(dir).map_err(|e| ExportError::Write {
+                path: dir.to_owned(),
+                source: e.into(),
+            })?;
+            *self.made_dir.borrow_mut() = Some(dir.to_owned());
+        }
+        Ok(())
+    }
+
+    /// A file `name` of `dir`, to be written under its temporary name, which it returns.
+    fn file(&self, dir: &Path, name: &str) -> PathBuf {
+        let tmp = dir.join(format!("{name}.partial"));
+        self.files.borrow_mut().push((tmp.clone(), dir.join(name)));
+        tmp
+    }
+
+    /// Every file takes its own name.
+    fn commit(self) -> Result<(), ExportError> {
+        let files = std::mem::take(&mut *self.files.borrow_mut());
+        self.made_dir.borrow_mut().take();
+        for (tmp, path) in files {
+            std::fs::rename(&tmp, &path).map_err(|e| ExportError::Write {
+                path: path.clone(),
+                source: e.into(),
+            })?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        for (tmp, _) in self.files.get_mut().drain(..) {
+            let _ = std::fs::remove_file(tmp);
+        }
+        if let Some(dir) = self.made_dir.get_mut().take() {
+            // Only if empty: nothing but the export's own files was ever in it.
+            let _ = std::fs::remove_dir(dir);
+        }
+    }
+}
+
 struct Writer {
     path: PathBuf,
     csv: csv::Writer<std::fs::File>,
@@ -268,13 +335,19 @@ struct Writer {
 }
 
 impl Writer {
-    fn create(dir: &Path, name: &str, columns: Vec<String>) -> Result<Self, ExportError> {
+    /// `dir/name`, written under its temporary name until the export commits.
+    fn create(
+        staged: &Staged,
+        dir: &Path,
+        name: &str,
+        columns: Vec<String>,
+    ) -> Result<Self, ExportError> {
         let path = dir.join(name);
         let err = |source| ExportError::Write {
             path: path.clone(),
             source,
         };
-        let mut csv = csv::Writer::from_path(&path).map_err(err)?;
+        let mut csv = csv::Writer::from_path(staged.file(dir, name)).map_err(err)?;
         csv.write_record(&columns).map_err(err)?;
         Ok(Self {
             path,
@@ -337,7 +410,9 @@ fn pick(v: &Value, base: &str, cols: Columns) -> impl Iterator<Item = String> {
 /// `run`, and the emulator's `emulator` for the plant's files (they are left out without
 /// it). Each log is read with [`hil_log::visit_log`] (a file, or a rotated log's
 /// segments) and written as it is read: what is held is the drive's events, not the log.
-/// A daemon log without cycles is an error, and nothing is written.
+/// A daemon log without cycles is an error, and nothing is written; so is an emulator log
+/// that is not the run's (no `/plant/sync` record within 2 s of the run's cycles), and any
+/// other error: the files take their names only when the whole export has succeeded.
 pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export, ExportError> {
     let run_name = run.display().to_string();
     // A missing log is an error before anything is written.
@@ -345,30 +420,47 @@ pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export,
     if let Some(e) = emulator {
         hil_log::log_files(e)?;
     }
+    let staged = Staged::default();
     let mut tables = Vec::new();
     let mut events: Vec<(u64, &str, Value)> = Vec::new();
 
     // Cycles, with their timing (the same cycle number; logged right after the cycle).
-    let mut cycles = Cycles::new(dir);
+    let mut cycles = Cycles::new(dir, &staged);
+    let mut span: Option<(u64, u64)> = None;
     let run_read = visit(run, |topic, at, data| match topic {
-        "/control/cycle" => parse(&run_name, topic, data).and_then(|v| cycles.cycle(at, v)),
+        "/control/cycle" => parse(&run_name, topic, data).and_then(|v| {
+            span = Some((span.map_or(at, |s| s.0), at));
+            cycles.cycle(at, v)
+        }),
         "/loop/timing" => parse(&run_name, topic, data).and_then(|v| cycles.timing(v)),
         "/drive/state" => parse(&run_name, topic, data).map(|v| events.push((at, "daemon", v))),
         _ => Ok(()),
     })?;
-    tables.push(cycles.finish()?.ok_or(ExportError::NoCycles(run_name))?);
+    tables.push(
+        cycles
+            .finish()?
+            .ok_or_else(|| ExportError::NoCycles(run_name.clone()))?,
+    );
 
     let mut emu_truncated = false;
     if let Some(emulator) = emulator {
         let emu_name = emulator.display().to_string();
-        let mut sync = Writer::create(dir, "plant.csv", names(&["log_time_ns"], &[TRUTH, SYNC]))?;
+        let mut same = crate::analyze::SameRun::new(span);
+        let mut sync = Writer::create(
+            &staged,
+            dir,
+            "plant.csv",
+            names(&["log_time_ns"], &[TRUTH, SYNC]),
+        )?;
         let mut plant_events = Writer::create(
+            &staged,
             dir,
             "plant_events.csv",
             names(&["log_time_ns", "kind", "kind_code"], &[TRUTH]),
         )?;
         let read = visit(emulator, |topic, at, data| match topic {
             "/plant/sync" => parse(&emu_name, topic, data).and_then(|v| {
+                same.sync(at);
                 let mut row = vec![at.to_string()];
                 row.extend(pick(&v, "/truth", TRUTH));
                 row.extend(pick(&v, "", SYNC));
@@ -388,12 +480,14 @@ pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export,
             }
             _ => Ok(()),
         })?;
+        same.check(&run_name, &emu_name)?;
         tables.push(sync.finish()?);
         tables.push(plant_events.finish()?);
         emu_truncated = read.truncated;
     }
 
     let mut w = Writer::create(
+        &staged,
         dir,
         "events.csv",
         vec![
@@ -414,6 +508,7 @@ pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export,
         w.row(vec![at.to_string(), source.into(), kind, v.to_string()])?;
     }
     tables.push(w.finish()?);
+    staged.commit()?;
     Ok(Export {
         tables,
         truncated: run_read.truncated || emu_truncated,
@@ -435,7 +530,8 @@ mod tests {
     #[test]
     fn cycles_are_joined_with_their_own_timing() {
         let dir = scratch("join");
-        let mut c = Cycles::new(&dir);
+        let staged = Staged::default();
+        let mut c = Cycles::new(&dir, &staged);
         let cycle = |n: u64| serde_json::json!({ "cycle": n, "t_s": n as f64 * 1e-3 });
         let timing = |n: u64| serde_json::json!({ "cycle": n, "compute_us": n * 10 });
         c.cycle(1, cycle(1)).unwrap();
@@ -448,6 +544,7 @@ mod tests {
             c.timing(timing(n)).unwrap();
         }
         let t = c.finish().unwrap().unwrap();
+        staged.commit().unwrap();
         assert_eq!(t.rows, 199);
         let mut r = csv::Reader::from_path(dir.join("cycles.csv")).unwrap();
         let col = |name: &str| t.columns.iter().position(|c| c == name).unwrap();
@@ -477,11 +574,78 @@ mod tests {
         assert_eq!(at_path(&v, "/a/b/c"), None);
     }
 
+    /// The emulator log of another run (an hour later), or a log without SYNC records (the
+    /// daemon's own, given twice), is an error naming the files, and the directory's files
+    /// are as they were: an earlier export's stay, no `.partial` is left, and a directory
+    /// the export made is gone. The same run's log, its safe stop's SYNCs a second after
+    /// the last cycle, is exported.
+    #[test]
+    fn an_emulator_log_of_another_run_is_refused_and_nothing_replaced() {
+        use crate::analyze::tests::{at_rest_on_target, emulator_mcap_from};
+        let dir = scratch("other-run");
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = |name: &str, bytes: &[u8]| {
+            let p = dir.join(name);
+            std::fs::write(&p, bytes).unwrap();
+            p
+        };
+        let run = file("run.mcap", &at_rest_on_target(1000, 0.001, "export-run"));
+        let rows: Vec<(f64, &'static str)> =
+            (0..1000).map(|k| (k as f64 * 0.001, "BM-high")).collect();
+        let hour = 3_600_000_000_000;
+        let later = file(
+            "later.mcap",
+            &emulator_mcap_from(&rows, "export-later", hour),
+        );
+        let stop = file(
+            "stop.mcap",
+            &emulator_mcap_from(&rows, "export-stop", 1_999_000_000),
+        );
+        let out = dir.join("csv");
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(out.join("cycles.csv"), "an earlier export\n").unwrap();
+        let listing = |d: &Path| {
+            let mut names: Vec<String> = std::fs::read_dir(d)
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            names.sort();
+            names
+        };
+        for (emulator, says) in [(&later, "another run's log"), (&run, "no /plant/sync")] {
+            let e = export(&run, Some(emulator), &out).unwrap_err();
+            let text = e.to_string();
+            assert!(
+                matches!(e, ExportError::NotTheRun(_))
+                    && text.starts_with(&emulator.display().to_string())
+                    && text.contains(says),
+                "{text}"
+            );
+            assert_eq!(listing(&out), ["cycles.csv"]);
+            assert_eq!(
+                std::fs::read_to_string(out.join("cycles.csv")).unwrap(),
+                "an earlier export\n"
+            );
+            let fresh = dir.join("fresh");
+            export(&run, Some(emulator), &fresh).unwrap_err();
+            assert!(!fresh.exists());
+        }
+        let done = export(&run, Some(&stop), &out).unwrap();
+        assert_eq!(done.tables[0].rows, 1000);
+        assert_eq!(done.tables[1].rows, 1000);
+        assert_eq!(
+            listing(&out),
+            ["cycles.csv", "events.csv", "plant.csv", "plant_events.csv"]
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     /// No cycle, no file and no directory.
     #[test]
     fn no_cycles_write_nothing() {
         let dir = scratch("none");
-        let mut c = Cycles::new(&dir);
+        let staged = Staged::default();
+        let mut c = Cycles::new(&dir, &staged);
         c.timing(serde_json::json!({ "cycle": 1 })).unwrap();
         assert!(c.finish().unwrap().is_none());
         assert!(!dir.exists());
