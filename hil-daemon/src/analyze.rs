@@ -48,6 +48,20 @@ pub enum NotTheRun {
         /// The file.
         path: String,
     },
+    /// The two logs name different runs in their `run` metadata.
+    #[error(
+        "{emulator}: it is the log of run {emulator_id}, not of the run in {run} ({run_id}): is it another run's log?"
+    )]
+    OtherRunId {
+        /// The emulator's file.
+        emulator: String,
+        /// The daemon's file.
+        run: String,
+        /// The emulator's log's run.
+        emulator_id: String,
+        /// The daemon's log's run.
+        run_id: String,
+    },
     /// The emulator's log holds no SYNC of the run: another run's log.
     #[error(
         "{emulator}: its /plant/sync records ({emulator_span}) are not from the run in {run} ({run_span}): is it another run's log?"
@@ -578,9 +592,27 @@ impl Tap<EmulatorRecord> for Shared {
 /// processes' log clocks are each anchored to the Unix epoch once, at their start.
 const SAME_RUN_SLACK_NS: u64 = 2_000_000_000;
 
-/// Whether an emulator's log is the run's: some of its SYNC records fall in the run's
-/// cycles (within [`SAME_RUN_SLACK_NS`]). The records' log times are seen one by one as the
-/// log is read, and not held. One with no SYNC record is no emulator log to analyse.
+/// The metadata record in which `hil-daemon run` names the run, in both of its MCAPs (an
+/// embedded drive's too; a standalone emulator's log has none).
+pub const RUN_METADATA: &str = "run";
+/// Its key: the run's identity.
+pub const RUN_ID_KEY: &str = "id";
+
+/// The run a log names in its [`RUN_METADATA`] (the first, a rotated log has one in each
+/// segment).
+pub(crate) fn run_id(metadata: &[(String, BTreeMap<String, String>)]) -> Option<&str> {
+    metadata
+        .iter()
+        .find(|(name, _)| name == RUN_METADATA)
+        .and_then(|(_, m)| m.get(RUN_ID_KEY))
+        .map(String::as_str)
+}
+
+/// Whether an emulator's log is the run's. Where both logs name their run (an embedded
+/// drive's log does), the names must be the same. Otherwise (a standalone emulator's log)
+/// some of its SYNC records must fall in the run's cycles (within [`SAME_RUN_SLACK_NS`]):
+/// the records' log times are seen one by one as the log is read, and not held. One with
+/// no SYNC record is no emulator log to analyse.
 #[derive(Clone, Debug)]
 pub(crate) struct SameRun {
     /// The run's first and last cycle's log times.
@@ -612,13 +644,28 @@ impl SameRun {
         }
     }
 
-    /// The verdict, naming both files.
-    pub(crate) fn check(&self, run: &str, emulator: &str) -> Result<(), NotTheRun> {
+    /// The verdict, naming both files; `ids` are the runs the two logs name, where they do.
+    pub(crate) fn check(
+        &self,
+        (run, run_id): (&str, Option<&str>),
+        (emulator, emulator_id): (&str, Option<&str>),
+    ) -> Result<(), NotTheRun> {
         let Some((e0, e1)) = self.syncs else {
             return Err(NotTheRun::NoTruth {
                 path: emulator.to_owned(),
             });
         };
+        if let (Some(r), Some(e)) = (run_id, emulator_id) {
+            return match r == e {
+                true => Ok(()),
+                false => Err(NotTheRun::OtherRunId {
+                    emulator: emulator.to_owned(),
+                    run: run.to_owned(),
+                    emulator_id: e.to_owned(),
+                    run_id: r.to_owned(),
+                }),
+            };
+        }
         let Some((first, last)) = self.cycles else {
             return Ok(());
         };
@@ -642,7 +689,10 @@ fn same_run(run: (&str, &Recorded), emulator: (&str, &Recorded)) -> Result<(), N
     for t in &e.truth {
         same.sync(t.at_ns);
     }
-    same.check(run_path, emulator_path)
+    same.check(
+        (run_path, run_id(&r.metadata)),
+        (emulator_path, run_id(&e.metadata)),
+    )
 }
 
 /// A log time as UTC, to the millisecond.
@@ -1464,6 +1514,51 @@ pub(crate) mod tests {
                 Options::default()
             )
             .is_ok()
+        );
+        // Where both logs name their run, the names decide: two runs made seconds apart
+        // in lockstep overlap in log time, and an hour apart is the same run if they say so.
+        let named = |mut r: Recorded, id: &str| {
+            r.metadata.push((
+                RUN_METADATA.to_owned(),
+                BTreeMap::from([(RUN_ID_KEY.to_owned(), id.to_owned())]),
+            ));
+            r
+        };
+        let later_bytes = emulator_mcap_from(&rows, "later", hour);
+        let (run_a, stop_b) = (named(run, "a"), named(stop, "b"));
+        let e = analyze(
+            ("run.mcap", &run_a),
+            Some(("stop.mcap", &stop_b)),
+            Options::default(),
+        )
+        .unwrap_err();
+        assert!(
+            matches!(e, AnalyzeError::NotTheRun(NotTheRun::OtherRunId { .. })),
+            "{e}"
+        );
+        let text = e.to_string();
+        assert!(
+            text.starts_with("stop.mcap: it is the log of run b, not of the run in run.mcap (a)"),
+            "{text}"
+        );
+        let later_a = named(later, "a");
+        analyze(
+            ("run.mcap", &run_a),
+            Some(("later.mcap", &later_a)),
+            Options::default(),
+        )
+        .unwrap();
+        // One name alone (a standalone emulator's log has none): the times decide.
+        let later = read("later.mcap", &later_bytes).unwrap();
+        let e = analyze(
+            ("run.mcap", &run_a),
+            Some(("later.mcap", &later)),
+            Options::default(),
+        )
+        .unwrap_err();
+        assert!(
+            matches!(e, AnalyzeError::NotTheRun(NotTheRun::OtherRun { .. })),
+            "{e}"
         );
     }
 

@@ -480,7 +480,10 @@ pub fn export(run: &Path, emulator: Option<&Path>, dir: &Path) -> Result<Export,
             }
             _ => Ok(()),
         })?;
-        same.check(&run_name, &emu_name)?;
+        same.check(
+            (&run_name, crate::analyze::run_id(&run_read.metadata)),
+            (&emu_name, crate::analyze::run_id(&read.metadata)),
+        )?;
         tables.push(sync.finish()?);
         tables.push(plant_events.finish()?);
         emu_truncated = read.truncated;

@@ -299,6 +299,24 @@ pub struct Endpoints {
     pub cycle_side: Box<dyn Bus>,
 }
 
+/// This run's identity, in the `run` metadata of both its MCAPs (the embedded drive's too),
+/// so that `analyze` and `export` tell an emulator log of this run from another's where
+/// their log times cannot (two lockstep runs made a second apart span the same minute):
+/// the Unix time of the start, the process, and how many runs the process made before (a
+/// sweep's).
+fn new_run_id() -> String {
+    static RUNS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let unix_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    let n = RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    format!("{unix_ns}-{}-{n}", std::process::id())
+}
+
+fn run_metadata(id: &str) -> BTreeMap<String, String> {
+    BTreeMap::from([(crate::analyze::RUN_ID_KEY.to_owned(), id.to_owned())])
+}
+
 /// Runs the daemon: returns the report (the exit code is in it), or an error before the
 /// cycle could start.
 pub fn run(
@@ -341,6 +359,7 @@ pub fn run_with(
     }
     cfg.validate().map_err(RunError::Invalid)?;
     let rotation = cfg.logging.rotation().map_err(RunError::Invalid)?;
+    let run_id = new_run_id();
     if let Some(c) = cfg.cycle.cpu {
         // The thread plan: everything started from here (tokio, the MCAP writers) stays
         // off the cycle thread's core; the cycle thread and the drive thread pin
@@ -460,6 +479,7 @@ pub fn run_with(
                         ("toml".to_owned(), config_text.to_owned()),
                     ]),
                 );
+                log.metadata(crate::analyze::RUN_METADATA, run_metadata(&run_id));
                 let sender = plant_emulator::runner::keeping(
                     sender_for(cfg.cycle.pace, log.sender()),
                     file.log_frames,
@@ -503,6 +523,7 @@ pub fn run_with(
     };
     let mut healths = vec![mcap.health()];
     healths.extend(emulator_log.as_ref().map(McapLog::health));
+    mcap.metadata(crate::analyze::RUN_METADATA, run_metadata(&run_id));
     mcap.metadata(
         "config",
         BTreeMap::from([

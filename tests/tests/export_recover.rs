@@ -124,6 +124,56 @@ fn export_writes_one_row_per_record_with_si_column_names() {
         "no emulator log, no plant table"
     );
 
+    // The emulated drive's log of another run, made just after: in lockstep the two runs'
+    // log times overlap (each spans its simulated seconds from its start), so the runs'
+    // names in their metadata tell them apart. An error naming the file, for export and
+    // analyze, and the export's files are as they were.
+    json_ok(&daemon_run(
+        Path::new(&repo_config("paper-exp1.toml")),
+        &dir.join("r2.mcap"),
+        &["--pace", "lockstep", "--duration", "1"],
+    ));
+    let run_id = |back: &hil_log::ReadBack| {
+        back.metadata
+            .iter()
+            .find(|(name, _)| name == "run")
+            .map(|(_, m)| m["id"].clone())
+            .unwrap()
+    };
+    let emu2 = hil_log::read_log(&dir.join("r2-emulator.mcap")).unwrap();
+    assert_eq!(run_id(&run), run_id(&emu));
+    assert_ne!(run_id(&run), run_id(&emu2));
+    let cycle_times: Vec<u64> = run
+        .messages
+        .iter()
+        .filter(|m| m.0 == "/control/cycle")
+        .map(|m| m.1)
+        .collect();
+    let last_cycle = *cycle_times.last().unwrap();
+    assert!(
+        emu2.messages
+            .iter()
+            .any(|m| m.0 == "/plant/sync" && (cycle_times[0]..=last_cycle).contains(&m.1)),
+        "the second run's SYNCs are not in the first's time: the test shows nothing"
+    );
+    let before = std::fs::read(csv.join("plant.csv")).unwrap();
+    let (r1, e2) = (dir.join("r.mcap"), dir.join("r2-emulator.mcap"));
+    for command in ["export", "analyze"] {
+        let mut args = vec![Path::new(command), &r1, &e2];
+        if command == "export" {
+            args.extend([Path::new("--csv"), &csv]);
+        }
+        let out = hil_daemon(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success()
+                && err.contains("r2-emulator.mcap: it is the log of run")
+                && err.contains("another run's log"),
+            "{command}: {err}"
+        );
+    }
+    assert_eq!(std::fs::read(csv.join("plant.csv")).unwrap(), before);
+
     // Not a run log (the emulator's given as the daemon's), or a missing emulator log: an
     // error naming it, and nothing written.
     for (run, emu, says) in [
