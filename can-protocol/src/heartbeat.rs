@@ -247,6 +247,18 @@ impl HeartbeatConsumer {
         None
     }
 
+    /// The watcher was held still until `now` (its host stalled: a loaded machine, a
+    /// debugger, SIGSTOP), and could neither hear a heartbeat nor judge one: each producer
+    /// heard before has its whole consumer time again from `now`. One that is really gone
+    /// is reported a consumer time after the stall instead of at once.
+    pub fn resumed(&mut self, now: Instant) {
+        for w in &mut self.watched {
+            if let Some((at, _)) = w.last.as_mut() {
+                *at = (*at).max(now);
+            }
+        }
+    }
+
     /// The earliest instant at which [`poll`](Self::poll) could report a timeout.
     pub fn next_deadline(&self) -> Option<Instant> {
         self.watched
@@ -352,6 +364,37 @@ mod tests {
         assert_eq!(e.to_u32(), 0x0001_01F4);
         assert_eq!(ConsumerEntry::from_u32(0x0001_0000), None);
         assert_eq!(ConsumerEntry::from_u32(0x0000_01F4), None);
+    }
+
+    /// A watcher held still for 600 ms gives a producer last heard 100 ms before the stall
+    /// its whole 300 ms again from the end of the stall.
+    #[test]
+    fn a_watcher_held_still_gives_the_producer_its_time_again() {
+        let t0 = Instant::now();
+        let watching = || {
+            let mut c = HeartbeatConsumer::new();
+            c.watch(ConsumerEntry {
+                node: node(1),
+                timeout: ms(300),
+            });
+            c
+        };
+        let mut c = watching();
+        c.resumed(t0); // nothing heard yet: nothing to restart
+        assert_eq!(c.next_deadline(), None);
+        c.on_frame(&parse_frame("701#05").unwrap(), t0);
+        let resumed = t0 + ms(700);
+        c.resumed(resumed);
+        assert_eq!(c.next_deadline(), Some(resumed + ms(300)));
+        assert_eq!(c.poll(resumed + ms(300)), None);
+        assert_eq!(
+            c.poll(resumed + ms(301)),
+            Some(HeartbeatEvent::Timeout(node(1)))
+        );
+        // Without it, the stall is a loss.
+        let mut c = watching();
+        c.on_frame(&parse_frame("701#05").unwrap(), t0);
+        assert_eq!(c.poll(resumed), Some(HeartbeatEvent::Timeout(node(1))));
     }
 
     #[test]

@@ -299,6 +299,10 @@ pub struct Endpoints {
     pub cycle_side: Box<dyn Bus>,
 }
 
+/// A supervisor poll (every 5 ms) later than this after the one before is the host holding
+/// the process still, not a late scheduler: the drive's heartbeat watch starts again.
+const SUPERVISOR_HELD_STILL: Duration = Duration::from_millis(100);
+
 /// This run's identity, in the `run` metadata of both its MCAPs (the embedded drive's too),
 /// so that `analyze` and `export` tell an emulator log of this run from another's where
 /// their log times cannot (two lockstep runs made a second apart span the same minute):
@@ -858,6 +862,7 @@ fn supervise(
             consumer.watch(ConsumerEntry { node, timeout: Duration::from_millis(u64::from(l.drive_heartbeat_ms) * 3) });
         }
         let mut poll = tokio::time::interval(Duration::from_millis(5));
+        let mut last_poll = Instant::now();
         let mut status = tokio::time::interval(Duration::from_millis(200));
         let tty = !json && std::io::stdout().is_terminal();
         let started = Instant::now();
@@ -906,7 +911,18 @@ fn supervise(
                     }
                 },
                 _ = poll.tick() => {
-                    if let Some(HeartbeatEvent::Timeout(n)) = consumer.poll(Instant::now()) {
+                    let now = Instant::now();
+                    // Polled every 5 ms: a poll this late means the host held the process
+                    // still (a loaded machine, a debugger, SIGSTOP). The drive's beats of
+                    // that time are still to be read (a real drive's in the socket), or an
+                    // embedded drive was held still too: the watch starts again.
+                    let gap = now.saturating_duration_since(last_poll);
+                    last_poll = now;
+                    if gap > SUPERVISOR_HELD_STILL {
+                        tracing::warn!("the host held this process still for {} ms: the drive's heartbeat watch starts again", gap.as_millis());
+                        consumer.resumed(now);
+                    }
+                    if let Some(HeartbeatEvent::Timeout(n)) = consumer.poll(now) {
                         tracing::error!("heartbeat of node {n} lost");
                         shared.request_stop(StopCause::HeartbeatLost);
                     }

@@ -21,6 +21,11 @@ use hil_log::{Channel, FrameMessage, LogClock, LogRecord, LogSender};
 const MAX_WAIT: Duration = Duration::from_millis(20);
 /// Frames handled back to back before the loop looks at the stop flag and error frames.
 const MAX_BATCH: usize = 256;
+/// A wake-up later than this past its deadline is the host holding the drive's thread
+/// still (a stall, a debugger, SIGSTOP), not a late scheduler: [`Drive::held_still`].
+/// Well above a loaded host's wake-up latency (a few ms), well below the watches a stall
+/// would trip (a 100 ms heartbeat's 300 ms consumer time).
+const HELD_STILL: Duration = Duration::from_millis(50);
 
 /// Received or sent.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -214,6 +219,7 @@ pub fn serve(
     };
     drive.boot(Instant::now());
     flush(drive)?;
+    let mut stalls = Stalls::new(Instant::now());
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
         let deadline = drive
@@ -226,6 +232,11 @@ pub fn serve(
         // running them at the current time would put the watchdogs (and, on the wall
         // clock, the plant) past it.
         let read = bus.read_frame_deadline(deadline);
+        let due = match &read {
+            Ok(Some(rx)) => rx.timestamp.min(deadline),
+            _ => deadline,
+        };
+        stalls.check(drive, Some(due));
         let failed = read.is_err();
         let mut next = outage.borrow_mut().ride(read)?.flatten();
         if failed {
@@ -246,12 +257,13 @@ pub fn serve(
                     at_ns: clock.ns(rx.timestamp),
                 });
             }
-            drive.on_frame(&rx.frame, rx.timestamp);
-            drive.poll(rx.timestamp);
+            let at = rx.timestamp.max(stalls.heard_from);
+            drive.on_frame(&rx.frame, at);
+            drive.poll(at);
             flush(drive)?;
             batch += 1;
             next = if batch < MAX_BATCH {
-                let at = Instant::now();
+                let at = stalls.check(drive, None);
                 let read = outage
                     .borrow_mut()
                     .ride(bus.read_frame_deadline(at))?
@@ -274,6 +286,39 @@ pub fn serve(
         }
     }
     Ok(())
+}
+
+/// Finds the times the host held the drive's thread still ([`Drive::held_still`]): the
+/// thread ran again later than [`HELD_STILL`] after it had leave to (the end of a wait, or
+/// its previous step).
+struct Stalls {
+    /// The thread's previous step.
+    alive: Instant,
+    /// The drive hears no frame before this, the end of the last time it was held still:
+    /// what came in the meantime it hears then (a SYNC sent just before a stall of the
+    /// whole process would otherwise put its watch back before the stall).
+    heard_from: Instant,
+}
+
+impl Stalls {
+    fn new(now: Instant) -> Self {
+        Self {
+            alive: now,
+            heard_from: now,
+        }
+    }
+
+    /// The thread runs again, now; it had leave to wait until `due` (`None`: it did not
+    /// wait). Returns now.
+    fn check(&mut self, drive: &mut Drive, due: Option<Instant>) -> Instant {
+        let now = Instant::now();
+        let expected = due.map_or(self.alive, |d| d.max(self.alive));
+        if now.saturating_duration_since(expected) > HELD_STILL && drive.held_still(now) {
+            self.heard_from = now;
+        }
+        self.alive = now;
+        now
+    }
 }
 
 /// The emulator on an in-process bus, in its own thread (the daemon's embedded default).

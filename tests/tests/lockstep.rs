@@ -452,25 +452,18 @@ fn a_drive_with_a_short_sync_window_runs_as_one_without() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// A lockstep run the host holds still (here SIGSTOP for 600 ms of wall time, as a debugger,
-/// a loaded machine or a hypervisor's steal can) goes on where it was: the drive is on
-/// the cycle thread and beats in the run's virtual time, so no wall-clock watch takes its
-/// heartbeat for lost (3 periods, 300 ms). The run ends by the SIGTERM that follows.
-#[test]
-fn a_lockstep_run_held_still_by_the_host_goes_on_where_it_was() {
+/// A run the host holds still (here SIGSTOP for 600 ms of wall time, as a debugger, a
+/// loaded machine or a hypervisor's steal can) goes on where it was, and ends by the
+/// SIGTERM that follows. `ready` is the log line after which the cycle runs, `says` what
+/// the daemon's log must say of the stall.
+fn held_still_by_the_host(pace: &str, ready: &str, says: Option<&str>) {
     use std::io::BufRead;
     use std::time::Duration;
-    let dir = scratch_dir("lockstep-stall");
+    let dir = scratch_dir(&format!("{pace}-stall"));
     let config =
         hil_tests::config_with(&dir, "paper-exp2.toml", "[logging]\ncycle_records = false");
     let mut child = Command::new(bin_path("hil-daemon"))
-        .args([
-            "run",
-            "--config",
-            config.to_str().unwrap(),
-            "--pace",
-            "lockstep",
-        ])
+        .args(["run", "--config", config.to_str().unwrap(), "--pace", pace])
         .args(["--duration", "inf", "--json", "--mcap"])
         .arg(dir.join("s.mcap"))
         .stdout(std::process::Stdio::piped())
@@ -479,22 +472,21 @@ fn a_lockstep_run_held_still_by_the_host_goes_on_where_it_was() {
         .unwrap();
     let pid = child.id() as libc::pid_t;
     let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
-    // The hand-over: from here the cycle thread runs the drive.
     assert!(
         stderr
             .by_ref()
             .map_while(Result::ok)
-            .any(|l| l.contains("the drive runs on the cycle thread")),
-        "no lockstep hand-over"
+            .any(|l| l.contains(ready)),
+        "no {ready:?}"
     );
     let drain = std::thread::spawn(move || stderr.map_while(Result::ok).collect::<Vec<_>>());
     let signal = |s: libc::c_int| {
         // SAFETY: a signal to the child this test started and has not waited for yet.
         assert_eq!(unsafe { libc::kill(pid, s) }, 0);
     };
-    // Running: the supervisor has its heartbeats (one every 100 ms of the run's time,
-    // which passes faster than the wall's). Then held still, and let go again; the
-    // supervisor polls every 5 ms, so 300 ms is long enough for it to act on a loss.
+    // Running: the supervisor has the drive's heartbeats (one every 100 ms). Then held
+    // still, and let go again; the supervisor polls every 5 ms, so 300 ms is long enough
+    // for it and the drive to act on a loss.
     std::thread::sleep(Duration::from_millis(300));
     signal(libc::SIGSTOP);
     std::thread::sleep(Duration::from_millis(600));
@@ -505,7 +497,32 @@ fn a_lockstep_run_held_still_by_the_host_goes_on_where_it_was() {
     let said = drain.join().unwrap().join("\n");
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["stop_cause"], "sigterm", "{r}\n{said}");
+    if let Some(says) = says {
+        assert!(said.contains(says), "{said}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// In lockstep the drive is on the cycle thread and beats in the run's virtual time, so no
+/// wall-clock watch takes its heartbeat for lost (3 periods, 300 ms).
+#[test]
+fn a_lockstep_run_held_still_by_the_host_goes_on_where_it_was() {
+    held_still_by_the_host("lockstep", "the drive runs on the cycle thread", None);
+}
+
+/// In asap the embedded drive has a thread of its own and both sides watch by the wall
+/// clock: the daemon the drive's heartbeat (300 ms), the drive the daemon's heartbeat and
+/// its SYNCs (500 periods). Each sees that it was held still (its poll or its wake-up far
+/// later than it had leave to) and starts its watches again; the drive, its plant on the
+/// sync clock, hears what came during the stall at its end. Before, this run ended within
+/// a millisecond of SIGCONT with the drive's EMCY 0x8130 or 0x8700, or heartbeat_lost.
+#[test]
+fn an_asap_run_held_still_by_the_host_goes_on_where_it_was() {
+    held_still_by_the_host(
+        "asap",
+        "the drive is under control",
+        Some("the host held this process still for"),
+    );
 }
 
 /// A safe stop the drive never confirms (its every TPDO one byte short) lasts the stop

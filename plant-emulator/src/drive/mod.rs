@@ -144,6 +144,9 @@ pub struct DriveStats {
     pub rpdo_outside_window: u64,
     /// TPDOs dropped by fault injection.
     pub tpdo_dropped: u64,
+    /// Times the host held the drive's thread still (a stall, SIGSTOP) and, the plant on
+    /// the `sync` clock, its watches did not count that time ([`Drive::held_still`]).
+    pub held_still: u64,
     /// TPDOs corrupted by fault injection.
     pub tpdo_corrupted: u64,
 }
@@ -598,6 +601,25 @@ impl Drive {
     /// cycle in each run.
     pub fn restart_heartbeat(&mut self, now: Instant) {
         self.hb_producer.restart(now);
+    }
+
+    /// The drive's thread was held still by its host until `now` (a loaded machine, a
+    /// debugger, SIGSTOP of the process), which a drive's own processor never is. With the
+    /// `sync` clock the plant did not move either: the emulated world stood still, and the
+    /// watches (the master's heartbeat, SYNC loss) start again at `now`, so a stall of the
+    /// whole process (the embedded drive's: daemon and drive together) is no connection
+    /// loss. With the `wall` clock the plant moved on, and the watches judge that time as
+    /// a drive would. Returns whether the watches started again.
+    pub fn held_still(&mut self, now: Instant) -> bool {
+        if self.emu.clock != Clock::Sync {
+            return false;
+        }
+        self.hb_consumer.resumed(now);
+        if let Some(last) = self.last_sync.as_mut() {
+            *last = (*last).max(now);
+        }
+        self.stats.held_still += 1;
+        true
     }
 
     /// Timers: heartbeat production, consumer timeout, SYNC loss, SDO timeout.

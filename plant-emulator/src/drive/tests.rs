@@ -397,6 +397,55 @@ fn sync_loss_faults_with_8700_and_fault_reset_recovers() {
     assert_eq!(m.read(0x603F, 0).unwrap(), [0, 0]);
 }
 
+/// Held still by the host for 600 ms (SYNC loss after 20 periods, the master's heartbeat
+/// watched with 50 ms): with the sync clock both watches start again at the end of the
+/// stall and judge from there; with the wall clock the stall is a connection loss (the
+/// heartbeat's, judged first).
+#[test]
+fn a_drive_held_still_by_its_host_starts_its_watches_again_on_the_sync_clock() {
+    for clock in [Clock::Sync, Clock::Wall] {
+        let mut m = Master::with(EmulatorConfig {
+            sync_loss_periods: 20,
+            clock,
+            ..EmulatorConfig::default()
+        });
+        m.write(0x1016, 1, &0x007F_0032u32.to_le_bytes()).unwrap();
+        m.enable();
+        m.rpdo(0x0F, 300);
+        m.sync();
+        m.send(
+            Heartbeat {
+                node: NodeId::new(0x7F).unwrap(),
+                state: NmtState::Operational,
+            }
+            .encode(),
+        );
+        m.now += Duration::from_millis(600);
+        let restarted = m.drive.held_still(m.now);
+        m.drive.poll(m.now + Duration::from_micros(1));
+        m.collect();
+        if clock == Clock::Wall {
+            assert!(!restarted);
+            assert_eq!(m.drive.state(), State::Fault);
+            assert_eq!(m.emcy_codes(), [emcy::code::HEARTBEAT]);
+            continue;
+        }
+        assert!(restarted);
+        assert_eq!(m.drive.stats().held_still, 1);
+        assert_eq!(m.drive.state(), State::OperationEnabled);
+        // From the end of the stall: 20 periods of SYNC, 50 ms of heartbeat.
+        m.now += PERIOD * 19;
+        m.drive.poll(m.now);
+        assert_eq!(m.drive.state(), State::OperationEnabled);
+        m.sync();
+        m.now += Duration::from_millis(35);
+        m.drive.poll(m.now);
+        m.collect();
+        assert_eq!(m.drive.state(), State::Fault);
+        assert_eq!(m.emcy_codes(), [emcy::code::HEARTBEAT]);
+    }
+}
+
 #[test]
 fn wrong_length_rpdo_faults_with_8210_and_is_not_used() {
     let mut m = Master::new();
