@@ -892,21 +892,32 @@ pub fn analyze(
     let partitions = match emulator {
         None => None,
         Some(e) => {
+            // The run's SYNCs: from a period before its first cycle (that cycle's SYNC is
+            // logged before the cycle) to its last cycle; not the safe stop's after it, nor
+            // another run's in the same emulator log (a standalone emulator serves many).
+            let (first_ns, last_ns) = (
+                back.first_cycle_ns.unwrap_or(0),
+                back.last_cycle_ns.unwrap_or(u64::MAX),
+            );
+            let from = first_ns.saturating_sub((period * 1e9) as u64);
+            let mut rows = e
+                .truth
+                .iter()
+                .filter(|r| (from..=last_ns).contains(&r.at_ns))
+                .peekable();
             // Each SYNC sample's partition holds until the next sample, in the plant's
             // own time (a skipped or late SYNC does not stretch or shrink it); the last
             // sample holds as long as the one before it.
-            let rows = &e.truth;
             let mut seconds: BTreeMap<String, f64> = Partition::ALL
                 .iter()
                 .map(|p| (p.name().to_owned(), 0.0))
                 .collect();
-            for (i, row) in rows.iter().enumerate() {
-                let dt = match (rows.get(i + 1), i.checked_sub(1).map(|j| &rows[j])) {
-                    (Some(next), _) => next.t_s - row.t_s,
-                    (None, Some(prev)) => row.t_s - prev.t_s,
-                    (None, None) => period,
-                };
-                *seconds.entry(row.partition.name().to_owned()).or_default() += dt.max(0.0);
+            let mut held = period;
+            while let Some(row) = rows.next() {
+                if let Some(next) = rows.peek() {
+                    held = next.t_s - row.t_s;
+                }
+                *seconds.entry(row.partition.name().to_owned()).or_default() += held.max(0.0);
             }
             let total: f64 = seconds.values().sum();
             Some(
@@ -1308,6 +1319,11 @@ pub(crate) mod tests {
 
     /// A daemon MCAP holding `samples` as `/control/cycle` records, and its bytes.
     fn mcap_of(samples: &[Sample], name: &str) -> (std::path::PathBuf, Vec<u8>) {
+        mcap_from(samples, name, 0)
+    }
+
+    /// [`mcap_of`], each cycle logged at `from_ns` plus its time.
+    fn mcap_from(samples: &[Sample], name: &str, from_ns: u64) -> (std::path::PathBuf, Vec<u8>) {
         use crate::controller::ControlOutput;
         use crate::log::{self, CycleRecord, DaemonRecord};
         use hil_log::McapLog;
@@ -1336,7 +1352,10 @@ pub(crate) mod tests {
                 state_code: -1,
                 feedback_ok: true,
             };
-            tx.log(DaemonRecord::Cycle(rec, k as u64 * 1_000_000));
+            tx.log(DaemonRecord::Cycle(
+                rec,
+                from_ns + (x.t_s * 1e9).round() as u64,
+            ));
         }
         drop(tx);
         mcap.finish().unwrap();
@@ -1423,9 +1442,14 @@ pub(crate) mod tests {
         bytes
     }
 
-    /// A daemon MCAP of `n` cycles `every_s` apart (logged 1 ms apart), the motor at rest
-    /// on its 1 rad target.
+    /// A daemon MCAP of `n` cycles `every_s` apart (logged at their times), the motor at
+    /// rest on its 1 rad target.
     pub(crate) fn at_rest_on_target(n: usize, every_s: f64, name: &str) -> Vec<u8> {
+        at_rest_on_target_from(n, every_s, name, 0)
+    }
+
+    /// [`at_rest_on_target`], logged from `from_ns` on.
+    fn at_rest_on_target_from(n: usize, every_s: f64, name: &str, from_ns: u64) -> Vec<u8> {
         let samples: Vec<Sample> = (0..n)
             .map(|k| Sample {
                 t_s: k as f64 * every_s,
@@ -1436,7 +1460,7 @@ pub(crate) mod tests {
                 saturated: false,
             })
             .collect();
-        let (path, bytes) = mcap_of(&samples, name);
+        let (path, bytes) = mcap_from(&samples, name, from_ns);
         std::fs::remove_file(&path).unwrap();
         bytes
     }
@@ -1462,6 +1486,47 @@ pub(crate) mod tests {
         assert!((p["CM-low"].seconds - 0.700).abs() < 1e-9, "{p:?}");
         assert!((p["BM-high"].fraction + p["CM-low"].fraction - 1.0).abs() < 1e-12);
         assert_eq!(p["BM-low"].seconds, 0.0);
+    }
+
+    /// An emulator log that holds more than the run (another run before it, as a
+    /// standalone emulator's does, and the safe stop's SYNCs after it): the time per
+    /// partition is the run's own.
+    #[test]
+    fn partition_time_is_the_runs_own() {
+        let run = read(
+            "run.mcap",
+            // Each cycle logged when its command went out, 0.4 ms after its SYNC.
+            &at_rest_on_target_from(1000, 0.001, "own", 500_400_000),
+        )
+        .unwrap();
+        // 0.5 s of another run in CM-high before, the run's 1 s (0.3 s BM-high, 0.7 s
+        // CM-low), then 0.2 s of safe stop in BM-low.
+        let rows: Vec<(f64, &'static str)> = (0..1700)
+            .map(|k| {
+                let p = match k {
+                    0..500 => "CM-high",
+                    500..800 => "BM-high",
+                    800..1500 => "CM-low",
+                    _ => "BM-low",
+                };
+                (k as f64 * 0.001, p)
+            })
+            .collect();
+        let emu = read("emu.mcap", &emulator_mcap_from(&rows, "own-emu", 0)).unwrap();
+        let a = analyze(
+            ("run.mcap", &run),
+            Some(("emu.mcap", &emu)),
+            Options::default(),
+        )
+        .unwrap();
+        let p = a.partitions.unwrap();
+        assert!((p["BM-high"].seconds - 0.300).abs() < 1e-9, "{p:?}");
+        assert!((p["CM-low"].seconds - 0.700).abs() < 1e-9, "{p:?}");
+        assert_eq!(
+            (p["CM-high"].seconds, p["BM-low"].seconds),
+            (0.0, 0.0),
+            "{p:?}"
+        );
     }
 
     #[test]
