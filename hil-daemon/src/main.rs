@@ -332,6 +332,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             overwrite,
             json,
         } => {
+            run::watch_signals().context("SIGINT and SIGTERM handlers")?;
             let text = std::fs::read_to_string(&config)
                 .with_context(|| format!("cannot read config {}", config.display()))?;
             let cfg = Config::load(&config)?;
@@ -345,7 +346,14 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 overwrite,
                 taps: None,
             };
-            let report = run::run(&cfg, &config, &text, &o)?;
+            let report = match run::run(&cfg, &config, &text, &o) {
+                Ok(r) => r,
+                Err(run::RunError::Interrupted(cause)) => {
+                    eprintln!("hil-daemon: {}", run::RunError::Interrupted(cause));
+                    return Ok(cause.exit_code());
+                }
+                Err(e) => return Err(e.into()),
+            };
             if json {
                 let mut v = serde_json::to_value(&report).context("serialising the summary")?;
                 v["heap_peak_bytes"] = HEAP_PEAK.load(std::sync::atomic::Ordering::Relaxed).into();
@@ -506,6 +514,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             band,
         } => {
             use hil_daemon::sweep;
+            run::watch_signals().context("SIGINT and SIGTERM handlers")?;
             let axes = set
                 .iter()
                 .map(|s| sweep::parse_set(s))
@@ -548,6 +557,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             }
             if let Some(why) = &outcome.no_map {
                 println!("{why}");
+            }
+            if let Some(cause) = outcome.interrupted {
+                return Ok(cause.exit_code());
             }
             let failed = outcome.rows.iter().filter(|r| r.class == "failed").count();
             Ok(u8::from(failed > 0))

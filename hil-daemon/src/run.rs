@@ -76,6 +76,10 @@ pub enum RunError {
     /// Logging failed.
     #[error(transparent)]
     Log(#[from] hil_log::LogError),
+    /// SIGINT or SIGTERM before the bring-up: nothing was sent to the drive, and the
+    /// logs, if begun, were finished.
+    #[error("stopped by {} before the bring-up: nothing was sent to the drive", .0.name())]
+    Interrupted(StopCause),
     /// An OS resource (thread, runtime, signal handler).
     #[error("{what}: {source}")]
     Os {
@@ -363,6 +367,10 @@ pub fn run_with(
     }
     cfg.validate().map_err(RunError::Invalid)?;
     let rotation = cfg.logging.rotation().map_err(RunError::Invalid)?;
+    if let Some(cause) = signalled() {
+        // Before any log is begun or the bus opened.
+        return Err(RunError::Interrupted(cause));
+    }
     let run_id = new_run_id();
     if let Some(c) = cfg.cycle.cpu {
         // The thread plan: everything started from here (tokio, the MCAP writers) stays
@@ -679,6 +687,7 @@ pub fn run_with(
             source,
             mcap: mcap_path,
         }),
+        Err(Supervise::Interrupted(cause)) => Err(RunError::Interrupted(cause)),
         Err(Supervise::Os(what, source)) => Err(RunError::Os { what, source }),
     }
 }
@@ -700,7 +709,40 @@ enum CycleSide<'a> {
 
 enum Supervise {
     BringUp(BringUpError),
+    Interrupted(StopCause),
     Os(&'static str, std::io::Error),
+}
+
+/// SIGINT and SIGTERM, seen as flags from when the command began ([`watch_signals`]).
+static SIGNALS: std::sync::OnceLock<[Arc<std::sync::atomic::AtomicBool>; 2]> =
+    std::sync::OnceLock::new();
+
+/// Takes SIGINT and SIGTERM from now on, as flags [`signalled`] reads: a Ctrl-C while the
+/// config is read and the gains designed, or between a sweep's runs, is not lost (the
+/// default action would end the process with its logs unfinished), and a run whose
+/// supervisor begins after it stops before its bring-up. A run's supervisor also takes
+/// them itself, for its safe stop.
+pub fn watch_signals() -> std::io::Result<()> {
+    let flags = [0, 1].map(|_| Arc::new(std::sync::atomic::AtomicBool::new(false)));
+    for (sig, flag) in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM]
+        .into_iter()
+        .zip(&flags)
+    {
+        signal_hook::flag::register(sig, Arc::clone(flag))?;
+    }
+    let _ = SIGNALS.set(flags);
+    Ok(())
+}
+
+/// SIGINT (first) or SIGTERM, if either came since [`watch_signals`].
+pub fn signalled() -> Option<StopCause> {
+    let [int, term] = SIGNALS.get()?;
+    let seen = |f: &std::sync::atomic::AtomicBool| f.load(std::sync::atomic::Ordering::Relaxed);
+    if seen(int) {
+        Some(StopCause::Sigint)
+    } else {
+        seen(term).then_some(StopCause::Sigterm)
+    }
 }
 
 /// What the config asks of the bring-up.
@@ -741,6 +783,10 @@ fn supervise(
         // Signals first: a Ctrl-C at any point, even during bring-up, ends in the safe stop.
         let mut sigint = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt()).map_err(|e| Supervise::Os("SIGINT handler", e))?;
         let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(|e| Supervise::Os("SIGTERM handler", e))?;
+        // One that came before these listened: no bring-up.
+        if let Some(cause) = signalled() {
+            return Err(Supervise::Interrupted(cause));
+        }
         let mut bus = AsyncBus::new(tokio_side).map_err(|e| Supervise::Os("async bus", std::io::Error::other(e.to_string())))?;
         let raw = Arc::clone(bus.bus());
         // The daemon's own heartbeat, from the start, so the drive's consumer is armed.

@@ -15,6 +15,7 @@ use serde::Serialize;
 
 use crate::analyze::{self, Class, Options as AnalyzeOptions};
 use crate::config::{Config, Pace};
+use crate::cycle::StopCause;
 use crate::design;
 use crate::run::{self, Overrides, gains_of};
 
@@ -298,7 +299,8 @@ pub struct Row {
     pub index: usize,
     /// The swept keys' values.
     pub keys: BTreeMap<String, toml::Value>,
-    /// What the run did (a [`Class`] name), or `failed` when it could not run.
+    /// What the run did (a [`Class`] name), `failed` when it could not run, or
+    /// [`INTERRUPTED`] when SIGINT or SIGTERM stopped the sweep before the run or during it.
     pub class: String,
     /// Why it stopped.
     pub stop_cause: Option<String>,
@@ -321,6 +323,10 @@ pub struct Row {
     /// Why the run failed (class `failed`).
     pub error: Option<String>,
 }
+
+/// The class of a run that SIGINT or SIGTERM stopped, or kept from starting: its figures,
+/// of a run cut short, are not classified.
+pub const INTERRUPTED: &str = "interrupted";
 
 /// The design report's spectral radius per partition for `cfg`'s gains and period.
 fn spectral_radii(cfg: &Config) -> Result<BTreeMap<String, f64>, String> {
@@ -354,6 +360,14 @@ fn run_point(
         rho: BTreeMap::new(),
         error: None,
     };
+    if let Some(cause) = run::signalled() {
+        row.class = INTERRUPTED.into();
+        row.error = Some(format!(
+            "not run: the sweep was stopped by {}",
+            cause.name()
+        ));
+        return row;
+    }
     match spectral_radii(cfg) {
         Ok(r) => row.rho = r,
         Err(e) => row.error = Some(format!("design report: {e}")),
@@ -374,12 +388,24 @@ fn run_point(
     let report = match run::run(cfg, path, text, &overrides) {
         Ok(r) => r,
         Err(e) => {
+            if let run::RunError::Interrupted(_) = e {
+                row.class = INTERRUPTED.into();
+            }
             row.error = Some(e.to_string());
             return row;
         }
     };
     row.stop_cause = Some(report.stop_cause.name().to_owned());
     row.late_syncs = Some(report.late_syncs);
+    if matches!(report.stop_cause, StopCause::Sigint | StopCause::Sigterm) {
+        row.class = INTERRUPTED.into();
+        row.error = Some(format!(
+            "stopped by {} after {} of its cycles",
+            report.stop_cause.name(),
+            report.cycles
+        ));
+        return row;
+    }
     let analysed = (|| -> Result<analyze::Analysis, String> {
         let name = mcap.display().to_string();
         let (back, emu) = match &taps {
@@ -439,6 +465,9 @@ pub struct Outcome {
     pub files: Vec<PathBuf>,
     /// Why there is no map, if there is none.
     pub no_map: Option<String>,
+    /// SIGINT or SIGTERM stopped the sweep: the rows of the runs it stopped or kept from
+    /// starting are [`INTERRUPTED`], and there is no map.
+    pub interrupted: Option<StopCause>,
 }
 
 /// The logging of runs that are classified and not kept, where the config does not say
@@ -515,6 +544,20 @@ pub fn sweep(path: &Path, axes: &[Axis], o: &Options) -> Result<Outcome, SweepEr
         write_csv(&o.out, axes, &rows)?,
         write_json(&o.out, path, axes, &rows)?,
     ];
+    let interrupted = run::signalled();
+    if let Some(cause) = interrupted {
+        let done = rows.iter().filter(|r| r.class != INTERRUPTED).count();
+        return Ok(Outcome {
+            no_map: Some(format!(
+                "no map: the sweep was stopped by {} ({done} of {} runs done)",
+                cause.name(),
+                rows.len()
+            )),
+            rows,
+            files,
+            interrupted,
+        });
+    }
     let no_map = match map::draw(&o.out.join("sweep.png"), path, &base, axes, &rows) {
         Ok(f) => {
             files.push(f);
@@ -532,6 +575,7 @@ pub fn sweep(path: &Path, axes: &[Axis], o: &Options) -> Result<Outcome, SweepEr
         rows,
         files,
         no_map,
+        interrupted,
     })
 }
 

@@ -155,9 +155,9 @@ fn a_3x3_sweep_classifies_each_point_as_its_own_run_does() {
             .values()
             .map(|v| v.as_f64().unwrap())
             .sum();
-        // The plant's own time: the run's 3 s plus the SYNCs of the safe stop.
+        // The plant's own time over the run's 3 s, not the SYNCs of the safe stop after it.
         assert!(
-            (3.0..3.1).contains(&total),
+            (total - 3.0).abs() < 1e-9,
             "time per partition adds up: {total}"
         );
         classes.insert(class.to_owned());
@@ -206,4 +206,68 @@ fn a_bad_set_is_refused_naming_it_and_nothing_runs() {
         assert!(!out.exists(), "{set}: nothing written");
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Ctrl-C stops a sweep: the run in progress ends in its safe stop and no other starts.
+/// Its rows say so (`interrupted`, not a class of a run cut short), the CSV and JSON hold
+/// every row, there is no map, and the exit status is 130 as for `run`.
+#[test]
+fn sigint_stops_a_sweep_with_what_it_has() {
+    use std::time::{Duration, Instant};
+    let dir = scratch_dir("sweep-sigint");
+    let out = dir.join("out");
+    // One job, runs of 600 s: the first is still running when the signal comes.
+    let child = Command::new(bin_path("hil-daemon"))
+        .args(["sweep", "--config", &repo_config("paper-exp2.toml")])
+        .args([
+            "--set",
+            "controller.gains.kp=10,20",
+            "--set",
+            "controller.gains.kv=10,20",
+        ])
+        .args(["--jobs", "1", "--duration", "600", "--keep-runs", "--out"])
+        .arg(&out)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The first run has begun when its MCAP is there.
+    let first = out.join("runs").join("00000.mcap");
+    let until = Instant::now() + Duration::from_secs(60);
+    while !first.exists() {
+        assert!(Instant::now() < until, "the first run never began");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // SAFETY: a signal to the child this test started and has not waited for yet.
+    assert_eq!(
+        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) },
+        0
+    );
+    let done = child.wait_with_output().unwrap();
+    let said = String::from_utf8_lossy(&done.stdout);
+    assert_eq!(done.status.code(), Some(130), "{said}");
+    assert!(
+        said.contains("no map: the sweep was stopped by sigint (0 of 4 runs done)"),
+        "{said}"
+    );
+    assert!(!out.join("sweep.png").exists());
+    let rows: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    let rows = rows["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 4);
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r["class"], "interrupted", "{r}");
+        let error = r["error"].as_str().unwrap();
+        match i {
+            // Stopped in its cycle (after its safe stop), or before its bring-up.
+            0 => assert!(error.starts_with("stopped by sigint"), "{r}"),
+            _ => assert_eq!(error, "not run: the sweep was stopped by sigint", "{r}"),
+        }
+    }
+    let csv = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    assert_eq!(
+        csv.lines().filter(|l| l.contains(",interrupted,")).count(),
+        4
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
 }
