@@ -139,7 +139,8 @@ pub struct Analysis {
     pub overshoot_percent: f64,
     /// The settling band \[rad\].
     pub band_rad: f64,
-    /// Time after which the error stays in the band \[s\]; `null` if it does not settle.
+    /// Time from the step (`reference.start_s`) after which the error stays in the band
+    /// \[s\]; `null` if it does not settle.
     pub settling_time_s: Option<f64>,
     /// Error at the last cycle \[rad\].
     pub final_error_rad: f64,
@@ -837,6 +838,23 @@ pub fn limit_cycle(s: &[Sample], min_pp: f64, from: Option<f64>) -> Option<Limit
     })
 }
 
+/// When the reference starts to move \[s of the run\]: `reference.start_s` of the config the
+/// log holds (its `config` metadata; 0 where the config leaves it out); `None` for a log
+/// without the config.
+fn reference_start(metadata: &[(String, BTreeMap<String, String>)]) -> Option<f64> {
+    let text = metadata
+        .iter()
+        .find(|(name, _)| name == "config")
+        .and_then(|(_, m)| m.get("toml"))?;
+    let config: toml::Table = toml::from_str(text).ok()?;
+    match config.get("reference").and_then(|r| r.get("start_s")) {
+        None => Some(0.0),
+        Some(toml::Value::Float(f)) => Some(*f),
+        Some(toml::Value::Integer(i)) => Some(*i as f64),
+        Some(_) => None,
+    }
+}
+
 /// Analyses a daemon MCAP, and the emulator's when given.
 pub fn analyze(
     daemon: (&str, &Recorded),
@@ -878,11 +896,17 @@ pub fn analyze(
     let outside = s
         .iter()
         .rposition(|x| (x.reference_rad - x.q_m).abs() > band);
+    // From the step: a reference that starts later (`reference.start_s`) does not count
+    // its wait as settling (the rise time is a difference of two times already).
+    let step_at = reference_start(&back.metadata)
+        .unwrap_or(first.t_s)
+        .max(first.t_s);
     let settling = match outside {
         None => Some(first.t_s),
         Some(i) if i + 1 < s.len() => Some(s[i + 1].t_s),
         Some(_) => None,
-    };
+    }
+    .map(|t| (t - step_at).max(0.0));
     let timing = &back.timing;
     let period = if s.len() > 1 {
         (last.t_s - first.t_s) / (s.len() - 1) as f64

@@ -918,3 +918,40 @@ fn a_refused_bring_up_leaves_its_sdo_exchange_in_the_log() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A step that comes later (`reference.start_s = 2`) settles in the time after it, as one
+/// at the start does: the wait before it is not settling time (rise time and overshoot
+/// were already measured from it).
+#[test]
+fn settling_time_is_counted_from_the_step() {
+    let dir = scratch_dir("late-step");
+    let at = |start_s: f64, seconds: &str| {
+        let sub = dir.join(format!("start-{start_s}"));
+        std::fs::create_dir_all(&sub).unwrap();
+        let text = std::fs::read_to_string(config("robust-1khz.toml"))
+            .unwrap()
+            .replace(
+                "[reference]\n",
+                &format!("[reference]\nstart_s = {start_s:?}\n"),
+            );
+        let cfg = sub.join("c.toml");
+        std::fs::write(&cfg, text).unwrap();
+        json_of(&daemon_run(
+            &cfg,
+            &sub.join("r.mcap"),
+            &["--pace", "lockstep", "--duration", seconds],
+        ));
+        hil_tests::analyze(&sub.join("r.mcap"), None)
+    };
+    let (now, later) = (at(0.0, "6"), at(2.0, "8"));
+    let settling = |a: &Value| a["settling_time_s"].as_f64().unwrap();
+    assert!(settling(&now) < 4.0, "{now}");
+    assert!(
+        (settling(&later) - settling(&now)).abs() < 0.01,
+        "{} after a step at 2 s, {} after one at 0",
+        settling(&later),
+        settling(&now)
+    );
+    assert_eq!(later["rise_time_s"], now["rise_time_s"]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
