@@ -1107,6 +1107,15 @@ pub fn render(a: &Analysis) -> String {
             ));
         }
         s.push('\n');
+        // An emulator log that ends early (cut, or recovered from a cut) covers only part
+        // of the run: its fractions are of that part.
+        let covered: f64 = p.values().map(|v| v.seconds).sum();
+        if covered + 0.01 < a.duration_s {
+            s.push_str(&format!(
+                "  (the emulator's log covers {covered:.3} s of the run's {:.3} s: the fractions are of that)\n",
+                a.duration_s
+            ));
+        }
     }
     let row = |n: &str, t: &Stats| match t.figures() {
         Some((_, p50, p99, max)) => {
@@ -1543,6 +1552,7 @@ pub(crate) mod tests {
             Options::default(),
         )
         .unwrap();
+        assert!(!render(&a).contains("covers"), "{}", render(&a));
         let p = a.partitions.unwrap();
         assert!((p["BM-high"].seconds - 0.300).abs() < 1e-9, "{p:?}");
         assert!((p["CM-low"].seconds - 0.700).abs() < 1e-9, "{p:?}");
@@ -1550,6 +1560,19 @@ pub(crate) mod tests {
             (p["CM-high"].seconds, p["BM-low"].seconds),
             (0.0, 0.0),
             "{p:?}"
+        );
+        // An emulator log cut 0.4 s into the run: its fractions are said to be of that.
+        let cut = read("cut.mcap", &emulator_mcap_from(&rows[..900], "own-cut", 0)).unwrap();
+        let a = analyze(
+            ("run.mcap", &run),
+            Some(("cut.mcap", &cut)),
+            Options::default(),
+        )
+        .unwrap();
+        let text = render(&a);
+        assert!(
+            text.contains("(the emulator's log covers 0.400 s of the run's 0.999 s: the fractions are of that)"),
+            "{text}"
         );
     }
 
