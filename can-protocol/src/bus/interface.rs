@@ -3,6 +3,7 @@
 //! reported. A mismatch is an error that prints the `ip link` command that fixes it.
 
 use ::socketcan::CanInterface;
+use ::socketcan::Socket;
 use ::socketcan::nl::CanState;
 use serde::Serialize;
 
@@ -28,8 +29,14 @@ pub struct InterfaceReport {
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum InterfaceError {
     /// No such interface.
-    #[error("CAN interface `{0}` does not exist (see `ip -details link show`)")]
-    Missing(String),
+    #[error("CAN interface `{name}` does not exist{hint}")]
+    Missing {
+        /// The interface.
+        name: String,
+        /// The fix, as opening a socket on it says (a vcan to make, where to look, a
+        /// kernel without SocketCAN), with its leading space.
+        hint: String,
+    },
     /// Down.
     #[error("CAN interface `{name}` is down: bring it up with `{fix}`")]
     Down {
@@ -92,7 +99,14 @@ pub fn setup_command(name: &str, bitrate: u32) -> String {
 
 /// Checks `name` against the expected bit rate.
 pub fn check(name: &str, expected_bitrate: u32) -> Result<InterfaceReport, InterfaceError> {
-    let iface = CanInterface::open(name).map_err(|_| InterfaceError::Missing(name.to_owned()))?;
+    let iface = CanInterface::open(name).map_err(|_| InterfaceError::Missing {
+        name: name.to_owned(),
+        // What a socket on it fails with tells which fix applies.
+        hint: ::socketcan::CanSocket::open(name)
+            .err()
+            .map(|e| super::open_hint(name, &e))
+            .unwrap_or_default(),
+    })?;
     let details = iface.details().map_err(|e| InterfaceError::Netlink {
         name: name.to_owned(),
         message: e.to_string(),
@@ -155,9 +169,24 @@ mod tests {
 
     #[test]
     fn a_missing_interface_is_named() {
-        assert_eq!(
-            check("nosuchcan7", 1_000_000),
-            Err(InterfaceError::Missing("nosuchcan7".into()))
+        // With the fix a socket's error gives, whatever this kernel has.
+        let e = check("nosuchcan7", 1_000_000).unwrap_err();
+        let hint = match ::socketcan::CanSocket::open("nosuchcan7") {
+            Err(e) if e.raw_os_error() == Some(libc::EAFNOSUPPORT) => "`modprobe can_raw`",
+            _ => "`ip -details link show` lists them",
+        };
+        assert!(matches!(&e, InterfaceError::Missing { name, .. } if name == "nosuchcan7"));
+        assert!(
+            e.to_string()
+                .starts_with("CAN interface `nosuchcan7` does not exist (")
+                && e.to_string().contains(hint),
+            "{e}"
+        );
+        let e = check("vcannosuch7", 1_000_000).unwrap_err().to_string();
+        assert!(
+            e.contains("`modprobe can_raw`")
+                || e.contains("`ip link add dev vcannosuch7 type vcan"),
+            "{e}"
         );
         let e = InterfaceError::Bitrate {
             name: "can0".into(),

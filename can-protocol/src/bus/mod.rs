@@ -130,7 +130,7 @@ pub enum BusError {
 }
 
 /// What to do about an interface that cannot be opened, where the error says.
-fn open_hint(iface: &str, e: &std::io::Error) -> String {
+pub(crate) fn open_hint(iface: &str, e: &std::io::Error) -> String {
     match e.raw_os_error() {
         Some(libc::ENODEV) if iface.starts_with("vcan") => format!(
             " (no such interface; a virtual one: `ip link add dev {iface} type vcan && ip link set up {iface}`)"
