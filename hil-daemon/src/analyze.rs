@@ -1578,6 +1578,15 @@ pub(crate) mod tests {
 
     #[test]
     fn an_emulator_log_of_another_run_is_refused_naming_both() {
+        // Why analyze refused the emulator log `emu` beside `run`.
+        let refused = |run: &Recorded, emu: (&str, &Recorded)| match analyze(
+            ("run.mcap", run),
+            Some(emu),
+            Options::default(),
+        ) {
+            Err(AnalyzeError::NotTheRun(e)) => e,
+            other => panic!("{other:?}"),
+        };
         // The run's cycles are in its first second; an emulator log of the same length
         // an hour later is another run's, and a wrong time per partition would follow.
         let run = read("run.mcap", &at_rest_on_target(1000, 0.001, "other-run")).unwrap();
@@ -1585,16 +1594,8 @@ pub(crate) mod tests {
             (0..1000).map(|k| (k as f64 * 0.001, "BM-high")).collect();
         let hour = 3_600_000_000_000;
         let later = read("later.mcap", &emulator_mcap_from(&rows, "later", hour)).unwrap();
-        let e = analyze(
-            ("run.mcap", &run),
-            Some(("later.mcap", &later)),
-            Options::default(),
-        )
-        .unwrap_err();
-        assert!(
-            matches!(e, AnalyzeError::NotTheRun(NotTheRun::OtherRun { .. })),
-            "{e}"
-        );
+        let e = refused(&run, ("later.mcap", &later));
+        assert!(matches!(e, NotTheRun::OtherRun { .. }), "{e}");
         let text = e.to_string();
         assert!(
             text.starts_with("later.mcap: ")
@@ -1603,16 +1604,8 @@ pub(crate) mod tests {
             "{text}"
         );
         // A log without SYNC records (the daemon's own, given twice) is no emulator log.
-        let e = analyze(
-            ("run.mcap", &run),
-            Some(("run.mcap", &run)),
-            Options::default(),
-        )
-        .unwrap_err();
-        assert!(
-            matches!(e, AnalyzeError::NotTheRun(NotTheRun::NoTruth { .. })),
-            "{e}"
-        );
+        let e = refused(&run, ("run.mcap", &run));
+        assert!(matches!(e, NotTheRun::NoTruth { .. }), "{e}");
         // Its safe stop's SYNCs, a second after the last cycle, are the run's.
         let stop = read(
             "stop.mcap",
@@ -1638,16 +1631,8 @@ pub(crate) mod tests {
         };
         let later_bytes = emulator_mcap_from(&rows, "later", hour);
         let (run_a, stop_b) = (named(run, "a"), named(stop, "b"));
-        let e = analyze(
-            ("run.mcap", &run_a),
-            Some(("stop.mcap", &stop_b)),
-            Options::default(),
-        )
-        .unwrap_err();
-        assert!(
-            matches!(e, AnalyzeError::NotTheRun(NotTheRun::OtherRunId { .. })),
-            "{e}"
-        );
+        let e = refused(&run_a, ("stop.mcap", &stop_b));
+        assert!(matches!(e, NotTheRun::OtherRunId { .. }), "{e}");
         let text = e.to_string();
         assert!(
             text.starts_with("stop.mcap: it is the log of run b, not of the run in run.mcap (a)"),
@@ -1662,16 +1647,8 @@ pub(crate) mod tests {
         .unwrap();
         // One name alone (a standalone emulator's log has none): the times decide.
         let later = read("later.mcap", &later_bytes).unwrap();
-        let e = analyze(
-            ("run.mcap", &run_a),
-            Some(("later.mcap", &later)),
-            Options::default(),
-        )
-        .unwrap_err();
-        assert!(
-            matches!(e, AnalyzeError::NotTheRun(NotTheRun::OtherRun { .. })),
-            "{e}"
-        );
+        let e = refused(&run_a, ("later.mcap", &later));
+        assert!(matches!(e, NotTheRun::OtherRun { .. }), "{e}");
     }
 
     #[test]

@@ -589,6 +589,19 @@ mod tests {
         }
         let mut paths = Vec::new();
         tables(&table, "", &mut paths);
+        // The full config with `stray_key = 1` in the table at `at` ("" the top).
+        let with_stray = |at: &str| {
+            let mut t = table.clone();
+            let mut inner = &mut t;
+            for part in at.split('.').filter(|p| !p.is_empty()) {
+                inner = inner
+                    .get_mut(part)
+                    .and_then(toml::Value::as_table_mut)
+                    .unwrap();
+            }
+            inner.insert("stray_key".into(), toml::Value::Integer(1));
+            t
+        };
         // The sections a controls engineer writes, at least.
         for must in [
             "plant",
@@ -605,17 +618,8 @@ mod tests {
             // Object indices, not field names: checked against the dictionary.
             .filter(|at| *at != "emulator.values")
             .filter(|at| {
-                let mut t = table.clone();
-                let mut inner = &mut t;
-                for part in at.split('.').filter(|p| !p.is_empty()) {
-                    inner = inner
-                        .get_mut(part)
-                        .and_then(toml::Value::as_table_mut)
-                        .unwrap();
-                }
-                inner.insert("stray_key".into(), toml::Value::Integer(1));
                 !matches!(
-                    Config::parse(&toml::to_string(&t).unwrap()),
+                    Config::parse(&toml::to_string(&with_stray(at)).unwrap()),
                     Err(ParseError::Toml(m)) if m.contains("stray_key")
                 )
             })
@@ -632,18 +636,7 @@ mod tests {
             .iter()
             .filter(|at| *at != "emulator.values")
             .filter(|at| !daemons.iter().any(|d| at.split('.').next() == Some(d)))
-            .filter(|at| {
-                let mut t = table.clone();
-                let mut inner = &mut t;
-                for part in at.split('.').filter(|p| !p.is_empty()) {
-                    inner = inner
-                        .get_mut(part)
-                        .and_then(toml::Value::as_table_mut)
-                        .unwrap();
-                }
-                inner.insert("stray_key".into(), toml::Value::Integer(1));
-                !matches!(emulator(&t), Err(m) if m.contains("stray_key"))
-            })
+            .filter(|at| !matches!(emulator(&with_stray(at)), Err(m) if m.contains("stray_key")))
             .collect();
         assert!(
             lenient.is_empty(),
