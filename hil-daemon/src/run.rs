@@ -469,6 +469,7 @@ pub fn run_with(
                 log_plant_events: cfg.logging.plant_events,
                 log_rotation: rotation,
                 log_compression: cfg.logging.compression,
+                virtual_pace: cfg.cycle.pace != Pace::Realtime,
             };
             // The embedded emulator logs its truth beside the daemon's MCAP.
             let sender = if cfg.logging.cycle_records {

@@ -266,6 +266,11 @@ pub struct EmulatorFile {
     pub log_rotation: hil_log::Rotation,
     /// The MCAP's chunk compression (`logging.compression`: `zstd`, `lz4` or `none`).
     pub log_compression: hil_log::Compression,
+    /// The master paces its SYNCs by virtual time (the daemon's embedded drive in `asap`):
+    /// a stall of the host is no time of the run, and the drive's watches do not count it
+    /// ([`crate::Drive::held_still`]). False from a config file: the standalone emulator,
+    /// like a `realtime` run's drive, judges a stall of its master as a drive would.
+    pub virtual_pace: bool,
 }
 
 #[derive(Deserialize)]
@@ -325,6 +330,7 @@ impl EmulatorFile {
             log_plant_events: logging.plant_events,
             log_rotation,
             log_compression: logging.compression,
+            virtual_pace: false,
         })
     }
 }

@@ -224,19 +224,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
     }
     eprintln!(
-        "plant-emulator: {} SYNCs, {} RPDOs ({} wrong length, {} overwritten), final state {}; {} frames stamped on read (without the kernel's arrival stamp: their times are when they were read){}",
+        "plant-emulator: {} SYNCs, {} RPDOs ({} wrong length, {} overwritten), final state {}; {} frames stamped on read (without the kernel's arrival stamp: their times are when they were read)",
         stats.syncs,
         stats.rpdos,
         stats.rpdo_bad_length,
         stats.rpdo_overwrites,
         drive.state(),
-        bus.stamped_on_read().get(),
-        match stats.held_still {
-            0 => String::new(),
-            n => format!(
-                "; held still by the host {n} times (the plant on the sync clock: the watches did not count it)"
-            ),
-        }
+        bus.stamped_on_read().get()
     );
     result.map_err(Into::into)
 }

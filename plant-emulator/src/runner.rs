@@ -358,6 +358,7 @@ impl InProcEmulator {
             file.emulator.clone(),
             file.period_us,
         );
+        drive.set_virtual_pace(file.virtual_pace);
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
         let handle = std::thread::Builder::new()

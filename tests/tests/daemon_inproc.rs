@@ -41,6 +41,7 @@ fn emulator_file(c: &Config) -> EmulatorFile {
         log_plant_events: c.logging.plant_events,
         log_rotation: c.logging.rotation().expect("a checked config"),
         log_compression: c.logging.compression,
+        virtual_pace: c.cycle.pace != Pace::Realtime,
     }
 }
 

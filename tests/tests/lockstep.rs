@@ -453,10 +453,9 @@ fn a_drive_with_a_short_sync_window_runs_as_one_without() {
 }
 
 /// A run the host holds still (here SIGSTOP for 600 ms of wall time, as a debugger, a
-/// loaded machine or a hypervisor's steal can) goes on where it was, and ends by the
-/// SIGTERM that follows. `ready` is the log line after which the cycle runs, `says` what
-/// the daemon's log must say of the stall.
-fn held_still_by_the_host(pace: &str, ready: &str, says: Option<&str>) {
+/// loaded machine or a hypervisor's steal can), then ends with SIGTERM: its report, and
+/// what the daemon logged. `ready` is the log line after which the cycle runs.
+fn held_still_by_the_host(pace: &str, ready: &str) -> (Value, String) {
     use std::io::BufRead;
     use std::time::Duration;
     let dir = scratch_dir(&format!("{pace}-stall"));
@@ -496,18 +495,16 @@ fn held_still_by_the_host(pace: &str, ready: &str, says: Option<&str>) {
     let out = child.wait_with_output().unwrap();
     let said = drain.join().unwrap().join("\n");
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(r["stop_cause"], "sigterm", "{r}\n{said}");
-    if let Some(says) = says {
-        assert!(said.contains(says), "{said}");
-    }
     std::fs::remove_dir_all(&dir).unwrap();
+    (r, said)
 }
 
 /// In lockstep the drive is on the cycle thread and beats in the run's virtual time, so no
 /// wall-clock watch takes its heartbeat for lost (3 periods, 300 ms).
 #[test]
 fn a_lockstep_run_held_still_by_the_host_goes_on_where_it_was() {
-    held_still_by_the_host("lockstep", "the drive runs on the cycle thread", None);
+    let (r, said) = held_still_by_the_host("lockstep", "the drive runs on the cycle thread");
+    assert_eq!(r["stop_cause"], "sigterm", "{r}\n{said}");
 }
 
 /// In asap the embedded drive has a thread of its own and both sides watch by the wall
@@ -518,10 +515,24 @@ fn a_lockstep_run_held_still_by_the_host_goes_on_where_it_was() {
 /// a millisecond of SIGCONT with the drive's EMCY 0x8130 or 0x8700, or heartbeat_lost.
 #[test]
 fn an_asap_run_held_still_by_the_host_goes_on_where_it_was() {
-    held_still_by_the_host(
-        "asap",
-        "the drive is under control",
-        Some("the host held this process still for"),
+    let (r, said) = held_still_by_the_host("asap", "the drive is under control");
+    assert_eq!(r["stop_cause"], "sigterm", "{r}\n{said}");
+    assert!(
+        said.contains("the host held this process still for"),
+        "{said}"
+    );
+}
+
+/// In realtime the same stall is the master's, and the drive reacts as a real one does:
+/// its fault reaction (EMCY 0x8130 or 0x8700), and the run's safe stop, confirmed.
+#[test]
+fn a_realtime_run_held_still_by_the_host_ends_in_the_drives_fault_reaction() {
+    let (r, said) = held_still_by_the_host("realtime", "the drive is under control");
+    assert_eq!(r["stop_cause"], "drive_fault", "{r}\n{said}");
+    assert_eq!(r["stop_confirmed"], true, "{r}\n{said}");
+    assert!(
+        said.contains("EMCY from node 1: 0x8130") || said.contains("EMCY from node 1: 0x8700"),
+        "{said}"
     );
 }
 

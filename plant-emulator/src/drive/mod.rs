@@ -348,6 +348,8 @@ pub struct Drive {
     tpdos: Vec<TxPdo>,
     last_sync: Option<Instant>,
     wall_start: Option<Instant>,
+    /// See [`Drive::set_virtual_pace`].
+    virtual_pace: bool,
     stats: DriveStats,
     out: Vec<CanFrame>,
     records: Vec<Record>,
@@ -395,6 +397,7 @@ impl Drive {
             tpdos: Vec::new(),
             last_sync: None,
             wall_start: None,
+            virtual_pace: false,
             stats: DriveStats::default(),
             out: Vec::with_capacity(16),
             records: Vec::with_capacity(64),
@@ -603,15 +606,23 @@ impl Drive {
         self.hb_producer.restart(now);
     }
 
+    /// Its master paces the SYNCs by virtual time (the daemon's `asap`): see
+    /// [`Drive::held_still`]. Off by default: a master in real time, whose stall a drive
+    /// sees and reacts to.
+    pub fn set_virtual_pace(&mut self, on: bool) {
+        self.virtual_pace = on;
+    }
+
     /// The drive's thread was held still by its host until `now` (a loaded machine, a
-    /// debugger, SIGSTOP of the process), which a drive's own processor never is. With the
-    /// `sync` clock the plant did not move either: the emulated world stood still, and the
-    /// watches (the master's heartbeat, SYNC loss) start again at `now`, so a stall of the
-    /// whole process (the embedded drive's: daemon and drive together) is no connection
-    /// loss. With the `wall` clock the plant moved on, and the watches judge that time as
-    /// a drive would. Returns whether the watches started again.
+    /// debugger, SIGSTOP of the process), which a drive's own processor never is. Where the
+    /// master paces by virtual time ([`Drive::set_virtual_pace`]) and the plant is on the
+    /// `sync` clock, nothing of the run moved meanwhile: the watches (the master's
+    /// heartbeat, SYNC loss) start again at `now`, so a stall of the whole process (daemon
+    /// and embedded drive together) is no connection loss. Otherwise a stall is the
+    /// master's, or the plant moved on (`wall`), and the watches judge it as a drive
+    /// would. Returns whether the watches started again.
     pub fn held_still(&mut self, now: Instant) -> bool {
-        if self.emu.clock != Clock::Sync {
+        if !self.virtual_pace || self.emu.clock != Clock::Sync {
             return false;
         }
         self.hb_consumer.resumed(now);

@@ -398,17 +398,23 @@ fn sync_loss_faults_with_8700_and_fault_reset_recovers() {
 }
 
 /// Held still by the host for 600 ms (SYNC loss after 20 periods, the master's heartbeat
-/// watched with 50 ms): with the sync clock both watches start again at the end of the
-/// stall and judge from there; with the wall clock the stall is a connection loss (the
-/// heartbeat's, judged first).
+/// watched with 50 ms): under a master pacing by virtual time with the plant on the sync
+/// clock, both watches start again at the end of the stall and judge from there; with the
+/// wall clock, or under a master in real time (whose stall a drive must see), the stall is
+/// a connection loss (the heartbeat's, judged first).
 #[test]
-fn a_drive_held_still_by_its_host_starts_its_watches_again_on_the_sync_clock() {
-    for clock in [Clock::Sync, Clock::Wall] {
+fn a_drive_held_still_by_its_host_starts_its_watches_again_only_in_virtual_time() {
+    for (clock, virtual_pace) in [
+        (Clock::Sync, true),
+        (Clock::Wall, true),
+        (Clock::Sync, false),
+    ] {
         let mut m = Master::with(EmulatorConfig {
             sync_loss_periods: 20,
             clock,
             ..EmulatorConfig::default()
         });
+        m.drive.set_virtual_pace(virtual_pace);
         m.write(0x1016, 1, &0x007F_0032u32.to_le_bytes()).unwrap();
         m.enable();
         m.rpdo(0x0F, 300);
@@ -424,7 +430,7 @@ fn a_drive_held_still_by_its_host_starts_its_watches_again_on_the_sync_clock() {
         let restarted = m.drive.held_still(m.now);
         m.drive.poll(m.now + Duration::from_micros(1));
         m.collect();
-        if clock == Clock::Wall {
+        if (clock, virtual_pace) != (Clock::Sync, true) {
             assert!(!restarted);
             assert_eq!(m.drive.state(), State::Fault);
             assert_eq!(m.emcy_codes(), [emcy::code::HEARTBEAT]);
