@@ -588,3 +588,38 @@ fn an_unconfirmed_safe_stop_in_lockstep_lasts_its_timeout_in_virtual_time() {
     assert!(runs[0].1 == runs[1].1, "the same frames at the same times");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// How far a run's figures are the gains' and not the integrator's (README, under the
+/// paper's experiments): the robust gains' 10 s run with the Taylor series (the default)
+/// and with Dormand-Prince at the same tolerance. Slow sliding on the falling branch of
+/// the Stribeck curve amplifies their 1e-12 rad differences until a stick decides on them,
+/// so the final errors differ (0.270 against 0.288 mrad); the class, the settling time to
+/// the millisecond's tens and the final error to 0.05 mrad do not.
+#[test]
+fn the_robust_gains_figures_are_the_gains_whatever_the_exact_integrator() {
+    let dir = scratch_dir("integrators");
+    let analysed = |method: &str| {
+        let cfg = hil_tests::config_with(
+            &dir,
+            "robust-1khz.toml",
+            &format!("[emulator.integrator]\nmethod = \"{method}\""),
+        );
+        let mcap = dir.join(format!("{method}.mcap"));
+        run(cfg.to_str().unwrap(), "lockstep", "10", &mcap);
+        hil_tests::analyze(&mcap, None)
+    };
+    let (taylor, dp) = (analysed("taylor"), analysed("adaptive"));
+    let f = |a: &Value, k: &str| a[k].as_f64().unwrap();
+    assert_eq!(taylor["class"], "settled");
+    assert_eq!(taylor["class"], dp["class"]);
+    assert!(
+        (f(&taylor, "settling_time_s") - f(&dp, "settling_time_s")).abs() < 0.02,
+        "{taylor}\n{dp}"
+    );
+    let (a, b) = (f(&taylor, "final_error_rad"), f(&dp, "final_error_rad"));
+    assert!((a - b).abs() < 5e-5, "final errors {a} and {b}");
+    // They do differ, as the README says: should the two come to agree, its paragraph on
+    // how far the last digits hold is to change.
+    assert!((a - b).abs() > 1e-7, "final errors {a} and {b}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
