@@ -42,6 +42,10 @@ pub enum ExportError {
     /// The emulator's log is not the run's.
     #[error(transparent)]
     NotTheRun(#[from] crate::analyze::NotTheRun),
+    /// SIGINT or SIGTERM ([`crate::run::watch_signals`]) stopped the export: nothing was
+    /// written.
+    #[error("stopped by {}: nothing written, the directory's files are as they were", .0.name())]
+    Interrupted(crate::cycle::StopCause),
     /// Writing a CSV file failed.
     #[error("cannot write {}: {source}", path.display())]
     Write {
@@ -156,7 +160,7 @@ fn parse(path: &str, topic: &str, data: &[u8]) -> Result<Value, ExportError> {
 }
 
 /// [`hil_log::visit_log`] with a handler that can fail: the first error is the export's,
-/// and the messages after it are not handled.
+/// and the messages after it are not handled. A SIGINT or SIGTERM is such an error.
 fn visit(
     path: &Path,
     mut each: impl FnMut(&str, u64, &[u8]) -> Result<(), ExportError>,
@@ -164,7 +168,10 @@ fn visit(
     let mut failed = None;
     let read = hil_log::visit_log(path, &mut |topic, at, data| {
         if failed.is_none() {
-            failed = each(topic, at, data).err();
+            failed = match crate::run::signalled() {
+                Some(cause) => Some(ExportError::Interrupted(cause)),
+                None => each(topic, at, data).err(),
+            };
         }
     })?;
     failed.map_or(Ok(read), Err)

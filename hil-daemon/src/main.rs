@@ -455,7 +455,18 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             csv,
             json,
         } => {
-            let e = hil_daemon::export::export(&run, emulator.as_deref(), &csv)?;
+            run::watch_signals().context("SIGINT and SIGTERM handlers")?;
+            let e = match hil_daemon::export::export(&run, emulator.as_deref(), &csv) {
+                Ok(e) => e,
+                Err(hil_daemon::export::ExportError::Interrupted(cause)) => {
+                    eprintln!(
+                        "hil-daemon: export {}",
+                        hil_daemon::export::ExportError::Interrupted(cause)
+                    );
+                    return Ok(cause.exit_code());
+                }
+                Err(e) => return Err(e.into()),
+            };
             if e.truncated {
                 eprintln!(
                     "hil-daemon: warning: a log ends early (crash?); exported up to where it ends (hil-daemon recover rewrites it as a complete file)"
