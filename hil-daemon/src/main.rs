@@ -493,7 +493,16 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                     .map_or_else(|| "run".into(), |s| s.to_string_lossy().into_owned());
                 run.with_file_name(format!("{stem}-recovered.mcap"))
             });
-            let r = hil_log::recover(&run, &output)?;
+            run::watch_signals().context("SIGINT and SIGTERM handlers")?;
+            let r = match hil_log::recover_until(&run, &output, &|| run::signalled().is_some()) {
+                Ok(r) => r,
+                Err(e @ hil_log::ReadError::Stopped { .. }) => {
+                    let cause = run::signalled().unwrap_or(hil_daemon::cycle::StopCause::Sigint);
+                    eprintln!("hil-daemon: recover {e} ({})", cause.name());
+                    return Ok(cause.exit_code());
+                }
+                Err(e) => return Err(e.into()),
+            };
             if json {
                 let mut v = serde_json::to_value(&r)?;
                 v["output"] = serde_json::json!(output);

@@ -1275,6 +1275,12 @@ pub enum ReadError {
         #[source]
         source: mcap::McapError,
     },
+    /// Asked to stop ([`recover_until`]) before the end: no output was written.
+    #[error("stopped before the end: {} not written", path.display())]
+    Stopped {
+        /// The output that was not written.
+        path: PathBuf,
+    },
 }
 
 /// Reads the log at `path` as one: the file itself, or, where it does not exist, its
@@ -1373,8 +1379,50 @@ pub struct Recovered {
 /// Rewrites the MCAP `input`, cut short by a crash (SIGKILL, power loss), as a complete,
 /// indexed MCAP at `output`: every whole message it had, on its channels and schemas with
 /// their ids, log and publish times and sequence numbers, and its metadata. The output is
-/// created new: an existing file is an error.
+/// created new: an existing file is an error. It is written as `OUTPUT.partial` and takes
+/// its name when whole: a recovery that fails leaves no output.
 pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
+    recover_until(input, output, &|| false)
+}
+
+/// [`recover`], which stops when `stop` says so (it is asked before each record: a
+/// signal's flag), with no output written ([`ReadError::Stopped`]).
+pub fn recover_until(
+    input: &Path,
+    output: &Path,
+    stop: &dyn Fn() -> bool,
+) -> Result<Recovered, ReadError> {
+    let partial = {
+        let mut name = output.as_os_str().to_owned();
+        name.push(".partial");
+        PathBuf::from(name)
+    };
+    if output.exists() {
+        return Err(ReadError::Write {
+            path: output.to_owned(),
+            source: std::io::Error::from_raw_os_error(libc::EEXIST),
+        });
+    }
+    let r = recover_into(input, output, &partial, stop);
+    match &r {
+        Ok(_) => std::fs::rename(&partial, output).map_err(|source| ReadError::Write {
+            path: output.to_owned(),
+            source,
+        })?,
+        Err(_) => {
+            let _ = std::fs::remove_file(&partial);
+        }
+    }
+    r
+}
+
+/// [`recover_until`]'s work, into `partial`; errors name `output`.
+fn recover_into(
+    input: &Path,
+    output: &Path,
+    partial: &Path,
+    stop: &dyn Fn() -> bool,
+) -> Result<Recovered, ReadError> {
     let in_err = |source| ReadError::Io {
         path: input.to_owned(),
         source,
@@ -1403,8 +1451,9 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
     source.seek(SeekFrom::Start(0)).map_err(in_err)?;
     let file = std::fs::OpenOptions::new()
         .write(true)
-        .create_new(true)
-        .open(output)
+        .create(true)
+        .truncate(true)
+        .open(partial)
         .map_err(write_err)?;
     let mut w = write_options(
         concat!("hil-can ", env!("CARGO_PKG_VERSION"), " (recovered)"),
@@ -1413,12 +1462,19 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
     .create(BufWriter::new(file))
     .map_err(out_err)?;
     let (mut messages, mut metadata) = (0, 0);
+    let mut stopped = false;
     // Read as a stream, a chunk or so at a time: a long run's log is not held.
     let mut reader = std::io::BufReader::with_capacity(1 << 20, &source);
-    let data_end = stream_records(
+    let streamed = stream_records(
         &mut reader,
         usize::try_from(len).unwrap_or(usize::MAX),
         &mut |item| {
+            if stop() {
+                stopped = true;
+                return Err(mcap::McapError::Io(std::io::Error::from(
+                    std::io::ErrorKind::Interrupted,
+                )));
+            }
             match item {
                 Item::Message(m) => {
                     w.write(&m)?;
@@ -1431,8 +1487,13 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
             }
             Ok(())
         },
-    )
-    .map_err(stream_err)?;
+    );
+    if stopped {
+        return Err(ReadError::Stopped {
+            path: output.to_owned(),
+        });
+    }
+    let data_end = streamed.map_err(stream_err)?;
     let truncated = !(data_end && ends_with_magic(&mut source, len).map_err(in_err)?);
     w.finish().map_err(out_err)?;
     let mut file = w.into_inner();
@@ -1861,6 +1922,21 @@ mod tests {
         // The output is new: never written over.
         let e = recover(&cut, &out).unwrap_err().to_string();
         assert!(e.contains("whole.mcap"), "{e}");
+        // Stopped (a signal's flag) partway: no output, and no `.partial` left.
+        let asked = std::cell::Cell::new(0);
+        let stopped = dir.join("stopped.mcap");
+        let e = recover_until(&cut, &stopped, &|| {
+            asked.set(asked.get() + 1);
+            asked.get() > 1000
+        })
+        .unwrap_err();
+        assert!(matches!(e, ReadError::Stopped { .. }), "{e}");
+        assert_eq!(
+            e.to_string(),
+            format!("stopped before the end: {} not written", stopped.display())
+        );
+        assert!(!stopped.exists() && !dir.join("stopped.mcap.partial").exists());
+
         // Not an MCAP: named.
         std::fs::write(dir.join("junk.mcap"), b"junk").unwrap();
         let e = recover(&dir.join("junk.mcap"), &dir.join("o.mcap"))

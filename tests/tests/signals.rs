@@ -1,7 +1,7 @@
 //! A SIGINT that comes before a run listens for it (while the config is read and the gains
 //! designed): the run stops before anything is begun, and the process lives to say so;
-//! one that comes during an export stops it with the directory as it was. A test binary
-//! of its own: the signal flags are the process's.
+//! one that comes during an export or a recovery stops it with nothing written. A test
+//! binary of its own: the signal flags are the process's.
 #![allow(clippy::unwrap_used)] // test code: a panic is the failure report
 
 use hil_daemon::config::{Config, Pace};
@@ -63,5 +63,10 @@ fn a_sigint_stops_a_run_before_anything_is_begun_and_an_export_with_nothing_repl
     let fresh = dir.join("fresh");
     assert!(export(&run_log, None, &fresh).is_err());
     assert!(!fresh.exists());
+    // A recovery, as `hil-daemon recover` asks it to stop, leaves no output.
+    let out = dir.join("recovered.mcap");
+    let e = hil_log::recover_until(&run_log, &out, &|| run::signalled().is_some()).unwrap_err();
+    assert!(matches!(e, hil_log::ReadError::Stopped { .. }), "{e}");
+    assert!(!out.exists() && !dir.join("recovered.mcap.partial").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
