@@ -839,20 +839,19 @@ pub fn limit_cycle(s: &[Sample], min_pp: f64, from: Option<f64>) -> Option<Limit
 }
 
 /// When the reference starts to move \[s of the run\]: `reference.start_s` of the config the
-/// log holds (its `config` metadata; 0 where the config leaves it out); `None` for a log
-/// without the config.
+/// log holds (its `config` metadata), read as the run read it (`ReferenceConfig`, with its
+/// default where the config leaves it out); `None` for a log without the config.
 fn reference_start(metadata: &[(String, BTreeMap<String, String>)]) -> Option<f64> {
     let text = metadata
         .iter()
         .find(|(name, _)| name == "config")
         .and_then(|(_, m)| m.get("toml"))?;
     let config: toml::Table = toml::from_str(text).ok()?;
-    match config.get("reference").and_then(|r| r.get("start_s")) {
-        None => Some(0.0),
-        Some(toml::Value::Float(f)) => Some(*f),
-        Some(toml::Value::Integer(i)) => Some(*i as f64),
-        Some(_) => None,
-    }
+    let reference = match config.get("reference") {
+        None => crate::config::ReferenceConfig::default(),
+        Some(r) => r.clone().try_into().ok()?,
+    };
+    Some(reference.start_s)
 }
 
 /// Analyses a daemon MCAP, and the emulator's when given.
