@@ -301,10 +301,12 @@ impl Staged {
         Ok(())
     }
 
-    /// A file `name` of `dir`, to be written under its temporary name, which it returns.
+    /// A file `name` of `dir`, to be written under its temporary name
+    /// ([`hil_log::partial_path`]), which it returns.
     fn file(&self, dir: &Path, name: &str) -> PathBuf {
-        let tmp = dir.join(format!("{name}.partial"));
-        self.files.borrow_mut().push((tmp.clone(), dir.join(name)));
+        let path = dir.join(name);
+        let tmp = hil_log::partial_path(&path);
+        self.files.borrow_mut().push((tmp.clone(), path));
         tmp
     }
 

@@ -1385,6 +1385,14 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, ReadError> {
     recover_until(input, output, &|| false)
 }
 
+/// Where a file that takes `path`'s name only when whole is written meanwhile:
+/// `PATH.partial`, beside it (so that the rename is within one file system).
+pub fn partial_path(path: &Path) -> PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(".partial");
+    PathBuf::from(name)
+}
+
 /// [`recover`], which stops when `stop` says so (it is asked before each record: a
 /// signal's flag), with no output written ([`ReadError::Stopped`]).
 pub fn recover_until(
@@ -1392,11 +1400,7 @@ pub fn recover_until(
     output: &Path,
     stop: &dyn Fn() -> bool,
 ) -> Result<Recovered, ReadError> {
-    let partial = {
-        let mut name = output.as_os_str().to_owned();
-        name.push(".partial");
-        PathBuf::from(name)
-    };
+    let partial = partial_path(output);
     if output.exists() {
         return Err(ReadError::Write {
             path: output.to_owned(),
