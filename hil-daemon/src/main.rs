@@ -289,6 +289,12 @@ fn main() -> ExitCode {
     }
 }
 
+/// A command that SIGINT or SIGTERM stopped: what it says, and the signal's exit status.
+fn stopped(said: impl std::fmt::Display, cause: hil_daemon::cycle::StopCause) -> u8 {
+    eprintln!("hil-daemon: {said}");
+    cause.exit_code()
+}
+
 fn dispatch(cli: Cli) -> anyhow::Result<u8> {
     match cli.command {
         Command::Design {
@@ -348,10 +354,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             };
             let report = match run::run(&cfg, &config, &text, &o) {
                 Ok(r) => r,
-                Err(run::RunError::Interrupted(cause)) => {
-                    eprintln!("hil-daemon: {}", run::RunError::Interrupted(cause));
-                    return Ok(cause.exit_code());
-                }
+                Err(e @ run::RunError::Interrupted(cause)) => return Ok(stopped(e, cause)),
                 Err(e) => return Err(e.into()),
             };
             if json {
@@ -458,12 +461,8 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             run::watch_signals().context("SIGINT and SIGTERM handlers")?;
             let e = match hil_daemon::export::export(&run, emulator.as_deref(), &csv) {
                 Ok(e) => e,
-                Err(hil_daemon::export::ExportError::Interrupted(cause)) => {
-                    eprintln!(
-                        "hil-daemon: export {}",
-                        hil_daemon::export::ExportError::Interrupted(cause)
-                    );
-                    return Ok(cause.exit_code());
+                Err(e @ hil_daemon::export::ExportError::Interrupted(cause)) => {
+                    return Ok(stopped(format!("export {e}"), cause));
                 }
                 Err(e) => return Err(e.into()),
             };
@@ -498,8 +497,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
                 Ok(r) => r,
                 Err(e @ hil_log::ReadError::Stopped { .. }) => {
                     let cause = run::signalled().unwrap_or(hil_daemon::cycle::StopCause::Sigint);
-                    eprintln!("hil-daemon: recover {e} ({})", cause.name());
-                    return Ok(cause.exit_code());
+                    return Ok(stopped(format!("recover {e} ({})", cause.name()), cause));
                 }
                 Err(e) => return Err(e.into()),
             };

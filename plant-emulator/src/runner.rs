@@ -21,8 +21,9 @@ use hil_log::{Channel, FrameMessage, LogClock, LogRecord, LogSender};
 const MAX_WAIT: Duration = Duration::from_millis(20);
 /// Frames handled back to back before the loop looks at the stop flag and error frames.
 const MAX_BATCH: usize = 256;
-/// A wake-up later than this past its deadline is the host holding the drive's thread
-/// still (a stall, a debugger, SIGSTOP), not a late scheduler: [`Drive::held_still`].
+/// Running again later than this after the thread had leave to (the end of its wait, or
+/// its previous step) is the host holding it still (a stall, a debugger, SIGSTOP), not a
+/// late scheduler: [`Drive::held_still`].
 /// Well above a loaded host's wake-up latency (a few ms), well below the watches a stall
 /// would trip (a 100 ms heartbeat's 300 ms consumer time).
 const HELD_STILL: Duration = Duration::from_millis(50);

@@ -144,8 +144,9 @@ pub struct DriveStats {
     pub rpdo_outside_window: u64,
     /// TPDOs dropped by fault injection.
     pub tpdo_dropped: u64,
-    /// Times the host held the drive's thread still (a stall, SIGSTOP) and, the plant on
-    /// the `sync` clock, its watches did not count that time ([`Drive::held_still`]).
+    /// Times the host held the drive's thread still (a stall, SIGSTOP) and, the master
+    /// pacing by virtual time and the plant on the `sync` clock, its watches did not count
+    /// that time ([`Drive::held_still`]).
     pub held_still: u64,
     /// TPDOs corrupted by fault injection.
     pub tpdo_corrupted: u64,
