@@ -354,8 +354,10 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             };
             let report = match run::run(&cfg, &config, &text, &o) {
                 Ok(r) => r,
-                Err(e @ run::RunError::Interrupted(cause)) => return Ok(stopped(e, cause)),
-                Err(e) => return Err(e.into()),
+                Err(e) => match e.stopped_in_order() {
+                    Some(cause) => return Ok(stopped(e, cause)),
+                    None => return Err(e.into()),
+                },
             };
             if json {
                 let mut v = serde_json::to_value(&report).context("serialising the summary")?;

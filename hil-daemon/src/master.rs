@@ -13,6 +13,7 @@ use can_protocol::od::Value;
 use can_protocol::pdo::PdoKind;
 use can_protocol::sdo::{SdoAbortCode, SdoClient, SdoError};
 
+use crate::cycle::StopCause;
 use crate::drive_plan::{self, DriveFacts, Fact, Plan, PlanInput};
 
 /// Why bring-up failed. Each variant names the step and what did not answer or fit.
@@ -109,6 +110,74 @@ pub enum BringUpError {
     /// The bus failed.
     #[error(transparent)]
     Bus(#[from] can_protocol::bus::BusError),
+    /// A stop was asked for ([`Sdo::with_stop`]) before this step: the step was not made.
+    #[error("stopped by {} before the next SDO transfer", .0.name())]
+    Stopped(StopCause),
+    /// SIGINT or SIGTERM came during the bring-up ([`bring_up_until`]): it went no further,
+    /// and a drive that had answered was brought back to a disabled state.
+    #[error(transparent)]
+    Interrupted(Interrupted),
+}
+
+/// How far a bring-up had got.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    /// Waiting for the drive's boot-up or heartbeat: nothing but NMT sent to it.
+    Waiting,
+    /// Reading the drive and writing its configuration, in pre-operational.
+    Configuring,
+    /// NMT start and the CiA 402 transitions towards operation enabled.
+    Enabling,
+}
+
+impl std::fmt::Display for Stage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Waiting => "while waiting for the drive's boot-up or heartbeat",
+            Self::Configuring => "while reading and configuring the drive in pre-operational",
+            Self::Enabling => "while enabling the drive (NMT started, CiA 402 transitions)",
+        })
+    }
+}
+
+/// What an interrupted bring-up left the drive in.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Left {
+    /// It had not answered: no SDO was sent to it, nothing to undo.
+    Untouched,
+    /// Brought down (quick stop if it was enabled, then disable voltage) and confirmed by
+    /// reading its statusword back.
+    Disabled {
+        /// Its state: switch on disabled, not ready to switch on, or fault.
+        state: State,
+        /// The statusword read.
+        statusword: u16,
+    },
+    /// Not confirmed disabled within the stop timeout: why.
+    Unconfirmed(String),
+}
+
+/// A bring-up that SIGINT or SIGTERM stopped, and what it left.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("stopped by {} during the bring-up, {stage}: {}", cause.name(), match left {
+    Left::Untouched => "no SDO was sent to it, and it was neither configured nor enabled".to_owned(),
+    Left::Disabled { state, statusword } => format!("the drive was brought down to {state} (statusword 0x{statusword:04X}, read back)"),
+    Left::Unconfirmed(why) => format!("the drive could not be confirmed disabled: {why}"),
+})]
+pub struct Interrupted {
+    /// The signal.
+    pub cause: StopCause,
+    /// Where the bring-up was.
+    pub stage: Stage,
+    /// What it left.
+    pub left: Left,
+}
+
+impl Interrupted {
+    /// The drive is known to be safe: it had not answered, or it is confirmed disabled.
+    pub fn in_order(&self) -> bool {
+        !matches!(self.left, Left::Unconfirmed(_))
+    }
 }
 
 /// What bring-up learnt about the drive.
@@ -135,6 +204,8 @@ pub struct BringUp<'a> {
     pub sdo_timeout: Duration,
     /// Retries of an SDO transfer that timed out.
     pub sdo_retries: u32,
+    /// An interrupted bring-up's bring-down: quick stop and disable, each confirmed.
+    pub stop_timeout: Duration,
 }
 
 fn name(index: u16) -> &'static str {
@@ -169,11 +240,15 @@ fn object(index: u16, sub: u8) -> String {
     format!("0x{index:04X}:{sub:02X} ({})", name(index))
 }
 
+/// Asked before each step of a bring-up: a stop, and its cause, if one was asked for.
+pub type StopCheck<'a> = &'a (dyn Fn() -> Option<StopCause> + 'a);
+
 /// The SDO channel to one drive over an async bus endpoint.
 pub struct Sdo<'a> {
     bus: &'a mut AsyncBus,
     client: SdoClient,
     retries: u32,
+    stop: Option<StopCheck<'a>>,
 }
 
 impl<'a> Sdo<'a> {
@@ -183,6 +258,22 @@ impl<'a> Sdo<'a> {
             bus,
             client: SdoClient::new(node, timeout),
             retries: 0,
+            stop: None,
+        }
+    }
+
+    /// Asks `stop` before each read and write: one it answers with a cause is not begun
+    /// ([`BringUpError::Stopped`]). A transfer under way is finished, so the drive's SDO
+    /// server is never left in the middle of one.
+    pub fn with_stop(mut self, stop: StopCheck<'a>) -> Self {
+        self.stop = Some(stop);
+        self
+    }
+
+    fn check_stop(&self) -> Result<(), BringUpError> {
+        match self.stop.and_then(|f| f()) {
+            Some(cause) => Err(BringUpError::Stopped(cause)),
+            None => Ok(()),
         }
     }
 
@@ -263,6 +354,7 @@ impl<'a> Sdo<'a> {
 
     /// Reads an object.
     pub async fn read(&mut self, index: u16, sub: u8) -> Result<Vec<u8>, BringUpError> {
+        self.check_stop()?;
         self.request(|c| c.upload(index, sub, Instant::now()))
             .await
             .map_err(|source| BringUpError::Sdo {
@@ -312,6 +404,7 @@ impl<'a> Sdo<'a> {
 
     /// Writes a value without reading it back (controlword: the drive acts on it).
     pub async fn write(&mut self, index: u16, sub: u8, value: &Value) -> Result<(), BringUpError> {
+        self.check_stop()?;
         let bytes = value.to_bytes();
         self.request(|c| c.download(index, sub, &bytes, Instant::now()))
             .await
@@ -325,22 +418,34 @@ impl<'a> Sdo<'a> {
     }
 }
 
-/// Waits for the node's boot-up or heartbeat.
-async fn wait_alive(bus: &mut AsyncBus, node: NodeId, timeout: Duration) -> bool {
+/// How often a wait for the drive asks whether to stop.
+const STOP_POLL: Duration = Duration::from_millis(10);
+
+/// Waits for the node's boot-up or heartbeat, asking `stop` every [`STOP_POLL`].
+async fn wait_alive(
+    bus: &mut AsyncBus,
+    node: NodeId,
+    timeout: Duration,
+    stop: StopCheck<'_>,
+) -> Result<bool, BringUpError> {
     let end = Instant::now() + timeout;
     while let Some(left) = end.checked_duration_since(Instant::now()) {
-        match bus.read_frame_timeout(left).await {
+        if let Some(cause) = stop() {
+            return Err(BringUpError::Stopped(cause));
+        }
+        match bus.read_frame_timeout(left.min(STOP_POLL)).await {
             Ok(Some(r)) => {
                 if let Ok(hb) = Heartbeat::decode(&r.frame)
                     && hb.node == node
                 {
-                    return true;
+                    return Ok(true);
                 }
             }
-            _ => return false,
+            Ok(None) => {}
+            Err(_) => return Ok(false),
         }
     }
-    false
+    Ok(false)
 }
 
 /// Reads what the plan needs to know of the drive: [`drive_plan::QUERIED`], the PDO
@@ -442,6 +547,96 @@ pub async fn gather_facts(
 /// every write read back; NMT start; 0x6061 = 10 confirmed; then one CiA 402 transition at
 /// a time, each confirmed in 0x6041.
 pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, BringUpError> {
+    bring_up_until(bus, b, &|| None).await
+}
+
+/// [`bring_up`], asking `stop` before each step (each SDO transfer, every
+/// [`STOP_POLL`] of a wait). A stop asked for ends it with
+/// [`BringUpError::Interrupted`]: from the first SDO on, the drive is first brought down
+/// (quick stop if enabled, disable voltage, confirmed in 0x6041 within the stop timeout),
+/// as the cycle's safe stop does.
+pub async fn bring_up_until(
+    bus: &mut AsyncBus,
+    b: &BringUp<'_>,
+    stop: StopCheck<'_>,
+) -> Result<DriveInfo, BringUpError> {
+    let mut stage = Stage::Waiting;
+    match steps(bus, b, stop, &mut stage).await {
+        Err(BringUpError::Stopped(cause)) => {
+            let left = match stage {
+                Stage::Waiting => Left::Untouched,
+                Stage::Configuring | Stage::Enabling => bring_down(bus, b).await,
+            };
+            match &left {
+                Left::Unconfirmed(why) => {
+                    tracing::error!("bring-up stopped by {}: {why}", cause.name())
+                }
+                _ => tracing::info!("bring-up stopped by {} {stage}", cause.name()),
+            }
+            Err(BringUpError::Interrupted(Interrupted {
+                cause,
+                stage,
+                left,
+            }))
+        }
+        r => r,
+    }
+}
+
+/// Quick stop if the drive is enabled, then disable voltage, each step confirmed in 0x6041,
+/// all within the stop timeout (the first half for the quick stop, as in the cycle's safe
+/// stop).
+async fn bring_down(bus: &mut AsyncBus, b: &BringUp<'_>) -> Left {
+    let sdo = &mut Sdo::new(bus, b.input.node, b.sdo_timeout).with_retries(b.sdo_retries);
+    let timeout = b.stop_timeout;
+    let start = Instant::now();
+    let quick_stop_until = start + timeout / 2;
+    let mut sent = None;
+    loop {
+        let sw = match sdo.read_uint(0x6041, 0, 2).await {
+            Ok(v) => v as u16,
+            Err(e) => return Left::Unconfirmed(e.to_string()),
+        };
+        let state = State::from_statusword(sw);
+        let quick = Instant::now() < quick_stop_until;
+        let cmd = match state {
+            Some(s @ (State::SwitchOnDisabled | State::NotReadyToSwitchOn | State::Fault)) => {
+                return Left::Disabled {
+                    state: s,
+                    statusword: sw,
+                };
+            }
+            Some(State::OperationEnabled) if quick => Some(Command::QuickStop),
+            // Its quick stop (0x605A) under way, or its fault reaction.
+            Some(State::QuickStopActive) if quick => None,
+            Some(State::FaultReactionActive) => None,
+            _ => Some(Command::DisableVoltage),
+        };
+        if start.elapsed() > timeout {
+            let state = state.map_or_else(|| "an undefined state".to_owned(), |s| s.to_string());
+            return Left::Unconfirmed(format!(
+                "still in {state} (statusword 0x{sw:04X}) after {timeout:?}"
+            ));
+        }
+        match cmd {
+            Some(c) if sent != Some((c, state)) => {
+                if let Err(e) = sdo.write(0x6040, 0, &Value::U16(c.controlword())).await {
+                    return Left::Unconfirmed(e.to_string());
+                }
+                sent = Some((c, state));
+            }
+            _ => tokio::time::sleep(Duration::from_millis(2)).await,
+        }
+    }
+}
+
+/// The bring-up's steps, `stage` kept up to date for [`bring_up_until`].
+async fn steps(
+    bus: &mut AsyncBus,
+    b: &BringUp<'_>,
+    stop: StopCheck<'_>,
+    stage: &mut Stage,
+) -> Result<DriveInfo, BringUpError> {
     let node = b.input.node;
     bus.set_filters(&[
         CanFilter::standard(cob::sdo_tx(node)),
@@ -451,7 +646,7 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
         CanFilter::standard(cob::NMT),
     ])?;
     // 1. Alive? Otherwise reset its communication and wait for the boot-up.
-    if !wait_alive(bus, node, b.timeout).await {
+    if !wait_alive(bus, node, b.timeout, stop).await? {
         bus.write_frame(
             &NmtMessage {
                 command: NmtCommand::ResetCommunication,
@@ -459,7 +654,7 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
             }
             .encode(),
         )?;
-        if !wait_alive(bus, node, b.timeout).await {
+        if !wait_alive(bus, node, b.timeout, stop).await? {
             return Err(BringUpError::NoBootUp {
                 node,
                 waited: b.timeout,
@@ -467,6 +662,10 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
         }
     }
     // Whatever state it is in, configure in pre-operational.
+    if let Some(cause) = stop() {
+        return Err(BringUpError::Stopped(cause));
+    }
+    *stage = Stage::Configuring;
     bus.write_frame(
         &NmtMessage {
             command: NmtCommand::EnterPreOperational,
@@ -474,7 +673,9 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
         }
         .encode(),
     )?;
-    let mut sdo = Sdo::new(bus, node, b.sdo_timeout).with_retries(b.sdo_retries);
+    let mut sdo = Sdo::new(bus, node, b.sdo_timeout)
+        .with_retries(b.sdo_retries)
+        .with_stop(stop);
     // 2. What is it, and what does it have?
     let facts = gather_facts(&mut sdo, b.input.drive.write_max_torque_permille.is_some()).await?;
     let device_type = facts.value(0x1000, 0).unwrap_or(0) as u32;
@@ -524,6 +725,8 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
         sdo.write_checked(w.index, w.sub, &w.value).await?;
     }
     // 4. Start, then CiA 402 to operation enabled (fault reset first if faulted).
+    sdo.check_stop()?;
+    *stage = Stage::Enabling;
     sdo.bus.write_frame(
         &NmtMessage {
             command: NmtCommand::Start,

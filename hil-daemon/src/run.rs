@@ -80,6 +80,15 @@ pub enum RunError {
     /// logs, if begun, were finished.
     #[error("stopped by {} before the bring-up: nothing was sent to the drive", .0.name())]
     Interrupted(StopCause),
+    /// SIGINT or SIGTERM during the bring-up: it went no further, a drive that had
+    /// answered was brought down to a disabled state, and the MCAP was finished.
+    #[error("{interrupted} (log: {})", mcap.display())]
+    InterruptedBringUp {
+        /// Where, and what the drive was left in.
+        interrupted: master::Interrupted,
+        /// The MCAP.
+        mcap: PathBuf,
+    },
     /// An OS resource (thread, runtime, signal handler).
     #[error("{what}: {source}")]
     Os {
@@ -89,6 +98,26 @@ pub enum RunError {
         #[source]
         source: std::io::Error,
     },
+}
+
+impl RunError {
+    /// The signal that stopped the run before its cycle began, if one did.
+    pub fn signal(&self) -> Option<StopCause> {
+        match self {
+            Self::Interrupted(cause) => Some(*cause),
+            Self::InterruptedBringUp { interrupted, .. } => Some(interrupted.cause),
+            _ => None,
+        }
+    }
+
+    /// [`Self::signal`], where the run left the drive safe (untouched, or confirmed
+    /// disabled): the command then exits with the signal's status.
+    pub fn stopped_in_order(&self) -> Option<StopCause> {
+        match self {
+            Self::InterruptedBringUp { interrupted, .. } if !interrupted.in_order() => None,
+            _ => self.signal(),
+        }
+    }
 }
 
 /// The run's result, as `--json` prints it.
@@ -460,17 +489,7 @@ pub fn run_with(
             }
             let a = bus.endpoint();
             let c = bus.endpoint();
-            let file = EmulatorFile {
-                plant: cfg.plant,
-                drive: cfg.drive,
-                emulator: cfg.emulator.clone(),
-                period_us: cfg.cycle.period_us,
-                log_frames: cfg.logging.frames,
-                log_plant_events: cfg.logging.plant_events,
-                log_rotation: rotation,
-                log_compression: cfg.logging.compression,
-                virtual_pace: cfg.cycle.pace != Pace::Realtime,
-            };
+            let file = emulator_file(&cfg, rotation);
             // The embedded emulator logs its truth beside the daemon's MCAP.
             let sender = if cfg.logging.cycle_records {
                 let path = emulator_mcap_path(&mcap_path);
@@ -684,6 +703,12 @@ pub fn run_with(
                 exit_code,
             })
         }
+        Err(Supervise::BringUp(BringUpError::Interrupted(interrupted))) => {
+            Err(RunError::InterruptedBringUp {
+                interrupted,
+                mcap: mcap_path,
+            })
+        }
         Err(Supervise::BringUp(source)) => Err(RunError::BringUp {
             source,
             mcap: mcap_path,
@@ -743,6 +768,23 @@ pub fn signalled() -> Option<StopCause> {
         Some(StopCause::Sigint)
     } else {
         seen(term).then_some(StopCause::Sigterm)
+    }
+}
+
+/// The embedded emulated drive's file, from the daemon's config: its plant, drive,
+/// integrator, period, what it logs (`rotation`: the config's, checked), and whether the
+/// master paces by virtual time.
+pub fn emulator_file(cfg: &Config, rotation: hil_log::Rotation) -> EmulatorFile {
+    EmulatorFile {
+        plant: cfg.plant,
+        drive: cfg.drive,
+        emulator: cfg.emulator.clone(),
+        period_us: cfg.cycle.period_us,
+        log_frames: cfg.logging.frames,
+        log_plant_events: cfg.logging.plant_events,
+        log_rotation: rotation,
+        log_compression: cfg.logging.compression,
+        virtual_pace: cfg.cycle.pace != Pace::Realtime,
     }
 }
 
@@ -806,12 +848,29 @@ fn supervise(
             timeout: Duration::from_millis(l.bringup_timeout_ms.into()),
             sdo_timeout: Duration::from_millis(l.sdo_timeout_ms.into()),
             sdo_retries: l.sdo_retries,
+            stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
+        };
+        // A signal from here on asks the run to stop: the bring-up asks before each step,
+        // the cycle at each period.
+        let shared = Arc::new(Shared::with_lead(wall_clock.lead().clone()));
+        let signals = {
+            let shared = Arc::clone(&shared);
+            tokio::spawn(async move {
+                loop {
+                    tokio::select! {
+                        _ = sigint.recv() => shared.request_stop(StopCause::Sigint),
+                        _ = sigterm.recv() => shared.request_stop(StopCause::Sigterm),
+                    }
+                }
+            })
         };
         tracing::info!("bring-up of node {node} on {}", raw.name());
-        let info: DriveInfo = match master::bring_up(&mut bus, &bring).await {
+        let stop = || shared.requested();
+        let info: DriveInfo = match master::bring_up_until(&mut bus, &bring, &stop).await {
             Ok(i) => i,
             Err(e) => {
                 heartbeat.abort();
+                signals.abort();
                 // What the cycle's endpoint heard of the bring-up goes into the log, as
                 // the first cycle would have logged it: for a drive that refused it, the
                 // SDO exchange up to the refusal.
@@ -884,7 +943,6 @@ fn supervise(
             }
         };
         let controller = Controller::new(gains, l.torque_limit_nm.unwrap_or(drive_max_nm).min(drive_max_nm));
-        let shared = Arc::new(Shared::with_lead(wall_clock.lead().clone()));
         let (done_tx, mut done_rx) = tokio::sync::oneshot::channel();
         let thread_shared = Arc::clone(&shared);
         let sender = sender_for(cfg.cycle.pace, mcap.sender()).frames(cfg.logging.frames);
@@ -986,8 +1044,6 @@ fn supervise(
                         }
                     }
                 }
-                _ = sigint.recv() => shared.request_stop(StopCause::Sigint),
-                _ = sigterm.recv() => shared.request_stop(StopCause::Sigterm),
                 _ = status.tick(), if tty => draw_status(&shared, started),
             }
         }
@@ -995,6 +1051,7 @@ fn supervise(
             println!();
         }
         heartbeat.abort();
+        signals.abort();
         let (mut summary, cycle_side) = cycle_thread
             .join()
             .map_err(|_| Supervise::Os("cycle thread", std::io::Error::other("panicked")))?;

@@ -388,7 +388,7 @@ fn run_point(
     let report = match run::run(cfg, path, text, &overrides) {
         Ok(r) => r,
         Err(e) => {
-            if let run::RunError::Interrupted(_) = e {
+            if e.signal().is_some() {
                 row.class = INTERRUPTED.into();
             }
             row.error = Some(e.to_string());

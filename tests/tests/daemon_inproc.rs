@@ -32,17 +32,7 @@ fn load(name: &str) -> Config {
 }
 
 fn emulator_file(c: &Config) -> EmulatorFile {
-    EmulatorFile {
-        plant: c.plant,
-        drive: c.drive,
-        emulator: c.emulator.clone(),
-        period_us: c.cycle.period_us,
-        log_frames: c.logging.frames,
-        log_plant_events: c.logging.plant_events,
-        log_rotation: c.logging.rotation().expect("a checked config"),
-        log_compression: c.logging.compression,
-        virtual_pace: c.cycle.pace != Pace::Realtime,
-    }
+    run::emulator_file(c, c.logging.rotation().expect("a checked config"))
 }
 
 /// The daemon's two endpoints of `master_bus`. Opened before a drive on that bus boots,
@@ -351,6 +341,7 @@ fn bring(cfg: &Config, timeout_ms: u64) -> BringUp<'_> {
         timeout: Duration::from_millis(timeout_ms),
         sdo_timeout: Duration::from_millis(timeout_ms),
         sdo_retries: 0,
+        stop_timeout: Duration::from_millis(timeout_ms),
     }
 }
 
@@ -474,6 +465,135 @@ fn bring_up_failures_name_the_step() {
     assert!(
         matches!(&e, BringUpError::Transition { state, .. } if state == "switch on disabled"),
         "{e}"
+    );
+}
+
+/// The controlword value of an SDO download to 0x6040, if `f` is one.
+fn controlword_written(f: &CanFrame) -> Option<u16> {
+    match SdoRequest::decode(f, 0x601) {
+        Ok(SdoRequest::InitiateDownload {
+            index: 0x6040,
+            data,
+            ..
+        }) => data
+            .expedited_bytes()
+            .and_then(|b| Some(u16::from_le_bytes(b.get(..2)?.try_into().ok()?))),
+        _ => None,
+    }
+}
+
+/// A bring-up against the emulator asked to stop once `when` has seen a frame of the
+/// daemon's (with no drive: from the start); returns its result and every controlword and
+/// NMT command the daemon sent.
+fn bring_up_stopped_when(
+    with_drive: bool,
+    when: impl Fn(&CanFrame) -> bool + Send + 'static,
+) -> (Result<master::DriveInfo, BringUpError>, Vec<u16>, Vec<u8>) {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::{Arc, Mutex};
+    let cfg = load("paper-exp2.toml");
+    let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
+    let seen = Arc::new(AtomicBool::new(!with_drive));
+    let sent = Arc::new(Mutex::new((Vec::new(), Vec::new())));
+    let (rule_seen, rule_sent) = (Arc::clone(&seen), Arc::clone(&sent));
+    let _proxy = Proxy::spawn(&master_bus, &drive_bus, move |from, f| {
+        if from == From::Master {
+            let mut sent = rule_sent.lock().unwrap();
+            sent.0.extend(controlword_written(f));
+            if f.standard_id() == Some(0) {
+                sent.1.push(f.data()[0]);
+            }
+            if when(f) {
+                rule_seen.store(true, Ordering::SeqCst);
+            }
+        }
+        Verdict::Forward
+    });
+    let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let emu =
+        with_drive.then(|| InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap());
+    let stop = || seen.load(Ordering::SeqCst).then_some(StopCause::Sigint);
+    let result = rt.block_on(master::bring_up_until(
+        &mut async_bus,
+        &bring(&cfg, 300),
+        &stop,
+    ));
+    drop(emu);
+    let sent = sent.lock().unwrap().clone();
+    (result, sent.0, sent.1)
+}
+
+#[test]
+fn a_stopped_bring_up_goes_no_further_and_leaves_the_drive_disabled() {
+    use hil_daemon::master::{Left, Stage};
+    const ENTER_PRE_OPERATIONAL: u8 = 0x80;
+    const START: u8 = 0x01;
+    let interrupted = |r: Result<master::DriveInfo, BringUpError>| match r {
+        Err(BringUpError::Interrupted(i)) => i,
+        other => panic!("not interrupted: {other:?}"),
+    };
+
+    // Waiting for a drive that is not there: nothing sent to it, not even the reset of
+    // its communication that ends the first wait.
+    let (r, cw, nmt) = bring_up_stopped_when(false, |_| false);
+    let i = interrupted(r);
+    assert_eq!((i.stage, &i.left), (Stage::Waiting, &Left::Untouched));
+    assert!(i.in_order());
+    assert!(cw.is_empty() && nmt.is_empty(), "{nmt:?}");
+    assert_eq!(
+        i.to_string(),
+        "stopped by sigint during the bring-up, while waiting for the drive's boot-up or heartbeat: no SDO was sent to it, and it was neither configured nor enabled"
+    );
+
+    // Configuring (its first PDO write): not started, and no controlword needed: it is
+    // read back in switch on disabled.
+    let (r, cw, nmt) = bring_up_stopped_when(true, |f| sdo_download_to(f, 0x1400));
+    let i = interrupted(r);
+    assert_eq!(i.stage, Stage::Configuring);
+    assert!(
+        matches!(
+            i.left,
+            Left::Disabled {
+                state: State::SwitchOnDisabled,
+                ..
+            }
+        ),
+        "{i}"
+    );
+    assert!(cw.is_empty(), "{cw:04X?}");
+    assert_eq!(nmt, [ENTER_PRE_OPERATIONAL]);
+
+    // Enabling, once the enable operation was written: quick stop, then switch on
+    // disabled, confirmed.
+    let (r, cw, nmt) = bring_up_stopped_when(true, |f| controlword_written(f) == Some(0x000F));
+    let i = interrupted(r);
+    assert_eq!(i.stage, Stage::Enabling);
+    assert!(
+        matches!(
+            i.left,
+            Left::Disabled {
+                state: State::SwitchOnDisabled,
+                ..
+            }
+        ),
+        "{i}"
+    );
+    assert_eq!(nmt, [ENTER_PRE_OPERATIONAL, START]);
+    let enabled_at = cw.iter().position(|&c| c == 0x000F).unwrap();
+    assert_eq!(cw[enabled_at + 1], 0x0002, "quick stop first: {cw:04X?}");
+    assert!(
+        cw[enabled_at + 1..]
+            .iter()
+            .all(|&c| c == 0x0002 || c == 0x0000),
+        "{cw:04X?}"
+    );
+    assert!(
+        i.to_string().contains("brought down to switch on disabled"),
+        "{i}"
     );
 }
 

@@ -216,7 +216,8 @@ impl Shared {
         self.stop.load(Ordering::Acquire)
     }
 
-    fn requested(&self) -> Option<StopCause> {
+    /// The stop asked for, and its cause.
+    pub fn requested(&self) -> Option<StopCause> {
         if !self.stop.load(Ordering::Acquire) {
             return None;
         }
