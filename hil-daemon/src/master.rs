@@ -554,7 +554,8 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
 /// [`STOP_POLL`] of a wait). A stop asked for ends it with
 /// [`BringUpError::Interrupted`]: from the first SDO on, the drive is first brought down
 /// (quick stop if enabled, disable voltage, confirmed in 0x6041 within the stop timeout),
-/// as the cycle's safe stop does.
+/// as the cycle's safe stop does. A bring-up that fails after the drive was started is
+/// brought down the same way before its error is returned (what it left is logged).
 pub async fn bring_up_until(
     bus: &mut AsyncBus,
     b: &BringUp<'_>,
@@ -578,6 +579,20 @@ pub async fn bring_up_until(
                 stage,
                 left,
             }))
+        }
+        // Failed once the drive was started (a transition or the mode not confirmed, an
+        // SDO that failed): the enable may have gone through.
+        Err(e) if stage == Stage::Enabling => {
+            match bring_down(bus, b).await {
+                Left::Disabled { state, statusword } => tracing::warn!(
+                    "bring-up failed while enabling the drive: brought it down to {state} (statusword 0x{statusword:04X}, read back)"
+                ),
+                Left::Unconfirmed(why) => tracing::error!(
+                    "bring-up failed while enabling the drive, and it could not be confirmed disabled: {why}"
+                ),
+                Left::Untouched => {}
+            }
+            Err(e)
         }
         r => r,
     }

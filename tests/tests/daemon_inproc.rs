@@ -598,6 +598,70 @@ fn a_stopped_bring_up_goes_no_further_and_leaves_the_drive_disabled() {
 }
 
 #[test]
+fn a_bring_up_that_fails_while_enabling_leaves_the_drive_disabled() {
+    // Once the drive is operation enabled, its statusword reads say "switched on", until
+    // the daemon writes disable voltage: the enable goes through, its confirmation never
+    // comes.
+    let cfg = load("paper-exp2.toml");
+    let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
+    let (mut enabled, mut disabled) = (false, false);
+    let _proxy = Proxy::spawn(&master_bus, &drive_bus, move |from, f| {
+        if from == From::Master && controlword_written(f) == Some(0x0000) {
+            disabled = true;
+        }
+        if from == From::Drive && sdo_upload_of(f, 0x6041) && !disabled {
+            enabled |= State::from_statusword(u16::from_le_bytes([f.data()[4], f.data()[5]]))
+                == Some(State::OperationEnabled);
+            if enabled {
+                return Verdict::Replace(
+                    SdoResponse::InitiateUpload {
+                        index: 0x6041,
+                        sub: 0,
+                        data: InitiateData::expedited(&0x0233u16.to_le_bytes()).unwrap(),
+                    }
+                    .encode(0x581),
+                );
+            }
+        }
+        Verdict::Forward
+    });
+    let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap();
+    let e = rt
+        .block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)))
+        .unwrap_err();
+    assert!(
+        matches!(&e, BringUpError::Transition { state, .. } if state == "switched on"),
+        "{e}"
+    );
+    // The drive itself, asked on its own side of the proxy: disabled, where it was left
+    // operation enabled.
+    let mut beside = AsyncBus::new(Box::new(drive_bus.endpoint())).unwrap();
+    let sw = rt
+        .block_on(async {
+            master::Sdo::new(
+                &mut beside,
+                NodeId::new(1).unwrap(),
+                Duration::from_millis(300),
+            )
+            .read_uint(0x6041, 0, 2)
+            .await
+        })
+        .unwrap() as u16;
+    assert_eq!(
+        State::from_statusword(sw),
+        Some(State::SwitchOnDisabled),
+        "0x{sw:04X}"
+    );
+    drop((async_bus, beside));
+    emu.stop().unwrap();
+}
+
+#[test]
 fn bring_up_resets_a_faulted_drive_first() {
     let cfg = load("paper-exp2.toml");
     let bus = InProcBus::new("bus");
