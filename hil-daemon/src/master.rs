@@ -110,6 +110,17 @@ pub enum BringUpError {
     /// The bus failed.
     #[error(transparent)]
     Bus(#[from] can_protocol::bus::BusError),
+    /// The drive was found switched on or enabled before its bring-up and could not be
+    /// brought down.
+    #[error("node {node} was in {state} before its bring-up and could not be brought down: {why}")]
+    NotDisabled {
+        /// The node.
+        node: NodeId,
+        /// The state it was found in.
+        state: State,
+        /// Why the bring-down was not confirmed.
+        why: String,
+    },
     /// A stop was asked for ([`Sdo::with_stop`]) before this step: the step was not made.
     #[error("stopped by {} before the next SDO transfer", .0.name())]
     Stopped(StopCause),
@@ -206,6 +217,13 @@ pub struct BringUp<'a> {
     pub sdo_retries: u32,
     /// An interrupted bring-up's bring-down: quick stop and disable, each confirmed.
     pub stop_timeout: Duration,
+}
+
+impl BringUp<'_> {
+    /// The SDO channel to the drive, with these timeouts and retries.
+    fn sdo<'b>(&self, bus: &'b mut AsyncBus) -> Sdo<'b> {
+        Sdo::new(bus, self.input.node, self.sdo_timeout).with_retries(self.sdo_retries)
+    }
 }
 
 fn name(index: u16) -> &'static str {
@@ -541,7 +559,8 @@ pub async fn gather_facts(
 /// Brings the drive up to operation enabled in CST. `bus` is the tokio side's endpoint;
 /// its filters are set for SDO responses, heartbeat and EMCY of the drive.
 ///
-/// Order (REAL-DRIVES.md): alive (else reset communication), pre-operational, what the
+/// Order (REAL-DRIVES.md): alive (else reset communication), pre-operational, a drive
+/// found switched on or enabled brought down (quick stop, disable voltage), what the
 /// drive has, the plan (refused before any write if the drive cannot run the config),
 /// target torque 0, PDOs by the CiA 301 procedure, SYNC period, heartbeats, 0x6060 = 10,
 /// every write read back; NMT start; 0x6061 = 10 confirmed; then one CiA 402 transition at
@@ -566,7 +585,9 @@ pub async fn bring_up_until(
         Err(BringUpError::Stopped(cause)) => {
             let left = match stage {
                 Stage::Waiting => Left::Untouched,
-                Stage::Configuring | Stage::Enabling => bring_down(bus, b).await,
+                Stage::Configuring | Stage::Enabling => {
+                    bring_down(&mut b.sdo(bus), b.stop_timeout).await
+                }
             };
             match &left {
                 Left::Unconfirmed(why) => {
@@ -583,7 +604,7 @@ pub async fn bring_up_until(
         // Failed once the drive was started (a transition or the mode not confirmed, an
         // SDO that failed): the enable may have gone through.
         Err(e) if stage == Stage::Enabling => {
-            match bring_down(bus, b).await {
+            match bring_down(&mut b.sdo(bus), b.stop_timeout).await {
                 Left::Disabled { state, statusword } => tracing::warn!(
                     "bring-up failed while enabling the drive: brought it down to {state} (statusword 0x{statusword:04X}, read back)"
                 ),
@@ -599,11 +620,8 @@ pub async fn bring_up_until(
 }
 
 /// Quick stop if the drive is enabled, then disable voltage, each step confirmed in 0x6041,
-/// all within the stop timeout (the first half for the quick stop, as in the cycle's safe
-/// stop).
-async fn bring_down(bus: &mut AsyncBus, b: &BringUp<'_>) -> Left {
-    let sdo = &mut Sdo::new(bus, b.input.node, b.sdo_timeout).with_retries(b.sdo_retries);
-    let timeout = b.stop_timeout;
+/// all within `timeout` (the first half for the quick stop, as in the cycle's safe stop).
+async fn bring_down(sdo: &mut Sdo<'_>, timeout: Duration) -> Left {
     let start = Instant::now();
     let quick_stop_until = start + timeout / 2;
     let mut sent = None;
@@ -688,10 +706,26 @@ async fn steps(
         }
         .encode(),
     )?;
-    let mut sdo = Sdo::new(bus, node, b.sdo_timeout)
-        .with_retries(b.sdo_retries)
-        .with_stop(stop);
-    // 2. What is it, and what does it have?
+    let mut sdo = b.sdo(bus).with_stop(stop);
+    // 2. A drive left switched on or enabled (by another master, or a run that crashed):
+    // its power stage off before anything of it is changed.
+    // (A device without a statusword is refused below, as no CiA 402 drive.)
+    let sw = sdo
+        .read_optional(0x6041, 0)
+        .await?
+        .map(|b| le_u64(&b) as u16);
+    if let Some(sw) = sw
+        && let Some(state @ (State::SwitchedOn | State::OperationEnabled | State::QuickStopActive)) =
+            State::from_statusword(sw)
+    {
+        tracing::warn!(
+            "node {node} is in {state} (statusword 0x{sw:04X}) before its bring-up: left so by another master or an earlier run, it is brought down before it is configured"
+        );
+        if let Left::Unconfirmed(why) = bring_down(&mut sdo, b.stop_timeout).await {
+            return Err(BringUpError::NotDisabled { node, state, why });
+        }
+    }
+    // 3. What is it, and what does it have?
     let facts = gather_facts(&mut sdo, b.input.drive.write_max_torque_permille.is_some()).await?;
     let device_type = facts.value(0x1000, 0).unwrap_or(0) as u32;
     let identity = [1, 2, 3, 4].map(|s| facts.value(0x1018, s).map(|v| v as u32));
@@ -729,7 +763,7 @@ async fn steps(
             reasons: plan.missing.clone(),
         });
     }
-    // 3. The plan's writes, each read back.
+    // 4. The plan's writes, each read back.
     for w in &plan.writes {
         tracing::debug!(
             "write {} = {} ({})",
@@ -739,7 +773,7 @@ async fn steps(
         );
         sdo.write_checked(w.index, w.sub, &w.value).await?;
     }
-    // 4. Start, then CiA 402 to operation enabled (fault reset first if faulted).
+    // 5. Start, then CiA 402 to operation enabled (fault reset first if faulted).
     sdo.check_stop()?;
     *stage = Stage::Enabling;
     sdo.bus.write_frame(

@@ -662,6 +662,70 @@ fn a_bring_up_that_fails_while_enabling_leaves_the_drive_disabled() {
 }
 
 #[test]
+fn a_drive_left_enabled_is_brought_down_before_it_is_configured() {
+    use std::sync::{Arc, Mutex};
+    let cfg = load("paper-exp2.toml");
+    let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
+    // What the daemon writes, in order: controlwords, and the objects written by SDO.
+    let written = Arc::new(Mutex::new(Vec::new()));
+    let seen = Arc::clone(&written);
+    let _proxy = Proxy::spawn(&master_bus, &drive_bus, move |from, f| {
+        if from == From::Master
+            && let Ok(SdoRequest::InitiateDownload { index, .. }) = SdoRequest::decode(f, 0x601)
+        {
+            seen.lock()
+                .unwrap()
+                .push((index, controlword_written(f).unwrap_or(0)));
+        }
+        Verdict::Forward
+    });
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap();
+    // Another master, beside the drive, set its heartbeat, enabled it in CST and went away.
+    let node = NodeId::new(1).unwrap();
+    let mut other = AsyncBus::new(Box::new(drive_bus.endpoint())).unwrap();
+    let sw = rt.block_on(async {
+        let mut sdo = master::Sdo::new(&mut other, node, Duration::from_millis(300));
+        sdo.write(0x1017, 0, &can_protocol::od::Value::U16(50))
+            .await
+            .unwrap();
+        sdo.write(0x6060, 0, &can_protocol::od::Value::I8(10))
+            .await
+            .unwrap();
+        for cw in [0x0006u16, 0x0007, 0x000F] {
+            sdo.write(0x6040, 0, &can_protocol::od::Value::U16(cw))
+                .await
+                .unwrap();
+        }
+        sdo.read_uint(0x6041, 0, 2).await.unwrap() as u16
+    });
+    assert_eq!(State::from_statusword(sw), Some(State::OperationEnabled));
+    drop(other);
+    // The daemon, from here: it hears the drive's heartbeat.
+    let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
+
+    rt.block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)))
+        .unwrap();
+    let written = written.lock().unwrap().clone();
+    // Quick stop, then disable voltage, before the first write of its configuration.
+    assert_eq!(
+        written[..2],
+        [(0x6040, 0x0002), (0x6040, 0x0000)],
+        "{written:04X?}"
+    );
+    assert!(
+        written[2..].iter().position(|w| w.0 == 0x6040)
+            > written[2..].iter().position(|w| w.0 == 0x6071),
+        "configured before it is enabled again: {written:04X?}"
+    );
+    drop(async_bus);
+    emu.stop().unwrap();
+}
+
+#[test]
 fn bring_up_resets_a_faulted_drive_first() {
     let cfg = load("paper-exp2.toml");
     let bus = InProcBus::new("bus");
