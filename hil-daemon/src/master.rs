@@ -121,6 +121,18 @@ pub enum BringUpError {
         /// Why the bring-down was not confirmed.
         why: String,
     },
+    /// SYNC on the bus before the bring-up, with the daemon to be its SYNC producer.
+    #[error(
+        "{syncs} SYNC frame(s) (COB-ID 0x080) heard in the {listened:?} before the bring-up: another master is running on this bus (another hil-daemon, a vendor tool?), and nothing was sent to node {node}; stop it, or set cycle.sync_producer = false if that node is this bus's SYNC producer"
+    )]
+    AnotherMaster {
+        /// The node.
+        node: NodeId,
+        /// SYNC frames heard.
+        syncs: u32,
+        /// How long the bus was listened to.
+        listened: Duration,
+    },
     /// A stop was asked for ([`Sdo::with_stop`]) before this step: the step was not made.
     #[error("stopped by {} before the next SDO transfer", .0.name())]
     Stopped(StopCause),
@@ -217,6 +229,10 @@ pub struct BringUp<'a> {
     pub sdo_retries: u32,
     /// An interrupted bring-up's bring-down: quick stop and disable, each confirmed.
     pub stop_timeout: Duration,
+    /// Listen this long from the start for another master's SYNC, before anything is sent
+    /// to the drive (with the daemon to be the SYNC producer: `input.sync_producer`);
+    /// `None`: not at all (the embedded drive's bus, which has no other master).
+    pub sync_listen: Option<Duration>,
 }
 
 impl BringUp<'_> {
@@ -439,21 +455,26 @@ impl<'a> Sdo<'a> {
 /// How often a wait for the drive asks whether to stop.
 const STOP_POLL: Duration = Duration::from_millis(10);
 
-/// Waits for the node's boot-up or heartbeat, asking `stop` every [`STOP_POLL`].
-async fn wait_alive(
+/// Listens until `end`, asking `stop` every [`STOP_POLL`], counting SYNC frames into
+/// `syncs`; with `until_alive`, returns `true` at the node's boot-up or heartbeat.
+async fn listen(
     bus: &mut AsyncBus,
     node: NodeId,
-    timeout: Duration,
+    end: Instant,
+    until_alive: bool,
+    syncs: &mut u32,
     stop: StopCheck<'_>,
 ) -> Result<bool, BringUpError> {
-    let end = Instant::now() + timeout;
     while let Some(left) = end.checked_duration_since(Instant::now()) {
         if let Some(cause) = stop() {
             return Err(BringUpError::Stopped(cause));
         }
         match bus.read_frame_timeout(left.min(STOP_POLL)).await {
             Ok(Some(r)) => {
-                if let Ok(hb) = Heartbeat::decode(&r.frame)
+                if r.frame.standard_id() == Some(cob::SYNC) {
+                    *syncs += 1;
+                } else if until_alive
+                    && let Ok(hb) = Heartbeat::decode(&r.frame)
                     && hb.node == node
                 {
                     return Ok(true);
@@ -559,7 +580,8 @@ pub async fn gather_facts(
 /// Brings the drive up to operation enabled in CST. `bus` is the tokio side's endpoint;
 /// its filters are set for SDO responses, heartbeat and EMCY of the drive.
 ///
-/// Order (REAL-DRIVES.md): alive (else reset communication), pre-operational, a drive
+/// Order (REAL-DRIVES.md): alive (else reset communication), no other master's SYNC
+/// heard ([`BringUp::sync_listen`]), pre-operational, a drive
 /// found switched on or enabled brought down (quick stop, disable voltage), what the
 /// drive has, the plan (refused before any write if the drive cannot run the config),
 /// target torque 0, PDOs by the CiA 301 procedure, SYNC period, heartbeats, 0x6060 = 10,
@@ -671,15 +693,33 @@ async fn steps(
     stage: &mut Stage,
 ) -> Result<DriveInfo, BringUpError> {
     let node = b.input.node;
-    bus.set_filters(&[
+    let filters = [
         CanFilter::standard(cob::sdo_tx(node)),
         CanFilter::standard(cob::heartbeat(node)),
         CanFilter::standard(cob::emcy(node)),
         // Another master's NMT commands to the drive, for the supervision of the run.
         CanFilter::standard(cob::NMT),
-    ])?;
+        // Another master's SYNC, before the bring-up only (`sync_listen`).
+        CanFilter::standard(cob::SYNC),
+    ];
+    let sync_listen = b.sync_listen.filter(|_| b.input.sync_producer);
+    let kept = if sync_listen.is_some() { 5 } else { 4 };
+    bus.set_filters(&filters[..kept])?;
+    let started = Instant::now();
+    let mut syncs = 0;
+    let another_master = |syncs| {
+        Err(BringUpError::AnotherMaster {
+            node,
+            syncs,
+            listened: started.elapsed(),
+        })
+    };
     // 1. Alive? Otherwise reset its communication and wait for the boot-up.
-    if !wait_alive(bus, node, b.timeout, stop).await? {
+    let end = Instant::now() + b.timeout;
+    if !listen(bus, node, end, true, &mut syncs, stop).await? {
+        if syncs > 0 {
+            return another_master(syncs);
+        }
         bus.write_frame(
             &NmtMessage {
                 command: NmtCommand::ResetCommunication,
@@ -687,12 +727,21 @@ async fn steps(
             }
             .encode(),
         )?;
-        if !wait_alive(bus, node, b.timeout, stop).await? {
+        let end = Instant::now() + b.timeout;
+        if !listen(bus, node, end, true, &mut syncs, stop).await? {
             return Err(BringUpError::NoBootUp {
                 node,
                 waited: b.timeout,
             });
         }
+    }
+    // No other master: the bus listened to for the rest of the window.
+    if let Some(window) = sync_listen {
+        listen(bus, node, started + window, false, &mut syncs, stop).await?;
+        if syncs > 0 {
+            return another_master(syncs);
+        }
+        bus.set_filters(&filters[..4])?;
     }
     // Whatever state it is in, configure in pre-operational.
     if let Some(cause) = stop() {

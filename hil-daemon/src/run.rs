@@ -439,6 +439,9 @@ pub fn run_with(
         }
         None => default_mcap(config_path, std::time::SystemTime::now()),
     };
+    // Another master can share the bus unless it is the embedded drive's own.
+    let sync_listen = (endpoints.is_some() || cfg.bus.iface.is_some())
+        .then(|| SYNC_LISTEN.max(Duration::from_micros(cfg.cycle.period_us.into()) * 3));
     // The bus first: a bad interface leaves no output behind.
     let mut embedded = None;
     let mut emulator_log = None;
@@ -619,6 +622,7 @@ pub fn run_with(
         clock,
         wall_clock,
         o.json,
+        sync_listen,
     );
     log::set_sink(None);
     if let Some(e) = embedded {
@@ -739,6 +743,12 @@ enum Supervise {
     Os(&'static str, std::io::Error),
 }
 
+/// How long a bring-up on a shared bus listens, at least, for another master's SYNC
+/// before it sends anything to the drive (three periods, if longer): a few of another
+/// daemon's periods, or a vendor tool's slower SYNC. A slower one is caught once the run
+/// produces its own (three foreign SYNCs stop it).
+pub const SYNC_LISTEN: Duration = Duration::from_millis(50);
+
 /// SIGINT and SIGTERM, seen as flags from when the command began ([`watch_signals`]).
 static SIGNALS: std::sync::OnceLock<[Arc<std::sync::atomic::AtomicBool>; 2]> =
     std::sync::OnceLock::new();
@@ -815,6 +825,7 @@ fn supervise(
     clock: LogClock,
     wall_clock: LeadClock,
     json: bool,
+    sync_listen: Option<Duration>,
 ) -> Result<(CycleSummary, DriveInfo), Supervise> {
     // The tokio side stamps by the wall clock (`wall_clock`); the cycle thread by its bus's
     // (`clock`), and sets the lead that moves the other on.
@@ -849,6 +860,7 @@ fn supervise(
             sdo_timeout: Duration::from_millis(l.sdo_timeout_ms.into()),
             sdo_retries: l.sdo_retries,
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
+            sync_listen,
         };
         // A signal from here on asks the run to stop: the bring-up asks before each step,
         // the cycle at each period.

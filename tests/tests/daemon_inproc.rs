@@ -67,7 +67,8 @@ fn run_daemon_with(endpoints: Endpoints, cfg: &Config, mcap: &Path) -> RunReport
 }
 
 /// Runs the daemon against an emulator behind a proxy with `rule`; with `sync_source`, a
-/// third node on the daemon's side produces SYNC, each after the daemon's RPDO1.
+/// third node on the daemon's side produces SYNC, each after the daemon's RPDO1 (a second
+/// producer, beside the daemon's, from its first RPDO1 on).
 fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunReport {
     use can_protocol::bus::{Bus, CanFilter};
     use std::sync::Arc;
@@ -76,15 +77,22 @@ fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunRepo
     let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap();
     let proxy = Proxy::spawn(&master_bus, &drive_bus, forward);
     let done = Arc::new(AtomicBool::new(false));
+    // The SYNC producer the daemon follows is there from the start; a second producer
+    // beside the daemon's own SYNC comes once the run is under way (from the start, the
+    // bring-up refuses the bus).
+    let mut under_way = !cfg.cycle.sync_producer;
     let producer = sync_source.then(|| {
         let ep = master_bus.endpoint();
         ep.set_filters(&[CanFilter::standard(0x201)]).unwrap();
         let done = Arc::clone(&done);
         std::thread::spawn(move || {
             while !done.load(Ordering::Relaxed) {
-                ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
-                let _ =
+                if under_way {
+                    ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
+                }
+                let rpdo =
                     ep.read_frame_deadline(std::time::Instant::now() + Duration::from_millis(5));
+                under_way |= matches!(rpdo, Ok(Some(_)));
             }
         })
     });
@@ -115,6 +123,69 @@ fn the_cycle_can_follow_another_sync_producer() {
         .filter(|(t, _, j)| t == "/daemon/can/tx" && j.contains("\"text\":\"080#\""))
         .count();
     assert_eq!(own_syncs, 0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_bring_up_refuses_a_bus_where_another_master_sends_sync() {
+    use can_protocol::bus::Bus;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::{Arc, Mutex};
+    let dir = scratch_dir("daemon-another-master");
+    let cfg = load("paper-exp2.toml");
+    assert!(cfg.cycle.sync_producer);
+    let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
+    // What reaches the drive from the daemon's side.
+    let reached = Arc::new(Mutex::new(Vec::new()));
+    let seen = Arc::clone(&reached);
+    let proxy = Proxy::spawn(&master_bus, &drive_bus, move |from, f| {
+        if from == From::Master {
+            seen.lock().unwrap().push(f.standard_id().unwrap_or(0));
+        }
+        Verdict::Forward
+    });
+    let endpoints = daemon_endpoints(&master_bus);
+    let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap();
+    // Another master's 1 kHz SYNC.
+    let done = Arc::new(AtomicBool::new(false));
+    let other = master_bus.endpoint();
+    let other_done = Arc::clone(&done);
+    let producer = std::thread::spawn(move || {
+        while !other_done.load(Ordering::Relaxed) {
+            other.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    });
+    let o = Overrides {
+        mcap: Some(dir.join("r.mcap")),
+        json: true,
+        ..Overrides::default()
+    };
+    let path = config_path("paper-exp2.toml");
+    let e = run::run_with(&cfg, &path, "", &o, Some(endpoints)).unwrap_err();
+    done.store(true, Ordering::Relaxed);
+    producer.join().unwrap();
+    drop(proxy);
+    emu.stop().unwrap();
+    let run::RunError::BringUp {
+        source: BringUpError::AnotherMaster { syncs, .. },
+        ..
+    } = &e
+    else {
+        panic!("not refused for another master: {e}");
+    };
+    assert!(*syncs > 0);
+    assert!(
+        e.to_string()
+            .contains("another master is running on this bus"),
+        "{e}"
+    );
+    // Nothing was sent to the drive: only the daemon's heartbeat and the other's SYNCs.
+    let reached = reached.lock().unwrap();
+    assert!(
+        reached.iter().all(|&id| id == 0x080 || id == 0x77F),
+        "{reached:03X?}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -342,6 +413,7 @@ fn bring(cfg: &Config, timeout_ms: u64) -> BringUp<'_> {
         sdo_timeout: Duration::from_millis(timeout_ms),
         sdo_retries: 0,
         stop_timeout: Duration::from_millis(timeout_ms),
+        sync_listen: Some(Duration::from_millis(50)),
     }
 }
 
