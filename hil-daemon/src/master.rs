@@ -214,6 +214,10 @@ pub struct DriveInfo {
     pub supported_modes: Option<u32>,
     /// The plan carried out: writes, fallbacks, warnings, scaling.
     pub plan: Plan,
+    /// At the run's end: the drive, its stop confirmed, no longer watches the daemon's
+    /// heartbeat ([`release`]). False from the bring-up, and where the run's end left it
+    /// watching (an unconfirmed stop, the embedded drive, a drive without 0x1016).
+    pub released: bool,
 }
 
 /// Bring-up settings.
@@ -456,13 +460,14 @@ impl<'a> Sdo<'a> {
 const STOP_POLL: Duration = Duration::from_millis(10);
 
 /// Listens until `end`, asking `stop` every [`STOP_POLL`], counting SYNC frames into
-/// `syncs`; with `until_alive`, returns `true` at the node's boot-up or heartbeat.
+/// `syncs` if given; with `until_alive`, returns `true` at the node's boot-up or
+/// heartbeat.
 async fn listen(
     bus: &mut AsyncBus,
     node: NodeId,
     end: Instant,
     until_alive: bool,
-    syncs: &mut u32,
+    mut syncs: Option<&mut u32>,
     stop: StopCheck<'_>,
 ) -> Result<bool, BringUpError> {
     while let Some(left) = end.checked_duration_since(Instant::now()) {
@@ -472,7 +477,10 @@ async fn listen(
         match bus.read_frame_timeout(left.min(STOP_POLL)).await {
             Ok(Some(r)) => {
                 if r.frame.standard_id() == Some(cob::SYNC) {
-                    *syncs += 1;
+                    // (Also one queued before the filters were set.)
+                    if let Some(n) = syncs.as_deref_mut() {
+                        *n += 1;
+                    }
                 } else if until_alive
                     && let Ok(hb) = Heartbeat::decode(&r.frame)
                     && hb.node == node
@@ -716,7 +724,8 @@ async fn steps(
     };
     // 1. Alive? Otherwise reset its communication and wait for the boot-up.
     let end = Instant::now() + b.timeout;
-    if !listen(bus, node, end, true, &mut syncs, stop).await? {
+    let watching = sync_listen.is_some();
+    if !listen(bus, node, end, true, watching.then_some(&mut syncs), stop).await? {
         if syncs > 0 {
             return another_master(syncs);
         }
@@ -728,7 +737,7 @@ async fn steps(
             .encode(),
         )?;
         let end = Instant::now() + b.timeout;
-        if !listen(bus, node, end, true, &mut syncs, stop).await? {
+        if !listen(bus, node, end, true, watching.then_some(&mut syncs), stop).await? {
             return Err(BringUpError::NoBootUp {
                 node,
                 waited: b.timeout,
@@ -737,7 +746,7 @@ async fn steps(
     }
     // No other master: the bus listened to for the rest of the window.
     if let Some(window) = sync_listen {
-        listen(bus, node, started + window, false, &mut syncs, stop).await?;
+        listen(bus, node, started + window, false, Some(&mut syncs), stop).await?;
         if syncs > 0 {
             return another_master(syncs);
         }
@@ -842,7 +851,30 @@ async fn steps(
         identity,
         supported_modes,
         plan,
+        released: false,
     })
+}
+
+/// After a run whose safe stop the drive confirmed: it no longer watches the daemon's
+/// heartbeat (0x1016:01 = 0, read back), which ends with the run. A drive that outlives
+/// the run would otherwise take the end for a lost master a few heartbeat periods later:
+/// EMCY 0x8130, its fault reaction, an entry in its error history, after every run.
+/// Returns whether it was released.
+pub async fn release(sdo: &mut Sdo<'_>, node: NodeId) -> bool {
+    match sdo.write_checked(0x1016, 1, &Value::U32(0)).await {
+        Ok(()) => {
+            tracing::info!(
+                "node {node} released: it no longer watches the daemon's heartbeat (0x1016:01 = 0), which ends with the run"
+            );
+            true
+        }
+        Err(e) => {
+            tracing::warn!(
+                "node {node} still watches the daemon's heartbeat, which ends with the run, and will react to it as to a lost master: {e}"
+            );
+            false
+        }
+    }
 }
 
 /// An optional 32-bit value as the reports print it: `0x0000ABCD`, or `absent`.

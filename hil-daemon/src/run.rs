@@ -439,9 +439,9 @@ pub fn run_with(
         }
         None => default_mcap(config_path, std::time::SystemTime::now()),
     };
-    // Another master can share the bus unless it is the embedded drive's own.
-    let sync_listen = (endpoints.is_some() || cfg.bus.iface.is_some())
-        .then(|| SYNC_LISTEN.max(Duration::from_micros(cfg.cycle.period_us.into()) * 3));
+    // The drive outlives the run, and another master can share its bus, unless it is the
+    // embedded drive on its own bus.
+    let shared_bus = endpoints.is_some() || cfg.bus.iface.is_some();
     // The bus first: a bad interface leaves no output behind.
     let mut embedded = None;
     let mut emulator_log = None;
@@ -622,7 +622,7 @@ pub fn run_with(
         clock,
         wall_clock,
         o.json,
-        sync_listen,
+        shared_bus,
     );
     log::set_sink(None);
     if let Some(e) = embedded {
@@ -825,7 +825,7 @@ fn supervise(
     clock: LogClock,
     wall_clock: LeadClock,
     json: bool,
-    sync_listen: Option<Duration>,
+    shared_bus: bool,
 ) -> Result<(CycleSummary, DriveInfo), Supervise> {
     // The tokio side stamps by the wall clock (`wall_clock`); the cycle thread by its bus's
     // (`clock`), and sets the lead that moves the other on.
@@ -860,7 +860,8 @@ fn supervise(
             sdo_timeout: Duration::from_millis(l.sdo_timeout_ms.into()),
             sdo_retries: l.sdo_retries,
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
-            sync_listen,
+            sync_listen: shared_bus
+                .then(|| SYNC_LISTEN.max(Duration::from_micros(cfg.cycle.period_us.into()) * 3)),
         };
         // A signal from here on asks the run to stop: the bring-up asks before each step,
         // the cycle at each period.
@@ -878,7 +879,7 @@ fn supervise(
         };
         tracing::info!("bring-up of node {node} on {}", raw.name());
         let stop = || shared.requested();
-        let info: DriveInfo = match master::bring_up_until(&mut bus, &bring, &stop).await {
+        let mut info: DriveInfo = match master::bring_up_until(&mut bus, &bring, &stop).await {
             Ok(i) => i,
             Err(e) => {
                 heartbeat.abort();
@@ -1062,17 +1063,16 @@ fn supervise(
         if tty {
             println!();
         }
-        heartbeat.abort();
         signals.abort();
         let (mut summary, cycle_side) = cycle_thread
             .join()
             .map_err(|_| Supervise::Os("cycle thread", std::io::Error::other("panicked")))?;
-        if summary.pdos_stopped {
-            // No TPDO during the safe stop (the drive rebooted, was stopped or reset, or
-            // its PDOs died): its last TPDO is not its state now. Ask it, over an endpoint
-            // of its own that hears only its SDO answers, and log the exchange as the
-            // cycle logged its frames: on the bus, or in lockstep on the cycle side,
-            // where the drive is (its answers come at once, on the modeled wire).
+        // The end's SDO exchanges with the drive: its state where the PDOs stopped, its
+        // release. Over an endpoint of their own that hears only its SDO answers, logged
+        // as the cycle logged its frames: on the bus, or in lockstep on the cycle side,
+        // where the drive is (its answers come at once, on the modeled wire).
+        let watched = info.plan.writes.iter().any(|w| w.index == can_protocol::profile::index::CONSUMER_HEARTBEAT);
+        if summary.pdos_stopped || (shared_bus && watched) {
             let side = || -> Result<AsyncBus, BusError> {
                 let side = match cfg.cycle.pace {
                     Pace::Lockstep => cycle_side,
@@ -1085,11 +1085,27 @@ fn supervise(
                 })
             };
             match side() {
-                Ok(mut side) => final_state_by_sdo(&mut side, node, l, &mut summary).await,
+                Ok(mut side) => {
+                    // No TPDO during the safe stop (the drive rebooted, was stopped or
+                    // reset, or its PDOs died): its last TPDO is not its state now.
+                    if summary.pdos_stopped {
+                        final_state_by_sdo(&mut side, node, l, &mut summary).await;
+                    }
+                    // Stopped and disabled: a drive that outlives the run no longer
+                    // watches the heartbeat, which stops here. One not confirmed disabled
+                    // keeps its watch, and its own reaction.
+                    if shared_bus && watched && summary.stop_confirmed {
+                        let timeout = Duration::from_millis(l.sdo_timeout_ms.into());
+                        let mut sdo = master::Sdo::new(&mut side, node, timeout).with_retries(l.sdo_retries);
+                        info.released = master::release(&mut sdo, node).await;
+                    }
+                }
                 // Nothing newer than its last TPDO: that stays the report's state.
-                Err(e) => tracing::error!("no PDOs at the end and no endpoint to ask the drive's state by SDO: {e}; the state reported is the drive's last TPDO's"),
+                Err(e) if summary.pdos_stopped => tracing::error!("no PDOs at the end and no endpoint to ask the drive's state by SDO: {e}; the state reported is the drive's last TPDO's"),
+                Err(e) => tracing::warn!("no endpoint to release the drive by SDO: {e}; it still watches the daemon's heartbeat, which ends with the run"),
             }
         }
+        heartbeat.abort();
         Ok((summary, info))
     })
 }

@@ -239,6 +239,7 @@ fn assert_safe(r: &RunReport, cause: StopCause) {
         r.stop_confirmed,
         "the drive confirmed zero torque and disabled: {r:#?}"
     );
+    assert!(r.drive.released, "stopped, it no longer watches the daemon");
     assert!(
         matches!(
             r.final_state,
@@ -276,6 +277,49 @@ fn papers_experiments_run_to_completion_deterministically() {
         assert!(ca == cb, "{name}: two runs gave different cycle records");
         assert_eq!(ra.final_error_rad, rb.final_error_rad);
     }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_drive_stopped_at_the_end_no_longer_watches_the_daemons_heartbeat() {
+    let dir = scratch_dir("daemon-release");
+    let mut cfg = load("paper-exp2.toml");
+    cfg.run.duration_s = 0.2;
+    let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
+    let proxy = Proxy::spawn(&master_bus, &drive_bus, forward);
+    let endpoints = daemon_endpoints(&master_bus);
+    let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap();
+    let r = run_daemon_with(endpoints, &cfg, &dir.join("r.mcap"));
+    assert_safe(&r, StopCause::Duration);
+    // The bring-up had it watch the daemon; the end cleared that, on the drive itself.
+    assert!(
+        r.drive
+            .plan
+            .writes
+            .iter()
+            .any(|w| (w.index, w.sub) == (0x1016, 1)),
+        "{:?}",
+        r.drive.plan.writes
+    );
+    let mut beside = AsyncBus::new(Box::new(drive_bus.endpoint())).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let watch = rt
+        .block_on(async {
+            master::Sdo::new(
+                &mut beside,
+                NodeId::new(1).unwrap(),
+                Duration::from_millis(300),
+            )
+            .read_uint(0x1016, 1, 4)
+            .await
+        })
+        .unwrap();
+    assert_eq!(watch, 0);
+    drop((beside, proxy));
+    emu.stop().unwrap();
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -956,6 +1000,8 @@ fn an_nmt_command_from_another_master_stops_the_run() {
             // Stopped: no PDO, no SDO; the state stays its last TPDO's, and says so.
             assert_eq!(r.final_state_from, "tpdo");
             assert!(!r.stop_confirmed);
+            // Not known to be disabled: it keeps its watch of the daemon, and its reaction.
+            assert!(!r.drive.released);
         }
         let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
         assert!(
