@@ -600,7 +600,7 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
 }
 
 /// [`bring_up`], asking `stop` before each step (each SDO transfer, every
-/// [`STOP_POLL`] of a wait). A stop asked for ends it with
+/// 10 ms of a wait). A stop asked for ends it with
 /// [`BringUpError::Interrupted`]: from the first SDO on, the drive is first brought down
 /// (quick stop if enabled, disable voltage, confirmed in 0x6041 within the stop timeout),
 /// as the cycle's safe stop does. A bring-up that fails after the drive was started is
