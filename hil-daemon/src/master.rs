@@ -143,9 +143,10 @@ pub enum BringUpError {
 }
 
 /// How far a bring-up had got.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Stage {
     /// Waiting for the drive's boot-up or heartbeat: nothing but NMT sent to it.
+    #[default]
     Waiting,
     /// Reading the drive and writing its configuration, in pre-operational.
     Configuring,
@@ -604,15 +605,24 @@ pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, 
 /// [`BringUpError::Interrupted`]: from the first SDO on, the drive is first brought down
 /// (quick stop if enabled, disable voltage, confirmed in 0x6041 within the stop timeout),
 /// as the cycle's safe stop does. A bring-up that fails after the drive was started is
-/// brought down the same way before its error is returned (what it left is logged).
+/// brought down the same way before its error is returned (what it left is logged). A
+/// drive left disabled that the bring-up had set to watch the daemon's heartbeat is
+/// released ([`release`]), as after a run: the heartbeat ends with the command.
 pub async fn bring_up_until(
     bus: &mut AsyncBus,
     b: &BringUp<'_>,
     stop: StopCheck<'_>,
 ) -> Result<DriveInfo, BringUpError> {
-    let mut stage = Stage::Waiting;
-    match steps(bus, b, stop, &mut stage).await {
-        Err(BringUpError::Stopped(cause)) => {
+    let mut progress = Progress::default();
+    let e = match steps(bus, b, stop, &mut progress).await {
+        Ok(info) => return Ok(info),
+        Err(e) => e,
+    };
+    let stage = progress.stage;
+    // Disabled from the start of its configuration (found so, or brought down then)
+    // until the NMT start; afterwards, only if brought down now.
+    let (e, disabled) = match e {
+        BringUpError::Stopped(cause) => {
             let left = match stage {
                 Stage::Waiting => Left::Untouched,
                 Stage::Configuring | Stage::Enabling => {
@@ -625,16 +635,15 @@ pub async fn bring_up_until(
                 }
                 _ => tracing::info!("bring-up stopped by {} {stage}", cause.name()),
             }
-            Err(BringUpError::Interrupted(Interrupted {
-                cause,
-                stage,
-                left,
-            }))
+            let disabled = matches!(left, Left::Disabled { .. });
+            let stopped = Interrupted { cause, stage, left };
+            (BringUpError::Interrupted(stopped), disabled)
         }
         // Failed once the drive was started (a transition or the mode not confirmed, an
         // SDO that failed): the enable may have gone through.
-        Err(e) if stage == Stage::Enabling => {
-            match bring_down(&mut b.sdo(bus), b.stop_timeout).await {
+        e if stage == Stage::Enabling => {
+            let left = bring_down(&mut b.sdo(bus), b.stop_timeout).await;
+            match &left {
                 Left::Disabled { state, statusword } => tracing::warn!(
                     "bring-up failed while enabling the drive: brought it down to {state} (statusword 0x{statusword:04X}, read back)"
                 ),
@@ -643,10 +652,22 @@ pub async fn bring_up_until(
                 ),
                 Left::Untouched => {}
             }
-            Err(e)
+            (e, matches!(left, Left::Disabled { .. }))
         }
-        r => r,
+        e => (e, true),
+    };
+    if progress.watching && disabled {
+        release(&mut b.sdo(bus), b.input.node).await;
     }
+    Err(e)
+}
+
+/// How far [`steps`] got.
+#[derive(Default)]
+struct Progress {
+    stage: Stage,
+    /// The drive was set to watch the daemon's heartbeat (0x1016).
+    watching: bool,
 }
 
 /// Quick stop if the drive is enabled, then disable voltage, each step confirmed in 0x6041,
@@ -693,12 +714,12 @@ async fn bring_down(sdo: &mut Sdo<'_>, timeout: Duration) -> Left {
     }
 }
 
-/// The bring-up's steps, `stage` kept up to date for [`bring_up_until`].
+/// The bring-up's steps, `progress` kept up to date for [`bring_up_until`].
 async fn steps(
     bus: &mut AsyncBus,
     b: &BringUp<'_>,
     stop: StopCheck<'_>,
-    stage: &mut Stage,
+    progress: &mut Progress,
 ) -> Result<DriveInfo, BringUpError> {
     let node = b.input.node;
     let filters = [
@@ -756,7 +777,7 @@ async fn steps(
     if let Some(cause) = stop() {
         return Err(BringUpError::Stopped(cause));
     }
-    *stage = Stage::Configuring;
+    progress.stage = Stage::Configuring;
     bus.write_frame(
         &NmtMessage {
             command: NmtCommand::EnterPreOperational,
@@ -830,10 +851,11 @@ async fn steps(
             w.why
         );
         sdo.write_checked(w.index, w.sub, &w.value).await?;
+        progress.watching |= w.index == can_protocol::profile::index::CONSUMER_HEARTBEAT;
     }
     // 5. Start, then CiA 402 to operation enabled (fault reset first if faulted).
     sdo.check_stop()?;
-    *stage = Stage::Enabling;
+    progress.stage = Stage::Enabling;
     sdo.bus.write_frame(
         &NmtMessage {
             command: NmtCommand::Start,

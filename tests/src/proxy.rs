@@ -100,3 +100,19 @@ impl Drop for Proxy {
         }
     }
 }
+
+/// The value of an SDO download to node 1's controlword (0x6040), if `f` is one: what a
+/// rule watches to see the daemon step the drive's CiA 402 state machine.
+pub fn controlword_written(f: &CanFrame) -> Option<u16> {
+    use can_protocol::sdo::SdoRequest;
+    match SdoRequest::decode(f, 0x601) {
+        Ok(SdoRequest::InitiateDownload {
+            index: 0x6040,
+            data,
+            ..
+        }) => data
+            .expedited_bytes()
+            .and_then(|b| Some(u16::from_le_bytes(b.get(..2)?.try_into().ok()?))),
+        _ => None,
+    }
+}

@@ -6,32 +6,16 @@
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
-use can_protocol::CanFrame;
 use can_protocol::bus::InProcBus;
 use can_protocol::cia402::State;
-use can_protocol::sdo::SdoRequest;
 use hil_daemon::Config;
 use hil_daemon::config::Pace;
 use hil_daemon::cycle::StopCause;
 use hil_daemon::master::{Left, Stage};
 use hil_daemon::run::{self, Endpoints, Overrides, RunError};
-use hil_tests::proxy::{From, Proxy, Verdict};
+use hil_tests::proxy::{From, Proxy, Verdict, controlword_written};
 use hil_tests::{repo_config, scratch_dir};
 use plant_emulator::runner::InProcEmulator;
-
-/// The value of an SDO download to the controlword (0x6040), if `f` is one.
-fn controlword(f: &CanFrame) -> Option<u16> {
-    match SdoRequest::decode(f, 0x601) {
-        Ok(SdoRequest::InitiateDownload {
-            index: 0x6040,
-            data,
-            ..
-        }) => data
-            .expedited_bytes()
-            .and_then(|b| Some(u16::from_le_bytes(b.get(..2)?.try_into().ok()?))),
-        _ => None,
-    }
-}
 
 #[test]
 fn a_sigint_during_the_bring_up_leaves_the_drive_disabled_and_the_log_whole() {
@@ -46,7 +30,7 @@ fn a_sigint_during_the_bring_up_leaves_the_drive_disabled_and_the_log_whole() {
     let seen = Arc::clone(&written);
     let proxy = Proxy::spawn(&master_bus, &drive_bus, move |from, f| {
         if from == From::Master
-            && let Some(cw) = controlword(f)
+            && let Some(cw) = controlword_written(f)
         {
             seen.lock().unwrap().push(cw);
             if cw == 0x0006 {

@@ -16,7 +16,7 @@ use hil_daemon::cycle::StopCause;
 use hil_daemon::master::{self, BringUp, BringUpError};
 use hil_daemon::run::{self, Endpoints, Overrides, RunReport};
 use hil_log::read_messages;
-use hil_tests::proxy::{From, Proxy, Verdict};
+use hil_tests::proxy::{From, Proxy, Verdict, controlword_written};
 use hil_tests::scratch_dir;
 use plant_emulator::EmulatorFile;
 use plant_emulator::runner::InProcEmulator;
@@ -584,40 +584,43 @@ fn bring_up_failures_name_the_step() {
     );
 }
 
-/// The controlword value of an SDO download to 0x6040, if `f` is one.
-fn controlword_written(f: &CanFrame) -> Option<u16> {
-    match SdoRequest::decode(f, 0x601) {
-        Ok(SdoRequest::InitiateDownload {
-            index: 0x6040,
-            data,
-            ..
-        }) => data
-            .expedited_bytes()
-            .and_then(|b| Some(u16::from_le_bytes(b.get(..2)?.try_into().ok()?))),
-        _ => None,
-    }
+/// What the daemon sent the drive during a bring-up: controlwords, NMT commands, and the
+/// values it wrote to 0x1016:01 (the drive's watch of its heartbeat), each in order.
+#[derive(Clone, Default)]
+struct Sent {
+    controlwords: Vec<u16>,
+    nmt: Vec<u8>,
+    watch: Vec<u32>,
 }
 
 /// A bring-up against the emulator asked to stop once `when` has seen a frame of the
-/// daemon's (with no drive: from the start); returns its result and every controlword and
-/// NMT command the daemon sent.
+/// daemon's (with no drive: from the start); returns its result and what it sent.
 fn bring_up_stopped_when(
     with_drive: bool,
     when: impl Fn(&CanFrame) -> bool + Send + 'static,
-) -> (Result<master::DriveInfo, BringUpError>, Vec<u16>, Vec<u8>) {
+) -> (Result<master::DriveInfo, BringUpError>, Sent) {
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::{Arc, Mutex};
     let cfg = load("paper-exp2.toml");
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
     let seen = Arc::new(AtomicBool::new(!with_drive));
-    let sent = Arc::new(Mutex::new((Vec::new(), Vec::new())));
+    let sent = Arc::new(Mutex::new(Sent::default()));
     let (rule_seen, rule_sent) = (Arc::clone(&seen), Arc::clone(&sent));
     let _proxy = Proxy::spawn(&master_bus, &drive_bus, move |from, f| {
         if from == From::Master {
             let mut sent = rule_sent.lock().unwrap();
-            sent.0.extend(controlword_written(f));
+            sent.controlwords.extend(controlword_written(f));
             if f.standard_id() == Some(0) {
-                sent.1.push(f.data()[0]);
+                sent.nmt.push(f.data()[0]);
+            }
+            if let Ok(SdoRequest::InitiateDownload {
+                index: 0x1016,
+                sub: 1,
+                data,
+            }) = SdoRequest::decode(f, 0x601)
+            {
+                let b = data.expedited_bytes().unwrap();
+                sent.watch.push(u32::from_le_bytes(b.try_into().unwrap()));
             }
             if when(f) {
                 rule_seen.store(true, Ordering::SeqCst);
@@ -640,7 +643,7 @@ fn bring_up_stopped_when(
     ));
     drop(emu);
     let sent = sent.lock().unwrap().clone();
-    (result, sent.0, sent.1)
+    (result, sent)
 }
 
 #[test]
@@ -648,6 +651,15 @@ fn a_stopped_bring_up_goes_no_further_and_leaves_the_drive_disabled() {
     use hil_daemon::master::{Left, Stage};
     const ENTER_PRE_OPERATIONAL: u8 = 0x80;
     const START: u8 = 0x01;
+    let switched_off = |left: &Left| {
+        matches!(
+            left,
+            Left::Disabled {
+                state: State::SwitchOnDisabled,
+                ..
+            }
+        )
+    };
     let interrupted = |r: Result<master::DriveInfo, BringUpError>| match r {
         Err(BringUpError::Interrupted(i)) => i,
         other => panic!("not interrupted: {other:?}"),
@@ -655,11 +667,21 @@ fn a_stopped_bring_up_goes_no_further_and_leaves_the_drive_disabled() {
 
     // Waiting for a drive that is not there: nothing sent to it, not even the reset of
     // its communication that ends the first wait.
-    let (r, cw, nmt) = bring_up_stopped_when(false, |_| false);
+    let (
+        r,
+        Sent {
+            controlwords: cw,
+            nmt,
+            watch,
+        },
+    ) = bring_up_stopped_when(false, |_| false);
     let i = interrupted(r);
     assert_eq!((i.stage, &i.left), (Stage::Waiting, &Left::Untouched));
     assert!(i.in_order());
-    assert!(cw.is_empty() && nmt.is_empty(), "{nmt:?}");
+    assert!(
+        cw.is_empty() && nmt.is_empty() && watch.is_empty(),
+        "{nmt:?}"
+    );
     assert_eq!(
         i.to_string(),
         "stopped by sigint during the bring-up, while waiting for the drive's boot-up or heartbeat: no SDO was sent to it, and it was neither configured nor enabled"
@@ -667,38 +689,43 @@ fn a_stopped_bring_up_goes_no_further_and_leaves_the_drive_disabled() {
 
     // Configuring (its first PDO write): not started, and no controlword needed: it is
     // read back in switch on disabled.
-    let (r, cw, nmt) = bring_up_stopped_when(true, |f| sdo_download_to(f, 0x1400));
+    let (
+        r,
+        Sent {
+            controlwords: cw,
+            nmt,
+            watch,
+        },
+    ) = bring_up_stopped_when(true, |f| sdo_download_to(f, 0x1400));
     let i = interrupted(r);
     assert_eq!(i.stage, Stage::Configuring);
-    assert!(
-        matches!(
-            i.left,
-            Left::Disabled {
-                state: State::SwitchOnDisabled,
-                ..
-            }
-        ),
-        "{i}"
-    );
+    assert!(switched_off(&i.left), "{i}");
     assert!(cw.is_empty(), "{cw:04X?}");
     assert_eq!(nmt, [ENTER_PRE_OPERATIONAL]);
+    assert!(
+        watch.is_empty(),
+        "not yet set to watch the daemon: {watch:X?}"
+    );
 
     // Enabling, once the enable operation was written: quick stop, then switch on
     // disabled, confirmed.
-    let (r, cw, nmt) = bring_up_stopped_when(true, |f| controlword_written(f) == Some(0x000F));
+    let (
+        r,
+        Sent {
+            controlwords: cw,
+            nmt,
+            watch,
+        },
+    ) = bring_up_stopped_when(true, |f| controlword_written(f) == Some(0x000F));
     let i = interrupted(r);
     assert_eq!(i.stage, Stage::Enabling);
-    assert!(
-        matches!(
-            i.left,
-            Left::Disabled {
-                state: State::SwitchOnDisabled,
-                ..
-            }
-        ),
-        "{i}"
-    );
+    assert!(switched_off(&i.left), "{i}");
     assert_eq!(nmt, [ENTER_PRE_OPERATIONAL, START]);
+    // Set to watch the daemon's heartbeat, then released once confirmed disabled: the
+    // heartbeat ends with the command.
+    assert_eq!(watch.len(), 2, "{watch:X?}");
+    assert_ne!(watch[0], 0);
+    assert_eq!(watch[1], 0);
     let enabled_at = cw.iter().position(|&c| c == 0x000F).unwrap();
     assert_eq!(cw[enabled_at + 1], 0x0002, "quick stop first: {cw:04X?}");
     assert!(
@@ -755,24 +782,20 @@ fn a_bring_up_that_fails_while_enabling_leaves_the_drive_disabled() {
         "{e}"
     );
     // The drive itself, asked on its own side of the proxy: disabled, where it was left
-    // operation enabled.
+    // operation enabled, and no longer watching the daemon's heartbeat.
     let mut beside = AsyncBus::new(Box::new(drive_bus.endpoint())).unwrap();
-    let sw = rt
-        .block_on(async {
-            master::Sdo::new(
-                &mut beside,
-                NodeId::new(1).unwrap(),
-                Duration::from_millis(300),
-            )
-            .read_uint(0x6041, 0, 2)
-            .await
-        })
-        .unwrap() as u16;
+    let (sw, watch) = rt.block_on(async {
+        let node = NodeId::new(1).unwrap();
+        let mut sdo = master::Sdo::new(&mut beside, node, Duration::from_millis(300));
+        let sw = sdo.read_uint(0x6041, 0, 2).await.unwrap() as u16;
+        (sw, sdo.read_uint(0x1016, 1, 4).await.unwrap())
+    });
     assert_eq!(
         State::from_statusword(sw),
         Some(State::SwitchOnDisabled),
         "0x{sw:04X}"
     );
+    assert_eq!(watch, 0);
     drop((async_bus, beside));
     emu.stop().unwrap();
 }
