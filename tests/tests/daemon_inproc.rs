@@ -35,6 +35,14 @@ fn emulator_file(c: &Config) -> EmulatorFile {
     run::emulator_file(c, c.logging.rotation().expect("a checked config"))
 }
 
+/// A runtime for the tokio side's calls (bring-up, SDO), as the daemon's supervisor has.
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
 /// The daemon's two endpoints of `master_bus`. Opened before a drive on that bus boots,
 /// both hear its boot-up message; opened while it boots, one of them may miss it.
 fn daemon_endpoints(master_bus: &InProcBus) -> Endpoints {
@@ -302,10 +310,7 @@ fn a_drive_stopped_at_the_end_no_longer_watches_the_daemons_heartbeat() {
         r.drive.plan.writes
     );
     let mut beside = AsyncBus::new(Box::new(drive_bus.endpoint())).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
     let watch = rt
         .block_on(async {
             master::Sdo::new(
@@ -470,10 +475,7 @@ fn bring_up(
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
     let _proxy = Proxy::spawn(&master_bus, &drive_bus, rule);
     let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
     let emu =
         with_drive.then(|| InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap());
     let result = rt.block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)));
@@ -629,10 +631,7 @@ fn bring_up_stopped_when(
         Verdict::Forward
     });
     let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
     let emu =
         with_drive.then(|| InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap());
     let stop = || seen.load(Ordering::SeqCst).then_some(StopCause::Sigint);
@@ -769,10 +768,7 @@ fn a_bring_up_that_fails_while_enabling_leaves_the_drive_disabled() {
         Verdict::Forward
     });
     let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
     let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap();
     let e = rt
         .block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)))
@@ -818,10 +814,7 @@ fn a_drive_left_enabled_is_brought_down_before_it_is_configured() {
         }
         Verdict::Forward
     });
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
     let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap();
     // Another master, beside the drive, set its heartbeat, enabled it in CST and went away.
     let node = NodeId::new(1).unwrap();
@@ -870,10 +863,7 @@ fn bring_up_resets_a_faulted_drive_first() {
     let bus = InProcBus::new("bus");
     let emu = InProcEmulator::spawn(&bus, &emulator_file(&cfg), None).unwrap();
     let mut async_bus = AsyncBus::new(Box::new(bus.endpoint())).unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
     rt.block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)))
         .unwrap();
     // An RPDO of the wrong length: the drive faults (EMCY 0x8210).
