@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use can_protocol::bus::{AsyncBus, CanFilter};
 use can_protocol::cia402::State;
 use can_protocol::cob::{self, NodeId};
-use can_protocol::heartbeat::Heartbeat;
+use can_protocol::heartbeat::{ConsumerEntry, Heartbeat};
 use can_protocol::nmt::NmtState;
 use can_protocol::pdo::{MapEntry, PdoCobId, PdoKind};
 use can_protocol::sdo::SdoClient;
@@ -29,6 +29,17 @@ pub struct ProbedPdo {
     pub transmission_type: Option<u8>,
     /// Mapped objects as `0xIIII:SS/bits`.
     pub mapping: Vec<String>,
+}
+
+/// A heartbeat the drive watches (an entry of 0x1016 in use).
+#[derive(Clone, Debug, Serialize)]
+pub struct Watch {
+    /// The sub-index.
+    pub sub: u8,
+    /// The producer it watches.
+    pub node: u8,
+    /// Lost after this long \[ms\].
+    pub timeout_ms: u64,
 }
 
 /// What `probe --node-id N` found.
@@ -72,6 +83,11 @@ pub struct ProbeReport {
     pub si_unit_velocity: Option<u32>,
     /// 0x1006 \[us\].
     pub cycle_period_us: Option<u32>,
+    /// 0x1017 \[ms\]: its own heartbeat (0: none).
+    pub heartbeat_ms: Option<u16>,
+    /// 0x1016: the heartbeats it watches, each a master it reacts to losing (a run's
+    /// bring-up sets one for the daemon; its end clears it).
+    pub watches: Vec<Watch>,
     /// Every PDO the drive has.
     pub pdos: Vec<ProbedPdo>,
 }
@@ -129,6 +145,20 @@ pub async fn probe(
             error_history.push(v as u32);
         }
     }
+    let mut watches = Vec::new();
+    let entries = u(&mut sdo, 0x1016, 0).await?.unwrap_or(0).min(127) as u8;
+    for sub in 1..=entries {
+        if let Some(e) = u(&mut sdo, 0x1016, sub)
+            .await?
+            .and_then(|v| ConsumerEntry::from_u32(v as u32))
+        {
+            watches.push(Watch {
+                sub,
+                node: e.node.get(),
+                timeout_ms: e.timeout.as_millis() as u64,
+            });
+        }
+    }
     let mut pdos = Vec::new();
     for kind in [PdoKind::Receive, PdoKind::Transmit] {
         for n in 1..=512u16 {
@@ -184,6 +214,8 @@ pub async fn probe(
         max_torque_permille: u(&mut sdo, 0x6072, 0).await?.map(|v| v as u16),
         si_unit_velocity: u(&mut sdo, 0x60A9, 0).await?.map(|v| v as u32),
         cycle_period_us: u(&mut sdo, 0x1006, 0).await?.map(|v| v as u32),
+        heartbeat_ms: u(&mut sdo, 0x1017, 0).await?.map(|v| v as u16),
+        watches,
         pdos,
     })
 }
@@ -335,6 +367,20 @@ pub fn render(r: &ProbeReport) -> String {
     );
     let _ = writeln!(s, "  velocity 0x60A9    {}", hex(r.si_unit_velocity));
     let _ = writeln!(s, "  cycle 0x1006       {} us", opt(r.cycle_period_us));
+    let _ = writeln!(s, "  heartbeat 0x1017   {} ms", opt(r.heartbeat_ms));
+    let _ = writeln!(
+        s,
+        "  watches 0x1016     {}",
+        if r.watches.is_empty() {
+            "no heartbeat (no master's loss is noticed)".to_owned()
+        } else {
+            r.watches
+                .iter()
+                .map(|w| format!("node {} within {} ms (sub {})", w.node, w.timeout_ms, w.sub))
+                .collect::<Vec<_>>()
+                .join(", ")
+        }
+    );
     for p in &r.pdos {
         let _ = writeln!(
             s,

@@ -858,6 +858,40 @@ fn a_drive_left_enabled_is_brought_down_before_it_is_configured() {
 }
 
 #[test]
+fn probe_shows_which_masters_the_drive_watches() {
+    let cfg = load("paper-exp2.toml");
+    let bus = InProcBus::new("bus");
+    let mut async_bus = AsyncBus::new(Box::new(bus.endpoint())).unwrap();
+    let emu = InProcEmulator::spawn(&bus, &emulator_file(&cfg), None).unwrap();
+    let rt = runtime();
+    let node = NodeId::new(1).unwrap();
+    let probe = |b: &mut AsyncBus| {
+        let wait = Duration::from_millis(300);
+        rt.block_on(hil_daemon::probe::probe(b, node, Duration::ZERO, wait))
+            .unwrap()
+    };
+    // As it boots: watching nobody.
+    let before = probe(&mut async_bus);
+    assert!(before.watches.is_empty(), "{:?}", before.watches);
+    assert!(hil_daemon::probe::render(&before).contains("watches 0x1016     no heartbeat"));
+    // A bring-up sets it to watch the daemon (node 127) at three of its heartbeats.
+    rt.block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)))
+        .unwrap();
+    let after = probe(&mut async_bus);
+    let w = &after.watches;
+    assert_eq!(w.len(), 1, "{w:?}");
+    assert_eq!((w[0].sub, w[0].node, w[0].timeout_ms), (1, 127, 150));
+    assert_eq!(after.heartbeat_ms, Some(50));
+    assert!(
+        hil_daemon::probe::render(&after).contains("node 127 within 150 ms (sub 1)"),
+        "{}",
+        hil_daemon::probe::render(&after)
+    );
+    drop(async_bus);
+    emu.stop().unwrap();
+}
+
+#[test]
 fn bring_up_resets_a_faulted_drive_first() {
     let cfg = load("paper-exp2.toml");
     let bus = InProcBus::new("bus");

@@ -147,6 +147,45 @@ fn a_second_sync_producer_stops_the_run_safely() {
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_second_daemon_on_the_bus_is_refused_before_it_touches_the_drive() {
+    let dir = scratch_dir("bench-second-daemon");
+    let (emu, d) = enabled(&dir, CONFIG);
+    // The same command again, in another terminal: it hears the first one's SYNC.
+    let second = dir.join("second.mcap");
+    let out = hil_tests::hil_daemon(&[
+        "run",
+        "--config",
+        CONFIG,
+        "--iface",
+        &vcan_iface(),
+        "--pace",
+        "asap",
+        "--duration",
+        "5",
+        "--mcap",
+        second.to_str().expect("utf-8"),
+    ]);
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{said}");
+    assert!(
+        said.contains("another master is running on this bus"),
+        "{said}"
+    );
+    // The first run never saw it: it goes on to its Ctrl-C.
+    run_tool("kill", &["-INT", &d.pid().to_string()]);
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(130), "{v}");
+    assert_eq!(v["stop_cause"], "sigint", "{v}");
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    assert_eq!(v["drive"]["released"], true, "{v}");
+    stop_emulator(emu);
+    complete(&dir.join("d.mcap"));
+    complete(&second);
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
 fn an_emcy_is_logged_with_its_meaning() {
     let dir = scratch_dir("bench-emcy-meaning");
     let (emu, d) = enabled(&dir, CONFIG);

@@ -109,6 +109,16 @@ fn run_and_analyze(drive: &str, node: u8, dir: &std::path::Path) -> (Value, Valu
     assert_eq!(p["state"], "switch on disabled", "{p}");
     let d = Daemon::spawn(&config(drive), &mcap, &["--pace", "asap"]);
     let (status, report) = d.finish();
+    // Stopped and confirmed disabled, the drive was released: it watches no heartbeat,
+    // where the bring-up had it watch the daemon's (if it has 0x1016).
+    let watched = report["drive"]["plan"]["writes"]
+        .as_array()
+        .expect("writes")
+        .iter()
+        .any(|w| w["index"] == 0x1016);
+    assert_eq!(report["drive"]["released"], watched, "{drive}: {report}");
+    let after = probe(node, if drive == "c5e" { 16 } else { 8 });
+    assert_eq!(after["watches"], serde_json::json!([]), "{drive}: {after}");
     let emulator_said = stop_emulator(emu);
     assert!(status.success(), "{drive}: {report}");
     assert_eq!(report["stop_cause"], "duration");
