@@ -123,7 +123,7 @@ pub enum BringUpError {
     },
     /// SYNC on the bus before the bring-up, with the daemon to be its SYNC producer.
     #[error(
-        "{syncs} SYNC frame(s) (COB-ID 0x080) heard in the {listened:?} before the bring-up: another master is running on this bus (another hil-daemon, a vendor tool?), and nothing was sent to node {node}; stop it, or set cycle.sync_producer = false if that node is this bus's SYNC producer"
+        "{syncs} SYNC frame(s) (COB-ID 0x080) heard in the {listened:?} before the bring-up: another master is running on this bus (another hil-daemon, a vendor tool?), and nothing was sent, to node {node} or the bus; stop it, or set cycle.sync_producer = false if that node is this bus's SYNC producer"
     )]
     AnotherMaster {
         /// The node.
@@ -238,6 +238,9 @@ pub struct BringUp<'a> {
     /// to the drive (with the daemon to be the SYNC producer: `input.sync_producer`);
     /// `None`: not at all (the embedded drive's bus, which has no other master).
     pub sync_listen: Option<Duration>,
+    /// Notified once the bus is the daemon's (no other master heard), before the drive is
+    /// configured: the daemon's heartbeat starts then, so a refused run sends nothing.
+    pub on_air: Option<std::sync::Arc<tokio::sync::Notify>>,
 }
 
 impl BringUp<'_> {
@@ -772,6 +775,9 @@ async fn steps(
             return another_master(syncs);
         }
         bus.set_filters(&filters[..4])?;
+    }
+    if let Some(n) = &b.on_air {
+        n.notify_one();
     }
     // Whatever state it is in, configure in pre-operational.
     if let Some(cause) = stop() {

@@ -843,10 +843,14 @@ fn supervise(
         }
         let mut bus = AsyncBus::new(tokio_side).map_err(|e| Supervise::Os("async bus", std::io::Error::other(e.to_string())))?;
         let raw = Arc::clone(bus.bus());
-        // The daemon's own heartbeat, from the start, so the drive's consumer is armed.
+        // The daemon's own heartbeat, from when the bring-up has heard no other master and
+        // before it configures the drive, so the drive's consumer is armed.
         let hb_bus = Arc::clone(&raw);
         let hb_period = Duration::from_millis(cfg.limits.master_heartbeat_ms.into());
+        let on_air = Arc::new(tokio::sync::Notify::new());
+        let hb_on_air = Arc::clone(&on_air);
         let heartbeat = tokio::spawn(async move {
+            hb_on_air.notified().await;
             let mut tick = tokio::time::interval(hb_period);
             loop {
                 tick.tick().await;
@@ -862,6 +866,7 @@ fn supervise(
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
             sync_listen: shared_bus
                 .then(|| SYNC_LISTEN.max(Duration::from_micros(cfg.cycle.period_us.into()) * 3)),
+            on_air: Some(on_air),
         };
         // A signal from here on asks the run to stop: the bring-up asks before each step,
         // the cycle at each period.

@@ -188,12 +188,9 @@ fn a_bring_up_refuses_a_bus_where_another_master_sends_sync() {
             .contains("another master is running on this bus"),
         "{e}"
     );
-    // Nothing was sent to the drive: only the daemon's heartbeat and the other's SYNCs.
+    // Nothing was sent, not even the daemon's heartbeat: only the other's SYNCs.
     let reached = reached.lock().unwrap();
-    assert!(
-        reached.iter().all(|&id| id == 0x080 || id == 0x77F),
-        "{reached:03X?}"
-    );
+    assert!(reached.iter().all(|&id| id == 0x080), "{reached:03X?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -463,6 +460,7 @@ fn bring(cfg: &Config, timeout_ms: u64) -> BringUp<'_> {
         sdo_retries: 0,
         stop_timeout: Duration::from_millis(timeout_ms),
         sync_listen: Some(Duration::from_millis(50)),
+        on_air: None,
     }
 }
 
