@@ -791,11 +791,13 @@ async fn steps(
         }
         .encode(),
     )?;
-    let mut sdo = b.sdo(bus).with_stop(stop);
     // 2. A drive left switched on or enabled (by another master, or a run that crashed):
-    // its power stage off before anything of it is changed.
-    // (A device without a statusword is refused below, as no CiA 402 drive.)
-    let sw = sdo
+    // its power stage off before anything of it is changed, a stop asked for meanwhile
+    // heeded once it is off. (A device without a statusword is refused below, as no
+    // CiA 402 drive.)
+    let sw = b
+        .sdo(bus)
+        .with_stop(stop)
         .read_optional(0x6041, 0)
         .await?
         .map(|b| le_u64(&b) as u16);
@@ -806,10 +808,11 @@ async fn steps(
         tracing::warn!(
             "node {node} is in {state} (statusword 0x{sw:04X}) before its bring-up: left so by another master or an earlier run, it is brought down before it is configured"
         );
-        if let Left::Unconfirmed(why) = bring_down(&mut sdo, b.stop_timeout).await {
+        if let Left::Unconfirmed(why) = bring_down(&mut b.sdo(bus), b.stop_timeout).await {
             return Err(BringUpError::NotDisabled { node, state, why });
         }
     }
+    let mut sdo = b.sdo(bus).with_stop(stop);
     // 3. What is it, and what does it have?
     let facts = gather_facts(&mut sdo, b.input.drive.write_max_torque_permille.is_some()).await?;
     let device_type = facts.value(0x1000, 0).unwrap_or(0) as u32;

@@ -794,21 +794,28 @@ fn a_bring_up_that_fails_while_enabling_leaves_the_drive_disabled() {
     emu.stop().unwrap();
 }
 
-#[test]
-fn a_drive_left_enabled_is_brought_down_before_it_is_configured() {
+/// A bring-up of a drive that another master enabled in CST and left so; with
+/// `stop_at_quick_stop`, asked to stop as its bring-down begins. Returns its result and
+/// every (object, controlword) the daemon wrote by SDO, in order.
+fn bring_up_of_a_drive_left_enabled(
+    stop_at_quick_stop: bool,
+) -> (Result<master::DriveInfo, BringUpError>, Vec<(u16, u16)>) {
+    use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::{Arc, Mutex};
     let cfg = load("paper-exp2.toml");
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
-    // What the daemon writes, in order: controlwords, and the objects written by SDO.
     let written = Arc::new(Mutex::new(Vec::new()));
-    let seen = Arc::clone(&written);
+    let stopped = Arc::new(AtomicBool::new(false));
+    let (seen, rule_stopped) = (Arc::clone(&written), Arc::clone(&stopped));
     let _proxy = Proxy::spawn(&master_bus, &drive_bus, move |from, f| {
         if from == From::Master
             && let Ok(SdoRequest::InitiateDownload { index, .. }) = SdoRequest::decode(f, 0x601)
         {
-            seen.lock()
-                .unwrap()
-                .push((index, controlword_written(f).unwrap_or(0)));
+            let cw = controlword_written(f).unwrap_or(0);
+            seen.lock().unwrap().push((index, cw));
+            if stop_at_quick_stop && (index, cw) == (0x6040, 0x0002) {
+                rule_stopped.store(true, Ordering::SeqCst);
+            }
         }
         Verdict::Forward
     });
@@ -836,10 +843,22 @@ fn a_drive_left_enabled_is_brought_down_before_it_is_configured() {
     drop(other);
     // The daemon, from here: it hears the drive's heartbeat.
     let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
-
-    rt.block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)))
-        .unwrap();
+    let stop = || stopped.load(Ordering::SeqCst).then_some(StopCause::Sigint);
+    let r = rt.block_on(master::bring_up_until(
+        &mut async_bus,
+        &bring(&cfg, 300),
+        &stop,
+    ));
+    drop(async_bus);
+    emu.stop().unwrap();
     let written = written.lock().unwrap().clone();
+    (r, written)
+}
+
+#[test]
+fn a_drive_left_enabled_is_brought_down_before_it_is_configured() {
+    let (r, written) = bring_up_of_a_drive_left_enabled(false);
+    r.unwrap();
     // Quick stop, then disable voltage, before the first write of its configuration.
     assert_eq!(
         written[..2],
@@ -851,8 +870,28 @@ fn a_drive_left_enabled_is_brought_down_before_it_is_configured() {
             > written[2..].iter().position(|w| w.0 == 0x6071),
         "configured before it is enabled again: {written:04X?}"
     );
-    drop(async_bus);
-    emu.stop().unwrap();
+    // A Ctrl-C as its bring-down begins: the bring-down is finished, then the bring-up
+    // stops, nothing of the drive configured.
+    let (r, written) = bring_up_of_a_drive_left_enabled(true);
+    let Err(BringUpError::Interrupted(i)) = r else {
+        panic!("not interrupted: {r:?}");
+    };
+    assert_eq!(i.stage, master::Stage::Configuring);
+    assert!(
+        matches!(
+            i.left,
+            master::Left::Disabled {
+                state: State::SwitchOnDisabled,
+                ..
+            }
+        ),
+        "{i}"
+    );
+    assert_eq!(
+        written,
+        [(0x6040, 0x0002), (0x6040, 0x0000)],
+        "{written:04X?}"
+    );
 }
 
 #[test]
