@@ -716,14 +716,17 @@ impl Drive {
                 .get_i64(index::PRODUCER_HEARTBEAT, 0)
                 .unwrap_or(0) as u16;
             self.hb_producer.set_period_ms(ms, Some(now));
+            // Every entry in use (CiA 301: one per producer watched).
             self.hb_consumer.clear();
-            if let Some(e) = self
-                .core
-                .od
-                .get_i64(index::CONSUMER_HEARTBEAT, 1)
-                .and_then(|v| ConsumerEntry::from_u32(v as u32))
-            {
-                self.hb_consumer.watch(e);
+            let od = &self.core.od;
+            let entries = od.get_i64(index::CONSUMER_HEARTBEAT, 0).unwrap_or(1);
+            for sub in 1..=entries.clamp(1, 127) as u8 {
+                if let Some(e) = od
+                    .get_i64(index::CONSUMER_HEARTBEAT, sub)
+                    .and_then(|v| ConsumerEntry::from_u32(v as u32))
+                {
+                    self.hb_consumer.watch(e);
+                }
             }
         }
         if self.core.pdo_dirty && self.nmt.state() == NmtState::Operational {

@@ -330,6 +330,55 @@ fn quick_stop_zeroes_torque_and_ends_switch_on_disabled() {
 }
 
 #[test]
+fn every_consumer_heartbeat_entry_is_watched() {
+    // maxon's EPOS4 has two 0x1016 entries: the daemon's watch may be in the second.
+    let mut emu = EmulatorConfig {
+        sync_loss_periods: 10_000,
+        eds: Some(
+            concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/../tests/fixtures/eds/maxon-epos4-50-5.eds"
+            )
+            .into(),
+        ),
+        ..EmulatorConfig::default()
+    };
+    emu.load_eds(std::path::Path::new(".")).unwrap();
+    let mut m = Master::with(emu);
+    assert_eq!(m.read(0x1016, 0).unwrap(), [2]);
+    // A PLC (node 10) in the first entry, the master (0x7F) in the second, 50 ms each.
+    m.write(0x1016, 1, &0x000A_0032u32.to_le_bytes()).unwrap();
+    m.write(0x1016, 2, &0x007F_0032u32.to_le_bytes()).unwrap();
+    let beat = |m: &mut Master, node: u8| {
+        m.send(
+            Heartbeat {
+                node: NodeId::new(node).unwrap(),
+                state: NmtState::Operational,
+            }
+            .encode(),
+        )
+    };
+    // Both beat: nothing.
+    for _ in 0..3 {
+        beat(&mut m, 0x0A);
+        beat(&mut m, 0x7F);
+        m.now += Duration::from_millis(40);
+        m.drive.poll(m.now);
+    }
+    m.collect();
+    assert_eq!(m.emcy_codes(), Vec::<u16>::new());
+    // The master goes silent, the PLC beats on: the second entry's loss.
+    beat(&mut m, 0x0A);
+    m.now += Duration::from_millis(30);
+    m.drive.poll(m.now);
+    beat(&mut m, 0x0A);
+    m.now += Duration::from_millis(30);
+    m.drive.poll(m.now);
+    m.collect();
+    assert_eq!(m.emcy_codes(), [emcy::code::HEARTBEAT]);
+}
+
+#[test]
 fn heartbeat_consumer_timeout_faults_with_8130() {
     // SYNC loss would fire first without SYNCs; this test is about the heartbeat alone.
     let mut m = Master::with(EmulatorConfig {
