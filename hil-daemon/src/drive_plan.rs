@@ -565,7 +565,7 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
             "no 0x1017 producer heartbeat: the daemon watches the drive by its TPDOs only".into(),
         );
     }
-    if facts.has(index::CONSUMER_HEARTBEAT, 1) {
+    if let Some(sub) = consumer_entry(input, facts, &mut p) {
         let entry = ConsumerEntry {
             node: input.master,
             timeout: std::time::Duration::from_millis(u64::from(input.master_heartbeat_ms) * 3),
@@ -573,7 +573,7 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
         w(
             &mut p,
             index::CONSUMER_HEARTBEAT,
-            1,
+            sub,
             Value::U32(entry.to_u32()),
             "the drive watches the daemon's heartbeat",
         );
@@ -598,6 +598,50 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
             .push("no 0x6060 modes of operation: the mode cannot be selected".into());
     }
     p
+}
+
+/// The 0x1016 entry the daemon's watch goes into, if the drive has one: the entry that
+/// watches the master's node already, else the first unused one, else sub 1, whose
+/// watch it replaces (a warning). Another master the drive goes on watching is a warning
+/// too: the drive reacts to its loss as well.
+fn consumer_entry(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Plan) -> Option<u8> {
+    let count = facts
+        .value(index::CONSUMER_HEARTBEAT, 0)
+        .map_or(1, |n| n.clamp(1, 127) as u8);
+    let entries: Vec<(u8, Option<ConsumerEntry>)> = (1..=count)
+        .filter(|&sub| facts.has(index::CONSUMER_HEARTBEAT, sub))
+        .map(|sub| {
+            let e = facts
+                .value(index::CONSUMER_HEARTBEAT, sub)
+                .and_then(|v| ConsumerEntry::from_u32(v as u32));
+            (sub, e)
+        })
+        .collect();
+    let ours = |e: &Option<ConsumerEntry>| e.is_some_and(|e| e.node == input.master);
+    let sub = entries
+        .iter()
+        .find(|(_, e)| ours(e))
+        .or_else(|| entries.iter().find(|(_, e)| e.is_none()))
+        .or(entries.first())?
+        .0;
+    for (s, e) in &entries {
+        let Some(e) = e.filter(|e| e.node != input.master) else {
+            continue;
+        };
+        p.warnings.push(if *s == sub {
+            format!(
+                "0x1016 has no free entry: sub {s}'s watch of node {}'s heartbeat is replaced by the daemon's",
+                e.node
+            )
+        } else {
+            format!(
+                "the drive also watches node {}'s heartbeat (0x1016:{s:02X}, {} ms): it reacts to that master's loss too",
+                e.node,
+                e.timeout.as_millis()
+            )
+        });
+    }
+    Some(sub)
 }
 
 fn velocity(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Plan) {

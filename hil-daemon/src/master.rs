@@ -538,6 +538,11 @@ pub async fn gather_facts(
     for (i, s) in drive_plan::QUERIED {
         read(sdo, &mut facts, i, s).await?;
     }
+    // The heartbeats it watches beyond the first, for the plan to choose an entry.
+    let watches = facts.value(0x1016, 0).unwrap_or(0).clamp(0, 127) as u8;
+    for sub in 2..=watches {
+        read(sdo, &mut facts, 0x1016, sub).await?;
+    }
     for kind in [PdoKind::Receive, PdoKind::Transmit] {
         for n in 1..=512u16 {
             let ci = kind.comm_index(n);
@@ -659,8 +664,10 @@ pub async fn bring_up_until(
         }
         e => (e, true),
     };
-    if progress.watching && disabled {
-        release(&mut b.sdo(bus), b.input.node).await;
+    if let Some(sub) = progress.watching
+        && disabled
+    {
+        release(&mut b.sdo(bus), b.input.node, sub).await;
     }
     Err(e)
 }
@@ -669,8 +676,8 @@ pub async fn bring_up_until(
 #[derive(Default)]
 struct Progress {
     stage: Stage,
-    /// The drive was set to watch the daemon's heartbeat (0x1016).
-    watching: bool,
+    /// The drive was set to watch the daemon's heartbeat, in this entry of 0x1016.
+    watching: Option<u8>,
 }
 
 /// Quick stop if the drive is enabled, then disable voltage, each step confirmed in 0x6041,
@@ -860,7 +867,9 @@ async fn steps(
             w.why
         );
         sdo.write_checked(w.index, w.sub, &w.value).await?;
-        progress.watching |= w.index == can_protocol::profile::index::CONSUMER_HEARTBEAT;
+        if w.index == can_protocol::profile::index::CONSUMER_HEARTBEAT {
+            progress.watching = Some(w.sub);
+        }
     }
     // 5. Start, then CiA 402 to operation enabled (fault reset first if faulted).
     sdo.check_stop()?;
@@ -887,15 +896,15 @@ async fn steps(
 }
 
 /// After a run whose safe stop the drive confirmed: it no longer watches the daemon's
-/// heartbeat (0x1016:01 = 0, read back), which ends with the run. A drive that outlives
+/// heartbeat (the plan's entry `sub` of 0x1016 = 0, read back), which ends with the run. A drive that outlives
 /// the run would otherwise take the end for a lost master a few heartbeat periods later:
 /// EMCY 0x8130, its fault reaction, an entry in its error history, after every run.
 /// Returns whether it was released.
-pub async fn release(sdo: &mut Sdo<'_>, node: NodeId) -> bool {
-    match sdo.write_checked(0x1016, 1, &Value::U32(0)).await {
+pub async fn release(sdo: &mut Sdo<'_>, node: NodeId, sub: u8) -> bool {
+    match sdo.write_checked(0x1016, sub, &Value::U32(0)).await {
         Ok(()) => {
             tracing::info!(
-                "node {node} released: it no longer watches the daemon's heartbeat (0x1016:01 = 0), which ends with the run"
+                "node {node} released: it no longer watches the daemon's heartbeat (0x1016:{sub:02X} = 0), which ends with the run"
             );
             true
         }

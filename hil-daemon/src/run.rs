@@ -1076,8 +1076,8 @@ fn supervise(
         // release. Over an endpoint of their own that hears only its SDO answers, logged
         // as the cycle logged its frames: on the bus, or in lockstep on the cycle side,
         // where the drive is (its answers come at once, on the modeled wire).
-        let watched = info.plan.writes.iter().any(|w| w.index == can_protocol::profile::index::CONSUMER_HEARTBEAT);
-        if summary.pdos_stopped || (shared_bus && watched) {
+        let watched = info.plan.writes.iter().find(|w| w.index == can_protocol::profile::index::CONSUMER_HEARTBEAT).map(|w| w.sub);
+        if summary.pdos_stopped || (shared_bus && watched.is_some()) {
             let side = || -> Result<AsyncBus, BusError> {
                 let side = match cfg.cycle.pace {
                     Pace::Lockstep => cycle_side,
@@ -1099,10 +1099,13 @@ fn supervise(
                     // Stopped and disabled: a drive that outlives the run no longer
                     // watches the heartbeat, which stops here. One not confirmed disabled
                     // keeps its watch, and its own reaction.
-                    if shared_bus && watched && summary.stop_confirmed {
+                    if let Some(sub) = watched
+                        && shared_bus
+                        && summary.stop_confirmed
+                    {
                         let timeout = Duration::from_millis(l.sdo_timeout_ms.into());
                         let mut sdo = master::Sdo::new(&mut side, node, timeout).with_retries(l.sdo_retries);
-                        info.released = master::release(&mut sdo, node).await;
+                        info.released = master::release(&mut sdo, node, sub).await;
                     }
                 }
                 // Nothing newer than its last TPDO: that stays the report's state.

@@ -335,3 +335,59 @@ fn a_sync_window_is_turned_off() {
         p.warnings
     );
 }
+
+#[test]
+fn the_daemons_watch_goes_into_its_own_or_a_free_consumer_entry() {
+    // EPOS4: two 0x1016 entries.
+    let d = DriveConfig {
+        velocity_unit: VelocityUnit::Rpm,
+        ..DriveConfig::default()
+    };
+    let k = keys(&["velocity_unit", "max_torque_permille"]);
+    let with = |entries: [u32; 2]| {
+        let mut f = eds_facts(fixture!("maxon-epos4-50-5.eds"), 1);
+        assert_eq!(f.value(0x1016, 0), Some(2));
+        for (sub, v) in [1u8, 2].into_iter().zip(entries) {
+            f.entries.get_mut(&(0x1016, sub)).unwrap().value = Some(i64::from(v));
+        }
+        plan(&input(&d, &k), &f)
+    };
+    let ours = 0x007F_012C; // node 127 within 300 ms: the daemon's, at 3 x 100 ms
+    let watch = |p: &Plan| {
+        let w: Vec<_> = p.writes.iter().filter(|w| w.index == 0x1016).collect();
+        assert_eq!(w.len(), 1, "{:?}", p.writes);
+        (w[0].sub, w[0].value.clone())
+    };
+    let warned = |p: &Plan, needle: &str| p.warnings.iter().any(|w| w.contains(needle));
+    // Both free: the first.
+    let p = with([0, 0]);
+    assert_eq!(watch(&p), (1, Value::U32(ours)));
+    assert!(!warned(&p, "0x1016"), "{:?}", p.warnings);
+    // A PLC (node 10) in the first: the second, and the PLC's watch said.
+    let p = with([0x000A_01F4, 0]);
+    assert_eq!(watch(&p).0, 2);
+    assert!(
+        warned(&p, "also watches node 10's heartbeat (0x1016:01, 500 ms)"),
+        "{:?}",
+        p.warnings
+    );
+    // The daemon's own from an earlier run, in the second: that one again.
+    let p = with([0x000A_01F4, 0x007F_0064]);
+    assert_eq!(watch(&p), (2, Value::U32(ours)));
+    // Both taken by others: the first is replaced, and the warning says whose.
+    let p = with([0x000A_01F4, 0x000B_01F4]);
+    assert_eq!(watch(&p).0, 1);
+    assert!(
+        warned(
+            &p,
+            "no free entry: sub 1's watch of node 10's heartbeat is replaced"
+        ),
+        "{:?}",
+        p.warnings
+    );
+    assert!(
+        warned(&p, "also watches node 11's heartbeat"),
+        "{:?}",
+        p.warnings
+    );
+}
