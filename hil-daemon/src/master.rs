@@ -245,7 +245,7 @@ pub struct BringUp<'a> {
 
 impl BringUp<'_> {
     /// The SDO channel to the drive, with these timeouts and retries.
-    fn sdo<'b>(&self, bus: &'b mut AsyncBus) -> Sdo<'b> {
+    pub(crate) fn sdo<'b>(&self, bus: &'b mut AsyncBus) -> Sdo<'b> {
         Sdo::new(bus, self.input.node, self.sdo_timeout).with_retries(self.sdo_retries)
     }
 }
@@ -896,9 +896,10 @@ async fn steps(
 }
 
 /// After a run whose safe stop the drive confirmed: it no longer watches the daemon's
-/// heartbeat (the plan's entry `sub` of 0x1016 = 0, read back), which ends with the run. A drive that outlives
-/// the run would otherwise take the end for a lost master a few heartbeat periods later:
-/// EMCY 0x8130, its fault reaction, an entry in its error history, after every run.
+/// heartbeat (the plan's entry `sub` of 0x1016 = 0, read back), which ends with the run.
+/// A drive that outlives the run would otherwise take the end for a lost master a few
+/// heartbeat periods later: EMCY 0x8130, its fault reaction, an entry in its error
+/// history, after every run.
 /// Returns whether it was released.
 pub async fn release(sdo: &mut Sdo<'_>, node: NodeId, sub: u8) -> bool {
     match sdo.write_checked(0x1016, sub, &Value::U32(0)).await {

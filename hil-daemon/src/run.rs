@@ -1103,9 +1103,7 @@ fn supervise(
                         && shared_bus
                         && summary.stop_confirmed
                     {
-                        let timeout = Duration::from_millis(l.sdo_timeout_ms.into());
-                        let mut sdo = master::Sdo::new(&mut side, node, timeout).with_retries(l.sdo_retries);
-                        info.released = master::release(&mut sdo, node, sub).await;
+                        info.released = master::release(&mut bring.sdo(&mut side), node, sub).await;
                     }
                 }
                 // Nothing newer than its last TPDO: that stays the report's state.
