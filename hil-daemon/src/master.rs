@@ -415,14 +415,20 @@ impl<'a> Sdo<'a> {
         size: usize,
     ) -> Result<u64, BringUpError> {
         let b = self.read(index, sub).await?;
-        if b.len() != size {
-            return Err(BringUpError::Size {
-                object: object(index, sub),
-                got: b.len(),
-                expected: size,
-            });
+        sized(index, sub, &b, size)
+    }
+
+    /// [`Self::read_uint`]; `Ok(None)` if the drive has no such object or sub-index.
+    pub async fn read_uint_optional(
+        &mut self,
+        index: u16,
+        sub: u8,
+        size: usize,
+    ) -> Result<Option<u64>, BringUpError> {
+        match self.read_optional(index, sub).await? {
+            Some(b) => sized(index, sub, &b, size).map(Some),
+            None => Ok(None),
         }
-        Ok(le_u64(&b))
     }
 
     /// Writes a value and reads it back.
@@ -458,6 +464,19 @@ impl<'a> Sdo<'a> {
                 source,
             })
     }
+}
+
+/// `bytes` read from `index:sub` as an unsigned integer of `size` bytes, or the error
+/// that names the object and both sizes.
+fn sized(index: u16, sub: u8, bytes: &[u8], size: usize) -> Result<u64, BringUpError> {
+    if bytes.len() != size {
+        return Err(BringUpError::Size {
+            object: object(index, sub),
+            got: bytes.len(),
+            expected: size,
+        });
+    }
+    Ok(le_u64(bytes))
 }
 
 /// How often a wait for the drive asks whether to stop.
@@ -805,9 +824,9 @@ async fn steps(
     let sw = b
         .sdo(bus)
         .with_stop(stop)
-        .read_optional(0x6041, 0)
+        .read_uint_optional(0x6041, 0, 2)
         .await?
-        .map(|b| le_u64(&b) as u16);
+        .map(|v| v as u16);
     if let Some(sw) = sw
         && let Some(state @ (State::SwitchedOn | State::OperationEnabled | State::QuickStopActive)) =
             State::from_statusword(sw)

@@ -563,6 +563,22 @@ fn bring_up_failures_name_the_step() {
         "{text}"
     );
 
+    // The statusword of 4 bytes where it has 2, at the bring-up's first look at it: named,
+    // not read as some state.
+    let mut first = true;
+    let e = bring_up(true, move |from, f| {
+        if from == From::Drive && sdo_upload_of(f, 0x6041) && std::mem::take(&mut first) {
+            Verdict::Replace(upload_response(0x6041, 0x0000_0240))
+        } else {
+            Verdict::Forward
+        }
+    })
+    .unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "0x6041:00 (statusword): 4 bytes read, expected 2"
+    );
+
     // The drive never sees the controlword, though the write is acknowledged: the
     // transition to operation enabled times out.
     let ack = SdoResponse::InitiateDownload {
