@@ -385,7 +385,9 @@ impl Target {
 
 /// The master's next step from `current` towards `target`: the command to send, or `None`
 /// when the drive is there already or must finish on its own (not ready to switch on,
-/// fault reaction active, a quick stop ramp in progress). From `Fault` the step is
+/// fault reaction active, a quick stop ramp in progress). Each step is one transition of
+/// the state machine, so a drive that takes only those (not "switch on + enable operation"
+/// from ready to switch on) gets there too. From `Fault` the step is
 /// [`Command::FaultReset`]; send a word with bit 7 clear before it for the edge.
 pub fn next_command(current: State, target: Target) -> Option<Command> {
     use Command::*;
@@ -400,7 +402,9 @@ pub fn next_command(current: State, target: Target) -> Option<Command> {
         (_, Target::SwitchOnDisabled) => DisableVoltage,
         (SwitchOnDisabled, _) => Shutdown,
         (ReadyToSwitchOn, Target::SwitchedOn) => SwitchOn,
-        (ReadyToSwitchOn, Target::OperationEnabled) => SwitchOnEnableOperation,
+        // One transition at a time (3, then 4), each confirmed by the caller: CiA 402's
+        // 3+4 in one word is not taken by every drive.
+        (ReadyToSwitchOn, Target::OperationEnabled) => SwitchOn,
         (SwitchedOn, Target::ReadyToSwitchOn) => Shutdown,
         (SwitchedOn, Target::OperationEnabled) => SwitchOnEnableOperation,
         (OperationEnabled, Target::ReadyToSwitchOn) => Shutdown,
@@ -741,6 +745,57 @@ mod tests {
                     }
                 }
                 assert_eq!(m.state(), target.state(), "from {start} to {target:?}");
+            }
+        }
+    }
+
+    /// Every step is a single transition of CiA 402's table, so a drive that takes no
+    /// combined one (3+4 from ready to switch on) is walked to every target.
+    #[test]
+    fn master_helper_takes_one_transition_a_step() {
+        // (from, command) -> to, for the transitions of CiA 402-2 Figure 6 one word makes.
+        let single = |from: State, cmd: Command| -> Option<State> {
+            use Command::*;
+            use State::*;
+            match (from, cmd) {
+                (SwitchOnDisabled, Shutdown) => Some(ReadyToSwitchOn),
+                (ReadyToSwitchOn, SwitchOn) => Some(SwitchedOn),
+                (SwitchedOn, SwitchOnEnableOperation) => Some(OperationEnabled),
+                (OperationEnabled, SwitchOn) => Some(SwitchedOn),
+                (SwitchedOn | OperationEnabled, Shutdown) => Some(ReadyToSwitchOn),
+                (
+                    ReadyToSwitchOn | SwitchedOn | OperationEnabled | QuickStopActive,
+                    DisableVoltage,
+                ) => Some(SwitchOnDisabled),
+                (Fault, FaultReset) => Some(SwitchOnDisabled),
+                _ => None,
+            }
+        };
+        let from = [
+            State::SwitchOnDisabled,
+            State::ReadyToSwitchOn,
+            State::SwitchedOn,
+            State::OperationEnabled,
+            State::QuickStopActive,
+            State::Fault,
+        ];
+        for start in from {
+            for target in [
+                Target::SwitchOnDisabled,
+                Target::ReadyToSwitchOn,
+                Target::SwitchedOn,
+                Target::OperationEnabled,
+            ] {
+                let mut state = start;
+                let mut steps = 0;
+                while let Some(cmd) = next_command(state, target) {
+                    state = single(state, cmd).unwrap_or_else(|| {
+                        panic!("{start} to {target:?}: {cmd:?} in {state} is no single transition")
+                    });
+                    steps += 1;
+                    assert!(steps <= 4, "{start} to {target:?}: no end");
+                }
+                assert_eq!(state, target.state(), "from {start} to {target:?}");
             }
         }
     }
