@@ -255,6 +255,9 @@ fn name(index: u16) -> &'static str {
         0x1000 => "device type",
         0x1001 => "error register",
         0x1003 => "pre-defined error field",
+        0x1008 => "manufacturer device name",
+        0x1009 => "manufacturer hardware version",
+        0x100A => "manufacturer software version",
         0x1018 => "identity object",
         0x6071 => "target torque",
         0x6077 => "torque actual value",
@@ -326,7 +329,11 @@ impl<'a> Sdo<'a> {
         self
     }
 
-    /// Reads an object; `Ok(None)` if the drive has no such object or sub-index.
+    /// Reads an object; `Ok(None)` if the drive has no such object or sub-index, or has
+    /// one with no value to give: an entry its maker left without a value (python
+    /// canopen's and other stacks' "resource not available", CiA 301's "no data
+    /// available") or a write-only one. Those are logged with the abort, and read as
+    /// absent: a serial number the drive cannot give refuses no drive.
     pub async fn read_optional(
         &mut self,
         index: u16,
@@ -342,6 +349,24 @@ impl<'a> Sdo<'a> {
                     },
                 ..
             }) => Ok(None),
+            Err(BringUpError::Sdo {
+                source:
+                    SdoError::Aborted {
+                        code:
+                            code @ (SdoAbortCode::NoResource
+                            | SdoAbortCode::NoData
+                            | SdoAbortCode::WriteOnly),
+                        ..
+                    },
+                ..
+            }) => {
+                tracing::warn!(
+                    "node {}: {} has no value to read (aborted {code}): taken as absent",
+                    self.client.node(),
+                    object(index, sub),
+                );
+                Ok(None)
+            }
             Err(e) => Err(e),
         }
     }
