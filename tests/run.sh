@@ -53,9 +53,10 @@ if [ -n "$missing" ]; then
   fi
 fi
 
-# The EDS interop test reads our exported EDS with python canopen, the reader people use.
+# The EDS interop test reads our exported EDS with python canopen, the reader people use;
+# the vcan0 suite runs a drive on its stack (tests/interop/canopen_drive.py).
 if ! python3 -c "import canopen" 2>/dev/null; then
-  echo "== installing python canopen (for the EDS interop test)"
+  echo "== installing python canopen (for the EDS interop test and the foreign-stack drive)"
   python3 -m pip install --quiet canopen \
     || { echo "tests/run.sh: python canopen is missing and pip could not install it: pip install canopen" >&2; exit 1; }
 fi
@@ -99,4 +100,8 @@ suite=$(cargo test --release -p hil-tests --features hil-daemon/lmi --test vcan 
 [ -n "$suite" ] || { echo "tests/run.sh: could not find the vcan suite binary" >&2; exit 1; }
 
 echo "== vcan0 suite"
+# The python that has canopen (and python-can), by its real path: the VM runs the suite
+# with another HOME, where a version manager's shim (pyenv) finds no interpreter.
+HIL_PYTHON=$(python3 -c 'import sys; print(sys.executable)')
+export HIL_PYTHON
 tests/vm/vcan-suite.sh -- "$suite" --ignored --test-threads=1 --color never

@@ -17,6 +17,8 @@ mod bench_bus;
 mod emulator;
 #[path = "vcan/faults.rs"]
 mod faults;
+#[path = "vcan/foreign_stack.rs"]
+mod foreign_stack;
 #[path = "vcan/foundation.rs"]
 mod foundation;
 #[path = "vcan/paper.rs"]

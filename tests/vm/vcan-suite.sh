@@ -125,7 +125,7 @@ export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin:${PATH}
 mkdir -p /run/hil-home /run/hil-tmp
 export HOME=/run/hil-home TMPDIR=/run/hil-tmp HIL_VCAN_IFACE=$iface HIL_IN_VM=1 CARGO_TERM_COLOR=never
 $(env | grep -E '^(RUST_[A-Z_]*|HIL_[A-Z_]*|PROPTEST_[A-Z_]*)=' | grep -v -E '^HIL_(VCAN_IFACE|IN_VM)=' | sed 's/^/export /; s/=\(.*\)$/="\1"/')
-for m in can can-raw can-dev vcan; do modprobe \$m || { echo "guest: modprobe \$m failed"; echo 97 > $work/share/status; exit 97; }; done
+for m in can can-raw can-bcm can-dev vcan; do modprobe \$m || { echo "guest: modprobe \$m failed"; echo 97 > $work/share/status; exit 97; }; done
 ip link add dev $iface type vcan && ip link set up $iface || { echo 98 > $work/share/status; exit 98; }
 echo "guest: kernel \$(uname -r), $iface up, running: $quoted"
 cd "$PWD" || exit 96

@@ -1,0 +1,121 @@
+//! A drive on a CANopen stack this project did not write: python canopen's LocalNode
+//! (its SDO server, NMT slave, heartbeat producer and PDO maps) serving maxon's EPOS4 EDS,
+//! with the least of a CST drive on top (tests/interop/canopen_drive.py). The daemon
+//! probes it, brings it up, closes the loop on it and stops it, as it would a real drive.
+
+use std::time::Duration;
+
+use hil_tests::{Daemon, LineProcess, scratch_dir, vcan_iface};
+use serde_json::Value;
+
+const TESTS: &str = env!("CARGO_MANIFEST_DIR");
+
+/// The interpreter that has python canopen: `HIL_PYTHON` (tests/run.sh resolves it on the
+/// host, where a version manager's shim may not work in the VM), else `python3`.
+fn python() -> String {
+    std::env::var("HIL_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+/// Starts the drive as node 1 and waits for its "ready" (sent after its boot-up message).
+fn foreign_drive() -> LineProcess {
+    let script = format!("{TESTS}/interop/canopen_drive.py");
+    let eds = format!("{TESTS}/fixtures/eds/maxon-epos4-50-5.eds");
+    let iface = vcan_iface();
+    // What the EDS leaves without a value, as in tests/fixtures/configs/epos4-exp1.toml;
+    // the serial number (0x1018:04) stays without one.
+    let mut args = vec![script.as_str(), iface.as_str(), "1", eds.as_str()];
+    for v in [
+        "0x1000=0x00020192",
+        "0x6502=0x000003A5",
+        "0x6076=10000",
+        "0x1018:01=0x000000FB",
+        "0x1018:02=0x61500000",
+        "0x1018:03=0x01700000",
+    ] {
+        args.extend(["--value", v]);
+    }
+    let drive = LineProcess::spawn(&python(), &args);
+    // python canopen parses the EDS first: seconds in the VM's software emulation.
+    loop {
+        match drive.next_line(Duration::from_secs(60)) {
+            Some(l) if l == "ready" => return drive,
+            Some(_) => {}
+            None => panic!("the python canopen drive did not start within 60 s"),
+        }
+    }
+}
+
+fn probe() -> Value {
+    let out = std::process::Command::new(hil_tests::bin_path("hil-daemon"))
+        .args(["probe", "--iface", &vcan_iface(), "--node-id", "1"])
+        .args(["--listen-ms", "500", "--json"])
+        .output()
+        .expect("hil-daemon probe");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "probe: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("probe JSON ({e}): {text}"))
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_drive_on_python_canopens_stack_is_probed_brought_up_run_and_released() {
+    let dir = scratch_dir("vcan-foreign-stack");
+    let mut drive = foreign_drive();
+
+    // Objects the maker left without a value (the serial number, the device name) are
+    // absent to the probe, not its end: python canopen aborts their upload with 0x060A0023.
+    let before = probe();
+    assert_eq!(before["device_type"], 0x0002_0192, "{before}");
+    assert_eq!(before["vendor_id"], 0xFB, "{before}");
+    assert_eq!(before["serial"], Value::Null, "{before}");
+    assert_eq!(before["device_name"], Value::Null, "{before}");
+    assert_eq!(before["state"], "switch on disabled", "{before}");
+
+    let config = format!("{TESTS}/fixtures/configs/foreign-epos4.toml");
+    let mcap = dir.join("foreign.mcap");
+    let (status, report) = Daemon::spawn(&config, &mcap, &[]).finish();
+    assert!(status.success(), "{report}");
+    assert_eq!(report["stop_cause"], "duration", "{report}");
+    assert_eq!(report["final_state"], "SwitchOnDisabled", "{report}");
+    assert_eq!(report["drive"]["released"], true, "{report}");
+    // 5 s at 100 Hz, and the loop closed on the drive's rigid motor: the 1 rad step is
+    // followed to within 10 mrad.
+    let cycles = report["cycles"].as_u64().expect("cycles");
+    assert!((490..=510).contains(&cycles), "{report}");
+    let error = report["final_error_rad"].as_f64().expect("final error");
+    assert!(error.abs() < 0.01, "final error {error} rad: {report}");
+
+    // The drive itself says how it went: one transition per controlword, enabled once,
+    // stopped by quick stop, then disabled.
+    let after = probe();
+    assert_eq!(after["state"], "switch on disabled", "{after}");
+    assert_eq!(after["heartbeat_ms"], 100, "{after}");
+    assert_eq!(after["watches"], serde_json::json!([]), "{after}");
+    hil_tests::run_tool("kill", &["-TERM", &drive.pid().to_string()]);
+    assert!(
+        drive.wait().is_some_and(|s| s.success()),
+        "the drive ends on SIGTERM"
+    );
+    let mut said = Vec::new();
+    while let Some(l) = drive.next_line(Duration::from_secs(5)) {
+        if l.starts_with("cia402 ") {
+            said.push(l);
+        }
+    }
+    assert_eq!(
+        said,
+        [
+            "cia402 switch on disabled -> ready to switch on",
+            "cia402 ready to switch on -> switched on",
+            "cia402 switched on -> operation enabled",
+            "cia402 operation enabled -> quick stop active",
+            "cia402 quick stop active -> switch on disabled",
+        ],
+        "{}",
+        drive.stderr()
+    );
+}
