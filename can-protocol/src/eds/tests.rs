@@ -391,6 +391,16 @@ fn written_files_read_back_with_the_same_objects() {
         let out = write_eds(&od, &info);
         let back = Eds::parse(&out).unwrap();
         assert!(back.warnings.is_empty(), "{:?}", back.warnings);
+        // The communication profile's structures as the maker wrote them (a PDO mapping
+        // a record, not an array: readers size an array by its count).
+        for o in eds
+            .objects
+            .iter()
+            .filter(|o| (0x1000..0x2000).contains(&o.index))
+        {
+            let written = back.object(o.index).map(|b| b.object_type);
+            assert_eq!(written, Some(o.object_type), "0x{:04X}", o.index);
+        }
         assert_eq!(back.device_info, eds.device_info);
         let (od2, missing) = back.to_dictionary(node(n));
         assert_eq!(content(&od2), content(&od));

@@ -52,8 +52,19 @@ fn value_text(index: u16, sub: u8, value: &Value, node: NodeId) -> Option<String
     })
 }
 
+/// The object type CiA 301 gives an object whose sub-entries would pass for an array's by
+/// their types alone: the identity, the SDO parameters, and each PDO's communication and
+/// mapping parameters are records (DEFSTRUCTs 0x20 to 0x23), as makers' EDS files have
+/// them. A reader that takes a mapping for an array sizes it by its count, which a remap
+/// sets to 0 first: python canopen's `PdoMap.save()` then writes no entry at all.
+fn cia301_structure(index: u16) -> Option<ObjectType> {
+    matches!(index, 0x1018 | 0x1200..=0x12FF | 0x1400..=0x1BFF).then_some(ObjectType::Record)
+}
+
 /// The EDS text of a dictionary. Objects with sub-index 0 only are VARs; the others
-/// ARRAYs when their sub-entries 1.. share one type, else RECORDs.
+/// ARRAYs when their sub-entries 1.. share one type, else RECORDs, but for the records of
+/// CiA 301's communication profile (the identity, SDO and PDO parameters), whatever
+/// their sub-entries' types.
 pub fn write_eds(od: &ObjectDictionary, info: &WriteInfo) -> String {
     let mut s = String::new();
     let d = &info.device;
@@ -161,10 +172,10 @@ pub fn write_eds(od: &ObjectDictionary, info: &WriteInfo) -> String {
                 .iter()
                 .filter(|(n, _)| *n > 0)
                 .all(|(_, e)| Some(e.data_type()) == first);
-        let ty = if array {
-            ObjectType::Array
-        } else {
-            ObjectType::Record
+        let ty = match cia301_structure(index) {
+            Some(ty) => ty,
+            None if array => ObjectType::Array,
+            None => ObjectType::Record,
         };
         let _ = writeln!(s, "[{index:04X}]");
         let _ = writeln!(s, "SubNumber={}", subs.len());
