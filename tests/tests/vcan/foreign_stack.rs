@@ -119,3 +119,68 @@ fn a_drive_on_python_canopens_stack_is_probed_brought_up_run_and_released() {
         drive.stderr()
     );
 }
+
+/// The other way round: python canopen as the master, with its CiA 402 profile
+/// (`BaseNode402`) and its own PDO remap (`PdoMap.save()`), drives the emulated drive
+/// (tests/interop/canopen_master.py), from the EDS the emulator exports.
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn python_canopens_cia402_master_remaps_enables_and_moves_the_emulated_drive() {
+    let dir = scratch_dir("vcan-foreign-master");
+    let config = format!("{TESTS}/../configs/paper-exp1.toml");
+    let eds = dir.join("drive.eds");
+    let exported = std::process::Command::new(hil_tests::bin_path("plant-emulator"))
+        .args(["--config", &config, "--export-eds"])
+        .arg(&eds)
+        .output()
+        .expect("plant-emulator --export-eds");
+    assert!(exported.status.success(), "{exported:?}");
+    let emu_mcap = dir.join("emulator.mcap");
+    let emu = crate::real_drives::booted(1, || hil_tests::emulator(&config, &emu_mcap, &[]));
+    let out = std::process::Command::new(python())
+        .arg(format!("{TESTS}/interop/canopen_master.py"))
+        .args([&vcan_iface(), "1"])
+        .arg(&eds)
+        .output()
+        .expect("canopen_master.py");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let v: Value = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("canopen_master.py printed no JSON ({e}): {text} {stderr}"));
+    let emulator_said = hil_tests::stop_emulator(emu);
+    assert!(out.status.success(), "{v}\n{stderr}\n{emulator_said}");
+    assert_eq!(v["error"], Value::Null, "{v}");
+    // A segmented upload, and the heartbeat it set.
+    assert_eq!(v["device_name"], "hil-can emulated CiA 402 drive", "{v}");
+    assert_eq!(v["nmt_after_bootup"], "PRE-OPERATIONAL", "{v}");
+    // Its remap took, entry by entry: the drive's default TPDO1 is statusword, position,
+    // torque; an EDS that made the mapping an array had python canopen write the count
+    // and no entry.
+    assert_eq!(
+        v["tpdo1_mapping"],
+        serde_json::json!([0x6041_0010u32, 0x6077_0010u32, 0x6064_0020u32]),
+        "{v}"
+    );
+    assert_eq!(
+        v["rpdo1_mapping"],
+        serde_json::json!([0x6040_0010u32, 0x6071_0010u32]),
+        "{v}"
+    );
+    assert_eq!(v["op_mode"], "CYCLIC SYNCHRONOUS TORQUE", "{v}");
+    assert_eq!(
+        v["states"],
+        serde_json::json!([
+            "SWITCH ON DISABLED",
+            "OPERATION ENABLED",
+            "SWITCH ON DISABLED"
+        ]),
+        "{v}"
+    );
+    // 2 N m for half a second, past the paper's 1.5 N m breakaway: the motor turned, by
+    // more than 0.5 rad (83 443 counts of 2^20 a turn).
+    let moved = v["position_after"].as_i64().expect("position")
+        - v["position_before"].as_i64().expect("position");
+    assert!(moved > 83_443, "moved {moved} counts: {v}");
+    assert_eq!(v["torque_actual"], 200, "{v}");
+    assert_eq!(v["emcy"], serde_json::json!([]), "{v}");
+}

@@ -30,7 +30,7 @@ fn json_of(args: &[&str]) -> (i32, Value, String) {
 
 /// Starts the emulated drive with `start` and waits for its NMT boot-up (0x700 + `node`,
 /// one byte 0), as a master waits for a drive's: from then on it answers SDOs.
-fn booted<T>(node: u8, start: impl FnOnce() -> T) -> T {
+pub(crate) fn booted<T>(node: u8, start: impl FnOnce() -> T) -> T {
     use can_protocol::bus::{Bus, CanFilter, SocketCanBus};
     let id = 0x700 + u16::from(node);
     let bus = SocketCanBus::open(&vcan_iface()).expect("open");
