@@ -31,6 +31,22 @@ PERIOD_S = 0.01
 SLACK_S = 5.0
 
 
+def remap(pdos, objects):
+    """PDO 1 of `pdos` mapped to `objects`, synchronous (type 1), by python canopen's own
+    procedure (`PdoMap.save()`); the others disabled."""
+    first = pdos[1]
+    first.clear()
+    for index in objects:
+        first.add_variable(index)
+    first.trans_type = 1
+    first.enabled = True
+    first.save()
+    for n in range(2, len(pdos) + 1):
+        pdos[n].enabled = False
+        pdos[n].save()
+    return first
+
+
 def main():
     iface, node_id, eds = sys.argv[1], int(sys.argv[2]), sys.argv[3]
     out = {"states": []}
@@ -59,29 +75,10 @@ def main():
 
         node.tpdo.read()
         node.rpdo.read()
-        tpdo = node.tpdo[1]
-        # Not the drive's default mapping (statusword, position, torque): a remap that
-        # wrote no entry would show.
-        tpdo.clear()
-        tpdo.add_variable(0x6041)
-        tpdo.add_variable(0x6077)
-        tpdo.add_variable(0x6064)
-        tpdo.trans_type = 1
-        tpdo.enabled = True
-        tpdo.save()
-        for n in range(2, len(node.tpdo) + 1):
-            node.tpdo[n].enabled = False
-            node.tpdo[n].save()
-        rpdo = node.rpdo[1]
-        rpdo.clear()
-        rpdo.add_variable(0x6040)
-        rpdo.add_variable(0x6071)
-        rpdo.trans_type = 1
-        rpdo.enabled = True
-        rpdo.save()
-        for n in range(2, len(node.rpdo) + 1):
-            node.rpdo[n].enabled = False
-            node.rpdo[n].save()
+        # Not the drive's default TPDO1 (statusword, position, torque): a remap that wrote
+        # no entry would show.
+        tpdo = remap(node.tpdo, [0x6041, 0x6077, 0x6064])
+        rpdo = remap(node.rpdo, [0x6040, 0x6071])
         # What the drive holds now, read back entry by entry.
         out["tpdo1_mapping"] = [
             node.sdo[0x1A00][i].raw for i in range(1, node.sdo[0x1A00][0].raw + 1)

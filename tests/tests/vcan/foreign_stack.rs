@@ -82,10 +82,12 @@ fn a_drive_on_python_canopens_stack_is_probed_brought_up_run_and_released() {
     assert_eq!(report["stop_cause"], "duration", "{report}");
     assert_eq!(report["final_state"], "SwitchOnDisabled", "{report}");
     assert_eq!(report["drive"]["released"], true, "{report}");
-    // 5 s at 100 Hz, and the loop closed on the drive's rigid motor: the 1 rad step is
-    // followed to within 10 mrad.
+    // 5 s at 100 Hz (periods the VM held the cycle past are overruns), and the loop
+    // closed on the drive's rigid motor: the 1 rad step is followed to within 10 mrad.
     let cycles = report["cycles"].as_u64().expect("cycles");
-    assert!((490..=510).contains(&cycles), "{report}");
+    let overruns = report["overruns"].as_u64().expect("overruns");
+    assert!((495..=505).contains(&(cycles + overruns)), "{report}");
+    assert!(cycles >= 250, "{report}");
     let error = report["final_error_rad"].as_f64().expect("final error");
     assert!(error.abs() < 0.01, "final error {error} rad: {report}");
 
