@@ -69,9 +69,13 @@ def main():
         node.sdo[0x1017].raw = 100
         node.nmt.wait_for_heartbeat(SLACK_S)
         out["nmt_after_bootup"] = node.nmt.state
-        # The SYNC period, as a SYNC producer tells its drives.
+        # The SYNC period, as a SYNC producer tells its drives: 0x1006 where it exists,
+        # and the interpolation period (value, exponent) in a cyclic mode.
         if 0x1006 in node.object_dictionary:
             node.sdo[0x1006].raw = int(PERIOD_S * 1e6)
+        if 0x60C2 in node.object_dictionary:
+            node.sdo[0x60C2][1].raw = int(PERIOD_S * 1e3)
+            node.sdo[0x60C2][2].raw = -3
 
         node.tpdo.read()
         node.rpdo.read()

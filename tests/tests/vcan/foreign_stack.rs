@@ -122,27 +122,14 @@ fn a_drive_on_python_canopens_stack_is_probed_brought_up_run_and_released() {
     );
 }
 
-/// The other way round: python canopen as the master, with its CiA 402 profile
-/// (`BaseNode402`) and its own PDO remap (`PdoMap.save()`), drives the emulated drive
-/// (tests/interop/canopen_master.py), from the EDS the emulator exports.
-#[test]
-#[ignore = "needs a vcan interface: run tests/run.sh"]
-fn python_canopens_cia402_master_remaps_enables_and_moves_the_emulated_drive() {
-    let dir = scratch_dir("vcan-foreign-master");
-    let config = format!("{TESTS}/../configs/paper-exp1.toml");
-    let eds = dir.join("drive.eds");
-    let exported = std::process::Command::new(hil_tests::bin_path("plant-emulator"))
-        .args(["--config", &config, "--export-eds"])
-        .arg(&eds)
-        .output()
-        .expect("plant-emulator --export-eds");
-    assert!(exported.status.success(), "{exported:?}");
-    let emu_mcap = dir.join("emulator.mcap");
-    let emu = crate::real_drives::booted(1, || hil_tests::emulator(&config, &emu_mcap, &[]));
+/// python canopen's master (tests/interop/canopen_master.py) on the emulated drive of
+/// `config`, from `eds`: its JSON report, once the emulator has ended cleanly.
+fn mastered_by_python(config: &str, eds: &std::path::Path, emu_mcap: &std::path::Path) -> Value {
+    let emu = crate::real_drives::booted(1, || hil_tests::emulator(config, emu_mcap, &[]));
     let out = std::process::Command::new(python())
         .arg(format!("{TESTS}/interop/canopen_master.py"))
         .args([&vcan_iface(), "1"])
-        .arg(&eds)
+        .arg(eds)
         .output()
         .expect("canopen_master.py");
     let text = String::from_utf8_lossy(&out.stdout);
@@ -152,37 +139,71 @@ fn python_canopens_cia402_master_remaps_enables_and_moves_the_emulated_drive() {
     let emulator_said = hil_tests::stop_emulator(emu);
     assert!(out.status.success(), "{v}\n{stderr}\n{emulator_said}");
     assert_eq!(v["error"], Value::Null, "{v}");
-    // A segmented upload, and the heartbeat it set.
-    assert_eq!(v["device_name"], "hil-can emulated CiA 402 drive", "{v}");
-    assert_eq!(v["nmt_after_bootup"], "PRE-OPERATIONAL", "{v}");
-    // Its remap took, entry by entry: the drive's default TPDO1 is statusword, position,
-    // torque; an EDS that made the mapping an array had python canopen write the count
-    // and no entry.
-    assert_eq!(
-        v["tpdo1_mapping"],
-        serde_json::json!([0x6041_0010u32, 0x6077_0010u32, 0x6064_0020u32]),
-        "{v}"
-    );
-    assert_eq!(
-        v["rpdo1_mapping"],
-        serde_json::json!([0x6040_0010u32, 0x6071_0010u32]),
-        "{v}"
-    );
-    assert_eq!(v["op_mode"], "CYCLIC SYNCHRONOUS TORQUE", "{v}");
-    assert_eq!(
-        v["states"],
-        serde_json::json!([
-            "SWITCH ON DISABLED",
-            "OPERATION ENABLED",
-            "SWITCH ON DISABLED"
-        ]),
-        "{v}"
-    );
-    // 2 N m for half a second, past the paper's 1.5 N m breakaway: the motor turned, by
-    // more than 0.5 rad (83 443 counts of 2^20 a turn).
-    let moved = v["position_after"].as_i64().expect("position")
-        - v["position_before"].as_i64().expect("position");
-    assert!(moved > 83_443, "moved {moved} counts: {v}");
-    assert_eq!(v["torque_actual"], 200, "{v}");
-    assert_eq!(v["emcy"], serde_json::json!([]), "{v}");
+    v
+}
+
+/// The other way round: python canopen as the master, with its CiA 402 profile
+/// (`BaseNode402`) and its own PDO remap (`PdoMap.save()`), drives the emulated drive:
+/// the built-in one from the EDS the emulator exports, and the EPOS4 from maxon's.
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn python_canopens_cia402_master_remaps_enables_and_moves_the_emulated_drive() {
+    let dir = scratch_dir("vcan-foreign-master");
+    let builtin = format!("{TESTS}/../configs/paper-exp1.toml");
+    let exported = dir.join("drive.eds");
+    let out = std::process::Command::new(hil_tests::bin_path("plant-emulator"))
+        .args(["--config", &builtin, "--export-eds"])
+        .arg(&exported)
+        .output()
+        .expect("plant-emulator --export-eds");
+    assert!(out.status.success(), "{out:?}");
+    let epos4 = format!("{TESTS}/fixtures/configs/epos4-exp1.toml");
+    let epos4_eds = std::path::PathBuf::from(format!("{TESTS}/fixtures/eds/maxon-epos4-50-5.eds"));
+    // The EPOS4's EDS gives its device name no value: an empty string, uploaded
+    // segmented with size 0.
+    for (config, eds, name, log) in [
+        (
+            &builtin,
+            &exported,
+            "hil-can emulated CiA 402 drive",
+            "builtin.mcap",
+        ),
+        (&epos4, &epos4_eds, "", "epos4.mcap"),
+    ] {
+        let v = mastered_by_python(config, eds, &dir.join(log));
+        // A segmented upload, and the heartbeat it set.
+        assert_eq!(v["device_name"], name, "{config}: {v}");
+        assert_eq!(v["nmt_after_bootup"], "PRE-OPERATIONAL", "{config}: {v}");
+        // Its remap took, entry by entry: the drive's default TPDO1 is statusword,
+        // position, torque; an EDS that made the mapping an array had python canopen write
+        // the count and no entry.
+        assert_eq!(
+            v["tpdo1_mapping"],
+            serde_json::json!([0x6041_0010u32, 0x6077_0010u32, 0x6064_0020u32]),
+            "{config}: {v}"
+        );
+        assert_eq!(
+            v["rpdo1_mapping"],
+            serde_json::json!([0x6040_0010u32, 0x6071_0010u32]),
+            "{config}: {v}"
+        );
+        assert_eq!(v["op_mode"], "CYCLIC SYNCHRONOUS TORQUE", "{config}: {v}");
+        assert_eq!(
+            v["states"],
+            serde_json::json!([
+                "SWITCH ON DISABLED",
+                "OPERATION ENABLED",
+                "SWITCH ON DISABLED"
+            ]),
+            "{config}: {v}"
+        );
+        // 2 N m for half a second (the period it wrote to 0x1006 or 0x60C2), past the
+        // paper's 1.5 N m breakaway: the motor turned, by more than 0.5 rad (83 443 counts
+        // of 2^20 a turn).
+        let moved = v["position_after"].as_i64().expect("position")
+            - v["position_before"].as_i64().expect("position");
+        assert!(moved > 83_443, "{config}: moved {moved} counts: {v}");
+        assert_eq!(v["torque_actual"], 200, "{config}: {v}");
+        assert_eq!(v["emcy"], serde_json::json!([]), "{config}: {v}");
+    }
 }
