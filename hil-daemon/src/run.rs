@@ -1014,8 +1014,9 @@ fn supervise(
                         // Another master: an NMT command to the drive, or SYNCs beside ours.
                         if let Ok(m) = NmtMessage::decode(f) && m.addresses(node) && m.command != NmtCommand::Start && running {
                             tracing::error!("NMT {:?} to {} from another master mid-run: the drive is no longer under this run's control", m.command, m.target.map_or("every node".to_owned(), |n| format!("node {n}")));
-                            if cfg.cycle.pace == Pace::Lockstep {
-                                // Elsewhere the cycle sees it first and logs it.
+                            // Logged once, by the cycle or here, whichever hears it first
+                            // (in lockstep the cycle does not hear the real bus).
+                            if shared.first_to_log_nmt(m.command, rx.timestamp) {
                                 log_sender.log(DaemonRecord::Drive(DriveStateRecord::ForeignNmt { command: cycle::nmt_name(m.command) }, wall_clock.ns(now)));
                             }
                             shared.request_stop(StopCause::ForeignNmt);

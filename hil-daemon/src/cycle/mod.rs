@@ -169,6 +169,22 @@ fn stop_cause_names_are_the_report_s() {
     }
 }
 
+/// The cycle's and the supervisor's hearings of one foreign NMT command give one record;
+/// another command, or the same one later, another.
+#[cfg(test)]
+#[test]
+fn a_foreign_nmt_command_is_logged_once_by_whoever_hears_it_first() {
+    let shared = Shared::default();
+    let t = Instant::now();
+    let pre_op = NmtCommand::EnterPreOperational;
+    assert!(shared.first_to_log_nmt(pre_op, t));
+    // The other socket, the same kernel stamp, or a read a few milliseconds off.
+    assert!(!shared.first_to_log_nmt(pre_op, t));
+    assert!(!shared.first_to_log_nmt(pre_op, t + Duration::from_millis(4)));
+    assert!(shared.first_to_log_nmt(NmtCommand::Stop, t + Duration::from_millis(5)));
+    assert!(shared.first_to_log_nmt(pre_op, t + Duration::from_secs(1)));
+}
+
 /// Shared between the cycle thread and the tokio side: a stop request and a status snapshot.
 #[derive(Debug, Default)]
 pub struct Shared {
@@ -193,7 +209,14 @@ pub struct Shared {
     /// How far the bus's clock runs ahead of the wall clock: set by a lockstep run, for
     /// what others stamp by the wall clock.
     pub lead: hil_log::Lead,
+    /// The last foreign NMT command logged, and when it was heard.
+    nmt_logged: Mutex<Option<(NmtCommand, Instant)>>,
 }
+
+/// Two hearings of one NMT command (the cycle's socket and the supervisor's) at most this
+/// far apart are the same frame: their kernel stamps are equal, and sockets stamped on
+/// read differ by their reads.
+const SAME_NMT_WITHIN: Duration = Duration::from_millis(10);
 
 impl Shared {
     /// Nothing done yet; a lockstep run's lead goes to `lead`.
@@ -222,6 +245,21 @@ impl Shared {
             return None;
         }
         *self.cause.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Whether the NMT command to the drive from another master heard at `at` is still to
+    /// be logged, by whichever of the cycle and the supervisor hears it first: each has
+    /// its own socket, and the supervisor's stop can end the cycle before the cycle reads
+    /// the frame (the vcan0 suite saw the record lost so).
+    pub fn first_to_log_nmt(&self, command: NmtCommand, at: Instant) -> bool {
+        let mut last = self.nmt_logged.lock().unwrap_or_else(|e| e.into_inner());
+        let same = last.is_some_and(|(c, t)| {
+            c == command && t.max(at).duration_since(t.min(at)) <= SAME_NMT_WITHIN
+        });
+        if !same {
+            *last = Some((command, at));
+        }
+        !same
     }
 
     /// A value stored as f64 bits.
@@ -607,6 +645,7 @@ pub fn keep_off_cpu(cpu: usize) {
 struct Loop<'a> {
     bus: &'a dyn Bus,
     setup: &'a CycleSetup,
+    shared: &'a Shared,
     log: Option<&'a LogSender<DaemonRecord>>,
     clock: LogClock,
     sync: SyncProducer,
@@ -738,7 +777,7 @@ impl Loop<'_> {
             .map_err(|e| self.bus_failed(&e))?
         {
             self.note_rx(&r.frame, r.timestamp);
-            self.watch_control(&r.frame);
+            self.watch_control(&r.frame, r.timestamp);
             let expected = match r.frame.standard_id() {
                 Some(id) if id == self.tpdo1 => Some(8),
                 Some(id) if id == self.tpdo2 => Some(4),
@@ -789,7 +828,7 @@ impl Loop<'_> {
     }
 
     /// The drive's heartbeat or an NMT command to it: does the run still control it?
-    fn watch_control(&mut self, f: &CanFrame) {
+    fn watch_control(&mut self, f: &CanFrame, at: Instant) {
         if self.lost_control.is_some() {
             return;
         }
@@ -825,7 +864,9 @@ impl Loop<'_> {
                 "NMT {:?} to node {node} from another master mid-run",
                 m.command
             );
-            if let Some(l) = self.log {
+            if let Some(l) = self.log
+                && self.shared.first_to_log_nmt(m.command, at)
+            {
                 l.log(DaemonRecord::Drive(
                     DriveStateRecord::ForeignNmt {
                         command: nmt_name(m.command),
@@ -858,7 +899,7 @@ impl Loop<'_> {
             if r.frame.standard_id() == Some(SYNC) {
                 return Ok(Some(r.timestamp));
             }
-            self.watch_control(&r.frame);
+            self.watch_control(&r.frame, r.timestamp);
         }
         Ok(None)
     }
@@ -875,7 +916,7 @@ impl Loop<'_> {
                 break;
             };
             self.note_rx(&r.frame, r.timestamp);
-            self.watch_control(&r.frame);
+            self.watch_control(&r.frame, r.timestamp);
             if matches!(
                 self.lost_control,
                 Some(StopCause::DriveRebooted | StopCause::ForeignNmt)
@@ -1031,6 +1072,7 @@ pub fn run(
     let mut lp = Loop {
         bus,
         setup,
+        shared,
         log,
         clock,
         sync: SyncProducer::new(SYNC, 0),
