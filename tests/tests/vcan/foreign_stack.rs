@@ -46,18 +46,19 @@ fn foreign_drive() -> LineProcess {
 }
 
 fn probe() -> Value {
-    let out = std::process::Command::new(hil_tests::bin_path("hil-daemon"))
-        .args(["probe", "--iface", &vcan_iface(), "--node-id", "1"])
-        .args(["--listen-ms", "500", "--json"])
-        .output()
-        .expect("hil-daemon probe");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "probe: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("probe JSON ({e}): {text}"))
+    let iface = vcan_iface();
+    let (code, v, err) = crate::real_drives::json_of(&[
+        "probe",
+        "--iface",
+        &iface,
+        "--node-id",
+        "1",
+        "--listen-ms",
+        "500",
+        "--json",
+    ]);
+    assert_eq!(code, 0, "probe: {err}");
+    v
 }
 
 #[test]

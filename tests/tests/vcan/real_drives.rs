@@ -14,7 +14,7 @@ fn config(drive: &str) -> String {
     format!("{FIXTURES}/configs/{drive}-exp1.toml")
 }
 
-fn json_of(args: &[&str]) -> (i32, Value, String) {
+pub(crate) fn json_of(args: &[&str]) -> (i32, Value, String) {
     let out = Command::new(bin_path("hil-daemon"))
         .args(args)
         .output()
