@@ -56,6 +56,36 @@ pub struct FaultInjection {
     pub power_cycle_at_sync: u64,
 }
 
+/// How a drive takes a change of mode (0x6060) while its controlword has halt (bit 8) set.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum UnderHalt {
+    /// As at any other time (CiA 402 does not forbid it).
+    #[default]
+    Taken,
+    /// The write is acknowledged and 0x6060 holds it, but the mode does not change: 0x6061
+    /// keeps the old one (ENGEL's HBI drives: "changing the mode of operation is not
+    /// allowed when the HALT bit is set").
+    Ignored,
+    /// The write is aborted with 0x08000022 (the present device state).
+    Refused,
+}
+
+/// Behaviours in which real drives differ from each other and from the built-in drive
+/// (`[emulator.quirks]`; REAL-DRIVES.md), so that the daemon can be tried against each.
+/// The defaults are the built-in drive's.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Quirks {
+    /// A change of mode takes this long \[ms\]: 0x6061 shows the new mode this long after
+    /// the 0x6060 write that asked for it, and the old mode stays in effect meanwhile (a
+    /// Festo CMMP-AS synchronises for 3-6 s before it shows interpolated position). 0:
+    /// at once.
+    pub mode_switch_ms: u32,
+    /// A change of mode asked for while halt (controlword bit 8) is set.
+    pub mode_change_under_halt: UnderHalt,
+}
+
 /// `[emulator]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -80,6 +110,9 @@ pub struct EmulatorConfig {
     pub sdo_timeout_ms: u32,
     /// Fault injection.
     pub faults: FaultInjection,
+    /// How this drive differs from the built-in one in what it does with a master's
+    /// requests.
+    pub quirks: Quirks,
     /// Be the drive of this EDS (or DCF): its object dictionary, PDOs, limits, access and
     /// data types. Absent: the built-in dictionary. A relative path is relative to the
     /// config file.
@@ -213,6 +246,7 @@ impl Default for EmulatorConfig {
             seed: 1,
             sdo_timeout_ms: 1000,
             faults: FaultInjection::default(),
+            quirks: Quirks::default(),
             eds: None,
             values: BTreeMap::new(),
             eds_loaded: None,

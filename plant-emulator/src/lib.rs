@@ -30,7 +30,7 @@ pub mod runner;
 
 pub use can_protocol::drive_config::{DriveConfig, DriveConfigError};
 pub use drive::{Drive, DriveStats, Record, SyncSample};
-pub use emulator_config::{Clock, EmulatorConfig, EmulatorFile, FaultInjection};
+pub use emulator_config::{Clock, EmulatorConfig, EmulatorFile, FaultInjection, Quirks, UnderHalt};
 pub use params::{
     BacklashMode, LinearisedFriction, Partition, PlantParams, Submodel, VelocityRegime,
 };

@@ -32,7 +32,7 @@ use rand_distr::{Distribution, Normal};
 use serde::Serialize;
 
 use crate::drive_config::DriveConfig;
-use crate::emulator_config::{Clock, EmulatorConfig};
+use crate::emulator_config::{Clock, EmulatorConfig, Quirks, UnderHalt};
 use crate::params::PlantParams;
 use crate::physics::{Event, Plant, Truth};
 use objects::index;
@@ -244,11 +244,23 @@ impl TxPdo {
     }
 }
 
+/// A change of mode under way (`quirks.mode_switch_ms`).
+#[derive(Clone, Copy, Debug)]
+struct ModeSwitch {
+    /// The mode asked for.
+    code: i8,
+    /// When it takes effect; `None` until the drive has stamped the request.
+    due: Option<Instant>,
+}
+
 /// The object dictionary with the drive logic that reacts to SDO writes.
 struct Core {
     od: ObjectDictionary,
     /// The mode in effect (0x6061; kept here, since a drive's EDS may lack 0x6061).
     mode: i8,
+    /// A change of mode asked for that has not taken effect yet.
+    switch: Option<ModeSwitch>,
+    quirks: Quirks,
     power: PowerStateMachine,
     pdo_dirty: bool,
     heartbeat_dirty: bool,
@@ -264,6 +276,36 @@ impl Core {
 
     fn mode(&self) -> Option<Mode> {
         Mode::from_code(self.mode)
+    }
+
+    /// `code` in effect from now: 0x6061 shows it.
+    fn set_mode(&mut self, code: i8) {
+        self.mode = code;
+        self.switch = None;
+        self.od.set(index::MODES_DISPLAY, 0, Value::I8(code));
+    }
+
+    /// A 0x6060 write of `code`, as this drive takes it (its quirks).
+    fn write_mode(&mut self, data: &[u8], code: i8) -> Result<(), SdoAbortCode> {
+        let halted = self
+            .od
+            .get_i64(index::CONTROLWORD, 0)
+            .is_some_and(|w| w as u16 & cia402::cw::HALT != 0);
+        let under_halt = if halted {
+            self.quirks.mode_change_under_halt
+        } else {
+            UnderHalt::Taken
+        };
+        if under_halt == UnderHalt::Refused {
+            return Err(SdoAbortCode::DeviceState);
+        }
+        self.od.write(index::MODES, 0, data)?;
+        match under_halt {
+            UnderHalt::Ignored => {}
+            _ if self.quirks.mode_switch_ms == 0 || code == self.mode => self.set_mode(code),
+            _ => self.switch = Some(ModeSwitch { code, due: None }),
+        }
+        Ok(())
     }
 
     /// Whether this drive accepts mode `code`: as 0x6502 says where the drive has it,
@@ -304,10 +346,7 @@ impl SdoTarget for Core {
             if data.len() == 1 && !self.accepts_mode(code) {
                 return Err(SdoAbortCode::InvalidValue);
             }
-            self.od.write(i, sub, data)?;
-            self.mode = code;
-            self.od.set(index::MODES_DISPLAY, 0, Value::I8(code));
-            return Ok(());
+            return self.write_mode(data, code);
         }
         self.od.write(i, sub, data)?;
         match i {
@@ -383,6 +422,8 @@ impl Drive {
             build,
             core: Core {
                 mode,
+                switch: None,
+                quirks: emu.quirks,
                 od,
                 power: PowerStateMachine::new(),
                 pdo_dirty: true,
@@ -547,6 +588,7 @@ impl Drive {
             self.sdo.next_deadline(),
             sync_loss,
             tpdo,
+            self.core.switch.and_then(|s| s.due),
         ]
         .into_iter()
         .flatten()
@@ -565,6 +607,7 @@ impl Drive {
         let Some(id) = frame.standard_id() else {
             return;
         };
+        self.finish_mode_switch(now);
         if let Some(action) = self.nmt.on_frame(frame) {
             self.on_nmt(action, now);
             return;
@@ -634,8 +677,22 @@ impl Drive {
         true
     }
 
-    /// Timers: heartbeat production, consumer timeout, SYNC loss, SDO timeout.
+    /// A change of mode under way takes effect once its time has come.
+    fn finish_mode_switch(&mut self, now: Instant) {
+        if let Some(ModeSwitch {
+            code,
+            due: Some(due),
+        }) = self.core.switch
+            && now >= due
+        {
+            self.core.set_mode(code);
+        }
+    }
+
+    /// Timers: heartbeat production, consumer timeout, SYNC loss, SDO timeout, a change of
+    /// mode under way.
     pub fn poll(&mut self, now: Instant) {
+        self.finish_mode_switch(now);
         if let Some(f) = self.sdo.poll(now) {
             self.out.push(f);
         }
@@ -693,6 +750,7 @@ impl Drive {
             self.core.power = PowerStateMachine::new();
             self.plant.set_torque(0.0);
             self.core.mode = self.core.od.get_i64(index::MODES, 0).unwrap_or(0) as i8;
+            self.core.switch = None;
         }
         let m = self.core.mode;
         self.core.od.set(index::MODES_DISPLAY, 0, Value::I8(m));
@@ -708,6 +766,12 @@ impl Drive {
 
     /// Applies the consequences of SDO writes and state changes.
     fn after_change(&mut self, now: Instant) {
+        if let Some(s) = self.core.switch.as_mut()
+            && s.due.is_none()
+        {
+            let ms = u64::from(self.core.quirks.mode_switch_ms);
+            s.due = Some(now + Duration::from_millis(ms));
+        }
         if self.core.heartbeat_dirty {
             self.core.heartbeat_dirty = false;
             let ms = self

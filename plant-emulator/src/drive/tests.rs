@@ -670,3 +670,67 @@ fn a_synchronous_rpdo_after_the_sync_window_is_discarded() {
     assert_eq!(m.drive.stats().rpdo_outside_window, 1);
     assert!(m.emcy_codes().contains(&0x8210), "{:?}", m.emcy_codes());
 }
+
+#[test]
+fn a_change_of_mode_takes_as_long_as_the_quirk_says_and_the_old_mode_holds_meanwhile() {
+    let mut emu = EmulatorConfig::default();
+    emu.quirks.mode_switch_ms = 50;
+    let mut m = Master::with(emu);
+    let before = m.read(0x6061, 0).unwrap();
+    assert_ne!(before, [10]);
+    let asked = m.now;
+    m.write(0x6060, 0, &[10]).unwrap();
+    assert_eq!(m.read(0x6060, 0).unwrap(), [10]);
+    assert_eq!(m.read(0x6061, 0).unwrap(), before);
+    assert_eq!(
+        m.drive.next_deadline(),
+        Some(asked + Duration::from_millis(50))
+    );
+    m.now += Duration::from_millis(49);
+    m.drive.poll(m.now);
+    assert_eq!(m.read(0x6061, 0).unwrap(), before);
+    m.now += Duration::from_millis(1);
+    m.drive.poll(m.now);
+    assert_eq!(m.read(0x6061, 0).unwrap(), [10]);
+    assert_eq!(m.drive.next_deadline(), None);
+    // The mode in effect asked for again: nothing to switch, at once.
+    m.write(0x6060, 0, &[10]).unwrap();
+    assert_eq!(m.drive.next_deadline(), None);
+    assert_eq!(m.read(0x6061, 0).unwrap(), [10]);
+
+    // By default, at once.
+    let mut m = Master::new();
+    m.write(0x6060, 0, &[10]).unwrap();
+    assert_eq!(m.read(0x6061, 0).unwrap(), [10]);
+}
+
+#[test]
+fn a_change_of_mode_under_halt_is_taken_ignored_or_refused_as_the_quirk_says() {
+    for under_halt in [UnderHalt::Taken, UnderHalt::Ignored, UnderHalt::Refused] {
+        let mut emu = EmulatorConfig::default();
+        emu.quirks.mode_change_under_halt = under_halt;
+        let mut m = Master::with(emu);
+        let before = m.read(0x6061, 0).unwrap();
+        m.write(0x6040, 0, &0x0100u16.to_le_bytes()).unwrap();
+        let (asked, shown) = match under_halt {
+            UnderHalt::Taken => {
+                m.write(0x6060, 0, &[10]).unwrap();
+                ([10].to_vec(), [10].to_vec())
+            }
+            UnderHalt::Ignored => {
+                m.write(0x6060, 0, &[10]).unwrap();
+                ([10].to_vec(), before.clone())
+            }
+            UnderHalt::Refused => {
+                assert_eq!(m.abort(0x6060, 0, &[10]), SdoAbortCode::DeviceState);
+                (before.clone(), before.clone())
+            }
+        };
+        assert_eq!(m.read(0x6060, 0).unwrap(), asked, "{under_halt:?}");
+        assert_eq!(m.read(0x6061, 0).unwrap(), shown, "{under_halt:?}");
+        // Halt cleared: taken.
+        m.write(0x6040, 0, &[0, 0]).unwrap();
+        m.write(0x6060, 0, &[10]).unwrap();
+        assert_eq!(m.read(0x6061, 0).unwrap(), [10], "{under_halt:?}");
+    }
+}
