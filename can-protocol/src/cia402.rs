@@ -496,6 +496,24 @@ impl Mode {
     }
 }
 
+impl fmt::Display for Mode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::NoMode => "no mode",
+            Self::ProfilePosition => "profile position",
+            Self::Velocity => "velocity",
+            Self::ProfileVelocity => "profile velocity",
+            Self::ProfileTorque => "profile torque",
+            Self::Homing => "homing",
+            Self::InterpolatedPosition => "interpolated position",
+            Self::CyclicSyncPosition => "cyclic synchronous position",
+            Self::CyclicSyncVelocity => "cyclic synchronous velocity",
+            Self::CyclicSyncTorque => "cyclic synchronous torque",
+            Self::Manufacturer(_) => "manufacturer specific",
+        })
+    }
+}
+
 /// 0x6502 supported drive modes from a list of modes.
 pub fn supported_modes(modes: &[Mode]) -> u32 {
     modes

@@ -70,6 +70,9 @@ pub struct LimitsConfig {
     pub master_heartbeat_ms: u16,
     /// Each bring-up step waits at most this long \[ms\] (boot-up, each CiA 402 transition).
     pub bringup_timeout_ms: u32,
+    /// After the mode is set, 0x6061 is awaited this long to show cyclic synchronous
+    /// torque \[ms\]: some drives take seconds to change mode (a Festo CMMP-AS 3-6 s).
+    pub mode_switch_timeout_ms: u32,
     /// Each SDO answer is awaited this long \[ms\]: real drives answer within tens of ms,
     /// slower just after a reset.
     pub sdo_timeout_ms: u32,
@@ -92,6 +95,7 @@ impl Default for LimitsConfig {
             drive_heartbeat_ms: 100,
             master_heartbeat_ms: 100,
             bringup_timeout_ms: 3000,
+            mode_switch_timeout_ms: 10_000,
             sdo_timeout_ms: 500,
             sdo_retries: 1,
             stop_timeout_ms: 1000,
@@ -432,6 +436,7 @@ impl Config {
             ("drive_heartbeat_ms", l.drive_heartbeat_ms.into()),
             ("master_heartbeat_ms", l.master_heartbeat_ms.into()),
             ("bringup_timeout_ms", l.bringup_timeout_ms),
+            ("mode_switch_timeout_ms", l.mode_switch_timeout_ms),
             ("sdo_timeout_ms", l.sdo_timeout_ms),
             ("stop_timeout_ms", l.stop_timeout_ms),
             ("max_tx_queue_full", l.max_tx_queue_full),

@@ -43,7 +43,7 @@ pub struct DriveFacts {
 }
 
 /// The entries the plan reads (beside the PDO parameters).
-pub const QUERIED: [(u16, u8); 18] = [
+pub const QUERIED: [(u16, u8); 19] = [
     (index::DEVICE_TYPE, 0),
     (index::IDENTITY, 1),
     (index::IDENTITY, 2),
@@ -62,6 +62,7 @@ pub const QUERIED: [(u16, u8); 18] = [
     (index::SI_UNIT_VELOCITY, 0),
     (index::TARGET_TORQUE, 0),
     (index::MODES, 0),
+    (index::CONTROLWORD, 0),
 ];
 
 impl DriveFacts {
@@ -584,8 +585,26 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
         );
     }
 
-    // The mode, last before the enable sequence.
+    // The mode, last before the enable sequence; halt cleared first where a master left it
+    // set, for drives refuse or ignore a change of mode under halt (REAL-DRIVES.md).
     if facts.has(index::MODES, 0) {
+        if let Some(word) = facts
+            .value(index::CONTROLWORD, 0)
+            .filter(|w| *w as u16 & cia402::cw::HALT != 0)
+        {
+            w(
+                &mut p,
+                index::CONTROLWORD,
+                0,
+                Value::U16(0),
+                &format!(
+                    "halt cleared (controlword 0x{word:04X} has bit 8 set): drives refuse or ignore a change of mode while it is"
+                ),
+            );
+            p.warnings.push(format!(
+                "controlword 0x{word:04X}: halt (bit 8) left set, by another master or an earlier session; cleared (0x6040 = 0) before the mode is set"
+            ));
+        }
         w(
             &mut p,
             index::MODES,

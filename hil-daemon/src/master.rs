@@ -104,9 +104,20 @@ pub enum BringUpError {
         /// Each missing capability.
         reasons: Vec<String>,
     },
-    /// 0x6061 does not confirm CST.
-    #[error("drive reports mode 0x6061 = {0}, not 10 (cyclic synchronous torque)")]
-    ModeNotConfirmed(i8),
+    /// 0x6061 did not confirm CST in time.
+    #[error(
+        "node {node} did not confirm cyclic synchronous torque within {:.2} s: 0x6061 (modes of operation display) = {display} ({}), 0x6060 = 10 written and read back (a drive still changing its mode needs a longer limits.mode_switch_timeout_ms)",
+        waited.as_secs_f64(),
+        mode_name(*display)
+    )]
+    ModeNotConfirmed {
+        /// The node.
+        node: NodeId,
+        /// What 0x6061 showed last.
+        display: i8,
+        /// How long it was awaited.
+        waited: Duration,
+    },
     /// The bus failed.
     #[error(transparent)]
     Bus(#[from] can_protocol::bus::BusError),
@@ -228,6 +239,8 @@ pub struct BringUp<'a> {
     pub input: PlanInput<'a>,
     /// Waiting for boot-up and for each CiA 402 transition.
     pub timeout: Duration,
+    /// Waiting for 0x6061 to show cyclic synchronous torque once the mode is set.
+    pub mode_timeout: Duration,
     /// Each SDO response.
     pub sdo_timeout: Duration,
     /// Retries of an SDO transfer that timed out.
@@ -278,6 +291,52 @@ fn name(index: u16) -> &'static str {
         0x6076 => "motor rated torque",
         0x6502 => "supported drive modes",
         _ => "object",
+    }
+}
+
+/// A 0x6061 value's mode, as the messages name it.
+fn mode_name(code: i8) -> String {
+    Mode::from_code(code).map_or_else(|| "reserved".into(), |m| m.to_string())
+}
+
+/// Reads 0x6061 until it shows cyclic synchronous torque, at most `timeout`: a drive may
+/// take seconds to change mode (REAL-DRIVES.md), and shows the old mode or a
+/// manufacturer's own meanwhile.
+async fn confirm_mode(
+    sdo: &mut Sdo<'_>,
+    node: NodeId,
+    timeout: Duration,
+) -> Result<(), BringUpError> {
+    let asked = Instant::now();
+    let mut shown = Vec::new();
+    loop {
+        let display = sdo.read_uint(0x6061, 0, 1).await? as u8 as i8;
+        if display == Mode::CyclicSyncTorque.code() {
+            if !shown.is_empty() {
+                let meanwhile: Vec<String> = shown
+                    .iter()
+                    .map(|c| format!("{c} ({})", mode_name(*c)))
+                    .collect();
+                tracing::info!(
+                    "node {node} confirmed cyclic synchronous torque in 0x6061 after {:.3} s (it showed {} meanwhile)",
+                    asked.elapsed().as_secs_f64(),
+                    meanwhile.join(", then ")
+                );
+            }
+            return Ok(());
+        }
+        if shown.last() != Some(&display) {
+            shown.push(display);
+        }
+        let waited = asked.elapsed();
+        if waited >= timeout {
+            return Err(BringUpError::ModeNotConfirmed {
+                node,
+                display,
+                waited,
+            });
+        }
+        tokio::time::sleep(STOP_POLL.min(timeout - waited)).await;
     }
 }
 
@@ -645,9 +704,10 @@ pub async fn gather_facts(
 /// heard ([`BringUp::sync_listen`]), pre-operational, a drive
 /// found switched on or enabled brought down (quick stop, disable voltage), what the
 /// drive has, the plan (refused before any write if the drive cannot run the config),
-/// target torque 0, PDOs by the CiA 301 procedure, SYNC period, heartbeats, 0x6060 = 10,
-/// every write read back; NMT start; 0x6061 = 10 confirmed; then one CiA 402 transition at
-/// a time, each confirmed in 0x6041.
+/// target torque 0, PDOs by the CiA 301 procedure, SYNC period, heartbeats, halt cleared
+/// where it was left set, 0x6060 = 10, every write read back; NMT start; 0x6061 = 10
+/// confirmed (read until it is, up to [`BringUp::mode_timeout`]); then one CiA 402
+/// transition at a time, each confirmed in 0x6041.
 pub async fn bring_up(bus: &mut AsyncBus, b: &BringUp<'_>) -> Result<DriveInfo, BringUpError> {
     bring_up_until(bus, b, &|| None).await
 }
@@ -925,10 +985,7 @@ async fn steps(
         }
         .encode(),
     )?;
-    let display = sdo.read_uint(0x6061, 0, 1).await? as u8 as i8;
-    if display != Mode::CyclicSyncTorque.code() {
-        return Err(BringUpError::ModeNotConfirmed(display));
-    }
+    confirm_mode(&mut sdo, node, b.mode_timeout).await?;
     walk_to(&mut sdo, Target::OperationEnabled, b.timeout).await?;
     Ok(DriveInfo {
         device_type,

@@ -861,6 +861,7 @@ fn supervise(
         let bring = BringUp {
             input: plan_input(cfg, node, master_node),
             timeout: Duration::from_millis(l.bringup_timeout_ms.into()),
+            mode_timeout: Duration::from_millis(l.mode_switch_timeout_ms.into()),
             sdo_timeout: Duration::from_millis(l.sdo_timeout_ms.into()),
             sdo_retries: l.sdo_retries,
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),

@@ -955,3 +955,54 @@ fn settling_time_is_counted_from_the_step() {
     assert_eq!(later["rise_time_s"], now["rise_time_s"]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A drive that takes its time to change mode (`[emulator.quirks] mode_switch_ms`) is
+/// waited for, and the wait logged; one slower than `limits.mode_switch_timeout_ms` is a
+/// refused bring-up that names the key, with its log finished.
+#[test]
+fn a_drive_slow_to_change_mode_is_waited_for_up_to_the_configured_limit() {
+    let dir = scratch_dir("cli-mode-switch");
+    let slow = config_with(
+        &dir,
+        "paper-exp2.toml",
+        "[emulator.quirks]\nmode_switch_ms = 300",
+    );
+    let out = daemon_run(
+        &slow,
+        &dir.join("slow.mcap"),
+        &["--pace", "lockstep", "--duration", "0.2"],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("node 1 confirmed cyclic synchronous torque in 0x6061 after 0.")
+            && stderr.contains("(it showed 0 (no mode) meanwhile)"),
+        "{stderr}"
+    );
+
+    let too_slow = config_with(
+        &dir,
+        "paper-exp2.toml",
+        "[emulator.quirks]\nmode_switch_ms = 5000\n[limits]\nmode_switch_timeout_ms = 200",
+    );
+    let mcap = dir.join("too-slow.mcap");
+    let out = daemon_run(
+        &too_slow,
+        &mcap,
+        &["--pace", "lockstep", "--duration", "0.2"],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("did not confirm cyclic synchronous torque within 0.")
+            && stderr.contains("= 0 (no mode)")
+            && stderr.contains("limits.mode_switch_timeout_ms"),
+        "{stderr}"
+    );
+    assert!(
+        !read_messages(&std::fs::read(&mcap).unwrap())
+            .unwrap()
+            .truncated
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

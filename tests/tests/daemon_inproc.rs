@@ -456,6 +456,7 @@ fn bring(cfg: &Config, timeout_ms: u64) -> BringUp<'_> {
     BringUp {
         input,
         timeout: Duration::from_millis(timeout_ms),
+        mode_timeout: Duration::from_millis(timeout_ms),
         sdo_timeout: Duration::from_millis(timeout_ms),
         sdo_retries: 0,
         stop_timeout: Duration::from_millis(timeout_ms),
@@ -469,16 +470,124 @@ fn bring_up(
     with_drive: bool,
     rule: impl FnMut(From, &CanFrame) -> Verdict + Send + 'static,
 ) -> Result<master::DriveInfo, BringUpError> {
-    let cfg = load("paper-exp2.toml");
+    bring_up_of(&load("paper-exp2.toml"), with_drive, |_| {}, rule)
+}
+
+/// [`bring_up`] of `cfg`'s drive, its [`BringUp`] as `tune` leaves it.
+fn bring_up_of(
+    cfg: &Config,
+    with_drive: bool,
+    tune: impl FnOnce(&mut BringUp<'_>),
+    rule: impl FnMut(From, &CanFrame) -> Verdict + Send + 'static,
+) -> Result<master::DriveInfo, BringUpError> {
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
     let _proxy = Proxy::spawn(&master_bus, &drive_bus, rule);
     let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
     let rt = runtime();
     let emu =
-        with_drive.then(|| InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap());
-    let result = rt.block_on(master::bring_up(&mut async_bus, &bring(&cfg, 300)));
+        with_drive.then(|| InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap());
+    let mut b = bring(cfg, 300);
+    tune(&mut b);
+    let result = rt.block_on(master::bring_up(&mut async_bus, &b));
     drop(emu);
     result
+}
+
+/// SDO downloads (index, value), in order.
+type Downloads = std::sync::Arc<std::sync::Mutex<Vec<(u16, Vec<u8>)>>>;
+
+/// The SDO downloads of the daemon's frames into `to`.
+fn downloads_into(to: &Downloads) -> impl FnMut(From, &CanFrame) -> Verdict + Send + 'static {
+    let to = std::sync::Arc::clone(to);
+    move |from, f| {
+        if from == From::Master
+            && let Ok(SdoRequest::InitiateDownload { index, data, .. }) =
+                SdoRequest::decode(f, 0x601)
+        {
+            let bytes = data.expedited_bytes().unwrap_or_default().to_vec();
+            to.lock().unwrap().push((index, bytes));
+        }
+        Verdict::Forward
+    }
+}
+
+#[test]
+fn a_drive_slow_to_change_mode_is_waited_for_and_one_that_never_does_is_named() {
+    let mut cfg = load("paper-exp2.toml");
+    cfg.emulator.quirks.mode_switch_ms = 400;
+    let info = bring_up_of(
+        &cfg,
+        true,
+        |b| b.mode_timeout = Duration::from_secs(5),
+        forward,
+    )
+    .unwrap();
+    assert!(info.plan.usable());
+
+    // Awaited for less than the drive takes: the error names the node, the object, what it
+    // shows and how long it was awaited.
+    let e = bring_up_of(
+        &cfg,
+        true,
+        |b| b.mode_timeout = Duration::from_millis(150),
+        forward,
+    )
+    .unwrap_err();
+    let BringUpError::ModeNotConfirmed {
+        display, waited, ..
+    } = &e
+    else {
+        panic!("{e}")
+    };
+    assert_eq!(*display, 0, "{e}");
+    assert!(*waited >= Duration::from_millis(150), "{e}");
+    let text = e.to_string();
+    assert!(
+        text.starts_with("node 1 did not confirm cyclic synchronous torque within")
+            && text.contains("0x6061 (modes of operation display) = 0 (no mode)"),
+        "{text}"
+    );
+}
+
+#[test]
+fn a_drive_left_with_halt_set_has_it_cleared_before_its_mode_is_set() {
+    use plant_emulator::emulator_config::{ObjectValue, UnderHalt};
+    for under_halt in [UnderHalt::Ignored, UnderHalt::Refused] {
+        let mut cfg = load("paper-exp2.toml");
+        cfg.emulator.quirks.mode_change_under_halt = under_halt;
+        cfg.emulator
+            .values
+            .insert("0x6040".into(), ObjectValue::Integer(0x0100));
+        let downloads = Downloads::default();
+        let info = bring_up_of(&cfg, true, |_| {}, downloads_into(&downloads))
+            .unwrap_or_else(|e| panic!("{under_halt:?}: {e}"));
+        let clear = info
+            .plan
+            .writes
+            .iter()
+            .find(|w| w.index == 0x6040)
+            .unwrap_or_else(|| panic!("{under_halt:?}: no halt cleared in {:?}", info.plan.writes));
+        assert!(clear.why.contains("0x0100 has bit 8 set"), "{}", clear.why);
+        // Halt cleared, then the mode: the first controlword is 0, before 0x6060.
+        let sent = downloads.lock().unwrap().clone();
+        let at = |index| sent.iter().position(|(i, _)| *i == index).unwrap();
+        assert_eq!(sent[at(0x6040)].1, [0, 0], "{under_halt:?}");
+        assert!(at(0x6040) < at(0x6060), "{under_halt:?}: {sent:02X?}");
+    }
+
+    // A controlword without halt: nothing written before the mode.
+    let downloads = Downloads::default();
+    let info = bring_up_of(
+        &load("paper-exp2.toml"),
+        true,
+        |_| {},
+        downloads_into(&downloads),
+    )
+    .unwrap();
+    assert!(info.plan.writes.iter().all(|w| w.index != 0x6040));
+    let sent = downloads.lock().unwrap().clone();
+    let at = |index| sent.iter().position(|(i, _)| *i == index).unwrap();
+    assert!(at(0x6060) < at(0x6040), "{sent:02X?}");
 }
 
 fn sdo_upload_of(f: &CanFrame, index: u16) -> bool {

@@ -391,3 +391,52 @@ fn the_daemons_watch_goes_into_its_own_or_a_free_consumer_entry() {
         p.warnings
     );
 }
+
+#[test]
+fn halt_left_set_is_cleared_just_before_the_mode() {
+    let d = DriveConfig::default();
+    let k = keys(&[]);
+    let with_controlword = |word: i64| {
+        let mut f = builtin_facts();
+        f.entries.insert(
+            (0x6040, 0),
+            Fact {
+                value: Some(word),
+                writable: Some(true),
+            },
+        );
+        plan(&input(&d, &k), &f)
+    };
+    // Halt (bit 8) left set, with enable operation or alone: 0 (disable voltage), the
+    // write before the mode.
+    for word in [0x0100, 0x010F] {
+        let p = with_controlword(word);
+        let n = p.writes.len();
+        assert_eq!(p.writes[n - 1].index, 0x6060, "0x{word:04X}");
+        assert_eq!(
+            (p.writes[n - 2].index, &p.writes[n - 2].value),
+            (0x6040, &Value::U16(0)),
+            "0x{word:04X}"
+        );
+        assert!(
+            p.writes[n - 2].why.contains("bit 8"),
+            "{}",
+            p.writes[n - 2].why
+        );
+        assert!(
+            p.warnings
+                .iter()
+                .any(|w| w.contains("halt (bit 8) left set")),
+            "{:?}",
+            p.warnings
+        );
+    }
+    // Without halt (as the built-in drive boots, 0): not written.
+    for p in [
+        with_controlword(0x000F),
+        plan(&input(&d, &k), &builtin_facts()),
+    ] {
+        assert!(p.writes.iter().all(|w| w.index != 0x6040), "{:?}", p.writes);
+        assert!(p.warnings.is_empty(), "{:?}", p.warnings);
+    }
+}
