@@ -511,6 +511,74 @@ fn downloads_into(to: &Downloads) -> impl FnMut(From, &CanFrame) -> Verdict + Se
     }
 }
 
+/// A bring-up whose drive's first `lost` answers to the 0x1000 upload never arrive, with
+/// `retries`: its result, the 0x1000 uploads and the timeout aborts the daemon sent.
+fn bring_up_losing_answers(
+    lost: u32,
+    retries: u32,
+) -> (Result<master::DriveInfo, BringUpError>, u32, u32) {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicU32, Ordering};
+    let (uploads, aborts) = (Arc::new(AtomicU32::new(0)), Arc::new(AtomicU32::new(0)));
+    let (u, a) = (Arc::clone(&uploads), Arc::clone(&aborts));
+    let mut dropped = 0;
+    let result = bring_up_of(
+        &load("paper-exp2.toml"),
+        true,
+        |b| {
+            b.sdo_timeout = Duration::from_millis(100);
+            b.sdo_retries = retries;
+        },
+        move |from, f| {
+            if from == From::Master {
+                match SdoRequest::decode(f, 0x601) {
+                    Ok(SdoRequest::InitiateUpload { index: 0x1000, .. }) => {
+                        u.fetch_add(1, Ordering::SeqCst);
+                    }
+                    Ok(SdoRequest::Abort {
+                        index: 0x1000,
+                        code: SdoAbortCode::Timeout,
+                        ..
+                    }) => {
+                        a.fetch_add(1, Ordering::SeqCst);
+                    }
+                    _ => {}
+                }
+            } else if sdo_upload_of(f, 0x1000) && dropped < lost {
+                dropped += 1;
+                return Verdict::Drop;
+            }
+            Verdict::Forward
+        },
+    );
+    (
+        result,
+        uploads.load(Ordering::SeqCst),
+        aborts.load(Ordering::SeqCst),
+    )
+}
+
+#[test]
+fn an_sdo_answer_lost_is_asked_for_again_as_often_as_configured() {
+    // One answer lost, one retry: the transfer aborted (0x05040000, CiA 301), asked again,
+    // and the bring-up goes on.
+    let (r, uploads, aborts) = bring_up_losing_answers(1, 1);
+    assert!(r.is_ok(), "{r:?}");
+    assert_eq!((uploads, aborts), (2, 1));
+    // No retry, or more answers lost than retries: the timeout names the object.
+    for (lost, retries) in [(1, 0), (2, 1)] {
+        let (r, uploads, aborts) = bring_up_losing_answers(lost, retries);
+        let e = r.unwrap_err();
+        let text = e.to_string();
+        assert!(
+            text.contains("0x1000:00 (device type)")
+                && text.contains("did not answer within 100ms"),
+            "{text}"
+        );
+        assert_eq!((uploads, aborts), (retries + 1, retries + 1), "{text}");
+    }
+}
+
 #[test]
 fn a_drive_slow_to_change_mode_is_waited_for_and_one_that_never_does_is_named() {
     let mut cfg = load("paper-exp2.toml");
