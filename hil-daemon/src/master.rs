@@ -295,7 +295,7 @@ fn name(index: u16) -> &'static str {
 }
 
 /// A 0x6061 value's mode, as the messages name it.
-fn mode_name(code: i8) -> String {
+pub(crate) fn mode_name(code: i8) -> String {
     Mode::from_code(code).map_or_else(|| "reserved".into(), |m| m.to_string())
 }
 

@@ -43,7 +43,7 @@ pub struct Watch {
 }
 
 /// What `probe --node-id N` found.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Default, Serialize)]
 pub struct ProbeReport {
     /// The node.
     pub node: u8,
@@ -69,6 +69,8 @@ pub struct ProbeReport {
     pub statusword: Option<u16>,
     /// 0x6041 decoded.
     pub state: Option<String>,
+    /// 0x6040, as the drive holds it (the last master's controlword).
+    pub controlword: Option<u16>,
     /// 0x6061.
     pub mode_display: Option<i8>,
     /// 0x1001.
@@ -207,6 +209,7 @@ pub async fn probe(
         state: statusword.map(|w| {
             State::from_statusword(w).map_or_else(|| "undefined".to_owned(), |s| s.to_string())
         }),
+        controlword: u(&mut sdo, 0x6040, 0).await?.map(|v| v as u16),
         mode_display: u(&mut sdo, 0x6061, 0).await?.map(|v| v as u8 as i8),
         error_register: u(&mut sdo, 0x1001, 0).await?.map(|v| v as u8),
         error_history,
@@ -343,7 +346,24 @@ pub fn render(r: &ProbeReport) -> String {
             .map_or_else(|| "absent".to_owned(), |w| format!("0x{w:04X}")),
         opt(r.state.as_ref())
     );
-    let _ = writeln!(s, "  mode 0x6061        {}", opt(r.mode_display));
+    let halt = r
+        .controlword
+        .filter(|w| w & can_protocol::cia402::cw::HALT != 0)
+        .map_or("", |_| " (halt set: some drives refuse or ignore a change of mode under it; the bring-up clears it)");
+    let _ = writeln!(
+        s,
+        "  control 0x6040     {}{halt}",
+        r.controlword
+            .map_or_else(|| "absent".to_owned(), |w| format!("0x{w:04X}"))
+    );
+    let _ = writeln!(
+        s,
+        "  mode 0x6061        {}",
+        r.mode_display.map_or_else(
+            || "absent".to_owned(),
+            |m| format!("{m} ({})", crate::master::mode_name(m))
+        )
+    );
     let _ = writeln!(
         s,
         "  error register     {}; history 0x1003: {}",
@@ -397,4 +417,42 @@ pub fn render(r: &ProbeReport) -> String {
         );
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_text_names_the_mode_and_a_halt_left_set() {
+        let r = ProbeReport {
+            node: 1,
+            controlword: Some(0x0106),
+            mode_display: Some(-1),
+            ..ProbeReport::default()
+        };
+        let text = render(&r);
+        assert!(
+            text.contains("control 0x6040     0x0106 (halt set: ")
+                && text.contains("mode 0x6061        -1 (manufacturer specific)"),
+            "{text}"
+        );
+        let r = ProbeReport {
+            controlword: Some(0x000F),
+            mode_display: Some(10),
+            ..r
+        };
+        let text = render(&r);
+        assert!(
+            text.contains("control 0x6040     0x000F\n")
+                && text.contains("mode 0x6061        10 (cyclic synchronous torque)"),
+            "{text}"
+        );
+        let text = render(&ProbeReport::default());
+        assert!(
+            text.contains("control 0x6040     absent")
+                && text.contains("mode 0x6061        absent"),
+            "{text}"
+        );
+    }
 }

@@ -107,6 +107,7 @@ fn run_and_analyze(drive: &str, node: u8, dir: &std::path::Path) -> (Value, Valu
     let emu = booted(node, || emulator(&config(drive), &emu_mcap, &[]));
     let p = probe(node, if drive == "c5e" { 16 } else { 8 });
     assert_eq!(p["state"], "switch on disabled", "{p}");
+    assert_eq!(p["controlword"], 0, "as it booted: {p}");
     let d = Daemon::spawn(&config(drive), &mcap, &["--pace", "asap"]);
     let (status, report) = d.finish();
     // Stopped and confirmed disabled, the drive was released: it watches no heartbeat,
@@ -119,6 +120,10 @@ fn run_and_analyze(drive: &str, node: u8, dir: &std::path::Path) -> (Value, Valu
     assert_eq!(report["drive"]["released"], watched, "{drive}: {report}");
     let after = probe(node, if drive == "c5e" { 16 } else { 8 });
     assert_eq!(after["watches"], serde_json::json!([]), "{drive}: {after}");
+    // Left in the mode the run set, with the safe stop's last controlword: quick stop
+    // (0x0002), which took the drive to switch on disabled.
+    assert_eq!(after["mode_display"], 10, "{drive}: {after}");
+    assert_eq!(after["controlword"], 2, "{drive}: {after}");
     let emulator_said = stop_emulator(emu);
     assert!(status.success(), "{drive}: {report}");
     assert_eq!(report["stop_cause"], "duration");
