@@ -132,15 +132,18 @@ pub enum BringUpError {
         /// Why the bring-down was not confirmed.
         why: String,
     },
-    /// SYNC on the bus before the bring-up, with the daemon to be its SYNC producer.
+    /// Another master heard before the bring-up ([`Heard`]): SYNC, with the daemon to be
+    /// its SYNC producer, or RPDOs or SDO requests to the drive.
     #[error(
-        "{syncs} SYNC frame(s) (COB-ID 0x080) heard in the {listened:?} before the bring-up: another master is running on this bus (another hil-daemon, a vendor tool?), and nothing was sent, to node {node} or the bus; stop it, or set cycle.sync_producer = false if that node is this bus's SYNC producer"
+        "{} heard in the {listened:?} before the bring-up: another master is running on this bus (another hil-daemon, a vendor tool?), and nothing was sent, to node {node} or the bus; stop it{}",
+        heard.describe(*node),
+        if heard.syncs > 0 { ", or set cycle.sync_producer = false if it is this bus's SYNC producer" } else { "" }
     )]
     AnotherMaster {
         /// The node.
         node: NodeId,
-        /// SYNC frames heard.
-        syncs: u32,
+        /// What was heard.
+        heard: Heard,
         /// How long the bus was listened to.
         listened: Duration,
     },
@@ -247,10 +250,11 @@ pub struct BringUp<'a> {
     pub sdo_retries: u32,
     /// An interrupted bring-up's bring-down: quick stop and disable, each confirmed.
     pub stop_timeout: Duration,
-    /// Listen this long from the start for another master's SYNC, before anything is sent
-    /// to the drive (with the daemon to be the SYNC producer: `input.sync_producer`);
-    /// `None`: not at all (the embedded drive's bus, which has no other master).
-    pub sync_listen: Option<Duration>,
+    /// Listen this long from the start for another master, before anything is sent to the
+    /// drive: its SYNC (with the daemon to be the SYNC producer: `input.sync_producer`), or
+    /// its RPDOs or SDO requests to the drive ([`Heard`]); `None`: not at all (the embedded
+    /// drive's bus, which has no other master).
+    pub listen: Option<Duration>,
     /// Notified once the bus is the daemon's (no other master heard), before the drive is
     /// configured: the daemon's heartbeat starts then, so a refused run sends nothing.
     pub on_air: Option<std::sync::Arc<tokio::sync::Notify>>,
@@ -566,15 +570,75 @@ fn sized(index: u16, sub: u8, bytes: &[u8], size: usize) -> Result<u64, BringUpE
 /// How often a wait for the drive asks whether to stop.
 const STOP_POLL: Duration = Duration::from_millis(10);
 
-/// Listens until `end`, asking `stop` every [`STOP_POLL`], counting SYNC frames into
-/// `syncs` if given; with `until_alive`, returns `true` at the node's boot-up or
-/// heartbeat.
+/// Another master's frames heard before the bring-up sent anything: the frames that
+/// would make the daemon a second master (the SYNC it is to produce, the commands and the
+/// SDO channel of its drive, which serves one client at a time).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Heard {
+    /// SYNC frames (COB-ID 0x080), counted with the daemon to be the SYNC producer.
+    pub syncs: u32,
+    /// RPDOs to the drive (the predefined connection set's four: 0x200, 0x300, 0x400,
+    /// 0x500 + node).
+    pub rpdos: u32,
+    /// The last RPDO COB-ID heard.
+    pub rpdo_cob_id: u16,
+    /// SDO requests to the drive (0x600 + node): another client on its SDO channel.
+    pub sdo_requests: u32,
+}
+
+impl Heard {
+    /// Whether another master was heard.
+    pub fn any(&self) -> bool {
+        self.syncs + self.rpdos + self.sdo_requests > 0
+    }
+
+    /// What was heard, as the error says it.
+    pub fn describe(&self, node: NodeId) -> String {
+        let mut parts = Vec::new();
+        if self.syncs > 0 {
+            parts.push(format!("{} SYNC frame(s) (COB-ID 0x080)", self.syncs));
+        }
+        if self.rpdos > 0 {
+            parts.push(format!(
+                "{} RPDO(s) to node {node} (COB-ID 0x{:03X})",
+                self.rpdos, self.rpdo_cob_id
+            ));
+        }
+        if self.sdo_requests > 0 {
+            parts.push(format!(
+                "{} SDO request(s) to node {node} (COB-ID 0x{:03X}, another SDO client)",
+                self.sdo_requests,
+                cob::sdo_rx(node)
+            ));
+        }
+        parts.join(", ")
+    }
+
+    /// Counts a frame of COB-ID `id` if it is another master's.
+    fn count(&mut self, id: u16, node: NodeId, syncs_foreign: bool) {
+        if id == cob::SYNC {
+            if syncs_foreign {
+                self.syncs += 1;
+            }
+        } else if (1..=4).any(|n| id == cob::rpdo(n, node)) {
+            self.rpdos += 1;
+            self.rpdo_cob_id = id;
+        } else if id == cob::sdo_rx(node) {
+            self.sdo_requests += 1;
+        }
+    }
+}
+
+/// Listens until `end`, asking `stop` every [`STOP_POLL`], counting another master's
+/// frames into `heard` if given (SYNC only with `syncs_foreign`); with `until_alive`,
+/// returns `true` at the node's boot-up or heartbeat.
 async fn listen(
     bus: &mut AsyncBus,
     node: NodeId,
     end: Instant,
     until_alive: bool,
-    mut syncs: Option<&mut u32>,
+    mut heard: Option<&mut Heard>,
+    syncs_foreign: bool,
     stop: StopCheck<'_>,
 ) -> Result<bool, BringUpError> {
     while let Some(left) = end.checked_duration_since(Instant::now()) {
@@ -583,12 +647,12 @@ async fn listen(
         }
         match bus.read_frame_timeout(left.min(STOP_POLL)).await {
             Ok(Some(r)) => {
-                if r.frame.standard_id() == Some(cob::SYNC) {
-                    // (Also one queued before the filters were set.)
-                    if let Some(n) = syncs.as_deref_mut() {
-                        *n += 1;
-                    }
-                } else if until_alive
+                let id = r.frame.standard_id().unwrap_or(u16::MAX);
+                if let Some(h) = heard.as_deref_mut() {
+                    // (Also a frame queued before the filters were set.)
+                    h.count(id, node, syncs_foreign);
+                }
+                if until_alive
                     && let Ok(hb) = Heartbeat::decode(&r.frame)
                     && hb.node == node
                 {
@@ -701,7 +765,7 @@ pub async fn gather_facts(
 /// its filters are set for SDO responses, heartbeat and EMCY of the drive.
 ///
 /// Order (REAL-DRIVES.md): alive (else reset communication), no other master's SYNC
-/// heard ([`BringUp::sync_listen`]), pre-operational, a drive
+/// heard ([`BringUp::listen`]), pre-operational, a drive
 /// found switched on or enabled brought down (quick stop, disable voltage), what the
 /// drive has, the plan (refused before any write if the drive cannot run the config),
 /// target torque 0, PDOs by the CiA 301 procedure, SYNC period, heartbeats, halt cleared
@@ -842,27 +906,47 @@ async fn steps(
         CanFilter::standard(cob::emcy(node)),
         // Another master's NMT commands to the drive, for the supervision of the run.
         CanFilter::standard(cob::NMT),
-        // Another master's SYNC, before the bring-up only (`sync_listen`).
+        // Another master, before the bring-up only (`listen`): its SYNC, its commands and
+        // SDO requests to the drive.
         CanFilter::standard(cob::SYNC),
+        CanFilter::standard(cob::rpdo(1, node)),
+        CanFilter::standard(cob::rpdo(2, node)),
+        CanFilter::standard(cob::rpdo(3, node)),
+        CanFilter::standard(cob::rpdo(4, node)),
+        CanFilter::standard(cob::sdo_rx(node)),
     ];
-    let sync_listen = b.sync_listen.filter(|_| b.input.sync_producer);
-    let kept = if sync_listen.is_some() { 5 } else { 4 };
-    bus.set_filters(&filters[..kept])?;
+    let window = b.listen;
+    let syncs_foreign = b.input.sync_producer;
+    bus.set_filters(if window.is_some() {
+        &filters
+    } else {
+        &filters[..4]
+    })?;
     let started = Instant::now();
-    let mut syncs = 0;
-    let another_master = |syncs| {
+    let mut heard = Heard::default();
+    let another_master = |heard| {
         Err(BringUpError::AnotherMaster {
             node,
-            syncs,
+            heard,
             listened: started.elapsed(),
         })
     };
     // 1. Alive? Otherwise reset its communication and wait for the boot-up.
     let end = Instant::now() + b.timeout;
-    let watching = sync_listen.is_some();
-    if !listen(bus, node, end, true, watching.then_some(&mut syncs), stop).await? {
-        if syncs > 0 {
-            return another_master(syncs);
+    let watching = window.is_some();
+    if !listen(
+        bus,
+        node,
+        end,
+        true,
+        watching.then_some(&mut heard),
+        syncs_foreign,
+        stop,
+    )
+    .await?
+    {
+        if heard.any() {
+            return another_master(heard);
         }
         bus.write_frame(
             &NmtMessage {
@@ -872,7 +956,17 @@ async fn steps(
             .encode(),
         )?;
         let end = Instant::now() + b.timeout;
-        if !listen(bus, node, end, true, watching.then_some(&mut syncs), stop).await? {
+        if !listen(
+            bus,
+            node,
+            end,
+            true,
+            watching.then_some(&mut heard),
+            syncs_foreign,
+            stop,
+        )
+        .await?
+        {
             return Err(BringUpError::NoBootUp {
                 node,
                 waited: b.timeout,
@@ -880,10 +974,19 @@ async fn steps(
         }
     }
     // No other master: the bus listened to for the rest of the window.
-    if let Some(window) = sync_listen {
-        listen(bus, node, started + window, false, Some(&mut syncs), stop).await?;
-        if syncs > 0 {
-            return another_master(syncs);
+    if let Some(window) = window {
+        listen(
+            bus,
+            node,
+            started + window,
+            false,
+            Some(&mut heard),
+            syncs_foreign,
+            stop,
+        )
+        .await?;
+        if heard.any() {
+            return another_master(heard);
         }
         bus.set_filters(&filters[..4])?;
     }
@@ -1076,5 +1179,38 @@ pub async fn walk_to(
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_another_masters_frames_to_this_drive_are_heard() {
+        let node = NodeId::new(5).unwrap_or_else(|_| unreachable!());
+        let mut h = Heard::default();
+        // The drive's own frames, another node's channels, and SYNC with another producer
+        // expected: none of them.
+        for id in [0x185, 0x285, 0x585, 0x705, 0x085, 0x206, 0x604, 0x080] {
+            h.count(id, node, false);
+        }
+        assert!(!h.any(), "{h:?}");
+        for id in [0x205, 0x305, 0x405, 0x505, 0x605, 0x080] {
+            h.count(id, node, true);
+        }
+        assert_eq!(
+            h,
+            Heard {
+                syncs: 1,
+                rpdos: 4,
+                rpdo_cob_id: 0x505,
+                sdo_requests: 1,
+            }
+        );
+        assert_eq!(
+            h.describe(node),
+            "1 SYNC frame(s) (COB-ID 0x080), 4 RPDO(s) to node 5 (COB-ID 0x505), 1 SDO request(s) to node 5 (COB-ID 0x605, another SDO client)"
+        );
     }
 }

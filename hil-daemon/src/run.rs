@@ -743,10 +743,11 @@ enum Supervise {
     Os(&'static str, std::io::Error),
 }
 
-/// How long a bring-up on a shared bus listens, at least, for another master's SYNC
-/// before it sends anything to the drive (three periods, if longer): a few of another
-/// daemon's periods, or a vendor tool's slower SYNC. A slower one is caught once the run
-/// produces its own (three foreign SYNCs stop it).
+/// How long a bring-up on a shared bus listens, at least, for another master (its SYNC,
+/// RPDOs or SDO requests to the drive: `master::Heard`) before it sends anything to the
+/// drive (three periods, if longer): a few of another daemon's periods, or a vendor tool's
+/// slower SYNC. A slower SYNC is caught once the run produces its own (three foreign SYNCs
+/// stop it).
 pub const SYNC_LISTEN: Duration = Duration::from_millis(50);
 
 /// SIGINT and SIGTERM, seen as flags from when the command began ([`watch_signals`]).
@@ -865,7 +866,7 @@ fn supervise(
             sdo_timeout: Duration::from_millis(l.sdo_timeout_ms.into()),
             sdo_retries: l.sdo_retries,
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
-            sync_listen: shared_bus
+            listen: shared_bus
                 .then(|| SYNC_LISTEN.max(Duration::from_micros(cfg.cycle.period_us.into()) * 3)),
             on_air: Some(on_air),
         };

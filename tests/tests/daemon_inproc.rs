@@ -134,8 +134,9 @@ fn the_cycle_can_follow_another_sync_producer() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-#[test]
-fn a_bring_up_refuses_a_bus_where_another_master_sends_sync() {
+/// A run on a bus where another master sends `frame` every millisecond: its error, and
+/// the COB-IDs of what reached the drive from the daemon's side.
+fn run_beside_another_master(frame: CanFrame) -> (run::RunError, Vec<u16>) {
     use can_protocol::bus::Bus;
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::{Arc, Mutex};
@@ -154,13 +155,12 @@ fn a_bring_up_refuses_a_bus_where_another_master_sends_sync() {
     });
     let endpoints = daemon_endpoints(&master_bus);
     let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap();
-    // Another master's 1 kHz SYNC.
     let done = Arc::new(AtomicBool::new(false));
     let other = master_bus.endpoint();
     let other_done = Arc::clone(&done);
     let producer = std::thread::spawn(move || {
         while !other_done.load(Ordering::Relaxed) {
-            other.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
+            other.write_frame(&frame).unwrap();
             std::thread::sleep(Duration::from_millis(1));
         }
     });
@@ -175,23 +175,62 @@ fn a_bring_up_refuses_a_bus_where_another_master_sends_sync() {
     producer.join().unwrap();
     drop(proxy);
     emu.stop().unwrap();
-    let run::RunError::BringUp {
-        source: BringUpError::AnotherMaster { syncs, .. },
-        ..
-    } = &e
-    else {
-        panic!("not refused for another master: {e}");
-    };
-    assert!(*syncs > 0);
-    assert!(
-        e.to_string()
-            .contains("another master is running on this bus"),
-        "{e}"
-    );
-    // Nothing was sent, not even the daemon's heartbeat: only the other's SYNCs.
-    let reached = reached.lock().unwrap();
-    assert!(reached.iter().all(|&id| id == 0x080), "{reached:03X?}");
     std::fs::remove_dir_all(&dir).unwrap();
+    let reached = reached.lock().unwrap().clone();
+    (e, reached)
+}
+
+#[test]
+fn a_bring_up_refuses_a_bus_where_another_master_sends_sync_rpdos_or_sdo_requests() {
+    let sdo_read = SdoRequest::InitiateUpload {
+        index: 0x6041,
+        sub: 0,
+    }
+    .encode(0x601);
+    for (frame, said) in [
+        // Another master's 1 kHz SYNC.
+        (
+            CanFrame::standard(0x080, &[]),
+            "SYNC frame(s) (COB-ID 0x080)",
+        ),
+        // Its commands to the drive, event-driven, without a SYNC.
+        (
+            CanFrame::standard(0x201, &[0x0F, 0, 0, 0]),
+            "RPDO(s) to node 1 (COB-ID 0x201)",
+        ),
+        // A tool reading the drive over its one SDO channel.
+        (
+            sdo_read,
+            "SDO request(s) to node 1 (COB-ID 0x601, another SDO client)",
+        ),
+    ] {
+        let id = frame.standard_id().unwrap();
+        let (e, reached) = run_beside_another_master(frame);
+        let run::RunError::BringUp {
+            source: BringUpError::AnotherMaster { heard, .. },
+            ..
+        } = &e
+        else {
+            panic!("0x{id:03X}: not refused for another master: {e}");
+        };
+        assert!(heard.any(), "0x{id:03X}: {heard:?}");
+        let text = e.to_string();
+        assert!(
+            text.contains(said) && text.contains("another master is running on this bus"),
+            "{text}"
+        );
+        // The hint for a SYNC producer only where SYNC was heard.
+        assert_eq!(
+            text.contains("cycle.sync_producer = false"),
+            id == 0x080,
+            "{text}"
+        );
+        // Nothing was sent, not even the daemon's heartbeat: only the other's frames.
+        assert!(
+            reached.iter().all(|&r| r == id),
+            "0x{id:03X}: {reached:03X?}"
+        );
+    }
 }
 
 /// Runs the daemon against an emulator behind a proxy with `rule`.
@@ -460,7 +499,7 @@ fn bring(cfg: &Config, timeout_ms: u64) -> BringUp<'_> {
         sdo_timeout: Duration::from_millis(timeout_ms),
         sdo_retries: 0,
         stop_timeout: Duration::from_millis(timeout_ms),
-        sync_listen: Some(Duration::from_millis(50)),
+        listen: Some(Duration::from_millis(50)),
         on_air: None,
     }
 }

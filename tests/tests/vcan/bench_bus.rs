@@ -150,7 +150,8 @@ fn a_second_sync_producer_stops_the_run_safely() {
 fn a_second_daemon_on_the_bus_is_refused_before_it_touches_the_drive() {
     let dir = scratch_dir("bench-second-daemon");
     let (emu, d) = enabled(&dir, CONFIG);
-    // The same command again, in another terminal: it hears the first one's SYNC.
+    // The same command again, in another terminal: it hears the first one's SYNC and its
+    // commands to the drive.
     let second = dir.join("second.mcap");
     let out = hil_tests::hil_daemon(&[
         "run",
@@ -168,7 +169,9 @@ fn a_second_daemon_on_the_bus_is_refused_before_it_touches_the_drive() {
     let said = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{said}");
     assert!(
-        said.contains("another master is running on this bus"),
+        said.contains("another master is running on this bus")
+            && said.contains("SYNC frame(s) (COB-ID 0x080)")
+            && said.contains("RPDO(s) to node 1 (COB-ID 0x201)"),
         "{said}"
     );
     // The first run never saw it: it goes on to its Ctrl-C.
