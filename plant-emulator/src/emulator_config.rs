@@ -84,6 +84,10 @@ pub struct Quirks {
     pub mode_switch_ms: u32,
     /// A change of mode asked for while halt (controlword bit 8) is set.
     pub mode_change_under_halt: UnderHalt,
+    /// A TPDO COB-ID write (0x1800-0x19FF sub 1) that changes bit 30 (RTR not allowed) is
+    /// aborted with 0x06090030, as Roboteq's drives refuse one: a master must keep the bit
+    /// as the drive has it when it invalidates and re-validates a PDO.
+    pub tpdo_rtr_bit_fixed: bool,
 }
 
 /// `[emulator]`.

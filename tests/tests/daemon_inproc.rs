@@ -619,6 +619,53 @@ fn an_sdo_answer_lost_is_asked_for_again_as_often_as_configured() {
 }
 
 #[test]
+fn a_drive_that_refuses_a_change_of_bit_30_is_remapped_keeping_it() {
+    let mut cfg = load("paper-exp2.toml");
+    cfg.emulator.quirks.tpdo_rtr_bit_fixed = true;
+    let info = bring_up_of(&cfg, true, |_| {}, forward).unwrap();
+    assert!(
+        info.plan
+            .writes
+            .iter()
+            .any(|w| w.index == 0x1800 && w.sub == 1)
+    );
+    // A master that clears bit 30 in its writes is refused by such a drive, the object
+    // named.
+    let e = bring_up_of(
+        &cfg,
+        true,
+        |_| {},
+        |from, f| {
+            if from == From::Master
+                && let Ok(SdoRequest::InitiateDownload {
+                    index: 0x1800,
+                    sub: 1,
+                    data,
+                }) = SdoRequest::decode(f, 0x601)
+            {
+                let b: [u8; 4] = data.expedited_bytes().unwrap().try_into().unwrap();
+                let cleared = (u32::from_le_bytes(b) & !(1 << 30)).to_le_bytes();
+                return Verdict::Replace(
+                    SdoRequest::InitiateDownload {
+                        index: 0x1800,
+                        sub: 1,
+                        data: InitiateData::expedited(&cleared).unwrap(),
+                    }
+                    .encode(0x601),
+                );
+            }
+            Verdict::Forward
+        },
+    )
+    .unwrap_err();
+    let text = e.to_string();
+    assert!(
+        text.contains("0x1800:01") && text.contains("invalid value for parameter"),
+        "{text}"
+    );
+}
+
+#[test]
 fn a_drive_slow_to_change_mode_is_waited_for_and_one_that_never_does_is_named() {
     let mut cfg = load("paper-exp2.toml");
     cfg.emulator.quirks.mode_switch_ms = 400;

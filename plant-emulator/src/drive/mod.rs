@@ -348,6 +348,15 @@ impl SdoTarget for Core {
             }
             return self.write_mode(data, code);
         }
+        if self.quirks.tpdo_rtr_bit_fixed
+            && (0x1800..=0x19FF).contains(&i)
+            && sub == 1
+            && let (Ok(new), Some(old)) = (<[u8; 4]>::try_from(data), self.od.get_i64(i, 1))
+            && pdo::PdoCobId::from_u32(u32::from_le_bytes(new)).rtr_allowed
+                != pdo::PdoCobId::from_u32(old as u32).rtr_allowed
+        {
+            return Err(SdoAbortCode::InvalidValue);
+        }
         self.od.write(i, sub, data)?;
         match i {
             index::CONTROLWORD => {

@@ -734,3 +734,27 @@ fn a_change_of_mode_under_halt_is_taken_ignored_or_refused_as_the_quirk_says() {
         assert_eq!(m.read(0x6061, 0).unwrap(), [10], "{under_halt:?}");
     }
 }
+
+#[test]
+fn a_tpdo_cob_id_write_that_changes_bit_30_is_refused_where_the_quirk_says() {
+    let mut emu = EmulatorConfig::default();
+    emu.quirks.tpdo_rtr_bit_fixed = true;
+    let mut m = Master::with(emu);
+    let old = u32::from_le_bytes(m.read(0x1800, 1).unwrap().try_into().unwrap());
+    assert_ne!(
+        old & (1 << 30),
+        0,
+        "the built-in TPDO1 allows no RTR: 0x{old:08X}"
+    );
+    // Invalidated keeping bit 30: taken; with bit 30 cleared: refused.
+    m.write(0x1800, 1, &(old | 1 << 31).to_le_bytes()).unwrap();
+    assert_eq!(
+        m.abort(0x1800, 1, &((old | 1 << 31) & !(1 << 30)).to_le_bytes()),
+        SdoAbortCode::InvalidValue
+    );
+    m.write(0x1800, 1, &old.to_le_bytes()).unwrap();
+    // By default the bit may change.
+    let mut m = Master::new();
+    m.write(0x1800, 1, &((old | 1 << 31) & !(1 << 30)).to_le_bytes())
+        .unwrap();
+}
