@@ -262,3 +262,55 @@ fn vendor_drives_checked_probed_and_run_like_the_default_drive() {
     stop_emulator(emu);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// What real drives do differently with a master's requests (REAL-DRIVES.md), all at once
+/// in the emulated drive's process (`[emulator.quirks]`): a change of mode that takes
+/// 1.5 s, halt left set by another master with a change of mode under it ignored, and
+/// TPDO COB-IDs whose bit 30 must be kept. The daemon brings it up and runs it as any
+/// other drive, and says what it met.
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_drive_with_the_quirks_of_real_ones_is_brought_up_and_run() {
+    let dir = scratch_dir("vcan-quirky-drive");
+    let cfg = hil_tests::config_with(
+        &dir,
+        "paper-exp1.toml",
+        "[emulator.quirks]\nmode_switch_ms = 1500\nmode_change_under_halt = \"ignored\"\n\
+         tpdo_rtr_bit_fixed = true\n[emulator.values]\n\"0x6040\" = 0x0100",
+    );
+    let cfg = cfg.to_str().expect("utf-8");
+    let emu = booted(1, || emulator(cfg, &dir.join("emu.mcap"), &[]));
+    let before = probe(1, 8);
+    assert_eq!(before["controlword"], 0x0100, "{before}");
+    let d = Daemon::spawn(
+        cfg,
+        &dir.join("d.mcap"),
+        &["--pace", "asap", "--duration", "1"],
+    );
+    d.wait_for("confirmed cyclic synchronous torque in 0x6061 after 1.");
+    let (status, report) = d.finish();
+    assert!(status.success(), "{report}");
+    assert_eq!(report["stop_cause"], "duration", "{report}");
+    assert_eq!(report["cycles"], 1000, "{report}");
+    let plan = &report["drive"]["plan"];
+    let writes = plan["writes"].as_array().expect("writes");
+    let at = |index: u64| writes.iter().position(|w| w["index"] == index);
+    assert!(
+        at(0x6040).is_some_and(|c| at(0x6060).is_some_and(|m| c < m)),
+        "halt cleared before the mode: {plan}"
+    );
+    assert!(
+        plan["warnings"]
+            .as_array()
+            .expect("warnings")
+            .iter()
+            .any(|w| w
+                .as_str()
+                .is_some_and(|w| w.contains("halt (bit 8) left set"))),
+        "{plan}"
+    );
+    let after = probe(1, 8);
+    assert_eq!(after["mode_display"], 10, "{after}");
+    stop_emulator(emu);
+    std::fs::remove_dir_all(&dir).ok();
+}
