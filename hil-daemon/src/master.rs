@@ -467,10 +467,20 @@ impl<'a> Sdo<'a> {
                 });
             let frame = self.bus.read_frame_timeout(wait).await.ok().flatten();
             let now = Instant::now();
+            let stale = self.client.stale_answers();
             let step = match frame {
                 Some(r) => self.client.on_frame(&r.frame, now),
                 None => self.client.poll(now),
             };
+            if self.client.stale_answers() > stale
+                && let Some((index, sub)) = self.client.last_stale()
+            {
+                tracing::warn!(
+                    "node {}: an answer about {} came in a later transfer (the drive answered a transfer that had timed out, or both tries of it): ignored",
+                    self.client.node(),
+                    object(index, sub)
+                );
+            }
             if let Some(step) = step {
                 if let Some(f) = step.send {
                     let _ = self.bus.write_frame(&f);

@@ -618,6 +618,52 @@ fn an_sdo_answer_lost_is_asked_for_again_as_often_as_configured() {
     }
 }
 
+/// A drive slow to answer its first SDO request (ros_canopen#347: a read failing only on
+/// the first init) answers the daemon's retry as well, so one of its two answers comes
+/// when the daemon is on to the next object: a stale answer, which must not fail that
+/// transfer. Here the first answer to 0x1000 is held until the daemon asks for 0x1018:01.
+#[test]
+fn a_stale_answer_to_a_retried_read_does_not_fail_the_next_one() {
+    let mut held: Option<CanFrame> = None;
+    let mut first = true;
+    let mut delivered = false;
+    let delivered_seen = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let seen = std::sync::Arc::clone(&delivered_seen);
+    let info = bring_up_of(
+        &load("paper-exp2.toml"),
+        true,
+        |b| {
+            b.sdo_timeout = Duration::from_millis(100);
+            b.sdo_retries = 1;
+        },
+        move |from, f| {
+            if from == From::Drive && sdo_upload_of(f, 0x1000) && std::mem::take(&mut first) {
+                held = Some(*f);
+                return Verdict::Drop;
+            }
+            if from == From::Master
+                && !delivered
+                && matches!(
+                    SdoRequest::decode(f, 0x601),
+                    Ok(SdoRequest::InitiateUpload {
+                        index: 0x1018,
+                        sub: 1
+                    })
+                )
+                && let Some(stale) = held.take()
+            {
+                delivered = true;
+                seen.store(true, std::sync::atomic::Ordering::SeqCst);
+                return Verdict::ForwardThenBoth(vec![stale]);
+            }
+            Verdict::Forward
+        },
+    );
+    assert!(delivered_seen.load(std::sync::atomic::Ordering::SeqCst));
+    let info = info.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(info.identity[0], Some(0));
+}
+
 #[test]
 fn a_drive_that_refuses_a_change_of_bit_30_is_remapped_keeping_it() {
     let mut cfg = load("paper-exp2.toml");

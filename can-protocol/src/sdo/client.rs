@@ -138,6 +138,8 @@ pub struct SdoClient {
     response_cob: u16,
     timeout: Duration,
     transfer: Option<Transfer>,
+    stale: u64,
+    last_stale: Option<(u16, u8)>,
 }
 
 impl SdoClient {
@@ -149,7 +151,20 @@ impl SdoClient {
             response_cob: cob::sdo_tx(node),
             timeout,
             transfer: None,
+            stale: 0,
+            last_stale: None,
         }
+    }
+
+    /// Answers ignored so far as another object's: stale ones, such as the second answer
+    /// of a server that was slow to answer a transfer the client then tried again.
+    pub fn stale_answers(&self) -> u64 {
+        self.stale
+    }
+
+    /// The object (index, sub) the last stale answer was about.
+    pub fn last_stale(&self) -> Option<(u16, u8)> {
+        self.last_stale
     }
 
     /// The server's node id.
@@ -270,6 +285,25 @@ impl SdoClient {
             self.transfer = Some(t);
             return None;
         };
+        // An answer about another object is not this transfer's: a stale one (a slow server
+        // answers both a timed-out request and its retry), ignored. An abort without an
+        // object (0x0000:00, a server's answer to a request it could not parse) is taken.
+        let other = match response {
+            SdoResponse::InitiateUpload { index, sub, .. }
+            | SdoResponse::InitiateDownload { index, sub } => {
+                ((index, sub) != (t.index, t.sub)).then_some((index, sub))
+            }
+            SdoResponse::Abort { index, sub, .. } => {
+                ((index, sub) != (0, 0) && (index, sub) != (t.index, t.sub)).then_some((index, sub))
+            }
+            _ => None,
+        };
+        if other.is_some() {
+            self.stale += 1;
+            self.last_stale = other;
+            self.transfer = Some(t);
+            return None;
+        }
         if let SdoResponse::Abort { code, .. } = response {
             return Some(ClientStep {
                 send: None,

@@ -365,3 +365,57 @@ proptest! {
         prop_assert_eq!(upload(&mut od, 0x2001, 0).expect("read"), text.as_bytes());
     }
 }
+
+#[test]
+fn client_ignores_a_stale_answer_about_another_object() {
+    let t0 = Instant::now();
+    let mut c = SdoClient::new(node(), T);
+    let _ = c.upload(0x1018, 1, t0).expect("idle");
+    // The second answer of a slow server to an earlier read of 0x1000, an acknowledgement
+    // of an earlier write, and an abort of another transfer: none is this transfer's.
+    let stale = [
+        SdoResponse::InitiateUpload {
+            index: 0x1000,
+            sub: 0,
+            data: InitiateData::expedited(&0x0002_0192u32.to_le_bytes()).expect("4 bytes"),
+        },
+        SdoResponse::InitiateDownload {
+            index: 0x1017,
+            sub: 0,
+        },
+        SdoResponse::Abort {
+            index: 0x1000,
+            sub: 0,
+            code: SdoAbortCode::Timeout,
+        },
+    ];
+    for r in &stale {
+        assert_eq!(c.on_frame(&r.encode(0x582), t0), None, "{r:?}");
+        assert!(c.is_busy());
+    }
+    assert_eq!(c.stale_answers(), 3);
+    assert_eq!(c.last_stale(), Some((0x1000, 0)));
+    // The deadline is the request's still: stale answers do not keep a transfer alive.
+    assert!(
+        c.poll(t0 + T)
+            .is_some_and(|s| matches!(s.done, Some(Err(SdoError::Timeout { .. }))))
+    );
+    // Its own answer completes it.
+    let _ = c.upload(0x1018, 1, t0).expect("idle");
+    let own = SdoResponse::InitiateUpload {
+        index: 0x1018,
+        sub: 1,
+        data: InitiateData::expedited(&0xFBu32.to_le_bytes()).expect("4 bytes"),
+    };
+    let step = c.on_frame(&own.encode(0x582), t0).expect("done");
+    assert_eq!(step.done, Some(Ok(vec![0xFB, 0, 0, 0])));
+    // An abort without an object (a request the server could not parse) ends it.
+    let _ = c.upload(0x1018, 1, t0).expect("idle");
+    let unparsed = SdoResponse::Abort {
+        index: 0,
+        sub: 0,
+        code: SdoAbortCode::InvalidCommand,
+    };
+    let step = c.on_frame(&unparsed.encode(0x582), t0).expect("done");
+    assert!(matches!(step.done, Some(Err(SdoError::Aborted { .. }))));
+}
