@@ -88,6 +88,11 @@ pub struct Quirks {
     /// aborted with 0x06090030, as Roboteq's drives refuse one: a master must keep the bit
     /// as the drive has it when it invalidates and re-validates a PDO.
     pub tpdo_rtr_bit_fixed: bool,
+    /// The first SDO answer after each boot comes this late \[ms\] (a drive still
+    /// initialising; ros_canopen#347: a read that fails only on the first init). The
+    /// requests after it are answered at once: a master that tried again gets both
+    /// answers. 0: at once.
+    pub first_sdo_answer_ms: u32,
 }
 
 /// `[emulator]`.

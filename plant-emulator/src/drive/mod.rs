@@ -400,6 +400,10 @@ pub struct Drive {
     /// See [`Drive::set_virtual_pace`].
     virtual_pace: bool,
     stats: DriveStats,
+    /// SDO answers sent since the last boot (`quirks.first_sdo_answer_ms`).
+    sdo_answers: u64,
+    /// An SDO answer held back until its time.
+    held_answer: Option<(Instant, CanFrame)>,
     out: Vec<CanFrame>,
     records: Vec<Record>,
     build: objects::BuildReport,
@@ -450,6 +454,8 @@ impl Drive {
             wall_start: None,
             virtual_pace: false,
             stats: DriveStats::default(),
+            sdo_answers: 0,
+            held_answer: None,
             out: Vec::with_capacity(16),
             records: Vec::with_capacity(64),
             emu,
@@ -474,6 +480,8 @@ impl Drive {
     /// Initialisation done: boot-up message, pre-operational, CiA 402 switch on disabled.
     pub fn boot(&mut self, now: Instant) {
         self.nmt.boot();
+        self.sdo_answers = 0;
+        self.held_answer = None;
         self.out.push(Heartbeat::boot_up(self.node).encode());
         self.core.od.set_nmt_state(NmtState::PreOperational);
         self.records.push(Record::Nmt(NmtState::PreOperational));
@@ -598,6 +606,7 @@ impl Drive {
             sync_loss,
             tpdo,
             self.core.switch.and_then(|s| s.due),
+            self.held_answer.map(|(due, _)| due),
         ]
         .into_iter()
         .flatten()
@@ -627,7 +636,14 @@ impl Drive {
                 return;
             }
             if let Some(resp) = self.sdo.on_frame(frame, &mut self.core, now) {
-                self.out.push(resp);
+                let late = self.emu.quirks.first_sdo_answer_ms;
+                if self.sdo_answers == 0 && late > 0 {
+                    let due = now + Duration::from_millis(late.into());
+                    self.held_answer = Some((due, resp));
+                } else {
+                    self.out.push(resp);
+                }
+                self.sdo_answers += 1;
             }
             self.after_change(now);
             return;
@@ -702,6 +718,12 @@ impl Drive {
     /// mode under way.
     pub fn poll(&mut self, now: Instant) {
         self.finish_mode_switch(now);
+        if let Some((due, answer)) = self.held_answer
+            && now >= due
+        {
+            self.held_answer = None;
+            self.out.push(answer);
+        }
         if let Some(f) = self.sdo.poll(now) {
             self.out.push(f);
         }

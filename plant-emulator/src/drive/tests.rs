@@ -758,3 +758,39 @@ fn a_tpdo_cob_id_write_that_changes_bit_30_is_refused_where_the_quirk_says() {
     m.write(0x1800, 1, &((old | 1 << 31) & !(1 << 30)).to_le_bytes())
         .unwrap();
 }
+
+#[test]
+fn the_first_sdo_answer_after_a_boot_comes_as_late_as_the_quirk_says() {
+    let mut emu = EmulatorConfig::default();
+    emu.quirks.first_sdo_answer_ms = 700;
+    let mut m = Master::with(emu);
+    let answers = |frames: &[CanFrame]| {
+        frames
+            .iter()
+            .filter(|f| f.standard_id() == Some(0x581))
+            .count()
+    };
+    let request = m.client.upload(0x1000, 0, m.now).unwrap();
+    let asked = m.now;
+    assert_eq!(answers(&m.send(request)), 0);
+    assert_eq!(
+        m.drive.next_deadline(),
+        Some(asked + Duration::from_millis(700))
+    );
+    // Asked again meanwhile (a master's retry): answered at once.
+    let mut retry = SdoClient::new(NodeId::new(1).unwrap(), Duration::from_millis(100));
+    let again = retry.upload(0x1000, 0, m.now).unwrap();
+    assert_eq!(answers(&m.send(again)), 1);
+    m.now += Duration::from_millis(699);
+    m.drive.poll(m.now);
+    assert_eq!(answers(&m.collect()), 0);
+    m.now += Duration::from_millis(1);
+    m.drive.poll(m.now);
+    assert_eq!(answers(&m.collect()), 1, "the first answer, late");
+    // The requests after the first are answered at once, until the next boot.
+    m.client = SdoClient::new(NodeId::new(1).unwrap(), Duration::from_millis(100));
+    assert_eq!(m.read(0x1000, 0).unwrap(), 0x0002_0192u32.to_le_bytes());
+    m.nmt(NmtCommand::ResetCommunication);
+    let request = m.client.upload(0x1000, 0, m.now).unwrap();
+    assert_eq!(answers(&m.send(request)), 0, "late again after a reset");
+}

@@ -264,10 +264,11 @@ fn vendor_drives_checked_probed_and_run_like_the_default_drive() {
 }
 
 /// What real drives do differently with a master's requests (REAL-DRIVES.md), all at once
-/// in the emulated drive's process (`[emulator.quirks]`): a change of mode that takes
-/// 1.5 s, halt left set by another master with a change of mode under it ignored, and
-/// TPDO COB-IDs whose bit 30 must be kept. The daemon brings it up and runs it as any
-/// other drive, and says what it met.
+/// in the emulated drive's process (`[emulator.quirks]`): the first SDO answer after a
+/// boot 700 ms late (past the SDO timeout of 500 ms), a change of mode that takes 1.5 s,
+/// halt left set by another master with a change of mode under it ignored, and TPDO
+/// COB-IDs whose bit 30 must be kept. `probe` and the daemon each meet it after a boot,
+/// and bring it up and run it as any other drive, saying what they met.
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_drive_with_the_quirks_of_real_ones_is_brought_up_and_run() {
@@ -275,18 +276,25 @@ fn a_drive_with_the_quirks_of_real_ones_is_brought_up_and_run() {
     let cfg = hil_tests::config_with(
         &dir,
         "paper-exp1.toml",
-        "[emulator.quirks]\nmode_switch_ms = 1500\nmode_change_under_halt = \"ignored\"\n\
-         tpdo_rtr_bit_fixed = true\n[emulator.values]\n\"0x6040\" = 0x0100",
+        "[emulator.quirks]\nfirst_sdo_answer_ms = 700\nmode_switch_ms = 1500\n\
+         mode_change_under_halt = \"ignored\"\ntpdo_rtr_bit_fixed = true\n\
+         [emulator.values]\n\"0x6040\" = 0x0100",
     );
     let cfg = cfg.to_str().expect("utf-8");
     let emu = booted(1, || emulator(cfg, &dir.join("emu.mcap"), &[]));
     let before = probe(1, 8);
     assert_eq!(before["controlword"], 0x0100, "{before}");
+    // Booted again (NMT reset communication, which keeps the controlword), so that the
+    // daemon meets the late first answer too.
+    booted(1, || {
+        hil_tests::run_tool("cansend", &[&vcan_iface(), "000#8201"])
+    });
     let d = Daemon::spawn(
         cfg,
         &dir.join("d.mcap"),
         &["--pace", "asap", "--duration", "1"],
     );
+    d.wait_for("retry 1 of 1");
     d.wait_for("confirmed cyclic synchronous torque in 0x6061 after 1.");
     let (status, report) = d.finish();
     assert!(status.success(), "{report}");
