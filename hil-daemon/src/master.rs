@@ -942,19 +942,12 @@ async fn steps(
         })
     };
     // 1. Alive? Otherwise reset its communication and wait for the boot-up.
-    let end = Instant::now() + b.timeout;
     let watching = window.is_some();
-    if !listen(
-        bus,
-        node,
-        end,
-        true,
-        watching.then_some(&mut heard),
-        syncs_foreign,
-        stop,
-    )
-    .await?
-    {
+    let alive = async |bus: &mut AsyncBus, heard: Option<&mut Heard>| {
+        let end = Instant::now() + b.timeout;
+        listen(bus, node, end, true, heard, syncs_foreign, stop).await
+    };
+    if !alive(bus, watching.then_some(&mut heard)).await? {
         if heard.any() {
             return another_master(heard);
         }
@@ -965,18 +958,7 @@ async fn steps(
             }
             .encode(),
         )?;
-        let end = Instant::now() + b.timeout;
-        if !listen(
-            bus,
-            node,
-            end,
-            true,
-            watching.then_some(&mut heard),
-            syncs_foreign,
-            stop,
-        )
-        .await?
-        {
+        if !alive(bus, watching.then_some(&mut heard)).await? {
             return Err(BringUpError::NoBootUp {
                 node,
                 waited: b.timeout,
