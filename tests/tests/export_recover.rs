@@ -50,6 +50,14 @@ fn export_writes_one_row_per_record_with_si_column_names() {
         &dir.join("r.mcap"),
         &["--pace", "lockstep", "--duration", "3"],
     ));
+    // Another run just after, whose emulated drive's log is used below: in lockstep the two
+    // runs' log times overlap (each spans its simulated seconds from its start) only if it
+    // starts within the first one's 3 s, so before anything else is done.
+    json_ok(&daemon_run(
+        Path::new(&repo_config("paper-exp1.toml")),
+        &dir.join("r2.mcap"),
+        &["--pace", "lockstep", "--duration", "1"],
+    ));
     let run = hil_log::read_log(&dir.join("r.mcap")).unwrap();
     let emu = hil_log::read_log(&dir.join("r-emulator.mcap")).unwrap();
     let (rc, ec) = (counts(&run), counts(&emu));
@@ -124,15 +132,9 @@ fn export_writes_one_row_per_record_with_si_column_names() {
         "no emulator log, no plant table"
     );
 
-    // The emulated drive's log of another run, made just after: in lockstep the two runs'
-    // log times overlap (each spans its simulated seconds from its start), so the runs'
-    // names in their metadata tell them apart. An error naming the file, for export and
-    // analyze, and the export's files are as they were.
-    json_ok(&daemon_run(
-        Path::new(&repo_config("paper-exp1.toml")),
-        &dir.join("r2.mcap"),
-        &["--pace", "lockstep", "--duration", "1"],
-    ));
+    // The emulated drive's log of the other run, made just after this one: their log times
+    // overlap, so the runs' names in their metadata tell them apart. An error naming the
+    // file, for export and analyze, and the export's files are as they were.
     let run_id = |back: &hil_log::ReadBack| {
         back.metadata
             .iter()
