@@ -524,11 +524,18 @@ fn an_asap_run_held_still_by_the_host_goes_on_where_it_was() {
 }
 
 /// In realtime the same stall is the master's, and the drive reacts as a real one does:
-/// its fault reaction (EMCY 0x8130 or 0x8700), and the run's safe stop, confirmed.
+/// its fault reaction (EMCY 0x8130 or 0x8700), and the run's safe stop, confirmed. The stop
+/// cause is whichever of the drive's two signs of it the daemon meets first once it runs
+/// again: the EMCY (the supervisor, `emcy`) or the fault in the statusword of its next
+/// TPDO (the cycle, `drive_fault`); both come within a millisecond of SIGCONT.
 #[test]
 fn a_realtime_run_held_still_by_the_host_ends_in_the_drives_fault_reaction() {
     let (r, said) = held_still_by_the_host("realtime", "the drive is under control");
-    assert_eq!(r["stop_cause"], "drive_fault", "{r}\n{said}");
+    assert!(
+        r["stop_cause"] == "drive_fault" || r["stop_cause"] == "emcy",
+        "{r}\n{said}"
+    );
+    assert_eq!(r["final_state"], "Fault", "{r}\n{said}");
     assert_eq!(r["stop_confirmed"], true, "{r}\n{said}");
     assert!(
         said.contains("EMCY from node 1: 0x8130") || said.contains("EMCY from node 1: 0x8700"),
