@@ -715,7 +715,7 @@ impl Drive {
     }
 
     /// Timers: heartbeat production, consumer timeout, SYNC loss, SDO timeout, a change of
-    /// mode under way.
+    /// mode under way, an SDO answer held back.
     pub fn poll(&mut self, now: Instant) {
         self.finish_mode_switch(now);
         if let Some((due, answer)) = self.held_answer
