@@ -745,10 +745,10 @@ enum Supervise {
 
 /// How long a bring-up on a shared bus listens, at least, for another master (its SYNC,
 /// RPDOs or SDO requests to the drive: `master::Heard`) before it sends anything to the
-/// drive (three periods, if longer): a few of another daemon's periods, or a vendor tool's
-/// slower SYNC. A slower SYNC is caught once the run produces its own (three foreign SYNCs
-/// stop it).
-pub const SYNC_LISTEN: Duration = Duration::from_millis(50);
+/// drive (three periods, if longer): many of another daemon's periods, and at least two of
+/// the frames of a PLC or vendor tool that commands or polls the drive every 100 ms. A
+/// slower SYNC is caught once the run produces its own (three foreign SYNCs stop it).
+pub const LISTEN: Duration = Duration::from_millis(250);
 
 /// SIGINT and SIGTERM, seen as flags from when the command began ([`watch_signals`]).
 static SIGNALS: std::sync::OnceLock<[Arc<std::sync::atomic::AtomicBool>; 2]> =
@@ -867,7 +867,7 @@ fn supervise(
             sdo_retries: l.sdo_retries,
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
             listen: shared_bus
-                .then(|| SYNC_LISTEN.max(Duration::from_micros(cfg.cycle.period_us.into()) * 3)),
+                .then(|| LISTEN.max(Duration::from_micros(cfg.cycle.period_us.into()) * 3)),
             on_air: Some(on_air),
         };
         // A signal from here on asks the run to stop: the bring-up asks before each step,

@@ -134,9 +134,9 @@ fn the_cycle_can_follow_another_sync_producer() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// A run on a bus where another master sends `frame` every millisecond: its error, and
-/// the COB-IDs of what reached the drive from the daemon's side.
-fn run_beside_another_master(frame: CanFrame) -> (run::RunError, Vec<u16>) {
+/// A run on a bus where another master sends `frame` every `period`: its error, and the
+/// COB-IDs of what reached the drive from the daemon's side.
+fn run_beside_another_master(frame: CanFrame, period: Duration) -> (run::RunError, Vec<u16>) {
     use can_protocol::bus::Bus;
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::{Arc, Mutex};
@@ -159,9 +159,12 @@ fn run_beside_another_master(frame: CanFrame) -> (run::RunError, Vec<u16>) {
     let other = master_bus.endpoint();
     let other_done = Arc::clone(&done);
     let producer = std::thread::spawn(move || {
+        // The first frame a period after the start: none queued for the daemon before it
+        // listens, so a slow cadence is heard by its window or not at all.
+        std::thread::sleep(period);
         while !other_done.load(Ordering::Relaxed) {
             other.write_frame(&frame).unwrap();
-            std::thread::sleep(Duration::from_millis(1));
+            std::thread::sleep(period);
         }
     });
     let o = Overrides {
@@ -187,25 +190,36 @@ fn a_bring_up_refuses_a_bus_where_another_master_sends_sync_rpdos_or_sdo_request
         sub: 0,
     }
     .encode(0x601);
-    for (frame, said) in [
+    let ms = Duration::from_millis;
+    for (frame, period, said) in [
         // Another master's 1 kHz SYNC.
         (
             CanFrame::standard(0x080, &[]),
+            ms(1),
             "SYNC frame(s) (COB-ID 0x080)",
         ),
-        // Its commands to the drive, event-driven, without a SYNC.
+        // Its commands to the drive, event-driven, without a SYNC: at 1 kHz, and as a PLC
+        // sends them every 150 ms: heard within the 250 ms window (the drive's boot-up, heard
+        // at once, does not end it).
         (
             CanFrame::standard(0x201, &[0x0F, 0, 0, 0]),
+            ms(1),
             "RPDO(s) to node 1 (COB-ID 0x201)",
         ),
-        // A tool reading the drive over its one SDO channel.
+        (
+            CanFrame::standard(0x201, &[0x0F, 0, 0, 0]),
+            ms(150),
+            "RPDO(s) to node 1 (COB-ID 0x201)",
+        ),
+        // A tool reading the drive over its one SDO channel, every 150 ms.
         (
             sdo_read,
+            ms(150),
             "SDO request(s) to node 1 (COB-ID 0x601, another SDO client)",
         ),
     ] {
         let id = frame.standard_id().unwrap();
-        let (e, reached) = run_beside_another_master(frame);
+        let (e, reached) = run_beside_another_master(frame, period);
         let run::RunError::BringUp {
             source: BringUpError::AnotherMaster { heard, .. },
             ..
