@@ -106,9 +106,9 @@ pub enum BringUpError {
     },
     /// 0x6061 did not confirm CST in time.
     #[error(
-        "node {node} did not confirm cyclic synchronous torque within {:.2} s: 0x6061 (modes of operation display) = {display} ({}), 0x6060 = 10 written and read back (a drive still changing its mode needs a longer limits.mode_switch_timeout_ms)",
+        "node {node} did not confirm cyclic synchronous torque within {:.2} s: 0x6061 (modes of operation display) = {}, 0x6060 = 10 written and read back (a drive still changing its mode needs a longer limits.mode_switch_timeout_ms)",
         waited.as_secs_f64(),
-        mode_name(*display)
+        mode_shown(*display)
     )]
     ModeNotConfirmed {
         /// The node.
@@ -298,9 +298,10 @@ fn name(index: u16) -> &'static str {
     }
 }
 
-/// A 0x6061 value's mode, as the messages name it.
-pub(crate) fn mode_name(code: i8) -> String {
-    Mode::from_code(code).map_or_else(|| "reserved".into(), |m| m.to_string())
+/// A 0x6061 value and its mode, as the messages show it: `0 (no mode)`.
+pub(crate) fn mode_shown(code: i8) -> String {
+    let name = Mode::from_code(code).map_or_else(|| "reserved".into(), |m| m.to_string());
+    format!("{code} ({name})")
 }
 
 /// Reads 0x6061 until it shows cyclic synchronous torque, at most `timeout`: a drive may
@@ -317,10 +318,7 @@ async fn confirm_mode(
         let display = sdo.read_uint(0x6061, 0, 1).await? as u8 as i8;
         if display == Mode::CyclicSyncTorque.code() {
             if !shown.is_empty() {
-                let meanwhile: Vec<String> = shown
-                    .iter()
-                    .map(|c| format!("{c} ({})", mode_name(*c)))
-                    .collect();
+                let meanwhile: Vec<String> = shown.iter().map(|c| mode_shown(*c)).collect();
                 tracing::info!(
                     "node {node} confirmed cyclic synchronous torque in 0x6061 after {:.3} s (it showed {} meanwhile)",
                     asked.elapsed().as_secs_f64(),
@@ -467,14 +465,11 @@ impl<'a> Sdo<'a> {
                 });
             let frame = self.bus.read_frame_timeout(wait).await.ok().flatten();
             let now = Instant::now();
-            let stale = self.client.stale_answers();
             let step = match frame {
                 Some(r) => self.client.on_frame(&r.frame, now),
                 None => self.client.poll(now),
             };
-            if self.client.stale_answers() > stale
-                && let Some((index, sub)) = self.client.last_stale()
-            {
+            if let Some((index, sub)) = self.client.take_stale() {
                 tracing::warn!(
                     "node {}: an answer about {} came in a later transfer (the drive answered a transfer that had timed out, or both tries of it): ignored",
                     self.client.node(),
@@ -624,16 +619,29 @@ impl Heard {
         parts.join(", ")
     }
 
+    /// The COB-IDs counted for `node`: SYNC, its four RPDOs, its SDO requests.
+    fn cob_ids(node: NodeId) -> [u16; 6] {
+        [
+            cob::SYNC,
+            cob::rpdo(1, node),
+            cob::rpdo(2, node),
+            cob::rpdo(3, node),
+            cob::rpdo(4, node),
+            cob::sdo_rx(node),
+        ]
+    }
+
     /// Counts a frame of COB-ID `id` if it is another master's.
     fn count(&mut self, id: u16, node: NodeId, syncs_foreign: bool) {
-        if id == cob::SYNC {
+        let [sync, rpdos @ .., sdo] = Self::cob_ids(node);
+        if id == sync {
             if syncs_foreign {
                 self.syncs += 1;
             }
-        } else if (1..=4).any(|n| id == cob::rpdo(n, node)) {
+        } else if rpdos.contains(&id) {
             self.rpdos += 1;
             self.rpdo_cob_id = id;
-        } else if id == cob::sdo_rx(node) {
+        } else if id == sdo {
             self.sdo_requests += 1;
         }
     }
@@ -910,28 +918,21 @@ async fn steps(
     progress: &mut Progress,
 ) -> Result<DriveInfo, BringUpError> {
     let node = b.input.node;
-    let filters = [
+    let mut filters = vec![
         CanFilter::standard(cob::sdo_tx(node)),
         CanFilter::standard(cob::heartbeat(node)),
         CanFilter::standard(cob::emcy(node)),
         // Another master's NMT commands to the drive, for the supervision of the run.
         CanFilter::standard(cob::NMT),
-        // Another master, before the bring-up only (`listen`): its SYNC, its commands and
-        // SDO requests to the drive.
-        CanFilter::standard(cob::SYNC),
-        CanFilter::standard(cob::rpdo(1, node)),
-        CanFilter::standard(cob::rpdo(2, node)),
-        CanFilter::standard(cob::rpdo(3, node)),
-        CanFilter::standard(cob::rpdo(4, node)),
-        CanFilter::standard(cob::sdo_rx(node)),
     ];
     let window = b.listen;
     let syncs_foreign = b.input.sync_producer;
-    bus.set_filters(if window.is_some() {
-        &filters
-    } else {
-        &filters[..4]
-    })?;
+    if window.is_some() {
+        // Another master, before the bring-up only (`listen`): its SYNC, its commands and
+        // SDO requests to the drive.
+        filters.extend(Heard::cob_ids(node).map(CanFilter::standard));
+    }
+    bus.set_filters(&filters)?;
     let started = Instant::now();
     let mut heard = Heard::default();
     let another_master = |heard| {

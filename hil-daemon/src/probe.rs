@@ -359,10 +359,8 @@ pub fn render(r: &ProbeReport) -> String {
     let _ = writeln!(
         s,
         "  mode 0x6061        {}",
-        r.mode_display.map_or_else(
-            || "absent".to_owned(),
-            |m| format!("{m} ({})", crate::master::mode_name(m))
-        )
+        r.mode_display
+            .map_or_else(|| "absent".to_owned(), crate::master::mode_shown)
     );
     let _ = writeln!(
         s,

@@ -138,8 +138,7 @@ pub struct SdoClient {
     response_cob: u16,
     timeout: Duration,
     transfer: Option<Transfer>,
-    stale: u64,
-    last_stale: Option<(u16, u8)>,
+    stale: Option<(u16, u8)>,
 }
 
 impl SdoClient {
@@ -151,20 +150,15 @@ impl SdoClient {
             response_cob: cob::sdo_tx(node),
             timeout,
             transfer: None,
-            stale: 0,
-            last_stale: None,
+            stale: None,
         }
     }
 
-    /// Answers ignored so far as another object's: stale ones, such as the second answer
-    /// of a server that was slow to answer a transfer the client then tried again.
-    pub fn stale_answers(&self) -> u64 {
-        self.stale
-    }
-
-    /// The object (index, sub) the last stale answer was about.
-    pub fn last_stale(&self) -> Option<(u16, u8)> {
-        self.last_stale
+    /// The object (index, sub) of the last answer ignored as another object's since the
+    /// last call: a stale one, such as the second answer of a server that was slow to
+    /// answer a transfer the client then tried again.
+    pub fn take_stale(&mut self) -> Option<(u16, u8)> {
+        self.stale.take()
     }
 
     /// The server's node id.
@@ -299,8 +293,7 @@ impl SdoClient {
             _ => None,
         };
         if other.is_some() {
-            self.stale += 1;
-            self.last_stale = other;
+            self.stale = other;
             self.transfer = Some(t);
             return None;
         }

@@ -389,12 +389,12 @@ fn client_ignores_a_stale_answer_about_another_object() {
             code: SdoAbortCode::Timeout,
         },
     ];
-    for r in &stale {
+    for (r, object) in stale.iter().zip([(0x1000, 0), (0x1017, 0), (0x1000, 0)]) {
         assert_eq!(c.on_frame(&r.encode(0x582), t0), None, "{r:?}");
         assert!(c.is_busy());
+        assert_eq!(c.take_stale(), Some(object), "{r:?}");
     }
-    assert_eq!(c.stale_answers(), 3);
-    assert_eq!(c.last_stale(), Some((0x1000, 0)));
+    assert_eq!(c.take_stale(), None);
     // The deadline is the request's still: stale answers do not keep a transfer alive.
     assert!(
         c.poll(t0 + T)

@@ -400,8 +400,8 @@ pub struct Drive {
     /// See [`Drive::set_virtual_pace`].
     virtual_pace: bool,
     stats: DriveStats,
-    /// SDO answers sent since the last boot (`quirks.first_sdo_answer_ms`).
-    sdo_answers: u64,
+    /// An SDO answer was given since the last boot (`quirks.first_sdo_answer_ms`).
+    answered: bool,
     /// An SDO answer held back until its time.
     held_answer: Option<(Instant, CanFrame)>,
     out: Vec<CanFrame>,
@@ -454,7 +454,7 @@ impl Drive {
             wall_start: None,
             virtual_pace: false,
             stats: DriveStats::default(),
-            sdo_answers: 0,
+            answered: false,
             held_answer: None,
             out: Vec::with_capacity(16),
             records: Vec::with_capacity(64),
@@ -480,7 +480,7 @@ impl Drive {
     /// Initialisation done: boot-up message, pre-operational, CiA 402 switch on disabled.
     pub fn boot(&mut self, now: Instant) {
         self.nmt.boot();
-        self.sdo_answers = 0;
+        self.answered = false;
         self.held_answer = None;
         self.out.push(Heartbeat::boot_up(self.node).encode());
         self.core.od.set_nmt_state(NmtState::PreOperational);
@@ -637,13 +637,13 @@ impl Drive {
             }
             if let Some(resp) = self.sdo.on_frame(frame, &mut self.core, now) {
                 let late = self.emu.quirks.first_sdo_answer_ms;
-                if self.sdo_answers == 0 && late > 0 {
+                if !self.answered && late > 0 {
                     let due = now + Duration::from_millis(late.into());
                     self.held_answer = Some((due, resp));
                 } else {
                     self.out.push(resp);
                 }
-                self.sdo_answers += 1;
+                self.answered = true;
             }
             self.after_change(now);
             return;
