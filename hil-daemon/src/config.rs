@@ -612,6 +612,7 @@ mod tests {
             "plant",
             "drive",
             "emulator.faults",
+            "emulator.quirks",
             "controller.gains",
             "limits",
             "logging",
