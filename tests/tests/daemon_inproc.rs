@@ -88,19 +88,38 @@ fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunRepo
     // The SYNC producer the daemon follows is there from the start; a second producer
     // beside the daemon's own SYNC comes once the run is under way (from the start, the
     // bring-up refuses the bus).
-    let mut under_way = !cfg.cycle.sync_producer;
+    // A follower's producer: SYNC at the period (by absolute deadlines), as the follower's
+    // bring-up must hear it; in asap, from the daemon's first RPDO1 on, each SYNC after an
+    // RPDO1 (virtual time).
+    let follower = !cfg.cycle.sync_producer;
+    let paced = follower && cfg.cycle.pace == Pace::Realtime;
+    let mut under_way = follower;
+    let period = Duration::from_micros(cfg.cycle.period_us.into());
     let producer = sync_source.then(|| {
         let ep = master_bus.endpoint();
         ep.set_filters(&[CanFilter::standard(0x201)]).unwrap();
         let done = Arc::clone(&done);
         std::thread::spawn(move || {
+            let mut next = std::time::Instant::now();
+            let mut answered = false;
             while !done.load(Ordering::Relaxed) {
                 if under_way {
                     ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
                 }
-                let rpdo =
-                    ep.read_frame_deadline(std::time::Instant::now() + Duration::from_millis(5));
-                under_way |= matches!(rpdo, Ok(Some(_)));
+                let until = if paced || (follower && !answered) {
+                    next += period;
+                    next
+                } else {
+                    std::time::Instant::now() + Duration::from_millis(5)
+                };
+                let mut rpdo = matches!(ep.read_frame_deadline(until), Ok(Some(_)));
+                // Paced: the RPDO1s of the period read until its end.
+                while paced && rpdo {
+                    rpdo = matches!(ep.read_frame_deadline(until), Ok(Some(_)));
+                    answered = true;
+                }
+                answered |= rpdo;
+                under_way |= rpdo;
             }
         })
     });
@@ -116,13 +135,35 @@ fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunRepo
 
 #[test]
 fn the_cycle_can_follow_another_sync_producer() {
+    for pace in [Pace::Asap, Pace::Realtime] {
+        follows_another_sync_producer(pace);
+    }
+}
+
+fn follows_another_sync_producer(pace: Pace) {
     let dir = scratch_dir("daemon-sync-follower");
     let mut cfg = load("paper-exp2.toml");
     cfg.cycle.sync_producer = false;
+    cfg.cycle.pace = pace;
     cfg.run.duration_s = 1.0;
     let r = run_with_sync_source(&cfg, &dir.join("s.mcap"), true);
     assert_safe(&r, StopCause::Duration);
-    assert_eq!(r.cycles, 1000);
+    if pace == Pace::Realtime {
+        // Paced by the producer's SYNC, one cycle a SYNC: a period the host held the cycle
+        // past is skipped and counted, and most SYNCs have their cycle (a follower that
+        // slept to deadlines of its own took every other SYNC: 492 cycles, 510 skipped).
+        assert_eq!(r.cycles + r.overruns, 1000, "{pace:?}");
+        assert!(
+            r.overruns < r.cycles,
+            "{} skipped, {} run",
+            r.overruns,
+            r.cycles
+        );
+        // Its wake-up is timed from each SYNC's arrival.
+        assert_eq!(r.timing_us.wake_latency.count, r.cycles);
+    } else {
+        assert_eq!(r.cycles, 1000, "{pace:?}");
+    }
     // The daemon itself sent no SYNC during the cycle.
     let back = read_messages(&std::fs::read(dir.join("s.mcap")).unwrap()).unwrap();
     let own_syncs = back
@@ -137,12 +178,22 @@ fn the_cycle_can_follow_another_sync_producer() {
 /// A run on a bus where another master sends `frame` every `period`: its error, and the
 /// COB-IDs of what reached the drive from the daemon's side.
 fn run_beside_another_master(frame: CanFrame, period: Duration) -> (run::RunError, Vec<u16>) {
+    let cfg = load("paper-exp2.toml");
+    assert!(cfg.cycle.sync_producer);
+    run_of_beside(&cfg, "another-master", frame, period)
+}
+
+/// [`run_beside_another_master`] with `cfg`, in a scratch directory named by `name`.
+fn run_of_beside(
+    cfg: &Config,
+    name: &str,
+    frame: CanFrame,
+    period: Duration,
+) -> (run::RunError, Vec<u16>) {
     use can_protocol::bus::Bus;
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::{Arc, Mutex};
-    let dir = scratch_dir("daemon-another-master");
-    let cfg = load("paper-exp2.toml");
-    assert!(cfg.cycle.sync_producer);
+    let dir = scratch_dir(&format!("daemon-{name}"));
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
     // What reaches the drive from the daemon's side.
     let reached = Arc::new(Mutex::new(Vec::new()));

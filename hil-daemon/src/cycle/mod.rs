@@ -671,6 +671,9 @@ struct Loop<'a> {
     error_counters_max: (u8, u8),
     /// An error frame that ends the run (bus-off; error-passive if so configured).
     bus_stop: Option<StopCause>,
+    /// A follower's SYNC met by [`Loop::drain`]: the next cycle's, with its feedback still
+    /// queued behind it; taken by [`Loop::wait_sync`].
+    pending_sync: Option<Instant>,
 }
 
 /// An NMT command's name in the log (`Stop`, `EnterPreOperational`, ...).
@@ -768,7 +771,9 @@ impl Loop<'_> {
         self.send(&CanFrame::standard(self.rpdo1, &[c0, c1, t0, t1]))
     }
 
-    /// Discards feedback frames left over from an earlier cycle.
+    /// Discards feedback frames left over from an earlier cycle. A follower stops at a
+    /// SYNC, kept for [`Loop::wait_sync`]: it began the next cycle, and what came after it
+    /// is that cycle's feedback.
     fn drain(&mut self) -> Result<(), ()> {
         let past = self.bus.now();
         while let Some(r) = self
@@ -777,6 +782,10 @@ impl Loop<'_> {
             .map_err(|e| self.bus_failed(&e))?
         {
             self.note_rx(&r.frame, r.timestamp);
+            if !self.setup.sync_producer && r.frame.standard_id() == Some(SYNC) {
+                self.pending_sync = Some(r.timestamp);
+                return Ok(());
+            }
             self.watch_control(&r.frame, r.timestamp);
             let expected = match r.frame.standard_id() {
                 Some(id) if id == self.tpdo1 => Some(8),
@@ -890,6 +899,9 @@ impl Loop<'_> {
 
     /// Waits for SYNC from another producer, until `deadline`.
     fn wait_sync(&mut self, deadline: Instant) -> Result<Option<Instant>, ()> {
+        if let Some(t) = self.pending_sync.take() {
+            return Ok(Some(t));
+        }
         while let Some(r) = self
             .bus
             .read_frame_deadline(deadline)
@@ -1090,6 +1102,7 @@ pub fn run(
         bus_stop: None,
         last_state: None,
         last_statusword: 0,
+        pending_sync: None,
     };
     // Feedback, and what ends control at once: the drive's boot-up message or heartbeat,
     // and NMT commands to it from another master (seen here, before the next setpoint
@@ -1137,6 +1150,10 @@ pub fn run(
     let cpu_start = hil_log::process::thread_cpu_s();
     // On the bus's clock: the wall clock, or a lockstep run's virtual time.
     let mut deadline = bus.now();
+    // A follower paced by the wall clock has no deadlines of its own: each SYNC that comes
+    // is its period's start (its own timer would drift against the producer's, and take
+    // each SYNC up to a period late).
+    let follows_sync = !setup.sync_producer && setup.pace == Pace::Realtime;
     let cause = loop {
         if let Some(c) = shared.requested() {
             break c;
@@ -1145,7 +1162,11 @@ pub fn run(
             break StopCause::Duration;
         }
         // I/O: wait for the deadline, SYNC out (or in), feedback in.
-        let late = lp.pace(&sleeper, deadline);
+        let late = if follows_sync {
+            Duration::ZERO
+        } else {
+            lp.pace(&sleeper, deadline)
+        };
         if !late.is_zero() {
             late_syncs += 1;
             if late_syncs == 1 {
@@ -1177,6 +1198,16 @@ pub fn run(
             }
         } else {
             match lp.wait_sync(woke + setup.period * 10) {
+                // Taken past its feedback deadline (the host held the cycle up): a period
+                // skipped, as a late producer skips one; the next SYNC is the next cycle.
+                Ok(Some(t))
+                    if follows_sync
+                        && bus.now().saturating_duration_since(t) > setup.feedback_timeout =>
+                {
+                    overruns += 1;
+                    slot += 1;
+                    continue;
+                }
                 Ok(Some(t)) => t,
                 Ok(None) => match state.no_sync() {
                     Some(c) => break c,
@@ -1185,6 +1216,8 @@ pub fn run(
                 Err(()) => break StopCause::BusError,
             }
         };
+        // When a follower had its SYNC (from the queue, or woken by it).
+        let had_sync = follows_sync.then(|| bus.now());
         let Ok(fb) = lp.feedback(t_sync + setup.feedback_timeout) else {
             break StopCause::BusError;
         };
@@ -1227,7 +1260,11 @@ pub fn run(
         let us = |later: Instant, earlier: Instant| {
             later.saturating_duration_since(earlier).as_secs_f64() * 1e6
         };
-        let wake_us = (setup.pace == Pace::Realtime).then(|| us(woke, deadline));
+        // A follower's wake-up is from its SYNC's arrival.
+        let wake_us = (setup.pace == Pace::Realtime).then(|| match had_sync {
+            Some(had) => us(had, t_sync),
+            None => us(woke, deadline),
+        });
         let s2f_us = fb.last_at.map(|t| us(t, t_sync));
         let comp_us = fb.last_at.map(|t| us(sent, t));
         if let Some(w) = wake_us {
@@ -1276,7 +1313,7 @@ pub fn run(
         // Next deadline; a late cycle skips the missed periods (counted), never bursts.
         slot += 1;
         deadline += setup.period;
-        if setup.pace == Pace::Realtime {
+        if setup.pace == Pace::Realtime && !follows_sync {
             let now = Instant::now();
             if now > deadline {
                 let behind = (now - deadline).as_nanos() / setup.period.as_nanos().max(1);
