@@ -133,11 +133,13 @@ pub enum BringUpError {
         why: String,
     },
     /// Another master heard before the bring-up ([`Heard`]): SYNC, with the daemon to be
-    /// its SYNC producer, or RPDOs or SDO requests to the drive.
+    /// its SYNC producer, RPDOs or SDO requests to the drive, or a heartbeat of the
+    /// daemon's own node-ID.
     #[error(
-        "{} heard in the {listened:?} before the bring-up: another master is running on this bus (another hil-daemon, a vendor tool?), and nothing was sent, to node {node} or the bus; stop it{}",
+        "{} heard in the {listened:?} before the bring-up: another master is running on this bus (another hil-daemon, a vendor tool?), and nothing was sent, to node {node} or the bus; stop it{}{}",
         heard.describe(*node),
-        if heard.syncs > 0 { ", or set cycle.sync_producer = false if it is this bus's SYNC producer" } else { "" }
+        if heard.syncs > 0 { ", or set cycle.sync_producer = false if it is this bus's SYNC producer" } else { "" },
+        if heard.master_heartbeats > 0 { format!(", or give this daemon a node-ID of its own (bus.master_node_id = {}): node {node} is to watch that node's heartbeat, and could not tell the daemon's from the other's, so it would not notice the daemon's loss", heard.master) } else { String::new() }
     )]
     AnotherMaster {
         /// The node.
@@ -146,6 +148,37 @@ pub enum BringUpError {
         heard: Heard,
         /// How long the bus was listened to.
         listened: Duration,
+    },
+    /// With another SYNC producer to follow (`cycle.sync_producer = false`): fewer than
+    /// [`SYNCS_TO_FOLLOW`] SYNCs heard before the bring-up.
+    #[error(
+        "{heard} SYNC frame(s) (COB-ID 0x080) heard in the {listened:?} before the bring-up, with cycle.sync_producer = false: no SYNC producer to follow, and nothing was sent, to node {node} or the bus; start this bus's SYNC producer first, or set cycle.sync_producer = true"
+    )]
+    NoSyncToFollow {
+        /// The node.
+        node: NodeId,
+        /// SYNCs heard.
+        heard: usize,
+        /// How long the bus was listened to.
+        listened: Duration,
+    },
+    /// With another SYNC producer to follow, paced by the wall clock: its SYNC comes at
+    /// another period than `cycle.period_us`, the period the gains are for.
+    #[error(
+        "the SYNC to follow (cycle.sync_producer = false) comes every {} ms, the median of {intervals} intervals heard in the {listened:?} before the bring-up, not every cycle.period_us = {period_us} us, the period the gains are for; nothing was sent, to node {node} or the bus: set cycle.period_us to the SYNC producer's period (and design the gains for it)",
+        format_args!("{:.3}", measured.as_secs_f64() * 1e3)
+    )]
+    SyncPeriod {
+        /// The node.
+        node: NodeId,
+        /// The median interval between the SYNCs heard.
+        measured: Duration,
+        /// Intervals heard.
+        intervals: usize,
+        /// How long the bus was listened to.
+        listened: Duration,
+        /// `cycle.period_us`.
+        period_us: u32,
     },
     /// A stop was asked for ([`Sdo::with_stop`]) before this step: the step was not made.
     #[error("stopped by {} before the next SDO transfer", .0.name())]
@@ -253,8 +286,12 @@ pub struct BringUp<'a> {
     /// Listen this long from the start for another master, before anything is sent to the
     /// drive: its SYNC (with the daemon to be the SYNC producer: `input.sync_producer`), or
     /// its RPDOs or SDO requests to the drive ([`Heard`]); `None`: not at all (the embedded
-    /// drive's bus, which has no other master).
+    /// drive's bus, which has no other master). A follower (`input.sync_producer` false)
+    /// also hears the SYNC it is to follow there, or is refused.
     pub listen: Option<Duration>,
+    /// The run is paced by the wall clock (`cycle.pace = "realtime"`): the SYNC a follower
+    /// hears in `listen` must come at `input.period_us`.
+    pub realtime: bool,
     /// Notified once the bus is the daemon's (no other master heard), before the drive is
     /// configured: the daemon's heartbeat starts then, so a refused run sends nothing.
     pub on_air: Option<std::sync::Arc<tokio::sync::Notify>>,
@@ -589,12 +626,17 @@ pub struct Heard {
     pub rpdo_cob_id: u16,
     /// SDO requests to the drive (0x600 + node): another client on its SDO channel.
     pub sdo_requests: u32,
+    /// Heartbeats of the daemon's own node-ID (0x700 + `bus.master_node_id`): another
+    /// master (or any device) on the node-ID whose heartbeat the drive is to watch.
+    pub master_heartbeats: u32,
+    /// That node-ID, where its heartbeat was heard.
+    pub master: u8,
 }
 
 impl Heard {
     /// Whether another master was heard.
     pub fn any(&self) -> bool {
-        self.syncs + self.rpdos + self.sdo_requests > 0
+        self.syncs + self.rpdos + self.sdo_requests + self.master_heartbeats > 0
     }
 
     /// What was heard, as the error says it.
@@ -616,11 +658,20 @@ impl Heard {
                 cob::sdo_rx(node)
             ));
         }
+        if self.master_heartbeats > 0 {
+            parts.push(format!(
+                "{} heartbeat(s) of node {} (COB-ID 0x{:03X}), this daemon's own node-ID",
+                self.master_heartbeats,
+                self.master,
+                0x700 + u16::from(self.master)
+            ));
+        }
         parts.join(", ")
     }
 
-    /// The COB-IDs counted for `node`: SYNC, its four RPDOs, its SDO requests.
-    fn cob_ids(node: NodeId) -> [u16; 6] {
+    /// The COB-IDs counted for `node` and the daemon's node `master`: SYNC, the drive's
+    /// four RPDOs, its SDO requests, the daemon's heartbeat.
+    fn cob_ids(node: NodeId, master: NodeId) -> [u16; 7] {
         [
             cob::SYNC,
             cob::rpdo(1, node),
@@ -628,12 +679,14 @@ impl Heard {
             cob::rpdo(3, node),
             cob::rpdo(4, node),
             cob::sdo_rx(node),
+            cob::heartbeat(master),
         ]
     }
 
-    /// Counts a frame of COB-ID `id` if it is another master's.
-    fn count(&mut self, id: u16, node: NodeId, syncs_foreign: bool) {
-        let [sync, rpdos @ .., sdo] = Self::cob_ids(node);
+    /// Counts a frame of COB-ID `id` if it is another master's (SYNC only with
+    /// `syncs_foreign`: the daemon to be the SYNC producer).
+    fn count(&mut self, id: u16, node: NodeId, master: NodeId, syncs_foreign: bool) {
+        let [sync, rpdos @ .., sdo, heartbeat] = Self::cob_ids(node, master);
         if id == sync {
             if syncs_foreign {
                 self.syncs += 1;
@@ -643,22 +696,90 @@ impl Heard {
             self.rpdo_cob_id = id;
         } else if id == sdo {
             self.sdo_requests += 1;
+        } else if id == heartbeat {
+            self.master_heartbeats += 1;
+            self.master = master.get();
         }
     }
 }
 
-/// Listens until `end`, asking `stop` every [`STOP_POLL`], counting another master's
-/// frames into `heard` if given (SYNC only with `syncs_foreign`); with `until_alive`,
-/// returns `true` at the node's boot-up or heartbeat.
+/// SYNCs a follower (`cycle.sync_producer = false`) must hear before its bring-up: three
+/// intervals, whose median is the period it follows.
+pub const SYNCS_TO_FOLLOW: usize = 4;
+
+/// How far the period of the SYNC a follower paced by the wall clock hears may be from
+/// `cycle.period_us`, relative. A producer at another period is another setup (gains
+/// designed for 1 ms at 1.25 or 2 ms); a PC producer's jitter does not move the median.
+pub const SYNC_PERIOD_TOLERANCE: f64 = 0.1;
+
+/// The SYNC a follower is to follow, from its arrivals `at` in the listen window: at
+/// least [`SYNCS_TO_FOLLOW`] of them, and, with `period` (a follower paced by the wall
+/// clock), their median interval within [`SYNC_PERIOD_TOLERANCE`] of it. An `asap` follower
+/// takes SYNC as it comes.
+fn check_followed(
+    at: &[Instant],
+    node: NodeId,
+    period: Option<Duration>,
+    listened: Duration,
+) -> Result<(), BringUpError> {
+    if at.len() < SYNCS_TO_FOLLOW {
+        return Err(BringUpError::NoSyncToFollow {
+            node,
+            heard: at.len(),
+            listened,
+        });
+    }
+    let Some(period) = period else {
+        return Ok(());
+    };
+    let mut intervals: Vec<Duration> = at
+        .windows(2)
+        .map(|w| w[1].saturating_duration_since(w[0]))
+        .collect();
+    intervals.sort_unstable();
+    let measured = intervals[intervals.len() / 2];
+    let off = (measured.as_secs_f64() / period.as_secs_f64() - 1.0).abs();
+    if off > SYNC_PERIOD_TOLERANCE {
+        return Err(BringUpError::SyncPeriod {
+            node,
+            measured,
+            intervals: intervals.len(),
+            listened,
+            period_us: period.as_micros() as u32,
+        });
+    }
+    tracing::info!(
+        "following the SYNC of another producer: every {:.3} ms (the median of {} intervals heard), cycle.period_us = {}",
+        measured.as_secs_f64() * 1e3,
+        intervals.len(),
+        period.as_micros()
+    );
+    Ok(())
+}
+
+/// What a listen window keeps of what it hears ([`listen`]).
+#[derive(Default)]
+struct Ear {
+    /// Another master's frames.
+    heard: Heard,
+    /// Each SYNC's arrival, with another producer to follow (`cycle.sync_producer =
+    /// false`).
+    followed: Vec<Instant>,
+}
+
+/// Listens until `end`, asking `stop` every [`STOP_POLL`], keeping what it hears in `ear`
+/// if given (another master's frames as [`Heard::count`] counts them; the SYNCs to follow
+/// where `input` has another SYNC producer); with `until_alive`, returns `true` at the
+/// node's boot-up or heartbeat.
 async fn listen(
     bus: &mut AsyncBus,
-    node: NodeId,
+    input: &PlanInput<'_>,
     end: Instant,
     until_alive: bool,
-    mut heard: Option<&mut Heard>,
-    syncs_foreign: bool,
+    mut ear: Option<&mut Ear>,
     stop: StopCheck<'_>,
 ) -> Result<bool, BringUpError> {
+    let node = input.node;
     while let Some(left) = end.checked_duration_since(Instant::now()) {
         if let Some(cause) = stop() {
             return Err(BringUpError::Stopped(cause));
@@ -666,9 +787,12 @@ async fn listen(
         match bus.read_frame_timeout(left.min(STOP_POLL)).await {
             Ok(Some(r)) => {
                 let id = r.frame.standard_id().unwrap_or(u16::MAX);
-                if let Some(h) = heard.as_deref_mut() {
+                if let Some(e) = ear.as_deref_mut() {
                     // (Also a frame queued before the filters were set.)
-                    h.count(id, node, syncs_foreign);
+                    e.heard.count(id, node, input.master, input.sync_producer);
+                    if id == cob::SYNC && !input.sync_producer {
+                        e.followed.push(r.timestamp);
+                    }
                 }
                 if until_alive
                     && let Ok(hb) = Heartbeat::decode(&r.frame)
@@ -926,15 +1050,14 @@ async fn steps(
         CanFilter::standard(cob::NMT),
     ];
     let window = b.listen;
-    let syncs_foreign = b.input.sync_producer;
     if window.is_some() {
         // Another master, before the bring-up only (`listen`): its SYNC, its commands and
-        // SDO requests to the drive.
-        filters.extend(Heard::cob_ids(node).map(CanFilter::standard));
+        // SDO requests to the drive, a heartbeat of the daemon's node-ID.
+        filters.extend(Heard::cob_ids(node, b.input.master).map(CanFilter::standard));
     }
     bus.set_filters(&filters)?;
     let started = Instant::now();
-    let mut heard = Heard::default();
+    let mut ear = Ear::default();
     let another_master = |heard| {
         Err(BringUpError::AnotherMaster {
             node,
@@ -944,13 +1067,13 @@ async fn steps(
     };
     // 1. Alive? Otherwise reset its communication and wait for the boot-up.
     let watching = window.is_some();
-    let alive = async |bus: &mut AsyncBus, heard: Option<&mut Heard>| {
+    let alive = async |bus: &mut AsyncBus, ear: Option<&mut Ear>| {
         let end = Instant::now() + b.timeout;
-        listen(bus, node, end, true, heard, syncs_foreign, stop).await
+        listen(bus, &b.input, end, true, ear, stop).await
     };
-    if !alive(bus, watching.then_some(&mut heard)).await? {
-        if heard.any() {
-            return another_master(heard);
+    if !alive(bus, watching.then_some(&mut ear)).await? {
+        if ear.heard.any() {
+            return another_master(ear.heard);
         }
         bus.write_frame(
             &NmtMessage {
@@ -959,7 +1082,7 @@ async fn steps(
             }
             .encode(),
         )?;
-        if !alive(bus, watching.then_some(&mut heard)).await? {
+        if !alive(bus, watching.then_some(&mut ear)).await? {
             return Err(BringUpError::NoBootUp {
                 node,
                 waited: b.timeout,
@@ -968,18 +1091,19 @@ async fn steps(
     }
     // No other master: the bus listened to for the rest of the window.
     if let Some(window) = window {
-        listen(
-            bus,
-            node,
-            started + window,
-            false,
-            Some(&mut heard),
-            syncs_foreign,
-            stop,
-        )
-        .await?;
-        if heard.any() {
-            return another_master(heard);
+        listen(bus, &b.input, started + window, false, Some(&mut ear), stop).await?;
+        if ear.heard.any() {
+            return another_master(ear.heard);
+        }
+        // A follower: the SYNC it is to follow, before anything is sent.
+        if !b.input.sync_producer {
+            let period = Duration::from_micros(b.input.period_us.into());
+            check_followed(
+                &ear.followed,
+                node,
+                b.realtime.then_some(period),
+                started.elapsed(),
+            )?;
         }
         bus.set_filters(&filters[..4])?;
     }
@@ -1180,17 +1304,56 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_follower_takes_the_median_sync_interval_and_needs_four_syncs() {
+        let node = NodeId::new(2).unwrap_or_else(|_| unreachable!());
+        let ms = |m: f64| Duration::from_secs_f64(m / 1e3);
+        let t0 = Instant::now();
+        let at = |gaps: &[f64]| {
+            let mut t = t0;
+            let mut v = vec![t];
+            for g in gaps {
+                t += ms(*g);
+                v.push(t);
+            }
+            v
+        };
+        let period = Some(ms(1.0));
+        let listened = ms(250.0);
+        // Jitter both ways and a period the producer skipped: the median is the period.
+        let jittery = at(&[0.93, 1.08, 2.0, 1.02, 0.97]);
+        assert!(check_followed(&jittery, node, period, listened).is_ok());
+        // 9 % off passes, 12 % does not.
+        assert!(check_followed(&at(&[1.09, 1.09, 1.09]), node, period, listened).is_ok());
+        let e = check_followed(&at(&[1.12, 1.12, 1.12]), node, period, listened).unwrap_err();
+        assert!(
+            matches!(e, BringUpError::SyncPeriod { intervals: 3, period_us: 1000, measured, .. } if measured == ms(1.12)),
+            "{e}"
+        );
+        assert!(e.to_string().contains("comes every 1.120 ms"), "{e}");
+        // Three SYNCs are too few, whatever their period; an asap follower takes any.
+        let e = check_followed(&at(&[1.0, 1.0]), node, period, listened).unwrap_err();
+        assert!(
+            matches!(e, BringUpError::NoSyncToFollow { heard: 3, .. }),
+            "{e}"
+        );
+        assert!(check_followed(&at(&[5.0, 5.0, 5.0]), node, None, listened).is_ok());
+    }
+
+    #[test]
     fn only_another_masters_frames_to_this_drive_are_heard() {
         let node = NodeId::new(5).unwrap_or_else(|_| unreachable!());
+        let master = NodeId::new(127).unwrap_or_else(|_| unreachable!());
         let mut h = Heard::default();
         // The drive's own frames, another node's channels, and SYNC with another producer
         // expected: none of them.
-        for id in [0x185, 0x285, 0x585, 0x705, 0x085, 0x206, 0x604, 0x080] {
-            h.count(id, node, false);
+        for id in [
+            0x185, 0x285, 0x585, 0x705, 0x085, 0x206, 0x604, 0x080, 0x77E,
+        ] {
+            h.count(id, node, master, false);
         }
         assert!(!h.any(), "{h:?}");
-        for id in [0x205, 0x305, 0x405, 0x505, 0x605, 0x080] {
-            h.count(id, node, true);
+        for id in [0x205, 0x305, 0x405, 0x505, 0x605, 0x080, 0x77F] {
+            h.count(id, node, master, true);
         }
         assert_eq!(
             h,
@@ -1199,11 +1362,13 @@ mod tests {
                 rpdos: 4,
                 rpdo_cob_id: 0x505,
                 sdo_requests: 1,
+                master_heartbeats: 1,
+                master: 127,
             }
         );
         assert_eq!(
             h.describe(node),
-            "1 SYNC frame(s) (COB-ID 0x080), 4 RPDO(s) to node 5 (COB-ID 0x505), 1 SDO request(s) to node 5 (COB-ID 0x605, another SDO client)"
+            "1 SYNC frame(s) (COB-ID 0x080), 4 RPDO(s) to node 5 (COB-ID 0x505), 1 SDO request(s) to node 5 (COB-ID 0x605, another SDO client), 1 heartbeat(s) of node 127 (COB-ID 0x77F), this daemon's own node-ID"
         );
     }
 }

@@ -442,6 +442,11 @@ pub fn run_with(
     // The drive outlives the run, and another master can share its bus, unless it is the
     // embedded drive on its own bus.
     let shared_bus = endpoints.is_some() || cfg.bus.iface.is_some();
+    if !shared_bus && !cfg.cycle.sync_producer {
+        return Err(RunError::Invalid(
+            "cycle.sync_producer = false follows another SYNC producer on an interface; the embedded emulated drive's bus has none: give --iface (bus.iface), or set cycle.sync_producer = true".into(),
+        ));
+    }
     // The bus first: a bad interface leaves no output behind.
     let mut embedded = None;
     let mut emulator_log = None;
@@ -744,10 +749,12 @@ enum Supervise {
 }
 
 /// How long a bring-up on a shared bus listens, at least, for another master (its SYNC,
-/// RPDOs or SDO requests to the drive: `master::Heard`) before it sends anything to the
-/// drive (three periods, if longer): many of another daemon's periods, and at least two of
-/// the frames of a PLC or vendor tool that commands or polls the drive every 100 ms. A
-/// slower SYNC is caught once the run produces its own (three foreign SYNCs stop it).
+/// RPDOs or SDO requests to the drive, a heartbeat of the daemon's node-ID:
+/// `master::Heard`) before it sends anything to the drive (five periods, if longer): many
+/// of another daemon's periods, at least two of the frames of a PLC or vendor tool that
+/// commands or polls the drive every 100 ms, and the four SYNCs a follower must hear
+/// (`master::SYNCS_TO_FOLLOW`). A slower SYNC is caught once the run produces its own
+/// (three foreign SYNCs stop it).
 pub const LISTEN: Duration = Duration::from_millis(250);
 
 /// SIGINT and SIGTERM, seen as flags from when the command began ([`watch_signals`]).
@@ -867,7 +874,8 @@ fn supervise(
             sdo_retries: l.sdo_retries,
             stop_timeout: Duration::from_millis(l.stop_timeout_ms.into()),
             listen: shared_bus
-                .then(|| LISTEN.max(Duration::from_micros(cfg.cycle.period_us.into()) * 3)),
+                .then(|| LISTEN.max(Duration::from_micros(cfg.cycle.period_us.into()) * 5)),
+            realtime: cfg.cycle.pace == Pace::Realtime,
             on_air: Some(on_air),
         };
         // A signal from here on asks the run to stop: the bring-up asks before each step,

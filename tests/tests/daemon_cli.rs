@@ -280,13 +280,31 @@ fn bad_command_lines_and_configs_are_clear_errors_and_leave_nothing() {
     )
     .unwrap();
     let bad = bad.to_str().unwrap();
+    // A follower of another SYNC producer, with the embedded drive: no producer there.
+    let follower = config_with(&dir, "paper-exp2.toml", "")
+        .to_str()
+        .unwrap()
+        .to_owned();
+    let text = std::fs::read_to_string(&follower).unwrap();
+    std::fs::write(
+        &follower,
+        text.replace(
+            "period_us = 1000\n",
+            "period_us = 1000\nsync_producer = false\n",
+        ),
+    )
+    .unwrap();
     // (the flag and its value, or the config, and what the error must name)
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 6] = [
         (&["--config", &exp2, "--node-id", "200"], "200"),
         (&["--config", &exp2, "--pace", "fast"], "fast"),
         (&["--config", &exp2, "--duration", "-1"], "--duration"),
         (&["--config", &exp2, "--iface", "nosuchcan9"], "nosuchcan9"),
         (&["--config", bad], "cycle.period_us = 0"),
+        (
+            &["--config", &follower],
+            "cycle.sync_producer = false follows another SYNC producer on an interface",
+        ),
     ];
     for (args, needle) in cases {
         let mut full = vec!["run"];

@@ -205,7 +205,7 @@ fn run_of_beside(
         Verdict::Forward
     });
     let endpoints = daemon_endpoints(&master_bus);
-    let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap();
+    let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap();
     let done = Arc::new(AtomicBool::new(false));
     let other = master_bus.endpoint();
     let other_done = Arc::clone(&done);
@@ -224,7 +224,7 @@ fn run_of_beside(
         ..Overrides::default()
     };
     let path = config_path("paper-exp2.toml");
-    let e = run::run_with(&cfg, &path, "", &o, Some(endpoints)).unwrap_err();
+    let e = run::run_with(cfg, &path, "", &o, Some(endpoints)).unwrap_err();
     done.store(true, Ordering::Relaxed);
     producer.join().unwrap();
     drop(proxy);
@@ -235,7 +235,7 @@ fn run_of_beside(
 }
 
 #[test]
-fn a_bring_up_refuses_a_bus_where_another_master_sends_sync_rpdos_or_sdo_requests() {
+fn a_bring_up_refuses_a_bus_where_another_master_sends_sync_rpdos_sdo_requests_or_its_heartbeat() {
     let sdo_read = SdoRequest::InitiateUpload {
         index: 0x6041,
         sub: 0,
@@ -268,6 +268,14 @@ fn a_bring_up_refuses_a_bus_where_another_master_sends_sync_rpdos_or_sdo_request
             ms(150),
             "SDO request(s) to node 1 (COB-ID 0x601, another SDO client)",
         ),
+        // Another master on the daemon's own node-ID (bus.master_node_id, 127 by default:
+        // a second daemon for a second drive, say), its heartbeat every 100 ms: the drive
+        // would watch both as one.
+        (
+            CanFrame::standard(0x77F, &[0x05]),
+            ms(100),
+            "heartbeat(s) of node 127 (COB-ID 0x77F), this daemon's own node-ID",
+        ),
     ] {
         let id = frame.standard_id().unwrap();
         let (e, reached) = run_beside_another_master(frame, period);
@@ -290,12 +298,70 @@ fn a_bring_up_refuses_a_bus_where_another_master_sends_sync_rpdos_or_sdo_request
             id == 0x080,
             "{text}"
         );
+        // The hint for a node-ID of its own only where that node's heartbeat was heard.
+        assert_eq!(
+            text.contains("give this daemon a node-ID of its own (bus.master_node_id = 127)"),
+            id == 0x77F,
+            "{text}"
+        );
         // Nothing was sent, not even the daemon's heartbeat: only the other's frames.
         assert!(
             reached.iter().all(|&r| r == id),
             "0x{id:03X}: {reached:03X?}"
         );
     }
+}
+
+#[test]
+fn a_follower_is_refused_without_a_sync_to_follow_or_with_one_at_another_period() {
+    let mut cfg = load("paper-exp2.toml");
+    cfg.cycle.sync_producer = false;
+    cfg.cycle.pace = Pace::Realtime;
+    let sync = CanFrame::standard(0x080, &[]);
+    // No SYNC producer on the bus: only another drive's TPDO1, every millisecond.
+    let other = CanFrame::standard(0x182, &[0x37, 0x02, 0, 0, 0, 0, 0, 0]);
+    let (e, reached) = run_of_beside(&cfg, "follower", other, Duration::from_millis(1));
+    let text = e.to_string();
+    assert!(
+        matches!(
+            &e,
+            run::RunError::BringUp {
+                source: BringUpError::NoSyncToFollow { heard: 0, .. },
+                ..
+            }
+        ),
+        "{text}"
+    );
+    assert!(
+        text.contains("0 SYNC frame(s) (COB-ID 0x080) heard")
+            && text.contains("no SYNC producer to follow")
+            && text.contains("start this bus's SYNC producer first"),
+        "{text}"
+    );
+    assert!(reached.iter().all(|&r| r == 0x182), "{reached:03X?}");
+    // A producer every 2 ms, for gains meant for 1 ms.
+    let (e, reached) = run_of_beside(&cfg, "follower", sync, Duration::from_millis(2));
+    let text = e.to_string();
+    let run::RunError::BringUp {
+        source:
+            BringUpError::SyncPeriod {
+                measured,
+                intervals,
+                period_us: 1000,
+                ..
+            },
+        ..
+    } = &e
+    else {
+        panic!("not refused for the SYNC's period: {text}");
+    };
+    assert!(*measured >= Duration::from_millis(2), "{text}");
+    assert!(*intervals >= 3, "{text}");
+    assert!(
+        text.contains("not every cycle.period_us = 1000 us, the period the gains are for"),
+        "{text}"
+    );
+    assert!(reached.iter().all(|&r| r == 0x080), "{reached:03X?}");
 }
 
 /// Runs the daemon against an emulator behind a proxy with `rule`.
@@ -565,6 +631,7 @@ fn bring(cfg: &Config, timeout_ms: u64) -> BringUp<'_> {
         sdo_retries: 0,
         stop_timeout: Duration::from_millis(timeout_ms),
         listen: Some(Duration::from_millis(50)),
+        realtime: cfg.cycle.pace == hil_daemon::config::Pace::Realtime,
         on_air: None,
     }
 }

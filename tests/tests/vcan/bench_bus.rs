@@ -306,3 +306,117 @@ fn a_down_or_missing_interface_is_refused_before_anything_with_the_fix() {
     assert!(!mcap.exists());
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
+
+/// Experiment 2's config for one axis of a two-axis bench on vcan0: at `period_us` (10 ms:
+/// the VM holds the deadlines beside two emulators and two daemons), holding its drive at
+/// rest (the loop closed on every SYNC; at 10 ms the paper's gains are not the design),
+/// with the VM's heartbeats (2 s); `cycle` and `bus` keys added to those tables.
+fn axis(dir: &std::path::Path, name: &str, period_us: u32, cycle: &str, bus: &str) -> String {
+    let text = std::fs::read_to_string(CONFIG).expect("config");
+    assert!(text.contains("period_us = 1000\n") && text.contains("target_rad = 1.0\n"));
+    let text = text
+        .replace(
+            "period_us = 1000\n",
+            &format!("period_us = {period_us}\n{cycle}\n"),
+        )
+        .replace("target_rad = 1.0\n", "target_rad = 0.0\n")
+        + "\n[limits]\ndrive_heartbeat_ms = 2000\nmaster_heartbeat_ms = 2000\n"
+        + &format!("\n[bus]\n{bus}\n");
+    let path = dir.join(name);
+    std::fs::write(&path, text).expect("write config");
+    path.to_str().expect("utf-8").to_owned()
+}
+
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn two_drives_on_one_bus_each_under_its_own_daemon_one_following_the_others_sync() {
+    let dir = scratch_dir("bench-two-axes");
+    let first = axis(&dir, "first.toml", 10_000, "", "");
+    let emu1 = hil_tests::emulator(&first, &dir.join("emu1.mcap"), &[]);
+    let emu2 = hil_tests::emulator(&first, &dir.join("emu2.mcap"), &["--node-id", "2"]);
+    // The second axis follows the first's SYNC, with a node-ID of its own for its
+    // heartbeat; and as it should not be set up.
+    let second = |name: &str, period_us: u32, bus: &str| {
+        let config = axis(&dir, name, period_us, "sync_producer = false", bus);
+        let mcap = dir.join(name).with_extension("mcap");
+        let args = ["--node-id", "2", "--pace", "realtime", "--duration", "2"];
+        (config, mcap, args)
+    };
+    let run_second = |name: &str, period_us: u32, bus: &str| {
+        let (config, mcap, args) = second(name, period_us, bus);
+        let mut all = vec!["run", "--config", &config, "--iface"];
+        let iface = vcan_iface();
+        all.push(&iface);
+        all.extend_from_slice(&args);
+        all.extend_from_slice(&["--mcap", mcap.to_str().expect("utf-8")]);
+        let out = hil_tests::hil_daemon(&all);
+        complete(&mcap);
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    const OWN_ID: &str = "master_node_id = 126";
+    // Before the first axis runs there is no SYNC to follow.
+    let (code, said) = run_second("early.toml", 10_000, OWN_ID);
+    assert_eq!(code, Some(1), "{said}");
+    assert!(said.contains("no SYNC producer to follow"), "{said}");
+    let a = Daemon::spawn(
+        &first,
+        &dir.join("first.mcap"),
+        &["--pace", "realtime", "--duration", "600"],
+    );
+    a.wait_for("the drive is under control");
+    // The default node-ID, the first daemon's: refused for its heartbeat.
+    let (code, said) = run_second("same-id.toml", 10_000, "");
+    assert_eq!(code, Some(1), "{said}");
+    assert!(
+        said.contains("heartbeat(s) of node 127 (COB-ID 0x77F), this daemon's own node-ID")
+            && said.contains("give this daemon a node-ID of its own"),
+        "{said}"
+    );
+    // Gains for 5 ms behind a 10 ms SYNC: refused for the period.
+    let (code, said) = run_second("five-ms.toml", 5_000, OWN_ID);
+    assert_eq!(code, Some(1), "{said}");
+    assert!(
+        said.contains("not every cycle.period_us = 5000 us"),
+        "{said}"
+    );
+    // Set up as it should be: it runs its 200 periods of the first one's SYNC.
+    let (config, mcap, args) = second("follower.toml", 10_000, OWN_ID);
+    let b = Daemon::spawn(&config, &mcap, &args);
+    let (status, v) = b.finish();
+    assert_eq!(status.code(), Some(0), "{v}");
+    assert_eq!(v["stop_cause"], "duration", "{v}");
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    assert_eq!(v["drive"]["released"], true, "{v}");
+    eprintln!(
+        "the follower: {} cycles, {} skipped, {} without feedback; wake-up from SYNC p50 {} p99 {} us",
+        v["cycles"],
+        v["overruns"],
+        v["missed_feedback"],
+        v["timing_us"]["wake_latency"]["p50"],
+        v["timing_us"]["wake_latency"]["p99"]
+    );
+    let (cycles, skipped) = (v["cycles"].as_u64(), v["overruns"].as_u64());
+    assert_eq!(cycles.zip(skipped).map(|(c, s)| c + s), Some(200), "{v}");
+    // The first one never noticed the second: it runs on to its Ctrl-C.
+    run_tool("kill", &["-INT", &a.pid().to_string()]);
+    let (status, v) = a.finish();
+    assert_eq!(status.code(), Some(130), "{v}");
+    assert_eq!(v["stop_cause"], "sigint", "{v}");
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    stop_emulator(emu1);
+    stop_emulator(emu2);
+    complete(&dir.join("first.mcap"));
+    complete(&mcap);
+    // The second drive had its commands from the second daemon only, one a SYNC.
+    let emu2 = complete(&dir.join("emu2.mcap"));
+    assert!(
+        emu2.messages
+            .iter()
+            .any(|(t, _, j)| t == "/emulator/can/rx" && j.contains("\"text\":\"202#0F00")),
+        "the second drive enabled by its daemon"
+    );
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
