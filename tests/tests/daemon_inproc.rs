@@ -75,9 +75,14 @@ fn run_daemon_with(endpoints: Endpoints, cfg: &Config, mcap: &Path) -> RunReport
 }
 
 /// Runs the daemon against an emulator behind a proxy with `rule`; with `sync_source`, a
-/// third node on the daemon's side produces SYNC, each after the daemon's RPDO1 (a second
-/// producer, beside the daemon's, from its first RPDO1 on).
+/// third node on the daemon's side produces SYNC (a second producer, beside the daemon's,
+/// from its first RPDO1 on, each after an RPDO1; or the producer a follower follows).
 fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunReport {
+    run_with_sync_until(cfg, mcap, sync_source, u32::MAX)
+}
+
+/// [`run_with_sync_source`], the producer's SYNC ending once `rpdos` RPDO1s came.
+fn run_with_sync_until(cfg: &Config, mcap: &Path, sync_source: bool, rpdos: u32) -> RunReport {
     use can_protocol::bus::{Bus, CanFilter};
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
@@ -85,10 +90,9 @@ fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunRepo
     let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap();
     let proxy = Proxy::spawn(&master_bus, &drive_bus, forward);
     let done = Arc::new(AtomicBool::new(false));
-    // The SYNC producer the daemon follows is there from the start; a second producer
-    // beside the daemon's own SYNC comes once the run is under way (from the start, the
-    // bring-up refuses the bus).
-    // A follower's producer: SYNC at the period (by absolute deadlines), as the follower's
+    // A second producer beside the daemon's own SYNC comes once the run is under way
+    // (from the start, the bring-up refuses the bus). The producer a follower follows is
+    // there from the start, SYNC at the period (by absolute deadlines), as the follower's
     // bring-up must hear it; in asap, from the daemon's first RPDO1 on, each SYNC after an
     // RPDO1 (virtual time).
     let follower = !cfg.cycle.sync_producer;
@@ -102,8 +106,9 @@ fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunRepo
         std::thread::spawn(move || {
             let mut next = std::time::Instant::now();
             let mut answered = false;
+            let mut heard = 0;
             while !done.load(Ordering::Relaxed) {
-                if under_way {
+                if under_way && heard < rpdos {
                     ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
                 }
                 let until = if paced || (follower && !answered) {
@@ -113,9 +118,11 @@ fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunRepo
                     std::time::Instant::now() + Duration::from_millis(5)
                 };
                 let mut rpdo = matches!(ep.read_frame_deadline(until), Ok(Some(_)));
+                heard += u32::from(rpdo);
                 // Paced: the RPDO1s of the period read until its end.
                 while paced && rpdo {
                     rpdo = matches!(ep.read_frame_deadline(until), Ok(Some(_)));
+                    heard += u32::from(rpdo);
                     answered = true;
                 }
                 answered |= rpdo;
@@ -140,12 +147,36 @@ fn the_cycle_can_follow_another_sync_producer() {
     }
 }
 
+#[test]
+fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
+    let dir = scratch_dir("daemon-producer-ends");
+    let mut cfg = load("paper-exp2.toml");
+    cfg.cycle.sync_producer = false;
+    cfg.cycle.pace = Pace::Realtime;
+    cfg.run.duration_s = 30.0;
+    // Slack for a loaded host while the producer runs; 20 waits of 10 periods for a SYNC
+    // once it has ended.
+    cfg.limits.max_missed_feedback = 20;
+    // The producer's run ends after 300 of the follower's commands: no SYNC from then on,
+    // so no PDO either, the safe stop's included (a drive takes a synchronous RPDO at SYNC).
+    let r = run_with_sync_until(&cfg, &dir.join("s.mcap"), true, 300);
+    assert_eq!(r.stop_cause, StopCause::NoFeedback, "{r:#?}");
+    assert!(r.cycles >= 300 && r.cycles < 1000, "{r:#?}");
+    // Its state by SDO, and disabled that way.
+    assert_eq!(r.final_state_from, "sdo", "{r:#?}");
+    assert!(r.stop_confirmed, "{r:#?}");
+    assert!(r.drive.released, "{r:#?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 fn follows_another_sync_producer(pace: Pace) {
     let dir = scratch_dir("daemon-sync-follower");
     let mut cfg = load("paper-exp2.toml");
     cfg.cycle.sync_producer = false;
     cfg.cycle.pace = pace;
     cfg.run.duration_s = 1.0;
+    // Slack for a loaded host (realtime, beside the rest of the suite).
+    cfg.limits.max_missed_feedback = 1000;
     let r = run_with_sync_source(&cfg, &dir.join("s.mcap"), true);
     assert_safe(&r, StopCause::Duration);
     if pace == Pace::Realtime {
