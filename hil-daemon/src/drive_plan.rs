@@ -476,53 +476,52 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
         w(&mut p, ci, 1, Value::U32(id.to_u32()), &why);
     }
 
-    // SYNC period: 0x1006, and 0x60C2 wherever the drive has it.
-    if input.sync_producer {
-        let has_1006 = facts.has(index::CYCLE_PERIOD, 0);
-        let has_60c2 =
-            facts.has(index::INTERPOLATION_PERIOD, 1) && facts.has(index::INTERPOLATION_PERIOD, 2);
-        if has_1006 {
-            w(
-                &mut p,
-                index::CYCLE_PERIOD,
-                0,
-                Value::U32(input.period_us),
-                "SYNC period",
-            );
-        }
-        if has_60c2 {
-            match profile::interpolation_period(input.period_us) {
-                Some((v, e)) => {
-                    w(
-                        &mut p,
-                        index::INTERPOLATION_PERIOD,
-                        1,
-                        Value::U8(v),
-                        "interpolation period = SYNC period",
-                    );
-                    w(
-                        &mut p,
-                        index::INTERPOLATION_PERIOD,
-                        2,
-                        Value::I8(e),
-                        "interpolation period = SYNC period",
-                    );
-                    if !has_1006 {
-                        p.fallbacks.push(format!(
-                            "no 0x1006 communication cycle period: the SYNC period goes to 0x60C2 as {v} x 10^{e} s"
-                        ));
-                    }
+    // SYNC period: 0x1006, and 0x60C2 wherever the drive has it; the drive consumes the
+    // SYNC whoever produces it (a follower's period is the producer's, checked at bring-up).
+    let has_1006 = facts.has(index::CYCLE_PERIOD, 0);
+    let has_60c2 =
+        facts.has(index::INTERPOLATION_PERIOD, 1) && facts.has(index::INTERPOLATION_PERIOD, 2);
+    if has_1006 {
+        w(
+            &mut p,
+            index::CYCLE_PERIOD,
+            0,
+            Value::U32(input.period_us),
+            "SYNC period",
+        );
+    }
+    if has_60c2 {
+        match profile::interpolation_period(input.period_us) {
+            Some((v, e)) => {
+                w(
+                    &mut p,
+                    index::INTERPOLATION_PERIOD,
+                    1,
+                    Value::U8(v),
+                    "interpolation period = SYNC period",
+                );
+                w(
+                    &mut p,
+                    index::INTERPOLATION_PERIOD,
+                    2,
+                    Value::I8(e),
+                    "interpolation period = SYNC period",
+                );
+                if !has_1006 {
+                    p.fallbacks.push(format!(
+                        "no 0x1006 communication cycle period: the SYNC period goes to 0x60C2 as {v} x 10^{e} s"
+                    ));
                 }
-                None => p.warnings.push(format!(
-                    "cycle.period_us = {} cannot be written to 0x60C2 (UNSIGNED8 value x 10^n s)",
-                    input.period_us
-                )),
             }
+            None => p.warnings.push(format!(
+                "cycle.period_us = {} cannot be written to 0x60C2 (UNSIGNED8 value x 10^n s)",
+                input.period_us
+            )),
         }
-        if !has_1006 && !has_60c2 {
-            p.warnings
-                .push("neither 0x1006 nor 0x60C2: the drive is not told the SYNC period".into());
-        }
+    }
+    if !has_1006 && !has_60c2 {
+        p.warnings
+            .push("neither 0x1006 nor 0x60C2: the drive is not told the SYNC period".into());
     }
 
     // The synchronous window: a drive discards a synchronous RPDO that comes later after

@@ -81,6 +81,33 @@ fn the_built_in_drive_needs_no_fallback() {
 }
 
 #[test]
+fn a_follower_tells_its_drive_the_sync_period_as_a_producer_does() {
+    // The drive consumes SYNC either way: 0x1006 (its SYNC watch) and 0x60C2 (its
+    // interpolation) are its own, whoever produces the SYNC.
+    let d = DriveConfig::default();
+    let k = keys(&[]);
+    let mut i = input(&d, &k);
+    i.sync_producer = false;
+    i.period_us = 2000;
+    let p = plan(&i, &builtin_facts());
+    assert!(
+        p.writes
+            .iter()
+            .any(|w| w.index == 0x1006 && w.value == Value::U32(2000)),
+        "{:?}",
+        p.writes
+    );
+    let producer = plan(&input(&d, &k), &builtin_facts());
+    let indices = |p: &Plan| {
+        p.writes
+            .iter()
+            .map(|w| (w.index, w.sub))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(indices(&p), indices(&producer));
+}
+
+#[test]
 fn remap_follows_cia_301_keeping_bit_30() {
     let d = DriveConfig::default();
     let k = keys(&[]);
