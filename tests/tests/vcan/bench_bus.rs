@@ -410,7 +410,7 @@ fn two_drives_on_one_bus_each_under_its_own_daemon_one_following_the_others_sync
     stop_emulator(emu2);
     complete(&dir.join("first.mcap"));
     complete(&mcap);
-    // The second drive had its commands from the second daemon only, one a SYNC.
+    // The second drive was enabled by its daemon (controlword 0x000F in its RPDO1).
     let emu2 = complete(&dir.join("emu2.mcap"));
     assert!(
         emu2.messages
