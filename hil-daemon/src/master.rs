@@ -139,7 +139,7 @@ pub enum BringUpError {
         "{} heard in the {listened:?} before the bring-up: another master is running on this bus (another hil-daemon, a vendor tool?), and nothing was sent, to node {node} or the bus; stop it{}{}",
         heard.describe(*node),
         if heard.syncs > 0 { ", or set cycle.sync_producer = false if it is this bus's SYNC producer" } else { "" },
-        if heard.master_heartbeats > 0 { format!(", or give this daemon a node-ID of its own (bus.master_node_id = {}): node {node} is to watch that node's heartbeat, and could not tell the daemon's from the other's, so it would not notice the daemon's loss", heard.master) } else { String::new() }
+        heard.master.map_or_else(String::new, |m| format!(", or give this daemon a node-ID of its own (bus.master_node_id = {m}): node {node} is to watch that node's heartbeat, and could not tell the daemon's from the other's, so it would not notice the daemon's loss"))
     )]
     AnotherMaster {
         /// The node.
@@ -630,7 +630,7 @@ pub struct Heard {
     /// master (or any device) on the node-ID whose heartbeat the drive is to watch.
     pub master_heartbeats: u32,
     /// That node-ID, where its heartbeat was heard.
-    pub master: u8,
+    pub master: Option<NodeId>,
 }
 
 impl Heard {
@@ -658,12 +658,11 @@ impl Heard {
                 cob::sdo_rx(node)
             ));
         }
-        if self.master_heartbeats > 0 {
+        if let Some(m) = self.master {
             parts.push(format!(
-                "{} heartbeat(s) of node {} (COB-ID 0x{:03X}), this daemon's own node-ID",
+                "{} heartbeat(s) of node {m} (COB-ID 0x{:03X}), this daemon's own node-ID",
                 self.master_heartbeats,
-                self.master,
-                0x700 + u16::from(self.master)
+                cob::heartbeat(m)
             ));
         }
         parts.join(", ")
@@ -698,7 +697,7 @@ impl Heard {
             self.sdo_requests += 1;
         } else if id == heartbeat {
             self.master_heartbeats += 1;
-            self.master = master.get();
+            self.master = Some(master);
         }
     }
 }
@@ -713,13 +712,13 @@ pub const SYNCS_TO_FOLLOW: usize = 4;
 pub const SYNC_PERIOD_TOLERANCE: f64 = 0.1;
 
 /// The SYNC a follower is to follow, from its arrivals `at` in the listen window: at
-/// least [`SYNCS_TO_FOLLOW`] of them, and, with `period` (a follower paced by the wall
+/// least [`SYNCS_TO_FOLLOW`] of them, and, with `period_us` (a follower paced by the wall
 /// clock), their median interval within [`SYNC_PERIOD_TOLERANCE`] of it. An `asap` follower
 /// takes SYNC as it comes.
 fn check_followed(
     at: &[Instant],
     node: NodeId,
-    period: Option<Duration>,
+    period_us: Option<u32>,
     listened: Duration,
 ) -> Result<(), BringUpError> {
     if at.len() < SYNCS_TO_FOLLOW {
@@ -729,9 +728,10 @@ fn check_followed(
             listened,
         });
     }
-    let Some(period) = period else {
+    let Some(period_us) = period_us else {
         return Ok(());
     };
+    let period = Duration::from_micros(period_us.into());
     let mut intervals: Vec<Duration> = at
         .windows(2)
         .map(|w| w[1].saturating_duration_since(w[0]))
@@ -745,14 +745,14 @@ fn check_followed(
             measured,
             intervals: intervals.len(),
             listened,
-            period_us: period.as_micros() as u32,
+            period_us,
         });
     }
     tracing::info!(
         "following the SYNC of another producer: every {:.3} ms (the median of {} intervals heard), cycle.period_us = {}",
         measured.as_secs_f64() * 1e3,
         intervals.len(),
-        period.as_micros()
+        period_us
     );
     Ok(())
 }
@@ -1097,13 +1097,8 @@ async fn steps(
         }
         // A follower: the SYNC it is to follow, before anything is sent.
         if !b.input.sync_producer {
-            let period = Duration::from_micros(b.input.period_us.into());
-            check_followed(
-                &ear.followed,
-                node,
-                b.realtime.then_some(period),
-                started.elapsed(),
-            )?;
+            let period_us = b.realtime.then_some(b.input.period_us);
+            check_followed(&ear.followed, node, period_us, started.elapsed())?;
         }
         bus.set_filters(&filters[..4])?;
     }
@@ -1317,7 +1312,7 @@ mod tests {
             }
             v
         };
-        let period = Some(ms(1.0));
+        let period = Some(1000);
         let listened = ms(250.0);
         // Jitter both ways and a period the producer skipped: the median is the period.
         let jittery = at(&[0.93, 1.08, 2.0, 1.02, 0.97]);
@@ -1363,7 +1358,7 @@ mod tests {
                 rpdo_cob_id: 0x505,
                 sdo_requests: 1,
                 master_heartbeats: 1,
-                master: 127,
+                master: Some(master),
             }
         );
         assert_eq!(
