@@ -97,7 +97,6 @@ fn run_with_sync_until(cfg: &Config, mcap: &Path, sync_source: bool, rpdos: u32)
     // RPDO1 (virtual time).
     let follower = !cfg.cycle.sync_producer;
     let paced = follower && cfg.cycle.pace == Pace::Realtime;
-    let mut under_way = follower;
     let period = Duration::from_micros(cfg.cycle.period_us.into());
     let producer = sync_source.then(|| {
         let ep = master_bus.endpoint();
@@ -105,13 +104,13 @@ fn run_with_sync_until(cfg: &Config, mcap: &Path, sync_source: bool, rpdos: u32)
         let done = Arc::clone(&done);
         std::thread::spawn(move || {
             let mut next = std::time::Instant::now();
-            let mut answered = false;
+            // RPDO1s heard: the run is under way from the first.
             let mut heard = 0;
             while !done.load(Ordering::Relaxed) {
-                if under_way && heard < rpdos {
+                if (follower || heard > 0) && heard < rpdos {
                     ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
                 }
-                let until = if paced || (follower && !answered) {
+                let until = if paced || (follower && heard == 0) {
                     next += period;
                     next
                 } else {
@@ -123,10 +122,7 @@ fn run_with_sync_until(cfg: &Config, mcap: &Path, sync_source: bool, rpdos: u32)
                 while paced && rpdo {
                     rpdo = matches!(ep.read_frame_deadline(until), Ok(Some(_)));
                     heard += u32::from(rpdo);
-                    answered = true;
                 }
-                answered |= rpdo;
-                under_way |= rpdo;
             }
         })
     });
