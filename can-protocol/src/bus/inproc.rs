@@ -5,6 +5,12 @@
 //! when the bus is free (`max(t, end of the previous frame)`), occupies it for its bit
 //! length, and is delivered to readers only when its last bit is through. So a loop over
 //! this bus can never run faster than the same traffic on a real bus of that bitrate.
+//!
+//! A frame arrives at every endpoint at once, as every controller on a wire takes it at
+//! its end of frame: no reader takes a frame before the write has put it in every other
+//! endpoint's queue. So what one endpoint has read, every other has (a daemon's cycle
+//! endpoint holds all that its bring-up endpoint heard), however the writer's thread is
+//! scheduled between the queues.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -21,9 +27,16 @@ const SPIN_FOR_WIRE: Duration = Duration::from_micros(300);
 /// Frames an endpoint buffers before it drops new ones (a socket's receive buffer).
 pub const DEFAULT_RX_CAPACITY: usize = 4096;
 
+/// A frame in an endpoint's queue, and the number of its write on the bus.
+#[derive(Debug)]
+struct Queued {
+    seq: u64,
+    rx: Received,
+}
+
 #[derive(Debug)]
 struct Queue {
-    frames: VecDeque<Received>,
+    frames: VecDeque<Queued>,
     errors: VecDeque<::socketcan::CanError>,
     filters: Option<Vec<CanFilter>>,
     dropped: u64,
@@ -46,6 +59,8 @@ struct Medium {
     endpoints: Vec<(u64, Weak<Endpoint>)>,
     next_id: u64,
     bus_free_at: Option<Instant>,
+    /// Frames written so far: the last one's number.
+    written: u64,
 }
 
 #[derive(Debug)]
@@ -53,6 +68,9 @@ struct Shared {
     name: String,
     wire: Option<WireModel>,
     medium: Mutex<Medium>,
+    /// The number of the last frame in every endpoint's queue: a reader takes no frame
+    /// written after it.
+    delivered: AtomicU64,
     /// How long a reader of an empty queue spins before it blocks \[ns\]; 0: never.
     idle_spin_ns: AtomicU64,
 }
@@ -89,7 +107,9 @@ impl InProcBus {
                     endpoints: Vec::new(),
                     next_id: 0,
                     bus_free_at: None,
+                    written: 0,
                 }),
+                delivered: AtomicU64::new(0),
                 idle_spin_ns: AtomicU64::new(0),
             }),
         }
@@ -193,6 +213,8 @@ impl Bus for InProcEndpoint {
             }
             None => now,
         };
+        m.written += 1;
+        let seq = m.written;
         let rx = Received {
             frame: *frame,
             timestamp: delivered_at,
@@ -208,7 +230,7 @@ impl Bus for InProcEndpoint {
                     if q.frames.len() >= q.capacity {
                         q.dropped += 1;
                     } else {
-                        q.frames.push_back(rx);
+                        q.frames.push_back(Queued { seq, rx });
                         // Wake the reader after unlocking its queue, so it does not wake
                         // into a held lock and spin on it; only a reader that waits.
                         let waiting = q.waiting > 0;
@@ -221,6 +243,8 @@ impl Bus for InProcEndpoint {
             }
             true
         });
+        // In every queue now: readers may take it.
+        self.bus.shared.delivered.store(seq, Ordering::Release);
         Ok(())
     }
 
@@ -230,9 +254,23 @@ impl Bus for InProcEndpoint {
         loop {
             let now = Instant::now();
             let wake = match q.frames.front() {
-                Some(rx) if rx.timestamp <= now => return Ok(q.frames.pop_front()),
+                Some(f) if f.rx.timestamp <= now => {
+                    if self.bus.shared.delivered.load(Ordering::Acquire) >= f.seq {
+                        return Ok(q.frames.pop_front().map(|f| f.rx));
+                    }
+                    // Its write is still putting it in other endpoints' queues (the writer's
+                    // thread was preempted between them): it has not arrived until it is in
+                    // all of them.
+                    if now >= deadline || std::mem::take(&mut q.woken) {
+                        return Ok(None);
+                    }
+                    drop(q);
+                    std::thread::yield_now();
+                    q = lock(&self.me.queue);
+                    continue;
+                }
                 // Still on the wire: wait for its last bit, or the deadline if sooner.
-                Some(rx) => rx.timestamp.min(deadline),
+                Some(f) => f.rx.timestamp.min(deadline),
                 None => deadline,
             };
             if (now >= deadline && wake <= now) || std::mem::take(&mut q.woken) {
@@ -378,6 +416,43 @@ mod tests {
         rx.set_filters(&[]).unwrap();
         tx.write_frame(&f(0x181, &[])).unwrap();
         assert_eq!(rx.read_frame_deadline(Instant::now()).unwrap(), None);
+    }
+
+    /// A writer held up between two endpoints' queues (here by the second queue's lock, as
+    /// a preempted thread would be): the first endpoint's reader does not take the frame
+    /// until the second has it too, so what one endpoint read, the other has. (A daemon's
+    /// bring-up read a drive's answer, and its cycle endpoint, drained for the log and
+    /// filtered at once, never got it.)
+    #[test]
+    fn no_reader_takes_a_frame_before_every_endpoint_has_it() {
+        let bus = InProcBus::new("test");
+        let (first, second, writer) = (bus.endpoint(), bus.endpoint(), bus.endpoint());
+        let held = lock(&second.me.queue);
+        let write = std::thread::spawn(move || {
+            writer.write_frame(&f(0x581, &[0x4B])).unwrap();
+            writer
+        });
+        // The write is under way: in the first queue, blocked at the second.
+        while first.pending() == 0 {
+            std::thread::yield_now();
+        }
+        let t0 = Instant::now();
+        let early = first.read_frame_deadline(t0 + Duration::from_millis(20));
+        assert_eq!(
+            early.unwrap(),
+            None,
+            "read before the second endpoint had it"
+        );
+        assert!(
+            t0.elapsed() >= Duration::from_millis(20),
+            "the deadline held"
+        );
+        drop(held);
+        drop(write.join().unwrap());
+        for ep in [&second, &first] {
+            let r = ep.read_frame_deadline(Instant::now()).unwrap();
+            assert_eq!(r.map(|r| r.frame), Some(f(0x581, &[0x4B])));
+        }
     }
 
     #[test]
