@@ -711,6 +711,29 @@ pub const SYNCS_TO_FOLLOW: usize = 4;
 /// designed for 1 ms at 1.25 or 2 ms); a PC producer's jitter does not move the median.
 pub const SYNC_PERIOD_TOLERANCE: f64 = 0.1;
 
+/// The median of `intervals` between a followed SYNC's arrivals (reordered in place), and
+/// whether it is off `period` by more than [`SYNC_PERIOD_TOLERANCE`] (none at all is):
+/// the check of a follower's SYNC at its bring-up, and the cycle's all through the run.
+///
+/// The median is not moved by jitter, nor by a period the producer skipped now and then.
+/// Of an even number it is the mean of the two middle intervals: a second producer at the
+/// period, beside the first, makes every other interval short (x and the period less x,
+/// for any phase x), and that mean half the period. So the callers pass an even number.
+pub fn followed_period(intervals: &mut [Duration], period: Duration) -> (Duration, bool) {
+    if intervals.is_empty() {
+        return (Duration::ZERO, true);
+    }
+    let even = intervals.len().is_multiple_of(2);
+    let (below, &mut upper, _) = intervals.select_nth_unstable(intervals.len() / 2);
+    let lower = match below.iter().max() {
+        Some(&l) if even => l,
+        _ => upper,
+    };
+    let measured = (lower + upper) / 2;
+    let off = (measured.as_secs_f64() / period.as_secs_f64() - 1.0).abs();
+    (measured, off > SYNC_PERIOD_TOLERANCE)
+}
+
 /// The SYNC a follower is to follow, from its arrivals `at` in the listen window: at
 /// least [`SYNCS_TO_FOLLOW`] of them, and, with `period_us` (a follower paced by the wall
 /// clock), their median interval within [`SYNC_PERIOD_TOLERANCE`] of it. An `asap` follower
@@ -732,14 +755,13 @@ fn check_followed(
         return Ok(());
     };
     let period = Duration::from_micros(period_us.into());
-    let mut intervals: Vec<Duration> = at
+    // The latest even number of intervals (the oldest dropped from an odd one).
+    let mut intervals: Vec<Duration> = at[1 - at.len() % 2..]
         .windows(2)
         .map(|w| w[1].saturating_duration_since(w[0]))
         .collect();
-    intervals.sort_unstable();
-    let measured = intervals[intervals.len() / 2];
-    let off = (measured.as_secs_f64() / period.as_secs_f64() - 1.0).abs();
-    if off > SYNC_PERIOD_TOLERANCE {
+    let (measured, off) = followed_period(&mut intervals, period);
+    if off {
         return Err(BringUpError::SyncPeriod {
             node,
             measured,
@@ -1321,10 +1343,22 @@ mod tests {
         assert!(check_followed(&at(&[1.09, 1.09, 1.09]), node, period, listened).is_ok());
         let e = check_followed(&at(&[1.12, 1.12, 1.12]), node, period, listened).unwrap_err();
         assert!(
-            matches!(e, BringUpError::SyncPeriod { intervals: 3, period_us: 1000, measured, .. } if measured == ms(1.12)),
+            matches!(e, BringUpError::SyncPeriod { intervals: 2, period_us: 1000, measured, .. } if measured == ms(1.12)),
             "{e}"
         );
         assert!(e.to_string().contains("comes every 1.120 ms"), "{e}");
+        // A second producer at the period beside the first, 0.05 ms after it: every other
+        // interval short. The median of the latest even number of them is half the period,
+        // whichever interval came first and however many (the oldest of an odd number
+        // dropped), where the middle one of an odd number would be either.
+        for n in [6, 7] {
+            let pairs: Vec<f64> = (0..n).map(|i| [0.05, 0.95][i % 2]).collect();
+            let e = check_followed(&at(&pairs), node, period, listened).unwrap_err();
+            assert!(
+                matches!(e, BringUpError::SyncPeriod { intervals: 6, measured, .. } if measured == ms(0.5)),
+                "{n}: {e}"
+            );
+        }
         // Three SYNCs are too few, whatever their period; an asap follower takes any.
         let e = check_followed(&at(&[1.0, 1.0]), node, period, listened).unwrap_err();
         assert!(

@@ -78,14 +78,31 @@ fn run_daemon_with(endpoints: Endpoints, cfg: &Config, mcap: &Path) -> RunReport
 /// third node on the daemon's side produces SYNC (a second producer, beside the daemon's,
 /// from its first RPDO1 on, each after an RPDO1; or the producer a follower follows).
 fn run_with_sync_source(cfg: &Config, mcap: &Path, sync_source: bool) -> RunReport {
-    run_with_sync_until(cfg, mcap, sync_source, u32::MAX)
+    run_with_sync_until(cfg, mcap, sync_source, u32::MAX, Then::Ends)
 }
 
-/// [`run_with_sync_source`], the producer's SYNC ending once `rpdos` RPDO1s came.
-fn run_with_sync_until(cfg: &Config, mcap: &Path, sync_source: bool, rpdos: u32) -> RunReport {
+/// What the SYNC producer beside the daemon does once it heard a number of RPDO1s.
+#[derive(Clone, Copy, Debug)]
+enum Then {
+    /// Its run ends: no SYNC from then on.
+    Ends,
+    /// Its SYNC comes at this period from then on.
+    Every(Duration),
+    /// A second producer joins it, at the same period (at whatever phase it starts).
+    Joined,
+}
+
+/// [`run_with_sync_source`], the producer's SYNC doing `then` once `rpdos` RPDO1s came.
+fn run_with_sync_until(
+    cfg: &Config,
+    mcap: &Path,
+    sync_source: bool,
+    rpdos: u32,
+    then: Then,
+) -> RunReport {
     use can_protocol::bus::{Bus, CanFilter};
     use std::sync::Arc;
-    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
     let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap();
     let proxy = Proxy::spawn(&master_bus, &drive_bus, forward);
@@ -98,20 +115,25 @@ fn run_with_sync_until(cfg: &Config, mcap: &Path, sync_source: bool, rpdos: u32)
     let follower = !cfg.cycle.sync_producer;
     let paced = follower && cfg.cycle.pace == Pace::Realtime;
     let period = Duration::from_micros(cfg.cycle.period_us.into());
+    // RPDO1s heard: the run is under way from the first.
+    let rpdos_heard = Arc::new(AtomicU32::new(0));
     let producer = sync_source.then(|| {
         let ep = master_bus.endpoint();
         ep.set_filters(&[CanFilter::standard(0x201)]).unwrap();
-        let done = Arc::clone(&done);
+        let (done, rpdos_heard) = (Arc::clone(&done), Arc::clone(&rpdos_heard));
         std::thread::spawn(move || {
             let mut next = std::time::Instant::now();
-            // RPDO1s heard: the run is under way from the first.
             let mut heard = 0;
             while !done.load(Ordering::Relaxed) {
-                if (follower || heard > 0) && heard < rpdos {
+                let after = heard >= rpdos;
+                if (follower || heard > 0) && !(after && matches!(then, Then::Ends)) {
                     ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
                 }
                 let until = if paced || (follower && heard == 0) {
-                    next += period;
+                    next += match then {
+                        Then::Every(p) if after => p,
+                        _ => period,
+                    };
                     next
                 } else {
                     std::time::Instant::now() + Duration::from_millis(5)
@@ -123,12 +145,29 @@ fn run_with_sync_until(cfg: &Config, mcap: &Path, sync_source: bool, rpdos: u32)
                     rpdo = matches!(ep.read_frame_deadline(until), Ok(Some(_)));
                     heard += u32::from(rpdo);
                 }
+                rpdos_heard.store(heard, Ordering::Relaxed);
+            }
+        })
+    });
+    let joined = matches!(then, Then::Joined).then(|| {
+        let ep = master_bus.endpoint();
+        ep.set_filters(&[]).unwrap();
+        let (done, rpdos_heard) = (Arc::clone(&done), Arc::clone(&rpdos_heard));
+        std::thread::spawn(move || {
+            while !done.load(Ordering::Relaxed) && rpdos_heard.load(Ordering::Relaxed) < rpdos {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            let mut next = std::time::Instant::now();
+            while !done.load(Ordering::Relaxed) {
+                ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
+                next += period;
+                std::thread::sleep(next.saturating_duration_since(std::time::Instant::now()));
             }
         })
     });
     let report = run_daemon_on(&master_bus, cfg, mcap);
     done.store(true, Ordering::Relaxed);
-    if let Some(p) = producer {
+    for p in producer.into_iter().chain(joined) {
         p.join().unwrap();
     }
     drop(proxy);
@@ -155,13 +194,38 @@ fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
     cfg.limits.max_missed_feedback = 20;
     // The producer's run ends after 300 of the follower's commands: no SYNC from then on,
     // so no PDO either, the safe stop's included (a drive takes a synchronous RPDO at SYNC).
-    let r = run_with_sync_until(&cfg, &dir.join("s.mcap"), true, 300);
+    let r = run_with_sync_until(&cfg, &dir.join("s.mcap"), true, 300, Then::Ends);
     assert_eq!(r.stop_cause, StopCause::NoFeedback, "{r:#?}");
     assert!(r.cycles >= 300 && r.cycles < 1000, "{r:#?}");
     // Its state by SDO, and disabled that way.
     assert_eq!(r.final_state_from, "sdo", "{r:#?}");
     assert!(r.stop_confirmed, "{r:#?}");
     assert!(r.drive.released, "{r:#?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A realtime follower whose SYNC, after 300 of its commands, comes at another period
+/// (its producer restarted with another config) or with a second producer's between (one
+/// started beside it): its gains are for the period it checked at the bring-up, so the run
+/// stops, with the usual safe stop (the SYNC still comes, so the drive takes it).
+#[test]
+fn a_follower_stops_when_the_sync_it_follows_changes_period_or_gets_a_second_producer() {
+    let dir = scratch_dir("daemon-followed-changes");
+    let mut cfg = load("paper-exp2.toml");
+    cfg.cycle.sync_producer = false;
+    cfg.cycle.pace = Pace::Realtime;
+    cfg.run.duration_s = 30.0;
+    // Slack for a loaded host.
+    cfg.limits.max_missed_feedback = 20;
+    for then in [
+        Then::Every(Duration::from_millis(2)),
+        Then::Every(Duration::from_micros(500)),
+        Then::Joined,
+    ] {
+        let r = run_with_sync_until(&cfg, &dir.join(format!("{then:?}.mcap")), true, 300, then);
+        assert_safe(&r, StopCause::SyncPeriod);
+        assert!(r.cycles >= 300 && r.cycles < 1000, "{then:?}: {r:#?}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -96,6 +96,10 @@ pub enum StopCause {
     ForeignNmt,
     /// SYNCs from a second producer while the daemon produces them.
     SecondSyncProducer,
+    /// The SYNC a realtime follower follows stopped coming every `cycle.period_us`, the
+    /// period its gains are for (the median of its last intervals off by more than 10 %):
+    /// its producer changed its period, or a second producer joined it.
+    SyncPeriod,
     /// The transmit queue stayed full (ENOBUFS) for `limits.max_tx_queue_full` cycles
     /// in a row.
     TxQueueFull,
@@ -125,6 +129,7 @@ impl StopCause {
             Self::DriveRebooted => "drive_rebooted",
             Self::ForeignNmt => "foreign_nmt",
             Self::SecondSyncProducer => "second_sync_producer",
+            Self::SyncPeriod => "sync_period",
             Self::TxQueueFull => "tx_queue_full",
             Self::BusOff => "bus_off",
             Self::ErrorPassive => "error_passive",
@@ -160,6 +165,7 @@ fn stop_cause_names_are_the_report_s() {
         StopCause::DriveRebooted,
         StopCause::ForeignNmt,
         StopCause::SecondSyncProducer,
+        StopCause::SyncPeriod,
         StopCause::TxQueueFull,
         StopCause::BusOff,
         StopCause::ErrorPassive,
@@ -674,6 +680,103 @@ struct Loop<'a> {
     /// A follower's SYNC met by [`Loop::drain`]: the next cycle's, with its feedback still
     /// queued behind it; taken by [`Loop::wait_sync`].
     pending_sync: Option<Instant>,
+    /// A realtime follower's watch on the period of the SYNC it follows.
+    followed: Option<FollowedSync>,
+}
+
+/// Intervals between a followed SYNC's arrivals whose median the cycle checks, at each
+/// SYNC: a changed period stops the run at the eighth interval at the new period; a second
+/// producer at the period beside the followed one, within sixteen. Seven skipped periods
+/// or stalls of the host among sixteen do not move it.
+pub const FOLLOWED_INTERVALS: usize = 16;
+
+/// A realtime follower's watch on the SYNC it follows, all through the run: the check the
+/// bring-up made before the drive was enabled ([`crate::master::followed_period`]), on the
+/// last [`FOLLOWED_INTERVALS`] intervals. A producer that changed its period, or a second
+/// producer beside it, would run the gains at a period they were not designed for (at
+/// 10 ms, experiment 2's gains are unstable in every partition).
+#[derive(Debug)]
+struct FollowedSync {
+    period: Duration,
+    last: Option<Instant>,
+    intervals: [Duration; FOLLOWED_INTERVALS],
+    /// Intervals seen so far.
+    seen: usize,
+}
+
+impl FollowedSync {
+    fn new(period: Duration) -> Self {
+        Self {
+            period,
+            last: None,
+            intervals: [Duration::ZERO; FOLLOWED_INTERVALS],
+            seen: 0,
+        }
+    }
+
+    /// A SYNC arrived at `at`: the median of the last intervals, if it is off the period.
+    fn heard(&mut self, at: Instant) -> Option<Duration> {
+        let last = self.last.replace(at)?;
+        self.intervals[self.seen % FOLLOWED_INTERVALS] = at.saturating_duration_since(last);
+        self.seen += 1;
+        if self.seen < FOLLOWED_INTERVALS {
+            return None;
+        }
+        let mut sorted = self.intervals;
+        let (measured, off) = crate::master::followed_period(&mut sorted, self.period);
+        off.then_some(measured)
+    }
+}
+
+#[cfg(test)]
+#[test]
+fn a_followers_watch_stops_at_a_changed_period_or_a_second_producer_not_at_jitter() {
+    let ms = |m: f64| Duration::from_secs_f64(m / 1e3);
+    // The SYNCs after `gaps` [ms] (the first at 0): the one at which the watch stopped
+    // the run, and the median it measured.
+    let watch = |gaps: &[f64]| -> Option<(usize, Duration)> {
+        let mut w = FollowedSync::new(ms(1.0));
+        let mut t = Instant::now();
+        for (i, g) in std::iter::once(&0.0).chain(gaps).enumerate() {
+            t += ms(*g);
+            if let Some(m) = w.heard(t) {
+                return Some((i, m));
+            }
+        }
+        None
+    };
+    // Jitter of 8 % both ways, a period skipped every eighth, a host stalled for 50 ms:
+    // 1000 SYNCs, no stop.
+    let steady: Vec<f64> = (0..1000)
+        .map(|i| match i {
+            500 => 50.0,
+            i if i % 8 == 0 => 2.0,
+            i => [0.92, 1.08][i % 2],
+        })
+        .collect();
+    assert_eq!(watch(&steady), None);
+    // Seven long intervals among sixteen do not stop it, eight do.
+    let mut seven = vec![1.0; 100];
+    seven.extend([2.0; 7]);
+    seven.extend([1.0; 9]);
+    assert_eq!(watch(&seven), None);
+    // The producer at 2 ms, or 0.5 ms, from the 101st interval on: stopped at the eighth
+    // interval at it (SYNC 108), the median half-way.
+    for (new, median) in [(2.0, 1.5), (0.5, 0.75)] {
+        let mut changed = vec![1.0; 100];
+        changed.extend([new; 50]);
+        assert_eq!(watch(&changed), Some((108, ms(median))), "{new} ms");
+    }
+    // A second producer at the period joins, 0.05 ms after the followed one: stopped
+    // within sixteen intervals, at half the period.
+    let mut joined = vec![1.0; 100];
+    joined.extend((0..50).map(|i| [0.05, 0.95][i % 2]));
+    let (at, median) = watch(&joined).unwrap_or_else(|| panic!("not stopped"));
+    assert!((101..=116).contains(&at), "{at}");
+    assert_eq!(median, ms(0.5));
+    // Nothing is checked before sixteen intervals.
+    assert_eq!(watch(&[5.0; 15]), None);
+    assert!(watch(&[5.0; 16]).is_some());
 }
 
 /// An NMT command's name in the log (`Stop`, `EnterPreOperational`, ...).
@@ -782,11 +885,11 @@ impl Loop<'_> {
             .map_err(|e| self.bus_failed(&e))?
         {
             self.note_rx(&r.frame, r.timestamp);
+            self.watch_control(&r.frame, r.timestamp);
             if !self.setup.sync_producer && r.frame.standard_id() == Some(SYNC) {
                 self.pending_sync = Some(r.timestamp);
                 return Ok(());
             }
-            self.watch_control(&r.frame, r.timestamp);
             let expected = match r.frame.standard_id() {
                 Some(id) if id == self.tpdo1 => Some(8),
                 Some(id) if id == self.tpdo2 => Some(4),
@@ -842,13 +945,22 @@ impl Loop<'_> {
             return;
         }
         let node = self.setup.node;
-        if self.setup.sync_producer && f.standard_id() == Some(SYNC) {
-            self.foreign_syncs += 1;
-            if self.foreign_syncs == FOREIGN_SYNCS {
+        if f.standard_id() == Some(SYNC) {
+            if self.setup.sync_producer {
+                self.foreign_syncs += 1;
+                if self.foreign_syncs == FOREIGN_SYNCS {
+                    tracing::error!(
+                        "{FOREIGN_SYNCS} SYNCs from another producer while this run produces them"
+                    );
+                    self.lost_control = Some(StopCause::SecondSyncProducer);
+                }
+            } else if let Some(measured) = self.followed.as_mut().and_then(|w| w.heard(at)) {
                 tracing::error!(
-                    "{FOREIGN_SYNCS} SYNCs from another producer while this run produces them"
+                    "the SYNC followed now comes every {:.3} ms (the median of its last {FOLLOWED_INTERVALS} intervals), not every cycle.period_us = {} us, the period the gains are for: its producer changed its period, or a second SYNC producer joined it",
+                    measured.as_secs_f64() * 1e3,
+                    self.setup.period.as_micros()
                 );
-                self.lost_control = Some(StopCause::SecondSyncProducer);
+                self.lost_control = Some(StopCause::SyncPeriod);
             }
             return;
         }
@@ -908,10 +1020,10 @@ impl Loop<'_> {
             .map_err(|e| self.bus_failed(&e))?
         {
             self.note_rx(&r.frame, r.timestamp);
+            self.watch_control(&r.frame, r.timestamp);
             if r.frame.standard_id() == Some(SYNC) {
                 return Ok(Some(r.timestamp));
             }
-            self.watch_control(&r.frame, r.timestamp);
         }
         Ok(None)
     }
@@ -1103,6 +1215,8 @@ pub fn run(
         last_state: None,
         last_statusword: 0,
         pending_sync: None,
+        followed: (!setup.sync_producer && setup.pace == Pace::Realtime)
+            .then(|| FollowedSync::new(setup.period)),
     };
     // Feedback, and what ends control at once: the drive's boot-up message or heartbeat,
     // and NMT commands to it from another master (seen here, before the next setpoint

@@ -420,3 +420,39 @@ fn two_drives_on_one_bus_each_under_its_own_daemon_one_following_the_others_sync
     );
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
+
+/// A follower behind a SYNC producer that is not a daemon (a PLC's SYNC every 10 ms, here
+/// `cangen`), when a second producer joins it at the same period: the SYNC the follower
+/// follows now comes twice as often, at the kernel's arrival stamps, and the run stops
+/// with its usual safe stop (the SYNC goes on, so its drive takes the stop's commands).
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_follower_stops_when_a_second_sync_producer_joins_the_one_it_follows() {
+    let dir = scratch_dir("bench-followed-joined");
+    let config = axis(&dir, "follower.toml", 10_000, "sync_producer = false", "");
+    let emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
+    let iface = vcan_iface();
+    let sync = ["-I", "080", "-L", "0", "-g", "10"];
+    let plc = hil_tests::LineProcess::spawn("cangen", &[&[iface.as_str()][..], &sync].concat());
+    let mcap = dir.join("d.mcap");
+    let d = Daemon::spawn(&config, &mcap, &["--pace", "realtime", "--duration", "600"]);
+    d.wait_for("following the SYNC of another producer");
+    d.wait_for("the drive is under control");
+    let second = hil_tests::LineProcess::spawn("cangen", &[&[iface.as_str()][..], &sync].concat());
+    d.wait_for("the SYNC followed now comes every");
+    let (status, v) = d.finish();
+    drop(second);
+    drop(plc);
+    assert_eq!(status.code(), Some(1), "{v}");
+    assert_eq!(v["stop_cause"], "sync_period", "{v}");
+    assert_eq!(v["stop_confirmed"], true, "{v}");
+    assert_eq!(v["drive"]["released"], true, "{v}");
+    eprintln!(
+        "the follower: {} cycles, {} skipped before the second producer stopped it",
+        v["cycles"], v["overruns"]
+    );
+    stop_emulator(emu);
+    complete(&mcap);
+    complete(&dir.join("emu.mcap"));
+    std::fs::remove_dir_all(&dir).expect("clean up");
+}
