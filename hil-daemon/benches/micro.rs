@@ -93,6 +93,40 @@ fn bus(c: &mut Criterion) {
     });
 }
 
+/// A frame's round trip between two threads, each on its own endpoint and spinning for
+/// the other's frame as an `asap` run's cycle and drive do (`set_idle_spin`): the threaded
+/// hand-over an `asap` cycle pays four times (SYNC and RPDO out, two TPDOs back).
+fn bus_round_trip(c: &mut Criterion) {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let bus = InProcBus::new("bench");
+    bus.set_idle_spin(std::time::Duration::from_micros(50));
+    let (a, peer) = (bus.endpoint(), bus.endpoint());
+    let done = Arc::new(AtomicBool::new(false));
+    let stop = Arc::clone(&done);
+    let echo = std::thread::spawn(move || {
+        while !stop.load(Ordering::Relaxed) {
+            let deadline = Instant::now() + std::time::Duration::from_millis(10);
+            if let Ok(Some(r)) = peer.read_frame_deadline(deadline) {
+                peer.write_frame(&r.frame).expect("echo");
+            }
+        }
+    });
+    let f = CanFrame::standard(0x080, &[]);
+    c.bench_function(
+        "in-process bus round trip between two spinning threads",
+        |b| {
+            b.iter(|| {
+                a.write_frame(&f).expect("write");
+                let deadline = Instant::now() + std::time::Duration::from_secs(1);
+                black_box(a.read_frame_deadline(deadline).expect("read"))
+            })
+        },
+    );
+    done.store(true, Ordering::Relaxed);
+    echo.join().expect("echo thread");
+}
+
 fn wire(c: &mut Criterion) {
     let f = CanFrame::standard(0x181, &[0x37, 0x12, 0x00, 0x00, 0x9C, 0xFF, 0xFF, 0xFF]);
     c.bench_function("exact frame length (CRC and stuffing), table-driven", |b| {
@@ -119,6 +153,13 @@ fn plant(c: &mut Criterion) {
 }
 
 criterion_group!(
-    benches, controller, pdo_codecs, sdo_codecs, bus, wire, plant
+    benches,
+    controller,
+    pdo_codecs,
+    sdo_codecs,
+    bus,
+    bus_round_trip,
+    wire,
+    plant
 );
 criterion_main!(benches);

@@ -24,6 +24,10 @@ use crate::frame::CanFrame;
 /// Waits for a frame still on the wire up to this long are spun, not slept.
 const SPIN_FOR_WIRE: Duration = Duration::from_micros(300);
 
+/// Spins for a write still putting its frame in other endpoints' queues before a reader
+/// yields its CPU (a few hundred nanoseconds, where a write takes tens).
+const SPINS_FOR_DELIVERY: u32 = 1000;
+
 /// Frames an endpoint buffers before it drops new ones (a socket's receive buffer).
 pub const DEFAULT_RX_CAPACITY: usize = 4096;
 
@@ -70,9 +74,22 @@ struct Shared {
     medium: Mutex<Medium>,
     /// The number of the last frame in every endpoint's queue: a reader takes no frame
     /// written after it.
-    delivered: AtomicU64,
+    delivered: Padded,
     /// How long a reader of an empty queue spins before it blocks \[ns\]; 0: never.
     idle_spin_ns: AtomicU64,
+}
+
+/// An atomic on a cache line of its own: readers spin on it while writers take the
+/// medium's lock beside it.
+#[derive(Debug)]
+#[repr(align(64))]
+struct Padded(AtomicU64);
+
+impl std::ops::Deref for Padded {
+    type Target = AtomicU64;
+    fn deref(&self) -> &AtomicU64 {
+        &self.0
+    }
 }
 
 /// Poisoning only means another thread panicked mid-operation; the queues stay consistent
@@ -109,7 +126,7 @@ impl InProcBus {
                     bus_free_at: None,
                     written: 0,
                 }),
-                delivered: AtomicU64::new(0),
+                delivered: Padded(AtomicU64::new(0)),
                 idle_spin_ns: AtomicU64::new(0),
             }),
         }
@@ -258,14 +275,26 @@ impl Bus for InProcEndpoint {
                     if self.bus.shared.delivered.load(Ordering::Acquire) >= f.seq {
                         return Ok(q.frames.pop_front().map(|f| f.rx));
                     }
-                    // Its write is still putting it in other endpoints' queues (the writer's
-                    // thread was preempted between them): it has not arrived until it is in
-                    // all of them.
+                    // Its write is still putting it in other endpoints' queues: it has not
+                    // arrived until it is in all of them. The writer is a few pushes from
+                    // done (a reader spinning for its frame sees it at the first): spin for
+                    // it, then yield, as it may have been preempted.
+                    let seq = f.seq;
                     if now >= deadline || std::mem::take(&mut q.woken) {
                         return Ok(None);
                     }
                     drop(q);
-                    std::thread::yield_now();
+                    let mut spins = 0;
+                    while self.bus.shared.delivered.load(Ordering::Acquire) < seq
+                        && Instant::now() < deadline
+                    {
+                        if spins < SPINS_FOR_DELIVERY {
+                            spins += 1;
+                            std::hint::spin_loop();
+                        } else {
+                            std::thread::yield_now();
+                        }
+                    }
                     q = lock(&self.me.queue);
                     continue;
                 }
@@ -290,14 +319,23 @@ impl Bus for InProcEndpoint {
             let spin = self.bus.shared.idle_spin_ns.load(Ordering::Relaxed);
             if q.frames.is_empty() && spin > 0 && !spun {
                 spun = true;
+                // Each write that has reached every queue moves `delivered` on: only then
+                // is there anything new to look for (a frame in the queue before it is not
+                // to be taken yet), and reading it costs the writer no lock. Read with the
+                // queue still locked (and empty), so no frame for it can come unseen.
+                let mut seen = self.bus.shared.delivered.load(Ordering::Acquire);
                 drop(q);
                 let until = (now + Duration::from_nanos(spin)).min(deadline);
                 while Instant::now() < until {
                     std::hint::spin_loop();
-                    if let Ok(g) = self.me.queue.try_lock()
-                        && !g.frames.is_empty()
-                    {
-                        break;
+                    let now_delivered = self.bus.shared.delivered.load(Ordering::Acquire);
+                    if now_delivered != seen {
+                        seen = now_delivered;
+                        if let Ok(g) = self.me.queue.try_lock()
+                            && !g.frames.is_empty()
+                        {
+                            break;
+                        }
                     }
                 }
                 q = lock(&self.me.queue);
