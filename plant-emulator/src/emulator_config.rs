@@ -93,6 +93,13 @@ pub struct Quirks {
     /// requests after it are answered at once: a master that tried again gets both
     /// answers. 0: at once.
     pub first_sdo_answer_ms: u32,
+    /// Each controlword takes effect this long after it came \[ms\], in the order they
+    /// came: its transition shows in 0x6041 then, and the state before it stays in effect
+    /// meanwhile (a drive that engages its holding brake before it disables its power
+    /// stage, or releases it before it reports operation enabled: tens to a few hundred
+    /// ms). A master must confirm a transition by reading the statusword until it shows,
+    /// not once. 0: at once.
+    pub state_change_ms: u32,
 }
 
 /// `[emulator]`.

@@ -265,10 +265,22 @@ struct Core {
     pdo_dirty: bool,
     heartbeat_dirty: bool,
     transitions: Vec<Transition>,
+    /// Controlwords that have come and not taken effect yet, oldest first, each with when
+    /// it does (`quirks.state_change_ms`; `None` until the drive has stamped it).
+    held_controlwords: std::collections::VecDeque<(u16, Option<Instant>)>,
 }
 
 impl Core {
     fn apply_controlword(&mut self, word: u16) {
+        if self.quirks.state_change_ms > 0 {
+            self.held_controlwords.push_back((word, None));
+        } else {
+            self.take_controlword(word);
+        }
+    }
+
+    /// `word` in effect now: its transition, if it makes one.
+    fn take_controlword(&mut self, word: u16) {
         if let Some(t) = self.power.on_controlword(word) {
             self.transitions.push(t);
         }
@@ -442,6 +454,7 @@ impl Drive {
                 pdo_dirty: true,
                 heartbeat_dirty: true,
                 transitions: Vec::new(),
+                held_controlwords: std::collections::VecDeque::new(),
             },
             hb_producer: HeartbeatProducer::new(node, 0),
             hb_consumer: HeartbeatConsumer::new(),
@@ -606,6 +619,10 @@ impl Drive {
             sync_loss,
             tpdo,
             self.core.switch.and_then(|s| s.due),
+            self.core
+                .held_controlwords
+                .front()
+                .and_then(|(_, due)| *due),
             self.held_answer.map(|(due, _)| due),
         ]
         .into_iter()
@@ -626,6 +643,7 @@ impl Drive {
             return;
         };
         self.finish_mode_switch(now);
+        self.take_held_controlwords(now);
         if let Some(action) = self.nmt.on_frame(frame) {
             self.on_nmt(action, now);
             return;
@@ -703,6 +721,22 @@ impl Drive {
     }
 
     /// A change of mode under way takes effect once its time has come.
+    /// The controlwords whose time has come take effect, in order
+    /// (`quirks.state_change_ms`).
+    fn take_held_controlwords(&mut self, now: Instant) {
+        let mut taken = false;
+        while let Some(&(word, Some(due))) = self.core.held_controlwords.front()
+            && now >= due
+        {
+            self.core.held_controlwords.pop_front();
+            self.core.take_controlword(word);
+            taken = true;
+        }
+        if taken {
+            self.after_change(now);
+        }
+    }
+
     fn finish_mode_switch(&mut self, now: Instant) {
         if let Some(ModeSwitch {
             code,
@@ -718,6 +752,7 @@ impl Drive {
     /// mode under way, an SDO answer held back.
     pub fn poll(&mut self, now: Instant) {
         self.finish_mode_switch(now);
+        self.take_held_controlwords(now);
         if let Some((due, answer)) = self.held_answer
             && now >= due
         {
@@ -782,6 +817,7 @@ impl Drive {
             self.plant.set_torque(0.0);
             self.core.mode = self.core.od.get_i64(index::MODES, 0).unwrap_or(0) as i8;
             self.core.switch = None;
+            self.core.held_controlwords.clear();
         }
         let m = self.core.mode;
         self.core.od.set(index::MODES_DISPLAY, 0, Value::I8(m));
@@ -802,6 +838,13 @@ impl Drive {
         {
             let ms = u64::from(self.core.quirks.mode_switch_ms);
             s.due = Some(now + Duration::from_millis(ms));
+        }
+        let held_for = Duration::from_millis(self.core.quirks.state_change_ms.into());
+        for (_, due) in self.core.held_controlwords.iter_mut().rev() {
+            if due.is_some() {
+                break;
+            }
+            *due = Some(now + held_for);
         }
         if self.core.heartbeat_dirty {
             self.core.heartbeat_dirty = false;

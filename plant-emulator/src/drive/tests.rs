@@ -705,6 +705,51 @@ fn a_change_of_mode_takes_as_long_as_the_quirk_says_and_the_old_mode_holds_meanw
 }
 
 #[test]
+fn a_controlword_takes_effect_as_late_as_the_quirk_says_each_in_turn() {
+    let mut emu = EmulatorConfig::default();
+    emu.quirks.state_change_ms = 30;
+    let mut m = Master::with(emu);
+    let state = |m: &mut Master| {
+        let sw = u16::from_le_bytes(m.read(0x6041, 0).unwrap().try_into().unwrap());
+        State::from_statusword(sw)
+    };
+    assert_eq!(state(&mut m), Some(State::SwitchOnDisabled));
+    // Shutdown, then switch on 10 ms later: each shows 30 ms after it came.
+    let asked = m.now;
+    m.write(0x6040, 0, &0x0006u16.to_le_bytes()).unwrap();
+    assert_eq!(
+        m.drive.next_deadline(),
+        Some(asked + Duration::from_millis(30))
+    );
+    m.now += Duration::from_millis(10);
+    m.write(0x6040, 0, &0x0007u16.to_le_bytes()).unwrap();
+    assert_eq!(state(&mut m), Some(State::SwitchOnDisabled));
+    m.now = asked + Duration::from_millis(29);
+    m.drive.poll(m.now);
+    assert_eq!(state(&mut m), Some(State::SwitchOnDisabled));
+    m.now = asked + Duration::from_millis(30);
+    m.drive.poll(m.now);
+    assert_eq!(state(&mut m), Some(State::ReadyToSwitchOn));
+    m.now = asked + Duration::from_millis(40);
+    m.drive.poll(m.now);
+    assert_eq!(state(&mut m), Some(State::SwitchedOn));
+    assert_eq!(m.drive.next_deadline(), None);
+    // Disable voltage: switched on still, until its time.
+    m.write(0x6040, 0, &0x0000u16.to_le_bytes()).unwrap();
+    m.now += Duration::from_millis(29);
+    m.drive.poll(m.now);
+    assert_eq!(state(&mut m), Some(State::SwitchedOn));
+    m.now += Duration::from_millis(1);
+    m.drive.poll(m.now);
+    assert_eq!(state(&mut m), Some(State::SwitchOnDisabled));
+
+    // By default, at once.
+    let mut m = Master::new();
+    m.write(0x6040, 0, &0x0006u16.to_le_bytes()).unwrap();
+    assert_eq!(state(&mut m), Some(State::ReadyToSwitchOn));
+}
+
+#[test]
 fn a_change_of_mode_under_halt_is_taken_ignored_or_refused_as_the_quirk_says() {
     for under_halt in [UnderHalt::Taken, UnderHalt::Ignored, UnderHalt::Refused] {
         let mut emu = EmulatorConfig::default();
