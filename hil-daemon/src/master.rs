@@ -966,7 +966,7 @@ pub async fn bring_up_until(
             let left = match stage {
                 Stage::Waiting => Left::Untouched,
                 Stage::Configuring | Stage::Enabling => {
-                    bring_down(&mut b.sdo(bus), b.stop_timeout).await
+                    bring_down(&mut b.sdo(bus), b.stop_timeout, true).await
                 }
             };
             match &left {
@@ -982,7 +982,7 @@ pub async fn bring_up_until(
         // Failed once the drive was started (a transition or the mode not confirmed, an
         // SDO that failed): the enable may have gone through.
         e if stage == Stage::Enabling => {
-            let left = bring_down(&mut b.sdo(bus), b.stop_timeout).await;
+            let left = bring_down(&mut b.sdo(bus), b.stop_timeout, true).await;
             match &left {
                 Left::Disabled { state, statusword } => tracing::warn!(
                     "bring-up failed while enabling the drive: brought it down to {state} (statusword 0x{statusword:04X}, read back)"
@@ -1012,11 +1012,22 @@ struct Progress {
     watching: Option<u8>,
 }
 
-/// Quick stop if the drive is enabled, then disable voltage, each step confirmed in 0x6041,
-/// all within `timeout` (the first half for the quick stop, as in the cycle's safe stop).
-async fn bring_down(sdo: &mut Sdo<'_>, timeout: Duration) -> Left {
+/// Quick stop if the drive is enabled (with `quick_stop_first`), then disable voltage, each
+/// step confirmed in 0x6041 (read until it shows: a drive may take a transition a while
+/// after its controlword, to engage its brake), all within `timeout` (the first half for
+/// the quick stop, as in the cycle's safe stop).
+pub(crate) async fn bring_down(
+    sdo: &mut Sdo<'_>,
+    timeout: Duration,
+    quick_stop_first: bool,
+) -> Left {
     let start = Instant::now();
-    let quick_stop_until = start + timeout / 2;
+    let quick_stop_until = start
+        + if quick_stop_first {
+            timeout / 2
+        } else {
+            Duration::ZERO
+        };
     let mut sent = None;
     loop {
         let sw = match sdo.read_uint(0x6041, 0, 2).await {
@@ -1156,7 +1167,7 @@ async fn steps(
         tracing::warn!(
             "node {node} is in {state} (statusword 0x{sw:04X}) before its bring-up: left so by another master or an earlier run, it is brought down before it is configured"
         );
-        if let Left::Unconfirmed(why) = bring_down(&mut b.sdo(bus), b.stop_timeout).await {
+        if let Left::Unconfirmed(why) = bring_down(&mut b.sdo(bus), b.stop_timeout, true).await {
             return Err(BringUpError::NotDisabled { node, state, why });
         }
     }

@@ -1128,7 +1128,8 @@ fn supervise(
 }
 
 /// The drive's state by SDO at the end of a run whose PDOs stopped, into `summary`; a
-/// drive found still powered is disabled by SDO first.
+/// drive found still powered is disabled by SDO first (disable voltage: torque off at
+/// once), confirmed by its statusword read until it shows, within the stop timeout.
 async fn final_state_by_sdo(
     bus: &mut AsyncBus,
     node: NodeId,
@@ -1160,26 +1161,25 @@ async fn final_state_by_sdo(
                 )
             ) {
                 // Still powered and the PDOs gone: the safe stop by SDO, disable
-                // voltage (torque off at once), then its state again.
+                // voltage, then its state as it shows.
                 tracing::warn!(
                     "the drive is still {}: disabling it by SDO (0x6040 = 0)",
                     name(state)
                 );
-                let disabled = sdo
-                    .write(
-                        can_protocol::profile::index::CONTROLWORD,
-                        0,
-                        &can_protocol::od::Value::U16(0),
-                    )
-                    .await;
-                if let Err(e) = &disabled {
-                    tracing::error!("disable by SDO failed: {e}");
-                }
-                if let Ok(sw) = sdo
-                    .read_uint(can_protocol::profile::index::STATUSWORD, 0, 2)
-                    .await
-                {
-                    state = State::from_statusword(sw as u16);
+                let stop = Duration::from_millis(l.stop_timeout_ms.into());
+                match master::bring_down(&mut sdo, stop, false).await {
+                    master::Left::Disabled { state: s, .. } => state = Some(s),
+                    left => {
+                        if let master::Left::Unconfirmed(why) = &left {
+                            tracing::error!("disable by SDO not confirmed: {why}");
+                        }
+                        if let Ok(sw) = sdo
+                            .read_uint(can_protocol::profile::index::STATUSWORD, 0, 2)
+                            .await
+                        {
+                            state = State::from_statusword(sw as u16);
+                        }
+                    }
                 }
             }
             summary.final_state = state;

@@ -194,13 +194,27 @@ fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
     cfg.limits.max_missed_feedback = 20;
     // The producer's run ends after 300 of the follower's commands: no SYNC from then on,
     // so no PDO either, the safe stop's included (a drive takes a synchronous RPDO at SYNC).
-    let r = run_with_sync_until(&cfg, &dir.join("s.mcap"), true, 300, Then::Ends);
-    assert_eq!(r.stop_cause, StopCause::NoFeedback, "{r:#?}");
-    assert!(r.cycles >= 300 && r.cycles < 1000, "{r:#?}");
-    // Its state by SDO, and disabled that way.
-    assert_eq!(r.final_state_from, "sdo", "{r:#?}");
-    assert!(r.stop_confirmed, "{r:#?}");
-    assert!(r.drive.released, "{r:#?}");
+    // The drive shows each transition at once, or 30 ms after its controlword (a drive
+    // that engages its brake before it disables): the end's disable by SDO is confirmed
+    // by reading the statusword until it shows, not once. The drive does not watch SYNC
+    // (its own SYNC-loss fault would come first otherwise): it is found still enabled.
+    cfg.emulator.sync_loss_periods = 1_000_000;
+    for state_change_ms in [0, 30] {
+        cfg.emulator.quirks.state_change_ms = state_change_ms;
+        let mcap = dir.join(format!("s{state_change_ms}.mcap"));
+        let r = run_with_sync_until(&cfg, &mcap, true, 300, Then::Ends);
+        assert_eq!(r.stop_cause, StopCause::NoFeedback, "{r:#?}");
+        assert!(r.cycles >= 300 && r.cycles < 1000, "{r:#?}");
+        // Its state by SDO, and disabled that way.
+        assert_eq!(r.final_state_from, "sdo", "{state_change_ms}: {r:#?}");
+        assert_eq!(
+            r.final_state,
+            Some(State::SwitchOnDisabled),
+            "{state_change_ms}: {r:#?}"
+        );
+        assert!(r.stop_confirmed, "{state_change_ms}: {r:#?}");
+        assert!(r.drive.released, "{state_change_ms}: {r:#?}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
