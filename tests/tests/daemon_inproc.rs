@@ -130,10 +130,17 @@ fn run_with_sync_until(
                     ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
                 }
                 let until = if paced || (follower && heard == 0) {
-                    next += match then {
+                    let step = match then {
                         Then::Every(p) if after => p,
                         _ => period,
                     };
+                    next += step;
+                    // Held up by the host past its next period: it skips the periods it
+                    // missed, as a producer does, rather than sending them in a burst.
+                    let now = std::time::Instant::now();
+                    while next + step <= now {
+                        next += step;
+                    }
                     next
                 } else {
                     std::time::Instant::now() + Duration::from_millis(5)
@@ -161,7 +168,11 @@ fn run_with_sync_until(
             while !done.load(Ordering::Relaxed) {
                 ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
                 next += period;
-                std::thread::sleep(next.saturating_duration_since(std::time::Instant::now()));
+                let now = std::time::Instant::now();
+                while next + period <= now {
+                    next += period;
+                }
+                std::thread::sleep(next.saturating_duration_since(now));
             }
         })
     });

@@ -685,10 +685,12 @@ struct Loop<'a> {
 }
 
 /// Intervals between a followed SYNC's arrivals whose median the cycle checks, at each
-/// SYNC: a changed period stops the run at the eighth interval at the new period; a second
-/// producer at the period beside the followed one, within sixteen. Seven skipped periods
-/// or stalls of the host among sixteen do not move it.
-pub const FOLLOWED_INTERVALS: usize = 16;
+/// SYNC: a changed period stops the run at the 32nd interval at the new period; a second
+/// producer at the period beside the followed one, within 64. What passes (31 intervals
+/// among 64 at most) does not: skipped periods, stalls of either host, or the burst of a
+/// producer that caught up after one (in a loaded test run, sixteen intervals were not
+/// enough: such a burst stopped runs in their first cycles).
+pub const FOLLOWED_INTERVALS: usize = 64;
 
 /// A realtime follower's watch on the SYNC it follows, all through the run: the check the
 /// bring-up made before the drive was enabled ([`crate::master::followed_period`]), on the
@@ -755,28 +757,34 @@ fn a_followers_watch_stops_at_a_changed_period_or_a_second_producer_not_at_jitte
         })
         .collect();
     assert_eq!(watch(&steady), None);
-    // Seven long intervals among sixteen do not stop it, eight do.
-    let mut seven = vec![1.0; 100];
-    seven.extend([2.0; 7]);
-    seven.extend([1.0; 9]);
-    assert_eq!(watch(&seven), None);
-    // The producer at 2 ms, or 0.5 ms, from the 101st interval on: stopped at the eighth
-    // interval at it (SYNC 108), the median half-way.
+    // 31 long intervals among 64 do not stop it, 32 do; nor 31 intervals of 1 us (a burst
+    // of 32 SYNCs from a producer catching up after a stall).
+    let with = |n: usize, gap: f64| {
+        let mut v = vec![1.0; 100];
+        v.extend(std::iter::repeat_n(gap, n));
+        v.extend([1.0; 100]);
+        v
+    };
+    assert_eq!(watch(&with(31, 2.0)), None);
+    assert_eq!(watch(&with(32, 2.0)), Some((132, ms(1.5))));
+    assert_eq!(watch(&with(31, 0.001)), None);
+    // The producer at 2 ms, or 0.5 ms, from the 101st interval on: stopped at the 32nd
+    // interval at it (SYNC 132), the median half-way.
     for (new, median) in [(2.0, 1.5), (0.5, 0.75)] {
         let mut changed = vec![1.0; 100];
-        changed.extend([new; 50]);
-        assert_eq!(watch(&changed), Some((108, ms(median))), "{new} ms");
+        changed.extend([new; 100]);
+        assert_eq!(watch(&changed), Some((132, ms(median))), "{new} ms");
     }
     // A second producer at the period joins, 0.05 ms after the followed one: stopped
-    // within sixteen intervals, at half the period.
+    // within 64 intervals, at half the period.
     let mut joined = vec![1.0; 100];
-    joined.extend((0..50).map(|i| [0.05, 0.95][i % 2]));
+    joined.extend((0..100).map(|i| [0.05, 0.95][i % 2]));
     let (at, median) = watch(&joined).unwrap_or_else(|| panic!("not stopped"));
-    assert!((101..=116).contains(&at), "{at}");
+    assert!((101..=164).contains(&at), "{at}");
     assert_eq!(median, ms(0.5));
-    // Nothing is checked before sixteen intervals.
-    assert_eq!(watch(&[5.0; 15]), None);
-    assert!(watch(&[5.0; 16]).is_some());
+    // Nothing is checked before 64 intervals.
+    assert_eq!(watch(&[5.0; 63]), None);
+    assert!(watch(&[5.0; 64]).is_some());
 }
 
 /// An NMT command's name in the log (`Stop`, `EnterPreOperational`, ...).
