@@ -1088,7 +1088,16 @@ fn supervise(
         // as the cycle logged its frames: on the bus, or in lockstep on the cycle side,
         // where the drive is (its answers come at once, on the modeled wire).
         let watched = info.plan.writes.iter().find(|w| w.index == can_protocol::profile::index::CONSUMER_HEARTBEAT).map(|w| w.sub);
-        if summary.pdos_stopped || (shared_bus && watched.is_some()) {
+        // Its state is asked by SDO where its TPDOs did not confirm the stop: none came
+        // (the drive rebooted, was stopped or reset, or its PDOs died), or they stopped
+        // part-way (a follower's SYNC producer stopped with it, and a synchronous drive
+        // takes no more of the stop's commands), or the drive did not do what they asked.
+        let unconfirmed = if summary.pdos_stopped {
+            Some("no PDOs at the end")
+        } else {
+            (!summary.stop_confirmed).then_some("the safe stop not confirmed through the TPDOs")
+        };
+        if unconfirmed.is_some() || (shared_bus && watched.is_some()) {
             let side = || -> Result<AsyncBus, BusError> {
                 let side = match cfg.cycle.pace {
                     Pace::Lockstep => cycle_side,
@@ -1102,10 +1111,10 @@ fn supervise(
             };
             match side() {
                 Ok(mut side) => {
-                    // No TPDO during the safe stop (the drive rebooted, was stopped or
-                    // reset, or its PDOs died): its last TPDO is not its state now.
-                    if summary.pdos_stopped {
-                        final_state_by_sdo(&mut side, node, l, &mut summary).await;
+                    // Its last TPDO is not its state now, or not the state the stop was
+                    // to leave it in.
+                    if let Some(why) = unconfirmed {
+                        final_state_by_sdo(&mut side, node, l, why, &mut summary).await;
                     }
                     // Stopped and disabled: a drive that outlives the run no longer
                     // watches the heartbeat, which stops here. One not confirmed disabled
@@ -1118,7 +1127,7 @@ fn supervise(
                     }
                 }
                 // Nothing newer than its last TPDO: that stays the report's state.
-                Err(e) if summary.pdos_stopped => tracing::error!("no PDOs at the end and no endpoint to ask the drive's state by SDO: {e}; the state reported is the drive's last TPDO's"),
+                Err(e) if let Some(why) = unconfirmed => tracing::error!("{why}, and no endpoint to ask the drive's state by SDO: {e}; the state reported is the drive's last TPDO's"),
                 Err(e) => tracing::warn!("no endpoint to release the drive by SDO: {e}; it still watches the daemon's heartbeat, which ends with the run"),
             }
         }
@@ -1127,13 +1136,15 @@ fn supervise(
     })
 }
 
-/// The drive's state by SDO at the end of a run whose PDOs stopped, into `summary`; a
-/// drive found still powered is disabled by SDO first (disable voltage: torque off at
-/// once), confirmed by its statusword read until it shows, within the stop timeout.
+/// The drive's state by SDO at the end of a run whose stop its TPDOs did not confirm
+/// (`why`), into `summary`; a drive found still powered is disabled by SDO first (disable
+/// voltage: torque off at once), confirmed by its statusword read until it shows, within
+/// the stop timeout.
 async fn final_state_by_sdo(
     bus: &mut AsyncBus,
     node: NodeId,
     l: &crate::config::LimitsConfig,
+    why: &str,
     summary: &mut CycleSummary,
 ) {
     let timeout = Duration::from_millis(l.sdo_timeout_ms.into());
@@ -1147,10 +1158,7 @@ async fn final_state_by_sdo(
             let name = |s: Option<State>| {
                 s.map_or_else(|| "no CiA 402 state".to_owned(), |s| s.to_string())
             };
-            tracing::info!(
-                "no PDOs at the end: statusword 0x{sw:04X} by SDO ({})",
-                name(state)
-            );
+            tracing::info!("{why}: statusword 0x{sw:04X} by SDO ({})", name(state));
             if matches!(
                 state,
                 Some(
@@ -1199,7 +1207,7 @@ async fn final_state_by_sdo(
             // Nothing newer than its last TPDO: that stays the report's state (and
             // says so), nothing later is invented.
             tracing::error!(
-                "no PDOs at the end and no answer to an SDO read of the statusword: {e}; the state reported is the drive's last TPDO's"
+                "{why}, and no answer to an SDO read of the statusword: {e}; the state reported is the drive's last TPDO's"
             );
         }
     }

@@ -90,6 +90,10 @@ enum Then {
     Every(Duration),
     /// A second producer joins it, at the same period (at whatever phase it starts).
     Joined,
+    /// Its run ends as the daemon's safe stop asks its drive for a quick stop (controlword
+    /// 0x0002 in an RPDO1): both were stopped at once (one `systemctl stop` for two
+    /// units), whatever the count.
+    EndsAtTheQuickStop,
 }
 
 /// [`run_with_sync_source`], the producer's SYNC doing `then` once `rpdos` RPDO1s came.
@@ -124,9 +128,25 @@ fn run_with_sync_until(
         std::thread::spawn(move || {
             let mut next = std::time::Instant::now();
             let mut heard = 0;
+            let quick_stop = std::cell::Cell::new(false);
+            // An RPDO1 read by `until`, if one came.
+            let rpdo_by = |until| match ep.read_frame_deadline(until) {
+                Ok(Some(r)) => {
+                    if r.frame.data().get(..2) == Some(&[0x02, 0x00][..]) {
+                        quick_stop.set(true);
+                    }
+                    true
+                }
+                _ => false,
+            };
             while !done.load(Ordering::Relaxed) {
                 let after = heard >= rpdos;
-                if (follower || heard > 0) && !(after && matches!(then, Then::Ends)) {
+                let ended = match then {
+                    Then::Ends => after,
+                    Then::EndsAtTheQuickStop => quick_stop.get(),
+                    _ => false,
+                };
+                if (follower || heard > 0) && !ended {
                     ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
                 }
                 let until = if paced || (follower && heard == 0) {
@@ -145,11 +165,11 @@ fn run_with_sync_until(
                 } else {
                     std::time::Instant::now() + Duration::from_millis(5)
                 };
-                let mut rpdo = matches!(ep.read_frame_deadline(until), Ok(Some(_)));
+                let mut rpdo = rpdo_by(until);
                 heard += u32::from(rpdo);
                 // Paced: the RPDO1s of the period read until its end.
                 while paced && rpdo {
-                    rpdo = matches!(ep.read_frame_deadline(until), Ok(Some(_)));
+                    rpdo = rpdo_by(until);
                     heard += u32::from(rpdo);
                 }
                 rpdos_heard.store(heard, Ordering::Relaxed);
@@ -226,6 +246,37 @@ fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
         assert!(r.stop_confirmed, "{state_change_ms}: {r:#?}");
         assert!(r.drive.released, "{state_change_ms}: {r:#?}");
     }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A realtime follower and its SYNC producer stopped at once (a shutdown stops both): the
+/// producer's SYNC ends as the follower's safe stop asks for the quick stop, so the drive
+/// takes no more of the stop's commands and sends no more TPDOs. The stop its TPDOs did not
+/// confirm goes on by SDO, as a stop without PDOs does: the drive, found enabled, is
+/// disabled by SDO and confirmed so (it was left enabled, its stop unconfirmed, with its
+/// own reaction to the heartbeat's end to come).
+#[test]
+fn a_follower_whose_producer_stops_during_its_safe_stop_disables_its_drive_by_sdo() {
+    let dir = scratch_dir("daemon-producer-stops-too");
+    let mut cfg = load("paper-exp2.toml");
+    cfg.cycle.sync_producer = false;
+    cfg.cycle.pace = Pace::Realtime;
+    cfg.run.duration_s = 0.5;
+    cfg.limits.max_missed_feedback = 20;
+    // The drive does not watch SYNC: its own SYNC-loss fault would come first otherwise.
+    cfg.emulator.sync_loss_periods = 1_000_000;
+    let r = run_with_sync_until(
+        &cfg,
+        &dir.join("s.mcap"),
+        true,
+        u32::MAX,
+        Then::EndsAtTheQuickStop,
+    );
+    assert_eq!(r.stop_cause, StopCause::Duration, "{r:#?}");
+    assert_eq!(r.final_state_from, "sdo", "{r:#?}");
+    assert_eq!(r.final_state, Some(State::SwitchOnDisabled), "{r:#?}");
+    assert!(r.stop_confirmed, "{r:#?}");
+    assert!(r.drive.released, "{r:#?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
