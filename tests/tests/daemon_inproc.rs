@@ -213,16 +213,22 @@ fn the_cycle_can_follow_another_sync_producer() {
     }
 }
 
-#[test]
-fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
-    let dir = scratch_dir("daemon-producer-ends");
+/// `paper-exp2.toml` as a realtime follower of another SYNC producer, for `duration_s`:
+/// slack for a loaded host while the producer runs, and 20 waits of 10 periods for a SYNC
+/// once it has ended.
+fn realtime_follower(duration_s: f64) -> Config {
     let mut cfg = load("paper-exp2.toml");
     cfg.cycle.sync_producer = false;
     cfg.cycle.pace = Pace::Realtime;
-    cfg.run.duration_s = 30.0;
-    // Slack for a loaded host while the producer runs; 20 waits of 10 periods for a SYNC
-    // once it has ended.
+    cfg.run.duration_s = duration_s;
     cfg.limits.max_missed_feedback = 20;
+    cfg
+}
+
+#[test]
+fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
+    let dir = scratch_dir("daemon-producer-ends");
+    let mut cfg = realtime_follower(30.0);
     // The producer's run ends after 300 of the follower's commands: no SYNC from then on,
     // so no PDO either, the safe stop's included (a drive takes a synchronous RPDO at SYNC).
     // The drive shows each transition at once, or 30 ms after its controlword (a drive
@@ -258,11 +264,7 @@ fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
 #[test]
 fn a_follower_whose_producer_stops_during_its_safe_stop_disables_its_drive_by_sdo() {
     let dir = scratch_dir("daemon-producer-stops-too");
-    let mut cfg = load("paper-exp2.toml");
-    cfg.cycle.sync_producer = false;
-    cfg.cycle.pace = Pace::Realtime;
-    cfg.run.duration_s = 0.5;
-    cfg.limits.max_missed_feedback = 20;
+    let mut cfg = realtime_follower(0.5);
     // The drive does not watch SYNC: its own SYNC-loss fault would come first otherwise.
     cfg.emulator.sync_loss_periods = 1_000_000;
     let r = run_with_sync_until(
@@ -287,12 +289,7 @@ fn a_follower_whose_producer_stops_during_its_safe_stop_disables_its_drive_by_sd
 #[test]
 fn a_follower_stops_when_the_sync_it_follows_changes_period_or_gets_a_second_producer() {
     let dir = scratch_dir("daemon-followed-changes");
-    let mut cfg = load("paper-exp2.toml");
-    cfg.cycle.sync_producer = false;
-    cfg.cycle.pace = Pace::Realtime;
-    cfg.run.duration_s = 30.0;
-    // Slack for a loaded host.
-    cfg.limits.max_missed_feedback = 20;
+    let cfg = realtime_follower(30.0);
     for then in [
         Then::Every(Duration::from_millis(2)),
         Then::Every(Duration::from_micros(500)),
