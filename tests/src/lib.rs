@@ -189,6 +189,13 @@ impl Drop for LineProcess {
     }
 }
 
+/// The interpreter that has python canopen (and python-can): `HIL_PYTHON` (tests/run.sh
+/// resolves it on the host, where a version manager's shim may not work in the VM), else
+/// `python3`.
+pub fn python() -> String {
+    std::env::var("HIL_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
 /// Starts `plant-emulator --config CONFIG --iface <suite's> --mcap MCAP EXTRA...`.
 pub fn emulator(config: &str, mcap: &Path, extra: &[&str]) -> LineProcess {
     let iface = vcan_iface();

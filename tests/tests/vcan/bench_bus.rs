@@ -421,24 +421,34 @@ fn two_drives_on_one_bus_each_under_its_own_daemon_one_following_the_others_sync
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
-/// A follower behind a SYNC producer that is not a daemon (a PLC's SYNC every 10 ms, here
-/// `cangen`), when a second producer joins it at the same period: the SYNC the follower
-/// follows now comes twice as often, at the kernel's arrival stamps, and the run stops
-/// with its usual safe stop (the SYNC goes on, so its drive takes the stop's commands).
+/// A SYNC producer that is not a daemon, every 10 ms on the kernel's timer
+/// (tests/interop/sync_producer.py), once it has started. (`cangen -g 10` sleeps 10 ms
+/// between frames: in the VM its SYNC came every 11.16 ms in one run, which a follower at 10 ms
+/// rightly refuses.)
+fn sync_producer() -> hil_tests::LineProcess {
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/interop/sync_producer.py");
+    let p = hil_tests::LineProcess::spawn(&hil_tests::python(), &[script, &vcan_iface(), "0.01"]);
+    let ready = p.next_line(std::time::Duration::from_secs(30));
+    assert_eq!(ready.as_deref(), Some("ready"), "the SYNC producer started");
+    p
+}
+
+/// A follower behind a SYNC producer that is not a daemon (a PLC's SYNC every 10 ms), when
+/// a second producer joins it at the same period: the SYNC the follower follows now comes
+/// twice as often, at the kernel's arrival stamps, and the run stops with its usual safe
+/// stop (the SYNC goes on, so its drive takes the stop's commands).
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_follower_stops_when_a_second_sync_producer_joins_the_one_it_follows() {
     let dir = scratch_dir("bench-followed-joined");
     let config = axis(&dir, "follower.toml", 10_000, "sync_producer = false", "");
     let emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
-    let iface = vcan_iface();
-    let sync = ["-I", "080", "-L", "0", "-g", "10"];
-    let plc = hil_tests::LineProcess::spawn("cangen", &[&[iface.as_str()][..], &sync].concat());
+    let plc = sync_producer();
     let mcap = dir.join("d.mcap");
     let d = Daemon::spawn(&config, &mcap, &["--pace", "realtime", "--duration", "600"]);
     d.wait_for("following the SYNC of another producer");
     d.wait_for("the drive is under control");
-    let second = hil_tests::LineProcess::spawn("cangen", &[&[iface.as_str()][..], &sync].concat());
+    let second = sync_producer();
     d.wait_for("the SYNC followed now comes every");
     let (status, v) = d.finish();
     drop(second);

@@ -5,16 +5,10 @@
 
 use std::time::Duration;
 
-use hil_tests::{Daemon, LineProcess, scratch_dir, vcan_iface};
+use hil_tests::{Daemon, LineProcess, python, scratch_dir, vcan_iface};
 use serde_json::Value;
 
 const TESTS: &str = env!("CARGO_MANIFEST_DIR");
-
-/// The interpreter that has python canopen: `HIL_PYTHON` (tests/run.sh resolves it on the
-/// host, where a version manager's shim may not work in the VM), else `python3`.
-fn python() -> String {
-    std::env::var("HIL_PYTHON").unwrap_or_else(|_| "python3".into())
-}
 
 /// Starts the drive as node 1 and waits for its "ready" (sent after its boot-up message).
 fn foreign_drive() -> LineProcess {
