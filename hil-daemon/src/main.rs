@@ -90,6 +90,10 @@ enum Command {
         /// The drive's EDS (or DCF), from its maker.
         #[arg(long, value_name = "DRIVE.eds")]
         eds: PathBuf,
+        /// The config of another axis's daemon on the same bus (repeat for each): its load
+        /// added, and the axes' setup checked together.
+        #[arg(long, value_name = "FILE")]
+        beside: Vec<PathBuf>,
         /// Print one JSON object instead of the report.
         #[arg(long)]
         json: bool,
@@ -369,15 +373,36 @@ fn dispatch(cli: Cli) -> anyhow::Result<u8> {
             }
             Ok(report.exit_code)
         }
-        Command::Check { config, eds, json } => {
+        Command::Check {
+            config,
+            eds,
+            beside,
+            json,
+        } => {
             let cfg = Config::load(&config)?;
+            let beside = beside
+                .iter()
+                .map(|f| {
+                    Ok(hil_daemon::check::Beside {
+                        file: f.display().to_string(),
+                        config: Config::load(f)?,
+                    })
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
             let text = std::fs::read_to_string(&eds)
                 .with_context(|| format!("cannot read EDS {}", eds.display()))?;
             let parsed = can_protocol::eds::Eds::parse(&text)
                 .map_err(|e| anyhow::anyhow!("EDS {}: {e}", eds.display()))?;
             let node = can_protocol::NodeId::new(cfg.drive.node_id)
                 .map_err(|_| anyhow::anyhow!("drive.node_id = {}", cfg.drive.node_id))?;
-            let report = hil_daemon::check::check(&cfg, &parsed, &eds.display().to_string(), node);
+            let report = hil_daemon::check::check(
+                &cfg,
+                &config.display().to_string(),
+                &parsed,
+                &eds.display().to_string(),
+                node,
+                &beside,
+            );
             if json {
                 println!(
                     "{}",

@@ -437,6 +437,80 @@ fn frames_and_plant_events_off_leave_out_only_their_topics() {
 
 /// Bad EDS files, `[drive]` and `[emulator.values]` keys, and `check`/`probe` flags: each
 /// a non-zero exit naming what was wrong, and no file written.
+/// `check --beside`: another axis's daemon config on the same bus. Set up as it should be,
+/// its PDOs add to the load and the drive stays usable; on the first daemon's node-IDs,
+/// each clash is named with both files; a config that cannot be read is an error naming it.
+#[test]
+fn check_beside_adds_the_other_axes_load_and_checks_their_setup_together() {
+    let dir = scratch_dir("cli-check-beside");
+    let eds = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/fixtures/eds/maxon-epos4-50-5.eds"
+    );
+    let first = config_with(
+        &dir,
+        "paper-exp2.toml",
+        "[drive]\nmax_torque_permille = 3000\n",
+    );
+    let first = first.to_str().unwrap();
+    let text = std::fs::read_to_string(first).unwrap();
+    assert!(text.contains("[cycle]\n"));
+    // A follower of the first one's SYNC, `extra` appended to its [drive] table.
+    let second = |name: &str, extra: &str| {
+        let p = dir.join(name);
+        let t = text.replace("[cycle]\n", "[cycle]\nsync_producer = false\n");
+        std::fs::write(&p, format!("{t}{extra}")).unwrap();
+        p.to_str().unwrap().to_owned()
+    };
+    let check = |beside: &str| {
+        let out = hil_tests::hil_daemon(&[
+            "check", "--config", first, "--eds", eds, "--beside", beside, "--json",
+        ]);
+        (out.status.code(), json_of(&out))
+    };
+    let alone = json_of(&hil_tests::hil_daemon(&[
+        "check", "--config", first, "--eds", eds, "--json",
+    ]));
+    assert_eq!(alone["usable"], true, "{alone}");
+    assert_eq!(alone["shared_bus"], Value::Null);
+    let ok = second("axis2.toml", "node_id = 2\n[bus]\nmaster_node_id = 126\n");
+    assert!(text.trim_end().ends_with("max_torque_permille = 3000"));
+    let (code, r) = check(&ok);
+    assert_eq!((code, &r["usable"]), (Some(0), &Value::Bool(true)), "{r}");
+    assert_eq!(r["shared_bus"]["axes"], 2, "{r}");
+    let (one, two) = (
+        alone["bus"]["load_worst"].as_f64().unwrap(),
+        r["shared_bus"]["load_worst"].as_f64().unwrap(),
+    );
+    assert!(two > 1.8 * one && two < 2.0 * one, "{one} {two}");
+    let clash = second("clash.toml", "");
+    let (code, r) = check(&clash);
+    assert_eq!(code, Some(1), "{r}");
+    let missing = r["plan"]["missing"].to_string();
+    for m in [
+        format!("drive.node_id = 1 in {first} and in {clash}"),
+        format!("bus.master_node_id = 127 in {first} and in {clash}"),
+    ] {
+        assert!(missing.contains(&m), "{m} in {missing}");
+    }
+    let nowhere = dir.join("nowhere.toml");
+    refused(
+        "hil-daemon",
+        &[
+            "check",
+            "--config",
+            first,
+            "--eds",
+            eds,
+            "--beside",
+            nowhere.to_str().unwrap(),
+        ],
+        "nowhere.toml",
+        &dir.join("never"),
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn bad_eds_files_drive_keys_and_probe_flags_are_clear_errors() {
     let dir = scratch_dir("cli-bad-eds");
