@@ -722,8 +722,16 @@ impl Drive {
 
     /// A change of mode under way takes effect once its time has come.
     /// The controlwords whose time has come take effect, in order
-    /// (`quirks.state_change_ms`).
+    /// (`quirks.state_change_ms`). Inlined to its test of an empty queue: it is on every
+    /// frame's and every poll's path, and almost every drive holds none.
+    #[inline(always)]
     fn take_held_controlwords(&mut self, now: Instant) {
+        if !self.core.held_controlwords.is_empty() {
+            self.take_due_controlwords(now);
+        }
+    }
+
+    fn take_due_controlwords(&mut self, now: Instant) {
         let mut taken = false;
         while let Some(&(word, Some(due))) = self.core.held_controlwords.front()
             && now >= due
@@ -839,12 +847,14 @@ impl Drive {
             let ms = u64::from(self.core.quirks.mode_switch_ms);
             s.due = Some(now + Duration::from_millis(ms));
         }
-        let held_for = Duration::from_millis(self.core.quirks.state_change_ms.into());
-        for (_, due) in self.core.held_controlwords.iter_mut().rev() {
-            if due.is_some() {
-                break;
+        if !self.core.held_controlwords.is_empty() {
+            let held_for = Duration::from_millis(self.core.quirks.state_change_ms.into());
+            for (_, due) in self.core.held_controlwords.iter_mut().rev() {
+                if due.is_some() {
+                    break;
+                }
+                *due = Some(now + held_for);
             }
-            *due = Some(now + held_for);
         }
         if self.core.heartbeat_dirty {
             self.core.heartbeat_dirty = false;
