@@ -249,7 +249,9 @@ pub fn check(
             cfg.bus.bitrate
         ));
     }
-    plan.missing.extend(shared_setup(cfg, file, beside));
+    if !beside.is_empty() {
+        plan.missing.extend(shared_setup(cfg, file, beside));
+    }
     let kbit = cfg.bus.bitrate / 1000;
     let rates = &eds.device_info.baud_rates_kbit;
     if !rates.is_empty() && !rates.contains(&kbit) {

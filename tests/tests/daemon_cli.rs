@@ -483,6 +483,11 @@ fn check_beside_adds_the_other_axes_load_and_checks_their_setup_together() {
         r["shared_bus"]["load_worst"].as_f64().unwrap(),
     );
     assert!(two > 1.8 * one && two < 2.0 * one, "{one} {two}");
+    // A follower's config checked alone has no SYNC producer beside it to check.
+    let alone_follower = json_of(&hil_tests::hil_daemon(&[
+        "check", "--config", &ok, "--eds", eds, "--json",
+    ]));
+    assert_eq!(alone_follower["usable"], true, "{alone_follower}");
     let clash = second("clash.toml", "");
     let (code, r) = check(&clash);
     assert_eq!(code, Some(1), "{r}");
