@@ -712,8 +712,9 @@ pub const SYNCS_TO_FOLLOW: usize = 4;
 pub const SYNC_PERIOD_TOLERANCE: f64 = 0.1;
 
 /// The median of `intervals` between a followed SYNC's arrivals (reordered in place), and
-/// whether it is off `period` by more than [`SYNC_PERIOD_TOLERANCE`] (none at all is):
-/// the check of a follower's SYNC at its bring-up, and the cycle's all through the run.
+/// whether it is off `period` by more than [`SYNC_PERIOD_TOLERANCE`] (no intervals at all
+/// are off): the check of a follower's SYNC at its bring-up, and the cycle's all through
+/// the run.
 ///
 /// The median is not moved by jitter, nor by a period the producer skipped now and then.
 /// Of an even number it is the mean of the two middle intervals: a second producer at the
