@@ -96,6 +96,17 @@ enum Then {
     EndsAtTheQuickStop,
 }
 
+/// A producer's period after the one at `next`, `step` long; past ones the host held it up
+/// beyond are skipped, as a producer skips them, rather than sent in a burst.
+fn next_period(next: std::time::Instant, step: Duration) -> std::time::Instant {
+    let now = std::time::Instant::now();
+    let mut next = next + step;
+    while next + step <= now {
+        next += step;
+    }
+    next
+}
+
 /// [`run_with_sync_source`], the producer's SYNC doing `then` once `rpdos` RPDO1s came.
 fn run_with_sync_until(
     cfg: &Config,
@@ -106,7 +117,7 @@ fn run_with_sync_until(
 ) -> RunReport {
     use can_protocol::bus::{Bus, CanFilter};
     use std::sync::Arc;
-    use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+    use std::sync::atomic::{AtomicBool, Ordering};
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
     let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(cfg), None).unwrap();
     let proxy = Proxy::spawn(&master_bus, &drive_bus, forward);
@@ -119,15 +130,17 @@ fn run_with_sync_until(
     let follower = !cfg.cycle.sync_producer;
     let paced = follower && cfg.cycle.pace == Pace::Realtime;
     let period = Duration::from_micros(cfg.cycle.period_us.into());
-    // RPDO1s heard: the run is under way from the first.
-    let rpdos_heard = Arc::new(AtomicU32::new(0));
+    // Told once `rpdos` RPDO1s came: a second producer joins then.
+    let (join_now, join_at) = std::sync::mpsc::channel::<()>();
     let producer = sync_source.then(|| {
         let ep = master_bus.endpoint();
         ep.set_filters(&[CanFilter::standard(0x201)]).unwrap();
-        let (done, rpdos_heard) = (Arc::clone(&done), Arc::clone(&rpdos_heard));
+        let done = Arc::clone(&done);
         std::thread::spawn(move || {
             let mut next = std::time::Instant::now();
+            // RPDO1s heard: the run is under way from the first.
             let mut heard = 0;
+            let mut join_now = Some(join_now);
             let quick_stop = std::cell::Cell::new(false);
             // An RPDO1 read by `until`, if one came.
             let rpdo_by = |until| match ep.read_frame_deadline(until) {
@@ -154,13 +167,7 @@ fn run_with_sync_until(
                         Then::Every(p) if after => p,
                         _ => period,
                     };
-                    next += step;
-                    // Held up by the host past its next period: it skips the periods it
-                    // missed, as a producer does, rather than sending them in a burst.
-                    let now = std::time::Instant::now();
-                    while next + step <= now {
-                        next += step;
-                    }
+                    next = next_period(next, step);
                     next
                 } else {
                     std::time::Instant::now() + Duration::from_millis(5)
@@ -172,27 +179,28 @@ fn run_with_sync_until(
                     rpdo = rpdo_by(until);
                     heard += u32::from(rpdo);
                 }
-                rpdos_heard.store(heard, Ordering::Relaxed);
+                if heard >= rpdos
+                    && let Some(tx) = join_now.take()
+                {
+                    let _ = tx.send(());
+                }
             }
         })
     });
     let joined = matches!(then, Then::Joined).then(|| {
         let ep = master_bus.endpoint();
         ep.set_filters(&[]).unwrap();
-        let (done, rpdos_heard) = (Arc::clone(&done), Arc::clone(&rpdos_heard));
+        let done = Arc::clone(&done);
         std::thread::spawn(move || {
-            while !done.load(Ordering::Relaxed) && rpdos_heard.load(Ordering::Relaxed) < rpdos {
-                std::thread::sleep(Duration::from_millis(1));
+            // None: the producer ended before, and so did the run.
+            if join_at.recv().is_err() {
+                return;
             }
             let mut next = std::time::Instant::now();
             while !done.load(Ordering::Relaxed) {
                 ep.write_frame(&CanFrame::standard(0x080, &[])).unwrap();
-                next += period;
-                let now = std::time::Instant::now();
-                while next + period <= now {
-                    next += period;
-                }
-                std::thread::sleep(next.saturating_duration_since(now));
+                next = next_period(next, period);
+                std::thread::sleep(next.saturating_duration_since(std::time::Instant::now()));
             }
         })
     });
