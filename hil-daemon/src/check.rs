@@ -124,27 +124,25 @@ pub fn shared_bus(axes: &[&Config], bitrate: u32) -> SharedBus {
 /// each naming the key and the files: none or two SYNC producers, a follower at another
 /// period than the producer's, two drives or two daemons on one node-ID, two bit rates.
 pub fn shared_setup(cfg: &Config, file: &str, beside: &[Beside]) -> Vec<String> {
-    let this = Beside {
-        file: file.to_owned(),
-        config: cfg.clone(),
-    };
-    let all: Vec<&Beside> = std::iter::once(&this).chain(beside).collect();
+    let all: Vec<(&str, &Config)> = std::iter::once((file, cfg))
+        .chain(beside.iter().map(|b| (b.file.as_str(), &b.config)))
+        .collect();
     let mut wrong = Vec::new();
-    let producers: Vec<&Beside> = all
+    let producers: Vec<(&str, &Config)> = all
         .iter()
         .copied()
-        .filter(|a| a.config.cycle.sync_producer)
+        .filter(|(_, c)| c.cycle.sync_producer)
         .collect();
     match producers.as_slice() {
         [] => wrong.push(
             "no axis on the bus produces SYNC (cycle.sync_producer = false in each): one of them must".into(),
         ),
-        [p] => {
-            for a in all.iter().filter(|a| !a.config.cycle.sync_producer) {
-                if a.config.cycle.period_us != p.config.cycle.period_us {
+        [(p_file, p)] => {
+            for (a_file, a) in all.iter().filter(|(_, c)| !c.cycle.sync_producer) {
+                if a.cycle.period_us != p.cycle.period_us {
                     wrong.push(format!(
-                        "{} follows the SYNC of {} every {} us, with cycle.period_us = {}: the period its gains are for must be the producer's",
-                        a.file, p.file, p.config.cycle.period_us, a.config.cycle.period_us
+                        "{a_file} follows the SYNC of {p_file} every {} us, with cycle.period_us = {}: the period its gains are for must be the producer's",
+                        p.cycle.period_us, a.cycle.period_us
                     ));
                 }
             }
@@ -152,25 +150,24 @@ pub fn shared_setup(cfg: &Config, file: &str, beside: &[Beside]) -> Vec<String> 
         many => wrong.push(format!(
             "{} SYNC producers on one bus ({}): exactly one, the others cycle.sync_producer = false",
             many.len(),
-            many.iter().map(|a| a.file.as_str()).collect::<Vec<_>>().join(", ")
+            many.iter().map(|(f, _)| *f).collect::<Vec<_>>().join(", ")
         )),
     }
-    for (i, a) in all.iter().enumerate() {
-        for b in &all[i + 1..] {
-            let (x, y) = (&a.config, &b.config);
+    for (i, &(a_file, x)) in all.iter().enumerate() {
+        for &(b_file, y) in &all[i + 1..] {
             if x.drive.node_id == y.drive.node_id {
                 wrong.push(format!(
-                    "drive.node_id = {} in {} and in {}: each drive a node-ID of its own",
-                    x.drive.node_id, a.file, b.file
+                    "drive.node_id = {} in {a_file} and in {b_file}: each drive a node-ID of its own",
+                    x.drive.node_id
                 ));
             }
             if x.bus.master_node_id == y.bus.master_node_id {
                 wrong.push(format!(
-                    "bus.master_node_id = {} in {} and in {}: each drive watches its daemon's heartbeat by that node-ID, and would not notice its daemon's loss while the other beats",
-                    x.bus.master_node_id, a.file, b.file
+                    "bus.master_node_id = {} in {a_file} and in {b_file}: each drive watches its daemon's heartbeat by that node-ID, and would not notice its daemon's loss while the other beats",
+                    x.bus.master_node_id
                 ));
             }
-            for (m, d, file) in [(x, y, &b.file), (y, x, &a.file)] {
+            for (m, d, file) in [(x, y, b_file), (y, x, a_file)] {
                 if m.bus.master_node_id == d.drive.node_id {
                     wrong.push(format!(
                         "bus.master_node_id = {} is the node-ID of the drive of {file}",
@@ -180,8 +177,8 @@ pub fn shared_setup(cfg: &Config, file: &str, beside: &[Beside]) -> Vec<String> 
             }
             if x.bus.bitrate != y.bus.bitrate {
                 wrong.push(format!(
-                    "bus.bitrate = {} in {} and {} in {}: one bus, one bit rate",
-                    x.bus.bitrate, a.file, y.bus.bitrate, b.file
+                    "bus.bitrate = {} in {a_file} and {} in {b_file}: one bus, one bit rate",
+                    x.bus.bitrate, y.bus.bitrate
                 ));
             }
         }
