@@ -459,8 +459,14 @@ fn held_still_by_the_host(pace: &str, ready: &str) -> (Value, String) {
     use std::io::BufRead;
     use std::time::Duration;
     let dir = scratch_dir(&format!("{pace}-stall"));
-    let config =
-        hil_tests::config_with(&dir, "paper-exp2.toml", "[logging]\ncycle_records = false");
+    // The miss limit widened: a realtime run at 1 kHz on a loaded test machine (a debug
+    // build, other tests beside it) once missed its feedback 8 times in its first 36
+    // periods and stopped with no_feedback before it was held still.
+    let config = hil_tests::config_with(
+        &dir,
+        "paper-exp2.toml",
+        "[logging]\ncycle_records = false\n[limits]\nmax_missed_feedback = 100",
+    );
     let mut child = Command::new(bin_path("hil-daemon"))
         .args(["run", "--config", config.to_str().unwrap(), "--pace", pace])
         .args(["--duration", "inf", "--json", "--mcap"])
