@@ -115,15 +115,20 @@ impl Series {
             last = last.max(c[ORDER].abs() / scale);
             prev = prev.max(c[ORDER - 1].abs() / scale);
         }
-        // The h at which `m h^k` reaches 1 (none bounds it when `m` is zero).
-        let h_at = |m: f64, k: usize| {
-            if m > 0.0 {
-                m.powf(-1.0 / k as f64)
-            } else {
-                f64::INFINITY
-            }
+        // The h at which `last h^ORDER` reaches 1: four square roots, ORDER being 16.
+        const _: () = assert!(ORDER == 16);
+        let h_last = if last > 0.0 {
+            1.0 / last.sqrt().sqrt().sqrt().sqrt()
+        } else {
+            f64::INFINITY
         };
-        h_at(last, ORDER).min(h_at(prev, ORDER - 1))
+        // The other bound only where it is the tighter one: `prev h^(ORDER-1)` grows with
+        // h, so it binds below `h_last` iff it already exceeds 1 there.
+        if prev > 0.0 && (h_last == f64::INFINITY || prev * h_last.powi(ORDER as i32 - 1) > 1.0) {
+            prev.powf(-1.0 / (ORDER - 1) as f64)
+        } else {
+            h_last
+        }
     }
 }
 
