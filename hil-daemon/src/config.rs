@@ -328,19 +328,25 @@ impl Config {
     /// [`Config::load`] of `text` as if read from `path` (its EDS is found relative to
     /// it; errors name it).
     pub fn from_text(path: &Path, text: &str) -> Result<Self, ConfigError> {
-        let mut config = Self::parse(text).map_err(|e| match e {
-            ParseError::Toml(message) => ConfigError::Parse {
-                path: path.to_owned(),
-                message,
-            },
-            ParseError::Invalid(message) => ConfigError::Invalid {
-                path: path.to_owned(),
-                message,
-            },
-        })?;
+        Self::parse(text)
+            .map_err(|e| e.at(path))
+            .and_then(|config| config.with_file_checks(path))
+    }
+
+    /// [`Config::from_text`] of a TOML table already parsed: what a sweep's points are,
+    /// without writing each one out as text and reading it back.
+    pub fn from_table(path: &Path, table: toml::Table) -> Result<Self, ConfigError> {
+        Self::parse_table(table)
+            .map_err(|e| e.at(path))
+            .and_then(|config| config.with_file_checks(path))
+    }
+
+    /// What needs the file's place: the embedded emulator's EDS, found relative to it,
+    /// and `[emulator.values]` against the embedded drive's dictionary.
+    fn with_file_checks(mut self, path: &Path) -> Result<Self, ConfigError> {
         // The embedded emulator's EDS, relative to the config file.
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
-        let warnings = config
+        let warnings = self
             .emulator
             .load_eds(&base)
             .map_err(|message| ConfigError::Invalid {
@@ -351,12 +357,12 @@ impl Config {
             tracing::warn!("{w}");
         }
         // `[emulator.values]` against the embedded drive's dictionary (built-in or EDS).
-        if let Ok(node) = can_protocol::NodeId::new(config.drive.node_id) {
+        if let Ok(node) = can_protocol::NodeId::new(self.drive.node_id) {
             let (_, report) = plant_emulator::drive::objects::build(
                 node,
-                &config.drive,
-                config.cycle.period_us,
-                &config.emulator,
+                &self.drive,
+                self.cycle.period_us,
+                &self.emulator,
             );
             if let Some(message) = report.bad_values.into_iter().next() {
                 return Err(ConfigError::Invalid {
@@ -365,18 +371,27 @@ impl Config {
                 });
             }
         }
-        Ok(config)
+        Ok(self)
     }
 
     /// Parses and validates config text.
     pub fn parse(text: &str) -> Result<Self, ParseError> {
         let mut config: Config = toml::from_str(text)
             .map_err(|e| ParseError::Toml(e.to_string().trim_end().to_owned()))?;
-        if let Ok(table) = text.parse::<toml::Table>()
-            && let Some(drive) = table.get("drive").and_then(toml::Value::as_table)
-        {
-            config.drive_keys = drive.keys().cloned().collect();
+        if let Ok(table) = text.parse::<toml::Table>() {
+            config.drive_keys = drive_keys(&table);
         }
+        config.validate().map_err(ParseError::Invalid)?;
+        Ok(config)
+    }
+
+    /// [`Config::parse`] of a parsed table.
+    pub fn parse_table(table: toml::Table) -> Result<Self, ParseError> {
+        let keys = drive_keys(&table);
+        let mut config: Config = table
+            .try_into()
+            .map_err(|e: toml::de::Error| ParseError::Toml(e.to_string().trim_end().to_owned()))?;
+        config.drive_keys = keys;
         config.validate().map_err(ParseError::Invalid)?;
         Ok(config)
     }
@@ -511,6 +526,26 @@ pub enum ParseError {
     Toml(String),
     /// Out-of-range value.
     Invalid(String),
+}
+
+impl ParseError {
+    /// The error of the config file at `path`.
+    fn at(self, path: &Path) -> ConfigError {
+        let path = path.to_owned();
+        match self {
+            ParseError::Toml(message) => ConfigError::Parse { path, message },
+            ParseError::Invalid(message) => ConfigError::Invalid { path, message },
+        }
+    }
+}
+
+/// The keys given in `[drive]` (the drive plan tells what was set from what was not).
+fn drive_keys(table: &toml::Table) -> std::collections::BTreeSet<String> {
+    table
+        .get("drive")
+        .and_then(toml::Value::as_table)
+        .map(|drive| drive.keys().cloned().collect())
+        .unwrap_or_default()
 }
 
 #[cfg(test)]
@@ -703,6 +738,43 @@ mod tests {
                 ki: 10.0,
                 ku: 0.0
             })
+        );
+    }
+
+    #[test]
+    fn a_parsed_table_gives_the_config_its_text_gives() {
+        // Every shipped config, read as text and as the table a sweep edits; and an error
+        // read either way names the key.
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|e| e != "toml") {
+                continue;
+            }
+            let text = std::fs::read_to_string(&path).unwrap();
+            let table: toml::Table = text.parse().unwrap();
+            let (a, b) = (
+                Config::from_text(&path, &text).unwrap(),
+                Config::from_table(&path, table).unwrap(),
+            );
+            assert_eq!(a, b, "{}", path.display());
+            assert!(!a.drive_keys.is_empty() || !text.contains("[drive]"));
+            n += 1;
+        }
+        assert!(n >= 5, "{n} configs in {}", dir.display());
+        let bad: toml::Table = format!("{MINIMAL}[cycle.x]\ncolour = 3\n").parse().unwrap();
+        let e = Config::parse_table(bad).unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Toml(m) if m.contains("`x`")),
+            "{e:?}"
+        );
+        let mut t: toml::Table = MINIMAL.parse().unwrap();
+        t["cycle"]["period_us"] = toml::Value::Integer(0);
+        let e = Config::parse_table(t).unwrap_err();
+        assert!(
+            matches!(&e, ParseError::Invalid(m) if m.contains("cycle.period_us")),
+            "{e:?}"
         );
     }
 }

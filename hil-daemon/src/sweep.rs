@@ -558,7 +558,8 @@ pub fn sweep(path: &Path, axes: &[Axis], o: &Options) -> Result<Outcome, SweepEr
             interrupted,
         });
     }
-    let no_map = match map::draw(&o.out.join("sweep.png"), path, &base, axes, &rows) {
+    let drawn = pool.install(|| map::draw(&o.out.join("sweep.png"), path, &base, axes, &rows));
+    let no_map = match drawn {
         Ok(f) => {
             files.push(f);
             None
@@ -678,7 +679,12 @@ pub(crate) fn radii_at(
     base: &toml::Table,
     point: &Point,
 ) -> Option<BTreeMap<String, f64>> {
-    let (cfg, _) = point_config(path, base, point).ok()?;
+    // As `point_config`, without the text a run records: the table is read as it is.
+    let mut t = base.clone();
+    for (k, v) in point {
+        set_key(&mut t, k, v.clone()).ok()?;
+    }
+    let cfg = Config::from_table(path, t).ok()?;
     spectral_radii(&cfg).ok()
 }
 

@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
+use rayon::prelude::*;
 
 use super::{Axis, Point, Row, radii_at};
 use crate::analyze::Class;
@@ -141,18 +142,24 @@ pub(crate) fn draw(
             toml::Value::Float(v)
         }
     };
-    let mut fields: BTreeMap<String, Vec<Vec<f64>>> = BTreeMap::new();
-    for (i, x) in fx.iter().enumerate() {
-        for (j, y) in fy.iter().enumerate() {
+    // Each point's design on the sweep's thread pool (the caller's `install`).
+    let radii: Vec<_> = (0..FINE * FINE)
+        .into_par_iter()
+        .map(|n| {
+            let (x, y) = (fx[n / FINE], fy[n % FINE]);
             let p: Point = vec![
-                (axes[0].key.clone(), as_value(*x, integer(&axes[0]))),
-                (axes[1].key.clone(), as_value(*y, integer(&axes[1]))),
+                (axes[0].key.clone(), as_value(x, integer(&axes[0]))),
+                (axes[1].key.clone(), as_value(y, integer(&axes[1]))),
             ];
-            for (name, rho) in radii_at(config, base, &p).unwrap_or_default() {
-                fields
-                    .entry(name)
-                    .or_insert_with(|| vec![vec![f64::NAN; FINE]; FINE])[i][j] = rho;
-            }
+            radii_at(config, base, &p).unwrap_or_default()
+        })
+        .collect();
+    let mut fields: BTreeMap<String, Vec<Vec<f64>>> = BTreeMap::new();
+    for (n, point) in radii.into_iter().enumerate() {
+        for (name, rho) in point {
+            fields
+                .entry(name)
+                .or_insert_with(|| vec![vec![f64::NAN; FINE]; FINE])[n / FINE][n % FINE] = rho;
         }
     }
 
