@@ -15,9 +15,11 @@
 //! Runge-Kutta methods, by a safeguarded regula falsi (Illinois) on the step fraction, and
 //! the state is put on the event surface exactly. A gap closure that a long step would
 //! straddle (in and out again within the step) is caught from the guard's minimum on the
-//! series, or from the cubic Hermite interpolant of the gap over a Runge-Kutta step. Work
-//! in, friction dissipation and impact losses are accumulated so the energy balance can be
-//! checked.
+//! series, or from the cubic Hermite interpolant of the gap over a Runge-Kutta step. Impact
+//! losses are always accumulated; work in and friction dissipation too when the energy ledger
+//! is kept ([`Plant::keep_energy_ledger`], for checking the energy balance). The ledger never
+//! sets a step: the error control looks at the motion only, so a plant with the ledger
+//! moves exactly as one without (the emulated drive keeps none: a fifth of a Taylor step).
 //!
 //! Geometry: the gap coordinate is `d = K_G q_L - q_M`, |d| <= beta. The face at `d = -beta`
 //! ([`Side::Positive`]) is where the motor drives the load in the positive direction (seed
@@ -338,6 +340,9 @@ const QL: usize = 2;
 const WL: usize = 3;
 const WORK: usize = 4;
 const FRICTION: usize = 5;
+/// The components before it are the motion, the only ones the error control looks at (the
+/// energy ledger's follow it).
+const MOTION: usize = WORK;
 type Y = [f64; 6];
 
 /// The plant. Construct with [`Plant::new`], set the torque, advance.
@@ -364,6 +369,8 @@ pub struct Plant {
     load_dir: f64,
     torque: f64,
     impact_loss: f64,
+    /// Work in and friction dissipation accumulated (`WORK`, `FRICTION`).
+    ledger: bool,
     events: Vec<Event>,
     zero_progress: u32,
 }
@@ -405,6 +412,7 @@ impl Plant {
             load_dir: 0.0,
             torque: 0.0,
             impact_loss: 0.0,
+            ledger: false,
             events: Vec::with_capacity(16),
             zero_progress: 0,
         }
@@ -547,13 +555,20 @@ impl Plant {
         self.events.clear();
     }
 
-    /// The energy terms so far.
-    pub fn energy(&self) -> EnergyLedger {
-        EnergyLedger {
+    /// Accumulates the work done by the torque and the friction dissipated from now on
+    /// (call it before the first advance for the whole run's balance), or stops. The
+    /// motion is the same either way.
+    pub fn keep_energy_ledger(&mut self, keep: bool) {
+        self.ledger = keep;
+    }
+
+    /// The energy terms so far, if the ledger is kept ([`Plant::keep_energy_ledger`]).
+    pub fn energy(&self) -> Option<EnergyLedger> {
+        self.ledger.then(|| EnergyLedger {
             work_in: self.y[WORK],
             friction_loss: self.y[FRICTION],
             impact_loss: self.impact_loss,
-        }
+        })
     }
 
     /// Kinetic energy now \[J\].
@@ -670,6 +685,9 @@ impl Plant {
                     d[FRICTION] = f * y[WM] + fl * y[WL];
                 }
             }
+        }
+        if !self.ledger {
+            (d[WORK], d[FRICTION]) = (0.0, 0.0);
         }
         d
     }
@@ -822,7 +840,7 @@ impl Plant {
                     }
                     let tol = &self.integrator;
                     let mut e = 0.0f64;
-                    for i in 0..6 {
+                    for i in 0..MOTION {
                         let scale = tol.abs_tol + tol.rel_tol * y0[i].abs().max(y1[i].abs());
                         let ei = err[i].abs() / scale;
                         if ei > e || ei.is_nan() {

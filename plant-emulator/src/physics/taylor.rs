@@ -6,9 +6,10 @@
 //! linear friction. So the whole state's Taylor series about the step's start follows from
 //! the model's equations by the usual recurrences of automatic differentiation: one `exp`
 //! per step, then sums of products of coefficients (the exponential's own recurrence
-//! `E' = -(dir / qdot_S) w' E`, and the friction power `f(w) w`).
+//! `E' = -(dir / qdot_S) w' E`, and, for the energy ledger when it is kept, the friction
+//! power `f(w) w`: a third of the series' products).
 //!
-//! The step is taken from the series' last two coefficients (the tail of a series that
+//! The step is taken from the motion's last two coefficients (the tail of a series that
 //! converges geometrically is below the tolerance when they are), so there is nothing to
 //! reject. Events are found on the series itself, each guard (the same functions as
 //! `Plant::guards`) a polynomial over the step: one whose bound cannot reach zero over the
@@ -20,7 +21,7 @@
 
 use super::{
     Bracket, EventKind, FRICTION, GAP_TOLERANCE_RAD, IntegratorConfig, LOCATE_TOL_S,
-    MAX_ZERO_PROGRESS_EVENTS, Mode, Plant, QL, QM, WL, WM, WORK, Y,
+    MAX_ZERO_PROGRESS_EVENTS, MOTION, Mode, Plant, QL, QM, WL, WM, WORK, Y,
 };
 
 /// Order of the series (the highest power of the step kept).
@@ -107,10 +108,11 @@ impl Series {
     }
 
     /// The longest step whose truncation error is within the tolerances, from the last two
-    /// coefficients of each component: `|c_N| h^N <= tol` and `|c_(N-1)| h^(N-1) <= tol`.
+    /// coefficients of each component of the motion: `|c_N| h^N <= tol` and
+    /// `|c_(N-1)| h^(N-1) <= tol` (the energy ledger's components follow the steps).
     pub(super) fn step_limit(&self, y: &Y, tol: &IntegratorConfig) -> f64 {
         let (mut last, mut prev) = (0.0f64, 0.0f64);
-        for (c, yi) in self.c.iter().zip(y) {
+        for (c, yi) in self.c.iter().zip(y).take(MOTION) {
             let scale = tol.abs_tol + tol.rel_tol * yi.abs();
             last = last.max(c[ORDER].abs() / scale);
             prev = prev.max(c[ORDER - 1].abs() / scale);
@@ -243,23 +245,29 @@ impl Plant {
                 // E' = k w_M' E.
                 e[n + 1] = k * dot_reversed(&wd[..n + 1], &e[..n + 1]) * INV[n];
             }
-            // The motor's friction f = dir (fc + df E) + fv w_M, coefficient by coefficient,
-            // so that its power f w_M is one product of series.
-            let mut f = [0.0; N1];
-            for ((fn_, en), wn) in f.iter_mut().zip(&e).zip(&c[WM]) {
-                *fn_ = dir * df * en + fv * wn;
-            }
-            f[0] += dir * fc;
             for n in 0..ORDER {
                 c[QM][n + 1] = c[WM][n] * INV[n];
-                c[WORK][n + 1] = tau * c[QM][n + 1];
-                // The friction power f w_M, coefficient n.
-                let mut power = dot_reversed(&f[..n + 1], &c[WM][..n + 1]);
                 if contact {
                     c[QL][n + 1] = c[WL][n] * INV[n];
-                    power += load_power(fcl * dir, fvl, &c[WL], n);
                 }
-                c[FRICTION][n + 1] = power * INV[n];
+            }
+            if self.ledger {
+                // The motor's friction f = dir (fc + df E) + fv w_M, coefficient by
+                // coefficient, so that its power f w_M is one product of series.
+                let mut f = [0.0; N1];
+                for ((fn_, en), wn) in f.iter_mut().zip(&e).zip(&c[WM]) {
+                    *fn_ = dir * df * en + fv * wn;
+                }
+                f[0] += dir * fc;
+                for n in 0..ORDER {
+                    c[WORK][n + 1] = tau * c[QM][n + 1];
+                    // The friction power f w_M, coefficient n.
+                    let mut power = dot_reversed(&f[..n + 1], &c[WM][..n + 1]);
+                    if contact {
+                        power += load_power(fcl * dir, fvl, &c[WL], n);
+                    }
+                    c[FRICTION][n + 1] = power * INV[n];
+                }
             }
         }
         if !contact && !self.load_stopped {
@@ -269,7 +277,9 @@ impl Plant {
                 let push = if n == 0 { fcl * ld } else { 0.0 };
                 c[WL][n + 1] = -(push + fvl * c[WL][n]) / p.j_l_kgm2 * INV[n];
                 c[QL][n + 1] = c[WL][n] * INV[n];
-                c[FRICTION][n + 1] += load_power(fcl * ld, fvl, &c[WL], n) * INV[n];
+                if self.ledger {
+                    c[FRICTION][n + 1] += load_power(fcl * ld, fvl, &c[WL], n) * INV[n];
+                }
             }
         }
         Series { c }

@@ -194,6 +194,7 @@ fn momentum_is_conserved_at_impact() {
             ..Default::default()
         },
     );
+    plant.keep_energy_ledger(true);
     plant.advance_to(0.1);
     let impact = plant
         .events()
@@ -210,7 +211,7 @@ fn momentum_is_conserved_at_impact() {
     // Loss = KE before - KE after, exactly.
     let ke_before = 0.5 * p.j_l_kgm2 * w_l0 * w_l0;
     let ke_after = 0.5 * p.j_contact() * expected * expected;
-    assert!((plant.energy().impact_loss - (ke_before - ke_after)).abs() < 1e-15);
+    assert!((ledger(&plant).impact_loss - (ke_before - ke_after)).abs() < 1e-15);
     assert_eq!(impact.truth.side, Some(Side::Positive));
 }
 
@@ -301,15 +302,27 @@ fn closed_loop(gains: (f64, f64, f64), seconds: f64, integrator: IntegratorConfi
     closed_loop_events(gains, seconds, integrator).0
 }
 
-/// [`closed_loop`] and every event on the way.
+/// [`closed_loop`] and every event on the way, with the energy ledger kept for the balance
+/// checks (it never changes the motion: `the_energy_ledger_does_not_change_the_motion`).
 fn closed_loop_events(
     gains: (f64, f64, f64),
     seconds: f64,
     integrator: IntegratorConfig,
 ) -> (Plant, Vec<Event>) {
+    closed_loop_ledger(gains, seconds, integrator, true)
+}
+
+/// [`closed_loop_events`], the ledger kept or not.
+fn closed_loop_ledger(
+    gains: (f64, f64, f64),
+    seconds: f64,
+    integrator: IntegratorConfig,
+    ledger: bool,
+) -> (Plant, Vec<Event>) {
     let p = PlantParams::paper();
     let mut events = Vec::new();
     let mut plant = Plant::new(p, LoadFriction::default(), integrator);
+    plant.keep_energy_ledger(ledger);
     let (kp, kv, ki) = gains;
     let (period, mut integral, mut pending) = (1e-3, 0.0, 0.0);
     let n = (seconds / period).round() as usize;
@@ -330,8 +343,12 @@ fn closed_loop_events(
     (plant, events)
 }
 
+fn ledger(plant: &Plant) -> EnergyLedger {
+    plant.energy().expect("the plant keeps the energy ledger")
+}
+
 fn balance_error(plant: &Plant) -> f64 {
-    let e = plant.energy();
+    let e = ledger(plant);
     let residual = e.work_in - plant.kinetic_energy() - e.friction_loss - e.impact_loss;
     residual.abs() / e.work_in.abs().max(1e-300)
 }
@@ -347,13 +364,42 @@ fn energy_balance_over_10_s_of_the_papers_closed_loops() {
         let err = balance_error(&plant);
         eprintln!(
             "{gains:?} {method:?}: relative energy balance error {err:e}, work in {} J",
-            plant.energy().work_in
+            ledger(&plant).work_in
         );
         assert!(
             err < 1e-9,
             "{gains:?} {method:?}: relative energy balance error {err:e}"
         );
-        assert!(plant.energy().work_in > 0.0);
+        assert!(ledger(&plant).work_in > 0.0);
+    }
+}
+
+#[test]
+fn the_energy_ledger_does_not_change_the_motion() {
+    // The emulated drive keeps no ledger, the balance checks above do: they check the
+    // motion the drive has, event for event and bit for bit. Experiment 2 chatters across
+    // the gap (three events a period), so one second of it is thousands of events.
+    for (gains, seconds, method) in [
+        ((11.54, 1.55, 10.0), 10.0, Method::Taylor),
+        ((17.36, 19.98, 10.0), 1.0, Method::Taylor),
+        ((17.36, 19.98, 10.0), 1.0, Method::Adaptive),
+        ((17.36, 19.98, 10.0), 1.0, Method::Rk4),
+    ] {
+        let integrator = match method {
+            Method::Rk4 => rk4(1e-4),
+            m => method_of(m),
+        };
+        let (kept, with) = closed_loop_ledger(gains, seconds, integrator, true);
+        let (none, without) = closed_loop_ledger(gains, seconds, integrator, false);
+        assert!(
+            with.len() >= 5,
+            "{gains:?} {method:?}: {} events",
+            with.len()
+        );
+        assert_eq!(with, without, "{gains:?} {method:?}");
+        assert_eq!(kept.truth(), none.truth(), "{gains:?} {method:?}");
+        assert!(ledger(&kept).work_in > 0.0);
+        assert_eq!(none.energy(), None);
     }
 }
 
@@ -363,6 +409,7 @@ fn arbitrary_torque_sequences_keep_the_invariants() {
     proptest!(ProptestConfig::with_cases(64), |(torques in proptest::collection::vec(-5.0f64..5.0, 1..60))| {
         let p = PlantParams::paper();
         let mut plant = Plant::new(p, LoadFriction::default(), integ());
+        plant.keep_energy_ledger(true);
         for (k, tau) in torques.iter().enumerate() {
             plant.set_torque(*tau);
             plant.advance_to((k + 1) as f64 * 1e-3);
@@ -372,7 +419,7 @@ fn arbitrary_torque_sequences_keep_the_invariants() {
             if t.mode == BacklashMode::Contact { prop_assert!((t.qdot_l * p.gear_ratio - t.qdot_m).abs() < 1e-9); }
             prop_assert!(t.q_m.is_finite() && t.qdot_m.is_finite());
         }
-        let e = plant.energy();
+        let e = ledger(&plant);
         // A weaker bound than the 10 s experiments' 1e-6: these are tiny energies with a
         // breakaway or impact in nearly every period.
         prop_assert!(balance_error(&plant) < 1e-5 || e.work_in.abs() < 1e-9, "{e:?} ke {} err {:e}", plant.kinetic_energy(), balance_error(&plant));
