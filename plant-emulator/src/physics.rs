@@ -88,11 +88,11 @@ pub struct IntegratorConfig {
     pub method: Method,
     /// RK4 step \[s\] (method `rk4` only).
     pub step_s: f64,
-    /// Relative tolerance of the adaptive step's local error, per state component. The
-    /// default keeps the energy balance of the paper's 10 s closed-loop experiments within
-    /// 1e-9 relative (see the tests).
+    /// Relative tolerance of the adaptive step's local error, per component of the motion
+    /// (the positions and velocities). The default keeps the energy balance of the paper's
+    /// 10 s closed-loop experiments within 1e-9 relative (see the tests).
     pub rel_tol: f64,
-    /// Absolute tolerance of the adaptive step's local error [rad, rad/s, J].
+    /// Absolute tolerance of the adaptive step's local error [rad, rad/s].
     pub abs_tol: f64,
     /// Longest adaptive step \[s\].
     pub max_step_s: f64,
