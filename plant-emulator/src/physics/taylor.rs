@@ -270,7 +270,10 @@ impl Plant {
                 }
             }
         }
-        if !contact && !self.load_stopped {
+        if !contact && !self.load_stopped && fcl == 0.0 && fvl == 0.0 {
+            // The load in the gap without friction (the paper's): it coasts.
+            c[QL][1] = c[WL][0];
+        } else if !contact && !self.load_stopped {
             // The load in the gap under its own (linear) friction.
             let ld = self.load_dir;
             for n in 0..ORDER {
