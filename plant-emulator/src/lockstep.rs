@@ -242,9 +242,8 @@ impl LockstepDrive {
             return Ok(());
         }
         inner.next_outside_poll = inner.now + OUTSIDE_POLL;
-        // A deadline past: a look, no wait.
         let master = cob::heartbeat(inner.master.node);
-        while let Some(r) = self.outside.read_frame_deadline(inner.base)? {
+        while let Some(r) = self.outside.poll_frame()? {
             // The master's heartbeat comes in virtual time (`deliver`), not by the wall clock.
             if r.frame.standard_id() != Some(master) {
                 inner.deliver(&r.frame, self.outside.as_ref());

@@ -185,6 +185,7 @@ impl InProcBus {
             bus: self.clone(),
             id,
             me: ep,
+            empty_at: AtomicU64::new(u64::MAX),
         }
     }
 }
@@ -195,6 +196,9 @@ pub struct InProcEndpoint {
     bus: InProcBus,
     id: u64,
     me: Arc<Endpoint>,
+    /// The bus's count of delivered writes when [`Bus::poll_frame`] last found this queue
+    /// empty: while the count stays there, nothing has come since.
+    empty_at: AtomicU64,
 }
 
 impl InProcEndpoint {
@@ -352,6 +356,29 @@ impl Bus for InProcEndpoint {
         }
     }
 
+    /// One load of the bus's count of delivered writes when nothing was written since the
+    /// last poll found the queue empty (no lock, no clock: the lockstep drive looks at the
+    /// real bus once a cycle, and almost always finds nothing), else a read that does not
+    /// wait.
+    fn poll_frame(&self) -> Result<Option<Received>, BusError> {
+        let delivered = &self.bus.shared.delivered;
+        if delivered.load(Ordering::Acquire) == self.empty_at.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
+        {
+            let q = lock(&self.me.queue);
+            if q.frames.is_empty() {
+                // Read with the queue locked and empty: a write counted in it is in the
+                // queue if it is for this endpoint, and one not yet counted is not to be
+                // taken yet.
+                self.empty_at
+                    .store(delivered.load(Ordering::Acquire), Ordering::Relaxed);
+                return Ok(None);
+            }
+        }
+        self.read_frame_deadline(Instant::now())
+    }
+
     fn set_filters(&self, filters: &[CanFilter]) -> Result<(), BusError> {
         lock(&self.me.queue).filters = Some(filters.to_vec());
         Ok(())
@@ -491,6 +518,61 @@ mod tests {
             let r = ep.read_frame_deadline(Instant::now()).unwrap();
             assert_eq!(r.map(|r| r.frame), Some(f(0x581, &[0x4B])));
         }
+    }
+
+    #[test]
+    fn a_poll_sees_every_frame_written_since_it_found_nothing() {
+        let bus = InProcBus::new("poll");
+        let (tx, rx) = (bus.endpoint(), bus.endpoint());
+        assert_eq!(rx.poll_frame().unwrap(), None);
+        assert_eq!(
+            rx.poll_frame().unwrap(),
+            None,
+            "nothing written: nothing found"
+        );
+        tx.write_frame(&f(0x181, &[1])).unwrap();
+        tx.write_frame(&f(0x281, &[2])).unwrap();
+        let got: Vec<_> = std::iter::from_fn(|| rx.poll_frame().unwrap())
+            .map(|r| r.frame)
+            .collect();
+        assert_eq!(got, [f(0x181, &[1]), f(0x281, &[2])]);
+        // Its own write and a frame its filters refuse move the count on, and leave it
+        // nothing; the next frame for it is found.
+        let other = bus.endpoint();
+        rx.set_filters(&[CanFilter::standard(0x181)]).unwrap();
+        rx.write_frame(&f(0x181, &[3])).unwrap();
+        other.write_frame(&f(0x281, &[4])).unwrap();
+        assert_eq!(rx.poll_frame().unwrap(), None);
+        assert_eq!(
+            other.poll_frame().unwrap().map(|r| r.frame),
+            Some(f(0x181, &[3]))
+        );
+        tx.write_frame(&f(0x181, &[5])).unwrap();
+        assert_eq!(
+            rx.poll_frame().unwrap().map(|r| r.frame),
+            Some(f(0x181, &[5]))
+        );
+        assert_eq!(rx.poll_frame().unwrap(), None);
+        // A write under way (in one queue, not yet in another) is not taken by a poll.
+        let held = lock(&other.me.queue);
+        let write = std::thread::spawn(move || {
+            tx.write_frame(&f(0x181, &[6])).unwrap();
+            tx
+        });
+        while rx.pending() == 0 {
+            std::thread::yield_now();
+        }
+        assert_eq!(
+            rx.poll_frame().unwrap(),
+            None,
+            "taken before every endpoint had it"
+        );
+        drop(held);
+        drop(write.join().unwrap());
+        assert_eq!(
+            rx.poll_frame().unwrap().map(|r| r.frame),
+            Some(f(0x181, &[6]))
+        );
     }
 
     #[test]

@@ -171,6 +171,12 @@ pub trait Bus: Send + Sync {
     /// past polls without blocking.
     fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError>;
 
+    /// A frame that has arrived, without waiting: [`Bus::read_frame_deadline`] with its
+    /// deadline past. A backend may know sooner that nothing has come.
+    fn poll_frame(&self) -> Result<Option<Received>, BusError> {
+        self.read_frame_deadline(Instant::now())
+    }
+
     /// Replaces the acceptance filters; an empty slice receives nothing.
     fn set_filters(&self, filters: &[CanFilter]) -> Result<(), BusError>;
 
@@ -334,6 +340,9 @@ impl<B: Bus + ?Sized> Bus for Box<B> {
     fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
         (**self).read_frame_deadline(deadline)
     }
+    fn poll_frame(&self) -> Result<Option<Received>, BusError> {
+        (**self).poll_frame()
+    }
     fn set_filters(&self, filters: &[CanFilter]) -> Result<(), BusError> {
         (**self).set_filters(filters)
     }
@@ -366,6 +375,9 @@ impl<B: Bus + ?Sized> Bus for std::sync::Arc<B> {
     }
     fn read_frame_deadline(&self, deadline: Instant) -> Result<Option<Received>, BusError> {
         (**self).read_frame_deadline(deadline)
+    }
+    fn poll_frame(&self) -> Result<Option<Received>, BusError> {
+        (**self).poll_frame()
     }
     fn set_filters(&self, filters: &[CanFilter]) -> Result<(), BusError> {
         (**self).set_filters(filters)
