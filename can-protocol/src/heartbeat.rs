@@ -171,7 +171,17 @@ pub enum HeartbeatEvent {
 struct Watched {
     entry: ConsumerEntry,
     last: Option<(Instant, NmtState)>,
+    /// When the heartbeat heard last is overdue: its time plus the consumer time (kept so
+    /// that a poll compares two instants, where it would subtract them).
+    due: Option<Instant>,
     timed_out: bool,
+}
+
+impl Watched {
+    fn heard(&mut self, at: Instant, state: NmtState) {
+        self.last = Some((at, state));
+        self.due = at.checked_add(self.entry.timeout);
+    }
 }
 
 /// Watches heartbeats of up to any number of producers (object 0x1016).
@@ -195,6 +205,7 @@ impl HeartbeatConsumer {
         self.watched.push(Watched {
             entry,
             last: None,
+            due: None,
             timed_out: false,
         });
     }
@@ -222,7 +233,7 @@ impl HeartbeatConsumer {
         let hb = Heartbeat::decode(frame).ok()?;
         let w = self.watched.iter_mut().find(|w| w.entry.node == hb.node)?;
         let prev = w.last.map(|(_, s)| s);
-        w.last = Some((now, hb.state));
+        w.heard(now, hb.state);
         w.timed_out = false;
         if hb.is_boot_up() {
             return Some(HeartbeatEvent::BootUp(hb.node));
@@ -236,9 +247,9 @@ impl HeartbeatConsumer {
     /// Reports the first watched node whose heartbeat is overdue at `now`, once per timeout.
     pub fn poll(&mut self, now: Instant) -> Option<HeartbeatEvent> {
         for w in &mut self.watched {
-            if let Some((last, _)) = w.last
+            if let Some(due) = w.due
                 && !w.timed_out
-                && now.duration_since(last) > w.entry.timeout
+                && now > due
             {
                 w.timed_out = true;
                 return Some(HeartbeatEvent::Timeout(w.entry.node));
@@ -253,8 +264,8 @@ impl HeartbeatConsumer {
     /// is reported a consumer time after the stall instead of at once.
     pub fn resumed(&mut self, now: Instant) {
         for w in &mut self.watched {
-            if let Some((at, _)) = w.last.as_mut() {
-                *at = (*at).max(now);
+            if let Some((at, state)) = w.last {
+                w.heard(at.max(now), state);
             }
         }
     }
@@ -264,7 +275,7 @@ impl HeartbeatConsumer {
         self.watched
             .iter()
             .filter(|w| !w.timed_out)
-            .filter_map(|w| w.last.map(|(t, _)| t + w.entry.timeout))
+            .filter_map(|w| w.due)
             .min()
     }
 }
