@@ -56,6 +56,9 @@ struct Queue {
 struct Endpoint {
     queue: Mutex<Queue>,
     ready: Condvar,
+    /// Error frames in `queue.errors`, changed with the queue locked: a reader that finds
+    /// none takes no lock (the cycle looks once a cycle).
+    errors: AtomicU64,
 }
 
 #[derive(Debug)]
@@ -153,7 +156,9 @@ impl InProcBus {
         let m = lock(&self.shared.medium);
         for (_, weak) in &m.endpoints {
             if let Some(ep) = weak.upgrade() {
-                lock(&ep.queue).errors.push_back(e.clone());
+                let mut q = lock(&ep.queue);
+                q.errors.push_back(e.clone());
+                ep.errors.store(q.errors.len() as u64, Ordering::Release);
             }
         }
     }
@@ -176,6 +181,7 @@ impl InProcBus {
                 woken: false,
             }),
             ready: Condvar::new(),
+            errors: AtomicU64::new(0),
         });
         let mut m = lock(&self.shared.medium);
         let id = m.next_id;
@@ -219,7 +225,15 @@ impl Bus for InProcEndpoint {
     }
 
     fn take_error(&self) -> Option<::socketcan::CanError> {
-        lock(&self.me.queue).errors.pop_front()
+        if self.me.errors.load(Ordering::Acquire) == 0 {
+            return None;
+        }
+        let mut q = lock(&self.me.queue);
+        let e = q.errors.pop_front();
+        self.me
+            .errors
+            .store(q.errors.len() as u64, Ordering::Release);
+        e
     }
 
     fn write_frame(&self, frame: &CanFrame) -> Result<(), BusError> {
