@@ -19,7 +19,7 @@
 //! losses are always accumulated; work in and friction dissipation too when the energy ledger
 //! is kept ([`Plant::keep_energy_ledger`], for checking the energy balance). The ledger never
 //! sets a step: the error control looks at the motion only, so a plant with the ledger
-//! moves exactly as one without (the emulated drive keeps none: a fifth of a Taylor step).
+//! moves exactly as one without (the emulated drive keeps none: a quarter of the physics).
 //!
 //! Geometry: the gap coordinate is `d = K_G q_L - q_M`, |d| <= beta. The face at `d = -beta`
 //! ([`Side::Positive`]) is where the motor drives the load in the positive direction (seed
