@@ -270,18 +270,20 @@ impl Plant {
                 }
             }
         }
-        if !contact && !self.load_stopped && fcl == 0.0 && fvl == 0.0 {
-            // The load in the gap without friction (the paper's): it coasts.
-            c[QL][1] = c[WL][0];
-        } else if !contact && !self.load_stopped {
-            // The load in the gap under its own (linear) friction.
-            let ld = self.load_dir;
-            for n in 0..ORDER {
-                let push = if n == 0 { fcl * ld } else { 0.0 };
-                c[WL][n + 1] = -(push + fvl * c[WL][n]) / p.j_l_kgm2 * INV[n];
-                c[QL][n + 1] = c[WL][n] * INV[n];
-                if self.ledger {
-                    c[FRICTION][n + 1] += load_power(fcl * ld, fvl, &c[WL], n) * INV[n];
+        if !contact && !self.load_stopped {
+            if fcl == 0.0 && fvl == 0.0 {
+                // The load in the gap without friction (the paper's): it coasts.
+                c[QL][1] = c[WL][0];
+            } else {
+                // The load in the gap under its own (linear) friction.
+                let ld = self.load_dir;
+                for n in 0..ORDER {
+                    let push = if n == 0 { fcl * ld } else { 0.0 };
+                    c[WL][n + 1] = -(push + fvl * c[WL][n]) / p.j_l_kgm2 * INV[n];
+                    c[QL][n + 1] = c[WL][n] * INV[n];
+                    if self.ledger {
+                        c[FRICTION][n + 1] += load_power(fcl * ld, fvl, &c[WL], n) * INV[n];
+                    }
                 }
             }
         }
