@@ -720,7 +720,6 @@ impl Drive {
         true
     }
 
-    /// A change of mode under way takes effect once its time has come.
     /// The controlwords whose time has come take effect, in order
     /// (`quirks.state_change_ms`). Inlined to its test of an empty queue: it is on every
     /// frame's and every poll's path, and almost every drive holds none.
@@ -745,6 +744,7 @@ impl Drive {
         }
     }
 
+    /// A change of mode under way takes effect once its time has come.
     fn finish_mode_switch(&mut self, now: Instant) {
         if let Some(ModeSwitch {
             code,
