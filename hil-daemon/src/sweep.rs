@@ -273,20 +273,26 @@ fn integers_where_the_config_has_them(
         .collect()
 }
 
+/// The base config's table with the point's keys set.
+fn point_table(base: &toml::Table, point: &Point) -> Result<toml::Table, String> {
+    let mut t = base.clone();
+    for (k, v) in point {
+        set_key(&mut t, k, v.clone())?;
+    }
+    Ok(t)
+}
+
 /// The config of one point, checked as `run` would check it.
 fn point_config(
     path: &Path,
     base: &toml::Table,
     point: &Point,
 ) -> Result<(Config, String), SweepError> {
-    let mut t = base.clone();
     let err = |message: String| SweepError::Point {
         point: describe(point),
         message,
     };
-    for (k, v) in point {
-        set_key(&mut t, k, v.clone()).map_err(err)?;
-    }
+    let t = point_table(base, point).map_err(err)?;
     let text = toml::to_string(&t).map_err(|e| err(e.to_string()))?;
     let cfg = Config::from_text(path, &text).map_err(|e| err(e.to_string()))?;
     Ok((cfg, text))
@@ -680,11 +686,7 @@ pub(crate) fn radii_at(
     point: &Point,
 ) -> Option<BTreeMap<String, f64>> {
     // As `point_config`, without the text a run records: the table is read as it is.
-    let mut t = base.clone();
-    for (k, v) in point {
-        set_key(&mut t, k, v.clone()).ok()?;
-    }
-    let cfg = Config::from_table(path, t).ok()?;
+    let cfg = Config::from_table(path, point_table(base, point).ok()?).ok()?;
     spectral_radii(&cfg).ok()
 }
 
