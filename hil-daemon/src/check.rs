@@ -234,21 +234,18 @@ pub fn check(
         let axes: Vec<&Config> = std::iter::once(cfg)
             .chain(beside.iter().map(|b| &b.config))
             .collect();
-        shared_bus(&axes, cfg.bus.bitrate)
-    });
-    if let Some(b) = &shared
-        && b.load_worst > 1.0
-    {
-        plan.missing.push(format!(
-            "the {} axes' PDO sets need {:.0} % of the bus at {} bit/s (worst-case stuffing)",
-            b.axes,
-            b.load_worst * 100.0,
-            cfg.bus.bitrate
-        ));
-    }
-    if !beside.is_empty() {
+        let b = shared_bus(&axes, cfg.bus.bitrate);
+        if b.load_worst > 1.0 {
+            plan.missing.push(format!(
+                "the {} axes' PDO sets need {:.0} % of the bus at {} bit/s (worst-case stuffing)",
+                b.axes,
+                b.load_worst * 100.0,
+                cfg.bus.bitrate
+            ));
+        }
         plan.missing.extend(shared_setup(cfg, file, beside));
-    }
+        b
+    });
     let kbit = cfg.bus.bitrate / 1000;
     let rates = &eds.device_info.baud_rates_kbit;
     if !rates.is_empty() && !rates.contains(&kbit) {
