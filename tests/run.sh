@@ -15,6 +15,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# A step's header, with the time since the command began (where CI's minutes go).
+step() { echo "== [+${SECONDS}s] $*"; }
+
 only_vcan=false
 only_install=false
 case "${1:-}" in
@@ -77,31 +80,33 @@ fi
 
 $only_install && exit 0
 
-echo "== building the binaries the cross-crate tests start"
+step "building the binaries the cross-crate tests start"
 cargo build --workspace --bins --all-features
 
 if ! $only_vcan; then
-  echo "== cargo test --workspace --all-features"
+  step "cargo test --workspace --all-features"
   cargo test --workspace --all-features
   # The one path a plain build has and the full one has not: design --certify naming the
   # feature it lacks.
-  echo "== hil-daemon's design tests without the lmi feature"
+  step "hil-daemon's design tests without the lmi feature"
   cargo test -p hil-daemon --test design_cli
   # A figure, not a pass mark: the cycle thread's system calls per cycle.
   cat target/tmp/cycle-syscalls.txt 2>/dev/null || true
 fi
 
 # The vcan0 suite runs optimised: in the VM (software emulation) a debug build is several
-# times slower and starves the 1 kHz loops.
-echo "== building the vcan0 suite and its binaries (release)"
-cargo build --release --workspace --bins --all-features
-suite=$(cargo test --release -p hil-tests --features hil-daemon/lmi --test vcan --no-run --message-format=json \
+# times slower and starves the 1 kHz loops. Its profile (`vcan`, in Cargo.toml) is release
+# without debug info, into target/vcan/.
+step "building the vcan0 suite and its binaries (profile vcan: release, no debug info)"
+cargo build --profile vcan --workspace --bins --all-features
+suite=$(cargo test --profile vcan -p hil-tests --features hil-daemon/lmi --test vcan --no-run --message-format=json \
   | grep -o '"executable":"[^"]*/vcan-[0-9a-f]*"' | sed 's/^"executable":"//; s/"$//' | tail -n 1)
 [ -n "$suite" ] || { echo "tests/run.sh: could not find the vcan suite binary" >&2; exit 1; }
 
-echo "== vcan0 suite"
+step "vcan0 suite"
 # The python that has canopen (and python-can), by its real path: the VM runs the suite
 # with another HOME, where a version manager's shim (pyenv) finds no interpreter.
 HIL_PYTHON=$(python3 -c 'import sys; print(sys.executable)')
 export HIL_PYTHON
 tests/vm/vcan-suite.sh -- "$suite" --ignored --test-threads=1 --color never
+step "done: every test passed"
