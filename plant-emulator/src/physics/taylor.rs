@@ -37,6 +37,8 @@ type Poly = [f64; N1];
 pub(super) struct Series {
     /// `c[i][n]`: coefficient `n` of component `i`.
     pub(super) c: [Poly; 6],
+    /// Whether the energy ledger's components have series (else they hold still).
+    ledger: bool,
 }
 
 /// `sum_j a_j b_(n-j)` over slices of length n+1: coefficient n of the product of two
@@ -98,11 +100,22 @@ fn eval_with_slope(p: &Poly, t: f64) -> (f64, f64) {
 }
 
 impl Series {
+    /// Every coefficient zero.
+    fn zero(ledger: bool) -> Self {
+        Self {
+            c: [[0.0; N1]; 6],
+            ledger,
+        }
+    }
+
     /// The state `t` after the step's start.
     pub(super) fn state(&self, t: f64) -> Y {
         let mut y = [0.0; 6];
-        for (yi, c) in y.iter_mut().zip(&self.c) {
+        for (yi, c) in y.iter_mut().zip(&self.c).take(MOTION) {
             *yi = eval(c, t);
+        }
+        for (yi, c) in y.iter_mut().zip(&self.c).skip(MOTION) {
+            *yi = if self.ledger { eval(c, t) } else { c[0] };
         }
         y
     }
@@ -211,11 +224,20 @@ fn refine(g: &Poly, lo: f64, glo: f64, hi: f64, ghi: f64) -> f64 {
 }
 
 impl Plant {
-    /// The state's series about now under the held torque and the current mode: the
-    /// same right-hand side as [`Plant::derivative`], differentiated to `ORDER`.
+    /// [`Plant::fill_series`] into a series of its own (for the tests).
+    #[cfg(test)]
     pub(super) fn series(&self) -> Series {
+        let mut s = Series::zero(self.ledger);
+        self.fill_series(&mut s);
+        s
+    }
+
+    /// The state's series about now under the held torque and the current mode: the
+    /// same right-hand side as [`Plant::derivative`], differentiated to `ORDER`, into `s`,
+    /// whose coefficients are all zero (the step's own: its 800 bytes are not moved).
+    fn fill_series(&self, s: &mut Series) {
         let p = &self.p;
-        let mut c = [[0.0; N1]; 6];
+        let c = &mut s.c;
         for (ci, yi) in c.iter_mut().zip(&self.y) {
             ci[0] = *yi;
         }
@@ -287,14 +309,13 @@ impl Plant {
                 }
             }
         }
-        Series { c }
     }
 
-    /// Guard `i` of [`Plant::guards`] as a polynomial over the step.
-    fn guard_series(&self, s: &Series, i: usize) -> Poly {
+    /// Guard `i` of [`Plant::guards`] as a polynomial over the step, into `g` (every
+    /// coefficient written).
+    fn guard_series(&self, s: &Series, i: usize, g: &mut Poly) {
         let p = &self.p;
         let (kg, beta) = (p.gear_ratio, p.backlash_rad + GAP_TOLERANCE_RAD);
-        let mut g = [0.0; N1];
         match (self.mode, i) {
             (_, 0) => {
                 for (gn, w) in g.iter_mut().zip(&s.c[WM]) {
@@ -324,21 +345,22 @@ impl Plant {
                 }
             }
         }
-        g
     }
 
     /// One Taylor step of at most `dt` (shorter where the tolerance asks, or up to the
     /// first event in it).
     pub(super) fn taylor_step(&mut self, dt: f64) {
-        let s = self.series();
+        let mut s = Series::zero(self.ledger);
+        self.fill_series(&mut s);
         let h = dt.min(s.step_limit(&self.y, &self.integrator));
         let guards = self.guards(&self.y);
         let mut first: Option<(f64, usize)> = None;
+        let mut g = [0.0; N1];
         for (i, (_, g0)) in guards.iter().enumerate() {
             if *g0 == f64::INFINITY {
                 continue;
             }
-            let g = self.guard_series(&s, i);
+            self.guard_series(&s, i, &mut g);
             let at = if g[0] <= 0.0 {
                 // Already on the event surface: due now if the guard goes on down.
                 (eval(&g, h) < 0.0).then_some(0.0)
