@@ -3,9 +3,9 @@
 #![allow(clippy::unwrap_used)] // test code: a panic is the failure report
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use can_protocol::bus::{AsyncBus, InProcBus};
+use can_protocol::bus::{AsyncBus, Bus, InProcBus};
 use can_protocol::cia402::State;
 use can_protocol::emcy::Emcy;
 use can_protocol::sdo::{InitiateData, SdoAbortCode, SdoRequest, SdoResponse};
@@ -1452,6 +1452,10 @@ fn bring_up_of_a_drive_left_enabled(
     let emu = InProcEmulator::spawn(&drive_bus, &emulator_file(&cfg), None).unwrap();
     // Another master, beside the drive, set its heartbeat, enabled it in CST and went away.
     let node = NodeId::new(1).unwrap();
+    // What the proxy passes to the daemon's side, heard from before the other master
+    // begins: its last exchange must be through before the daemon listens, or a loaded
+    // host's proxy hands the daemon that master's last requests.
+    let daemon_side = master_bus.endpoint();
     let mut other = AsyncBus::new(Box::new(drive_bus.endpoint())).unwrap();
     let sw = rt.block_on(async {
         let mut sdo = master::Sdo::new(&mut other, node, Duration::from_millis(300));
@@ -1470,6 +1474,19 @@ fn bring_up_of_a_drive_left_enabled(
     });
     assert_eq!(State::from_statusword(sw), Some(State::OperationEnabled));
     drop(other);
+    // The drive's answer to the statusword read, its last frame, on the daemon's side:
+    // the proxy forwards the drive's side in order, so every request before it is too.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let r = daemon_side
+            .read_frame_deadline(deadline)
+            .unwrap()
+            .expect("the other master's last exchange through the proxy within 10 s");
+        if sdo_upload_of(&r.frame, 0x6041) {
+            break;
+        }
+    }
+    drop(daemon_side);
     // The daemon, from here: it hears the drive's heartbeat.
     let mut async_bus = AsyncBus::new(Box::new(master_bus.endpoint())).unwrap();
     let stop = || stopped.load(Ordering::SeqCst).then_some(StopCause::Sigint);
