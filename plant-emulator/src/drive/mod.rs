@@ -610,7 +610,7 @@ impl Drive {
 
     /// When [`Drive::poll`] next has something to do.
     pub fn next_deadline(&self) -> Option<Instant> {
-        let sync_loss = self.sync_watch().map(|(last, limit)| last + limit);
+        let sync_loss = self.sync_loss_due();
         let tpdo = self.tpdos.iter().filter_map(TxPdo::next_deadline).min();
         [
             self.hb_producer.next_deadline(),
@@ -630,11 +630,13 @@ impl Drive {
         .min()
     }
 
-    fn sync_watch(&self) -> Option<(Instant, Duration)> {
+    /// While the drive watches its SYNC (operational, operation enabled): the instant
+    /// past which the SYNC counts as lost, `sync_loss_periods` periods after the last.
+    fn sync_loss_due(&self) -> Option<Instant> {
         let last = self.last_sync?;
         (self.nmt.state() == NmtState::Operational
             && self.core.power.state() == State::OperationEnabled)
-            .then(|| (last, self.period() * self.emu.sync_loss_periods))
+            .then(|| last + self.period() * self.emu.sync_loss_periods)
     }
 
     /// Handles one received frame.
@@ -776,8 +778,8 @@ impl Drive {
         if let Some(HeartbeatEvent::Timeout(_)) = self.hb_consumer.poll(now) {
             self.connection_lost(emcy::code::HEARTBEAT, now);
         }
-        if let Some((last, limit)) = self.sync_watch()
-            && now.duration_since(last) > limit
+        if let Some(due) = self.sync_loss_due()
+            && now > due
         {
             self.connection_lost(emcy::code::SYNC_CONTROLLER, now);
         }
