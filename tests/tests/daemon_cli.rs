@@ -1103,3 +1103,98 @@ fn a_drive_slow_to_change_mode_is_waited_for_up_to_the_configured_limit() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `NAME ARGS --help` of a workspace binary.
+fn help(name: &str, args: &[&str]) -> String {
+    let out = Command::new(bin_path(name))
+        .args(args)
+        .arg("--help")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{name} {args:?} --help");
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// The long flags of a `--help` text's options (`--help` and `--version` aside).
+fn help_flags(text: &str) -> Vec<String> {
+    text.lines()
+        .map(str::trim_start)
+        .filter(|l| l.starts_with('-'))
+        .filter_map(|l| {
+            let long = l.split([',', ' ', '=']).find(|w| w.starts_with("--"))?;
+            (long != "--help" && long != "--version").then(|| long.to_string())
+        })
+        .collect()
+}
+
+/// The `--flags` a README heading names.
+fn heading_flags(heading: &str) -> Vec<String> {
+    heading
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '-'))
+        .filter(|w| w.starts_with("--") && w.len() > 2)
+        .map(str::to_string)
+        .collect()
+}
+
+/// The README's `### \`PREFIX ...\`` heading.
+fn readme_heading<'a>(readme: &'a str, prefix: &str) -> &'a str {
+    let start = format!("### `{prefix}");
+    readme
+        .lines()
+        .find(|l| {
+            l.strip_prefix(start.as_str())
+                .is_some_and(|rest| rest.starts_with([' ', '`']))
+        })
+        .unwrap_or_else(|| panic!("the README has no `{start}` heading"))
+}
+
+/// The README's "Commands" section has a heading for each command that names every flag
+/// its `--help` has, and no flag it does not; every config file is named in the README.
+#[test]
+fn the_readme_names_every_command_flag_and_config() {
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md")).unwrap();
+    let top = help("hil-daemon", &[]);
+    let commands: Vec<&str> = top
+        .lines()
+        .skip_while(|l| !l.starts_with("Commands:"))
+        .skip(1)
+        .take_while(|l| l.starts_with("  "))
+        .filter_map(|l| l.split_whitespace().next())
+        .filter(|c| *c != "help")
+        .collect();
+    assert!(commands.len() >= 9, "{top}");
+    let mut checked: Vec<(String, String)> = commands
+        .iter()
+        .map(|c| (format!("hil-daemon {c}"), help("hil-daemon", &[c])))
+        .collect();
+    checked.push(("plant-emulator".into(), help("plant-emulator", &[])));
+    for (command, text) in &checked {
+        let heading = readme_heading(&readme, command);
+        let (documented, offered) = (heading_flags(heading), help_flags(text));
+        assert!(!offered.is_empty(), "{command}: no flags in\n{text}");
+        for flag in &offered {
+            assert!(
+                documented.contains(flag),
+                "the README's heading for `{command}` lacks {flag}: {heading}"
+            );
+        }
+        for flag in &documented {
+            assert!(
+                offered.contains(flag),
+                "the README's heading for `{command}` names {flag}, which it does not take"
+            );
+        }
+    }
+    let configs = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs")).unwrap();
+    for entry in configs {
+        let name = entry.unwrap().file_name().into_string().unwrap();
+        if name.ends_with(".toml") {
+            assert!(
+                readme.contains(&format!("configs/{name}"))
+                    || readme.contains(&format!("`{name}`")),
+                "the README does not name configs/{name}"
+            );
+        }
+    }
+}
