@@ -620,6 +620,8 @@ fn speed(dir: &Path) {
         "| experiment | pace | logging | loop wall | to MCAPs finished | simulated / wall | records dropped |"
     );
     println!("|---|---|---|---|---|---|---|");
+    // Exp1's lockstep cycle without records, for the writers' floor.
+    let mut cycle_s = f64::NAN;
     for name in ["paper-exp1", "paper-exp2"] {
         for pace in ["asap", "lockstep"] {
             for (label, logging) in [
@@ -641,6 +643,9 @@ fn speed(dir: &Path) {
                 let v = run(&cfg, &dir.join("speed.mcap"), pace, 60.0);
                 let sim = f(&v["cycles"]) * 1e-3;
                 let (wall, done) = (f(&v["loop_wall_s"]), f(&v["logs_finished_wall_s"]));
+                if (name, pace, label) == ("paper-exp1", "lockstep", "off") {
+                    cycle_s = wall;
+                }
                 println!(
                     "| {name} | {pace} | {label} | {wall:.3} s | {done:.3} s | {:.0}x | {} |",
                     sim / done,
@@ -657,6 +662,7 @@ fn speed(dir: &Path) {
         &dir.join("floor-run.mcap"),
         &dir.join("floor-run-emulator.mcap"),
         f(&v["cycles"]) * 1e-3,
+        cycle_s,
     );
 }
 

@@ -5,7 +5,12 @@
 //!
 //! Two payloads, each compressed (the default) and not: the messages as logged; and each
 //! message's numbers and booleans as 8-byte floats, about what a binary encoding (CDR,
-//! protobuf) would hold, to bound what one could gain.
+//! protobuf) would hold, to bound what one could gain. Each also without `/loop/timing`:
+//! the least a run "with cycle records and plant truth" logs.
+//!
+//! The last column adds the cycle itself (a run without records: the loop's wall, one
+//! thread busy) and shares both among the host's cores as if perfectly: no logged run on
+//! this host can be faster, whatever the writers' threads and the cycle overlap.
 
 use std::path::Path;
 use std::time::Instant;
@@ -48,13 +53,16 @@ fn scalars(v: &Value, out: &mut Vec<u8>) {
 }
 
 /// One log's messages: its channels (one per topic, in order of first appearance) and the
-/// records, `binary` making each payload its numbers as `f64`s.
-fn records(mcap: &Path, binary: bool) -> (Vec<Channel>, Vec<Replay>) {
+/// records, `binary` making each payload its numbers as `f64`s, those of `skip` left out.
+fn records(mcap: &Path, binary: bool, skip: &[&str]) -> (Vec<Channel>, Vec<Replay>) {
     let back = read_log(mcap).expect("the MCAP of the run");
     let mut topics: Vec<String> = Vec::new();
     let mut all = Vec::new();
     let mut spans = Vec::with_capacity(back.messages.len());
     for (topic, at_ns, json) in back.messages {
+        if skip.contains(&topic.as_str()) {
+            continue;
+        }
         let channel = topics.iter().position(|t| *t == topic).unwrap_or_else(|| {
             topics.push(topic);
             topics.len() - 1
@@ -155,13 +163,16 @@ fn replay(
     }
 }
 
-/// The table: `daemon` and `emulator` are the two MCAPs of one 60 s run.
-pub fn writer_floor(dir: &Path, daemon: &Path, emulator: &Path, simulated_s: f64) {
+/// The table: `daemon` and `emulator` are the two MCAPs of one 60 s run, `cycle_s` the
+/// loop's wall of the same config without records.
+pub fn writer_floor(dir: &Path, daemon: &Path, emulator: &Path, simulated_s: f64, cycle_s: f64) {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     println!();
     println!(
-        "| the writers alone, a 60 s exp1 lockstep run's messages (frames off) | messages | MCAP bytes | wall to both finished (daemon's log, emulator's) | process CPU | CPU per message | simulated / wall, if the run did nothing else |"
+        "| the writers alone, a 60 s exp1 lockstep run's messages (frames off) | messages | MCAP bytes | wall to both finished (daemon's log, emulator's) | process CPU | CPU per message | simulated / wall, if the run did nothing else | at most, with the cycle ({:.1} ms) on {cores} cores |",
+        cycle_s * 1e3
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     for (label, binary, compression) in [
         ("as logged, zstd (the default)", false, Compression::Zstd),
         ("as logged, uncompressed", false, Compression::None),
@@ -172,18 +183,27 @@ pub fn writer_floor(dir: &Path, daemon: &Path, emulator: &Path, simulated_s: f64
         ),
         ("its numbers as f64, uncompressed", true, Compression::None),
     ] {
-        let logs = vec![records(daemon, binary), records(emulator, binary)];
-        let r = replay(dir, logs, compression);
-        println!(
-            "| {label} | {} | {} | {:.1} ms ({:.1}, {:.1}) | {:.1} ms | {:.2} us | {:.0}x |",
-            r.messages,
-            r.bytes,
-            r.wall * 1e3,
-            r.each[0] * 1e3,
-            r.each[1] * 1e3,
-            r.cpu * 1e3,
-            r.cpu / r.messages as f64 * 1e6,
-            simulated_s / r.wall
-        );
+        for (also, skip) in [
+            ("", &[][..]),
+            (", without /loop/timing", &["/loop/timing"][..]),
+        ] {
+            let logs = vec![
+                records(daemon, binary, skip),
+                records(emulator, binary, skip),
+            ];
+            let r = replay(dir, logs, compression);
+            println!(
+                "| {label}{also} | {} | {} | {:.1} ms ({:.1}, {:.1}) | {:.1} ms | {:.2} us | {:.0}x | {:.0}x |",
+                r.messages,
+                r.bytes,
+                r.wall * 1e3,
+                r.each[0] * 1e3,
+                r.each[1] * 1e3,
+                r.cpu * 1e3,
+                r.cpu / r.messages as f64 * 1e6,
+                simulated_s / r.wall,
+                simulated_s / ((r.cpu + cycle_s) / cores as f64)
+            );
+        }
     }
 }
