@@ -90,6 +90,12 @@ pub enum DriveStateRecord {
         /// `Stop`, `EnterPreOperational`, `ResetNode` or `ResetCommunication`.
         command: &'static str,
     },
+    /// A frame on the COB-ID of the run's RPDO from another master, mid-run: the drive
+    /// takes its setpoints from two masters (the frame itself is on `/daemon/can/rx`).
+    ForeignRpdo {
+        /// The COB-ID.
+        cob_id: u16,
+    },
 }
 
 /// Received or sent.

@@ -1746,6 +1746,47 @@ fn an_nmt_command_from_another_master_stops_the_run() {
 }
 
 #[test]
+fn a_setpoint_from_another_master_stops_the_run_safely() {
+    let dir = scratch_dir("daemon-foreign-rpdo");
+    let mut cfg = load("paper-exp2.toml");
+    cfg.run.duration_s = 600.0;
+    // Node 1's RPDO1 from a third node: controlword 0x000F, torque +100 permille.
+    let rpdo = CanFrame::standard(0x201, &[0x0F, 0x00, 0x64, 0x00]);
+    let mut tpdos = 0;
+    let mcap = dir.join("r.mcap");
+    let r = run_through(&cfg, &mcap, move |from, f| {
+        if from == From::Drive && f.standard_id() == Some(0x181) {
+            tpdos += 1;
+            if tpdos == 400 {
+                return Verdict::ForwardThenBoth(vec![rpdo]);
+            }
+        }
+        Verdict::Forward
+    });
+    // The drive is still this run's (its state, its NMT state): the usual safe stop.
+    assert_safe(&r, StopCause::ForeignRpdo);
+    assert_eq!(r.exit_code, 1);
+    // Within a cycle of the frame: seen before the next setpoint goes out.
+    assert!((399..=401).contains(&r.cycles), "{}", r.cycles);
+    let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
+    let logged: Vec<_> = back
+        .messages
+        .iter()
+        .filter(|(t, _, j)| t == "/drive/state" && j.contains("ForeignRpdo"))
+        .collect();
+    assert_eq!(logged.len(), 1, "logged once: {logged:?}");
+    assert!(logged[0].2.contains("\"cob_id\":513"), "{logged:?}");
+    assert!(
+        back.messages
+            .iter()
+            .any(|(t, _, j)| t == "/daemon/can/rx" && j.contains("201#0F006400")),
+        "the frame itself"
+    );
+    cycles(&mcap);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn a_second_sync_producer_stops_the_run() {
     let dir = scratch_dir("daemon-second-sync");
     let mut cfg = load("paper-exp2.toml");

@@ -96,6 +96,9 @@ pub enum StopCause {
     ForeignNmt,
     /// SYNCs from a second producer while the daemon produces them.
     SecondSyncProducer,
+    /// A frame on the run's RPDO COB-ID from another master: the drive takes setpoints
+    /// from two masters.
+    ForeignRpdo,
     /// The SYNC a realtime follower follows stopped coming every `cycle.period_us`, the
     /// period its gains are for (the median of its last intervals off by more than 10 %):
     /// its producer changed its period, or a second producer joined it.
@@ -129,6 +132,7 @@ impl StopCause {
             Self::DriveRebooted => "drive_rebooted",
             Self::ForeignNmt => "foreign_nmt",
             Self::SecondSyncProducer => "second_sync_producer",
+            Self::ForeignRpdo => "foreign_rpdo",
             Self::SyncPeriod => "sync_period",
             Self::TxQueueFull => "tx_queue_full",
             Self::BusOff => "bus_off",
@@ -165,6 +169,7 @@ fn stop_cause_names_are_the_report_s() {
         StopCause::DriveRebooted,
         StopCause::ForeignNmt,
         StopCause::SecondSyncProducer,
+        StopCause::ForeignRpdo,
         StopCause::SyncPeriod,
         StopCause::TxQueueFull,
         StopCause::BusOff,
@@ -667,7 +672,7 @@ struct Loop<'a> {
     /// Frames refused by a full transmit queue.
     tx_dropped: std::cell::Cell<u64>,
     /// Seen on the bus: the drive rebooted or left operational, or another master sent
-    /// it an NMT command.
+    /// it an NMT command, SYNCs or setpoints.
     lost_control: Option<StopCause>,
     /// SYNCs received while producing them: another producer's (a socket does not get
     /// its own frames back).
@@ -972,6 +977,22 @@ impl Loop<'_> {
             }
             return;
         }
+        if f.standard_id() == Some(self.rpdo1) {
+            // A socket never receives its own frames: another master's setpoint, which the
+            // drive takes beside (or instead of) this run's.
+            tracing::error!(
+                "a frame on COB-ID 0x{:03X}, this run's RPDO to node {node}, from another master mid-run ({f}): the drive takes its setpoints from two masters",
+                self.rpdo1
+            );
+            if let Some(l) = self.log {
+                l.log(DaemonRecord::Drive(
+                    DriveStateRecord::ForeignRpdo { cob_id: self.rpdo1 },
+                    self.clock.ns(self.bus.now()),
+                ));
+            }
+            self.lost_control = Some(StopCause::ForeignRpdo);
+            return;
+        }
         if let Ok(hb) = Heartbeat::decode(f)
             && hb.node == node
             && (hb.is_boot_up() || hb.state != NmtState::Operational)
@@ -1227,13 +1248,15 @@ pub fn run(
             .then(|| FollowedSync::new(setup.period)),
     };
     // Feedback, and what ends control at once: the drive's boot-up message or heartbeat,
-    // and NMT commands to it from another master (seen here, before the next setpoint
-    // goes out, not only by the supervisor a few cycles later).
+    // and NMT commands or setpoints to it from another master (seen here, before the next
+    // setpoint goes out, not only by the supervisor a few cycles later; only here for
+    // setpoints: the supervisor's socket hears this run's own).
     let mut filters = vec![
         CanFilter::standard(lp.tpdo1),
         CanFilter::standard(lp.tpdo2),
         CanFilter::standard(cob::heartbeat(node)),
         CanFilter::standard(cob::NMT),
+        CanFilter::standard(lp.rpdo1),
     ];
     // A follower waits for SYNC; a producer hears only others' (a second producer).
     filters.push(CanFilter::standard(SYNC));

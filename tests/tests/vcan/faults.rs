@@ -251,24 +251,32 @@ fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
-fn a_second_node_sending_rpdos_is_detected_and_logged() {
+fn a_second_node_sending_rpdos_stops_the_run_and_is_logged_by_both() {
     let dir = scratch_dir("fault-second-sender");
     let (emu, d) = enabled_run(&dir, "600");
-    // Another node writes RPDO1 of node 1 (controlword 0x000F, torque 0).
-    run_tool("cansend", &[&vcan_iface(), "201#0F000000"]);
-    run_tool("cansend", &[&vcan_iface(), "201#0F000000"]);
-    run_tool("kill", &["-INT", &d.pid().to_string()]);
-    let (_, v) = d.finish();
-    assert_eq!(v["stop_cause"], "sigint", "{v}");
+    // Another node writes RPDO1 of node 1 (controlword 0x000F, torque +100 permille).
+    run_tool("cansend", &[&vcan_iface(), "201#0F006400"]);
+    d.wait_for("from another master mid-run");
+    let (status, v) = d.finish();
+    assert_eq!(status.code(), Some(1), "{v}");
+    assert_eq!(v["stop_cause"], "foreign_rpdo", "{v}");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert!(disabled(&v["final_state"]), "{v}");
     stop_emulator(emu);
+    let daemon = readable(&dir.join("d.mcap"));
+    assert!(
+        daemon
+            .messages
+            .iter()
+            .any(|(t, _, j)| t == "/drive/state" && j.contains("ForeignRpdo")),
+        "the daemon logs it"
+    );
     let log = readable(&dir.join("emu.mcap"));
     assert!(
         log.messages
             .iter()
             .any(|(t, _, j)| t == "/drive/event" && j.contains("RpdoOverwrite")),
-        "two RPDOs in one cycle are detected and logged by the drive"
+        "two RPDOs in one cycle (the other node's and the daemon's) are detected and logged by the drive"
     );
     std::fs::remove_dir_all(&dir).expect("clean up");
 }
