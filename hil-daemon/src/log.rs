@@ -96,6 +96,14 @@ pub enum DriveStateRecord {
         /// The COB-ID.
         cob_id: u16,
     },
+    /// An SDO write to the drive from another master, mid-run: its initiate request (the
+    /// frame itself is on `/daemon/can/rx`).
+    ForeignSdoWrite {
+        /// Object index.
+        index: u16,
+        /// Sub-index.
+        sub: u8,
+    },
 }
 
 /// Received or sent.

@@ -1764,7 +1764,7 @@ fn a_setpoint_from_another_master_stops_the_run_safely() {
         Verdict::Forward
     });
     // The drive is still this run's (its state, its NMT state): the usual safe stop.
-    assert_safe(&r, StopCause::ForeignRpdo);
+    assert_safe(&r, StopCause::ForeignSetpoint);
     assert_eq!(r.exit_code, 1);
     // Within a cycle of the frame: seen before the next setpoint goes out.
     assert!((399..=401).contains(&r.cycles), "{}", r.cycles);
@@ -1784,6 +1784,89 @@ fn a_setpoint_from_another_master_stops_the_run_safely() {
     );
     cycles(&mcap);
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn another_masters_sdo_writes_are_logged_and_its_setpoint_writes_stop_the_run_safely() {
+    // From a third node, after 400 cycles: a write of an object the run does not set
+    // (0x2000:01, which the drive does not have: it answers with an abort), and a shutdown
+    // written to the controlword, which the drive takes at once.
+    for (write, bytes, index, sub) in [
+        (
+            "0x2000:01",
+            [0x23u8, 0x00, 0x20, 0x01, 0x01, 0x00, 0x00, 0x00],
+            0x2000,
+            1,
+        ),
+        (
+            "0x6040:00",
+            [0x2B, 0x40, 0x60, 0x00, 0x06, 0x00, 0x00, 0x00],
+            0x6040,
+            0,
+        ),
+    ] {
+        let setpoint = index == 0x6040;
+        let dir = scratch_dir("daemon-foreign-sdo");
+        let mut cfg = load("paper-exp2.toml");
+        cfg.run.duration_s = if setpoint { 600.0 } else { 1.0 };
+        let request = CanFrame::standard(0x601, &bytes);
+        let mut tpdos = 0;
+        let mcap = dir.join("s.mcap");
+        let r = run_through(&cfg, &mcap, move |from, f| {
+            if from == From::Drive && f.standard_id() == Some(0x181) {
+                tpdos += 1;
+                if tpdos == 400 {
+                    return Verdict::ForwardThenBoth(vec![request]);
+                }
+            }
+            Verdict::Forward
+        });
+        let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
+        let logged: Vec<_> = back
+            .messages
+            .iter()
+            .filter(|(t, _, j)| t == "/drive/state" && j.contains("ForeignSdoWrite"))
+            .collect();
+        assert_eq!(logged.len(), 1, "{write}: logged once: {logged:?}");
+        assert!(
+            logged[0]
+                .2
+                .contains(&format!("\"index\":{index},\"sub\":{sub}")),
+            "{write}: {logged:?}"
+        );
+        if !setpoint {
+            // Logged, warned of, and the run goes on to its end.
+            assert_eq!(r.stop_cause, StopCause::Duration, "{write}: {r:#?}");
+            assert_eq!(r.cycles, 1000);
+        } else {
+            assert_safe(&r, StopCause::ForeignSetpoint);
+            assert!((399..=401).contains(&r.cycles), "{}", r.cycles);
+            // The other master shut the drive down: the safe stop never enables it again
+            // (no controlword 0x000F after the write).
+            let at = |topic: &str, text: &str| -> Vec<u64> {
+                back.messages
+                    .iter()
+                    .filter(|(t, _, j)| t == topic && j.contains(text))
+                    .map(|(_, at, _)| *at)
+                    .collect()
+            };
+            // The last shutdown heard: the bring-up's own came first (the cycle's socket
+            // heard the bring-up's SDO exchange, and logs it as history).
+            let written = *at("/daemon/can/rx", "\"text\":\"601#2B40600006000000\"")
+                .last()
+                .expect("the other master's write");
+            let enables = at("/daemon/can/tx", "\"text\":\"201#0F00");
+            let before = enables.iter().filter(|t| **t < written).count();
+            assert!(before >= 390, "{before} setpoints before the write");
+            let late = enables.len() - before;
+            assert_eq!(
+                late, 0,
+                "{late} RPDOs with controlword 0x000F after the shutdown"
+            );
+        }
+        cycles(&mcap);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
 
 #[test]

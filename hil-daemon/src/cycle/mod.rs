@@ -13,6 +13,7 @@ use can_protocol::cia402::State;
 use can_protocol::cob::{self, NodeId};
 use can_protocol::heartbeat::Heartbeat;
 use can_protocol::nmt::{NmtCommand, NmtMessage, NmtState};
+use can_protocol::sdo::SdoRequest;
 use can_protocol::sync::SyncProducer;
 use can_protocol::{CanFrame, cob::SYNC};
 use hil_log::{LogClock, LogSender};
@@ -96,9 +97,9 @@ pub enum StopCause {
     ForeignNmt,
     /// SYNCs from a second producer while the daemon produces them.
     SecondSyncProducer,
-    /// A frame on the run's RPDO COB-ID from another master: the drive takes setpoints
-    /// from two masters.
-    ForeignRpdo,
+    /// Another master's setpoint for the drive, which it takes beside the run's: a frame on
+    /// the run's RPDO COB-ID, or an SDO write of [`SETPOINT_OBJECTS`].
+    ForeignSetpoint,
     /// The SYNC a realtime follower follows stopped coming every `cycle.period_us`, the
     /// period its gains are for (the median of its last intervals off by more than 10 %):
     /// its producer changed its period, or a second producer joined it.
@@ -132,7 +133,7 @@ impl StopCause {
             Self::DriveRebooted => "drive_rebooted",
             Self::ForeignNmt => "foreign_nmt",
             Self::SecondSyncProducer => "second_sync_producer",
-            Self::ForeignRpdo => "foreign_rpdo",
+            Self::ForeignSetpoint => "foreign_setpoint",
             Self::SyncPeriod => "sync_period",
             Self::TxQueueFull => "tx_queue_full",
             Self::BusOff => "bus_off",
@@ -154,6 +155,25 @@ impl StopCause {
 
 #[cfg(test)]
 #[test]
+fn sdo_writes_are_told_from_reads_segments_and_garbage() {
+    let f = |b: &[u8]| CanFrame::standard(0x601, b);
+    let at = |b: &[u8]| sdo_write_target(&f(b), 0x601);
+    // Expedited and segmented initiate downloads; an initiate block download.
+    assert_eq!(at(&[0x2B, 0x40, 0x60, 0, 6, 0, 0, 0]), Some((0x6040, 0)));
+    assert_eq!(at(&[0x21, 0x08, 0x10, 0, 9, 0, 0, 0]), Some((0x1008, 0)));
+    assert_eq!(at(&[0xC6, 0x50, 0x1F, 1, 0, 1, 0, 0]), Some((0x1F50, 1)));
+    // Reads, a download segment, a block's end (subcommand 1), an abort: no write begins.
+    assert_eq!(at(&[0x40, 0x41, 0x60, 0, 0, 0, 0, 0]), None);
+    assert_eq!(at(&[0x00, 1, 2, 3, 4, 5, 6, 7]), None);
+    assert_eq!(at(&[0xC1, 0, 0, 0, 0, 0, 0, 0]), None);
+    assert_eq!(at(&[0x80, 0x40, 0x60, 0, 0, 0, 0, 5]), None);
+    // Short and empty frames: nothing, and no panic.
+    assert_eq!(at(&[0x2B, 0x40]), None);
+    assert_eq!(at(&[]), None);
+}
+
+#[cfg(test)]
+#[test]
 fn stop_cause_names_are_the_report_s() {
     for c in [
         StopCause::Duration,
@@ -169,7 +189,7 @@ fn stop_cause_names_are_the_report_s() {
         StopCause::DriveRebooted,
         StopCause::ForeignNmt,
         StopCause::SecondSyncProducer,
-        StopCause::ForeignRpdo,
+        StopCause::ForeignSetpoint,
         StopCause::SyncPeriod,
         StopCause::TxQueueFull,
         StopCause::BusOff,
@@ -677,6 +697,8 @@ struct Loop<'a> {
     /// SYNCs received while producing them: another producer's (a socket does not get
     /// its own frames back).
     foreign_syncs: u32,
+    /// Another master's SDO writes to the drive so far.
+    foreign_sdo_writes: u32,
     /// Error frames by class, and the highest error counters.
     can_errors: std::collections::BTreeMap<&'static str, u64>,
     error_counters_max: (u8, u8),
@@ -805,6 +827,29 @@ pub fn nmt_name(c: NmtCommand) -> &'static str {
 
 /// SYNCs from another producer before the run stops with `second_sync_producer`.
 const FOREIGN_SYNCS: u32 = 3;
+
+/// The objects another master's SDO write of which stops the run (`foreign_setpoint`):
+/// the controlword, the mode of operation and the target torque, which the run sets.
+/// Other writes are logged and warned of, and the run goes on.
+pub const SETPOINT_OBJECTS: [u16; 3] = [0x6040, 0x6060, 0x6071];
+
+/// Another master's SDO writes warned of on stderr; the rest are logged only.
+const FOREIGN_SDO_WARNINGS: u32 = 10;
+
+/// The object an SDO request starts writing (`index`, `sub`): an initiate download, or
+/// an initiate block download; `None` for reads, segments and anything malformed.
+fn sdo_write_target(f: &CanFrame, cob_id: u16) -> Option<(u16, u8)> {
+    if let Ok(SdoRequest::InitiateDownload { index, sub, .. }) = SdoRequest::decode(f, cob_id) {
+        return Some((index, sub));
+    }
+    // Block download (ccs 6, subcommand 0: initiate), which the codec does not decode.
+    match f.data() {
+        [b0, i0, i1, sub, ..] if b0 >> 5 == 6 && b0 & 1 == 0 => {
+            Some((u16::from_le_bytes([*i0, *i1]), *sub))
+        }
+        _ => None,
+    }
+}
 
 /// The reports' line for `late` late SYNCs ([`CycleSummary::late_syncs`]); none for none.
 pub fn late_syncs_line(late: u64) -> Option<String> {
@@ -990,7 +1035,14 @@ impl Loop<'_> {
                     self.clock.ns(self.bus.now()),
                 ));
             }
-            self.lost_control = Some(StopCause::ForeignRpdo);
+            self.lost_control = Some(StopCause::ForeignSetpoint);
+            return;
+        }
+        if f.standard_id() == Some(cob::sdo_rx(node)) {
+            // This run sends no SDO while the cycle runs: another client's request.
+            if let Some((index, sub)) = sdo_write_target(f, cob::sdo_rx(node)) {
+                self.foreign_sdo_write(index, sub);
+            }
             return;
         }
         if let Ok(hb) = Heartbeat::decode(f)
@@ -1025,6 +1077,35 @@ impl Loop<'_> {
                 ));
             }
             self.lost_control = Some(StopCause::ForeignNmt);
+        }
+    }
+
+    /// Another master writes object `index:sub` of the drive: logged, warned of, and for
+    /// [`SETPOINT_OBJECTS`] the end of the run.
+    fn foreign_sdo_write(&mut self, index: u16, sub: u8) {
+        let node = self.setup.node;
+        let setpoint = SETPOINT_OBJECTS.contains(&index);
+        self.foreign_sdo_writes += 1;
+        if setpoint {
+            tracing::error!(
+                "another master writes 0x{index:04X}:{sub:02X} of node {node} by SDO mid-run, an object this run sets: the drive takes its setpoints from two masters"
+            );
+            self.lost_control = Some(StopCause::ForeignSetpoint);
+        } else if self.foreign_sdo_writes <= FOREIGN_SDO_WARNINGS {
+            tracing::warn!(
+                "another master writes 0x{index:04X}:{sub:02X} of node {node} by SDO mid-run (logged on /drive/state{})",
+                if self.foreign_sdo_writes == FOREIGN_SDO_WARNINGS {
+                    "; further ones there only"
+                } else {
+                    ""
+                }
+            );
+        }
+        if let Some(l) = self.log {
+            l.log(DaemonRecord::Drive(
+                DriveStateRecord::ForeignSdoWrite { index, sub },
+                self.clock.ns(self.bus.now()),
+            ));
         }
     }
 
@@ -1127,7 +1208,10 @@ impl Loop<'_> {
     }
 
     /// Zero torque, quick stop, disable voltage, each confirmed through the TPDOs, within
-    /// the stop timeout. Returns whether the drive confirmed (and its last torque). A bus
+    /// the stop timeout. Zero torque is held enabled (controlword 0x000F) only for a drive
+    /// last seen in operation enabled and still under this run's sole command: one that
+    /// left it, or that another master commands too (`foreign_setpoint`, whose effect the
+    /// TPDOs may not show yet), goes straight to quick stop, and is never enabled again. Returns whether the drive confirmed (and its last torque). A bus
     /// that fails (interface down) is retried every period until the timeout: if it comes
     /// back in time the stop is still confirmed; otherwise the drive's own watchdogs act.
     /// The safe stop: torque 0, quick stop, disable, until the drive confirms or the
@@ -1135,14 +1219,15 @@ impl Loop<'_> {
     ///
     /// On the bus's clock, as the cycle is: in lockstep its timeout is virtual time, so the
     /// stop is the same however fast the host runs it.
-    fn safe_stop(&mut self, sleeper: &Sleeper) -> (bool, i16, bool) {
+    fn safe_stop(&mut self, sleeper: &Sleeper, cause: StopCause) -> (bool, i16, bool) {
         let s = self.setup;
         let start = self.bus.now();
         let end = start + s.stop_timeout;
         let quick_stop_until = start + s.stop_timeout / 2;
         let mut deadline = start;
         let mut torque = i16::MAX;
-        let mut phase = 0u8;
+        let left_operation = matches!(self.last_state, Some(st) if st != State::OperationEnabled);
+        let mut phase = u8::from(left_operation || cause == StopCause::ForeignSetpoint);
         let mut heard = false;
         while self.bus.now() < end {
             deadline += s.period;
@@ -1238,6 +1323,7 @@ pub fn run(
         tx_dropped: std::cell::Cell::new(0),
         lost_control: None,
         foreign_syncs: 0,
+        foreign_sdo_writes: 0,
         can_errors: std::collections::BTreeMap::new(),
         error_counters_max: (0, 0),
         bus_stop: None,
@@ -1250,13 +1336,15 @@ pub fn run(
     // Feedback, and what ends control at once: the drive's boot-up message or heartbeat,
     // and NMT commands or setpoints to it from another master (seen here, before the next
     // setpoint goes out, not only by the supervisor a few cycles later; only here for
-    // setpoints: the supervisor's socket hears this run's own).
+    // setpoints: the supervisor's socket hears this run's own); and another master's SDO
+    // writes to the drive.
     let mut filters = vec![
         CanFilter::standard(lp.tpdo1),
         CanFilter::standard(lp.tpdo2),
         CanFilter::standard(cob::heartbeat(node)),
         CanFilter::standard(cob::NMT),
         CanFilter::standard(lp.rpdo1),
+        CanFilter::standard(cob::sdo_rx(node)),
     ];
     // A follower waits for SYNC; a producer hears only others' (a second producer).
     filters.push(CanFilter::standard(SYNC));
@@ -1479,7 +1567,7 @@ pub fn run(
         // even the safe stop's; the caller asks its state by SDO.
         (false, false)
     } else {
-        let (confirmed, _, heard) = lp.safe_stop(&sleeper);
+        let (confirmed, _, heard) = lp.safe_stop(&sleeper, cause);
         (confirmed, heard)
     };
     if lp.bus_errors.get() > 1 {

@@ -251,15 +251,19 @@ fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
-fn a_second_node_sending_rpdos_stops_the_run_and_is_logged_by_both() {
+fn a_second_nodes_sdo_write_is_logged_and_its_rpdo_stops_the_run() {
     let dir = scratch_dir("fault-second-sender");
     let (emu, d) = enabled_run(&dir, "600");
-    // Another node writes RPDO1 of node 1 (controlword 0x000F, torque +100 permille).
+    // Another node writes an object the run does not set (0x2000:01, which the drive does
+    // not have): warned of and logged, and the run goes on.
+    run_tool("cansend", &[&vcan_iface(), "601#2300200101000000"]);
+    d.wait_for("another master writes 0x2000:01 of node 1 by SDO mid-run");
+    // Then RPDO1 of node 1 (controlword 0x000F, torque +100 permille): the run stops.
     run_tool("cansend", &[&vcan_iface(), "201#0F006400"]);
-    d.wait_for("from another master mid-run");
+    d.wait_for("this run's RPDO to node 1, from another master mid-run");
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(1), "{v}");
-    assert_eq!(v["stop_cause"], "foreign_rpdo", "{v}");
+    assert_eq!(v["stop_cause"], "foreign_setpoint", "{v}");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert!(disabled(&v["final_state"]), "{v}");
     stop_emulator(emu);
@@ -270,6 +274,12 @@ fn a_second_node_sending_rpdos_stops_the_run_and_is_logged_by_both() {
             .iter()
             .any(|(t, _, j)| t == "/drive/state" && j.contains("ForeignRpdo")),
         "the daemon logs it"
+    );
+    assert!(
+        daemon.messages.iter().any(|(t, _, j)| t == "/drive/state"
+            && j.contains("ForeignSdoWrite")
+            && j.contains("\"index\":8192")),
+        "and the SDO write before it"
     );
     let log = readable(&dir.join("emu.mcap"));
     assert!(
