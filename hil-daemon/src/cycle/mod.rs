@@ -1207,18 +1207,19 @@ impl Loop<'_> {
         }
     }
 
-    /// Zero torque, quick stop, disable voltage, each confirmed through the TPDOs, within
-    /// the stop timeout. Zero torque is held enabled (controlword 0x000F) only for a drive
-    /// last seen in operation enabled and still under this run's sole command: one that
-    /// left it, or that another master commands too (`foreign_setpoint`, whose effect the
-    /// TPDOs may not show yet), goes straight to quick stop, and is never enabled again. Returns whether the drive confirmed (and its last torque). A bus
-    /// that fails (interface down) is retried every period until the timeout: if it comes
-    /// back in time the stop is still confirmed; otherwise the drive's own watchdogs act.
-    /// The safe stop: torque 0, quick stop, disable, until the drive confirms or the
-    /// stop timeout. Returns (confirmed, last torque actual, a TPDO1 came at all).
+    /// The safe stop: zero torque, quick stop, disable voltage, each confirmed through the
+    /// TPDOs, until the drive confirms or the stop timeout. Returns (confirmed, last torque
+    /// actual, a TPDO1 came at all).
     ///
-    /// On the bus's clock, as the cycle is: in lockstep its timeout is virtual time, so the
-    /// stop is the same however fast the host runs it.
+    /// Zero torque is held enabled (controlword 0x000F) only for a drive last seen in
+    /// operation enabled and under this run's sole command. One that left it, or that
+    /// another master commands too (`foreign_setpoint`, whose effect the TPDOs may not show
+    /// yet), goes straight to quick stop: a safe stop never enables a drive again.
+    ///
+    /// A bus that fails (interface down) is retried every period until the timeout: if it
+    /// comes back in time the stop is still confirmed; otherwise the drive's own watchdogs
+    /// act. On the bus's clock, as the cycle is: in lockstep its timeout is virtual time, so
+    /// the stop is the same however fast the host runs it.
     fn safe_stop(&mut self, sleeper: &Sleeper, cause: StopCause) -> (bool, i16, bool) {
         let s = self.setup;
         let start = self.bus.now();
