@@ -1000,6 +1000,16 @@ fn supervise(
         let tty = !json && std::io::stdout().is_terminal();
         let started = Instant::now();
         let log_sender = sender_for(cfg.cycle.pace, mcap.sender());
+        // An EMCY from the drive: said and logged, with the time it arrived; true if it is one.
+        let log_emcy = |rx: &can_protocol::bus::Received| {
+            let Ok(e) = Emcy::decode(&rx.frame) else { return false };
+            if e.node != node || e.error_code == emcy::code::NO_ERROR {
+                return false;
+            }
+            tracing::error!("EMCY from node {node}: {}", emcy::explain(&e, info.identity[0]));
+            log_sender.log(DaemonRecord::Drive(DriveStateRecord::Emcy { code: e.error_code, register: e.error_register, meaning: emcy::describe(e.error_code) }, wall_clock.ns(rx.timestamp)));
+            true
+        };
         let mut log_failure_seen = false;
         loop {
             tokio::select! {
@@ -1031,9 +1041,7 @@ fn supervise(
                             }
                             shared.request_stop(StopCause::ForeignNmt);
                         }
-                        if let Ok(e) = Emcy::decode(f) && e.node == node && e.error_code != emcy::code::NO_ERROR {
-                            tracing::error!("EMCY from node {node}: {}", emcy::explain(&e, info.identity[0]));
-                            log_sender.log(DaemonRecord::Drive(DriveStateRecord::Emcy { code: e.error_code, register: e.error_register, meaning: emcy::describe(e.error_code) }, wall_clock.ns(now)));
+                        if log_emcy(&rx) {
                             shared.request_stop(StopCause::Emcy);
                         }
                     }
@@ -1075,6 +1083,13 @@ fn supervise(
                 }
                 _ = status.tick(), if tty => draw_status(&shared, started),
             }
+        }
+        // What came in the safe stop's last moments and is still queued (the cycle's end
+        // and a frame can be ready at once): an EMCY is not lost from the log. As much as a
+        // bring-up's worth, so that a busy bus cannot hold the run's end.
+        for _ in 0..cycle::HEARD_AT_MOST {
+            let Ok(Some(rx)) = bus.read_frame_timeout(Duration::ZERO).await else { break };
+            log_emcy(&rx);
         }
         if tty {
             println!();
