@@ -1696,6 +1696,21 @@ fn a_drive_power_cycled_mid_run_stops_the_run_and_gets_no_setpoint() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A run through the proxy in which a third node puts `frame` on the bus, where both the
+/// drive and the daemon hear it, after the drive's 400th TPDO1.
+fn run_with_third_node(cfg: &Config, mcap: &Path, frame: CanFrame) -> RunReport {
+    let mut tpdos = 0;
+    run_through(cfg, mcap, move |from, f| {
+        if from == From::Drive && f.standard_id() == Some(0x181) {
+            tpdos += 1;
+            if tpdos == 400 {
+                return Verdict::ForwardThenBoth(vec![frame]);
+            }
+        }
+        Verdict::Forward
+    })
+}
+
 #[test]
 fn an_nmt_command_from_another_master_stops_the_run() {
     for (command, cs, state) in [
@@ -1707,19 +1722,8 @@ fn an_nmt_command_from_another_master_stops_the_run() {
         cfg.run.duration_s = 600.0;
         cfg.limits.sdo_timeout_ms = 100;
         cfg.limits.sdo_retries = 0;
-        let nmt = CanFrame::standard(0x000, &[cs, 0x01]);
-        let mut tpdos = 0;
         let mcap = dir.join("n.mcap");
-        let r = run_through(&cfg, &mcap, move |from, f| {
-            // From a third node: both the drive and the daemon hear it.
-            if from == From::Drive && f.standard_id() == Some(0x181) {
-                tpdos += 1;
-                if tpdos == 400 {
-                    return Verdict::ForwardThenBoth(vec![nmt]);
-                }
-            }
-            Verdict::Forward
-        });
+        let r = run_with_third_node(&cfg, &mcap, CanFrame::standard(0x000, &[cs, 0x01]));
         assert_eq!(r.stop_cause, StopCause::ForeignNmt, "{command}: {r:#?}");
         assert_eq!(r.final_state, state, "{command}: {r:#?}");
         if cs == 0x80 {
@@ -1752,17 +1756,8 @@ fn a_setpoint_from_another_master_stops_the_run_safely() {
     cfg.run.duration_s = 600.0;
     // Node 1's RPDO1 from a third node: controlword 0x000F, torque +100 permille.
     let rpdo = CanFrame::standard(0x201, &[0x0F, 0x00, 0x64, 0x00]);
-    let mut tpdos = 0;
     let mcap = dir.join("r.mcap");
-    let r = run_through(&cfg, &mcap, move |from, f| {
-        if from == From::Drive && f.standard_id() == Some(0x181) {
-            tpdos += 1;
-            if tpdos == 400 {
-                return Verdict::ForwardThenBoth(vec![rpdo]);
-            }
-        }
-        Verdict::Forward
-    });
+    let r = run_with_third_node(&cfg, &mcap, rpdo);
     // The drive is still this run's (its state, its NMT state): the usual safe stop.
     assert_safe(&r, StopCause::ForeignSetpoint);
     assert_eq!(r.exit_code, 1);
@@ -1809,18 +1804,8 @@ fn another_masters_sdo_writes_are_logged_and_its_setpoint_writes_stop_the_run_sa
         let dir = scratch_dir("daemon-foreign-sdo");
         let mut cfg = load("paper-exp2.toml");
         cfg.run.duration_s = if setpoint { 600.0 } else { 1.0 };
-        let request = CanFrame::standard(0x601, &bytes);
-        let mut tpdos = 0;
         let mcap = dir.join("s.mcap");
-        let r = run_through(&cfg, &mcap, move |from, f| {
-            if from == From::Drive && f.standard_id() == Some(0x181) {
-                tpdos += 1;
-                if tpdos == 400 {
-                    return Verdict::ForwardThenBoth(vec![request]);
-                }
-            }
-            Verdict::Forward
-        });
+        let r = run_with_third_node(&cfg, &mcap, CanFrame::standard(0x601, &bytes));
         let back = read_messages(&std::fs::read(&mcap).unwrap()).unwrap();
         let logged: Vec<_> = back
             .messages
