@@ -974,12 +974,7 @@ impl Loop<'_> {
                 if *n == 1 || matches!(c, ErrorClass::BusOff | ErrorClass::ErrorPassive) {
                     tracing::warn!("CAN error frame: {e} ({})", c.name());
                 }
-                if let Some(l) = self.log {
-                    l.log(DaemonRecord::Drive(
-                        DriveStateRecord::CanError { class: c.name() },
-                        self.clock.ns(self.bus.now()),
-                    ));
-                }
+                self.log_drive(DriveStateRecord::CanError { class: c.name() });
                 match c {
                     ErrorClass::BusOff => {
                         self.bus_stop.get_or_insert(StopCause::BusOff);
@@ -1029,12 +1024,7 @@ impl Loop<'_> {
                 "a frame on COB-ID 0x{:03X}, this run's RPDO to node {node}, from another master mid-run ({f}): the drive takes its setpoints from two masters",
                 self.rpdo1
             );
-            if let Some(l) = self.log {
-                l.log(DaemonRecord::Drive(
-                    DriveStateRecord::ForeignRpdo { cob_id: self.rpdo1 },
-                    self.clock.ns(self.bus.now()),
-                ));
-            }
+            self.log_drive(DriveStateRecord::ForeignRpdo { cob_id: self.rpdo1 });
             self.lost_control = Some(StopCause::ForeignSetpoint);
             return;
         }
@@ -1066,15 +1056,10 @@ impl Loop<'_> {
                 "NMT {:?} to node {node} from another master mid-run",
                 m.command
             );
-            if let Some(l) = self.log
-                && self.shared.first_to_log_nmt(m.command, at)
-            {
-                l.log(DaemonRecord::Drive(
-                    DriveStateRecord::ForeignNmt {
-                        command: nmt_name(m.command),
-                    },
-                    self.clock.ns(self.bus.now()),
-                ));
+            if self.log.is_some() && self.shared.first_to_log_nmt(m.command, at) {
+                self.log_drive(DriveStateRecord::ForeignNmt {
+                    command: nmt_name(m.command),
+                });
             }
             self.lost_control = Some(StopCause::ForeignNmt);
         }
@@ -1101,11 +1086,13 @@ impl Loop<'_> {
                 }
             );
         }
+        self.log_drive(DriveStateRecord::ForeignSdoWrite { index, sub });
+    }
+
+    /// A `/drive/state` record, stamped now on the cycle's clock.
+    fn log_drive(&self, record: DriveStateRecord) {
         if let Some(l) = self.log {
-            l.log(DaemonRecord::Drive(
-                DriveStateRecord::ForeignSdoWrite { index, sub },
-                self.clock.ns(self.bus.now()),
-            ));
+            l.log(DaemonRecord::Drive(record, self.clock.ns(self.bus.now())));
         }
     }
 
@@ -1167,17 +1154,12 @@ impl Loop<'_> {
         if fb.got_tpdo1 {
             let state = State::from_statusword(fb.statusword);
             if state != self.last_state || self.last_statusword != fb.statusword {
-                if state != self.last_state
-                    && let Some(l) = self.log
-                {
-                    l.log(DaemonRecord::Drive(
-                        DriveStateRecord::State {
-                            state,
-                            state_code: state.map_or(-1, |s| s.code() as i8),
-                            statusword: fb.statusword,
-                        },
-                        self.clock.ns(self.bus.now()),
-                    ));
+                if state != self.last_state {
+                    self.log_drive(DriveStateRecord::State {
+                        state,
+                        state_code: state.map_or(-1, |s| s.code() as i8),
+                        statusword: fb.statusword,
+                    });
                 }
                 self.last_state = state;
                 self.last_statusword = fb.statusword;
