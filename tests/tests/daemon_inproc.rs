@@ -1632,21 +1632,23 @@ fn experiment_1_hunts_in_a_stick_slip_limit_cycle_as_the_paper_says() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The log times of the messages on `topic` whose JSON contains `needle`.
+fn times_of(back: &hil_log::ReadBack, topic: &str, needle: &str) -> Vec<u64> {
+    back.messages
+        .iter()
+        .filter(|(t, _, j)| t == topic && j.contains(needle))
+        .map(|(_, at, _)| *at)
+        .collect()
+}
+
 /// The daemon's `/daemon/can/tx` frames with this COB-ID and the log times of the
 /// `/daemon/can/rx` frames with that one, from its MCAP.
 fn tx_and_rx_times(mcap: &Path, tx_id: &str, rx_text: &str) -> (Vec<u64>, Vec<u64>) {
     let back = read_messages(&std::fs::read(mcap).unwrap()).unwrap();
     assert!(!back.truncated, "{} is complete", mcap.display());
-    let of = |topic: &str, needle: &str| -> Vec<u64> {
-        back.messages
-            .iter()
-            .filter(|(t, _, j)| t == topic && j.contains(needle))
-            .map(|(_, at, _)| *at)
-            .collect()
-    };
     (
-        of("/daemon/can/tx", &format!("\"text\":\"{tx_id}#")),
-        of("/daemon/can/rx", &format!("\"text\":\"{rx_text}\"")),
+        times_of(&back, "/daemon/can/tx", &format!("\"text\":\"{tx_id}#")),
+        times_of(&back, "/daemon/can/rx", &format!("\"text\":\"{rx_text}\"")),
     )
 }
 
@@ -1828,19 +1830,13 @@ fn another_masters_sdo_writes_are_logged_and_its_setpoint_writes_stop_the_run_sa
             assert!((399..=401).contains(&r.cycles), "{}", r.cycles);
             // The other master shut the drive down: the safe stop never enables it again
             // (no controlword 0x000F after the write).
-            let at = |topic: &str, text: &str| -> Vec<u64> {
-                back.messages
-                    .iter()
-                    .filter(|(t, _, j)| t == topic && j.contains(text))
-                    .map(|(_, at, _)| *at)
-                    .collect()
-            };
             // The last shutdown heard: the bring-up's own came first (the cycle's socket
             // heard the bring-up's SDO exchange, and logs it as history).
-            let written = *at("/daemon/can/rx", "\"text\":\"601#2B40600006000000\"")
+            let shutdown = "\"text\":\"601#2B40600006000000\"";
+            let written = *times_of(&back, "/daemon/can/rx", shutdown)
                 .last()
                 .expect("the other master's write");
-            let enables = at("/daemon/can/tx", "\"text\":\"201#0F00");
+            let enables = times_of(&back, "/daemon/can/tx", "\"text\":\"201#0F00");
             let before = enables.iter().filter(|t| **t < written).count();
             assert!(before >= 390, "{before} setpoints before the write");
             let late = enables.len() - before;
