@@ -13,7 +13,7 @@ use can_protocol::od::Value;
 use can_protocol::pdo::PdoKind;
 use can_protocol::sdo::{SdoAbortCode, SdoClient, SdoError};
 
-use crate::cycle::StopCause;
+use crate::cycle::{StopCause, followed_period};
 use crate::drive_plan::{self, DriveFacts, Fact, Plan, PlanInput};
 
 /// Why bring-up failed. Each variant names the step and what did not answer or fit.
@@ -706,38 +706,9 @@ impl Heard {
 /// intervals, whose median is the period it follows.
 pub const SYNCS_TO_FOLLOW: usize = 4;
 
-/// How far the period of the SYNC a follower paced by the wall clock hears may be from
-/// `cycle.period_us`, relative. A producer at another period is another setup (gains
-/// designed for 1 ms at 1.25 or 2 ms); a PC producer's jitter does not move the median.
-pub const SYNC_PERIOD_TOLERANCE: f64 = 0.1;
-
-/// The median of `intervals` between a followed SYNC's arrivals (reordered in place), and
-/// whether it is off `period` by more than [`SYNC_PERIOD_TOLERANCE`] (no intervals at all
-/// are off): the check of a follower's SYNC at its bring-up, and the cycle's all through
-/// the run.
-///
-/// The median is not moved by jitter, nor by a period the producer skipped now and then.
-/// Of an even number it is the mean of the two middle intervals: a second producer at the
-/// period, beside the first, makes every other interval short (x and the period less x,
-/// for any phase x), and that mean half the period. So the callers pass an even number.
-pub fn followed_period(intervals: &mut [Duration], period: Duration) -> (Duration, bool) {
-    if intervals.is_empty() {
-        return (Duration::ZERO, true);
-    }
-    let even = intervals.len().is_multiple_of(2);
-    let (below, &mut upper, _) = intervals.select_nth_unstable(intervals.len() / 2);
-    let lower = match below.iter().max() {
-        Some(&l) if even => l,
-        _ => upper,
-    };
-    let measured = (lower + upper) / 2;
-    let off = (measured.as_secs_f64() / period.as_secs_f64() - 1.0).abs();
-    (measured, off > SYNC_PERIOD_TOLERANCE)
-}
-
 /// The SYNC a follower is to follow, from its arrivals `at` in the listen window: at
 /// least [`SYNCS_TO_FOLLOW`] of them, and, with `period_us` (a follower paced by the wall
-/// clock), their median interval within [`SYNC_PERIOD_TOLERANCE`] of it. An `asap` follower
+/// clock), their median interval within [`crate::cycle::SYNC_PERIOD_TOLERANCE`] of it. An `asap` follower
 /// takes SYNC as it comes.
 fn check_followed(
     at: &[Instant],

@@ -1,6 +1,6 @@
 //! One cycle as a plain step: what the cycle decides from the feedback frames it was given,
 //! with no bus, no clock and no log. The loops around it (the realtime and asap thread in
-//! `cycle::run`, lockstep through the same thread with the drive as its bus) only move
+//! `cycle::tick`, lockstep through the same thread with the drive as its bus) only move
 //! frames and time.
 
 use std::time::Instant;
@@ -95,11 +95,44 @@ pub struct Step {
     pub stop: Option<StopCause>,
 }
 
-/// The cycle's state from one cycle to the next.
-pub struct CycleState {
+/// What the cycle commands: a torque for each cycle with complete feedback, from the
+/// measured motor state. The LQ controller tracking its reference ([`Tracking`]) is one;
+/// another source (an identification experiment) reuses the bring-up, the watches, the
+/// records and the safe stop unchanged. On missed feedback the cycle holds the last
+/// command and does not ask.
+pub trait CommandSource {
+    /// The command for the cycle at `t_s` \[s\] (slot times period), from `measurement`;
+    /// `period_s` is the cycle's period.
+    fn command(&mut self, t_s: f64, measurement: Measurement, period_s: f64) -> ControlOutput;
+}
+
+/// The LQ controller tracking the configured reference: the run's command source.
+pub struct Tracking {
     controller: Controller,
-    scaling: Scaling,
     reference: ReferenceConfig,
+}
+
+impl Tracking {
+    /// `controller` tracking `reference`.
+    pub fn new(controller: Controller, reference: ReferenceConfig) -> Self {
+        Self {
+            controller,
+            reference,
+        }
+    }
+}
+
+impl CommandSource for Tracking {
+    fn command(&mut self, t_s: f64, measurement: Measurement, period_s: f64) -> ControlOutput {
+        self.controller
+            .step(reference(&self.reference, t_s), measurement, period_s)
+    }
+}
+
+/// The cycle's state from one cycle to the next, commanding what its source `C` gives.
+pub struct CycleState<C = Tracking> {
+    source: C,
+    scaling: Scaling,
     supervision: Supervision,
     period_s: f64,
     /// Last raw position and its unwrapped sum.
@@ -112,8 +145,8 @@ pub struct CycleState {
     consecutive: u32,
 }
 
-impl CycleState {
-    /// The state before the first cycle.
+impl CycleState<Tracking> {
+    /// The state before the first cycle of `controller` tracking `reference`.
     pub fn new(
         controller: Controller,
         scaling: Scaling,
@@ -121,10 +154,22 @@ impl CycleState {
         supervision: Supervision,
         period_s: f64,
     ) -> Self {
+        let source = Tracking::new(controller, reference);
+        Self::with_source(source, scaling, supervision, period_s)
+    }
+}
+
+impl<C: CommandSource> CycleState<C> {
+    /// The state before the first cycle, commanding what `source` gives.
+    pub fn with_source(
+        source: C,
+        scaling: Scaling,
+        supervision: Supervision,
+        period_s: f64,
+    ) -> Self {
         Self {
-            controller,
+            source,
             scaling,
-            reference,
             supervision,
             period_s,
             position: None,
@@ -189,11 +234,7 @@ impl CycleState {
         let state = State::from_statusword(fb.statusword);
         // On missed feedback the previous command is held; the controller does not step.
         let out = if ok {
-            self.controller.step(
-                reference(&self.reference, t_s),
-                self.last_meas,
-                self.period_s,
-            )
+            self.source.command(t_s, self.last_meas, self.period_s)
         } else {
             self.last_out.unwrap_or(ControlOutput {
                 reference_rad: 0.0,
