@@ -197,6 +197,34 @@ impl<C: CommandSource> CycleState<C> {
         self.last_out.map_or(0.0, |o| o.error_rad)
     }
 
+    /// The motor's position and velocity from complete feedback at `slot`: the 32-bit
+    /// position unwrapped across rollover, the velocity the drive's or (a coarse unit) the
+    /// position difference over the periods since the last feedback.
+    fn measure(&mut self, slot: u64, fb: &Feedback) {
+        let s = self.scaling;
+        self.consecutive = 0;
+        let acc = match self.position {
+            Some((prev, acc)) => acc + i64::from(fb.position_raw.wrapping_sub(prev)),
+            None => i64::from(fb.position_raw),
+        };
+        let prev_acc = self.position.map(|(_, a)| a);
+        self.position = Some((fb.position_raw, acc));
+        let qdot_m = if s.velocity_from_position {
+            // Over the periods since the last feedback (a missed one spans two).
+            let periods = slot.saturating_sub(self.last_feedback_slot).max(1) as f64;
+            prev_acc.map_or(0.0, |p| {
+                (acc - p) as f64 * s.rad_per_count / (self.period_s * periods)
+            })
+        } else {
+            f64::from(fb.velocity_raw) / s.velocity_units_per_rad_s
+        };
+        self.last_feedback_slot = slot;
+        self.last_meas = Measurement {
+            q_m: acc as f64 * s.rad_per_count,
+            qdot_m,
+        };
+    }
+
     /// One cycle at `slot` (time `slot` x period): the measurement from the feedback, the
     /// controller (or, on missed feedback, the previous command held), the torque command
     /// and the supervision.
@@ -205,28 +233,7 @@ impl<C: CommandSource> CycleState<C> {
         let t_s = slot as f64 * self.period_s;
         let ok = fb.complete();
         if ok {
-            self.consecutive = 0;
-            // Unwrap the 32-bit position across rollover.
-            let acc = match self.position {
-                Some((prev, acc)) => acc + i64::from(fb.position_raw.wrapping_sub(prev)),
-                None => i64::from(fb.position_raw),
-            };
-            let prev_acc = self.position.map(|(_, a)| a);
-            self.position = Some((fb.position_raw, acc));
-            let qdot_m = if s.velocity_from_position {
-                // Over the periods since the last feedback (a missed one spans two).
-                let periods = slot.saturating_sub(self.last_feedback_slot).max(1) as f64;
-                prev_acc.map_or(0.0, |p| {
-                    (acc - p) as f64 * s.rad_per_count / (self.period_s * periods)
-                })
-            } else {
-                f64::from(fb.velocity_raw) / s.velocity_units_per_rad_s
-            };
-            self.last_feedback_slot = slot;
-            self.last_meas = Measurement {
-                q_m: acc as f64 * s.rad_per_count,
-                qdot_m,
-            };
+            self.measure(slot, fb);
         } else {
             self.missed += 1;
             self.consecutive += 1;

@@ -14,30 +14,6 @@ pub async fn gather_facts(
         from_drive: true,
         ..DriveFacts::default()
     };
-    let read = async |sdo: &mut Sdo<'_>,
-                      facts: &mut DriveFacts,
-                      i: u16,
-                      s: u8|
-           -> Result<Option<Vec<u8>>, BringUpError> {
-        let b = sdo.read_optional(i, s).await?;
-        if let Some(bytes) = &b {
-            let raw = le_u64(bytes);
-            // Sign-extend the signed objects the plan compares (0x60C2:02, 0x6060).
-            let value = if (i, s) == (0x60C2, 2) || i == 0x6060 {
-                i64::from(raw as u8 as i8)
-            } else {
-                raw as i64
-            };
-            facts.entries.insert(
-                (i, s),
-                Fact {
-                    value: Some(value),
-                    writable: None,
-                },
-            );
-        }
-        Ok(b)
-    };
     for (i, s) in drive_plan::QUERIED {
         read(sdo, &mut facts, i, s).await?;
     }
@@ -47,47 +23,8 @@ pub async fn gather_facts(
         read(sdo, &mut facts, 0x1016, sub).await?;
     }
     for kind in [PdoKind::Receive, PdoKind::Transmit] {
-        for n in 1..=512u16 {
-            let ci = kind.comm_index(n);
-            if read(sdo, &mut facts, ci, 1).await?.is_none() {
-                break;
-            }
-            if n <= 2 {
-                for sub in [2, 3, 5] {
-                    read(sdo, &mut facts, ci, sub).await?;
-                }
-                let mi = kind.mapping_index(n);
-                for sub in 0..=3 {
-                    read(sdo, &mut facts, mi, sub).await?;
-                }
-            }
-        }
+        read_pdos(sdo, &mut facts, kind).await?;
     }
-    let probe_write = async |sdo: &mut Sdo<'_>,
-                             facts: &mut DriveFacts,
-                             i: u16,
-                             value: Value|
-           -> Result<(), BringUpError> {
-        let writable = match sdo.write(i, 0, &value).await {
-            Ok(()) => true,
-            Err(BringUpError::Sdo {
-                source:
-                    SdoError::Aborted {
-                        code:
-                            SdoAbortCode::ReadOnly
-                            | SdoAbortCode::UnsupportedAccess
-                            | SdoAbortCode::DeviceState,
-                        ..
-                    },
-                ..
-            }) => false,
-            Err(e) => return Err(e),
-        };
-        if let Some(f) = facts.entries.get_mut(&(i, 0)) {
-            f.writable = Some(writable);
-        }
-        Ok(())
-    };
     if let Some(v) = facts.value(0x60A9, 0) {
         probe_write(sdo, &mut facts, 0x60A9, Value::U32(v as u32)).await?;
     }
@@ -95,4 +32,84 @@ pub async fn gather_facts(
         probe_write(sdo, &mut facts, 0x6072, Value::U16(v as u16)).await?;
     }
     Ok(facts)
+}
+
+/// Reads `i:s` into `facts` if the drive has it; the bytes read.
+async fn read(
+    sdo: &mut Sdo<'_>,
+    facts: &mut DriveFacts,
+    i: u16,
+    s: u8,
+) -> Result<Option<Vec<u8>>, BringUpError> {
+    let b = sdo.read_optional(i, s).await?;
+    if let Some(bytes) = &b {
+        let raw = le_u64(bytes);
+        // Sign-extend the signed objects the plan compares (0x60C2:02, 0x6060).
+        let value = if (i, s) == (0x60C2, 2) || i == 0x6060 {
+            i64::from(raw as u8 as i8)
+        } else {
+            raw as i64
+        };
+        facts.entries.insert(
+            (i, s),
+            Fact {
+                value: Some(value),
+                writable: None,
+            },
+        );
+    }
+    Ok(b)
+}
+
+/// The drive's PDOs of `kind`: which exist (up to the first absent one), and the
+/// parameters and mapping of the first two.
+async fn read_pdos(
+    sdo: &mut Sdo<'_>,
+    facts: &mut DriveFacts,
+    kind: PdoKind,
+) -> Result<(), BringUpError> {
+    for n in 1..=512u16 {
+        let ci = kind.comm_index(n);
+        if read(sdo, facts, ci, 1).await?.is_none() {
+            break;
+        }
+        if n <= 2 {
+            for sub in [2, 3, 5] {
+                read(sdo, facts, ci, sub).await?;
+            }
+            let mi = kind.mapping_index(n);
+            for sub in 0..=3 {
+                read(sdo, facts, mi, sub).await?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Whether object `i` takes a write, found by writing `value` (what it holds) back.
+async fn probe_write(
+    sdo: &mut Sdo<'_>,
+    facts: &mut DriveFacts,
+    i: u16,
+    value: Value,
+) -> Result<(), BringUpError> {
+    let writable = match sdo.write(i, 0, &value).await {
+        Ok(()) => true,
+        Err(BringUpError::Sdo {
+            source:
+                SdoError::Aborted {
+                    code:
+                        SdoAbortCode::ReadOnly
+                        | SdoAbortCode::UnsupportedAccess
+                        | SdoAbortCode::DeviceState,
+                    ..
+                },
+            ..
+        }) => false,
+        Err(e) => return Err(e),
+    };
+    if let Some(f) = facts.entries.get_mut(&(i, 0)) {
+        f.writable = Some(writable);
+    }
+    Ok(())
 }

@@ -200,19 +200,9 @@ pub fn run_with(
     let run_id = new_run_id();
     // Held to the end of the run (dropped with this function's locals).
     let _cpu_latency = take_the_host(&cfg, rotation);
-    let node = NodeId::new(cfg.drive.node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
-    let master_node =
-        NodeId::new(cfg.bus.master_node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
     let (gains, design_json) = gains_and_report(&cfg)?;
     let mcap_path = mcap_path(&cfg, o, config_path)?;
-    // The drive outlives the run, and another master can share its bus, unless it is the
-    // embedded drive on its own bus.
-    let shared_bus = endpoints.is_some() || cfg.bus.iface.is_some();
-    if !shared_bus && !cfg.cycle.sync_producer {
-        return Err(RunError::Invalid(
-            "cycle.sync_producer = false follows another SYNC producer on an interface; the embedded emulated drive's bus has none: give --iface (bus.iface), or set cycle.sync_producer = true".into(),
-        ));
-    }
+    let (node, master_node, shared_bus) = parties(&cfg, endpoints.is_some())?;
     let files = RunFiles {
         config_path,
         config_text,
@@ -250,9 +240,44 @@ pub fn run_with(
     };
     let result = supervise(&cfg, gains, tokio_side, side, &mcap, &healths, ends);
     log::set_sink(None);
-    let ended = wired.end(&mut emulator_cpu)?;
-    if let Ok((summary, _)) = &result {
-        // How the run ended, for `analyze` (and its classification) to read back.
+    let logs = finish_logs(mcap, wired, &result, &mut emulator_cpu)?;
+    let (summary, drive) = match result {
+        Ok(r) => r,
+        Err(e) => return Err(e.into_run_error(mcap_path)),
+    };
+    let finished = Finished {
+        log: logs.daemon,
+        logs_finished: logs.at,
+        ended: logs.ended,
+        emulator_cpu,
+        steal_before,
+        log_error: logs.error,
+        gains,
+        mcap_path,
+    };
+    Ok(report(&cfg, summary, drive, finished))
+}
+
+/// The logs at the run's end.
+struct Logs {
+    daemon: LogSummary,
+    /// When the last was finished.
+    at: Instant,
+    ended: Ended,
+    /// The first error of either log.
+    error: Option<String>,
+}
+
+/// After the supervisor: the embedded drive stopped, its log finished, the daemon's log
+/// finished with how the run ended (for `analyze` and its classification to read back).
+fn finish_logs(
+    mcap: McapLog<DaemonRecord>,
+    wired: Wired,
+    result: &Result<(CycleSummary, DriveInfo), Supervise>,
+    emulator_cpu: &mut Option<f64>,
+) -> Result<Logs, RunError> {
+    let ended = wired.end(emulator_cpu)?;
+    if let Ok((summary, _)) = result {
         mcap.metadata(
             "stop",
             BTreeMap::from([
@@ -261,30 +286,37 @@ pub fn run_with(
             ]),
         );
     }
-    let summary_log: LogSummary = mcap.finish()?;
-    let logs_finished = Instant::now();
-    let log_error = summary_log.error.clone().or_else(|| {
+    let daemon: LogSummary = mcap.finish()?;
+    let at = Instant::now();
+    let error = daemon.error.clone().or_else(|| {
         let emulator = ended.emulator_log.as_ref();
         emulator.and_then(|s| s.error.clone())
     });
-    if let Some(e) = &log_error {
+    if let Some(e) = &error {
         tracing::error!("{e}: the log holds what was written before it");
     }
-    let (summary, drive) = match result {
-        Ok(r) => r,
-        Err(e) => return Err(e.into_run_error(mcap_path)),
-    };
-    let finished = Finished {
-        log: summary_log,
-        logs_finished,
+    Ok(Logs {
+        daemon,
+        at,
         ended,
-        emulator_cpu,
-        steal_before,
-        log_error,
-        gains,
-        mcap_path,
-    };
-    Ok(report(&cfg, summary, drive, finished))
+        error,
+    })
+}
+
+/// The drive's node, the daemon's, and whether the bus is shared: the drive outlives the
+/// run, and another master can share its bus, unless it is the embedded drive on its own
+/// bus (which has no SYNC producer to follow).
+fn parties(cfg: &Config, given: bool) -> Result<(NodeId, NodeId, bool), RunError> {
+    let node = NodeId::new(cfg.drive.node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
+    let master_node =
+        NodeId::new(cfg.bus.master_node_id).map_err(|e| RunError::Invalid(e.to_string()))?;
+    let shared_bus = given || cfg.bus.iface.is_some();
+    if !shared_bus && !cfg.cycle.sync_producer {
+        return Err(RunError::Invalid(
+            "cycle.sync_producer = false follows another SYNC producer on an interface; the embedded emulated drive's bus has none: give --iface (bus.iface), or set cycle.sync_producer = true".into(),
+        ));
+    }
+    Ok((node, master_node, shared_bus))
 }
 
 /// `cfg` with the command line's overrides, validated.

@@ -181,6 +181,12 @@ pub fn render(r: &RunReport) -> String {
     s.push_str(&row("compute", &t.compute));
     s.extend(cycle::late_syncs_line(r.late_syncs));
     s.extend(stamped_on_read_line(r.frames_stamped_on_read));
+    host_lines(r, &mut s);
+    s
+}
+
+/// The summary's lines on the host and the logs: steal, speed, the MCAP, a log error.
+fn host_lines(r: &RunReport, s: &mut String) {
     if r.steal_ms.iter().any(|&ms| ms > 0.0) {
         let per_cpu: Vec<String> = r
             .steal_ms
@@ -220,7 +226,6 @@ pub fn render(r: &RunReport) -> String {
             r.mcap_lost
         ));
     }
-    s
 }
 
 /// What the run's end leaves for the report beside the cycle's summary.

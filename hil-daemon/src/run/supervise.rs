@@ -101,8 +101,8 @@ async fn supervised(
 ) -> Result<(CycleSummary, DriveInfo), Supervise> {
     // Signals first: a Ctrl-C at any point, even during bring-up, ends in the safe stop.
     let os = |what| move |e| Supervise::Os(what, e);
-    let mut sigint = unix_signal(SignalKind::interrupt()).map_err(os("SIGINT handler"))?;
-    let mut sigterm = unix_signal(SignalKind::terminate()).map_err(os("SIGTERM handler"))?;
+    let sigint = unix_signal(SignalKind::interrupt()).map_err(os("SIGINT handler"))?;
+    let sigterm = unix_signal(SignalKind::terminate()).map_err(os("SIGTERM handler"))?;
     // One that came before these listened: no bring-up.
     if let Some(cause) = signalled() {
         return Err(Supervise::Interrupted(cause));
@@ -112,20 +112,8 @@ async fn supervised(
     let on_air = Arc::new(tokio::sync::Notify::new());
     let heartbeat = own_heartbeat(&raw, cfg, ends.master_node, Arc::clone(&on_air));
     let bring = bring_up_for(cfg, &ends, on_air);
-    // A signal from here on asks the run to stop: the bring-up asks before each step, the
-    // cycle at each period.
     let shared = Arc::new(Shared::with_lead(ends.wall_clock.lead().clone()));
-    let signals = {
-        let shared = Arc::clone(&shared);
-        tokio::spawn(async move {
-            loop {
-                tokio::select! {
-                    _ = sigint.recv() => shared.request_stop(StopCause::Sigint),
-                    _ = sigterm.recv() => shared.request_stop(StopCause::Sigterm),
-                }
-            }
-        })
-    };
+    let signals = stop_on_signals(Arc::clone(&shared), sigint, sigterm);
     tracing::info!("bring-up of node {} on {}", ends.node, raw.name());
     let stop = || shared.requested();
     let mut info = match master::bring_up_until(&mut bus, &bring, &stop).await {
@@ -148,27 +136,16 @@ async fn supervised(
     let (done_tx, done_rx) = tokio::sync::oneshot::channel();
     let sender = sender_for(cfg.cycle.pace, mcap.sender()).frames(cfg.logging.frames);
     let final_sender = sender.clone();
-    let cycle_thread = {
-        let shared = Arc::clone(&shared);
-        let (records, clock) = (cfg.logging.cycle_records, ends.clock);
-        std::thread::Builder::new()
-            .name("hil-cycle".into())
-            .spawn(move || {
-                let log = records.then_some(&sender);
-                let s = cycle::run(
-                    cycle_side.as_ref(),
-                    &setup.cycle,
-                    controller,
-                    &shared,
-                    log,
-                    clock,
-                );
-                let _ = done_tx.send(());
-                // Handed back: a lockstep drive is reachable only through it.
-                (s, cycle_side)
-            })
-            .map_err(os("cycle thread"))?
+    let log = cfg.logging.cycle_records.then_some(sender);
+    let cycle = CycleThread {
+        bus: cycle_side,
+        setup: setup.cycle,
+        controller,
+        shared: Arc::clone(&shared),
+        log,
+        clock: ends.clock,
     };
+    let cycle_thread = cycle.spawn(done_tx).map_err(os("cycle thread"))?;
     let mut watch = Watch::new(cfg, &ends, &info, &shared, mcap, logs);
     watch.until_done(&mut bus, done_rx).await;
     signals.abort();
@@ -185,6 +162,58 @@ async fn supervised(
     end_exchanges(end, &bring, &mut info, &mut summary).await;
     heartbeat.abort();
     Ok((summary, info))
+}
+
+/// What the cycle thread runs with.
+struct CycleThread {
+    bus: Box<dyn Bus>,
+    setup: CycleSetup,
+    controller: Controller,
+    shared: Arc<Shared>,
+    log: Option<hil_log::LogSender<DaemonRecord>>,
+    clock: LogClock,
+}
+
+impl CycleThread {
+    /// The cycle on its own thread, which says when its safe stop is done (`done`) and
+    /// hands back its summary and its bus (a lockstep drive is reachable only through it).
+    fn spawn(
+        self,
+        done: tokio::sync::oneshot::Sender<()>,
+    ) -> std::io::Result<std::thread::JoinHandle<(CycleSummary, Box<dyn Bus>)>> {
+        std::thread::Builder::new()
+            .name("hil-cycle".into())
+            .spawn(move || {
+                let c = self;
+                let s = cycle::run(
+                    c.bus.as_ref(),
+                    &c.setup,
+                    c.controller,
+                    &c.shared,
+                    c.log.as_ref(),
+                    c.clock,
+                );
+                let _ = done.send(());
+                (s, c.bus)
+            })
+    }
+}
+
+/// SIGINT and SIGTERM from here on ask the run to stop: the bring-up asks before each
+/// step, the cycle at each period.
+fn stop_on_signals(
+    shared: Arc<Shared>,
+    mut sigint: tokio::signal::unix::Signal,
+    mut sigterm: tokio::signal::unix::Signal,
+) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        loop {
+            tokio::select! {
+                _ = sigint.recv() => shared.request_stop(StopCause::Sigint),
+                _ = sigterm.recv() => shared.request_stop(StopCause::Sigterm),
+            }
+        }
+    })
 }
 
 /// An OS-level failure of `what`, from an error that is not an `io::Error`.

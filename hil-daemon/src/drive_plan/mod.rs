@@ -1,0 +1,270 @@
+//! What the bring-up will do to a drive, decided from what the drive has: the same pure
+//! function serves `run` (facts read over SDO) and `check` (facts from the drive's EDS).
+//!
+//! A real CiA 402 drive is not our emulator (REAL-DRIVES.md): objects are missing
+//! (maxon's EPOS4 has no 0x1006 and no 0x6072, Nanotec's C5-E no 0x6076, Technosoft's
+//! iPOS no 0x1016 and no CST), defaults differ (PDOs event-driven, 2-4 disabled or all
+//! enabled), units differ (rpm). The plan takes each fallback and says so; what cannot be
+//! worked around makes the drive unusable, with the reason.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use can_protocol::cia402::{self, Mode};
+use can_protocol::cob::{self, NodeId};
+use can_protocol::drive_config::DriveConfig;
+use can_protocol::drive_config::{IdentityPolicy, VelocitySource, VelocityUnit};
+use can_protocol::eds::Eds;
+use can_protocol::heartbeat::ConsumerEntry;
+use can_protocol::od::Value;
+use can_protocol::pdo::{PdoCobId, PdoKind, PdoMapping, transmission};
+use can_protocol::profile::{self, SiVelocityUnit, index};
+use serde::Serialize;
+
+mod identity;
+mod pdos;
+mod timing;
+mod torque;
+
+/// What is known of one sub-entry of the drive.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct Fact {
+    /// Its value (read over SDO, or the EDS's default); `None`: not known before bring-up.
+    pub value: Option<i64>,
+    /// Writable over SDO; `None`: not known.
+    pub writable: Option<bool>,
+}
+
+/// The sub-entries the plan looks at, and what is known of each. An entry not in the map
+/// is absent from the drive.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct DriveFacts {
+    /// Present entries.
+    pub entries: BTreeMap<(u16, u8), Fact>,
+    /// Where the facts come from (`SDO`, `EDS <file>`).
+    pub source: String,
+    /// Read from the drive itself (a value is what it holds now), not from its EDS
+    /// (a value is a factory default, possibly one set at commissioning).
+    pub from_drive: bool,
+}
+
+/// The entries the plan reads (beside the PDO parameters).
+pub const QUERIED: [(u16, u8); 19] = [
+    (index::DEVICE_TYPE, 0),
+    (index::IDENTITY, 1),
+    (index::IDENTITY, 2),
+    (index::IDENTITY, 3),
+    (index::IDENTITY, 4),
+    (index::SUPPORTED_MODES, 0),
+    (index::CYCLE_PERIOD, 0),
+    (index::SYNC_WINDOW, 0),
+    (index::INTERPOLATION_PERIOD, 1),
+    (index::INTERPOLATION_PERIOD, 2),
+    (index::CONSUMER_HEARTBEAT, 0),
+    (index::CONSUMER_HEARTBEAT, 1),
+    (index::PRODUCER_HEARTBEAT, 0),
+    (index::MAX_TORQUE, 0),
+    (index::RATED_TORQUE, 0),
+    (index::SI_UNIT_VELOCITY, 0),
+    (index::TARGET_TORQUE, 0),
+    (index::MODES, 0),
+    (index::CONTROLWORD, 0),
+];
+
+impl DriveFacts {
+    /// The facts an EDS (or DCF) gives for `node`: every entry, with its default value
+    /// and access.
+    pub fn from_eds(eds: &Eds, node: NodeId, source: &str) -> Self {
+        let mut entries = BTreeMap::new();
+        for o in &eds.objects {
+            for e in &o.entries {
+                entries.insert(
+                    (o.index, e.sub),
+                    Fact {
+                        value: eds.value(o.index, e.sub, node).and_then(|v| v.as_i64()),
+                        writable: Some(e.access.writable()),
+                    },
+                );
+            }
+        }
+        Self {
+            entries,
+            source: source.to_owned(),
+            from_drive: false,
+        }
+    }
+
+    /// True if the drive has `index:sub`.
+    pub fn has(&self, index: u16, sub: u8) -> bool {
+        self.entries.contains_key(&(index, sub))
+    }
+
+    /// The known value of `index:sub`.
+    pub fn value(&self, index: u16, sub: u8) -> Option<i64> {
+        self.entries.get(&(index, sub)).and_then(|f| f.value)
+    }
+
+    fn writable(&self, index: u16, sub: u8) -> Option<bool> {
+        self.entries.get(&(index, sub)).and_then(|f| f.writable)
+    }
+
+    /// The PDO numbers the drive has (their communication parameter's sub 1 present).
+    pub fn pdo_numbers(&self, kind: PdoKind) -> Vec<u16> {
+        (1..=512u16)
+            .filter(|n| self.has(kind.comm_index(*n), 1))
+            .collect()
+    }
+}
+
+/// One SDO write of the plan.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PlannedWrite {
+    /// Index.
+    pub index: u16,
+    /// Sub-index.
+    pub sub: u8,
+    /// The value.
+    #[serde(serialize_with = "value_text")]
+    pub value: Value,
+    /// Why.
+    pub why: String,
+}
+
+fn value_text<S: serde::Serializer>(v: &Value, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(&show(v))
+}
+
+/// A value as the log and the reports print it.
+pub fn show(v: &Value) -> String {
+    match v {
+        Value::VisibleString(t) => format!("\"{t}\""),
+        v => match (v.as_i64(), v.data_type().is_signed()) {
+            (Some(n), true) => n.to_string(),
+            (Some(n), false) => format!("0x{n:X}"),
+            _ => format!("{v:?}"),
+        },
+    }
+}
+
+/// The scale factors the cycle uses, as the plan settled them.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct DriveScaling {
+    /// The torque 0x6071 and 0x6077 refer to \[mNm\].
+    pub rated_torque_mnm: u32,
+    /// The drive's torque limit [per mille].
+    pub max_torque_permille: u16,
+    /// 0x606C units per rad/s.
+    pub velocity_units_per_rad_s: f64,
+    /// The velocity unit, in words.
+    pub velocity_unit: String,
+    /// The controller's velocity is from position differences.
+    pub velocity_from_position: bool,
+}
+
+/// What the bring-up will do, and what it cannot.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Plan {
+    /// Where the facts came from.
+    pub source: String,
+    /// Writes in pre-operational, in order, each read back.
+    pub writes: Vec<PlannedWrite>,
+    /// Each fallback taken because an object is missing.
+    pub fallbacks: Vec<String>,
+    /// What works, but not as well as it could (the drive cannot watch the master, ...).
+    pub warnings: Vec<String>,
+    /// What makes the drive unusable, each with its reason; empty: usable.
+    pub missing: Vec<String>,
+    /// The scale factors.
+    pub scaling: DriveScaling,
+    /// The drive produces a heartbeat (0x1017) the daemon can watch.
+    pub drive_heartbeat: bool,
+}
+
+impl Plan {
+    /// One more write, `why` it is made.
+    fn write(&mut self, index: u16, sub: u8, value: Value, why: &str) {
+        self.writes.push(PlannedWrite {
+            index,
+            sub,
+            value,
+            why: why.to_owned(),
+        });
+    }
+
+    /// No missing capability.
+    pub fn usable(&self) -> bool {
+        self.missing.is_empty()
+    }
+}
+
+/// What the config asks of the bring-up.
+#[derive(Clone, Debug)]
+pub struct PlanInput<'a> {
+    /// The drive's node.
+    pub node: NodeId,
+    /// The daemon's node (its heartbeat).
+    pub master: NodeId,
+    /// `[drive]`.
+    pub drive: &'a DriveConfig,
+    /// The `[drive]` keys the config sets explicitly (defaults are not a drive's data).
+    pub drive_keys: &'a BTreeSet<String>,
+    /// The SYNC period \[us\].
+    pub period_us: u32,
+    /// The daemon produces SYNC.
+    pub sync_producer: bool,
+    /// 0x1017 \[ms\].
+    pub drive_heartbeat_ms: u16,
+    /// The daemon's heartbeat \[ms\]; the drive's consumer waits 3x.
+    pub master_heartbeat_ms: u16,
+}
+
+/// The PDO set the daemon maps: (kind, number, mapping), from can-protocol's profile.
+pub fn pdo_set() -> [(PdoKind, u16, PdoMapping); 3] {
+    [
+        (PdoKind::Receive, 1, profile::rpdo1()),
+        (PdoKind::Transmit, 1, profile::tpdo1()),
+        (PdoKind::Transmit, 2, profile::tpdo2()),
+    ]
+}
+
+fn cob_for(kind: PdoKind, n: u16, node: NodeId) -> u16 {
+    match kind {
+        PdoKind::Receive => cob::rpdo(n as u8, node),
+        PdoKind::Transmit => cob::tpdo(n as u8, node),
+    }
+}
+
+/// Decides the bring-up for a drive with these facts: one pure function per concern, in
+/// the order the writes are made.
+pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
+    let mut p = Plan {
+        source: facts.source.clone(),
+        writes: Vec::new(),
+        fallbacks: Vec::new(),
+        warnings: Vec::new(),
+        missing: Vec::new(),
+        scaling: DriveScaling {
+            rated_torque_mnm: input.drive.rated_torque_mnm,
+            max_torque_permille: input.drive.max_torque_permille,
+            velocity_units_per_rad_s: input.drive.velocity_scale(),
+            velocity_unit: String::new(),
+            velocity_from_position: input.drive.velocity_feedback == VelocitySource::Position,
+        },
+        drive_heartbeat: true,
+    };
+
+    identity::identity(input, facts, &mut p);
+    identity::modes(facts, &mut p);
+    torque::torque_scale(input, facts, &mut p);
+    torque::torque_limit(input, facts, &mut p);
+    torque::velocity(input, facts, &mut p);
+    torque::target_torque(facts, &mut p);
+    pdos::pdos(input, facts, &mut p);
+    timing::sync_period(input, facts, &mut p);
+    timing::sync_window(input, facts, &mut p);
+    timing::heartbeats(input, facts, &mut p);
+    identity::mode(facts, &mut p);
+    p
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,168 @@
+//! Units and torque: the torque scale (0x6076), the torque limit (0x6072), the velocity
+//! unit, and a target torque of zero before anything can enable the power stage.
+
+use super::*;
+
+/// The torque scale: 0x6076 motor rated torque, or the config's.
+pub(super) fn torque_scale(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Plan) {
+    match (facts.has(index::RATED_TORQUE, 0), facts.value(index::RATED_TORQUE, 0)) {
+        (true, Some(0)) if !facts.from_drive => p.warnings.push(
+            "0x6076 motor rated torque is 0 in the EDS (set when the motor is commissioned): read from the drive at bring-up, which stops if it is still 0"
+                .into(),
+        ),
+        (true, Some(0)) => p.missing.push(
+            "0x6076 motor rated torque reads 0: the drive's motor data is not set (commission it with the maker's tool)"
+                .into(),
+        ),
+        (true, Some(v)) => {
+            p.scaling.rated_torque_mnm = v as u32;
+            if input.drive_keys.contains("rated_torque_mnm") && v as u32 != input.drive.rated_torque_mnm {
+                p.warnings.push(format!(
+                    "0x6076 motor rated torque = {v} mNm, drive.rated_torque_mnm = {}: the drive's value is the scale",
+                    input.drive.rated_torque_mnm
+                ));
+            }
+        }
+        (true, None) => p
+            .warnings
+            .push("0x6076 has no value in the EDS: read from the drive at bring-up".into()),
+        (false, _) if input.drive_keys.contains("rated_torque_mnm") => p.fallbacks.push(format!(
+            "no 0x6076 motor rated torque: drive.rated_torque_mnm = {} mNm is the scale of 0x6071/0x6077",
+            input.drive.rated_torque_mnm
+        )),
+        (false, _) => p.missing.push(
+            "no 0x6076 motor rated torque: set drive.rated_torque_mnm to the torque [mNm] the drive's per-mille torque refers to"
+                .into(),
+        ),
+    }
+}
+
+/// The torque limit: 0x6072 max torque (written where the config asks), or the
+/// config's; a limit too low to move the paper's load is a warning.
+pub(super) fn torque_limit(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Plan) {
+    if facts.has(index::MAX_TORQUE, 0) {
+        if let Some(v) = facts.value(index::MAX_TORQUE, 0) {
+            p.scaling.max_torque_permille = v.clamp(0, i64::from(u16::MAX)) as u16;
+        }
+        if let Some(want) = input.drive.write_max_torque_permille {
+            match facts.writable(index::MAX_TORQUE, 0) {
+                Some(false) => p.warnings.push(format!(
+                    "0x6072 max torque is read-only: the drive's limit stays, drive.write_max_torque_permille = {want} is not applied"
+                )),
+                _ => {
+                    p.write( index::MAX_TORQUE, 0, Value::U16(want), "drive.write_max_torque_permille");
+                    p.scaling.max_torque_permille = want;
+                }
+            }
+        }
+    } else if input.drive_keys.contains("max_torque_permille") {
+        p.fallbacks.push(format!(
+            "no 0x6072 max torque: drive.max_torque_permille = {} is the daemon's limit (the drive clamps by its own means)",
+            input.drive.max_torque_permille
+        ));
+    } else {
+        p.missing.push(
+            "no 0x6072 max torque: set drive.max_torque_permille to the drive's torque limit [per mille]"
+                .into(),
+        );
+    }
+    let rated_nm = f64::from(p.scaling.rated_torque_mnm) / 1000.0;
+    let max_nm = rated_nm * f64::from(p.scaling.max_torque_permille) / 1000.0;
+    if p.missing.is_empty() && max_nm < 2.0 {
+        p.warnings.push(format!(
+            "the torque limit is {max_nm:.2} Nm ({} per mille of {rated_nm} Nm): below about 2 Nm the paper's load (breakaway 1.5 Nm) barely moves; drive.write_max_torque_permille raises it",
+            p.scaling.max_torque_permille
+        ));
+    }
+}
+
+/// Target torque 0 before anything can enable the power stage.
+pub(super) fn target_torque(facts: &DriveFacts, p: &mut Plan) {
+    if facts.has(index::TARGET_TORQUE, 0) {
+        p.write(
+            index::TARGET_TORQUE,
+            0,
+            Value::I16(0),
+            "no stale torque at enable",
+        );
+    } else {
+        p.missing
+            .push("no 0x6071 target torque: not a cyclic synchronous torque drive".into());
+    }
+}
+
+/// The velocity unit: 0x60A9 checked or written where the config names an SI unit, else
+/// the config's factor; a resolution coarse beside the Stribeck velocity is a warning.
+pub(super) fn velocity(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Plan) {
+    let d = input.drive;
+    let has = facts.has(index::SI_UNIT_VELOCITY, 0);
+    let drive_unit = facts
+        .value(index::SI_UNIT_VELOCITY, 0)
+        .map(|v| SiVelocityUnit::from_u32(v as u32));
+    match d.velocity_unit {
+        VelocityUnit::Factor | VelocityUnit::CountsPerS => {
+            p.scaling.velocity_units_per_rad_s = d.velocity_scale();
+            p.scaling.velocity_unit = format!(
+                "{} units per rad/s (drive.velocity_unit)",
+                d.velocity_scale()
+            );
+            if let Some(u) = drive_unit {
+                p.warnings.push(format!(
+                    "0x60A9 SI unit velocity = {u}: not checked, the config gives the factor (set drive.velocity_unit = \"rpm\" to use it)"
+                ));
+            }
+        }
+        VelocityUnit::Rpm | VelocityUnit::RadPerS if has => {
+            let writable = facts.writable(index::SI_UNIT_VELOCITY, 0) != Some(false);
+            let prefix = d
+                .velocity_prefix
+                .or(if writable {
+                    Some(-3)
+                } else {
+                    drive_unit.map(|u| u.prefix)
+                })
+                .unwrap_or(0);
+            let want = d.si_velocity_unit(prefix);
+            match (want, drive_unit) {
+                (Some(want), Some(have)) if want == have => {}
+                (Some(want), have) if writable => {
+                    p.writes.push(PlannedWrite {
+                        index: index::SI_UNIT_VELOCITY,
+                        sub: 0,
+                        value: Value::U32(want.to_u32()),
+                        why: match have {
+                            Some(h) => format!("velocity unit {want} instead of the drive's {h}"),
+                            None => format!("velocity unit {want}"),
+                        },
+                    });
+                }
+                (Some(want), Some(have)) => p.missing.push(format!(
+                    "0x60A9 SI unit velocity = {have} is read-only and not drive.velocity_unit/velocity_prefix ({want}): set them to the drive's"
+                )),
+                _ => {}
+            }
+            p.scaling.velocity_units_per_rad_s = d.velocity_scale_with(prefix);
+            p.scaling.velocity_unit = want.map_or_else(String::new, |u| u.to_string());
+        }
+        VelocityUnit::Rpm | VelocityUnit::RadPerS => {
+            p.scaling.velocity_units_per_rad_s = d.velocity_scale();
+            let u = d.si_velocity_unit(d.velocity_prefix.unwrap_or(0));
+            p.scaling.velocity_unit = u.map_or_else(String::new, |u| u.to_string());
+            p.fallbacks.push(format!(
+                "no 0x60A9 SI unit velocity: 0x606C taken to be in {} (drive.velocity_unit), unchecked",
+                p.scaling.velocity_unit
+            ));
+        }
+    }
+    if p.scaling.velocity_from_position {
+        p.fallbacks.push(
+            "drive.velocity_feedback = \"position\": the controller's velocity is the position difference over the cycle period"
+                .into(),
+        );
+    } else if p.scaling.velocity_units_per_rad_s < 100.0 {
+        p.warnings.push(format!(
+            "velocity resolution {:.4} rad/s (one 0x606C unit) is coarse beside the paper's Stribeck velocity of 0.1 rad/s: consider drive.velocity_feedback = \"position\"",
+            1.0 / p.scaling.velocity_units_per_rad_s
+        ));
+    }
+}
