@@ -16,7 +16,12 @@ use plant_emulator::{Clock, Drive, EmulatorFile};
 
 /// An emulated CiA 402 servo drive with the seed paper's geared load, on a CAN interface.
 #[derive(Parser, Debug)]
-#[command(name = "plant-emulator", version, about)]
+#[command(
+    name = "plant-emulator",
+    version,
+    about,
+    after_long_help = "Reference: docs/commands/plant-emulator.md"
+)]
 struct Cli {
     /// The config file (TOML); `[plant]`, `[drive]` and `[emulator]` are read.
     #[arg(long, value_name = "FILE")]

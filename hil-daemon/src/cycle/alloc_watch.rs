@@ -1,7 +1,7 @@
 //! Allocations by the cycle thread once its first cycle with the drive's feedback is done
 //! (the line saying the drive is under control is its last allocation), up to its stop: the
 //! cycle path allocates nothing in steady state, and this counts it. The binary's
-//! global allocator calls [`alloc_watch::note_allocation`]; without it (the library in
+//! global allocator calls [`note_allocation`]; without it (the library in
 //! tests, a sweep) nothing is counted and the report says `null`.
 
 use std::cell::Cell;

@@ -4,7 +4,7 @@
 //! logging, and never waits past its feedback deadline.
 //!
 //! [`run_source`] is set-up, `loop { tick }` and the summary. One period is
-//! [`tick::Cycle::tick`]; its parts each have a file: the bus side (`io.rs`), the watches on
+//! `tick::Cycle::tick`; its parts each have a file: the bus side (`io.rs`), the watches on
 //! every frame read (`watch.rs`, `follow.rs`), one cycle's arithmetic as a plain step
 //! (`step.rs`, which asks its [`CommandSource`] for the torque), the safe stop
 //! (`safe_stop.rs`); and around them the stop causes, the shared snapshot, the statistics

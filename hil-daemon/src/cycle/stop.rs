@@ -34,7 +34,7 @@ pub enum StopCause {
     /// SYNCs from a second producer while the daemon produces them.
     SecondSyncProducer,
     /// Another master's setpoint for the drive, which it takes beside the run's: a frame on
-    /// the run's RPDO COB-ID, or an SDO write of [`SETPOINT_OBJECTS`].
+    /// the run's RPDO COB-ID, or an SDO write of [`SETPOINT_OBJECTS`](super::SETPOINT_OBJECTS).
     ForeignSetpoint,
     /// The SYNC a realtime follower follows stopped coming every `cycle.period_us`, the
     /// period its gains are for (the median of its last intervals off by more than 10 %):

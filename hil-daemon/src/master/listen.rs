@@ -146,7 +146,7 @@ pub(super) fn check_followed(
     Ok(())
 }
 
-/// What a listen window keeps of what it hears ([`listen`]).
+/// What a listen window keeps of what it hears ([`listen()`]).
 #[derive(Default)]
 pub(super) struct Ear {
     /// Another master's frames.
