@@ -1127,7 +1127,7 @@ fn help_flags(text: &str) -> Vec<String> {
         .collect()
 }
 
-/// The `--flags` a README heading names.
+/// The `--flags` a reference page's heading names.
 fn heading_flags(heading: &str) -> Vec<String> {
     heading
         .split(|c: char| !(c.is_ascii_alphanumeric() || c == '-'))
@@ -1136,24 +1136,37 @@ fn heading_flags(heading: &str) -> Vec<String> {
         .collect()
 }
 
-/// The README's `### \`PREFIX ...\`` heading.
-fn readme_heading<'a>(readme: &'a str, prefix: &str) -> &'a str {
-    let start = format!("### `{prefix}");
-    readme
-        .lines()
-        .find(|l| {
-            l.strip_prefix(start.as_str())
-                .is_some_and(|rest| rest.starts_with([' ', '`']))
-        })
-        .unwrap_or_else(|| panic!("the README has no `{start}` heading"))
+/// The heading of a command's reference page, `docs/commands/NAME.md`: its first line,
+/// `` # `COMMAND ...` ``.
+fn reference_heading(command: &str) -> String {
+    let name = command.strip_prefix("hil-daemon ").unwrap_or(command);
+    let path = format!("{}/../docs/commands/{name}.md", env!("CARGO_MANIFEST_DIR"));
+    let page = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("{command} has no reference page {path}: {e}"));
+    let heading = page.lines().next().unwrap_or_default().to_owned();
+    let start = format!("# `{command}");
+    assert!(
+        heading
+            .strip_prefix(start.as_str())
+            .is_some_and(|rest| rest.starts_with([' ', '`'])),
+        "{path} does not begin with a `{start} ...` heading: {heading}"
+    );
+    heading
 }
 
-/// The README's "Commands" section has a heading for each command that names every flag
-/// its `--help` has, and no flag it does not; every config file is named in the README.
+/// Each command's reference page (`docs/commands/`) has a heading that names every flag its
+/// `--help` has, and no flag it does not; its long help names the page; the README stays a
+/// user's guide of at most 400 lines that names each page; every config file is named in
+/// `configs/README.md`.
 #[test]
-fn the_readme_names_every_command_flag_and_config() {
-    let readme =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md")).unwrap();
+fn every_command_flag_and_config_is_in_its_reference() {
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+    let readme = std::fs::read_to_string(format!("{root}/README.md")).unwrap();
+    assert!(
+        readme.lines().count() <= 400,
+        "README.md has {} lines: the reference belongs in docs/",
+        readme.lines().count()
+    );
     let top = help("hil-daemon", &[]);
     let commands: Vec<&str> = top
         .lines()
@@ -1170,30 +1183,39 @@ fn the_readme_names_every_command_flag_and_config() {
         .collect();
     checked.push(("plant-emulator".into(), help("plant-emulator", &[])));
     for (command, text) in &checked {
-        let heading = readme_heading(&readme, command);
-        let (documented, offered) = (heading_flags(heading), help_flags(text));
+        let heading = reference_heading(command);
+        let (documented, offered) = (heading_flags(&heading), help_flags(text));
         assert!(!offered.is_empty(), "{command}: no flags in\n{text}");
         for flag in &offered {
             assert!(
                 documented.contains(flag),
-                "the README's heading for `{command}` lacks {flag}: {heading}"
+                "the reference heading of `{command}` lacks {flag}: {heading}"
             );
         }
         for flag in &documented {
             assert!(
                 offered.contains(flag),
-                "the README's heading for `{command}` names {flag}, which it does not take"
+                "the reference heading of `{command}` names {flag}, which it does not take"
             );
         }
+        let page = format!(
+            "docs/commands/{}.md",
+            command.strip_prefix("hil-daemon ").unwrap_or(command)
+        );
+        assert!(
+            text.contains(&page),
+            "`{command} --help` does not name {page}"
+        );
+        assert!(readme.contains(&page), "README.md does not name {page}");
     }
-    let configs = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs")).unwrap();
-    for entry in configs {
+    let configs_readme = std::fs::read_to_string(format!("{root}/configs/README.md")).unwrap();
+    for entry in std::fs::read_dir(format!("{root}/configs")).unwrap() {
         let name = entry.unwrap().file_name().into_string().unwrap();
         if name.ends_with(".toml") {
             assert!(
-                readme.contains(&format!("configs/{name}"))
-                    || readme.contains(&format!("`{name}`")),
-                "the README does not name configs/{name}"
+                configs_readme.contains(&format!("configs/{name}"))
+                    || configs_readme.contains(&format!("`{name}`")),
+                "configs/README.md does not name configs/{name}"
             );
         }
     }
