@@ -536,7 +536,7 @@ mod tests {
     use crate::nmt::NmtState;
     use proptest::prelude::*;
 
-    /// The default TPDO1 of DESIGN.md: statusword, position actual, torque actual.
+    /// The default TPDO1 (ARCHITECTURE.md, Principles): statusword, position actual, torque actual.
     fn tpdo1() -> PdoMapping {
         PdoMapping::new(&[
             MapEntry::new(0x6041, 0, 16),

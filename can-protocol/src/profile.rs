@@ -1,5 +1,5 @@
 //! The cyclic synchronous torque profile both sides agree on: the CiA 402 objects a CST
-//! master touches, the PDO set it maps (DESIGN.md: RPDO1 controlword + target torque;
+//! master touches, the PDO set it maps (ARCHITECTURE.md, Principles: RPDO1 controlword + target torque;
 //! TPDO1 statusword + position + torque; TPDO2 velocity), and the SI unit codes of
 //! 0x60A9 (CiA 402-2, 0x60A8/0x60A9: prefix in bits 24-31, unit in 16-23, time in 8-15).
 

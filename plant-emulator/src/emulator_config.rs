@@ -72,7 +72,7 @@ pub enum UnderHalt {
 }
 
 /// Behaviours in which real drives differ from each other and from the built-in drive
-/// (`[emulator.quirks]`; REAL-DRIVES.md), so that the daemon can be tried against each.
+/// (`[emulator.quirks]`; ARCHITECTURE.md, Real drives), so that the daemon can be tried against each.
 /// The defaults are the built-in drive's.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]

@@ -293,7 +293,7 @@ mod tests {
 
     #[test]
     fn design_md_frame_length_bounds() {
-        // DESIGN.md: 8 data bytes take 111 to 135 bit-times, 0 bytes 47 to 55.
+        // ARCHITECTURE.md, Principles: 8 data bytes take 111 to 135 bit-times, 0 bytes 47 to 55.
         let f8 = CanFrame::standard(0x181, &[0; 8]);
         assert_eq!(unstuffed_bits(&f8), 111);
         assert_eq!(worst_case_bits(&f8), 135);

@@ -1,7 +1,7 @@
 //! What the bring-up will do to a drive, decided from what the drive has: the same pure
 //! function serves `run` (facts read over SDO) and `check` (facts from the drive's EDS).
 //!
-//! A real CiA 402 drive is not our emulator (REAL-DRIVES.md): objects are missing
+//! A real CiA 402 drive is not our emulator (ARCHITECTURE.md, Real drives): objects are missing
 //! (maxon's EPOS4 has no 0x1006 and no 0x6072, Nanotec's C5-E no 0x6076, Technosoft's
 //! iPOS no 0x1016 and no CST), defaults differ (PDOs event-driven, 2-4 disabled or all
 //! enabled), units differ (rpm). The plan takes each fallback and says so; what cannot be

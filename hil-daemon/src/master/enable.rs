@@ -9,7 +9,7 @@ pub(crate) fn mode_shown(code: i8) -> String {
 }
 
 /// Reads 0x6061 until it shows cyclic synchronous torque, at most `timeout`: a drive may
-/// take seconds to change mode (REAL-DRIVES.md), and shows the old mode or a
+/// take seconds to change mode (ARCHITECTURE.md, Real drives), and shows the old mode or a
 /// manufacturer's own meanwhile.
 pub(super) async fn confirm_mode(
     sdo: &mut Sdo<'_>,

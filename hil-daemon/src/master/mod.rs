@@ -90,7 +90,7 @@ impl BringUp<'_> {
 /// Brings the drive up to operation enabled in CST. `bus` is the tokio side's endpoint;
 /// its filters are set for SDO responses, heartbeat and EMCY of the drive.
 ///
-/// Order (REAL-DRIVES.md): alive (else reset communication), no other master's SYNC
+/// Order (ARCHITECTURE.md, Real drives): alive (else reset communication), no other master's SYNC
 /// heard ([`BringUp::listen`]), pre-operational, a drive
 /// found switched on or enabled brought down (quick stop, disable voltage), what the
 /// drive has, the plan (refused before any write if the drive cannot run the config),

@@ -76,7 +76,7 @@ impl<'a> Sdo<'a> {
     }
 
     /// Retries a transfer that timed out this many times (a drive busy after a reset
-    /// misses the first answer; REAL-DRIVES.md).
+    /// misses the first answer; ARCHITECTURE.md, Real drives).
     pub fn with_retries(mut self, retries: u32) -> Self {
         self.retries = retries;
         self

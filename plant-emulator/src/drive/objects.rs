@@ -1,5 +1,5 @@
 //! The emulated drive's object dictionary: the CiA 301 communication objects and the
-//! CiA 402 objects a CST drive has, with the default PDO mapping of DESIGN.md.
+//! CiA 402 objects a CST drive has, with the default PDO mapping (ARCHITECTURE.md, Principles).
 
 use can_protocol::cia402::{self, Mode};
 use can_protocol::cob::{self, NodeId};

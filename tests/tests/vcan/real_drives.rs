@@ -263,7 +263,7 @@ fn vendor_drives_checked_probed_and_run_like_the_default_drive() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// What real drives do differently with a master's requests (REAL-DRIVES.md), all at once
+/// What real drives do differently with a master's requests (ARCHITECTURE.md, Real drives), all at once
 /// in the emulated drive's process (`[emulator.quirks]`): the first SDO answer after a
 /// boot 700 ms late (past the SDO timeout of 500 ms), a change of mode that takes 1.5 s,
 /// halt left set by another master with a change of mode under it ignored, and TPDO
