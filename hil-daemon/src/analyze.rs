@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 
 use hil_log::{Tap, Visited, visit_messages};
 use plant_emulator::Partition;
-use plant_emulator::runner::EmulatorRecord;
+use plant_emulator::record::EmulatorRecord;
 use serde::{Deserialize, Serialize};
 
 use crate::cycle::Stats;
@@ -559,7 +559,7 @@ impl Tap<DaemonRecord> for Shared {
                 };
                 rec.drive_state(*at, row);
             }
-            DaemonRecord::Frame { .. } | DaemonRecord::Log(..) => {}
+            DaemonRecord::Frame(_) | DaemonRecord::Log(..) => {}
         }
     }
 

@@ -5,7 +5,11 @@ use std::time::{Duration, Instant};
 use can_protocol::CanFrame;
 use can_protocol::bus::{Bus, BusError, CanFilter, ReaderWaker, Received};
 use can_protocol::cia402::State;
-use hil_log::{Channel, FoxgloveLog, FoxgloveTime, FrameMessage, LogClock, LogRecord, LogSender};
+use hil_log::{
+    Channel, FoxgloveLog, FoxgloveTime, FrameMessage, FrameRecord, LogClock, LogRecord, LogSender,
+};
+
+pub use hil_log::Direction;
 use serde::Serialize;
 
 use crate::controller::ControlOutput;
@@ -106,27 +110,11 @@ pub enum DriveStateRecord {
     },
 }
 
-/// Received or sent.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Direction {
-    /// Received by the daemon.
-    Rx,
-    /// Sent by the daemon.
-    Tx,
-}
-
 /// Everything the daemon logs.
 #[derive(Clone, Debug)]
 pub enum DaemonRecord {
-    /// A frame.
-    Frame {
-        /// Direction.
-        dir: Direction,
-        /// The frame.
-        frame: CanFrame,
-        /// Time [ns since the Unix epoch].
-        at_ns: u64,
-    },
+    /// A frame received or sent.
+    Frame(FrameRecord),
     /// A cycle.
     Cycle(CycleRecord, u64),
     /// Its timing.
@@ -166,11 +154,11 @@ impl LoggedBus {
     }
 
     fn note(&self, dir: Direction, frame: CanFrame, at: Instant) {
-        self.log.log(DaemonRecord::Frame {
+        self.log.log(DaemonRecord::Frame(FrameRecord {
             dir,
             frame,
             at_ns: self.clock.ns(at),
-        });
+        }));
     }
 }
 
@@ -216,12 +204,12 @@ impl Bus for LoggedBus {
 impl LogRecord for DaemonRecord {
     fn channel(&self) -> usize {
         match self {
-            Self::Frame {
+            Self::Frame(FrameRecord {
                 dir: Direction::Rx, ..
-            } => 0,
-            Self::Frame {
+            }) => 0,
+            Self::Frame(FrameRecord {
                 dir: Direction::Tx, ..
-            } => 1,
+            }) => 1,
             Self::Cycle(..) => 2,
             Self::Timing(..) => 3,
             Self::Drive(..) => 4,
@@ -231,14 +219,14 @@ impl LogRecord for DaemonRecord {
 
     fn log_time_ns(&self) -> u64 {
         match self {
-            Self::Frame { at_ns, .. } => *at_ns,
+            Self::Frame(f) => f.at_ns,
             Self::Cycle(_, t) | Self::Timing(_, t) | Self::Drive(_, t) | Self::Log(_, t) => *t,
         }
     }
 
     fn write_json(&self, out: &mut Vec<u8>) -> serde_json::Result<()> {
         match self {
-            Self::Frame { frame, .. } => serde_json::to_writer(out, &FrameMessage::new(frame)),
+            Self::Frame(f) => f.write_json(out),
             Self::Cycle(r, _) => serde_json::to_writer(out, r),
             Self::Timing(r, _) => serde_json::to_writer(out, r),
             Self::Drive(r, _) => serde_json::to_writer(out, r),
@@ -247,7 +235,7 @@ impl LogRecord for DaemonRecord {
     }
 
     fn is_frame(&self) -> bool {
-        matches!(self, Self::Frame { .. })
+        matches!(self, Self::Frame(_))
     }
 }
 

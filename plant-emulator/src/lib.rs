@@ -26,6 +26,7 @@ pub mod emulator_config;
 pub mod lockstep;
 pub mod params;
 pub mod physics;
+pub mod record;
 pub mod runner;
 
 pub use can_protocol::drive_config::{DriveConfig, DriveConfigError};

@@ -29,7 +29,8 @@ use can_protocol::heartbeat::Heartbeat;
 use can_protocol::nmt::NmtState;
 
 use crate::drive::Drive;
-use crate::runner::{Direction, EmulatorRecord};
+use crate::record::{Direction, EmulatorRecord};
+use hil_log::FrameRecord;
 use hil_log::{LogClock, LogSender};
 
 /// The master's heartbeat, as the drive should see it in virtual time.
@@ -103,11 +104,11 @@ impl Inner {
 
     fn log_frame(&self, dir: Direction, frame: CanFrame, at: Instant) {
         if let Some(l) = &self.log {
-            l.log(EmulatorRecord::Frame {
+            l.log(EmulatorRecord::Frame(FrameRecord {
                 dir,
                 frame,
                 at_ns: self.clock.ns(at),
-            });
+            }));
         }
     }
 

@@ -11,7 +11,8 @@ use can_protocol::bus::SocketCanBus;
 use clap::Parser;
 use hil_log::{LogClock, McapLog};
 use plant_emulator::drive::objects;
-use plant_emulator::runner::{self, EmulatorRecord};
+use plant_emulator::record::{self, EmulatorRecord};
+use plant_emulator::runner;
 use plant_emulator::{Clock, Drive, EmulatorFile};
 
 /// An emulated CiA 402 servo drive with the seed paper's geared load, on a CAN interface.
@@ -161,7 +162,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let log = McapLog::<EmulatorRecord>::create_with(
                 p,
-                runner::channels(),
+                record::channels(),
                 1 << 16,
                 file.log_rotation,
                 file.log_compression,
@@ -203,7 +204,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     );
     let sender = log
         .as_ref()
-        .map(|l| runner::keeping(l.sender(), file.log_frames, file.log_plant_events));
+        .map(|l| record::keeping(l.sender(), file.log_frames, file.log_plant_events));
     let result = runner::serve(&bus, &mut drive, sender.as_ref(), &LogClock::new(), &stop);
     drop(sender);
     let stats = drive.stats();

@@ -7,15 +7,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use can_protocol::CanFrame;
 use can_protocol::bus::{Bus, BusError, InProcBus, ReaderWaker};
 
-use crate::drive::SyncSample;
-use crate::drive::{Drive, DriveStats, Record};
+use crate::drive::{Drive, DriveStats};
 use crate::emulator_config::EmulatorFile;
-use crate::physics::Event;
+use crate::record::{Direction, EmulatorRecord};
 use hil_log::process::thread_cpu_s;
-use hil_log::{Channel, FrameMessage, LogClock, LogRecord, LogSender};
+use hil_log::{FrameRecord, LogClock, LogSender};
 
 /// The longest the loop blocks, so a stop request is seen promptly.
 const MAX_WAIT: Duration = Duration::from_millis(20);
@@ -27,125 +25,6 @@ const MAX_BATCH: usize = 256;
 /// Well above a loaded host's wake-up latency (a few ms), well below the watches a stall
 /// would trip (a 100 ms heartbeat's 300 ms consumer time).
 const HELD_STILL: Duration = Duration::from_millis(50);
-
-/// Received or sent.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Direction {
-    /// Received by the emulator.
-    Rx,
-    /// Sent by the emulator.
-    Tx,
-}
-
-/// What the emulator logs.
-#[derive(Clone, Copy, Debug)]
-pub enum EmulatorRecord {
-    /// A frame, with its receive or send time.
-    Frame {
-        /// Received or sent.
-        dir: Direction,
-        /// The frame.
-        frame: CanFrame,
-        /// When [ns since the Unix epoch].
-        at_ns: u64,
-    },
-    /// A drive record.
-    Drive {
-        /// The record.
-        record: Record,
-        /// When [ns since the Unix epoch].
-        at_ns: u64,
-    },
-}
-
-impl EmulatorRecord {
-    /// The plant's truth at a SYNC, if this is a SYNC's record (`/plant/sync`).
-    pub fn sync_truth(&self) -> Option<&crate::physics::Truth> {
-        match self {
-            Self::Drive {
-                record: Record::Sync(s),
-                ..
-            } => Some(&s.truth),
-            _ => None,
-        }
-    }
-}
-
-/// The index of `/plant/event` in [`channels`].
-pub const PLANT_EVENTS: usize = 3;
-
-/// `sender` keeping what `[logging]` asks of the emulator's log: its CAN frames (`frames`)
-/// and the plant's events (`plant_events`, `/plant/event`).
-pub fn keeping(
-    sender: LogSender<EmulatorRecord>,
-    frames: bool,
-    plant_events: bool,
-) -> LogSender<EmulatorRecord> {
-    let s = sender.frames(frames);
-    if plant_events {
-        s
-    } else {
-        s.leave_out(PLANT_EVENTS)
-    }
-}
-
-/// Topics, in [`LogRecord::channel`] order.
-pub fn channels() -> Vec<Channel> {
-    vec![
-        Channel::of::<FrameMessage<'static>>("/emulator/can/rx", "hil_can.CanFrame"),
-        Channel::of::<FrameMessage<'static>>("/emulator/can/tx", "hil_can.CanFrame"),
-        Channel::of::<SyncSample>("/plant/sync", "hil_can.PlantSample"),
-        Channel::of::<Event>("/plant/event", "hil_can.PlantEvent"),
-        Channel::of::<Record>("/drive/event", "hil_can.DriveEvent"),
-    ]
-}
-
-impl LogRecord for EmulatorRecord {
-    fn channel(&self) -> usize {
-        match self {
-            Self::Frame {
-                dir: Direction::Rx, ..
-            } => 0,
-            Self::Frame {
-                dir: Direction::Tx, ..
-            } => 1,
-            Self::Drive {
-                record: Record::Sync(_),
-                ..
-            } => 2,
-            Self::Drive {
-                record: Record::Plant(_),
-                ..
-            } => PLANT_EVENTS,
-            Self::Drive { .. } => 4,
-        }
-    }
-
-    fn log_time_ns(&self) -> u64 {
-        match self {
-            Self::Frame { at_ns, .. } | Self::Drive { at_ns, .. } => *at_ns,
-        }
-    }
-
-    fn write_json(&self, out: &mut Vec<u8>) -> serde_json::Result<()> {
-        match self {
-            Self::Frame { frame, .. } => serde_json::to_writer(out, &FrameMessage::new(frame)),
-            Self::Drive {
-                record: Record::Sync(s),
-                ..
-            } => serde_json::to_writer(out, s),
-            Self::Drive {
-                record: Record::Plant(e),
-                ..
-            } => serde_json::to_writer(out, e),
-            Self::Drive { record, .. } => serde_json::to_writer(out, record),
-        }
-    }
-
-    fn is_frame(&self) -> bool {
-        matches!(self, Self::Frame { .. })
-    }
-}
 
 /// A bus that fails (interface down, controller gone) stops traffic, not the drive: its
 /// watchdogs go on and fault it, as a real drive's do. Only a closed bus ends the loop.
@@ -201,11 +80,11 @@ pub fn serve(
             o.back();
             drop(o);
             if let Some(l) = log {
-                l.log(EmulatorRecord::Frame {
+                l.log(EmulatorRecord::Frame(FrameRecord {
                     dir: Direction::Tx,
                     frame: f,
                     at_ns: clock.ns(Instant::now()),
-                });
+                }));
             }
         }
         for record in drive.records() {
@@ -252,11 +131,11 @@ pub fn serve(
         while let Some(rx) = next {
             outage.borrow_mut().back();
             if let Some(l) = log {
-                l.log(EmulatorRecord::Frame {
+                l.log(EmulatorRecord::Frame(FrameRecord {
                     dir: Direction::Rx,
                     frame: rx.frame,
                     at_ns: clock.ns(rx.timestamp),
-                });
+                }));
             }
             let at = rx.timestamp.max(stalls.heard_from);
             drive.on_frame(&rx.frame, at);
@@ -436,6 +315,7 @@ mod tests {
     use std::collections::VecDeque;
     use std::sync::Mutex;
 
+    use can_protocol::CanFrame;
     use can_protocol::bus::{CanFilter, Received};
     use can_protocol::cia402::State;
 
@@ -730,7 +610,9 @@ mod tests {
             ..EmulatorConfig::default()
         });
         let path = std::env::temp_dir().join(format!("late-arrivals-{}.mcap", std::process::id()));
-        let log = hil_log::McapLog::<EmulatorRecord>::create(&path, channels(), 1024).unwrap();
+        let log =
+            hil_log::McapLog::<EmulatorRecord>::create(&path, crate::record::channels(), 1024)
+                .unwrap();
         let sender = log.sender().lossless();
         serve(&bus, &mut drive, Some(&sender), &LogClock::new(), &stop).unwrap();
         drop(sender);

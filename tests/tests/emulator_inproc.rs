@@ -12,7 +12,8 @@ use can_protocol::{CanFrame, NodeId};
 use hil_log::{McapLog, read_messages};
 use hil_tests::scratch_dir;
 use plant_emulator::EmulatorFile;
-use plant_emulator::runner::{self, EmulatorRecord, InProcEmulator};
+use plant_emulator::record::{self, EmulatorRecord};
+use plant_emulator::runner::InProcEmulator;
 
 fn wait_for(bus: &dyn Bus, id: u16) -> CanFrame {
     let deadline = Instant::now() + Duration::from_secs(5);
@@ -56,7 +57,7 @@ fn run(mcap: &Path, cycles: u32) {
             CanFilter::standard(0x701),
         ])
         .unwrap();
-    let log = McapLog::<EmulatorRecord>::create(mcap, runner::channels(), 1 << 16).unwrap();
+    let log = McapLog::<EmulatorRecord>::create(mcap, record::channels(), 1 << 16).unwrap();
     let emu = InProcEmulator::spawn(&bus, &file, Some(log.sender())).unwrap();
     assert_eq!(wait_for(&master, 0x701).data(), [0x00], "boot-up");
     let mut client = SdoClient::new(NodeId::new(1).unwrap(), Duration::from_secs(1));

@@ -182,7 +182,7 @@ fn the_foxglove_layout_plots_what_the_logs_hold() {
     .unwrap();
     let channels: Vec<hil_log::Channel> = hil_daemon::log::channels()
         .into_iter()
-        .chain(plant_emulator::runner::channels())
+        .chain(plant_emulator::record::channels())
         .collect();
     let schema = |topic: &str| {
         &channels

@@ -14,7 +14,8 @@ use super::follow::FollowedSync;
 use super::thread::Sleeper;
 use super::{Absorbed, CycleSetup, Feedback, Shared, StopCause};
 use crate::config::Pace;
-use crate::log::{DaemonRecord, Direction, DriveStateRecord};
+use crate::log::{DaemonRecord, DriveStateRecord};
+use hil_log::{Direction, FrameRecord};
 
 pub(super) struct Loop<'a> {
     pub(super) bus: &'a dyn Bus,
@@ -148,11 +149,11 @@ impl<'a> Loop<'a> {
             }
         };
         if let Some(l) = self.log {
-            l.log(DaemonRecord::Frame {
+            l.log(DaemonRecord::Frame(FrameRecord {
                 dir: Direction::Tx,
                 frame: *f,
                 at_ns: self.clock.ns(sent),
-            });
+            }));
         }
         Ok(())
     }
@@ -203,11 +204,11 @@ impl<'a> Loop<'a> {
 
     pub(super) fn note_rx(&self, f: &CanFrame, at: Instant) {
         if let Some(l) = self.log {
-            l.log(DaemonRecord::Frame {
+            l.log(DaemonRecord::Frame(FrameRecord {
                 dir: Direction::Rx,
                 frame: *f,
                 at_ns: self.clock.ns(at),
-            });
+            }));
         }
     }
 

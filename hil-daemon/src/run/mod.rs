@@ -18,7 +18,8 @@ use can_protocol::heartbeat::{ConsumerEntry, Heartbeat, HeartbeatConsumer, Heart
 use can_protocol::nmt::{NmtCommand, NmtMessage, NmtState};
 use hil_log::{LeadClock, LogClock, LogSummary, McapLog};
 use plant_emulator::EmulatorFile;
-use plant_emulator::runner::{EmulatorRecord, InProcEmulator};
+use plant_emulator::record::EmulatorRecord;
+use plant_emulator::runner::InProcEmulator;
 use serde::Serialize;
 
 use crate::config::{Config, OnLogError, Pace};

@@ -244,7 +244,7 @@ impl Wiring {
         // The embedded emulator logs its truth beside the daemon's MCAP.
         let (log, sender) = if cfg.logging.cycle_records {
             let log = emulator_log(cfg, files)?;
-            let sender = plant_emulator::runner::keeping(
+            let sender = plant_emulator::record::keeping(
                 sender_for(cfg.cycle.pace, log.sender()),
                 file.log_frames,
                 file.log_plant_events,
@@ -360,7 +360,7 @@ fn emulator_log(cfg: &Config, files: &RunFiles<'_>) -> Result<McapLog<EmulatorRe
         Some(taps) => McapLog::tap(&path, 1 << 16, taps.emulator())?,
         None => McapLog::<EmulatorRecord>::create_with(
             &path,
-            plant_emulator::runner::channels(),
+            plant_emulator::record::channels(),
             1 << 16,
             files.rotation,
             cfg.logging.compression,
