@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use can_protocol::bus::{Bus, BusError, InProcBus, ReaderWaker};
+use can_protocol::bus::{Bus, BusError, InProcBus, ReaderWaker, Received};
 
 use crate::drive::{Drive, DriveStats};
 use crate::emulator_config::EmulatorFile;
@@ -69,56 +69,57 @@ pub fn serve(
     clock: &LogClock,
     stop: &AtomicBool,
 ) -> Result<(), BusError> {
-    let outage = std::cell::RefCell::new(Outage::default());
-    let flush = |drive: &mut Drive| -> Result<(), BusError> {
-        let now = Instant::now();
-        for f in drive.take_output() {
-            let mut o = outage.borrow_mut();
-            if o.ride(bus.write_frame(&f))?.is_none() {
-                continue;
-            }
-            o.back();
-            drop(o);
-            if let Some(l) = log {
-                l.log(EmulatorRecord::Frame(FrameRecord {
-                    dir: Direction::Tx,
-                    frame: f,
-                    at_ns: clock.ns(Instant::now()),
-                }));
-            }
-        }
-        for record in drive.records() {
-            if let Some(l) = log {
-                l.log(EmulatorRecord::Drive {
-                    record,
-                    at_ns: clock.ns(now),
-                });
-            }
-        }
-        Ok(())
-    };
     drive.boot(Instant::now());
-    flush(drive)?;
-    let mut stalls = Stalls::new(Instant::now());
+    let mut s = Serve {
+        bus,
+        drive,
+        log,
+        clock,
+        outage: Outage::default(),
+        stalls: Stalls::new(Instant::now()),
+    };
+    s.flush()?;
+    s.stalls = Stalls::new(Instant::now());
     while !stop.load(Ordering::Relaxed) {
+        s.tick()?;
+    }
+    Ok(())
+}
+
+/// The drive on its bus, between its boot and its stop.
+struct Serve<'a> {
+    bus: &'a dyn Bus,
+    drive: &'a mut Drive,
+    log: Option<&'a LogSender<EmulatorRecord>>,
+    clock: &'a LogClock,
+    outage: Outage,
+    stalls: Stalls,
+}
+
+impl Serve<'_> {
+    /// One round: a frame or the drive's next deadline waited for, the frames that came
+    /// (a batch), the error frames, and the timers.
+    ///
+    /// Timers run at each frame's arrival time: after a stall the watchdogs do not see
+    /// queued SYNCs as late, and a bus that is never idle still gets its heartbeats. After
+    /// the frames they run at the instant the socket was last found empty, never later: a
+    /// frame that arrives between that read and the timers is queued, and running them at
+    /// the current time would put the watchdogs (and, on the wall clock, the plant) past
+    /// it.
+    fn tick(&mut self) -> Result<(), BusError> {
         let now = Instant::now();
-        let deadline = drive
+        let deadline = self
+            .drive
             .next_deadline()
             .map_or(now + MAX_WAIT, |d| d.min(now + MAX_WAIT));
-        // Timers run at each frame's arrival time: after a stall the watchdogs do not see
-        // queued SYNCs as late, and a bus that is never idle still gets its heartbeats.
-        // After the frames they run at the instant the socket was last found empty, never
-        // later: a frame that arrives between that read and the timers is queued, and
-        // running them at the current time would put the watchdogs (and, on the wall
-        // clock, the plant) past it.
-        let read = bus.read_frame_deadline(deadline);
+        let read = self.bus.read_frame_deadline(deadline);
         let due = match &read {
             Ok(Some(rx)) => rx.timestamp.min(deadline),
             _ => deadline,
         };
-        stalls.check(drive, Some(due));
+        self.stalls.check(self.drive, Some(due));
         let failed = read.is_err();
-        let mut next = outage.borrow_mut().ride(read)?.flatten();
+        let first = self.outage.ride(read)?.flatten();
         if failed {
             // A failing socket may fail at once every time: wait out the timer slice.
             std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
@@ -126,27 +127,39 @@ pub fn serve(
         // Nothing came until the deadline (or the socket failed), and nothing since: the
         // timers run now, past the deadline (a watchdog due at it fires only once it has
         // passed).
-        let mut empty_at = next.is_none().then(Instant::now);
+        let empty_at = match first {
+            Some(rx) => self.batch(rx)?,
+            None => Some(Instant::now()),
+        };
+        while let Some(e) = self.bus.take_error() {
+            self.drive.on_can_error(&e);
+        }
+        if let Some(at) = empty_at {
+            self.drive.poll(at);
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// The frames that came, from `first`, back to back up to [`MAX_BATCH`]: each at its
+    /// arrival time. Returns when the socket was found empty, if it was.
+    fn batch(&mut self, first: Received) -> Result<Option<Instant>, BusError> {
+        let mut next = Some(first);
+        let mut empty_at = None;
         let mut batch = 0;
         while let Some(rx) = next {
-            outage.borrow_mut().back();
-            if let Some(l) = log {
-                l.log(EmulatorRecord::Frame(FrameRecord {
-                    dir: Direction::Rx,
-                    frame: rx.frame,
-                    at_ns: clock.ns(rx.timestamp),
-                }));
-            }
-            let at = rx.timestamp.max(stalls.heard_from);
-            drive.on_frame(&rx.frame, at);
-            drive.poll(at);
-            flush(drive)?;
+            self.outage.back();
+            log_frame(self.log, self.clock, Direction::Rx, rx.frame, rx.timestamp);
+            let at = rx.timestamp.max(self.stalls.heard_from);
+            self.drive.on_frame(&rx.frame, at);
+            self.drive.poll(at);
+            self.flush()?;
             batch += 1;
             next = if batch < MAX_BATCH {
-                let at = stalls.check(drive, None);
-                let read = outage
-                    .borrow_mut()
-                    .ride(bus.read_frame_deadline(at))?
+                let at = self.stalls.check(self.drive, None);
+                let read = self
+                    .outage
+                    .ride(self.bus.read_frame_deadline(at))?
                     .flatten();
                 if read.is_none() {
                     empty_at = Some(at);
@@ -157,15 +170,46 @@ pub fn serve(
                 None
             };
         }
-        while let Some(e) = bus.take_error() {
-            drive.on_can_error(&e);
-        }
-        if let Some(at) = empty_at {
-            drive.poll(at);
-            flush(drive)?;
-        }
+        Ok(empty_at)
     }
-    Ok(())
+
+    /// The drive's output sent (each frame logged as it went) and its records logged.
+    fn flush(&mut self) -> Result<(), BusError> {
+        let now = Instant::now();
+        for f in self.drive.take_output() {
+            if self.outage.ride(self.bus.write_frame(&f))?.is_none() {
+                continue;
+            }
+            self.outage.back();
+            log_frame(self.log, self.clock, Direction::Tx, f, Instant::now());
+        }
+        for record in self.drive.records() {
+            if let Some(l) = self.log {
+                l.log(EmulatorRecord::Drive {
+                    record,
+                    at_ns: self.clock.ns(now),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A frame received or sent, into the log (if there is one) stamped `at`.
+fn log_frame(
+    log: Option<&LogSender<EmulatorRecord>>,
+    clock: &LogClock,
+    dir: Direction,
+    frame: can_protocol::CanFrame,
+    at: Instant,
+) {
+    if let Some(l) = log {
+        l.log(EmulatorRecord::Frame(FrameRecord {
+            dir,
+            frame,
+            at_ns: clock.ns(at),
+        }));
+    }
 }
 
 /// Finds the times the host held the drive's thread still ([`Drive::held_still`]): the

@@ -144,10 +144,11 @@ const PLANT_MODEL: [&str; 8] = [
     "params",
     "physics",
 ];
-const EMBEDDED_DRIVE: [&str; 5] = [
+const EMBEDDED_DRIVE: [&str; 6] = [
     "EmulatorFile",
     "EmulatorConfig",
     "runner",
+    "record",
     "lockstep",
     "drive::objects",
 ];
