@@ -12,9 +12,9 @@ use can_protocol::sdo::{SdoRequest, SdoResponse};
 use criterion::{Criterion, criterion_group, criterion_main};
 use hil_daemon::controller::{Controller, Measurement};
 use hil_daemon::design::lq::Gains;
-use plant_emulator::PlantParams;
 use plant_emulator::drive::objects::{default_tpdo1, default_tpdo2};
-use plant_emulator::physics::{IntegratorConfig, LoadFriction, Plant};
+use plant_model::PlantParams;
+use plant_model::physics::{IntegratorConfig, LoadFriction, Plant};
 
 fn controller(c: &mut Criterion) {
     let gains = Gains {

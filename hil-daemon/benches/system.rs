@@ -28,7 +28,7 @@ use hil_daemon::config::Config;
 use hil_daemon::controller::{Controller, Measurement, reference};
 use hil_daemon::run::gains_of;
 use hil_log::read_messages;
-use plant_emulator::physics::{IntegratorConfig, Method, Plant};
+use plant_model::physics::{IntegratorConfig, Method, Plant};
 use serde_json::Value;
 use std::hint::black_box;
 use std::time::Instant;

@@ -7,8 +7,8 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 
 use hil_log::{Tap, Visited, visit_messages};
-use plant_emulator::Partition;
 use plant_emulator::record::EmulatorRecord;
+use plant_model::Partition;
 use serde::{Deserialize, Serialize};
 
 use crate::cycle::Stats;
@@ -323,7 +323,7 @@ struct TruthRow {
     q_m: Option<f64>,
     q_l: Option<f64>,
     gap_rad: Option<f64>,
-    mode: Option<plant_emulator::BacklashMode>,
+    mode: Option<plant_model::BacklashMode>,
 }
 
 #[derive(Deserialize)]
@@ -445,7 +445,7 @@ impl Recorded {
                     r.q_m?,
                     r.q_l?,
                     r.gap_rad?,
-                    r.mode? == plant_emulator::BacklashMode::Contact,
+                    r.mode? == plant_model::BacklashMode::Contact,
                 ))
             })
             .collect()

@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use can_protocol::drive_config::DriveConfig;
-use plant_emulator::{Partition, PlantParams};
+use plant_model::{Partition, PlantParams};
 use serde::{Deserialize, Serialize};
 
 use crate::design::{Gains, Weights};
@@ -275,7 +275,7 @@ impl Default for ReferenceConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
     /// Duration of a run \[s\] (paper: 10); `"inf"`: until a signal or a fault.
-    #[serde(with = "plant_emulator::params::maybe_infinite")]
+    #[serde(with = "plant_model::params::maybe_infinite")]
     pub duration_s: f64,
 }
 

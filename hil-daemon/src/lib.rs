@@ -6,7 +6,7 @@
 //!
 //! ```
 //! use hil_daemon::design::{design_continuous, report, Weights};
-//! use plant_emulator::{Partition, PlantParams};
+//! use plant_model::{Partition, PlantParams};
 //!
 //! let plant = PlantParams::paper();
 //! let d = design_continuous(&plant, Partition::ContactLow, &Weights::paper(), 1e-3).unwrap();

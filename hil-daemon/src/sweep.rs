@@ -604,7 +604,7 @@ fn write_csv(out: &Path, axes: &[Axis], rows: &[Row]) -> Result<PathBuf, SweepEr
         message: e.to_string(),
     };
     let mut w = csv::Writer::from_path(&path).map_err(|e| fail(&e))?;
-    let partitions: Vec<&str> = plant_emulator::Partition::ALL
+    let partitions: Vec<&str> = plant_model::Partition::ALL
         .iter()
         .map(|p| p.name())
         .collect();

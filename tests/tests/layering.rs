@@ -132,18 +132,9 @@ fn can_protocol_modules_import_each_other_without_a_cycle() {
     assert!(graph["sdo"].contains("frame"), "{graph:?}");
 }
 
-/// What hil-daemon may use of plant-emulator: the plant model (for the design tools and
-/// the analysis) and the embedded emulated drive (for the run's wiring).
-const PLANT_MODEL: [&str; 8] = [
-    "PlantParams",
-    "Partition",
-    "LinearisedFriction",
-    "Submodel",
-    "BacklashMode",
-    "VelocityRegime",
-    "params",
-    "physics",
-];
+/// What hil-daemon may use of plant-emulator: the embedded emulated drive (for the run's
+/// wiring), nothing else. The plant model is `plant-model`'s, which the design and the
+/// emulator both use.
 const EMBEDDED_DRIVE: [&str; 6] = [
     "EmulatorFile",
     "EmulatorConfig",
@@ -154,34 +145,65 @@ const EMBEDDED_DRIVE: [&str; 6] = [
 ];
 
 #[test]
-fn hil_daemon_uses_plant_emulator_only_for_the_plant_model_and_the_embedded_drive() {
+fn hil_daemon_uses_plant_emulator_only_for_the_embedded_drive() {
     let src = Path::new(ROOT).join("hil-daemon/src");
     let mut files = Vec::new();
     rust_files(&src, &mut files);
     let mut seen = BTreeSet::new();
+    let mut model = BTreeSet::new();
     for f in &files {
         if f.ends_with("tests.rs") {
             continue;
         }
-        for p in paths_after(&code(f), "plant_emulator") {
-            let allowed = PLANT_MODEL
+        let code = code(f);
+        for p in paths_after(&code, "plant_emulator") {
+            let allowed = EMBEDDED_DRIVE
                 .iter()
-                .chain(&EMBEDDED_DRIVE)
                 .any(|a| p == *a || p.starts_with(&format!("{a}::")));
             assert!(
                 allowed,
-                "{}: plant_emulator::{p} is neither the plant model nor the embedded drive",
+                "{}: plant_emulator::{p} is not the embedded drive (the plant model is plant_model's)",
                 f.display()
             );
             seen.insert(p);
         }
+        model.extend(paths_after(&code, "plant_model"));
     }
-    // The check sees uses at all (the design uses the plant's parameters).
-    assert!(seen.contains("PlantParams"), "{seen:?}");
+    // The check sees uses at all: the embedded drive, and the design's plant parameters.
+    assert!(seen.contains("runner::InProcEmulator"), "{seen:?}");
+    assert!(model.contains("PlantParams"), "{model:?}");
     // And catches one that is not allowed.
     let bad = paths_after(
         "use plant_emulator::{Partition, drive_config::DriveConfig};",
         "plant_emulator",
     );
     assert_eq!(bad, ["Partition", "drive_config::DriveConfig"]);
+}
+
+/// The packages a package's manifest depends on (its `[dependencies]` table).
+fn dependencies(package: &str) -> BTreeSet<String> {
+    let text = std::fs::read_to_string(Path::new(ROOT).join(package).join("Cargo.toml")).unwrap();
+    let manifest: toml::Table = text.parse().unwrap();
+    manifest
+        .get("dependencies")
+        .and_then(|d| d.as_table())
+        .map(|d| d.keys().cloned().collect())
+        .unwrap_or_default()
+}
+
+/// The crates along concerns keep their places: the plant model needs no bus, log or
+/// drive; the emulator never depends on the daemon; the daemon's real-time library links
+/// no plotting, thread pool, progress bars or CSV.
+#[test]
+fn crates_depend_along_their_concerns() {
+    let model = dependencies("plant-model");
+    for d in ["can-protocol", "hil-log", "plant-emulator", "hil-daemon"] {
+        assert!(!model.contains(d), "plant-model depends on {d}");
+    }
+    let emulator = dependencies("plant-emulator");
+    assert!(emulator.contains("plant-model"), "{emulator:?}");
+    assert!(
+        !emulator.contains("hil-daemon"),
+        "plant-emulator depends on hil-daemon"
+    );
 }

@@ -23,7 +23,7 @@
 //! impact map when the gap closes.
 
 use nalgebra::{DMatrix, DVector};
-use plant_emulator::{Partition, PlantParams};
+use plant_model::{Partition, PlantParams};
 use serde::Serialize;
 
 use super::lmi::{Affine, FarkasCheck, Problem, Vars};

@@ -2,7 +2,7 @@
 //! delay of synchronous PDOs, plus the sampled closed loop of any gain set.
 
 use nalgebra::DMatrix;
-use plant_emulator::{Partition, PlantParams, Submodel};
+use plant_model::{Partition, PlantParams, Submodel};
 use serde::Serialize;
 
 use super::riccati::{self, RiccatiError, RiccatiSolution};

@@ -12,7 +12,7 @@
 //!    spectral radius, stable if below 1.
 
 use nalgebra::DMatrix;
-use plant_emulator::{LinearisedFriction, Partition, PlantParams};
+use plant_model::{LinearisedFriction, Partition, PlantParams};
 use serde::Serialize;
 
 use super::lq::{self, Design, DesignKind, Gains, Weights};

@@ -28,7 +28,7 @@
 //! shortest cycle the bus carries.
 
 use nalgebra::{DMatrix, DVector};
-use plant_emulator::{Partition, PlantParams};
+use plant_model::{Partition, PlantParams};
 use serde::Serialize;
 
 use super::certify::{self, Certification};

@@ -146,7 +146,7 @@ fn designed(cfg: &Config) -> Result<design::Design, design::DesignError> {
     let p = cfg
         .controller
         .design
-        .unwrap_or(plant_emulator::Partition::ContactLow);
+        .unwrap_or(plant_model::Partition::ContactLow);
     let w = cfg.controller.weights();
     let d = if cfg.controller.discrete {
         design::design_discrete(&cfg.plant, p, &w, period)?

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use hil_daemon::Config;
 use hil_daemon::design::{self, DesignKind};
-use plant_emulator::Partition;
+use plant_model::Partition;
 
 // The flags of `hil-daemon design` (the command's about is its variant's doc comment).
 #[derive(clap::Args, Debug)]
