@@ -38,7 +38,7 @@ command -v systemd-analyze >/dev/null || missing="$missing systemd"
 command -v strace >/dev/null || missing="$missing strace"
 # Foxglove's MCAP reader runs on Node (tests/tests/mcap_interop.rs).
 command -v npm >/dev/null || missing="$missing nodejs npm"
-# The `lmi` feature's SDP solver links the system's OpenBLAS (hil-daemon/build.rs).
+# The `lmi` feature's SDP solver links the system's OpenBLAS (control-design/build.rs).
 # (grep reads it all: with pipefail, `grep -q` quitting early fails the pipeline by SIGPIPE.)
 ldconfig -p 2>/dev/null | grep 'libopenblas\.so ' >/dev/null || missing="$missing libopenblas-dev"
 missing=$(echo $missing)

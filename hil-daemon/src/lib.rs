@@ -21,7 +21,7 @@ pub mod check;
 pub mod config;
 pub mod controller;
 pub mod cycle;
-pub mod design;
+pub use control_design as design;
 pub mod drive_plan;
 pub mod export;
 pub mod log;

@@ -312,7 +312,7 @@ pub fn render(r: &Report) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::design::lq::{design_continuous, design_discrete};
+    use crate::lq::{design_continuous, design_discrete};
 
     fn row(r: &Report, p: Partition) -> &StabilityRow {
         r.stability.iter().find(|x| x.partition == p).unwrap()

@@ -530,10 +530,10 @@ mod tests {
         // partitions: no common P for the sampled loop can exist, and the certificate says
         // so with a dual certificate.
         let plant = PlantParams::paper();
-        let d = super::super::design_continuous(
+        let d = crate::design_continuous(
             &plant,
             Partition::ContactLow,
-            &super::super::Weights::paper(),
+            &crate::Weights::paper(),
             1e-3,
         )
         .expect("design");

@@ -1,7 +1,9 @@
+#![deny(missing_docs)]
 //! LQ design and hybrid stability analysis (seed sections 2-3), plus what a sampled CAN
 //! loop needs: zero-order hold, the one-period PDO delay, and a delay-aware discrete design.
 //!
-//! Independent of the bus: `hil-daemon design` runs it before anything touches a drive.
+//! Independent of the bus and of the emulator: `hil-daemon design` runs it before anything
+//! touches a drive, on the plant model of `plant-model`.
 
 #[cfg(feature = "lmi")]
 pub mod certify;

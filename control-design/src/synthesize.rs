@@ -673,7 +673,7 @@ mod tests {
         assert!(c.sampled.feasible, "{:?}", c.sampled);
         for p in Partition::ALL {
             let a = lq::sampled_closed_loop(&p.submodel(&plant), 500e-6, &g);
-            assert!(super::super::riccati::spectral_radius(&a) < 1.0, "{p}");
+            assert!(crate::riccati::spectral_radius(&a) < 1.0, "{p}");
         }
         // Each LMI holds at the solution to the solver's accuracy.
         assert!(
@@ -698,11 +698,15 @@ mod tests {
         let s = synthesize(&plant, &request(500e-6));
         let src = "[cycle]\nperiod_us = 1000\n[controller]\ndesign = \"CM-low\"\nq = [100.0, 2.5, 100.0]\nr = 1.0\n[run]\nduration_s = 2.0\n";
         let text = config_text(src, "x.toml", &s).expect("text");
-        let cfg: crate::Config = crate::Config::parse(&text).expect("loads");
-        assert_eq!(cfg.cycle.period_us, 500);
-        assert_eq!(cfg.controller.gains, s.gains);
-        assert_eq!(cfg.controller.design, None);
-        assert_eq!(cfg.run.duration_s, 2.0);
+        // The config's own loader reads it too: the design CLI test (`design_cli.rs`).
+        let cfg: toml::Table = text.parse().expect("TOML");
+        assert_eq!(cfg["cycle"]["period_us"].as_integer(), Some(500));
+        let g = s.gains.expect("gains");
+        let gains = &cfg["controller"]["gains"];
+        assert_eq!(gains["kp"].as_float(), Some(g.kp));
+        assert_eq!(gains["ki"].as_float(), Some(g.ki));
+        assert!(cfg["controller"].get("design").is_none());
+        assert_eq!(cfg["run"]["duration_s"].as_float(), Some(2.0));
         assert!(text.starts_with("# Synthesised by"));
     }
 }
