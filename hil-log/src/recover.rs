@@ -2,7 +2,7 @@
 
 use super::*;
 
-/// What [`recover`] wrote.
+/// What [`recover()`] wrote.
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
 pub struct Recovered {
     /// Messages copied: every whole message the input had.
@@ -32,7 +32,7 @@ pub fn partial_path(path: &Path) -> PathBuf {
     PathBuf::from(name)
 }
 
-/// [`recover`], which stops when `stop` says so (it is asked before each record: a
+/// [`recover()`], which stops when `stop` says so (it is asked before each record: a
 /// signal's flag), with no output written ([`ReadError::Stopped`]).
 pub fn recover_until(
     input: &Path,
