@@ -22,9 +22,9 @@ echo "== machine: $(nproc) cores, kernel $(uname -r), $(date -u +%F)"
 cargo build --release --workspace --bins
 if ! $only_vcan; then
   cargo bench -p hil-daemon --bench micro
-  cargo bench -p hil-daemon --bench system
+  cargo bench -p hil-cli --bench system
 fi
-exe=$(cargo bench -p hil-daemon --bench vcan_turnaround --no-run --message-format=json \
+exe=$(cargo bench -p hil-cli --bench vcan_turnaround --no-run --message-format=json \
   | grep -o '"executable":"[^"]*/vcan_turnaround-[0-9a-f]*"' | sed 's/^"executable":"//; s/"$//' | tail -n 1)
 [ -n "$exe" ] || { echo "tests/bench.sh: could not find the vcan bench binary" >&2; exit 1; }
 tests/vm/vcan-suite.sh -- "$exe"

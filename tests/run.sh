@@ -89,7 +89,7 @@ if ! $only_vcan; then
   # The one path a plain build has and the full one has not: design --certify naming the
   # feature it lacks.
   step "hil-daemon's design tests without the lmi feature"
-  cargo test -p hil-daemon --test design_cli
+  cargo test -p hil-cli --test design_cli
   # A figure, not a pass mark: the cycle thread's system calls per cycle.
   cat target/tmp/cycle-syscalls.txt 2>/dev/null || true
 fi

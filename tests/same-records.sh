@@ -16,8 +16,8 @@ work=$(mktemp -d)
 trap 'git worktree remove --force "$work/base" >/dev/null 2>&1 || true; rm -rf "$work"' EXIT
 git worktree add --detach "$work/base" "$base" >/dev/null
 target=$PWD/target
-( cd "$work/base" && CARGO_TARGET_DIR="$target/same-records-base" cargo build -q -p hil-daemon --bin hil-daemon )
-cargo build -q -p hil-daemon --bin hil-daemon
+( cd "$work/base" && CARGO_TARGET_DIR="$target/same-records-base" cargo build -q --bin hil-daemon )
+cargo build -q --bin hil-daemon
 runs() { # BIN OUT
   mkdir -p "$2"
   for c in paper-exp1 paper-exp2 robust-1khz; do

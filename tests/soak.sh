@@ -36,7 +36,7 @@ plan="priority = 80\nlock_memory = true\ncpu = $last_cpu\ndrive_cpu = $last_cpu\
 { sed "/^\[cycle\]/a $plan" "$config"
   printf '\n[logging]\nmax_file_mb = 100\n\n[limits]\nmax_missed_feedback = 50\n'; } > "$cfg"
 
-cargo build --release -p hil-daemon --bin hil-daemon
+cargo build --release --bin hil-daemon
 echo "== soak: $seconds s realtime at the config's period, $(nproc) cores, kernel $(uname -r), $(date -u +%FT%TZ)"
 target/release/hil-daemon run --config "$cfg" --pace realtime --duration "$seconds" \
   --mcap "$dir/soak-$stamp.mcap" --json > "$dir/soak-$stamp.json" 2> "$dir/soak-$stamp.log" &

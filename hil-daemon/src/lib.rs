@@ -16,20 +16,16 @@
 //! assert!(bm_high.continuous_stable && !bm_high.discrete_stable); // the PDO delay at 1 kHz
 //! ```
 
-pub mod analyze;
 pub mod check;
 pub mod config;
 pub mod controller;
 pub mod cycle;
 pub use control_design as design;
 pub mod drive_plan;
-pub mod export;
 pub mod log;
 pub mod master;
-pub mod plot;
 pub mod probe;
 pub mod rt_check;
 pub mod run;
-pub mod sweep;
 
 pub use config::Config;

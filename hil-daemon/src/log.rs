@@ -10,6 +10,12 @@ use hil_log::{
 };
 
 pub use hil_log::Direction;
+
+/// The metadata record in which `hil-daemon run` names the run, in both of its MCAPs (an
+/// embedded drive's too; a standalone emulator's log has none).
+pub const RUN_METADATA: &str = "run";
+/// Its key: the run's identity.
+pub const RUN_ID_KEY: &str = "id";
 use serde::Serialize;
 
 use crate::controller::ControlOutput;

@@ -556,13 +556,13 @@ fn forward(_: From, _: &CanFrame) -> Verdict {
 }
 
 /// `analyze` of a daemon MCAP.
-fn analysis(mcap: &Path) -> hil_daemon::analyze::Analysis {
+fn analysis(mcap: &Path) -> hil_workbench::analyze::Analysis {
     let name = mcap.display().to_string();
-    let back = hil_daemon::analyze::read(&name, &std::fs::read(mcap).unwrap()).unwrap();
-    hil_daemon::analyze::analyze(
+    let back = hil_workbench::analyze::read(&name, &std::fs::read(mcap).unwrap()).unwrap();
+    hil_workbench::analyze::analyze(
         (&name, &back),
         None,
-        hil_daemon::analyze::Options {
+        hil_workbench::analyze::Options {
             band_fraction: 0.02,
         },
     )
@@ -1615,11 +1615,11 @@ fn experiment_1_hunts_in_a_stick_slip_limit_cycle_as_the_paper_says() {
     let r = run_through(&cfg, &mcap, forward);
     assert_safe(&r, StopCause::Duration);
     let bytes = std::fs::read(&mcap).unwrap();
-    let back = hil_daemon::analyze::read("exp1", &bytes).unwrap();
-    let a = hil_daemon::analyze::analyze(
+    let back = hil_workbench::analyze::read("exp1", &bytes).unwrap();
+    let a = hil_workbench::analyze::analyze(
         ("exp1", &back),
         None,
-        hil_daemon::analyze::Options::default(),
+        hil_workbench::analyze::Options::default(),
     )
     .unwrap();
     let l = a.limit_cycle.expect("a limit cycle");

@@ -6,9 +6,9 @@
 
 use hil_daemon::config::{Config, Pace};
 use hil_daemon::cycle::StopCause;
-use hil_daemon::export::{ExportError, export};
 use hil_daemon::run::{self, Overrides, RunError};
 use hil_tests::{repo_config, scratch_dir};
+use hil_workbench::export::{ExportError, export};
 
 #[test]
 fn a_sigint_stops_a_run_before_anything_is_begun_and_an_export_with_nothing_replaced() {

@@ -40,6 +40,15 @@ pub use signals::*;
 pub use supervise::*;
 pub use wiring::*;
 
+/// Where a run's records go in place of its two MCAPs (a sweep's runs, which the offline
+/// workbench classifies from the records as they are made): a tap for each log.
+pub trait RunTaps: Send + Sync + std::fmt::Debug {
+    /// The daemon's log's tap.
+    fn daemon(&self) -> Box<dyn hil_log::Tap<DaemonRecord>>;
+    /// The emulator's log's tap.
+    fn emulator(&self) -> Box<dyn hil_log::Tap<EmulatorRecord>>;
+}
+
 /// Command-line overrides of the config.
 #[derive(Clone, Debug, Default)]
 pub struct Overrides {
@@ -60,7 +69,7 @@ pub struct Overrides {
     /// Not a flag: the run's records go to these taps and no MCAP is written (a sweep's
     /// runs that are classified and not kept). The report names the paths the logs would
     /// have had.
-    pub taps: Option<crate::analyze::Taps>,
+    pub taps: Option<std::sync::Arc<dyn RunTaps>>,
 }
 
 /// Why a run could not start or finish.
@@ -210,7 +219,7 @@ pub fn run_with(
         run_id: &run_id,
         mcap: &mcap_path,
         rotation,
-        taps: o.taps.as_ref(),
+        taps: o.taps.as_deref(),
     };
     // The bus first: a bad interface leaves no output behind.
     let wiring = Wiring::open(&cfg, endpoints, &files)?;
@@ -397,7 +406,7 @@ fn daemon_log(
             cfg.logging.compression,
         )?,
     };
-    mcap.metadata(crate::analyze::RUN_METADATA, run_metadata(files.run_id));
+    mcap.metadata(log::RUN_METADATA, run_metadata(files.run_id));
     mcap.metadata("config", files.config_metadata());
     mcap.metadata(
         "design",

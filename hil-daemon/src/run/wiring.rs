@@ -89,7 +89,7 @@ pub(super) fn new_run_id() -> String {
 }
 
 pub(super) fn run_metadata(id: &str) -> BTreeMap<String, String> {
-    BTreeMap::from([(crate::analyze::RUN_ID_KEY.to_owned(), id.to_owned())])
+    BTreeMap::from([(log::RUN_ID_KEY.to_owned(), id.to_owned())])
 }
 
 /// The embedded emulated drive's file, from the daemon's config: its plant, drive,
@@ -133,7 +133,7 @@ pub(super) struct RunFiles<'a> {
     pub(super) mcap: &'a Path,
     pub(super) rotation: hil_log::Rotation,
     /// Taps in place of files (a sweep's runs).
-    pub(super) taps: Option<&'a crate::analyze::Taps>,
+    pub(super) taps: Option<&'a dyn RunTaps>,
 }
 
 impl RunFiles<'_> {
@@ -367,6 +367,6 @@ fn emulator_log(cfg: &Config, files: &RunFiles<'_>) -> Result<McapLog<EmulatorRe
         )?,
     };
     log.metadata("config", files.config_metadata());
-    log.metadata(crate::analyze::RUN_METADATA, run_metadata(files.run_id));
+    log.metadata(log::RUN_METADATA, run_metadata(files.run_id));
     Ok(log)
 }

@@ -141,7 +141,7 @@ fn deleted_runs_log_for_the_classification_only() {
     assert_eq!(logging["compression"].as_str(), Some("lz4"));
     let mut bare = toml::Table::new();
     log_for_classification(&mut bare).unwrap();
-    let logging: crate::config::LoggingConfig = bare["logging"].clone().try_into().unwrap();
+    let logging: hil_daemon::config::LoggingConfig = bare["logging"].clone().try_into().unwrap();
     assert!(!logging.frames && !logging.plant_events);
     assert_eq!(bare["logging"].as_table().unwrap().len(), 2);
 }

@@ -40,23 +40,23 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
     } = args;
     let run_name = run.display().to_string();
     if let Some(out) = &plot {
-        hil_daemon::plot::check_out(out)?;
+        hil_workbench::plot::check_out(out)?;
     }
     // Each log is read (decompressed, parsed) once, for the analysis and the plot;
     // a rotated log's segments as one.
-    let run_back = hil_daemon::analyze::read_path(&run)?;
+    let run_back = hil_workbench::analyze::read_path(&run)?;
     let emu_back = emulator
         .as_deref()
-        .map(hil_daemon::analyze::read_path)
+        .map(hil_workbench::analyze::read_path)
         .transpose()?;
     let emu_name = emulator
         .as_ref()
         .map(|e| e.display().to_string())
         .unwrap_or_default();
-    let a = hil_daemon::analyze::analyze(
+    let a = hil_workbench::analyze::analyze(
         (&run_name, &run_back),
         emu_back.as_ref().map(|e| (emu_name.as_str(), e)),
-        hil_daemon::analyze::Options {
+        hil_workbench::analyze::Options {
             band_fraction: band,
         },
     )?;
@@ -66,10 +66,10 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         );
     }
     if let Some(out) = plot {
-        let samples = hil_daemon::analyze::samples(&run_name, &run_back)?;
+        let samples = hil_workbench::analyze::samples(&run_name, &run_back)?;
         let truth = emu_back
             .as_ref()
-            .map(hil_daemon::analyze::Recorded::truth)
+            .map(hil_workbench::analyze::Recorded::truth)
             .unwrap_or_default();
         let title = format!(
             "{}{}",
@@ -79,7 +79,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
                 .map(|e| format!(" + {}", e.display()))
                 .unwrap_or_default()
         );
-        hil_daemon::plot::plot(&out, &title, samples, &truth)?;
+        hil_workbench::plot::plot(&out, &title, samples, &truth)?;
     }
     if json {
         println!(
@@ -87,7 +87,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
             serde_json::to_string_pretty(&a).context("serialising the analysis")?
         );
     } else {
-        print!("{}", hil_daemon::analyze::render(&a));
+        print!("{}", hil_workbench::analyze::render(&a));
     }
     Ok(0)
 }

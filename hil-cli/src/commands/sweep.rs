@@ -48,7 +48,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         keep_runs,
         band,
     } = args;
-    use hil_daemon::sweep;
+    use hil_workbench::sweep;
     run::watch_signals().context("SIGINT and SIGTERM handlers")?;
     let axes = set
         .iter()

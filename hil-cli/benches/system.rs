@@ -3,7 +3,7 @@
 //! emulation speed the MCAP writers' floor (`system/floor.rs`). Nothing here asserts on a
 //! time.
 //!
-//!   cargo bench -p hil-daemon --bench system
+//!   cargo bench -p hil-cli --bench system
 //!
 //! Environment: `HIL_BENCH_SECONDS` (length of each realtime run, default 60),
 //! `HIL_BENCH_REPEATS` (latency repeats, default 2), `HIL_BENCH_ONLY` (comma-separated
@@ -419,7 +419,7 @@ fn draw_traces(
     cpus: (usize, usize),
 ) -> Result<(), Box<dyn std::error::Error>> {
     use plotters::prelude::*;
-    hil_daemon::plot::font()?;
+    hil_workbench::plot::font()?;
     let root = BitMapBackend::new(path, (1400, 800)).into_drawing_area();
     root.fill(&WHITE)?;
     let panels = root.split_evenly((2, 1));

@@ -14,10 +14,10 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::analyze::{self, Class, Options as AnalyzeOptions};
-use crate::config::{Config, Pace};
-use crate::cycle::StopCause;
-use crate::design;
-use crate::run::{self, Overrides, gains_of};
+use hil_daemon::config::{Config, Pace};
+use hil_daemon::cycle::StopCause;
+use hil_daemon::design;
+use hil_daemon::run::{self, Overrides, gains_of};
 
 mod map;
 
@@ -43,7 +43,7 @@ pub enum SweepError {
     },
     /// The base config.
     #[error(transparent)]
-    Config(#[from] crate::config::ConfigError),
+    Config(#[from] hil_daemon::config::ConfigError),
     /// A grid point whose config does not parse or validate.
     #[error("grid point {point}: {message}")]
     Point {
@@ -192,7 +192,7 @@ fn describe(point: &Point) -> String {
 /// swept.
 fn base_table(path: &Path, axes: &[Axis]) -> Result<(toml::Table, Config), SweepError> {
     let text = std::fs::read_to_string(path).map_err(|source| {
-        SweepError::Config(crate::config::ConfigError::Read {
+        SweepError::Config(hil_daemon::config::ConfigError::Read {
             path: path.to_owned(),
             source,
         })
@@ -388,7 +388,9 @@ fn run_point(
         mcap: Some(mcap.clone()),
         json: true,
         overwrite: true,
-        taps: taps.clone(),
+        taps: taps
+            .clone()
+            .map(|t| std::sync::Arc::new(t) as std::sync::Arc<dyn run::RunTaps>),
         ..Overrides::default()
     };
     let report = match run::run(cfg, path, text, &overrides) {

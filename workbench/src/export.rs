@@ -42,10 +42,10 @@ pub enum ExportError {
     /// The emulator's log is not the run's.
     #[error(transparent)]
     NotTheRun(#[from] crate::analyze::NotTheRun),
-    /// SIGINT or SIGTERM ([`crate::run::watch_signals`]) stopped the export: nothing was
+    /// SIGINT or SIGTERM ([`hil_daemon::run::watch_signals`]) stopped the export: nothing was
     /// written.
     #[error("stopped by {}: nothing written, the directory's files are as they were", .0.name())]
-    Interrupted(crate::cycle::StopCause),
+    Interrupted(hil_daemon::cycle::StopCause),
     /// Writing a CSV file failed.
     #[error("cannot write {}: {source}", path.display())]
     Write {
@@ -168,7 +168,7 @@ fn visit(
     let mut failed = None;
     let read = hil_log::visit_log(path, &mut |topic, at, data| {
         if failed.is_none() {
-            failed = match crate::run::signalled() {
+            failed = match hil_daemon::run::signalled() {
                 Some(cause) => Some(ExportError::Interrupted(cause)),
                 None => each(topic, at, data).err(),
             };

@@ -36,9 +36,9 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         json,
     } = args;
     run::watch_signals().context("SIGINT and SIGTERM handlers")?;
-    let e = match hil_daemon::export::export(&run, emulator.as_deref(), &csv) {
+    let e = match hil_workbench::export::export(&run, emulator.as_deref(), &csv) {
         Ok(e) => e,
-        Err(e @ hil_daemon::export::ExportError::Interrupted(cause)) => {
+        Err(e @ hil_workbench::export::ExportError::Interrupted(cause)) => {
             return Ok(stopped(format!("export {e}"), cause));
         }
         Err(e) => return Err(e.into()),

@@ -11,8 +11,8 @@ use plant_emulator::record::EmulatorRecord;
 use plant_model::Partition;
 use serde::{Deserialize, Serialize};
 
-use crate::cycle::Stats;
-use crate::log::{DaemonRecord, DriveStateRecord};
+use hil_daemon::cycle::Stats;
+use hil_daemon::log::{DaemonRecord, DriveStateRecord};
 
 /// Why a file could not be analysed.
 #[derive(Debug, thiserror::Error)]
@@ -482,17 +482,17 @@ pub struct Taps {
     emulator: Shared,
 }
 
-impl Taps {
-    /// The daemon's log's tap.
-    pub fn daemon(&self) -> Box<dyn Tap<DaemonRecord>> {
+impl hil_daemon::run::RunTaps for Taps {
+    fn daemon(&self) -> Box<dyn Tap<DaemonRecord>> {
         Box::new(self.daemon.clone())
     }
 
-    /// The emulator's log's tap.
-    pub fn emulator(&self) -> Box<dyn Tap<EmulatorRecord>> {
+    fn emulator(&self) -> Box<dyn Tap<EmulatorRecord>> {
         Box::new(self.emulator.clone())
     }
+}
 
+impl Taps {
     /// What each side recorded (the daemon's, the emulator's), taken out: call it when the
     /// run's logs are finished.
     pub fn take(&self) -> (Recorded, Recorded) {
@@ -593,11 +593,7 @@ impl Tap<EmulatorRecord> for Shared {
 /// processes' log clocks are each anchored to the Unix epoch once, at their start.
 const SAME_RUN_SLACK_NS: u64 = 2_000_000_000;
 
-/// The metadata record in which `hil-daemon run` names the run, in both of its MCAPs (an
-/// embedded drive's too; a standalone emulator's log has none).
-pub const RUN_METADATA: &str = "run";
-/// Its key: the run's identity.
-pub const RUN_ID_KEY: &str = "id";
+pub use hil_daemon::log::{RUN_ID_KEY, RUN_METADATA};
 
 /// The run a log names in its [`RUN_METADATA`] (the first, a rotated log has one in each
 /// segment).
@@ -848,7 +844,7 @@ fn reference_start(metadata: &[(String, BTreeMap<String, String>)]) -> Option<f6
         .and_then(|(_, m)| m.get("toml"))?;
     let config: toml::Table = toml::from_str(text).ok()?;
     let reference = match config.get("reference") {
-        None => crate::config::ReferenceConfig::default(),
+        None => hil_daemon::config::ReferenceConfig::default(),
         Some(r) => r.clone().try_into().ok()?,
     };
     Some(reference.start_s)
@@ -1129,7 +1125,7 @@ pub fn render(a: &Analysis) -> String {
     s.push_str(&row("wake latency", &a.wake_latency_us));
     s.push_str(&row("SYNC to feedback", &a.sync_to_feedback_us));
     s.push_str(&row("compute", &a.compute_us));
-    s.extend(crate::cycle::late_syncs_line(a.late_syncs));
+    s.extend(hil_daemon::cycle::late_syncs_line(a.late_syncs));
     s
 }
 
@@ -1356,8 +1352,8 @@ pub(crate) mod tests {
 
     /// [`mcap_of`], each cycle logged at `from_ns` plus its time.
     fn mcap_from(samples: &[Sample], name: &str, from_ns: u64) -> (std::path::PathBuf, Vec<u8>) {
-        use crate::controller::ControlOutput;
-        use crate::log::{self, CycleRecord, DaemonRecord};
+        use hil_daemon::controller::ControlOutput;
+        use hil_daemon::log::{self, CycleRecord, DaemonRecord};
         use hil_log::McapLog;
         let path = std::env::temp_dir().join(format!("analyze-{name}-{}.mcap", std::process::id()));
         let mcap = McapLog::<DaemonRecord>::create(&path, log::channels(), 1 << 16).unwrap();
