@@ -152,31 +152,7 @@ impl SdoServer {
         match (state, request) {
             (_, SdoRequest::Abort { .. }) => None,
             (_, SdoRequest::InitiateUpload { index, sub }) => {
-                let data = match target.sdo_upload(index, sub) {
-                    Ok(d) => d,
-                    Err(code) => return Some(self.abort(index, sub, code)),
-                };
-                if let Some(init) = InitiateData::expedited(&data) {
-                    return Some(self.respond(SdoResponse::InitiateUpload {
-                        index,
-                        sub,
-                        data: init,
-                    }));
-                }
-                let size = Some(data.len() as u32);
-                self.state = State::Uploading {
-                    index,
-                    sub,
-                    data,
-                    offset: 0,
-                    toggle: false,
-                    deadline,
-                };
-                Some(self.respond(SdoResponse::InitiateUpload {
-                    index,
-                    sub,
-                    data: InitiateData::Segmented { size },
-                }))
+                Some(self.initiate_upload(target, index, sub, deadline))
             }
             (
                 State::Uploading {
@@ -192,86 +168,37 @@ impl SdoServer {
                 if requested != toggle {
                     return Some(self.abort(index, sub, SdoAbortCode::ToggleBit));
                 }
-                let end = (offset + 7).min(data.len());
-                let last = end == data.len();
-                let seg = Segment::new(toggle, &data[offset..end], last);
-                if !last {
-                    self.state = State::Uploading {
-                        index,
-                        sub,
-                        data,
-                        offset: end,
-                        toggle: !toggle,
-                        deadline,
-                    };
-                }
-                Some(self.respond(SdoResponse::UploadSegment(seg)))
+                let upload = Upload {
+                    index,
+                    sub,
+                    data,
+                    offset,
+                    toggle,
+                };
+                Some(self.upload_segment(upload, deadline))
             }
-            (_, SdoRequest::InitiateDownload { index, sub, data }) => match data {
-                InitiateData::Expedited { .. } => {
-                    let bytes = data.expedited_bytes().unwrap_or(&[]);
-                    Some(match target.sdo_download(index, sub, bytes) {
-                        Ok(()) => self.respond(SdoResponse::InitiateDownload { index, sub }),
-                        Err(code) => self.abort(index, sub, code),
-                    })
-                }
-                InitiateData::Segmented { size } => {
-                    if size.is_some_and(|s| s as usize > MAX_SEGMENTED_BYTES) {
-                        return Some(self.abort(index, sub, SdoAbortCode::OutOfMemory));
-                    }
-                    if let Err(code) = target.sdo_download_check(index, sub, size) {
-                        return Some(self.abort(index, sub, code));
-                    }
-                    self.state = State::Downloading {
-                        index,
-                        sub,
-                        size,
-                        data: Vec::with_capacity(size.unwrap_or(0) as usize),
-                        toggle: false,
-                        deadline,
-                    };
-                    Some(self.respond(SdoResponse::InitiateDownload { index, sub }))
-                }
-            },
+            (_, SdoRequest::InitiateDownload { index, sub, data }) => {
+                Some(self.initiate_download(target, index, sub, data, deadline))
+            }
             (
                 State::Downloading {
                     index,
                     sub,
                     size,
-                    mut data,
+                    data,
                     toggle,
                     ..
                 },
                 SdoRequest::DownloadSegment(seg),
             ) => {
-                if seg.toggle != toggle {
-                    return Some(self.abort(index, sub, SdoAbortCode::ToggleBit));
-                }
-                data.extend_from_slice(seg.data());
-                if size.is_some_and(|s| data.len() > s as usize) {
-                    return Some(self.abort(index, sub, SdoAbortCode::LengthTooHigh));
-                }
-                if data.len() > MAX_SEGMENTED_BYTES {
-                    return Some(self.abort(index, sub, SdoAbortCode::OutOfMemory));
-                }
-                if !seg.last {
-                    self.state = State::Downloading {
-                        index,
-                        sub,
-                        size,
-                        data,
-                        toggle: !toggle,
-                        deadline,
-                    };
-                    return Some(self.respond(SdoResponse::DownloadSegment { toggle }));
-                }
-                if size.is_some_and(|s| data.len() < s as usize) {
-                    return Some(self.abort(index, sub, SdoAbortCode::LengthTooLow));
-                }
-                Some(match target.sdo_download(index, sub, &data) {
-                    Ok(()) => self.respond(SdoResponse::DownloadSegment { toggle }),
-                    Err(code) => self.abort(index, sub, code),
-                })
+                let download = Download {
+                    index,
+                    sub,
+                    size,
+                    data,
+                    toggle,
+                };
+                Some(self.download_segment(target, download, &seg, deadline))
             }
             // A segment request with no transfer of that kind running.
             (_, SdoRequest::UploadSegment { .. } | SdoRequest::DownloadSegment(_)) => {
@@ -279,4 +206,153 @@ impl SdoServer {
             }
         }
     }
+
+    /// An upload begins: expedited if the value fits, else the first of its segments.
+    fn initiate_upload(
+        &mut self,
+        target: &mut dyn SdoTarget,
+        index: u16,
+        sub: u8,
+        deadline: Instant,
+    ) -> CanFrame {
+        let data = match target.sdo_upload(index, sub) {
+            Ok(d) => d,
+            Err(code) => return self.abort(index, sub, code),
+        };
+        if let Some(init) = InitiateData::expedited(&data) {
+            return self.respond(SdoResponse::InitiateUpload {
+                index,
+                sub,
+                data: init,
+            });
+        }
+        let size = Some(data.len() as u32);
+        self.state = State::Uploading {
+            index,
+            sub,
+            data,
+            offset: 0,
+            toggle: false,
+            deadline,
+        };
+        self.respond(SdoResponse::InitiateUpload {
+            index,
+            sub,
+            data: InitiateData::Segmented { size },
+        })
+    }
+
+    /// The next segment of a running upload (its toggle checked by the caller).
+    fn upload_segment(&mut self, u: Upload, deadline: Instant) -> CanFrame {
+        let end = (u.offset + 7).min(u.data.len());
+        let last = end == u.data.len();
+        let seg = Segment::new(u.toggle, &u.data[u.offset..end], last);
+        let frame = self.respond(SdoResponse::UploadSegment(seg));
+        if !last {
+            self.state = State::Uploading {
+                index: u.index,
+                sub: u.sub,
+                data: u.data,
+                offset: end,
+                toggle: !u.toggle,
+                deadline,
+            };
+        }
+        frame
+    }
+
+    /// A download begins: an expedited one is written at once, a segmented one checked
+    /// (its size, whether the object takes it) before its segments come.
+    fn initiate_download(
+        &mut self,
+        target: &mut dyn SdoTarget,
+        index: u16,
+        sub: u8,
+        data: InitiateData,
+        deadline: Instant,
+    ) -> CanFrame {
+        match data {
+            InitiateData::Expedited { .. } => {
+                let bytes = data.expedited_bytes().unwrap_or(&[]);
+                match target.sdo_download(index, sub, bytes) {
+                    Ok(()) => self.respond(SdoResponse::InitiateDownload { index, sub }),
+                    Err(code) => self.abort(index, sub, code),
+                }
+            }
+            InitiateData::Segmented { size } => {
+                if size.is_some_and(|s| s as usize > MAX_SEGMENTED_BYTES) {
+                    return self.abort(index, sub, SdoAbortCode::OutOfMemory);
+                }
+                if let Err(code) = target.sdo_download_check(index, sub, size) {
+                    return self.abort(index, sub, code);
+                }
+                self.state = State::Downloading {
+                    index,
+                    sub,
+                    size,
+                    data: Vec::with_capacity(size.unwrap_or(0) as usize),
+                    toggle: false,
+                    deadline,
+                };
+                self.respond(SdoResponse::InitiateDownload { index, sub })
+            }
+        }
+    }
+
+    /// A segment of a running download: kept, and with the last the value written.
+    fn download_segment(
+        &mut self,
+        target: &mut dyn SdoTarget,
+        mut d: Download,
+        seg: &Segment,
+        deadline: Instant,
+    ) -> CanFrame {
+        let (index, sub, toggle) = (d.index, d.sub, d.toggle);
+        if seg.toggle != toggle {
+            return self.abort(index, sub, SdoAbortCode::ToggleBit);
+        }
+        d.data.extend_from_slice(seg.data());
+        if d.size.is_some_and(|s| d.data.len() > s as usize) {
+            return self.abort(index, sub, SdoAbortCode::LengthTooHigh);
+        }
+        if d.data.len() > MAX_SEGMENTED_BYTES {
+            return self.abort(index, sub, SdoAbortCode::OutOfMemory);
+        }
+        if !seg.last {
+            self.state = State::Downloading {
+                index,
+                sub,
+                size: d.size,
+                data: d.data,
+                toggle: !toggle,
+                deadline,
+            };
+            return self.respond(SdoResponse::DownloadSegment { toggle });
+        }
+        if d.size.is_some_and(|s| d.data.len() < s as usize) {
+            return self.abort(index, sub, SdoAbortCode::LengthTooLow);
+        }
+        match target.sdo_download(index, sub, &d.data) {
+            Ok(()) => self.respond(SdoResponse::DownloadSegment { toggle }),
+            Err(code) => self.abort(index, sub, code),
+        }
+    }
+}
+
+/// A segmented upload under way.
+struct Upload {
+    index: u16,
+    sub: u8,
+    data: Vec<u8>,
+    offset: usize,
+    toggle: bool,
+}
+
+/// A segmented download under way.
+struct Download {
+    index: u16,
+    sub: u8,
+    size: Option<u32>,
+    data: Vec<u8>,
+    toggle: bool,
 }
