@@ -555,40 +555,11 @@ impl Reader<'_> {
     fn object(&mut self, index: u16, section: &str) -> Result<Option<EdsObject>, EdsError> {
         let line = self.lines.section(section);
         let name = self.text(section, "ParameterName");
-        let code = self.number(section, "ObjectType")?.unwrap_or(0x7);
-        let object_type = match code {
-            0x2 => ObjectType::Domain,
-            0x7 => ObjectType::Var,
-            0x8 => ObjectType::Array,
-            0x9 => ObjectType::Record,
-            0x0 | 0x5 | 0x6 => return Ok(None), // NULL, DEFTYPE, DEFSTRUCT: no data
-            other => {
-                self.warn(
-                    line,
-                    format!("[{section}] ObjectType {other} unknown: skipped"),
-                );
-                return Ok(None);
-            }
+        let Some(object_type) = self.object_type(section, line)? else {
+            return Ok(None);
         };
         if matches!(object_type, ObjectType::Var | ObjectType::Domain) {
-            let entry = if object_type == ObjectType::Domain
-                && self.number(section, "DataType")?.is_none()
-            {
-                Some(EdsEntry {
-                    sub: 0,
-                    name: name.clone(),
-                    data_type: DataType::Domain,
-                    access: Access::parse(&self.text(section, "AccessType")).unwrap_or(Access::Rw),
-                    default: None,
-                    parameter_value: None,
-                    low_limit: None,
-                    high_limit: None,
-                    pdo_mapping: false,
-                    line,
-                })
-            } else {
-                self.entry(section, 0, None)?
-            };
+            let entry = self.var_entry(section, object_type, &name, line)?;
             return Ok(entry.map(|e| EdsObject {
                 index,
                 name,
@@ -603,6 +574,77 @@ impl Reader<'_> {
             );
             return Ok(None);
         }
+        let subs = self.sub_sections(index, section, line)?;
+        let mut entries = Vec::with_capacity(subs.len());
+        for (n, s) in subs {
+            if let Some(e) = self.entry(&s, n, Some(&name))? {
+                entries.push(e);
+            }
+        }
+        if (0x1600..=0x17FF).contains(&index) || (0x1A00..=0x1BFF).contains(&index) {
+            self.complete_mapping_count(section, line, &mut entries);
+        }
+        Ok(Some(EdsObject {
+            index,
+            name,
+            object_type,
+            entries,
+        }))
+    }
+
+    /// The section's object type; `None` for one without data (NULL, DEFTYPE, DEFSTRUCT)
+    /// or unknown (a warning).
+    fn object_type(&mut self, section: &str, line: usize) -> Result<Option<ObjectType>, EdsError> {
+        let code = self.number(section, "ObjectType")?.unwrap_or(0x7);
+        Ok(match code {
+            0x2 => Some(ObjectType::Domain),
+            0x7 => Some(ObjectType::Var),
+            0x8 => Some(ObjectType::Array),
+            0x9 => Some(ObjectType::Record),
+            0x0 | 0x5 | 0x6 => None,
+            other => {
+                self.warn(
+                    line,
+                    format!("[{section}] ObjectType {other} unknown: skipped"),
+                );
+                None
+            }
+        })
+    }
+
+    /// The one entry of a VAR or DOMAIN (a DOMAIN may give no data type).
+    fn var_entry(
+        &mut self,
+        section: &str,
+        object_type: ObjectType,
+        name: &str,
+        line: usize,
+    ) -> Result<Option<EdsEntry>, EdsError> {
+        if object_type == ObjectType::Domain && self.number(section, "DataType")?.is_none() {
+            return Ok(Some(EdsEntry {
+                sub: 0,
+                name: name.to_owned(),
+                data_type: DataType::Domain,
+                access: Access::parse(&self.text(section, "AccessType")).unwrap_or(Access::Rw),
+                default: None,
+                parameter_value: None,
+                low_limit: None,
+                high_limit: None,
+                pdo_mapping: false,
+                line,
+            }));
+        }
+        self.entry(section, 0, None)
+    }
+
+    /// The sub-entry sections of an ARRAY or RECORD (`[1018sub1]`, any case), in order;
+    /// a `SubNumber` missing or not matching them is a warning.
+    fn sub_sections(
+        &mut self,
+        index: u16,
+        section: &str,
+        line: usize,
+    ) -> Result<Vec<(u8, String)>, EdsError> {
         let declared = self.number(section, "SubNumber")?;
         let prefix = format!("{index:04X}SUB").to_ascii_uppercase();
         let mut subs: Vec<(u8, String)> = self
@@ -634,70 +676,59 @@ impl Reader<'_> {
             ),
             _ => {}
         }
-        let mut entries = Vec::with_capacity(subs.len());
-        for (n, s) in subs {
-            if let Some(e) = self.entry(&s, n, Some(&name))? {
-                entries.push(e);
+        Ok(subs)
+    }
+
+    /// A PDO mapping object without its count (sub 0, or its value): the entries that map
+    /// something, with a warning.
+    fn complete_mapping_count(&mut self, section: &str, line: usize, entries: &mut Vec<EdsEntry>) {
+        let mapped = entries
+            .iter()
+            .filter(|e| e.sub > 0)
+            .filter(|e| {
+                matches!(e.parameter_value.as_ref().or(e.default.as_ref()),
+                    Some(RawValue::Number { constant, .. }) if *constant != 0)
+            })
+            .count();
+        let count_value = Some(RawValue::Number {
+            constant: mapped as i128,
+            relative: false,
+        });
+        match entries.iter_mut().find(|e| e.sub == 0) {
+            Some(count) if count.default.is_none() && count.parameter_value.is_none() => {
+                self.warnings.push(Warning {
+                    line: count.line,
+                    message: format!(
+                        "[{section}] mapping count (sub 0) has no value: {mapped}, the entries that map an object"
+                    ),
+                });
+                count.default = count_value;
             }
-        }
-        // A mapping object without its count: count the entries that map something.
-        if (0x1600..=0x17FF).contains(&index) || (0x1A00..=0x1BFF).contains(&index) {
-            let mapped = entries
-                .iter()
-                .filter(|e| e.sub > 0)
-                .filter(|e| {
-                    matches!(e.parameter_value.as_ref().or(e.default.as_ref()),
-                        Some(RawValue::Number { constant, .. }) if *constant != 0)
-                })
-                .count();
-            match entries.iter_mut().find(|e| e.sub == 0) {
-                Some(count) if count.default.is_none() && count.parameter_value.is_none() => {
-                    self.warnings.push(Warning {
-                        line: count.line,
-                        message: format!(
-                            "[{section}] mapping count (sub 0) has no value: {mapped}, the entries that map an object"
-                        ),
-                    });
-                    count.default = Some(RawValue::Number {
-                        constant: mapped as i128,
-                        relative: false,
-                    });
-                }
-                Some(_) => {}
-                None => {
-                    self.warnings.push(Warning {
+            Some(_) => {}
+            None => {
+                self.warnings.push(Warning {
+                    line,
+                    message: format!(
+                        "[{section}] has no mapping count (sub 0): {mapped}, the entries that map an object"
+                    ),
+                });
+                entries.insert(
+                    0,
+                    EdsEntry {
+                        sub: 0,
+                        name: "Number of mapped objects".into(),
+                        data_type: DataType::Unsigned8,
+                        access: Access::Rw,
+                        default: count_value,
+                        parameter_value: None,
+                        low_limit: None,
+                        high_limit: None,
+                        pdo_mapping: false,
                         line,
-                        message: format!(
-                            "[{section}] has no mapping count (sub 0): {mapped}, the entries that map an object"
-                        ),
-                    });
-                    entries.insert(
-                        0,
-                        EdsEntry {
-                            sub: 0,
-                            name: "Number of mapped objects".into(),
-                            data_type: DataType::Unsigned8,
-                            access: Access::Rw,
-                            default: Some(RawValue::Number {
-                                constant: mapped as i128,
-                                relative: false,
-                            }),
-                            parameter_value: None,
-                            low_limit: None,
-                            high_limit: None,
-                            pdo_mapping: false,
-                            line,
-                        },
-                    );
-                }
+                    },
+                );
             }
         }
-        Ok(Some(EdsObject {
-            index,
-            name,
-            object_type,
-            entries,
-        }))
     }
 }
 
