@@ -67,12 +67,26 @@ fn cia301_structure(index: u16) -> Option<ObjectType> {
 /// their sub-entries' types.
 pub fn write_eds(od: &ObjectDictionary, info: &WriteInfo) -> String {
     let mut s = String::new();
-    let d = &info.device;
     let _ = writeln!(s, "; Written by hil-can (CiA 306 v1.3)\n");
     let _ = writeln!(s, "[FileInfo]");
     let _ = writeln!(s, "FileName=device.eds\nFileVersion=1\nFileRevision=0");
     let _ = writeln!(s, "EDSVersion=4.0\nDescription={}", info.description);
     let _ = writeln!(s, "CreatedBy={}\n", info.created_by);
+    device_info(&mut s, &info.device);
+    let _ = writeln!(s, "[DummyUsage]");
+    for n in 1..=7 {
+        let _ = writeln!(s, "Dummy000{n}=0");
+    }
+    let _ = writeln!(s, "\n[Comments]\nLines=0\n");
+    object_lists(&mut s, &od.indices());
+    for index in od.indices() {
+        object(&mut s, od, index, info.node);
+    }
+    s
+}
+
+/// The `[DeviceInfo]` section.
+fn device_info(s: &mut String, d: &DeviceInfo) {
     let _ = writeln!(s, "[DeviceInfo]");
     let _ = writeln!(s, "VendorName={}", d.vendor_name);
     let _ = writeln!(s, "ProductName={}", d.product_name);
@@ -107,12 +121,10 @@ pub fn write_eds(od: &ObjectDictionary, info: &WriteInfo) -> String {
         d.nr_of_tx_pdo,
         u8::from(d.lss_supported)
     );
-    let _ = writeln!(s, "[DummyUsage]");
-    for n in 1..=7 {
-        let _ = writeln!(s, "Dummy000{n}=0");
-    }
-    let _ = writeln!(s, "\n[Comments]\nLines=0\n");
-    let indices = od.indices();
+}
+
+/// The mandatory, optional and manufacturer object lists.
+fn object_lists(s: &mut String, indices: &[u16]) {
     let mandatory: Vec<u16> = [0x1000u16, 0x1001, 0x1018]
         .into_iter()
         .filter(|i| indices.contains(i))
@@ -138,56 +150,58 @@ pub fn write_eds(od: &ObjectDictionary, info: &WriteInfo) -> String {
         }
         s.push('\n');
     }
-    for index in indices {
-        let subs: Vec<_> = od.subs(index).collect();
-        let var =
-            subs.len() == 1 && subs[0].0 == 0 && od.object_name(index) == Some(&subs[0].1.name);
-        let write_entry = |s: &mut String, section: String, sub: u8, e: &crate::od::Entry| {
-            let _ = writeln!(s, "[{section}]");
-            let _ = writeln!(s, "ParameterName={}", e.name);
-            let _ = writeln!(s, "ObjectType=0x7");
-            let _ = writeln!(s, "DataType=0x{:04X}", e.data_type().code());
-            let _ = writeln!(s, "AccessType={}", e.access.as_str());
-            if let Some(v) = value_text(index, sub, &e.value, info.node) {
-                let _ = writeln!(s, "DefaultValue={v}");
-            }
-            if let Some(lo) = e.min {
-                let _ = writeln!(s, "LowLimit={lo}");
-            }
-            if let Some(hi) = e.max {
-                let _ = writeln!(s, "HighLimit={hi}");
-            }
-            let _ = writeln!(s, "PDOMapping={}\n", u8::from(e.pdo_mappable));
-        };
-        if var {
-            write_entry(&mut s, format!("{index:04X}"), 0, subs[0].1);
-            continue;
-        }
-        let first = subs
-            .iter()
-            .find(|(n, _)| *n > 0)
-            .map(|(_, e)| e.data_type());
-        let array = subs.first().is_some_and(|(n, _)| *n == 0)
-            && subs
-                .iter()
-                .filter(|(n, _)| *n > 0)
-                .all(|(_, e)| Some(e.data_type()) == first);
-        let ty = match cia301_structure(index) {
-            Some(ty) => ty,
-            None if array => ObjectType::Array,
-            None => ObjectType::Record,
-        };
-        let _ = writeln!(s, "[{index:04X}]");
-        let _ = writeln!(s, "SubNumber={}", subs.len());
-        let _ = writeln!(
-            s,
-            "ParameterName={}",
-            od.object_name(index).unwrap_or("object")
-        );
-        let _ = writeln!(s, "ObjectType=0x{:X}\n", ty.code());
-        for (sub, e) in subs {
-            write_entry(&mut s, format!("{index:04X}sub{sub:X}"), sub, e);
-        }
+}
+
+/// One object's sections: a VAR's one, or an ARRAY's or RECORD's and each sub-entry's.
+fn object(s: &mut String, od: &ObjectDictionary, index: u16, node: NodeId) {
+    let subs: Vec<_> = od.subs(index).collect();
+    let var = subs.len() == 1 && subs[0].0 == 0 && od.object_name(index) == Some(&subs[0].1.name);
+    if var {
+        entry(s, format!("{index:04X}"), index, 0, subs[0].1, node);
+        return;
     }
-    s
+    let first = subs
+        .iter()
+        .find(|(n, _)| *n > 0)
+        .map(|(_, e)| e.data_type());
+    let array = subs.first().is_some_and(|(n, _)| *n == 0)
+        && subs
+            .iter()
+            .filter(|(n, _)| *n > 0)
+            .all(|(_, e)| Some(e.data_type()) == first);
+    let ty = match cia301_structure(index) {
+        Some(ty) => ty,
+        None if array => ObjectType::Array,
+        None => ObjectType::Record,
+    };
+    let _ = writeln!(s, "[{index:04X}]");
+    let _ = writeln!(s, "SubNumber={}", subs.len());
+    let _ = writeln!(
+        s,
+        "ParameterName={}",
+        od.object_name(index).unwrap_or("object")
+    );
+    let _ = writeln!(s, "ObjectType=0x{:X}\n", ty.code());
+    for (sub, e) in subs {
+        entry(s, format!("{index:04X}sub{sub:X}"), index, sub, e, node);
+    }
+}
+
+/// One entry's section.
+fn entry(s: &mut String, section: String, index: u16, sub: u8, e: &crate::od::Entry, node: NodeId) {
+    let _ = writeln!(s, "[{section}]");
+    let _ = writeln!(s, "ParameterName={}", e.name);
+    let _ = writeln!(s, "ObjectType=0x7");
+    let _ = writeln!(s, "DataType=0x{:04X}", e.data_type().code());
+    let _ = writeln!(s, "AccessType={}", e.access.as_str());
+    if let Some(v) = value_text(index, sub, &e.value, node) {
+        let _ = writeln!(s, "DefaultValue={v}");
+    }
+    if let Some(lo) = e.min {
+        let _ = writeln!(s, "LowLimit={lo}");
+    }
+    if let Some(hi) = e.max {
+        let _ = writeln!(s, "HighLimit={hi}");
+    }
+    let _ = writeln!(s, "PDOMapping={}\n", u8::from(e.pdo_mappable));
 }
