@@ -223,52 +223,9 @@ pub fn common_lyapunov(
     let scaled: Vec<DMatrix<f64>> = a.iter().map(|m| &dinv * m * &dm).collect();
     let n = a[0].nrows();
     let own: Vec<f64> = a.iter().map(|m| own_rate(kind, m)).collect();
-    let (slowest, mut lo, mut hi) = match kind {
-        LoopKind::Sampled => {
-            let slowest = own.iter().copied().fold(0.0, f64::max);
-            let norm = scaled
-                .iter()
-                .map(|m| (m.transpose() * m).symmetric_eigenvalues().max().sqrt())
-                .fold(0.0, f64::max);
-            (slowest, slowest, norm.max(slowest) * (1.0 + 1e-9) + 1e-12)
-        }
-        LoopKind::Continuous => {
-            let slowest = own.iter().copied().fold(f64::INFINITY, f64::min);
-            let sym = scaled
-                .iter()
-                .map(|m| ((m + m.transpose()) * 0.5).symmetric_eigenvalues().max())
-                .fold(f64::NEG_INFINITY, f64::max);
-            // P = I holds at alpha = -max eig(sym A); no P beats the slowest partition.
-            (slowest, -sym - 1e-12, slowest)
-        }
-    };
+    let (slowest, lo, hi) = bracket(kind, &own, &scaled);
     // In scaled states, P = I is a certificate at the safe end of the bracket.
-    let mut best_scaled = DMatrix::<f64>::identity(n, n);
-    let mut solves = 0;
-    let feasible_at = |rate: f64, solves: &mut usize| -> Option<DMatrix<f64>> {
-        let (prob, vars, pv) = problem(kind, &scaled, rate);
-        *solves += 1;
-        let s = prob.solve().ok()?;
-        s.solved.then(|| vars.value(pv, &s.x))
-    };
-    for _ in 0..60 {
-        if (hi - lo).abs() <= 1e-7 * hi.abs().max(1e-3) {
-            break;
-        }
-        let mid = 0.5 * (lo + hi);
-        match (kind, feasible_at(mid, &mut solves)) {
-            (LoopKind::Sampled, Some(p)) => {
-                hi = mid;
-                best_scaled = p;
-            }
-            (LoopKind::Sampled, None) => lo = mid,
-            (LoopKind::Continuous, Some(p)) => {
-                lo = mid;
-                best_scaled = p;
-            }
-            (LoopKind::Continuous, None) => hi = mid,
-        }
-    }
+    let (best_scaled, mut solves) = bisect(kind, &scaled, lo, hi);
     // Back to raw units, normalised to a smallest eigenvalue of 1.
     let p_raw = &dinv * &best_scaled * &dinv;
     let p_raw = (&p_raw + p_raw.transpose()) * 0.5;
@@ -305,21 +262,8 @@ pub fn common_lyapunov(
         LoopKind::Continuous => rate > 0.0,
     };
     let infeasibility = (!feasible).then(|| {
-        let bound = match kind {
-            LoopKind::Sampled => 1.0,
-            LoopKind::Continuous => 0.0,
-        };
-        let (prob, _, _) = problem(kind, &scaled, bound);
         solves += 1;
-        match prob.solve() {
-            Ok(s) => prob.farkas(&s.duals),
-            Err(_) => FarkasCheck {
-                relative_residual: f64::NAN,
-                objective: f64::NAN,
-                min_eigenvalue: f64::NAN,
-                valid: false,
-            },
-        }
+        dual_certificate(kind, &scaled)
     });
     CommonLyapunov {
         kind,
@@ -334,6 +278,87 @@ pub fn common_lyapunov(
         scaled_p_condition: scaled_eigs.max() / scaled_eigs.min(),
         infeasibility,
         solves,
+    }
+}
+
+/// The bracket of the best common rate to bisect: (the slowest partition's own rate, the
+/// end where a P exists, the end past which none can).
+fn bracket(kind: LoopKind, own: &[f64], scaled: &[DMatrix<f64>]) -> (f64, f64, f64) {
+    match kind {
+        LoopKind::Sampled => {
+            let slowest = own.iter().copied().fold(0.0, f64::max);
+            let norm = scaled
+                .iter()
+                .map(|m| (m.transpose() * m).symmetric_eigenvalues().max().sqrt())
+                .fold(0.0, f64::max);
+            (slowest, slowest, norm.max(slowest) * (1.0 + 1e-9) + 1e-12)
+        }
+        LoopKind::Continuous => {
+            let slowest = own.iter().copied().fold(f64::INFINITY, f64::min);
+            let sym = scaled
+                .iter()
+                .map(|m| ((m + m.transpose()) * 0.5).symmetric_eigenvalues().max())
+                .fold(f64::NEG_INFINITY, f64::max);
+            // P = I holds at alpha = -max eig(sym A); no P beats the slowest partition.
+            (slowest, -sym - 1e-12, slowest)
+        }
+    }
+}
+
+/// Bisection on the rate between `lo` and `hi`: the best P found (in scaled states) and the
+/// solves it took. P = I is a certificate at the safe end of the bracket.
+fn bisect(
+    kind: LoopKind,
+    scaled: &[DMatrix<f64>],
+    mut lo: f64,
+    mut hi: f64,
+) -> (DMatrix<f64>, usize) {
+    let n = scaled[0].nrows();
+    let mut best_scaled = DMatrix::<f64>::identity(n, n);
+    let mut solves = 0;
+    let feasible_at = |rate: f64, solves: &mut usize| -> Option<DMatrix<f64>> {
+        let (prob, vars, pv) = problem(kind, scaled, rate);
+        *solves += 1;
+        let s = prob.solve().ok()?;
+        s.solved.then(|| vars.value(pv, &s.x))
+    };
+    for _ in 0..60 {
+        if (hi - lo).abs() <= 1e-7 * hi.abs().max(1e-3) {
+            break;
+        }
+        let mid = 0.5 * (lo + hi);
+        match (kind, feasible_at(mid, &mut solves)) {
+            (LoopKind::Sampled, Some(p)) => {
+                hi = mid;
+                best_scaled = p;
+            }
+            (LoopKind::Sampled, None) => lo = mid,
+            (LoopKind::Continuous, Some(p)) => {
+                lo = mid;
+                best_scaled = p;
+            }
+            (LoopKind::Continuous, None) => hi = mid,
+        }
+    }
+    (best_scaled, solves)
+}
+
+/// The dual certificate that no common P exists at the stability bound, checked against
+/// the LMIs' own matrices (Farkas); not valid where the solver gave none.
+fn dual_certificate(kind: LoopKind, scaled: &[DMatrix<f64>]) -> FarkasCheck {
+    let bound = match kind {
+        LoopKind::Sampled => 1.0,
+        LoopKind::Continuous => 0.0,
+    };
+    let (prob, _, _) = problem(kind, scaled, bound);
+    match prob.solve() {
+        Ok(s) => prob.farkas(&s.duals),
+        Err(_) => FarkasCheck {
+            relative_residual: f64::NAN,
+            objective: f64::NAN,
+            min_eigenvalue: f64::NAN,
+            valid: false,
+        },
     }
 }
 

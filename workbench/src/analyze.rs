@@ -908,53 +908,7 @@ pub fn analyze(
     } else {
         0.0
     };
-    let partitions = match emulator {
-        None => None,
-        Some(e) => {
-            // The run's SYNCs: from a period before its first cycle (that cycle's SYNC is
-            // logged before the cycle) to its last cycle; not the safe stop's after it, nor
-            // another run's in the same emulator log (a standalone emulator serves many).
-            let (first_ns, last_ns) = (
-                back.first_cycle_ns.unwrap_or(0),
-                back.last_cycle_ns.unwrap_or(u64::MAX),
-            );
-            let from = first_ns.saturating_sub((period * 1e9) as u64);
-            let mut rows = e
-                .truth
-                .iter()
-                .filter(|r| (from..=last_ns).contains(&r.at_ns))
-                .peekable();
-            // Each SYNC sample's partition holds until the next sample, in the plant's
-            // own time (a skipped or late SYNC does not stretch or shrink it); the last
-            // sample holds as long as the one before it.
-            let mut seconds: BTreeMap<String, f64> = Partition::ALL
-                .iter()
-                .map(|p| (p.name().to_owned(), 0.0))
-                .collect();
-            let mut held = period;
-            while let Some(row) = rows.next() {
-                if let Some(next) = rows.peek() {
-                    held = next.t_s - row.t_s;
-                }
-                *seconds.entry(row.partition.name().to_owned()).or_default() += held.max(0.0);
-            }
-            let total: f64 = seconds.values().sum();
-            Some(
-                seconds
-                    .into_iter()
-                    .map(|(k, sec)| {
-                        (
-                            k,
-                            PartitionTime {
-                                seconds: sec,
-                                fraction: if total > 0.0 { sec / total } else { 0.0 },
-                            },
-                        )
-                    })
-                    .collect(),
-            )
-        }
-    };
+    let partitions = emulator.map(|e| time_in_partitions(back, e, period));
     // 0.1 mrad: a tenth of the paper's backlash gap, so chatter inside the gap counts.
     // From the first crossing of the reference, where hunting can start: a stick-slip
     // hunt can take tens of seconds a period.
@@ -965,26 +919,7 @@ pub fn analyze(
         .rev()
         .find(|(name, _)| name == "stop")
         .and_then(|(_, m)| m.get("cause").cloned());
-    let t0_ns = back.first_cycle_ns.unwrap_or(0);
-    let (mut emcys, mut can_errors) = (Vec::new(), BTreeMap::new());
-    for (at, row) in &back.drive_state {
-        match row {
-            DriveStateRow::Emcy {
-                code,
-                register,
-                meaning,
-            } => emcys.push(EmcySeen {
-                t_s: (*at as f64 - t0_ns as f64) * 1e-9,
-                code: *code,
-                register: *register,
-                meaning: meaning.clone(),
-            }),
-            DriveStateRow::CanError { class } => {
-                *can_errors.entry(class.clone()).or_insert(0) += 1;
-            }
-            DriveStateRow::Other => {}
-        }
-    }
+    let (emcys, can_errors) = drive_events(back);
     let tail_from = last.t_s - ((last.t_s - first.t_s) * 0.3).max(1.0);
     let tail: Vec<&Sample> = s.iter().filter(|x| x.t_s >= tail_from).collect();
     let saturated_fraction =
@@ -1027,6 +962,80 @@ pub fn analyze(
         emcys,
         can_errors,
     })
+}
+
+/// The time the plant spent in each partition during the run's cycles, from the
+/// emulator's SYNC samples.
+fn time_in_partitions(
+    back: &Recorded,
+    e: &Recorded,
+    period: f64,
+) -> BTreeMap<String, PartitionTime> {
+    // The run's SYNCs: from a period before its first cycle (that cycle's SYNC is
+    // logged before the cycle) to its last cycle; not the safe stop's after it, nor
+    // another run's in the same emulator log (a standalone emulator serves many).
+    let (first_ns, last_ns) = (
+        back.first_cycle_ns.unwrap_or(0),
+        back.last_cycle_ns.unwrap_or(u64::MAX),
+    );
+    let from = first_ns.saturating_sub((period * 1e9) as u64);
+    let mut rows = e
+        .truth
+        .iter()
+        .filter(|r| (from..=last_ns).contains(&r.at_ns))
+        .peekable();
+    // Each SYNC sample's partition holds until the next sample, in the plant's
+    // own time (a skipped or late SYNC does not stretch or shrink it); the last
+    // sample holds as long as the one before it.
+    let mut seconds: BTreeMap<String, f64> = Partition::ALL
+        .iter()
+        .map(|p| (p.name().to_owned(), 0.0))
+        .collect();
+    let mut held = period;
+    while let Some(row) = rows.next() {
+        if let Some(next) = rows.peek() {
+            held = next.t_s - row.t_s;
+        }
+        *seconds.entry(row.partition.name().to_owned()).or_default() += held.max(0.0);
+    }
+    let total: f64 = seconds.values().sum();
+    seconds
+        .into_iter()
+        .map(|(k, sec)| {
+            (
+                k,
+                PartitionTime {
+                    seconds: sec,
+                    fraction: if total > 0.0 { sec / total } else { 0.0 },
+                },
+            )
+        })
+        .collect()
+}
+
+/// The drive's EMCYs (timed from the first cycle) and error frames by class.
+fn drive_events(back: &Recorded) -> (Vec<EmcySeen>, BTreeMap<String, u64>) {
+    let t0_ns = back.first_cycle_ns.unwrap_or(0);
+    let (mut emcys, mut can_errors) = (Vec::new(), BTreeMap::new());
+    for (at, row) in &back.drive_state {
+        match row {
+            DriveStateRow::Emcy {
+                code,
+                register,
+                meaning,
+            } => emcys.push(EmcySeen {
+                t_s: (*at as f64 - t0_ns as f64) * 1e-9,
+                code: *code,
+                register: *register,
+                meaning: meaning.clone(),
+            }),
+            DriveStateRow::CanError { class } => {
+                *can_errors.entry(class.clone()).or_insert(0) += 1;
+            }
+            DriveStateRow::Other => {}
+        }
+    }
+    (emcys, can_errors)
 }
 
 /// The human-readable report.
