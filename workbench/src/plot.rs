@@ -144,72 +144,10 @@ pub fn plot(
         .map_err(|e| err(e.to_string()))?;
     let panels = body.split_evenly((4, 1));
     let t = range(s.iter().map(|x| x.t_s));
-    let draw = |area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
-                caption: &str,
-                y_label: &str,
-                series: Vec<Trace<'_>>,
-                shade: &[(f64, f64)]|
-     -> Result<(), String> {
-        let y = range(series.iter().flat_map(|(_, _, v)| v.iter().map(|p| p.1)));
-        let mut chart = ChartBuilder::on(area)
-            .caption(caption, ("sans-serif", 20))
-            .margin(10)
-            .x_label_area_size(35)
-            .y_label_area_size(80)
-            .build_cartesian_2d(t.clone(), y.clone())
-            .map_err(|e| e.to_string())?;
-        chart
-            .configure_mesh()
-            .x_desc("t [s]")
-            .y_desc(y_label)
-            .label_style(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
-        let fill = RGBColor(255, 220, 160).mix(0.6);
-        chart
-            .draw_series(
-                shade
-                    .iter()
-                    .map(|&(a, b)| Rectangle::new([(a, y.start), (b, y.end)], fill.filled())),
-            )
-            .map_err(|e| e.to_string())?;
-        for (name, color, points) in series {
-            chart
-                .draw_series(LineSeries::new(
-                    envelope(points, 1200),
-                    color.stroke_width(1),
-                ))
-                .map_err(|e| e.to_string())?
-                .label(name)
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
-                });
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
-        Ok(())
+    let draw = |area: &Area<'_>, caption: &str, y_label: &str, series, shade: &[(f64, f64)]| {
+        panel(area, t.clone(), caption, y_label, series, shade)
     };
-    // Contact intervals from the truth.
-    let mut contact = Vec::new();
-    let mut start = None;
-    for w in truth {
-        match (w.4, start) {
-            (true, None) => start = Some(w.0),
-            (false, Some(a)) => {
-                contact.push((a, w.0));
-                start = None;
-            }
-            _ => {}
-        }
-    }
-    if let (Some(a), Some(last)) = (start, truth.last()) {
-        contact.push((a, last.0));
-    }
+    let contact = contact_intervals(truth);
     let mut positions = vec![
         (
             "reference",
@@ -275,6 +213,84 @@ pub fn plot(
     }
     root.present().map_err(|e| err(e.to_string()))?;
     Ok(())
+}
+
+/// A drawing area of the figure.
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// One panel: `series` over `t`, each as its min/max envelope, with `shade`'s intervals
+/// shaded behind them.
+fn panel(
+    area: &Area<'_>,
+    t: std::ops::Range<f64>,
+    caption: &str,
+    y_label: &str,
+    series: Vec<Trace<'_>>,
+    shade: &[(f64, f64)],
+) -> Result<(), String> {
+    let y = range(series.iter().flat_map(|(_, _, v)| v.iter().map(|p| p.1)));
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(80)
+        .build_cartesian_2d(t.clone(), y.clone())
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_mesh()
+        .x_desc("t [s]")
+        .y_desc(y_label)
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| e.to_string())?;
+    let fill = RGBColor(255, 220, 160).mix(0.6);
+    chart
+        .draw_series(
+            shade
+                .iter()
+                .map(|&(a, b)| Rectangle::new([(a, y.start), (b, y.end)], fill.filled())),
+        )
+        .map_err(|e| e.to_string())?;
+    for (name, color, points) in series {
+        chart
+            .draw_series(LineSeries::new(
+                envelope(points, 1200),
+                color.stroke_width(1),
+            ))
+            .map_err(|e| e.to_string())?
+            .label(name)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(|e| e.to_string())?;
+    Ok(())
+}
+
+/// The intervals the truth shows the gear in contact (`w.4`), the last one to its end.
+fn contact_intervals(truth: &[(f64, f64, f64, f64, bool)]) -> Vec<(f64, f64)> {
+    let mut contact = Vec::new();
+    let mut start = None;
+    for w in truth {
+        match (w.4, start) {
+            (true, None) => start = Some(w.0),
+            (false, Some(a)) => {
+                contact.push((a, w.0));
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    if let (Some(a), Some(last)) = (start, truth.last()) {
+        contact.push((a, last.0));
+    }
+    contact
 }
 
 #[cfg(test)]

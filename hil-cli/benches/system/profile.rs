@@ -222,6 +222,62 @@ fn pct(v: &mut [i64], q: f64) -> f64 {
     v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1] as f64 / 1e3
 }
 
+/// One thread's row of the table: its late wake-ups, where each went (the timer late on an
+/// idle or a busy CPU, or the thread run late), and the steal near them.
+fn thread_row(label: &str, cpu: usize, w: &[Wake], steal: &StealSamples, tick_ns: f64) {
+    // Steal on `cpu` within 10 ms either side of t: the sample windows that saw it grow.
+    let stolen_near = |cpu: usize, t: i64| {
+        steal.windows(2).any(|w| {
+            w[1].0 >= t - 10_000_000
+                && w[0].0 <= t + 10_000_000
+                && w[1].1.get(cpu) > w[0].1.get(cpu)
+        })
+    };
+    let late: Vec<&Wake> = w.iter().filter(|w| w.run - w.expires > LATE_NS).collect();
+    let timer_late = |w: &&&Wake| (w.irq - w.expires) >= (w.run - w.irq);
+    let idle = late
+        .iter()
+        .filter(timer_late)
+        .filter(|w| w.irq_context == "swapper")
+        .count();
+    let busy = late.iter().filter(timer_late).count() - idle;
+    let run_late = late.len() - idle - busy;
+    let near = late.iter().filter(|w| stolen_near(w.cpu, w.irq)).count();
+    let mut total: Vec<i64> = w.iter().map(|w| w.run - w.expires).collect();
+    let mut td: Vec<i64> = w.iter().map(|w| w.irq - w.expires).collect();
+    let mut sd: Vec<i64> = w.iter().map(|w| w.run - w.wake).collect();
+    let stolen = match (steal.first(), steal.last()) {
+        (Some(a), Some(b)) => {
+            b.1.get(cpu).copied().unwrap_or(0) as f64 - a.1.get(cpu).copied().unwrap_or(0) as f64
+        }
+        _ => f64::NAN,
+    };
+    println!(
+        "| {label} (CPU {cpu}) | {} | {:.0} / {:.0} / {:.0} us | {} | {idle} | {busy} | {run_late} | {near} | {:.0} / {:.0} / {:.0} us | {:.0} / {:.0} / {:.0} us | {:.0} ms |",
+        w.len(),
+        pct(&mut total, 0.5),
+        pct(&mut total, 0.99),
+        pct(&mut total, 1.0),
+        late.len(),
+        pct(&mut td, 0.5),
+        pct(&mut td, 0.99),
+        pct(&mut td, 1.0),
+        pct(&mut sd, 0.5),
+        pct(&mut sd, 0.99),
+        pct(&mut sd, 1.0),
+        stolen * tick_ns / 1e6
+    );
+    let mut before: HashMap<&str, usize> = HashMap::new();
+    for w in late.iter().filter(|w| !timer_late(w)) {
+        *before.entry(w.prev.as_str()).or_default() += 1;
+    }
+    if !before.is_empty() {
+        let mut b: Vec<_> = before.into_iter().collect();
+        b.sort_by_key(|e| std::cmp::Reverse(e.1));
+        println!("  {label}, run late: ran just before: {b:?}");
+    }
+}
+
 /// Runs the daemon (`config`, its threads on `daemon_cpu`) and cyclictest (`ct_cpu`)
 /// for `seconds` under perf and prints where their late wake-ups went.
 pub fn profile(dir: &Path, config: &Path, seconds: u64, daemon_cpu: usize, ct_cpu: usize) {
@@ -297,68 +353,16 @@ pub fn profile(dir: &Path, config: &Path, seconds: u64, daemon_cpu: usize, ct_cp
             .map(|(_, w)| w.clone())
             .unwrap_or_default()
     };
-    let tick_ns = tick_ns();
-    // Steal on `cpu` within 10 ms either side of t: the sample windows that saw it grow.
-    let stolen_near = |cpu: usize, t: i64| {
-        steal.windows(2).any(|w| {
-            w[1].0 >= t - 10_000_000
-                && w[0].0 <= t + 10_000_000
-                && w[1].1.get(cpu) > w[0].1.get(cpu)
-        })
-    };
     println!(
         "| thread | wake-ups | expiry to running p50 / p99 / max | late > 200 us | timer late, CPU idle | timer late, CPU busy | run late | late near steal | timer delay p50 / p99 / max | wake to run p50 / p99 / max | steal on its CPU |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    let tick_ns = tick_ns();
     for (name, label, cpu) in [
         ("hil-cycle", "daemon cycle thread", daemon_cpu),
         ("cyclictest", "cyclictest", ct_cpu),
     ] {
-        let w = pick(name);
-        let late: Vec<&Wake> = w.iter().filter(|w| w.run - w.expires > LATE_NS).collect();
-        let timer_late = |w: &&&Wake| (w.irq - w.expires) >= (w.run - w.irq);
-        let idle = late
-            .iter()
-            .filter(timer_late)
-            .filter(|w| w.irq_context == "swapper")
-            .count();
-        let busy = late.iter().filter(timer_late).count() - idle;
-        let run_late = late.len() - idle - busy;
-        let near = late.iter().filter(|w| stolen_near(w.cpu, w.irq)).count();
-        let mut total: Vec<i64> = w.iter().map(|w| w.run - w.expires).collect();
-        let mut td: Vec<i64> = w.iter().map(|w| w.irq - w.expires).collect();
-        let mut sd: Vec<i64> = w.iter().map(|w| w.run - w.wake).collect();
-        let stolen = match (steal.first(), steal.last()) {
-            (Some(a), Some(b)) => {
-                b.1.get(cpu).copied().unwrap_or(0) as f64
-                    - a.1.get(cpu).copied().unwrap_or(0) as f64
-            }
-            _ => f64::NAN,
-        };
-        println!(
-            "| {label} (CPU {cpu}) | {} | {:.0} / {:.0} / {:.0} us | {} | {idle} | {busy} | {run_late} | {near} | {:.0} / {:.0} / {:.0} us | {:.0} / {:.0} / {:.0} us | {:.0} ms |",
-            w.len(),
-            pct(&mut total, 0.5),
-            pct(&mut total, 0.99),
-            pct(&mut total, 1.0),
-            late.len(),
-            pct(&mut td, 0.5),
-            pct(&mut td, 0.99),
-            pct(&mut td, 1.0),
-            pct(&mut sd, 0.5),
-            pct(&mut sd, 0.99),
-            pct(&mut sd, 1.0),
-            stolen * tick_ns / 1e6
-        );
-        let mut before: HashMap<&str, usize> = HashMap::new();
-        for w in late.iter().filter(|w| !timer_late(w)) {
-            *before.entry(w.prev.as_str()).or_default() += 1;
-        }
-        if !before.is_empty() {
-            let mut b: Vec<_> = before.into_iter().collect();
-            b.sort_by_key(|e| std::cmp::Reverse(e.1));
-            println!("  {label}, run late: ran just before: {b:?}");
-        }
+        thread_row(label, cpu, &pick(name), &steal, tick_ns);
     }
     println!(
         "daemon under perf: missed feedback {}, overruns {}, wake p99 {:.0} us (perf's own recording costs some)",

@@ -127,41 +127,7 @@ pub(crate) fn draw(
     let (x0, x1) = (xe[0].min(xe[xe.len() - 1]), xe[0].max(xe[xe.len() - 1]));
     let (y0, y1) = (ye[0].min(ye[ye.len() - 1]), ye[0].max(ye[ye.len() - 1]));
 
-    // The design reports on a finer grid, for the rho = 1 lines.
-    let fine = |lo: f64, hi: f64| -> Vec<f64> {
-        (0..FINE)
-            .map(|i| lo + (hi - lo) * i as f64 / (FINE - 1) as f64)
-            .collect()
-    };
-    let integer = |a: &Axis| a.values.iter().all(toml::Value::is_integer);
-    let (fx, fy) = (fine(x0, x1), fine(y0, y1));
-    let as_value = |v: f64, int: bool| {
-        if int {
-            toml::Value::Integer(v.round() as i64)
-        } else {
-            toml::Value::Float(v)
-        }
-    };
-    // Each point's design on the sweep's thread pool (the caller's `install`).
-    let radii: Vec<_> = (0..FINE * FINE)
-        .into_par_iter()
-        .map(|n| {
-            let (x, y) = (fx[n / FINE], fy[n % FINE]);
-            let p: Point = vec![
-                (axes[0].key.clone(), as_value(x, integer(&axes[0]))),
-                (axes[1].key.clone(), as_value(y, integer(&axes[1]))),
-            ];
-            radii_at(config, base, &p).unwrap_or_default()
-        })
-        .collect();
-    let mut fields: BTreeMap<String, Vec<Vec<f64>>> = BTreeMap::new();
-    for (n, point) in radii.into_iter().enumerate() {
-        for (name, rho) in point {
-            fields
-                .entry(name)
-                .or_insert_with(|| vec![vec![f64::NAN; FINE]; FINE])[n / FINE][n % FINE] = rho;
-        }
-    }
+    let (fx, fy, fields) = rho_fields(config, base, axes, (x0, x1), (y0, y1));
 
     let root = BitMapBackend::new(png, (1000, 800)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(&e))?;
@@ -233,6 +199,64 @@ pub(crate) fn draw(
         .position(SeriesLabelPosition::UpperRight)
         .draw()
         .map_err(|e| fail(&e))?;
+    class_legend(&legend).map_err(|e| fail(&e))?;
+    root.present().map_err(|e| fail(&e))?;
+    Ok(png.to_owned())
+}
+
+/// Each partition's spectral radius over the fine grid, `[x][y]`.
+type Fields = BTreeMap<String, Vec<Vec<f64>>>;
+
+/// The design reports on a finer grid than the sweep's, for the rho = 1 lines: the grid's
+/// x and y values, and each partition's spectral radius over it.
+fn rho_fields(
+    config: &Path,
+    base: &toml::Table,
+    axes: &[Axis],
+    (x0, x1): (f64, f64),
+    (y0, y1): (f64, f64),
+) -> (Vec<f64>, Vec<f64>, Fields) {
+    let fine = |lo: f64, hi: f64| -> Vec<f64> {
+        (0..FINE)
+            .map(|i| lo + (hi - lo) * i as f64 / (FINE - 1) as f64)
+            .collect()
+    };
+    let integer = |a: &Axis| a.values.iter().all(toml::Value::is_integer);
+    let (fx, fy) = (fine(x0, x1), fine(y0, y1));
+    let as_value = |v: f64, int: bool| {
+        if int {
+            toml::Value::Integer(v.round() as i64)
+        } else {
+            toml::Value::Float(v)
+        }
+    };
+    // Each point's design on the sweep's thread pool (the caller's `install`).
+    let radii: Vec<_> = (0..FINE * FINE)
+        .into_par_iter()
+        .map(|n| {
+            let (x, y) = (fx[n / FINE], fy[n % FINE]);
+            let p: Point = vec![
+                (axes[0].key.clone(), as_value(x, integer(&axes[0]))),
+                (axes[1].key.clone(), as_value(y, integer(&axes[1]))),
+            ];
+            radii_at(config, base, &p).unwrap_or_default()
+        })
+        .collect();
+    let mut fields: BTreeMap<String, Vec<Vec<f64>>> = BTreeMap::new();
+    for (n, point) in radii.into_iter().enumerate() {
+        for (name, rho) in point {
+            fields
+                .entry(name)
+                .or_insert_with(|| vec![vec![f64::NAN; FINE]; FINE])[n / FINE][n % FINE] = rho;
+        }
+    }
+    (fx, fy, fields)
+}
+
+/// The classes' colours, beside the map.
+fn class_legend(
+    legend: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+) -> Result<(), DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>> {
     for (k, c) in Class::ALL
         .iter()
         .map(|c| c.name())
@@ -240,15 +264,10 @@ pub(crate) fn draw(
         .enumerate()
     {
         let y = 60 + 28 * k as i32;
-        legend
-            .draw(&Rectangle::new([(10, y), (30, y + 18)], colour(c).filled()))
-            .map_err(|e| fail(&e))?;
-        legend
-            .draw(&Text::new(c, (38, y + 2), ("sans-serif", 15)))
-            .map_err(|e| fail(&e))?;
+        legend.draw(&Rectangle::new([(10, y), (30, y + 18)], colour(c).filled()))?;
+        legend.draw(&Text::new(c, (38, y + 2), ("sans-serif", 15)))?;
     }
-    root.present().map_err(|e| fail(&e))?;
-    Ok(png.to_owned())
+    Ok(())
 }
 
 #[cfg(test)]
