@@ -158,6 +158,7 @@ impl<'a> Loop<'a> {
         Ok(())
     }
 
+    #[inline]
     pub(super) fn rpdo(&self, controlword: u16, torque_permille: i16) -> Result<(), SendFail> {
         let [c0, c1] = controlword.to_le_bytes();
         let [t0, t1] = torque_permille.to_le_bytes();
@@ -167,6 +168,7 @@ impl<'a> Loop<'a> {
     /// Discards feedback frames left over from an earlier cycle. A follower stops at a
     /// SYNC, kept for [`Loop::wait_sync`]: it began the next cycle, and what came after it
     /// is that cycle's feedback.
+    #[inline]
     pub(super) fn drain(&mut self) -> Result<(), ()> {
         let past = self.bus.now();
         while let Some(r) = self
@@ -277,6 +279,7 @@ impl<'a> Loop<'a> {
     /// Waits for `deadline`: realtime sleeps to it; in virtual time a simulated bus's
     /// clock moves on to it (lockstep), another's time is the host's (asap). Returns how
     /// far a simulated bus was past it already, still busy with earlier frames.
+    #[inline]
     pub(super) fn pace(&self, sleeper: &Sleeper, deadline: Instant) -> Duration {
         if self.setup.pace == Pace::Realtime {
             sleeper.sleep_until(deadline);
@@ -287,6 +290,7 @@ impl<'a> Loop<'a> {
     }
 
     /// A lockstep run's bus clock against the wall clock, for what others stamp by it.
+    #[inline]
     pub(super) fn publish_lead(&self, shared: &Shared) {
         if self.setup.pace == Pace::Lockstep {
             shared

@@ -105,10 +105,12 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
     }
 
     /// One period; `Some` with the cause when the run is to stop.
+    #[inline]
     pub(super) fn tick(&mut self) -> Option<StopCause> {
         self.period().break_value()
     }
 
+    #[inline(always)]
     fn period(&mut self) -> ControlFlow<StopCause> {
         self.due()?;
         let woke = self.wait_deadline();
@@ -141,6 +143,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
     }
 
     /// A stop asked for, or the run's duration reached.
+    #[inline(always)]
     fn due(&self) -> ControlFlow<StopCause> {
         if let Some(c) = self.lp.shared.requested() {
             return ControlFlow::Break(c);
@@ -153,6 +156,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
 
     /// Waits for the period's deadline (a wall-clock follower waits for its SYNC instead);
     /// counts a SYNC the modeled bus could not put out on time. Returns when it woke.
+    #[inline(always)]
     fn wait_deadline(&mut self) -> Instant {
         let late = if self.follows_sync {
             Duration::ZERO
@@ -174,6 +178,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
 
     /// The period's SYNC: sent, or a follower's received. `None`: no cycle this period
     /// (the next tries again).
+    #[inline(always)]
     fn sync(&mut self, woke: Instant) -> ControlFlow<StopCause, Option<Instant>> {
         let setup = self.lp.setup;
         if setup.sync_producer {
@@ -215,6 +220,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
 
     /// The drive's feedback up to its deadline after `t_sync`, and the watches: the
     /// controller's error frames and whether the run still controls the drive.
+    #[inline(always)]
     fn feedback(&mut self, t_sync: Instant) -> ControlFlow<StopCause, Feedback> {
         let Ok(fb) = self.lp.feedback(t_sync + self.lp.setup.feedback_timeout) else {
             return ControlFlow::Break(StopCause::BusError);
@@ -231,6 +237,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
     }
 
     /// The command out (controlword enable operation, the torque); when it went.
+    #[inline(always)]
     fn command(&mut self, torque_permille: i16) -> ControlFlow<StopCause, Instant> {
         match self.lp.rpdo(0x000F, torque_permille) {
             Ok(()) => self.queue_full.in_a_row = 0,
@@ -245,6 +252,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
     }
 
     /// One more cycle done; the first with the drive's feedback begins steady state.
+    #[inline(always)]
     fn count_cycle(&mut self, feedback_ok: bool) {
         self.cycles += 1;
         if self.cycles.is_multiple_of(LEAD_EVERY) {
@@ -264,6 +272,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
 
     /// The cycle's wake-up latency, SYNC to feedback and feedback to command \[us\], each
     /// where it was measured, pushed into the summary's series.
+    #[inline(always)]
     fn time(
         &mut self,
         step: &Step,
@@ -296,6 +305,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
 
     /// The cycle's `/control/cycle` and `/loop/timing` records, stamped when the command
     /// went out.
+    #[inline(always)]
     fn record(
         &self,
         record: CycleRecord,
@@ -324,6 +334,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
     }
 
     /// The status snapshot the tokio side reads.
+    #[inline(always)]
     fn publish(&self, r: &CycleRecord, fb: &Feedback) {
         let shared = self.lp.shared;
         shared.cycles.store(self.cycles, Ordering::Relaxed);
@@ -345,6 +356,7 @@ impl<'a, C: CommandSource> Cycle<'a, C> {
 
     /// Next deadline; a late realtime cycle skips the missed periods (counted), never
     /// bursts.
+    #[inline(always)]
     fn next_deadline(&mut self) {
         let setup = self.lp.setup;
         self.slot += 1;
