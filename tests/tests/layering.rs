@@ -207,3 +207,96 @@ fn crates_depend_along_their_concerns() {
         "plant-emulator depends on hil-daemon"
     );
 }
+
+/// A crate's top-level modules and the ones each uses by `crate::` path (its own folder's
+/// files count as the module; re-exports at the root, `crate::Name`, are left out).
+fn module_graph(crate_src: &Path) -> BTreeMap<String, BTreeSet<String>> {
+    let mut files = Vec::new();
+    rust_files(crate_src, &mut files);
+    let mut graph: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    for f in &files {
+        let rel = f.strip_prefix(crate_src).unwrap();
+        if rel.ends_with("tests.rs") || rel == Path::new("lib.rs") || rel == Path::new("main.rs") {
+            continue;
+        }
+        let module = rel
+            .components()
+            .next()
+            .unwrap()
+            .as_os_str()
+            .to_string_lossy()
+            .trim_end_matches(".rs")
+            .to_owned();
+        let deps = graph.entry(module.clone()).or_default();
+        for p in paths_after(&code(f), "crate") {
+            let top = p.split("::").next().unwrap().to_owned();
+            if top != module && top.chars().next().is_some_and(char::is_lowercase) {
+                deps.insert(top);
+            }
+        }
+    }
+    graph
+}
+
+/// The first import cycle among `graph`'s modules, if there is one.
+fn first_cycle(graph: &BTreeMap<String, BTreeSet<String>>) -> Option<Vec<String>> {
+    fn visit(
+        m: &str,
+        g: &BTreeMap<String, BTreeSet<String>>,
+        stack: &mut Vec<String>,
+        done: &mut BTreeSet<String>,
+    ) -> Option<Vec<String>> {
+        if done.contains(m) {
+            return None;
+        }
+        if let Some(i) = stack.iter().position(|s| s == m) {
+            let mut cycle = stack[i..].to_vec();
+            cycle.push(m.to_owned());
+            return Some(cycle);
+        }
+        stack.push(m.to_owned());
+        for d in g.get(m).into_iter().flatten() {
+            if let Some(c) = visit(d, g, stack, done) {
+                return Some(c);
+            }
+        }
+        stack.pop();
+        done.insert(m.to_owned());
+        None
+    }
+    let mut done = BTreeSet::new();
+    graph
+        .keys()
+        .find_map(|m| visit(m, graph, &mut Vec::new(), &mut done))
+}
+
+/// No crate's top-level modules import each other in a circle (the two the code once had:
+/// `cycle` <-> `master`, `lockstep` <-> `runner`).
+#[test]
+fn no_crate_s_modules_import_each_other_in_a_circle() {
+    let crates = [
+        "can-protocol",
+        "hil-log",
+        "plant-model",
+        "plant-emulator",
+        "control-design",
+        "hil-daemon",
+        "workbench",
+        "hil-cli",
+    ];
+    for c in crates {
+        let graph = module_graph(&Path::new(ROOT).join(c).join("src"));
+        if let Some(cycle) = first_cycle(&graph) {
+            panic!("import circle in {c}: {}", cycle.join(" -> "));
+        }
+    }
+    // The check sees imports at all, and finds a circle where there is one.
+    let daemon = module_graph(&Path::new(ROOT).join("hil-daemon/src"));
+    assert!(daemon["run"].contains("cycle"), "{daemon:?}");
+    let mut circle = daemon.clone();
+    circle
+        .entry("cycle".into())
+        .or_default()
+        .insert("run".into());
+    assert!(first_cycle(&circle).is_some());
+}
