@@ -5,32 +5,10 @@ use super::*;
 /// The run's result, as `--json` prints it.
 #[derive(Clone, Debug, Serialize)]
 pub struct RunReport {
-    /// Cycles executed.
-    pub cycles: u64,
-    /// Cycles without feedback.
-    pub missed_feedback: u64,
-    /// Periods skipped by late cycles.
-    pub overruns: u64,
-    /// Lockstep: SYNCs sent after their period began, the modeled bus still carrying
-    /// earlier frames (the period too short for a cycle's frames at `bus.bitrate`).
-    pub late_syncs: u64,
-    /// Wrong-length feedback frames rejected.
-    pub rejected_frames: u64,
-    /// Reference minus position at the end \[rad\].
-    pub final_error_rad: f64,
-    /// Why the run ended.
-    pub stop_cause: StopCause,
-    /// The drive confirmed the safe stop.
-    pub stop_confirmed: bool,
-    /// The drive's last state.
-    pub final_state: Option<State>,
-    /// Where `final_state` comes from: `tpdo` (the last TPDO1), `sdo` (read at the end
-    /// because the PDOs had stopped: a rebooted, stopped or reset drive) or `none`.
-    pub final_state_from: &'static str,
-    /// Frames a full transmit queue refused (ENOBUFS), dropped rather than sent late.
-    pub tx_dropped_frames: u64,
-    /// Cycles that lost a frame to a full transmit queue.
-    pub tx_queue_full_cycles: u64,
+    /// What the cycle did, its fields at the report's top level (`cycles`, `stop_cause`,
+    /// `timing_us`, ...); a report reads them as its own ([`std::ops::Deref`]).
+    #[serde(flatten)]
+    pub cycle: CycleSummary,
     /// What the interface check found (a real interface: its bit rate, state,
     /// restart-ms; vcan: that the bit rate was not checked); `null` in-process.
     pub interface: Option<can_protocol::bus::interface::InterfaceReport>,
@@ -40,13 +18,6 @@ pub struct RunReport {
     /// a count that grows through the run means the kernel does not stamp this interface's
     /// frames. `null` in-process.
     pub frames_stamped_on_read: Option<u64>,
-    /// CAN error frames of the cycle's socket by class (`bus_off`, `error_passive`,
-    /// `error_warning`, `no_ack`, `lost_arbitration`, ...).
-    pub can_errors: std::collections::BTreeMap<&'static str, u64>,
-    /// The highest transmit and receive error counters the controller reported.
-    pub error_counters_max: (u8, u8),
-    /// Timing statistics \[us\].
-    pub timing_us: cycle::TimingSummary,
     /// The gains used.
     pub gains: Gains,
     /// The MCAP file (with `logging.max_file_mb`/`max_file_s`, the base name of its
@@ -67,8 +38,6 @@ pub struct RunReport {
     /// The first write error of either log (a full disk, a removed device), naming the
     /// file; `null` when both were written whole.
     pub log_error: Option<String>,
-    /// Wall time of the cycle loop, bring-up and safe stop excluded \[s\].
-    pub loop_wall_s: f64,
     /// Wall time from the first cycle to both MCAPs written whole, the safe stop and the
     /// writers' backlog included \[s\]: what a run costs whoever waits for its records.
     /// The cycle loop can end with records still queued, so with records this is the
@@ -90,6 +59,14 @@ pub struct RunReport {
     pub drive: DriveInfo,
     /// The process exit code.
     pub exit_code: u8,
+}
+
+impl std::ops::Deref for RunReport {
+    type Target = CycleSummary;
+
+    fn deref(&self) -> &CycleSummary {
+        &self.cycle
+    }
 }
 
 /// CPU time (user + system) of a run \[s\].
@@ -256,23 +233,8 @@ pub(super) fn report(
     };
     let emulator_log = f.ended.emulator_log.as_ref();
     RunReport {
-        cycles: summary.cycles,
-        missed_feedback: summary.missed_feedback,
-        overruns: summary.overruns,
-        late_syncs: summary.late_syncs,
-        rejected_frames: summary.rejected_frames,
-        final_error_rad: summary.final_error_rad,
-        stop_cause: summary.stop_cause,
-        stop_confirmed: summary.stop_confirmed,
-        final_state: summary.final_state,
-        final_state_from: summary.final_state_from,
-        tx_dropped_frames: summary.tx_dropped_frames,
-        tx_queue_full_cycles: summary.tx_queue_full_cycles,
-        can_errors: summary.can_errors.clone(),
         interface: f.ended.interface,
         frames_stamped_on_read: f.ended.stamped_on_read.as_ref().map(|c| c.get()),
-        error_counters_max: summary.error_counters_max,
-        timing_us: summary.timing_us,
         gains: f.gains,
         mcap: f.mcap_path,
         mcap_files: f.log.files,
@@ -282,7 +244,6 @@ pub(super) fn report(
         emulator_mcap: f.ended.emulator_mcap,
         emulator_mcap_files: f.ended.emulator_log.map(|s| s.files).unwrap_or_default(),
         log_error: f.log_error,
-        loop_wall_s: summary.loop_wall_s,
         logs_finished_wall_s: f
             .logs_finished
             .saturating_duration_since(summary.loop_started)
@@ -299,5 +260,6 @@ pub(super) fn report(
         steal_ms: crate::rt_check::steal_ms_since(&f.steal_before),
         drive,
         exit_code,
+        cycle: summary,
     }
 }
