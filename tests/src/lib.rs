@@ -84,7 +84,45 @@ pub fn json_ok(out: &std::process::Output) -> Value {
     json_of(out)
 }
 
-/// A fresh empty directory for one test's files.
+/// A test's scratch directory, fresh and empty, removed when the test is done with it,
+/// unless it failed: a failing test's files stay for whoever looks into it. What every
+/// scenario of the suite begins and ends with.
+pub struct Scratch {
+    path: std::path::PathBuf,
+}
+
+impl Scratch {
+    /// A fresh empty directory named for `test`.
+    pub fn new(test: &str) -> Self {
+        Self {
+            path: scratch_dir(test),
+        }
+    }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+
+    fn deref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
+}
+
+/// A fresh empty directory for one test's files (kept: [`Scratch`] removes its own).
 pub fn scratch_dir(test: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("hil-{test}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);

@@ -14,12 +14,12 @@ use hil_daemon::cycle::StopCause;
 use hil_daemon::master::{Left, Stage};
 use hil_daemon::run::{self, Endpoints, Overrides, RunError};
 use hil_tests::proxy::{From, Proxy, Verdict, controlword_written};
-use hil_tests::{repo_config, scratch_dir};
+use hil_tests::{Scratch, repo_config};
 use plant_emulator::runner::InProcEmulator;
 
 #[test]
 fn a_sigint_during_the_bring_up_leaves_the_drive_disabled_and_the_log_whole() {
-    let dir = scratch_dir("bring-up-sigint");
+    let dir = Scratch::new("bring-up-sigint");
     let path = PathBuf::from(repo_config("paper-exp2.toml"));
     let mut cfg = Config::load(&path).unwrap();
     cfg.cycle.pace = Pace::Asap;
@@ -90,5 +90,4 @@ fn a_sigint_during_the_bring_up_leaves_the_drive_disabled_and_the_log_whole() {
     let topics: std::collections::BTreeSet<&str> =
         back.messages.iter().map(|(t, _, _)| t.as_str()).collect();
     assert!(topics.contains("/daemon/can/rx"), "{topics:?}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -7,14 +7,14 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 
 use hil_log::read_messages;
-use hil_tests::{bin_path, config_with, daemon_run, json_of, refused, run_tool, scratch_dir};
+use hil_tests::{Scratch, bin_path, config_with, daemon_run, json_of, refused, run_tool};
 use serde_json::Value;
 
 use hil_tests::repo_config as config;
 
 #[test]
 fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
-    let dir = scratch_dir("cli-embedded");
+    let dir = Scratch::new("cli-embedded");
     let mcap = dir.join("run.mcap");
     let out = Command::new(bin_path("hil-daemon"))
         .args([
@@ -208,13 +208,12 @@ fn embedded_run_writes_a_complete_mcap_and_a_json_summary() {
         text.contains("speed: 0.250 s simulated in") && text.contains("x real time"),
         "{text}"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn sigint_and_sigterm_end_in_the_safe_stop() {
     for (sig, cause, code) in [("-INT", "sigint", 130), ("-TERM", "sigterm", 143)] {
-        let dir = scratch_dir("cli-signal");
+        let dir = Scratch::new("cli-signal");
         let mcap = dir.join("s.mcap");
         // A debug build at 1 kHz beside the other tests misses feedback now and then; only
         // the signal may end this run (seen once: a stop before the signal).
@@ -263,13 +262,12 @@ fn sigint_and_sigterm_end_in_the_safe_stop() {
                 .unwrap()
                 .truncated
         );
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
 
 #[test]
 fn bad_command_lines_and_configs_are_clear_errors_and_leave_nothing() {
-    let dir = scratch_dir("cli-bad");
+    let dir = Scratch::new("cli-bad");
     let mcap = dir.join("never.mcap");
     let m = mcap.to_str().unwrap();
     let exp2 = config("paper-exp2.toml");
@@ -313,12 +311,11 @@ fn bad_command_lines_and_configs_are_clear_errors_and_leave_nothing() {
         // No MCAP is left behind by a run that never started.
         refused("hil-daemon", &full, needle, &mcap);
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn cycle_records_off_leaves_an_mcap_without_per_cycle_records() {
-    let dir = scratch_dir("cli-no-records");
+    let dir = Scratch::new("cli-no-records");
     let cfg = dir.join("quiet.toml");
     let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
     std::fs::write(&cfg, text + "\n[logging]\ncycle_records = false\n").unwrap();
@@ -351,14 +348,13 @@ fn cycle_records_off_leaves_an_mcap_without_per_cycle_records() {
         assert!(!topics.contains(per_cycle), "{per_cycle} in {topics:?}");
     }
     assert!(topics.contains("/log"), "{topics:?}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// `logging.frames = false` and `logging.plant_events = false` each leave out their
 /// topics, and only those: every other topic has the same count as with everything on.
 #[test]
 fn frames_and_plant_events_off_leave_out_only_their_topics() {
-    let dir = scratch_dir("cli-no-frames");
+    let dir = Scratch::new("cli-no-frames");
     let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
     let topics = |mcap: &std::path::Path| -> std::collections::BTreeMap<String, usize> {
         let back = read_messages(&std::fs::read(mcap).unwrap()).unwrap();
@@ -432,7 +428,6 @@ fn frames_and_plant_events_off_leave_out_only_their_topics() {
             }
         }
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Bad EDS files, `[drive]` and `[emulator.values]` keys, and `check`/`probe` flags: each
@@ -442,7 +437,7 @@ fn frames_and_plant_events_off_leave_out_only_their_topics() {
 /// each clash is named with both files; a config that cannot be read is an error naming it.
 #[test]
 fn check_beside_adds_the_other_axes_load_and_checks_their_setup_together() {
-    let dir = scratch_dir("cli-check-beside");
+    let dir = Scratch::new("cli-check-beside");
     let eds = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/fixtures/eds/maxon-epos4-50-5.eds"
@@ -513,12 +508,11 @@ fn check_beside_adds_the_other_axes_load_and_checks_their_setup_together() {
         "nowhere.toml",
         &dir.join("never"),
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn bad_eds_files_drive_keys_and_probe_flags_are_clear_errors() {
-    let dir = scratch_dir("cli-bad-eds");
+    let dir = Scratch::new("cli-bad-eds");
     let out = dir.join("never.eds");
     let o = out.to_str().unwrap();
     let exp1 = config("paper-exp1.toml");
@@ -633,14 +627,13 @@ fn bad_eds_files_drive_keys_and_probe_flags_are_clear_errors() {
         "nosuchcan9",
         &out,
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The systemd unit in the repo verifies (`systemd-analyze verify`), with its programs
 /// where this machine has them; and `rt-check` reports every item.
 #[test]
 fn the_systemd_unit_verifies_and_rt_check_reports() {
-    let dir = scratch_dir("cli-systemd");
+    let dir = Scratch::new("cli-systemd");
     let unit = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../configs/systemd/hil-daemon@.service"
@@ -723,14 +716,13 @@ fn the_systemd_unit_verifies_and_rt_check_reports() {
         .unwrap();
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("100"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Two runs of one config keep both logs (names with the start time); an explicit
 /// `--mcap` that exists is refused, naming it, unless `--overwrite`.
 #[test]
 fn no_run_overwrites_another_runs_log() {
-    let dir = scratch_dir("cli-no-overwrite");
+    let dir = Scratch::new("cli-no-overwrite");
     let run = |extra: &[&str]| {
         Command::new(bin_path("hil-daemon"))
             .current_dir(&dir)
@@ -782,7 +774,6 @@ fn no_run_overwrites_another_runs_log() {
     assert_eq!(std::fs::metadata(dir.join(&pa)).unwrap().len(), before);
     let replaced = run(&["--mcap", &pa, "--overwrite"]);
     assert_eq!(path(&replaced), pa);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The cycle path allocates nothing once its first cycle is done, in every pace (the
@@ -790,7 +781,7 @@ fn no_run_overwrites_another_runs_log() {
 /// the cycle thread too).
 #[test]
 fn the_cycle_allocates_nothing_after_its_first_cycle() {
-    let dir = scratch_dir("cli-no-alloc");
+    let dir = Scratch::new("cli-no-alloc");
     for (pace, config_name) in [
         ("asap", "paper-exp2.toml"),
         ("lockstep", "paper-exp1.toml"),
@@ -808,7 +799,6 @@ fn the_cycle_allocates_nothing_after_its_first_cycle() {
         assert!(v["cycles"].as_u64().unwrap() >= 300, "{pace}: {v}");
         assert_eq!(v["cycle_allocations"], 0, "{pace}: {v}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The cycle thread's system calls per cycle, counted with strace and printed (a figure,
@@ -817,7 +807,7 @@ fn the_cycle_allocates_nothing_after_its_first_cycle() {
 /// the thread calls is set-up, a handful in all.
 #[test]
 fn the_cycle_thread_makes_no_system_call_but_the_clock_and_the_frames() {
-    let dir = scratch_dir("cli-syscalls");
+    let dir = Scratch::new("cli-syscalls");
     let cfg = config_with(
         &dir,
         "paper-exp2.toml",
@@ -905,7 +895,6 @@ fn the_cycle_thread_makes_no_system_call_but_the_clock_and_the_frames() {
         counts.get("clock_nanosleep").copied().unwrap_or(0) * 10 >= cycles * 9,
         "{figure}"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// `cycle.cpu_dma_latency_us = 0` holds the kernel's CPU latency request for the run: read
@@ -913,7 +902,7 @@ fn the_cycle_thread_makes_no_system_call_but_the_clock_and_the_frames() {
 /// could not, and runs on.
 #[test]
 fn the_cpu_latency_request_is_held_for_the_run() {
-    let dir = scratch_dir("cli-cpu-latency");
+    let dir = Scratch::new("cli-cpu-latency");
     let text = std::fs::read_to_string(config("paper-exp2.toml")).unwrap();
     let cfg = dir.join("l.toml");
     std::fs::write(
@@ -975,7 +964,6 @@ fn the_cpu_latency_request_is_held_for_the_run() {
     // Drain so the daemon never blocks on a full pipe while it stops.
     for _ in lines.by_ref() {}
     assert_eq!(child.wait().unwrap().code(), Some(130));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A drive that refuses the bring-up (no CST in 0x6502) leaves a complete log holding the
@@ -983,7 +971,7 @@ fn the_cpu_latency_request_is_held_for_the_run() {
 /// only record of what it answered.
 #[test]
 fn a_refused_bring_up_leaves_its_sdo_exchange_in_the_log() {
-    let dir = scratch_dir("cli-refused-bring-up");
+    let dir = Scratch::new("cli-refused-bring-up");
     let cfg = config_with(
         &dir,
         "paper-exp2.toml",
@@ -1013,7 +1001,6 @@ fn a_refused_bring_up_leaves_its_sdo_exchange_in_the_log() {
             "{frame} in {heard:?}"
         );
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A step that comes later (`reference.start_s = 2`) settles in the time after it, as one
@@ -1021,7 +1008,7 @@ fn a_refused_bring_up_leaves_its_sdo_exchange_in_the_log() {
 /// were already measured from it).
 #[test]
 fn settling_time_is_counted_from_the_step() {
-    let dir = scratch_dir("late-step");
+    let dir = Scratch::new("late-step");
     let at = |start_s: f64, seconds: &str| {
         let sub = dir.join(format!("start-{start_s}"));
         std::fs::create_dir_all(&sub).unwrap();
@@ -1050,7 +1037,6 @@ fn settling_time_is_counted_from_the_step() {
         settling(&now)
     );
     assert_eq!(later["rise_time_s"], now["rise_time_s"]);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A drive that takes its time to change mode (`[emulator.quirks] mode_switch_ms`) is
@@ -1058,7 +1044,7 @@ fn settling_time_is_counted_from_the_step() {
 /// refused bring-up that names the key, with its log finished.
 #[test]
 fn a_drive_slow_to_change_mode_is_waited_for_up_to_the_configured_limit() {
-    let dir = scratch_dir("cli-mode-switch");
+    let dir = Scratch::new("cli-mode-switch");
     let slow = config_with(
         &dir,
         "paper-exp2.toml",
@@ -1101,7 +1087,6 @@ fn a_drive_slow_to_change_mode_is_waited_for_up_to_the_configured_limit() {
             .unwrap()
             .truncated
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// `NAME ARGS --help` of a workspace binary.

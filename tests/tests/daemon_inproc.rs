@@ -16,8 +16,8 @@ use hil_daemon::cycle::StopCause;
 use hil_daemon::master::{self, BringUp, BringUpError};
 use hil_daemon::run::{self, Endpoints, Overrides, RunReport};
 use hil_log::read_messages;
+use hil_tests::Scratch;
 use hil_tests::proxy::{From, Proxy, Verdict, controlword_written};
-use hil_tests::scratch_dir;
 use plant_emulator::EmulatorFile;
 use plant_emulator::runner::InProcEmulator;
 
@@ -235,7 +235,7 @@ fn realtime_follower(duration_s: f64) -> Config {
 
 #[test]
 fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
-    let dir = scratch_dir("daemon-producer-ends");
+    let dir = Scratch::new("daemon-producer-ends");
     let mut cfg = realtime_follower(30.0);
     // The producer's run ends after 300 of the follower's commands: no SYNC from then on,
     // so no PDO either, the safe stop's included (a drive takes a synchronous RPDO at SYNC).
@@ -260,7 +260,6 @@ fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
         assert!(r.stop_confirmed, "{state_change_ms}: {r:#?}");
         assert!(r.drive.released, "{state_change_ms}: {r:#?}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A realtime follower and its SYNC producer stopped at once (a shutdown stops both): the
@@ -271,7 +270,7 @@ fn a_follower_whose_producer_ends_first_stops_and_disables_its_drive_by_sdo() {
 /// own reaction to the heartbeat's end to come).
 #[test]
 fn a_follower_whose_producer_stops_during_its_safe_stop_disables_its_drive_by_sdo() {
-    let dir = scratch_dir("daemon-producer-stops-too");
+    let dir = Scratch::new("daemon-producer-stops-too");
     let mut cfg = realtime_follower(0.5);
     // The drive does not watch SYNC: its own SYNC-loss fault would come first otherwise.
     cfg.emulator.sync_loss_periods = 1_000_000;
@@ -287,7 +286,6 @@ fn a_follower_whose_producer_stops_during_its_safe_stop_disables_its_drive_by_sd
     assert_eq!(r.final_state, Some(State::SwitchOnDisabled), "{r:#?}");
     assert!(r.stop_confirmed, "{r:#?}");
     assert!(r.drive.released, "{r:#?}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A realtime follower whose SYNC, after 300 of its commands, comes at another period
@@ -296,7 +294,7 @@ fn a_follower_whose_producer_stops_during_its_safe_stop_disables_its_drive_by_sd
 /// stops, with the usual safe stop (the SYNC still comes, so the drive takes it).
 #[test]
 fn a_follower_stops_when_the_sync_it_follows_changes_period_or_gets_a_second_producer() {
-    let dir = scratch_dir("daemon-followed-changes");
+    let dir = Scratch::new("daemon-followed-changes");
     let cfg = realtime_follower(30.0);
     for then in [
         Then::Every(Duration::from_millis(2)),
@@ -307,11 +305,10 @@ fn a_follower_stops_when_the_sync_it_follows_changes_period_or_gets_a_second_pro
         assert_safe(&r, StopCause::SyncPeriod);
         assert!(r.cycles >= 300 && r.cycles < 1000, "{then:?}: {r:#?}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 fn follows_another_sync_producer(pace: Pace) {
-    let dir = scratch_dir("daemon-sync-follower");
+    let dir = Scratch::new("daemon-sync-follower");
     let mut cfg = load("paper-exp2.toml");
     cfg.cycle.sync_producer = false;
     cfg.cycle.pace = pace;
@@ -344,7 +341,6 @@ fn follows_another_sync_producer(pace: Pace) {
         .filter(|(t, _, j)| t == "/daemon/can/tx" && j.contains("\"text\":\"080#\""))
         .count();
     assert_eq!(own_syncs, 0);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A run on a bus where another master sends `frame` every `period`: its error, and the
@@ -365,7 +361,7 @@ fn run_of_beside(
     use can_protocol::bus::Bus;
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::{Arc, Mutex};
-    let dir = scratch_dir(&format!("daemon-{name}"));
+    let dir = Scratch::new(&format!("daemon-{name}"));
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
     // What reaches the drive from the daemon's side.
     let reached = Arc::new(Mutex::new(Vec::new()));
@@ -401,7 +397,6 @@ fn run_of_beside(
     producer.join().unwrap();
     drop(proxy);
     emu.stop().unwrap();
-    std::fs::remove_dir_all(&dir).unwrap();
     let reached = reached.lock().unwrap().clone();
     (e, reached)
 }
@@ -599,7 +594,7 @@ fn assert_safe(r: &RunReport, cause: StopCause) {
 
 #[test]
 fn papers_experiments_run_to_completion_deterministically() {
-    let dir = scratch_dir("daemon-determinism");
+    let dir = Scratch::new("daemon-determinism");
     for name in ["paper-exp1.toml", "paper-exp2.toml"] {
         let mut cfg = load(name);
         // Identical inputs give identical runs; a feedback deadline missed because the
@@ -624,12 +619,11 @@ fn papers_experiments_run_to_completion_deterministically() {
         assert!(ca == cb, "{name}: two runs gave different cycle records");
         assert_eq!(ra.final_error_rad, rb.final_error_rad);
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn a_drive_stopped_at_the_end_no_longer_watches_the_daemons_heartbeat() {
-    let dir = scratch_dir("daemon-release");
+    let dir = Scratch::new("daemon-release");
     let mut cfg = load("paper-exp2.toml");
     cfg.run.duration_s = 0.2;
     let (master_bus, drive_bus) = (InProcBus::new("master"), InProcBus::new("drive"));
@@ -664,12 +658,11 @@ fn a_drive_stopped_at_the_end_no_longer_watches_the_daemons_heartbeat() {
     assert_eq!(watch, 0);
     drop((beside, proxy));
     emu.stop().unwrap();
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn missing_feedback_stops_safely() {
-    let dir = scratch_dir("daemon-nofeedback");
+    let dir = Scratch::new("daemon-nofeedback");
     let mut cfg = load("paper-exp2.toml");
     // Drop every TPDO of SYNCs 500..508: five in a row stop the run; the drive answers
     // again in time for the safe stop.
@@ -680,12 +673,11 @@ fn missing_feedback_stops_safely() {
     assert_eq!(r.missed_feedback, 5);
     assert_eq!(r.exit_code, 1);
     cycles(&dir.join("m.mcap"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn lost_drive_heartbeat_stops_safely() {
-    let dir = scratch_dir("daemon-heartbeat");
+    let dir = Scratch::new("daemon-heartbeat");
     let mut cfg = load("paper-exp2.toml");
     // Long enough that only the heartbeat can end it.
     cfg.run.duration_s = 600.0;
@@ -701,12 +693,11 @@ fn lost_drive_heartbeat_stops_safely() {
     });
     assert_safe(&r, StopCause::HeartbeatLost);
     cycles(&dir.join("h.mcap"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn an_emcy_stops_safely() {
-    let dir = scratch_dir("daemon-emcy");
+    let dir = Scratch::new("daemon-emcy");
     let cfg = load("paper-exp2.toml");
     let mut tpdos = 0;
     let emcy = Emcy {
@@ -739,12 +730,11 @@ fn an_emcy_stops_safely() {
     assert_eq!((a.emcys[0].code, a.emcys[0].register), (0x2310, 0x03));
     assert_eq!(a.emcys[0].meaning, "continuous overcurrent");
     assert_eq!(a.stop_cause.as_deref(), Some("emcy"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn a_drive_fault_in_the_statusword_stops_safely() {
-    let dir = scratch_dir("daemon-fault");
+    let dir = Scratch::new("daemon-fault");
     let cfg = load("paper-exp2.toml");
     let mut rpdos = 0;
     let r = run_through(&cfg, &dir.join("f.mcap"), move |from, f| {
@@ -765,12 +755,11 @@ fn a_drive_fault_in_the_statusword_stops_safely() {
     assert_safe(&r, StopCause::DriveFault);
     assert_eq!(r.final_state, Some(State::Fault));
     cycles(&dir.join("f.mcap"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn position_and_velocity_limits_stop_safely() {
-    let dir = scratch_dir("daemon-limits");
+    let dir = Scratch::new("daemon-limits");
     let mut cfg = load("paper-exp1.toml");
     cfg.limits.max_position_rad = 0.5;
     assert_safe(
@@ -785,7 +774,6 @@ fn position_and_velocity_limits_stop_safely() {
         StopCause::VelocityLimit,
     );
     cycles(&dir.join("v.mcap"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 // ---- bring-up ------------------------------------------------------------------------
@@ -1608,7 +1596,7 @@ fn experiment_1_hunts_in_a_stick_slip_limit_cycle_as_the_paper_says() {
     // it is stick-slip hunting around the target: the integrator ramps the torque to F_S,
     // the motor breaks away, overshoots across the gap and sticks again, about every 17 s,
     // so it takes a minute to see two periods.
-    let dir = scratch_dir("daemon-exp1-hunting");
+    let dir = Scratch::new("daemon-exp1-hunting");
     let mut cfg = load("paper-exp1.toml");
     cfg.run.duration_s = 60.0;
     let mcap = dir.join("exp1.mcap");
@@ -1629,7 +1617,6 @@ fn experiment_1_hunts_in_a_stick_slip_limit_cycle_as_the_paper_says() {
     assert!((15.0..20.0).contains(&l.period_s.unwrap()), "{l:?}");
     assert!((0.01..0.06).contains(&l.amplitude_rad), "{l:?}");
     assert_eq!(a.settling_time_s, None, "it never settles into 2 %");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The log times of the messages on `topic` whose JSON contains `needle`.
@@ -1654,7 +1641,7 @@ fn tx_and_rx_times(mcap: &Path, tx_id: &str, rx_text: &str) -> (Vec<u64>, Vec<u6
 
 #[test]
 fn a_drive_power_cycled_mid_run_stops_the_run_and_gets_no_setpoint() {
-    let dir = scratch_dir("daemon-power-cycle");
+    let dir = Scratch::new("daemon-power-cycle");
     let mut cfg = load("paper-exp2.toml");
     cfg.run.duration_s = 600.0;
     cfg.emulator.faults.power_cycle_at_sync = 1500;
@@ -1695,7 +1682,6 @@ fn a_drive_power_cycled_mid_run_stops_the_run_and_gets_no_setpoint() {
     let after = rpdos.iter().filter(|t| **t > boot[1]).count();
     assert_eq!(after, 0, "{after} RPDOs after the boot-up");
     cycles(&mcap);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A run through the proxy in which a third node puts `frame` on the bus, where both the
@@ -1719,7 +1705,7 @@ fn an_nmt_command_from_another_master_stops_the_run() {
         ("enter pre-operational", 0x80u8, Some(State::Fault)),
         ("stop", 0x02, Some(State::OperationEnabled)),
     ] {
-        let dir = scratch_dir("daemon-foreign-nmt");
+        let dir = Scratch::new("daemon-foreign-nmt");
         let mut cfg = load("paper-exp2.toml");
         cfg.run.duration_s = 600.0;
         cfg.limits.sdo_timeout_ms = 100;
@@ -1747,13 +1733,12 @@ fn an_nmt_command_from_another_master_stops_the_run() {
             "{command}: logged"
         );
         cycles(&mcap);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
 
 #[test]
 fn a_setpoint_from_another_master_stops_the_run_safely() {
-    let dir = scratch_dir("daemon-foreign-rpdo");
+    let dir = Scratch::new("daemon-foreign-rpdo");
     let mut cfg = load("paper-exp2.toml");
     cfg.run.duration_s = 600.0;
     // Node 1's RPDO1 from a third node: controlword 0x000F, torque +100 permille.
@@ -1780,7 +1765,6 @@ fn a_setpoint_from_another_master_stops_the_run_safely() {
         "the frame itself"
     );
     cycles(&mcap);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -1803,7 +1787,7 @@ fn another_masters_sdo_writes_are_logged_and_its_setpoint_writes_stop_the_run_sa
         ),
     ] {
         let setpoint = index == 0x6040;
-        let dir = scratch_dir("daemon-foreign-sdo");
+        let dir = Scratch::new("daemon-foreign-sdo");
         let mut cfg = load("paper-exp2.toml");
         cfg.run.duration_s = if setpoint { 600.0 } else { 1.0 };
         let mcap = dir.join("s.mcap");
@@ -1846,19 +1830,17 @@ fn another_masters_sdo_writes_are_logged_and_its_setpoint_writes_stop_the_run_sa
             );
         }
         cycles(&mcap);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
 
 #[test]
 fn a_second_sync_producer_stops_the_run() {
-    let dir = scratch_dir("daemon-second-sync");
+    let dir = Scratch::new("daemon-second-sync");
     let mut cfg = load("paper-exp2.toml");
     cfg.run.duration_s = 600.0;
     let r = run_with_sync_source(&cfg, &dir.join("s.mcap"), true);
     assert_safe(&r, StopCause::SecondSyncProducer);
     cycles(&dir.join("s.mcap"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The cycle's endpoint with a transmit queue that is full (ENOBUFS) for SYNCs number
@@ -1936,7 +1918,7 @@ fn run_choking(cfg: &Config, mcap: &Path, from: u64, len: u64) -> RunReport {
 
 #[test]
 fn a_full_transmit_queue_drops_frames_and_stops_only_when_it_stays_full() {
-    let dir = scratch_dir("daemon-enobufs");
+    let dir = Scratch::new("daemon-enobufs");
     let mut cfg = load("paper-exp2.toml");
     cfg.run.duration_s = 1.0;
     // Three cycles without their SYNC: counted, ridden out, the run goes on to its end.
@@ -1956,7 +1938,6 @@ fn a_full_transmit_queue_drops_frames_and_stops_only_when_it_stays_full() {
     assert_safe(&r, StopCause::TxQueueFull);
     assert_eq!(r.tx_queue_full_cycles, 5, "{r:#?}");
     cycles(&dir.join("b.mcap"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Runs the daemon; when the drive has sent `at` TPDO1s, the bus reports `errors` (CAN
@@ -1990,7 +1971,7 @@ fn run_with_error_frames(
 
 #[test]
 fn can_error_frames_are_counted_and_bus_off_stops_the_run() {
-    let dir = scratch_dir("daemon-error-frames");
+    let dir = Scratch::new("daemon-error-frames");
     let warning = (0x204, vec![0, 0x0C, 0, 0, 0, 0, 100, 20]);
     let passive = (0x204, vec![0, 0x30, 0, 0, 0, 0, 130, 20]);
     // Warning and passive: counted, logged, the run goes on to its end.
@@ -2037,5 +2018,4 @@ fn can_error_frames_are_counted_and_bus_off_stops_the_run() {
     let a = analysis(&dir.join("b.mcap"));
     assert_eq!(a.can_errors.get("bus_off"), Some(&1), "analyze lists them");
     cycles(&dir.join("b.mcap"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }

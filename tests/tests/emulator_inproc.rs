@@ -10,7 +10,7 @@ use can_protocol::nmt::{NmtCommand, NmtMessage};
 use can_protocol::sdo::SdoClient;
 use can_protocol::{CanFrame, NodeId};
 use hil_log::{McapLog, read_messages};
-use hil_tests::scratch_dir;
+use hil_tests::Scratch;
 use plant_emulator::EmulatorFile;
 use plant_emulator::record::{self, EmulatorRecord};
 use plant_emulator::runner::InProcEmulator;
@@ -94,7 +94,7 @@ fn run(mcap: &Path, cycles: u32) {
 
 #[test]
 fn same_frames_in_give_the_same_mcap_plant_truth_out() {
-    let dir = scratch_dir("emu-repro");
+    let dir = Scratch::new("emu-repro");
     let (a, b) = (dir.join("a.mcap"), dir.join("b.mcap"));
     run(&a, 300);
     run(&b, 300);
@@ -117,5 +117,4 @@ fn same_frames_in_give_the_same_mcap_plant_truth_out() {
         "events are logged"
     );
     assert_eq!(ta, tb);
-    std::fs::remove_dir_all(&dir).unwrap();
 }

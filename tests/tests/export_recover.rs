@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use hil_tests::{bin_path, daemon_run, hil_daemon, json_ok, repo_config, scratch_dir};
+use hil_tests::{Scratch, bin_path, daemon_run, hil_daemon, json_ok, repo_config};
 use serde_json::Value;
 
 const INTEROP: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/interop");
@@ -44,7 +44,7 @@ fn export(run: &Path, emu: Option<&Path>, dir: &Path) -> (Value, String) {
 
 #[test]
 fn export_writes_one_row_per_record_with_si_column_names() {
-    let dir = scratch_dir("export");
+    let dir = Scratch::new("export");
     json_ok(&daemon_run(
         Path::new(&repo_config("paper-exp1.toml")),
         &dir.join("r.mcap"),
@@ -195,14 +195,13 @@ fn export_writes_one_row_per_record_with_si_column_names() {
         assert!(!out.status.success() && err.contains(says), "{err}");
         assert!(!out_dir.exists(), "{err}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A run killed with SIGKILL leaves a log that Foxglove's indexed reader refuses; recover
 /// rewrites it whole, and the readers people use read it, every message.
 #[test]
 fn a_log_cut_by_sigkill_is_recovered_for_every_reader() {
-    let dir = scratch_dir("recover");
+    let dir = Scratch::new("recover");
     let mcap = dir.join("killed.mcap");
     let mut child = Command::new(bin_path("hil-daemon"))
         .args([
@@ -273,5 +272,4 @@ fn a_log_cut_by_sigkill_is_recovered_for_every_reader() {
         err.contains("cannot write") && err.contains("killed-recovered.mcap: File exists"),
         "{err}"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }

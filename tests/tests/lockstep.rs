@@ -8,7 +8,7 @@ use std::path::Path;
 use std::process::Command;
 
 use hil_log::read_messages;
-use hil_tests::{bin_path, scratch_dir};
+use hil_tests::{Scratch, bin_path};
 use serde_json::Value;
 
 use hil_tests::repo_config as config;
@@ -51,7 +51,7 @@ fn run(config: &str, pace: &str, seconds: &str, mcap: &Path) -> Value {
 
 #[test]
 fn lockstep_runs_equal_threaded_asap_runs_record_for_record() {
-    let dir = scratch_dir("lockstep");
+    let dir = Scratch::new("lockstep");
     for name in ["paper-exp1.toml", "paper-exp2.toml", "robust-1khz.toml"] {
         let (a, l) = (dir.join("asap.mcap"), dir.join("lockstep.mcap"));
         let ra = run(&config(name), "asap", "5", &a);
@@ -83,26 +83,24 @@ fn lockstep_runs_equal_threaded_asap_runs_record_for_record() {
             rl["loop_wall_s"].as_f64().unwrap()
         );
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn a_long_lockstep_run_loses_no_record() {
     // Lockstep outruns the MCAP writer: its records wait for it (60 s once dropped 30134).
-    let dir = scratch_dir("lockstep-long");
+    let dir = Scratch::new("lockstep-long");
     let mcap = dir.join("long.mcap");
     let r = run(&config("paper-exp1.toml"), "lockstep", "60", &mcap);
     assert_eq!(r["mcap_dropped"], 0, "{r}");
     assert_eq!(records(&mcap, &["/control/cycle"]).len(), 60_000);
     let truth = records(&dir.join("long-emulator.mcap"), &["/plant/sync"]);
     assert!(truth.len() >= 60_000, "{}", truth.len());
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A 1 s run of experiment 1 in `pace` with `extra` config (a small log channel): it ends
 /// by its duration with no record dropped, every cycle record and the drive's truth kept.
 fn loses_nothing(tag: &str, pace: &str, extra: &str) {
-    let dir = scratch_dir(tag);
+    let dir = Scratch::new(tag);
     let cfg = hil_tests::config_with(&dir, "paper-exp1.toml", extra);
     let mcap = dir.join("run.mcap");
     let r = run(cfg.to_str().unwrap(), pace, "1", &mcap);
@@ -111,7 +109,6 @@ fn loses_nothing(tag: &str, pace: &str, extra: &str) {
     assert_eq!(records(&mcap, &["/control/cycle"]).len(), 1000);
     let truth = records(&dir.join("run-emulator.mcap"), &["/plant/sync"]);
     assert!(truth.len() >= 1000, "{}", truth.len());
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Every producer of a lockstep run's log waits for the writer, not only the cycle thread:
@@ -149,7 +146,7 @@ fn an_asap_run_that_outruns_its_writer_loses_nothing() {
 /// 100 ms both the drive's and the master's heartbeats are on the wire in one cycle.)
 #[test]
 fn a_lockstep_run_s_logs_are_on_its_simulated_timeline() {
-    let dir = scratch_dir("lockstep-timeline");
+    let dir = Scratch::new("lockstep-timeline");
     let mcap = dir.join("run.mcap");
     let r = run(&config("paper-exp1.toml"), "lockstep", "2", &mcap);
     assert_eq!(r["stop_cause"], "duration", "{r}");
@@ -236,7 +233,6 @@ fn a_lockstep_run_s_logs_are_on_its_simulated_timeline() {
         "the stop's log line at {} ns before the last cycle",
         cycles[cycles.len() - 1] - stop
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Experiment 1's config with a cycle period of `period_us` and `extra` TOML appended,
@@ -260,7 +256,7 @@ const LEAD_SLACK_NS: i64 = 1_000_000;
 /// at 1 kHz none does.
 #[test]
 fn a_lockstep_period_too_short_for_the_bus_is_counted() {
-    let dir = scratch_dir("lockstep-late-syncs");
+    let dir = Scratch::new("lockstep-late-syncs");
     let cfg = exp1_every(&dir, 250, "");
     let r = run(
         cfg.to_str().unwrap(),
@@ -307,7 +303,6 @@ fn a_lockstep_period_too_short_for_the_bus_is_counted() {
     );
     assert_eq!(r["cycles"], 1000, "{r}");
     assert_eq!(r["late_syncs"], 0, "{r}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Two lockstep runs of one config are the same run, bus timing included. At 400 us a
@@ -318,7 +313,7 @@ fn a_lockstep_period_too_short_for_the_bus_is_counted() {
 /// wall clock gave them before the hand-over.
 #[test]
 fn two_lockstep_runs_of_one_config_are_the_same_record_for_record() {
-    let dir = scratch_dir("lockstep-twice");
+    let dir = Scratch::new("lockstep-twice");
     let cfg = exp1_every(&dir, 400, "[limits]\nmaster_heartbeat_ms = 10\n");
     let topics = ["/control/cycle", "/loop/timing"];
     let mut runs = Vec::new();
@@ -331,7 +326,6 @@ fn two_lockstep_runs_of_one_config_are_the_same_record_for_record() {
     assert_eq!(runs[0].0, runs[1].0, "late SYNCs");
     assert_eq!(runs[0].1.len(), 25_000);
     assert!(runs[0].1 == runs[1].1, "the same cycles and timing");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A drive that reboots mid-run (a supply dip) ends a lockstep run as it ends a threaded
@@ -339,7 +333,7 @@ fn two_lockstep_runs_of_one_config_are_the_same_record_for_record() {
 /// through the cycle side, where the drive is, rather than taken from its last TPDO.
 #[test]
 fn a_drive_rebooted_in_lockstep_is_asked_its_state_as_in_asap() {
-    let dir = scratch_dir("lockstep-reboot");
+    let dir = Scratch::new("lockstep-reboot");
     let config = hil_tests::config_with(
         &dir,
         "paper-exp2.toml",
@@ -388,7 +382,6 @@ fn a_drive_rebooted_in_lockstep_is_asked_its_state_as_in_asap() {
             assert!(drive.contains(&f), "{pace}: {f} in {drive:?}");
         }
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A lockstep run's daemon log holds the bring-up's traffic, as a threaded run's does:
@@ -396,7 +389,7 @@ fn a_drive_rebooted_in_lockstep_is_asked_its_state_as_in_asap() {
 /// starts its queue with it. The same exchange, frame for frame, in both paces.
 #[test]
 fn a_lockstep_run_logs_the_bring_up_as_an_asap_run_does() {
-    let dir = scratch_dir("lockstep-bring-up");
+    let dir = Scratch::new("lockstep-bring-up");
     let bring_up = |pace: &str| -> Vec<String> {
         let mcap = dir.join(format!("{pace}.mcap"));
         run(&config("paper-exp2.toml"), pace, "0.2", &mcap);
@@ -410,7 +403,6 @@ fn a_lockstep_run_logs_the_bring_up_as_an_asap_run_does() {
     let (asap, lockstep) = (bring_up("asap"), bring_up("lockstep"));
     assert!(asap.len() > 100, "{asap:?}");
     assert_eq!(lockstep, asap);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A drive whose synchronous window (0x1007) was left at 200 us, shorter than the time
@@ -420,7 +412,7 @@ fn a_lockstep_run_logs_the_bring_up_as_an_asap_run_does() {
 /// (whose commands come just before the next SYNC, after any window).
 #[test]
 fn a_drive_with_a_short_sync_window_runs_as_one_without() {
-    let dir = scratch_dir("lockstep-sync-window");
+    let dir = Scratch::new("lockstep-sync-window");
     let windowed = hil_tests::config_with(
         &dir,
         "paper-exp2.toml",
@@ -449,7 +441,6 @@ fn a_drive_with_a_short_sync_window_runs_as_one_without() {
         !events.iter().any(|(_, j)| j.contains("RpdoOutsideWindow")),
         "{events:?}"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A run the host holds still (here SIGSTOP for 600 ms of wall time, as a debugger, a
@@ -458,7 +449,7 @@ fn a_drive_with_a_short_sync_window_runs_as_one_without() {
 fn held_still_by_the_host(pace: &str, ready: &str) -> (Value, String) {
     use std::io::BufRead;
     use std::time::Duration;
-    let dir = scratch_dir(&format!("{pace}-stall"));
+    let dir = Scratch::new(&format!("{pace}-stall"));
     // The miss limit widened: a realtime run at 1 kHz on a loaded test machine (a debug
     // build, other tests beside it) once missed its feedback 8 times in its first 36
     // periods and stopped with no_feedback before it was held still.
@@ -501,7 +492,6 @@ fn held_still_by_the_host(pace: &str, ready: &str) -> (Value, String) {
     let out = child.wait_with_output().unwrap();
     let said = drain.join().unwrap().join("\n");
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
-    std::fs::remove_dir_all(&dir).unwrap();
     (r, said)
 }
 
@@ -555,7 +545,7 @@ fn a_realtime_run_held_still_by_the_host_ends_in_the_drives_fault_reaction() {
 /// stopped the run; the same in two runs, however fast the host runs them.
 #[test]
 fn an_unconfirmed_safe_stop_in_lockstep_lasts_its_timeout_in_virtual_time() {
-    let dir = scratch_dir("lockstep-unconfirmed-stop");
+    let dir = Scratch::new("lockstep-unconfirmed-stop");
     let config = hil_tests::config_with(
         &dir,
         "paper-exp2.toml",
@@ -599,7 +589,6 @@ fn an_unconfirmed_safe_stop_in_lockstep_lasts_its_timeout_in_virtual_time() {
         assert_eq!(r["rejected_frames"], 2 * (5 + 1000), "{r}");
     }
     assert!(runs[0].1 == runs[1].1, "the same frames at the same times");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// How far a run's figures are the gains' and not the integrator's (README, under the
@@ -610,7 +599,7 @@ fn an_unconfirmed_safe_stop_in_lockstep_lasts_its_timeout_in_virtual_time() {
 /// the millisecond's tens and the final error to 0.05 mrad do not.
 #[test]
 fn the_robust_gains_figures_are_the_gains_whatever_the_exact_integrator() {
-    let dir = scratch_dir("integrators");
+    let dir = Scratch::new("integrators");
     let analysed = |method: &str| {
         let cfg = hil_tests::config_with(
             &dir,
@@ -634,5 +623,4 @@ fn the_robust_gains_figures_are_the_gains_whatever_the_exact_integrator() {
     // They do differ, as the README says: should the two come to agree, its paragraph on
     // how far the last digits hold is to change.
     assert!((a - b).abs() > 1e-7, "final errors {a} and {b}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use hil_tests::{bin_path, daemon_run, hil_daemon, json_of as report, json_ok, scratch_dir};
+use hil_tests::{Scratch, bin_path, daemon_run, hil_daemon, json_of as report, json_ok};
 use serde_json::Value;
 
 /// `configs/paper-exp2.toml` with `extra` appended (it has no `[logging]` of its own).
@@ -53,7 +53,7 @@ fn files(v: &Value, key: &str) -> Vec<PathBuf> {
 /// one run and finds what it finds in the unsplit one.
 #[test]
 fn rotated_logs_add_up_to_the_unsplit_run() {
-    let dir = scratch_dir("long-rotate-size");
+    let dir = Scratch::new("long-rotate-size");
     let args = ["--pace", "lockstep", "--duration", "20"];
     let whole_cfg = config_with(&dir, "");
     let whole = daemon_run(&whole_cfg, &dir.join("whole.mcap"), &args);
@@ -195,14 +195,13 @@ fn rotated_logs_add_up_to_the_unsplit_run() {
         assert!(!whole.is_empty(), "{file}");
         assert_eq!(whole, rows(&b, file, &["log_time_ns"]), "{file}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Rotated by time in real time, each segment spans at most `max_file_s` of log time, and
 /// `keep_last` bounds how many stay on disk.
 #[test]
 fn a_log_rotated_by_time_keeps_the_last_segments() {
-    let dir = scratch_dir("long-rotate-time");
+    let dir = Scratch::new("long-rotate-time");
     // Slack for a debug build on a shared machine: what is tested is the logs, not the
     // deadlines.
     let cfg = config_with(
@@ -233,7 +232,6 @@ fn a_log_rotated_by_time_keeps_the_last_segments() {
         let span = times.iter().max().unwrap() - times.iter().min().unwrap();
         assert!(span < 500_000_000, "{}: {span} ns", f.display());
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The daemon with a file size limit on its process (`ulimit -f`): its logs' writes fail
@@ -263,7 +261,7 @@ fn with_file_size_limit(mut c: Command, bytes: u64) -> Output {
 /// counts what was lost.
 #[test]
 fn a_log_that_cannot_be_written_is_a_fault() {
-    let dir = scratch_dir("long-log-fails");
+    let dir = Scratch::new("long-log-fails");
     let cfg = config_with(&dir, "");
     let mcap = dir.join("full.mcap");
     let out = with_file_size_limit(
@@ -306,7 +304,6 @@ fn a_log_that_cannot_be_written_is_a_fault() {
     );
     assert!(v["mcap_lost"].as_u64().unwrap() > 1000, "{v}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("the run goes on without that log"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The heap after 10 s and after 300 s of an asap run, rotating its logs, is the same
@@ -314,7 +311,7 @@ fn a_log_that_cannot_be_written_is_a_fault() {
 /// segment's chunk index is dropped with it).
 #[test]
 fn memory_does_not_grow_with_the_run() {
-    let dir = scratch_dir("long-heap");
+    let dir = Scratch::new("long-heap");
     let cfg = config_with(&dir, "[logging]\nmax_file_mb = 2\nkeep_last = 2");
     let peak = |seconds: &str| -> u64 {
         let out = daemon_run(
@@ -332,5 +329,4 @@ fn memory_does_not_grow_with_the_run() {
         long.abs_diff(short) < 1_000_000,
         "heap peak {short} B after 10 s, {long} B after 300 s"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use hil_tests::{config_with, daemon_run, json_ok, repo_config, scratch_dir};
+use hil_tests::{Scratch, config_with, daemon_run, json_ok, repo_config};
 use serde_json::Value;
 
 const INTEROP: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/interop");
@@ -45,7 +45,7 @@ fn run(dir: &Path, name: &str, extra_config: &str) -> Value {
 
 #[test]
 fn every_file_the_binaries_write_reads_in_python_and_foxglove() {
-    let dir = scratch_dir("mcap-interop");
+    let dir = Scratch::new("mcap-interop");
     // Two SYNCs whose TPDOs the drive drops: cycles without feedback, whose timing record
     // has no time to feedback (`null`), must meet their schema too.
     let whole = run(
@@ -145,7 +145,6 @@ fn every_file_the_binaries_write_reads_in_python_and_foxglove() {
         "{}",
         python[cut]
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Whether the JSON Schema `node` (within `root`, for `$ref`s) has the property path
@@ -222,7 +221,7 @@ fn the_foxglove_layout_plots_what_the_logs_hold() {
 /// first read its socket.
 #[test]
 fn the_bring_up_is_logged_when_it_happened() {
-    let dir = scratch_dir("mcap-bring-up");
+    let dir = Scratch::new("mcap-bring-up");
     json_ok(&daemon_run(
         Path::new(&repo_config("paper-exp2.toml")),
         &dir.join("b.mcap"),
@@ -255,5 +254,4 @@ fn the_bring_up_is_logged_when_it_happened() {
     // Spread over the bring-up, not all at one instant.
     let span = sdo.iter().max().unwrap() - sdo.iter().min().unwrap();
     assert!(span > 100_000, "SDO frames over {span} ns");
-    std::fs::remove_dir_all(&dir).unwrap();
 }

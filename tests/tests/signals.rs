@@ -7,14 +7,14 @@
 use hil_daemon::config::{Config, Pace};
 use hil_daemon::cycle::StopCause;
 use hil_daemon::run::{self, Overrides, RunError};
-use hil_tests::{repo_config, scratch_dir};
+use hil_tests::{Scratch, repo_config};
 use hil_workbench::export::{ExportError, export};
 
 #[test]
 fn a_sigint_stops_a_run_before_anything_is_begun_and_an_export_with_nothing_replaced() {
     run::watch_signals().unwrap();
     assert_eq!(run::signalled(), None);
-    let dir = scratch_dir("early-sigint");
+    let dir = Scratch::new("early-sigint");
     let path = std::path::PathBuf::from(repo_config("paper-exp1.toml"));
     let text = std::fs::read_to_string(&path).unwrap();
     let cfg = Config::load(&path).unwrap();
@@ -68,5 +68,4 @@ fn a_sigint_stops_a_run_before_anything_is_begun_and_an_export_with_nothing_repl
     let e = hil_log::recover_until(&run_log, &out, &|| run::signalled().is_some()).unwrap_err();
     assert!(matches!(e, hil_log::ReadError::Stopped { .. }), "{e}");
     assert!(!out.exists() && !dir.join("recovered.mcap.partial").exists());
-    std::fs::remove_dir_all(&dir).unwrap();
 }

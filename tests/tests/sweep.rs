@@ -7,7 +7,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use hil_tests::{bin_path, repo_config, scratch_dir};
+use hil_tests::{Scratch, bin_path, repo_config};
 use serde_json::Value;
 
 const SECONDS: &str = "3";
@@ -79,7 +79,7 @@ fn agree(a: &Value, b: &Value) -> bool {
 
 #[test]
 fn a_3x3_sweep_classifies_each_point_as_its_own_run_does() {
-    let dir = scratch_dir("sweep");
+    let dir = Scratch::new("sweep");
     let out = dir.join("out");
     let sweep = daemon(&[
         "sweep",
@@ -184,7 +184,7 @@ fn a_3x3_sweep_classifies_each_point_as_its_own_run_does() {
 
 #[test]
 fn a_bad_set_is_refused_naming_it_and_nothing_runs() {
-    let dir = scratch_dir("sweep-bad");
+    let dir = Scratch::new("sweep-bad");
     let out = dir.join("out");
     for (set, says) in [
         ("controller.gains.kp", "KEY=LIST"),
@@ -214,7 +214,7 @@ fn a_bad_set_is_refused_naming_it_and_nothing_runs() {
 #[test]
 fn sigint_stops_a_sweep_with_what_it_has() {
     use std::time::{Duration, Instant};
-    let dir = scratch_dir("sweep-sigint");
+    let dir = Scratch::new("sweep-sigint");
     let out = dir.join("out");
     // One job, runs of 600 s: the first is still running when the signal comes.
     let child = Command::new(bin_path("hil-daemon"))
@@ -269,5 +269,4 @@ fn sigint_stops_a_sweep_with_what_it_has() {
         csv.lines().filter(|l| l.contains(",interrupted,")).count(),
         4
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
