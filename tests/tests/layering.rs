@@ -62,63 +62,10 @@ fn paths_after(code: &str, prefix: &str) -> Vec<String> {
 
 #[test]
 fn can_protocol_modules_import_each_other_without_a_cycle() {
-    let src = Path::new(ROOT).join("can-protocol/src");
-    let mut files = Vec::new();
-    rust_files(&src, &mut files);
-    let mut graph: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
-    for f in &files {
-        let rel = f.strip_prefix(&src).unwrap();
-        if rel.ends_with("tests.rs") || rel == Path::new("lib.rs") {
-            continue;
-        }
-        let module = rel
-            .components()
-            .next()
-            .unwrap()
-            .as_os_str()
-            .to_string_lossy()
-            .trim_end_matches(".rs")
-            .to_owned();
-        let deps = graph.entry(module.clone()).or_default();
-        for p in paths_after(&code(f), "crate") {
-            let top = p.split("::").next().unwrap().to_owned();
-            // Items re-exported at the crate root (`crate::CanFrame`) are frame's.
-            let top = if top.chars().next().is_some_and(char::is_uppercase) {
-                "frame".to_owned()
-            } else {
-                top
-            };
-            if top != module {
-                deps.insert(top);
-            }
-        }
-    }
-    // Depth-first: a module on the stack reached again is a cycle.
-    fn visit(
-        m: &str,
-        g: &BTreeMap<String, BTreeSet<String>>,
-        stack: &mut Vec<String>,
-        done: &mut BTreeSet<String>,
-    ) {
-        if done.contains(m) {
-            return;
-        }
-        if let Some(i) = stack.iter().position(|s| s == m) {
-            panic!(
-                "import cycle in can-protocol: {} -> {m}",
-                stack[i..].join(" -> ")
-            );
-        }
-        stack.push(m.to_owned());
-        for d in g.get(m).into_iter().flatten() {
-            visit(d, g, stack, done);
-        }
-        stack.pop();
-        done.insert(m.to_owned());
-    }
-    let mut done = BTreeSet::new();
-    for m in graph.keys() {
-        visit(m, &graph, &mut Vec::new(), &mut done);
+    // Items re-exported at the crate root (`crate::CanFrame`) are frame's.
+    let graph = module_graph(&Path::new(ROOT).join("can-protocol/src"), Some("frame"));
+    if let Some(cycle) = first_cycle(&graph) {
+        panic!("import cycle in can-protocol: {}", cycle.join(" -> "));
     }
     // The pairs that once imported each other, now one way.
     for (lower, upper) in [("frame", "text"), ("nmt", "heartbeat"), ("od", "pdo")] {
@@ -209,8 +156,9 @@ fn crates_depend_along_their_concerns() {
 }
 
 /// A crate's top-level modules and the ones each uses by `crate::` path (its own folder's
-/// files count as the module; re-exports at the root, `crate::Name`, are left out).
-fn module_graph(crate_src: &Path) -> BTreeMap<String, BTreeSet<String>> {
+/// files count as the module). An item re-exported at the root (`crate::Name`) counts as
+/// `root_items`' where given, else is left out.
+fn module_graph(crate_src: &Path, root_items: Option<&str>) -> BTreeMap<String, BTreeSet<String>> {
     let mut files = Vec::new();
     rust_files(crate_src, &mut files);
     let mut graph: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
@@ -230,6 +178,12 @@ fn module_graph(crate_src: &Path) -> BTreeMap<String, BTreeSet<String>> {
         let deps = graph.entry(module.clone()).or_default();
         for p in paths_after(&code(f), "crate") {
             let top = p.split("::").next().unwrap().to_owned();
+            let top = match root_items {
+                Some(owner) if top.chars().next().is_some_and(char::is_uppercase) => {
+                    owner.to_owned()
+                }
+                _ => top,
+            };
             if top != module && top.chars().next().is_some_and(char::is_lowercase) {
                 deps.insert(top);
             }
@@ -285,13 +239,13 @@ fn no_crate_s_modules_import_each_other_in_a_circle() {
         "hil-cli",
     ];
     for c in crates {
-        let graph = module_graph(&Path::new(ROOT).join(c).join("src"));
+        let graph = module_graph(&Path::new(ROOT).join(c).join("src"), None);
         if let Some(cycle) = first_cycle(&graph) {
             panic!("import circle in {c}: {}", cycle.join(" -> "));
         }
     }
     // The check sees imports at all, and finds a circle where there is one.
-    let daemon = module_graph(&Path::new(ROOT).join("hil-daemon/src"));
+    let daemon = module_graph(&Path::new(ROOT).join("hil-daemon/src"), None);
     assert!(daemon["run"].contains("cycle"), "{daemon:?}");
     let mut circle = daemon.clone();
     circle
