@@ -248,7 +248,11 @@ pub fn run_with(
         json: o.json,
         shared_bus,
     };
-    let result = supervise(&cfg, gains, tokio_side, side, &mcap, &healths, ends);
+    let result = runtime().and_then(|rt| {
+        rt.block_on(supervise(
+            &cfg, gains, tokio_side, side, &mcap, &healths, ends,
+        ))
+    });
     log::set_sink(None);
     let logs = finish_logs(mcap, wired, &result, &mut emulator_cpu)?;
     let (summary, drive) = match result {

@@ -68,29 +68,19 @@ pub(super) struct Ends {
     pub(super) shared_bus: bool,
 }
 
-pub(super) fn supervise(
-    cfg: &Config,
-    gains: Gains,
-    tokio_side: Box<dyn Bus>,
-    cycle_side: CycleSide<'_>,
-    mcap: &McapLog<DaemonRecord>,
-    logs: &[hil_log::LogHealth],
-    ends: Ends,
-) -> Result<(CycleSummary, DriveInfo), Supervise> {
-    // The tokio side stamps by the wall clock (`wall_clock`); the cycle thread by its bus's
-    // (`clock`), and sets the lead that moves the other on.
-    let rt = tokio::runtime::Builder::new_current_thread()
+/// The tokio side's runtime: one thread, for the supervisor. It stamps by the wall clock
+/// (`Ends::wall_clock`); the cycle thread by its bus's (`Ends::clock`), and sets the lead
+/// that moves the other on.
+pub(super) fn runtime() -> Result<tokio::runtime::Runtime, Supervise> {
+    tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
-        .map_err(|e| Supervise::Os("tokio runtime", e))?;
-    rt.block_on(supervised(
-        cfg, gains, tokio_side, cycle_side, mcap, logs, ends,
-    ))
+        .map_err(|e| Supervise::Os("tokio runtime", e))
 }
 
 /// The supervisor on the tokio side: signals, the bring-up, the cycle thread, the watch of
 /// the drive until the cycle's safe stop, and the end's SDO exchanges.
-async fn supervised(
+pub(super) async fn supervise(
     cfg: &Config,
     gains: Gains,
     tokio_side: Box<dyn Bus>,
