@@ -114,6 +114,20 @@ impl RawValue {
     }
 }
 
+impl RawValue {
+    /// The number for a node, unbounded (a limit need not fit the entry's type: a
+    /// `HighLimit` of `0xFFFFFFFF` on an INTEGER32 is common); `None` for text.
+    pub fn number_for(&self, node: NodeId) -> Option<i64> {
+        match self {
+            Self::Number { constant, relative } => {
+                let v = constant + if *relative { i128::from(node.get()) } else { 0 };
+                Some(v.clamp(i64::MIN.into(), i64::MAX.into()) as i64)
+            }
+            Self::Text(_) => None,
+        }
+    }
+}
+
 /// One sub-entry as the file describes it.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct EdsEntry {
@@ -129,14 +143,23 @@ pub struct EdsEntry {
     pub default: Option<RawValue>,
     /// `ParameterValue` (a DCF: the value configured for this device).
     pub parameter_value: Option<RawValue>,
-    /// `LowLimit`.
-    pub low_limit: Option<i64>,
-    /// `HighLimit`.
-    pub high_limit: Option<i64>,
+    /// `LowLimit`, possibly relative to the node id (`$NODEID+0x600`); see
+    /// [`EdsEntry::limits`].
+    pub low_limit: Option<RawValue>,
+    /// `HighLimit`, likewise.
+    pub high_limit: Option<RawValue>,
     /// `PDOMapping`.
     pub pdo_mapping: bool,
     /// The line of its section header.
     pub line: usize,
+}
+
+impl EdsEntry {
+    /// `LowLimit` and `HighLimit` for `node` (`$NODEID` resolved).
+    pub fn limits(&self, node: NodeId) -> (Option<i64>, Option<i64>) {
+        let of = |l: &Option<RawValue>| l.as_ref().and_then(|r| r.number_for(node));
+        (of(&self.low_limit), of(&self.high_limit))
+    }
 }
 
 /// One object (an index) as the file describes it.
@@ -527,12 +550,20 @@ impl Reader<'_> {
                 Ok(Some(raw))
             }
         };
-        let limit = |r: &Self, key: &str| -> Result<Option<i64>, EdsError> {
+        let limit = |r: &Self, key: &str| -> Result<Option<RawValue>, EdsError> {
             if !data_type.is_integer() {
                 return Ok(None);
             }
-            Ok(r.number(section, key)?
-                .map(|v| v.clamp(i64::MIN.into(), i64::MAX.into()) as i64))
+            let Some(text) = r.section(section).and_then(|p| p.get(key)) else {
+                return Ok(None);
+            };
+            if text.trim().is_empty() {
+                return Ok(None);
+            }
+            match parse_number(text) {
+                Some(raw @ RawValue::Number { .. }) => Ok(Some(raw)),
+                _ => Err(r.error(section, key, format!("`{text}` is not a number"))),
+            }
         };
         let mut name = self.text(section, "ParameterName");
         if name.is_empty() {
@@ -844,8 +875,7 @@ impl Eds {
                 };
                 let mut entry = Entry::new(e.name.clone(), e.access, value);
                 entry.pdo_mappable = e.pdo_mapping;
-                entry.min = e.low_limit;
-                entry.max = e.high_limit;
+                (entry.min, entry.max) = e.limits(node);
                 od.insert(o.index, e.sub, entry);
             }
         }

@@ -441,3 +441,100 @@ proptest! {
         }
     }
 }
+
+/// An SDO server parameter as a maker writes it (an AccelNet's EDS): every value and both
+/// limits `$NODEID` plus the client-to-server base, in the form given.
+fn sdo_server_with(form: &str) -> String {
+    with(&format!(
+        "[OptionalObjects]
+SupportedObjects=1
+1=0x1200
+[1200]
+ParameterName=Server SDO parameter
+ObjectType=0x9
+SubNumber=2
+[1200sub0]
+ParameterName=Highest sub-index supported
+ObjectType=0x7
+DataType=0x0005
+AccessType=ro
+DefaultValue=1
+PDOMapping=0
+[1200sub1]
+ParameterName=COB-ID client to server
+ObjectType=0x7
+DataType=0x0007
+AccessType=rw
+DefaultValue={form}
+ParameterValue={form}
+LowLimit={form}
+HighLimit={form}
+PDOMapping=0
+"
+    ))
+}
+
+#[test]
+fn node_id_expressions_in_values_and_limits_in_every_form() {
+    for form in [
+        "$NODEID+1536",
+        "1536+$NODEID",
+        "$NODEID+0x600",
+        "0x600+$NODEID",
+        "0X600 + $nodeid",
+        "$NodeId + 1536",
+        " $NODEID+0x600 ",
+    ] {
+        let eds = Eds::parse(&sdo_server_with(form)).unwrap_or_else(|e| panic!("{form}: {e}"));
+        let e = eds.entry(0x1200, 1).unwrap();
+        let want = RawValue::Number {
+            constant: 0x600,
+            relative: true,
+        };
+        assert_eq!(e.default.as_ref(), Some(&want), "DefaultValue {form}");
+        assert_eq!(
+            e.parameter_value.as_ref(),
+            Some(&want),
+            "ParameterValue {form}"
+        );
+        assert_eq!(e.low_limit.as_ref(), Some(&want), "LowLimit {form}");
+        assert_eq!(e.high_limit.as_ref(), Some(&want), "HighLimit {form}");
+        // Resolved for the node the file is loaded for, and checked as the drive would.
+        for n in [1u8, 5, 127] {
+            let at = 0x600 + i64::from(n);
+            assert_eq!(e.limits(node(n)), (Some(at), Some(at)), "{form} node {n}");
+            let (mut od, _) = eds.to_dictionary(node(n));
+            assert_eq!(od.get(0x1200, 1), Some(&Value::U32(at as u32)), "{form}");
+            let bytes = |v: i64| (v as u32).to_le_bytes();
+            assert_eq!(
+                od.write(0x1200, 1, &bytes(at + 1)),
+                Err(SdoAbortCode::ValueTooHigh)
+            );
+            assert_eq!(
+                od.write(0x1200, 1, &bytes(at - 1)),
+                Err(SdoAbortCode::ValueTooLow)
+            );
+            assert_eq!(od.write(0x1200, 1, &bytes(at)), Ok(()));
+        }
+    }
+}
+
+#[test]
+fn a_limit_that_is_not_a_number_is_still_refused_naming_it() {
+    let err = Eds::parse(
+        &sdo_server_with("$NODEID+0x600").replace("LowLimit=$NODEID+0x600", "LowLimit=$NODE+0x600"),
+    )
+    .unwrap_err();
+    assert_eq!(err.key, "LowLimit");
+    assert!(
+        err.message.contains("`$NODE+0x600` is not a number"),
+        "{err}"
+    );
+    // A node-relative limit below zero (minus the node id) is no CiA 306 form either.
+    let err = Eds::parse(
+        &sdo_server_with("$NODEID+0x600")
+            .replace("HighLimit=$NODEID+0x600", "HighLimit=0x600-$NODEID"),
+    )
+    .unwrap_err();
+    assert_eq!(err.key, "HighLimit");
+}
