@@ -34,6 +34,7 @@ pub mod eds;
 pub mod emcy;
 pub mod frame;
 pub mod heartbeat;
+pub mod makers;
 pub mod nmt;
 pub mod od;
 pub mod pdo;

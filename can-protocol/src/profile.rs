@@ -48,7 +48,9 @@ pub mod index {
     pub const TARGET_TORQUE: u16 = 0x6071;
     /// Max torque [per mille of rated].
     pub const MAX_TORQUE: u16 = 0x6072;
-    /// Motor rated torque \[mNm\].
+    /// Motor rated current \[mA\].
+    pub const RATED_CURRENT: u16 = 0x6075;
+    /// Motor rated torque \[mNm\] (some makers' another unit: `crate::makers`).
     pub const RATED_TORQUE: u16 = 0x6076;
     /// Torque actual value [per mille of rated].
     pub const TORQUE_ACTUAL: u16 = 0x6077;

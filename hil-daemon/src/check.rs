@@ -306,9 +306,8 @@ pub fn render(r: &CheckReport) -> String {
     let sc = &r.plan.scaling;
     let _ = writeln!(
         s,
-        "scaling: torque per mille of {} mNm, limit {} per mille; velocity {} ({} units per rad/s){}",
-        sc.rated_torque_mnm,
-        sc.max_torque_permille,
+        "scaling: torque {}; velocity {} ({} units per rad/s){}",
+        sc.torque_words(),
         sc.velocity_unit,
         sc.velocity_units_per_rad_s,
         if sc.velocity_from_position {

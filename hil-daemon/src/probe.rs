@@ -9,6 +9,7 @@ use can_protocol::bus::{AsyncBus, CanFilter};
 use can_protocol::cia402::State;
 use can_protocol::cob::{self, NodeId};
 use can_protocol::heartbeat::{ConsumerEntry, Heartbeat};
+use can_protocol::makers;
 use can_protocol::nmt::NmtState;
 use can_protocol::pdo::{MapEntry, PdoCobId, PdoKind};
 use can_protocol::sdo::SdoClient;
@@ -77,8 +78,12 @@ pub struct ProbeReport {
     pub error_register: Option<u8>,
     /// 0x1003 sub 1.. (newest first).
     pub error_history: Vec<u32>,
-    /// 0x6076 \[mNm\].
-    pub rated_torque_mnm: Option<u32>,
+    /// 0x6076 as the drive holds it, in `rated_torque_unit`.
+    pub rated_torque: Option<u32>,
+    /// The unit of 0x6076: its maker's (by vendor ID; maxon's uNm), else CiA 402's mNm.
+    pub rated_torque_unit: makers::TorqueUnit,
+    /// 0x6076 \[Nm\].
+    pub rated_torque_nm: Option<f64>,
     /// 0x6072 [per mille].
     pub max_torque_permille: Option<u16>,
     /// 0x60A9.
@@ -194,6 +199,8 @@ pub async fn probe(
             });
         }
     }
+    let rated_torque = u(&mut sdo, 0x6076, 0).await?.map(|v| v as u32);
+    let rated_torque_unit = makers::units_of(id[0], id[1]).rated_torque;
     Ok(ProbeReport {
         node: node.get(),
         nmt_state,
@@ -213,7 +220,9 @@ pub async fn probe(
         mode_display: u(&mut sdo, 0x6061, 0).await?.map(|v| v as u8 as i8),
         error_register: u(&mut sdo, 0x1001, 0).await?.map(|v| v as u8),
         error_history,
-        rated_torque_mnm: u(&mut sdo, 0x6076, 0).await?.map(|v| v as u32),
+        rated_torque,
+        rated_torque_unit,
+        rated_torque_nm: rated_torque.map(|v| f64::from(v) * rated_torque_unit.nm_per_unit()),
         max_torque_permille: u(&mut sdo, 0x6072, 0).await?.map(|v| v as u16),
         si_unit_velocity: u(&mut sdo, 0x60A9, 0).await?.map(|v| v as u32),
         cycle_period_us: u(&mut sdo, 0x1006, 0).await?.map(|v| v as u32),
@@ -377,7 +386,19 @@ pub fn render(r: &ProbeReport) -> String {
                 .join(", ")
         }
     );
-    let _ = writeln!(s, "  rated torque 0x6076 {} mNm", opt(r.rated_torque_mnm));
+    let _ = writeln!(
+        s,
+        "  rated torque 0x6076 {}",
+        match (r.rated_torque, r.rated_torque_nm) {
+            (Some(raw), Some(nm)) => format!(
+                "{raw} {} = {} Nm ({} Nm per per mille)",
+                r.rated_torque_unit,
+                crate::drive_plan::significant(nm),
+                crate::drive_plan::significant(nm / 1000.0)
+            ),
+            _ => "absent".to_owned(),
+        }
+    );
     let _ = writeln!(
         s,
         "  max torque 0x6072  {} per mille",

@@ -2,7 +2,8 @@
 """A CiA 402 drive on python canopen's LocalNode: a CANopen stack this project did not write.
 
 Usage: canopen_drive.py IFACE NODE_ID EDS [--counts-per-rev N] [--inertia KGM2]
-                        [--damping NMS] [--value INDEX[:SUB]=VALUE ...]
+                        [--damping NMS] [--rated-torque-unit mNm|uNm]
+                        [--value INDEX[:SUB]=VALUE ...]
 
 The SDO server (expedited and segmented transfers, its abort codes, its size checks), the
 NMT slave, the heartbeat producer (python-can's cyclic send) and the PDO maps (their
@@ -16,7 +17,8 @@ canopen's own. On top of them, the least a drive in cyclic synchronous torque mo
   (python canopen's slave stays in "initialising" there); operational loads the PDO maps;
 - at each SYNC in operational: the synchronous RPDOs received since the last SYNC take
   effect, a rigid motor (inertia and viscous damping, no friction, no backlash) moves one
-  period under the target torque (0x6071 per mille of 0x6076 mNm, within 0x6072) while
+  period under the target torque (0x6071 per mille of 0x6076, within 0x6072; 0x6076 in mNm
+  as CiA 402 says, or in uNm as maxon's drives keep it: --rated-torque-unit) while
   operation is enabled, and the synchronous TPDOs go out with position (0x6064, counts),
   velocity (0x606C, in the unit 0x60A9 gives: rev/min with its prefix) and torque (0x6077);
 - the period from 0x60C2 (value, exponent), else 0x1006 [us], else 1 ms.
@@ -84,6 +86,7 @@ class Drive:
         self.counts_per_rad = args.counts_per_rev / (2 * math.pi)
         self.inertia = args.inertia
         self.damping = args.damping
+        self.nm_per_rated_unit = {"mNm": 1e-3, "uNm": 1e-6}[args.rated_torque_unit]
         self.q = 0.0
         self.w = 0.0
         self.state = SWITCH_ON_DISABLED
@@ -187,7 +190,8 @@ class Drive:
             limit = self.raw(0x6072, 0)
             if limit is not None:
                 permille = max(-limit, min(limit, permille))
-            torque = permille / 1000.0 * (self.raw(0x6076, 0) or 0) / 1000.0
+            rated_nm = (self.raw(0x6076, 0) or 0) * self.nm_per_rated_unit
+            torque = permille / 1000.0 * rated_nm
         else:
             permille = 0
         self.w += (torque - self.damping * self.w) / self.inertia * dt
@@ -224,6 +228,7 @@ def main():
     p.add_argument("--counts-per-rev", type=int, default=1 << 20)
     p.add_argument("--inertia", type=float, default=0.03)
     p.add_argument("--damping", type=float, default=0.1)
+    p.add_argument("--rated-torque-unit", choices=["mNm", "uNm"], default="mNm")
     p.add_argument("--value", action="append", default=[])
     args = p.parse_args()
     Drive(args).run(args.iface)

@@ -386,3 +386,29 @@ pub fn refused(program: &str, args: &[&str], needle: &str, output: &Path) {
         output.display()
     );
 }
+
+/// A DCF made of the maker's EDS `eds`: each `(section, value)` sets that entry's
+/// `ParameterValue` (`("6076", "512871")`, `("3001sub5", "107746")`), as the maker's tool
+/// saves a commissioned drive's. Panics on a section the file does not have.
+pub fn dcf_of(eds: &str, values: &[(&str, &str)]) -> String {
+    let newline = if eds.contains("\r\n") { "\r\n" } else { "\n" };
+    let mut text = eds.to_owned();
+    for (section, value) in values {
+        let header = format!("[{section}]{newline}");
+        let at = text
+            .find(&header)
+            .unwrap_or_else(|| panic!("no [{section}] in the EDS"))
+            + header.len();
+        text.insert_str(at, &format!("ParameterValue={value}{newline}"));
+    }
+    text
+}
+
+/// `tests/fixtures/eds/NAME`, as text.
+pub fn fixture_eds(name: &str) -> String {
+    std::fs::read_to_string(format!(
+        "{}/fixtures/eds/{name}",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .expect("fixture EDS")
+}

@@ -1105,7 +1105,7 @@ fn upload_response(index: u16, value: u32) -> CanFrame {
 fn bring_up_reaches_operation_enabled() {
     let info = bring_up(true, forward).unwrap();
     assert_eq!(info.device_type, 0x0002_0192);
-    assert_eq!(info.plan.scaling.rated_torque_mnm, 10_000);
+    assert_eq!(info.plan.scaling.rated_torque_nm, 10.0);
     assert!(info.plan.fallbacks.is_empty(), "{:?}", info.plan.fallbacks);
 }
 

@@ -847,13 +847,22 @@ impl Eds {
     }
 
     /// The value the device starts with at `index:sub` for `node`: the DCF's
-    /// ParameterValue, else the DefaultValue; `None` where the file gives neither.
+    /// ParameterValue, else the DefaultValue; `None` where the file gives neither. The
+    /// identity's vendor ID and product code (0x1018:01, :02), which makers' files often
+    /// leave without a value, are `[DeviceInfo]`'s VendorNumber and ProductNumber then.
     pub fn value(&self, index: u16, sub: u8, node: NodeId) -> Option<Value> {
         let e = self.entry(index, sub)?;
-        e.parameter_value
-            .as_ref()
-            .or(e.default.as_ref())?
-            .resolve(e.data_type, node)
+        let from_device_info = match (index, sub) {
+            (0x1018, 1) => self.device_info.vendor_number,
+            (0x1018, 2) => self.device_info.product_number,
+            _ => None,
+        };
+        match e.parameter_value.as_ref().or(e.default.as_ref()) {
+            Some(raw) => raw.resolve(e.data_type, node),
+            None => from_device_info
+                .filter(|_| e.data_type == DataType::Unsigned32)
+                .map(Value::U32),
+        }
     }
 
     /// The device's dictionary for `node`. Entries without a value hold zero (or empty);

@@ -538,3 +538,19 @@ fn a_limit_that_is_not_a_number_is_still_refused_naming_it() {
     .unwrap_err();
     assert_eq!(err.key, "HighLimit");
 }
+
+#[test]
+fn an_identity_without_value_is_the_device_info_s_vendor_and_product() {
+    // maxon's file gives 0x1018:01 and :02 no value; its [DeviceInfo] names both.
+    let epos = Eds::parse(EPOS4).unwrap();
+    assert_eq!(epos.entry(0x1018, 1).unwrap().default, None);
+    assert_eq!(epos.value(0x1018, 1, node(1)), Some(Value::U32(0xFB)));
+    assert_eq!(
+        epos.value(0x1018, 2, node(1)),
+        Some(Value::U32(0x6150_0000))
+    );
+    // A value the file gives is the value.
+    let minimal =
+        Eds::parse(&MINIMAL.replace("DefaultValue=0x0000ABCD", "DefaultValue=0x42")).unwrap();
+    assert_eq!(minimal.value(0x1018, 1, node(1)), Some(Value::U32(0x42)));
+}

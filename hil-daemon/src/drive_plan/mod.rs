@@ -15,6 +15,7 @@ use can_protocol::drive_config::DriveConfig;
 use can_protocol::drive_config::{IdentityPolicy, VelocitySource, VelocityUnit};
 use can_protocol::eds::Eds;
 use can_protocol::heartbeat::ConsumerEntry;
+use can_protocol::makers::{self, Maker};
 use can_protocol::od::Value;
 use can_protocol::pdo::{PdoCobId, PdoKind, PdoMapping, transmission};
 use can_protocol::profile::{self, SiVelocityUnit, index};
@@ -48,7 +49,7 @@ pub struct DriveFacts {
 }
 
 /// The entries the plan reads (beside the PDO parameters).
-pub const QUERIED: [(u16, u8); 19] = [
+pub const QUERIED: [(u16, u8); 20] = [
     (index::DEVICE_TYPE, 0),
     (index::IDENTITY, 1),
     (index::IDENTITY, 2),
@@ -64,6 +65,7 @@ pub const QUERIED: [(u16, u8); 19] = [
     (index::PRODUCER_HEARTBEAT, 0),
     (index::MAX_TORQUE, 0),
     (index::RATED_TORQUE, 0),
+    (index::RATED_CURRENT, 0),
     (index::SI_UNIT_VELOCITY, 0),
     (index::TARGET_TORQUE, 0),
     (index::MODES, 0),
@@ -107,6 +109,13 @@ impl DriveFacts {
         self.entries.get(&(index, sub)).and_then(|f| f.writable)
     }
 
+    /// The drive's maker's units (by 0x1018:01 vendor ID and :02 product code), else the
+    /// profile's.
+    pub fn maker(&self) -> &'static Maker {
+        let id = |sub| self.value(index::IDENTITY, sub).map(|v| v as u32);
+        makers::units_of(id(1), id(2))
+    }
+
     /// The PDO numbers the drive has (their communication parameter's sub 1 present).
     pub fn pdo_numbers(&self, kind: PdoKind) -> Vec<u16> {
         (1..=512u16)
@@ -148,8 +157,10 @@ pub fn show(v: &Value) -> String {
 /// The scale factors the cycle uses, as the plan settled them.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct DriveScaling {
-    /// The torque 0x6071 and 0x6077 refer to \[mNm\].
-    pub rated_torque_mnm: u32,
+    /// The torque 0x6071 and 0x6077 refer to (1 000 per mille) \[Nm\].
+    pub rated_torque_nm: f64,
+    /// Where that comes from, with the unit the drive gives it in.
+    pub rated_torque_from: String,
     /// The drive's torque limit [per mille].
     pub max_torque_permille: u16,
     /// 0x606C units per rad/s.
@@ -158,6 +169,40 @@ pub struct DriveScaling {
     pub velocity_unit: String,
     /// The controller's velocity is from position differences.
     pub velocity_from_position: bool,
+}
+
+impl DriveScaling {
+    /// Newton-metres per per mille of 0x6071, 0x6072 and 0x6077.
+    pub fn nm_per_permille(&self) -> f64 {
+        self.rated_torque_nm / 1000.0
+    }
+
+    /// The drive's torque limit \[Nm\].
+    pub fn max_torque_nm(&self) -> f64 {
+        self.nm_per_permille() * f64::from(self.max_torque_permille)
+    }
+
+    /// The torque scale and limit in SI units, as `check`, `probe` and the bring-up log
+    /// say them: `0.000513 Nm per per mille (0x6076 = 512871 uNm), limit 3000 per mille =
+    /// 1.539 Nm`.
+    pub fn torque_words(&self) -> String {
+        format!(
+            "{} Nm per per mille ({}), limit {} per mille = {} Nm",
+            significant(self.nm_per_permille()),
+            self.rated_torque_from,
+            self.max_torque_permille,
+            significant(self.max_torque_nm())
+        )
+    }
+}
+
+/// `x` with four significant digits, as plain decimals (0.0005129, 1.539, 30.00).
+pub fn significant(x: f64) -> String {
+    if x == 0.0 || !x.is_finite() {
+        return format!("{x}");
+    }
+    let decimals = (3 - x.abs().log10().floor() as i32).max(0) as usize;
+    format!("{x:.decimals$}")
 }
 
 /// What the bring-up will do, and what it cannot.
@@ -243,7 +288,8 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
         warnings: Vec::new(),
         missing: Vec::new(),
         scaling: DriveScaling {
-            rated_torque_mnm: input.drive.rated_torque_mnm,
+            rated_torque_nm: input.drive.rated_torque_nm(),
+            rated_torque_from: format!("drive.rated_torque_mnm = {}", input.drive.rated_torque_mnm),
             max_torque_permille: input.drive.max_torque_permille,
             velocity_units_per_rad_s: input.drive.velocity_scale(),
             velocity_unit: String::new(),

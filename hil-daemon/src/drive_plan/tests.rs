@@ -67,7 +67,7 @@ fn the_built_in_drive_needs_no_fallback() {
     assert!(p.usable(), "{:?}", p.missing);
     assert!(p.fallbacks.is_empty(), "{:?}", p.fallbacks);
     assert!(p.warnings.is_empty(), "{:?}", p.warnings);
-    assert_eq!(p.scaling.rated_torque_mnm, 10_000);
+    assert_eq!(p.scaling.rated_torque_nm, 10.0);
     assert_eq!(p.scaling.max_torque_permille, 3000);
     // Target torque 0 comes before the mode, the mode last.
     let at = |i: u16| p.writes.iter().position(|w| w.index == i).unwrap();
@@ -466,4 +466,90 @@ fn halt_left_set_is_cleared_just_before_the_mode() {
         assert!(p.writes.iter().all(|w| w.index != 0x6040), "{:?}", p.writes);
         assert!(p.warnings.is_empty(), "{:?}", p.warnings);
     }
+}
+
+/// The facts of maxon's EPOS4 EDS with the motor data of an EPOS4 50/15's DCF: nominal
+/// current 4 760 mA, torque constant 107 746 uNm/A, and 0x6076 = `rated` uNm.
+fn epos4_50_15(rated: i64, torque_constant: i64) -> DriveFacts {
+    let mut f = eds_facts(fixture!("maxon-epos4-50-5.eds"), 1);
+    for (at, v) in [
+        ((0x6076, 0), rated),
+        ((0x3001, 1), 4760),
+        ((0x3001, 5), torque_constant),
+    ] {
+        f.entries.get_mut(&at).unwrap().value = Some(v);
+    }
+    f
+}
+
+#[test]
+fn maxon_gives_its_rated_torque_in_micro_newton_metres() {
+    let d = DriveConfig {
+        velocity_unit: VelocityUnit::Rpm,
+        max_torque_permille: 3000,
+        ..DriveConfig::default()
+    };
+    let k = keys(&["velocity_unit", "max_torque_permille"]);
+    // 512 871 uNm (= 4.76 A x 0.107746 Nm/A) is 0.513 Nm, not 513 Nm.
+    let p = plan(&input(&d, &k), &epos4_50_15(512_871, 107_746));
+    assert!(p.usable(), "{:?}", p.missing);
+    assert!((p.scaling.rated_torque_nm - 0.512_871).abs() < 1e-12);
+    let words = p.scaling.torque_words();
+    assert!(
+        words.starts_with("0.0005129 Nm per per mille (0x6076 = 512871 uNm, maxon's unit)"),
+        "{words}"
+    );
+    assert!(
+        words.ends_with("limit 3000 per mille = 1.539 Nm"),
+        "{words}"
+    );
+    // The limit is low for the paper's load, and said in Nm.
+    assert!(
+        p.warnings.iter().any(|w| w.contains("1.54 Nm")),
+        "{:?}",
+        p.warnings
+    );
+}
+
+#[test]
+fn a_rated_torque_that_disagrees_with_current_times_torque_constant_is_refused() {
+    let d = DriveConfig {
+        velocity_unit: VelocityUnit::Rpm,
+        ..DriveConfig::default()
+    };
+    let k = keys(&["velocity_unit", "max_torque_permille"]);
+    // A torque constant of 50 000 uNm/A gives 0.238 Nm against 0x6076's 0.513 Nm.
+    let p = plan(&input(&d, &k), &epos4_50_15(512_871, 50_000));
+    assert_eq!(p.missing.len(), 1, "{:?}", p.missing);
+    let m = &p.missing[0];
+    for both in [
+        "0x6076 = 512871 uNm",
+        "0.5129 Nm",
+        "0x3001:01 4.760 A",
+        "0x3001:05 0.05000 Nm/A",
+        "0.2380 Nm",
+        "drive.rated_torque_mnm",
+    ] {
+        assert!(m.contains(both), "{both}: {m}");
+    }
+    // Within a few per cent it is the same torque (the maker's tool rounds).
+    let p = plan(&input(&d, &k), &epos4_50_15(512_871, 105_000));
+    assert!(p.usable(), "{:?}", p.missing);
+    // The config's key settles a disagreement: it is the scale, with a warning.
+    let k = keys(&["velocity_unit", "max_torque_permille", "rated_torque_mnm"]);
+    let d = DriveConfig {
+        rated_torque_mnm: 240,
+        ..d
+    };
+    let p = plan(&input(&d, &k), &epos4_50_15(512_871, 50_000));
+    assert!(p.usable(), "{:?}", p.missing);
+    assert!((p.scaling.rated_torque_nm - 0.24).abs() < 1e-12);
+    assert!(
+        p.warnings
+            .iter()
+            .any(|w| w.contains("0.2380 Nm")
+                && w.contains("drive.rated_torque_mnm = 240 is the scale")),
+        "{:?}",
+        p.warnings
+    );
 }

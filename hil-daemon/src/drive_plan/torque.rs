@@ -3,8 +3,11 @@
 
 use super::*;
 
-/// The torque scale: 0x6076 motor rated torque, or the config's.
+/// The torque scale: 0x6076 motor rated torque in the unit of the drive's maker (the
+/// makers table: maxon's is uNm), cross-checked with rated current times torque constant
+/// where the drive has both; else the config's.
 pub(super) fn torque_scale(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Plan) {
+    let set = input.drive_keys.contains("rated_torque_mnm");
     match (facts.has(index::RATED_TORQUE, 0), facts.value(index::RATED_TORQUE, 0)) {
         (true, Some(0)) if !facts.from_drive => p.warnings.push(
             "0x6076 motor rated torque is 0 in the EDS (set when the motor is commissioned): read from the drive at bring-up, which stops if it is still 0"
@@ -14,27 +17,97 @@ pub(super) fn torque_scale(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Pl
             "0x6076 motor rated torque reads 0: the drive's motor data is not set (commission it with the maker's tool)"
                 .into(),
         ),
-        (true, Some(v)) => {
-            p.scaling.rated_torque_mnm = v as u32;
-            if input.drive_keys.contains("rated_torque_mnm") && v as u32 != input.drive.rated_torque_mnm {
-                p.warnings.push(format!(
-                    "0x6076 motor rated torque = {v} mNm, drive.rated_torque_mnm = {}: the drive's value is the scale",
-                    input.drive.rated_torque_mnm
-                ));
-            }
-        }
+        (true, Some(v)) => rated_torque_of_drive(input, facts, v, p),
         (true, None) => p
             .warnings
             .push("0x6076 has no value in the EDS: read from the drive at bring-up".into()),
-        (false, _) if input.drive_keys.contains("rated_torque_mnm") => p.fallbacks.push(format!(
+        (false, _) if set => p.fallbacks.push(format!(
             "no 0x6076 motor rated torque: drive.rated_torque_mnm = {} mNm is the scale of 0x6071/0x6077",
             input.drive.rated_torque_mnm
         )),
         (false, _) => p.missing.push(
-            "no 0x6076 motor rated torque: set drive.rated_torque_mnm to the torque [mNm] the drive's per-mille torque refers to"
+            "no 0x6076 motor rated torque: set drive.rated_torque_mnm to the torque [mNm] the drive's per-mille torque refers to (the motor's rated torque: its datasheet, or the drive's motor data)"
                 .into(),
         ),
     }
+}
+
+/// 0x6076 = `raw` in the maker's unit: the scale, unless rated current times torque
+/// constant disagrees (refused, or the config's key where it sets one).
+fn rated_torque_of_drive(input: &PlanInput<'_>, facts: &DriveFacts, raw: i64, p: &mut Plan) {
+    let maker = facts.maker();
+    let unit = maker.rated_torque;
+    let nm = raw as f64 * unit.nm_per_unit();
+    let from = if maker.is_profile() {
+        format!("0x6076 = {raw} {unit}")
+    } else {
+        format!("0x6076 = {raw} {unit}, {}'s unit", maker.name)
+    };
+    let set = input.drive_keys.contains("rated_torque_mnm");
+    let config_nm = input.drive.rated_torque_nm();
+    p.scaling.rated_torque_nm = nm;
+    p.scaling.rated_torque_from = from.clone();
+    if let Some((again, how)) = rated_torque_again(maker, facts)
+        && (nm - again).abs() > RATED_TORQUE_TOLERANCE * again
+    {
+        let both = format!(
+            "{from} = {} Nm, but {how} = {} Nm ({:+.1} %)",
+            significant(nm),
+            significant(again),
+            (nm / again - 1.0) * 100.0
+        );
+        if set {
+            p.scaling.rated_torque_nm = config_nm;
+            p.scaling.rated_torque_from =
+                format!("drive.rated_torque_mnm = {}", input.drive.rated_torque_mnm);
+            p.warnings.push(format!(
+                "{both}: drive.rated_torque_mnm = {} is the scale",
+                input.drive.rated_torque_mnm
+            ));
+        } else {
+            p.missing.push(format!(
+                "{both}: the drive's motor data disagree; correct them on the drive, or set drive.rated_torque_mnm to the torque [mNm] its 1000 per mille is"
+            ));
+        }
+        return;
+    }
+    if set && (nm - config_nm).abs() > 1e-9 * nm.max(config_nm) {
+        p.warnings.push(format!(
+            "{from} = {} mNm, drive.rated_torque_mnm = {}: the drive's value is the scale",
+            significant(nm * 1000.0),
+            input.drive.rated_torque_mnm
+        ));
+    }
+}
+
+/// How far 0x6076 may be from rated current times torque constant: rounding in the
+/// maker's tool, and a datasheet's continuous against nominal current, stay inside.
+const RATED_TORQUE_TOLERANCE: f64 = 0.03;
+
+/// The rated torque a second time \[Nm\], from the maker's rated current (else CiA 402's
+/// 0x6075 in mA) times its torque constant, with how it was had; `None` where the drive
+/// lacks either or holds 0 (not commissioned).
+fn rated_torque_again(maker: &Maker, facts: &DriveFacts) -> Option<(f64, String)> {
+    let m = maker.motor_data?;
+    let nonzero = |(i, s): (u16, u8)| facts.value(i, s).filter(|v| *v > 0);
+    let (current_at, amperes) = match nonzero(m.rated_current) {
+        Some(v) => (m.rated_current, v as f64 * m.amperes_per_unit),
+        None => {
+            let at = makers::PROFILE_RATED_CURRENT;
+            (at, nonzero(at)? as f64 * 1e-3)
+        }
+    };
+    let k = nonzero(m.torque_constant)? as f64 * m.nm_per_a_per_unit;
+    let (ci, cs) = current_at;
+    let (ki, ks) = m.torque_constant;
+    Some((
+        amperes * k,
+        format!(
+            "rated current 0x{ci:04X}:{cs:02} {} A x torque constant 0x{ki:04X}:{ks:02} {} Nm/A",
+            significant(amperes),
+            significant(k)
+        ),
+    ))
 }
 
 /// The torque limit: 0x6072 max torque (written where the config asks), or the
@@ -66,12 +139,13 @@ pub(super) fn torque_limit(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Pl
                 .into(),
         );
     }
-    let rated_nm = f64::from(p.scaling.rated_torque_mnm) / 1000.0;
-    let max_nm = rated_nm * f64::from(p.scaling.max_torque_permille) / 1000.0;
+    let rated_nm = p.scaling.rated_torque_nm;
+    let max_nm = p.scaling.max_torque_nm();
     if p.missing.is_empty() && max_nm < 2.0 {
         p.warnings.push(format!(
-            "the torque limit is {max_nm:.2} Nm ({} per mille of {rated_nm} Nm): below about 2 Nm the paper's load (breakaway 1.5 Nm) barely moves; drive.write_max_torque_permille raises it",
-            p.scaling.max_torque_permille
+            "the torque limit is {max_nm:.2} Nm ({} per mille of {} Nm): below about 2 Nm the paper's load (breakaway 1.5 Nm) barely moves; drive.write_max_torque_permille raises it",
+            p.scaling.max_torque_permille,
+            significant(rated_nm)
         ));
     }
 }

@@ -17,6 +17,10 @@ pub async fn gather_facts(
     for (i, s) in drive_plan::QUERIED {
         read(sdo, &mut facts, i, s).await?;
     }
+    // The maker's motor data, for the cross-check of 0x6076.
+    for (i, s) in facts.maker().objects() {
+        read(sdo, &mut facts, i, s).await?;
+    }
     // The heartbeats it watches beyond the first, for the plan to choose an entry.
     let watches = facts.value(0x1016, 0).unwrap_or(0).clamp(0, 127) as u8;
     for sub in 2..=watches {

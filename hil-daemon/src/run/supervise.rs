@@ -288,9 +288,8 @@ struct Setup {
 fn cycle_setup(cfg: &Config, node: NodeId, info: &DriveInfo) -> Setup {
     let sc = &info.plan.scaling;
     tracing::info!(
-        "drive enabled in CST: rated torque {} mNm, max torque {} per mille, velocity {}{}, {} writes, {} fallbacks",
-        sc.rated_torque_mnm,
-        sc.max_torque_permille,
+        "drive enabled in CST: torque {}, velocity {}{}, {} writes, {} fallbacks",
+        sc.torque_words(),
         sc.velocity_unit,
         if sc.velocity_from_position {
             " (controller: position differences)"
@@ -301,8 +300,8 @@ fn cycle_setup(cfg: &Config, node: NodeId, info: &DriveInfo) -> Setup {
         info.plan.fallbacks.len()
     );
     let l = &cfg.limits;
-    let rated_nm = f64::from(sc.rated_torque_mnm) / 1000.0;
-    let drive_max_nm = rated_nm * f64::from(sc.max_torque_permille) / 1000.0;
+    let rated_nm = sc.rated_torque_nm;
+    let drive_max_nm = sc.max_torque_nm();
     let feedback_timeout_us = cfg
         .cycle
         .feedback_timeout_us

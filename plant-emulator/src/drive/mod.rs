@@ -169,6 +169,8 @@ struct Hot {
     interpolation_value: Slot,
     interpolation_exponent: Slot,
     rated_torque: Slot,
+    /// mNm per unit of 0x6076: the drive's maker's (`can_protocol::makers`).
+    rated_torque_mnm_per_unit: f64,
     max_torque: Slot,
     si_velocity: Slot,
     target_torque: Slot,
@@ -187,6 +189,17 @@ impl Hot {
             interpolation_value: od.slot(index::INTERPOLATION_PERIOD, 1),
             interpolation_exponent: od.slot(index::INTERPOLATION_PERIOD, 2),
             rated_torque: od.slot(index::RATED_TORQUE, 0),
+            rated_torque_mnm_per_unit: {
+                let id = |sub| {
+                    od.get(index::IDENTITY, sub)
+                        .and_then(|v| v.as_i64())
+                        .map(|v| v as u32)
+                };
+                can_protocol::makers::units_of(id(1), id(2))
+                    .rated_torque
+                    .nm_per_unit()
+                    * 1000.0
+            },
             max_torque: od.slot(index::MAX_TORQUE, 0),
             si_velocity: od.slot(index::SI_UNIT_VELOCITY, 0),
             target_torque: od.slot(index::TARGET_TORQUE, 0),
@@ -570,13 +583,16 @@ impl Drive {
         Duration::from_micros(u64::from(ip.unwrap_or(self.default_period_us)))
     }
 
-    /// Rated torque \[mNm\]: 0x6076, else (a drive that scales torque otherwise, such as
-    /// Nanotec's to a rated current) the config's `drive.rated_torque_mnm`.
+    /// Rated torque \[mNm\]: 0x6076 in the unit of the drive's maker (maxon's uNm), else
+    /// (a drive that scales torque otherwise, such as Nanotec's to a rated current) the
+    /// config's `drive.rated_torque_mnm`.
     fn rated_torque_mnm(&self) -> f64 {
         self.core
             .od
             .get_i64_at(self.hot.rated_torque)
-            .map_or(f64::from(self.drive.rated_torque_mnm), |v| v as f64)
+            .map_or(f64::from(self.drive.rated_torque_mnm), |v| {
+                v as f64 * self.hot.rated_torque_mnm_per_unit
+            })
     }
 
     /// Max torque [per mille]: 0x6072, else the config's `drive.max_torque_permille`.

@@ -16,12 +16,19 @@ fn foreign_drive() -> LineProcess {
     let eds = format!("{TESTS}/fixtures/eds/maxon-epos4-50-5.eds");
     let iface = vcan_iface();
     // What the EDS leaves without a value, as in tests/fixtures/configs/epos4-exp1.toml;
-    // the serial number (0x1018:04) stays without one.
-    let mut args = vec![script.as_str(), iface.as_str(), "1", eds.as_str()];
+    // the serial number (0x1018:04) stays without one. An EPOS4 keeps 0x6076 in uNm.
+    let mut args = vec![
+        script.as_str(),
+        iface.as_str(),
+        "1",
+        eds.as_str(),
+        "--rated-torque-unit",
+        "uNm",
+    ];
     for v in [
         "0x1000=0x00020192",
         "0x6502=0x000003A5",
-        "0x6076=10000",
+        "0x6076=10000000",
         "0x1018:01=0x000000FB",
         "0x1018:02=0x61500000",
         "0x1018:03=0x01700000",

@@ -1,0 +1,160 @@
+//! Drives as their makers ship them: files that bend CiA 306, objects in the maker's
+//! unit, objects the drive keeps read-only. Each checked offline (`check`) and in a run
+//! against the embedded emulated drive loaded with the same file.
+#![allow(clippy::unwrap_used)] // test code: a panic is the failure report
+
+use std::path::{Path, PathBuf};
+
+use hil_tests::{Scratch, daemon_run, dcf_of, fixture_eds, hil_daemon, json_ok};
+use serde_json::Value;
+
+/// An EPOS4 50/15 as maxon's tool saves it: the EPOS4 EDS with the motor data of the
+/// issue's DCF (nominal current 4 760 mA, torque constant `torque_constant` uNm/A, 0x6076
+/// = 512 871 uNm: 0.513 Nm) and what a commissioned drive holds besides.
+fn epos4_50_15(dir: &Path, torque_constant: &str) -> PathBuf {
+    let dcf = dcf_of(
+        &fixture_eds("maxon-epos4-50-5.eds"),
+        &[
+            ("1000", "0x00020192"),
+            ("6502", "0x000003A5"),
+            ("6076", "512871"),
+            ("3001sub1", "4760"),
+            ("3001sub5", torque_constant),
+            ("1018sub3", "0x01700000"),
+        ],
+    );
+    let path = dir.join("epos4-50-15.dcf");
+    std::fs::write(&path, dcf).unwrap();
+    path
+}
+
+/// A lockstep run of the paper's experiment 1 against the emulated drive of `dcf`.
+fn config(dir: &Path, dcf: &Path, drive: &str) -> PathBuf {
+    let path = dir.join("drive.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "[drive]\nnode_id = 1\n{drive}\n\
+             [cycle]\nperiod_us = 1000\npace = \"lockstep\"\n\
+             [controller]\ndesign = \"BM-high\"\n\
+             [run]\nduration_s = 2.0\n\
+             [emulator]\neds = \"{}\"\nsync_loss_periods = 500\n",
+            dcf.display()
+        ),
+    )
+    .unwrap();
+    path
+}
+
+fn check(config: &Path, eds: &Path) -> std::process::Output {
+    hil_daemon(&[
+        "check".as_ref(),
+        "--config".as_ref(),
+        config.as_os_str(),
+        "--eds".as_ref(),
+        eds.as_os_str(),
+    ])
+}
+
+fn text(out: &std::process::Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// `topic`'s messages in `mcap`, parsed.
+fn messages(mcap: &Path, topic: &str) -> Vec<Value> {
+    hil_log::read_log(mcap)
+        .unwrap()
+        .messages
+        .into_iter()
+        .filter(|(t, _, _)| t == topic)
+        .map(|(_, _, json)| serde_json::from_str(&json).unwrap())
+        .collect()
+}
+
+#[test]
+fn a_drive_giving_its_rated_torque_in_micro_newton_metres_is_scaled_in_them() {
+    let dir = Scratch::new("maker-units");
+    let dcf = epos4_50_15(&dir, "107746");
+    let cfg = config(
+        &dir,
+        &dcf,
+        "velocity_unit = \"rpm\"\nmax_torque_permille = 3000",
+    );
+    let out = check(&cfg, &dcf);
+    let said = text(&out);
+    assert!(out.status.success(), "{said}");
+    assert!(
+        said.contains(
+            "torque 0.0005129 Nm per per mille (0x6076 = 512871 uNm, maxon's unit), limit 3000 per mille = 1.539 Nm"
+        ),
+        "{said}"
+    );
+
+    let mcap = dir.join("run.mcap");
+    let report = json_ok(&daemon_run(&cfg, &mcap, &[]));
+    assert_eq!(report["stop_cause"], "duration", "{report}");
+    // The torque the emulated motor receives is the torque the controller commanded, to
+    // within half a per mille of 0.513 Nm (the command's quantisation).
+    let commands: Vec<f64> = messages(&mcap, "/control/cycle")
+        .iter()
+        .map(|m| m["control"]["command_nm"].as_f64().unwrap())
+        .collect();
+    let applied: Vec<f64> = messages(&dir.join("run-emulator.mcap"), "/plant/sync")
+        .iter()
+        .map(|m| m["truth"]["torque_nm"].as_f64().unwrap())
+        .collect();
+    assert!(commands.len() > 1500, "{} cycles", commands.len());
+    let largest = commands.iter().fold(0.0f64, |a, c| a.max(c.abs()));
+    assert!(
+        largest > 1.0,
+        "the step asks for torque: largest {largest} Nm"
+    );
+    let step_nm = 0.512_871 / 1000.0;
+    // The SYNC that applies a cycle's command comes a fixed number of SYNCs later; the
+    // last cycle's is overridden by the safe stop's zero.
+    let worst = |lag: usize| {
+        commands[..commands.len() - 1]
+            .iter()
+            .zip(applied.iter().skip(lag))
+            .map(|(c, a)| (c - a).abs())
+            .fold(0.0f64, f64::max)
+    };
+    let (lag, err) = (0..4)
+        .map(|lag| (lag, worst(lag)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    assert!(
+        err <= step_nm / 2.0 + 1e-9,
+        "commanded and applied torque differ by {err} Nm at best (lag {lag}); one per mille is {step_nm} Nm"
+    );
+}
+
+#[test]
+fn a_rated_torque_that_disagrees_with_the_motor_data_is_refused_with_both() {
+    let dir = Scratch::new("maker-units-disagree");
+    let dcf = epos4_50_15(&dir, "50000");
+    let cfg = config(
+        &dir,
+        &dcf,
+        "velocity_unit = \"rpm\"\nmax_torque_permille = 3000",
+    );
+    for out in [
+        check(&cfg, &dcf),
+        daemon_run(&cfg, &dir.join("run.mcap"), &[]),
+    ] {
+        let said = text(&out);
+        assert!(!out.status.success(), "{said}");
+        for both in [
+            "0x6076 = 512871 uNm",
+            "0.5129 Nm",
+            "0.2380 Nm",
+            "drive.rated_torque_mnm",
+        ] {
+            assert!(said.contains(both), "{both}: {said}");
+        }
+    }
+}
