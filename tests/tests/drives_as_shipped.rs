@@ -158,3 +158,47 @@ fn a_rated_torque_that_disagrees_with_the_motor_data_is_refused_with_both() {
         }
     }
 }
+
+/// `tests/fixtures/configs/NAME`.
+fn fixture_config(name: &str) -> PathBuf {
+    PathBuf::from(format!(
+        "{}/fixtures/configs/{name}",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+}
+
+#[test]
+fn the_velocity_unit_the_drive_reports_in_0x60a9_is_read_and_used() {
+    let dir = Scratch::new("velocity-unit");
+    // Neither config sets drive.velocity_unit: the emulated EPOS4 and C5-E report rpm.
+    for name in ["epos4-exp1.toml", "c5e-exp1.toml"] {
+        let mcap = dir.join(name.replace(".toml", ".mcap"));
+        let args = ["--pace", "lockstep", "--duration", "1"];
+        let report = json_ok(&daemon_run(&fixture_config(name), &mcap, &args));
+        assert_eq!(report["stop_cause"], "duration", "{name}: {report}");
+        let plan = &report["drive"]["plan"];
+        assert_eq!(
+            plan["scaling"]["velocity_unit"], "1e-3 rev/min (0xFDB44700), from 0x60A9",
+            "{name}"
+        );
+        let per_rad_s = plan["scaling"]["velocity_units_per_rad_s"]
+            .as_f64()
+            .unwrap();
+        assert!(
+            (per_rad_s - 60_000.0 / std::f64::consts::TAU).abs() < 1e-9,
+            "{name}"
+        );
+        let warnings = plan["warnings"].as_array().unwrap();
+        assert!(
+            !warnings
+                .iter()
+                .any(|w| w.as_str().unwrap().contains("0x60A9")),
+            "{name}: {warnings:?}"
+        );
+        // The controller's velocity is the drive's, in that unit: it follows the step.
+        assert!(
+            report["final_error_rad"].as_f64().unwrap().abs() < 0.05,
+            "{name}: {report}"
+        );
+    }
+}

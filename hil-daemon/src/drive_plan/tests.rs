@@ -553,3 +553,77 @@ fn a_rated_torque_that_disagrees_with_current_times_torque_constant_is_refused()
         p.warnings
     );
 }
+
+#[test]
+fn the_velocity_unit_is_the_one_the_drive_reports_unless_the_config_sets_it() {
+    let d = DriveConfig::default();
+    let k = keys(&["max_torque_permille", "rated_torque_mnm"]);
+    let rpm_per_rad_s = 60.0 / std::f64::consts::TAU;
+    // EPOS4 and C5-E report rpm in a writable 0x60A9: 0.001 rpm is set, and used.
+    for (file, n) in [
+        (fixture!("maxon-epos4-50-5.eds"), 1),
+        (fixture!("nanotec-c5e-2-09.eds"), 3),
+    ] {
+        let d = DriveConfig { node_id: n, ..d };
+        let p = plan(&input(&d, &k), &eds_facts(file, n));
+        assert!(
+            p.writes
+                .iter()
+                .any(|w| w.index == 0x60A9 && w.value == Value::U32(0xFDB4_4700))
+        );
+        assert!((p.scaling.velocity_units_per_rad_s - 1000.0 * rpm_per_rad_s).abs() < 1e-9);
+        assert!(p.scaling.velocity_unit.ends_with("from 0x60A9"));
+        assert!(
+            !p.warnings.iter().any(|w| w.contains("0x60A9")),
+            "{:?}",
+            p.warnings
+        );
+    }
+    // Read-only at 1 rpm: nothing written, 1 rpm used (coarse: said so).
+    let mut f = eds_facts(fixture!("maxon-epos4-50-5.eds"), 1);
+    f.entries.get_mut(&(0x60A9, 0)).unwrap().writable = Some(false);
+    let p = plan(&input(&d, &k), &f);
+    assert!(!p.writes.iter().any(|w| w.index == 0x60A9));
+    assert!((p.scaling.velocity_units_per_rad_s - rpm_per_rad_s).abs() < 1e-12);
+    assert!(p.warnings.iter().any(|w| w.contains("coarse")));
+    // Read-only in rev/s, a unit of no config key: its factor is used as it is.
+    f.entries.get_mut(&(0x60A9, 0)).unwrap().value = Some(0xFDB4_0300);
+    let p = plan(&input(&d, &k), &f);
+    assert!((p.scaling.velocity_units_per_rad_s - 1000.0 / std::f64::consts::TAU).abs() < 1e-9);
+    assert!(
+        p.scaling.velocity_unit.contains("rev/s"),
+        "{}",
+        p.scaling.velocity_unit
+    );
+    // A config that sets its factor keeps it, with a warning naming both.
+    let k = keys(&["max_torque_permille", "rated_torque_mnm", "velocity_unit"]);
+    let p = plan(&input(&d, &k), &f);
+    assert_eq!(
+        p.scaling.velocity_units_per_rad_s,
+        d.velocity_units_per_rad_s
+    );
+    assert!(
+        p.warnings
+            .iter()
+            .any(|w| w.contains("0x60A9 SI unit velocity = 1e-3 rev/s") && w.contains("1000000")),
+        "{:?}",
+        p.warnings
+    );
+    // A config's rpm against a read-only rad/s: the config's, with a warning naming both.
+    let d = DriveConfig {
+        velocity_unit: VelocityUnit::Rpm,
+        velocity_prefix: Some(-3),
+        ..d
+    };
+    f.entries.get_mut(&(0x60A9, 0)).unwrap().value = Some(0xFD10_0300);
+    let p = plan(&input(&d, &k), &f);
+    assert!(p.usable(), "{:?}", p.missing);
+    assert!((p.scaling.velocity_units_per_rad_s - 1000.0 * rpm_per_rad_s).abs() < 1e-9);
+    assert!(
+        p.warnings
+            .iter()
+            .any(|w| w.contains("1e-3 rad/s") && w.contains("1e-3 rev/min")),
+        "{:?}",
+        p.warnings
+    );
+}

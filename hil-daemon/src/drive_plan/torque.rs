@@ -165,14 +165,31 @@ pub(super) fn target_torque(facts: &DriveFacts, p: &mut Plan) {
     }
 }
 
-/// The velocity unit: 0x60A9 checked or written where the config names an SI unit, else
-/// the config's factor; a resolution coarse beside the Stribeck velocity is a warning.
+/// The velocity unit: the config's where it sets `drive.velocity_unit`, else the one the
+/// drive reports in 0x60A9 (CiA 402's encoding: a power of ten, a position unit, a time
+/// unit), else the config's factor. An SI unit is checked or written (0.001 of it where
+/// 0x60A9 takes writes); a config that disagrees with the drive is a warning naming both.
+/// A resolution coarse beside the Stribeck velocity is a warning.
 pub(super) fn velocity(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Plan) {
-    let d = input.drive;
-    let has = facts.has(index::SI_UNIT_VELOCITY, 0);
     let drive_unit = facts
         .value(index::SI_UNIT_VELOCITY, 0)
         .map(|v| SiVelocityUnit::from_u32(v as u32));
+    let set = ["velocity_unit", "velocity_units_per_rad_s"]
+        .iter()
+        .any(|k| input.drive_keys.contains(*k));
+    let mut d = *input.drive;
+    if !set && let Some(u) = drive_unit {
+        match profile_unit(u) {
+            Some(kind) => d.velocity_unit = kind,
+            None => {
+                if let Some(f) = u.units_per_rad_s() {
+                    p.scaling.velocity_units_per_rad_s = f;
+                    p.scaling.velocity_unit = format!("{u}, from 0x60A9");
+                    return coarse(p);
+                }
+            }
+        }
+    }
     match d.velocity_unit {
         VelocityUnit::Factor | VelocityUnit::CountsPerS => {
             p.scaling.velocity_units_per_rad_s = d.velocity_scale();
@@ -180,43 +197,18 @@ pub(super) fn velocity(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Plan) 
                 "{} units per rad/s (drive.velocity_unit)",
                 d.velocity_scale()
             );
-            if let Some(u) = drive_unit {
+            if let Some(u) = drive_unit
+                && let Some(f) = u.units_per_rad_s()
+                && (f - d.velocity_scale()).abs() > 1e-9 * f
+            {
                 p.warnings.push(format!(
-                    "0x60A9 SI unit velocity = {u}: not checked, the config gives the factor (set drive.velocity_unit = \"rpm\" to use it)"
+                    "0x60A9 SI unit velocity = {u} is {f} units per rad/s, drive.velocity_unit gives {}: the config's factor is used (remove the key to use the drive's)",
+                    d.velocity_scale()
                 ));
             }
         }
-        VelocityUnit::Rpm | VelocityUnit::RadPerS if has => {
-            let writable = facts.writable(index::SI_UNIT_VELOCITY, 0) != Some(false);
-            let prefix = d
-                .velocity_prefix
-                .or(if writable {
-                    Some(-3)
-                } else {
-                    drive_unit.map(|u| u.prefix)
-                })
-                .unwrap_or(0);
-            let want = d.si_velocity_unit(prefix);
-            match (want, drive_unit) {
-                (Some(want), Some(have)) if want == have => {}
-                (Some(want), have) if writable => {
-                    p.writes.push(PlannedWrite {
-                        index: index::SI_UNIT_VELOCITY,
-                        sub: 0,
-                        value: Value::U32(want.to_u32()),
-                        why: match have {
-                            Some(h) => format!("velocity unit {want} instead of the drive's {h}"),
-                            None => format!("velocity unit {want}"),
-                        },
-                    });
-                }
-                (Some(want), Some(have)) => p.missing.push(format!(
-                    "0x60A9 SI unit velocity = {have} is read-only and not drive.velocity_unit/velocity_prefix ({want}): set them to the drive's"
-                )),
-                _ => {}
-            }
-            p.scaling.velocity_units_per_rad_s = d.velocity_scale_with(prefix);
-            p.scaling.velocity_unit = want.map_or_else(String::new, |u| u.to_string());
+        VelocityUnit::Rpm | VelocityUnit::RadPerS if facts.has(index::SI_UNIT_VELOCITY, 0) => {
+            si_velocity(&d, set, facts, drive_unit, p);
         }
         VelocityUnit::Rpm | VelocityUnit::RadPerS => {
             p.scaling.velocity_units_per_rad_s = d.velocity_scale();
@@ -228,6 +220,63 @@ pub(super) fn velocity(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Plan) 
             ));
         }
     }
+    coarse(p);
+}
+
+/// The config's unit kind an SI unit of 0x60A9 is: rpm or rad/s.
+fn profile_unit(u: SiVelocityUnit) -> Option<VelocityUnit> {
+    match (u.numerator, u.denominator) {
+        (profile::UNIT_REVOLUTION, profile::UNIT_MINUTE) => Some(VelocityUnit::Rpm),
+        (profile::UNIT_RADIAN, profile::UNIT_SECOND) => Some(VelocityUnit::RadPerS),
+        _ => None,
+    }
+}
+
+/// An SI velocity unit on a drive with 0x60A9: written where it takes writes (the config's
+/// prefix, else 0.001 of the unit), else the drive's prefix; a config key that disagrees
+/// with a read-only 0x60A9 is the unit used, with a warning naming both.
+fn si_velocity(
+    d: &DriveConfig,
+    set: bool,
+    facts: &DriveFacts,
+    drive_unit: Option<SiVelocityUnit>,
+    p: &mut Plan,
+) {
+    let writable = facts.writable(index::SI_UNIT_VELOCITY, 0) != Some(false);
+    let prefix = d
+        .velocity_prefix
+        .or(if writable {
+            Some(-3)
+        } else {
+            drive_unit.map(|u| u.prefix)
+        })
+        .unwrap_or(0);
+    let want = d.si_velocity_unit(prefix);
+    let from = if set { "" } else { ", from 0x60A9" };
+    match (want, drive_unit) {
+        (Some(want), Some(have)) if want == have => {}
+        (Some(want), have) if writable => {
+            p.writes.push(PlannedWrite {
+                index: index::SI_UNIT_VELOCITY,
+                sub: 0,
+                value: Value::U32(want.to_u32()),
+                why: match have {
+                    Some(h) => format!("velocity unit {want} instead of the drive's {h}"),
+                    None => format!("velocity unit {want}"),
+                },
+            });
+        }
+        (Some(want), Some(have)) => p.warnings.push(format!(
+            "0x60A9 SI unit velocity = {have} is read-only and not drive.velocity_unit/velocity_prefix ({want}): the config's unit is used (remove the keys to use the drive's)"
+        )),
+        _ => {}
+    }
+    p.scaling.velocity_units_per_rad_s = d.velocity_scale_with(prefix);
+    p.scaling.velocity_unit = want.map_or_else(String::new, |u| format!("{u}{from}"));
+}
+
+/// The controller's velocity source, and a warning where one 0x606C unit is coarse.
+fn coarse(p: &mut Plan) {
     if p.scaling.velocity_from_position {
         p.fallbacks.push(
             "drive.velocity_feedback = \"position\": the controller's velocity is the position difference over the cycle period"
