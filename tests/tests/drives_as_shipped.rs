@@ -202,3 +202,50 @@ fn the_velocity_unit_the_drive_reports_in_0x60a9_is_read_and_used() {
         );
     }
 }
+
+/// `eds` without the object `section` (its own section; its listing stays, which a reader
+/// takes as absent with a warning).
+fn without(eds: &str, section: &str) -> String {
+    let header = format!("[{section}]");
+    let at = eds.find(&header).unwrap();
+    let end = eds[at..].find("\r\n\r\n").map_or(eds.len(), |e| at + e + 4);
+    format!("{}{}", &eds[..at], &eds[end..])
+}
+
+#[test]
+fn a_drive_that_needs_two_keys_is_refused_once_naming_both() {
+    let dir = Scratch::new("two-keys");
+    // An EPOS4 without 0x6076 (it has no 0x6072 either), a config setting neither key.
+    let eds = dir.join("no-6076.eds");
+    let epos = dcf_of(
+        &fixture_eds("maxon-epos4-50-5.eds"),
+        &[("1000", "0x00020192"), ("6502", "0x000003A5")],
+    );
+    std::fs::write(&eds, without(&epos, "6076")).unwrap();
+    let cfg = config(&dir, &eds, "");
+    for out in [
+        check(&cfg, &eds),
+        daemon_run(&cfg, &dir.join("run.mcap"), &[]),
+    ] {
+        let said = text(&out);
+        assert!(!out.status.success(), "{said}");
+        for key in [
+            "set drive.rated_torque_mnm to the torque [mNm]",
+            "datasheet",
+            "set drive.max_torque_permille to the drive's torque limit [per mille",
+            "manual",
+        ] {
+            assert!(said.contains(key), "{key}: {said}");
+        }
+    }
+    let said = text(&daemon_run(&cfg, &dir.join("run.mcap"), &["--overwrite"]));
+    assert!(said.contains("(2 to settle, all named here)"), "{said}");
+    // With both keys the same drive runs.
+    let cfg = config(
+        &dir,
+        &eds,
+        "rated_torque_mnm = 10000\nmax_torque_permille = 3000",
+    );
+    let report = json_ok(&daemon_run(&cfg, &dir.join("ok.mcap"), &[]));
+    assert_eq!(report["stop_cause"], "duration", "{report}");
+}

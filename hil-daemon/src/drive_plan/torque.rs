@@ -135,7 +135,7 @@ pub(super) fn torque_limit(input: &PlanInput<'_>, facts: &DriveFacts, p: &mut Pl
         ));
     } else {
         p.missing.push(
-            "no 0x6072 max torque: set drive.max_torque_permille to the drive's torque limit [per mille]"
+            "no 0x6072 max torque: set drive.max_torque_permille to the drive's torque limit [per mille of the rated torque] (the drive's manual: its output current limit over the motor's rated current, times 1000)"
                 .into(),
         );
     }

@@ -84,7 +84,7 @@ pub enum BringUpError {
         statusword: u16,
     },
     /// The drive cannot run this config (a missing capability, with the reason).
-    #[error("node {node} cannot run this config: {}", reasons.join("; "))]
+    #[error("node {node} cannot run this config ({} to settle, all named here): {}", reasons.len(), reasons.join("; "))]
     Unusable {
         /// The node.
         node: NodeId,

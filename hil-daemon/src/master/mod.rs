@@ -338,7 +338,8 @@ struct Identity {
 }
 
 /// Stage 3: the drive's identity, logged, and the plan for it, its fallbacks and warnings
-/// logged; a drive the plan cannot use refused with the reason that fits best.
+/// logged; a drive the plan cannot use refused with every reason at once (one that is not
+/// a CiA 402 drive or has no CST, alone, with its own error).
 fn plan_for(b: &BringUp<'_>, facts: &DriveFacts) -> Result<(Identity, Plan), BringUpError> {
     let node = b.input.node;
     let device_type = facts.value(0x1000, 0).unwrap_or(0) as u32;
@@ -359,7 +360,7 @@ fn plan_for(b: &BringUp<'_>, facts: &DriveFacts) -> Result<(Identity, Plan), Bri
     for w in &plan.warnings {
         tracing::warn!("{w}");
     }
-    if !plan.usable() {
+    if plan.missing.len() == 1 {
         if supported_modes.is_some_and(|m| !cia402::supports(m, Mode::CyclicSyncTorque)) {
             return Err(BringUpError::CstNotSupported {
                 node,
@@ -372,6 +373,8 @@ fn plan_for(b: &BringUp<'_>, facts: &DriveFacts) -> Result<(Identity, Plan), Bri
                 value: device_type,
             });
         }
+    }
+    if !plan.usable() {
         return Err(BringUpError::Unusable {
             node,
             reasons: plan.missing.clone(),
