@@ -297,6 +297,9 @@ pub fn render(r: &CheckReport) -> String {
             w.why
         );
     }
+    for k in &r.plan.kept {
+        let _ = writeln!(s, "kept: {k}");
+    }
     for f in &r.plan.fallbacks {
         let _ = writeln!(s, "fallback: {f}");
     }

@@ -249,3 +249,148 @@ fn a_drive_that_needs_two_keys_is_refused_once_naming_both() {
     let report = json_ok(&daemon_run(&cfg, &dir.join("ok.mcap"), &[]));
     assert_eq!(report["stop_cause"], "duration", "{report}");
 }
+
+/// The EPOS4's EDS, commissioned (0x6076 10 Nm in uNm, its modes), with `change` made to
+/// the text of one entry's section (`("60C2sub2", "AccessType=rww", "AccessType=ro")`).
+fn epos4_with(dir: &Path, name: &str, changes: &[(&str, &str, &str)]) -> PathBuf {
+    let mut eds = dcf_of(
+        &fixture_eds("maxon-epos4-50-5.eds"),
+        &[
+            ("1000", "0x00020192"),
+            ("6502", "0x000003A5"),
+            ("6076", "10000000"),
+        ],
+    );
+    for (section, from, to) in changes {
+        let at = eds.find(&format!("[{section}]")).unwrap();
+        let end = eds[at..].find("\r\n\r\n").unwrap() + at;
+        let body = eds[at..end].replacen(from, to, 1);
+        assert_ne!(body, eds[at..end], "[{section}] has no {from}");
+        eds.replace_range(at..end, &body);
+    }
+    let path = dir.join(name);
+    std::fs::write(&path, eds).unwrap();
+    path
+}
+
+/// `check` and a run of the EDS `eds`: both usable, with the same plan; the run's report.
+fn checked_and_run(dir: &Path, eds: &Path) -> Value {
+    let cfg = config(dir, eds, "max_torque_permille = 3000");
+    let out = hil_daemon(&[
+        "check".as_ref(),
+        "--json".as_ref(),
+        "--config".as_ref(),
+        cfg.as_os_str(),
+        "--eds".as_ref(),
+        eds.as_os_str(),
+    ]);
+    let checked = json_ok(&out);
+    assert_eq!(checked["usable"], true, "{checked}");
+    let mcap = dir.join("run.mcap");
+    let report = json_ok(&daemon_run(&cfg, &mcap, &["--overwrite"]));
+    assert_eq!(report["stop_cause"], "duration", "{report}");
+    let plan = &report["drive"]["plan"];
+    // What check said beforehand is what the bring-up did (a limit the run learnt from
+    // the drive's refusal, where check read it from the EDS).
+    for list in ["writes", "kept"] {
+        assert_eq!(checked["plan"][list], plan[list], "{list}");
+    }
+    assert_eq!(
+        checked["plan"]["fallbacks"].as_array().unwrap().len(),
+        plan["fallbacks"].as_array().unwrap().len(),
+        "{checked} {plan}"
+    );
+    report
+}
+
+/// The interpolation period the run wrote (0x60C2:01 and the exponent written or kept) [us].
+fn interpolation_period_us(plan: &Value, exponent: i8) -> u32 {
+    let writes = plan["writes"].as_array().unwrap();
+    let value = writes
+        .iter()
+        .find(|w| w["index"] == 0x60C2 && w["sub"] == 1)
+        .and_then(|w| w["value"].as_str())
+        .map(|v| u8::from_str_radix(v.trim_start_matches("0x"), 16).unwrap())
+        .unwrap();
+    can_protocol::profile::interpolation_period_us(value, exponent).unwrap()
+}
+
+#[test]
+fn a_read_only_interpolation_exponent_is_kept_or_adapted_to() {
+    let dir = Scratch::new("read-only-60c2");
+    // Read-only at the exponent the daemon wants: not written, said.
+    let eds = epos4_with(
+        &dir,
+        "ro-3.eds",
+        &[("60C2sub2", "AccessType=rww", "AccessType=ro")],
+    );
+    let report = checked_and_run(&dir, &eds);
+    let plan = &report["drive"]["plan"];
+    assert!(
+        plan["kept"][0]
+            .as_str()
+            .unwrap()
+            .contains("0x60C2:02 is read-only and holds -3 already: not written"),
+        "{plan}"
+    );
+    assert_eq!(interpolation_period_us(plan, -3), 1000);
+    // Read-only at -4: 0x60C2:01 scaled to it, the interpolation period the SYNC period.
+    let eds = epos4_with(
+        &dir,
+        "ro-4.eds",
+        &[
+            ("60C2sub2", "AccessType=rww", "AccessType=ro"),
+            ("60C2sub2", "DefaultValue=-3", "DefaultValue=-4"),
+        ],
+    );
+    let report = checked_and_run(&dir, &eds);
+    let plan = &report["drive"]["plan"];
+    assert!(
+        plan["fallbacks"].as_array().unwrap().iter().any(|f| f
+            .as_str()
+            .unwrap()
+            .contains("0x60C2:02 is read-only at -4, not -3: 0x60C2:01 = 10 instead")),
+        "{plan}"
+    );
+    assert_eq!(interpolation_period_us(plan, -4), 1000);
+}
+
+#[test]
+fn a_heartbeat_consumer_entry_too_narrow_for_the_node_id_falls_back() {
+    let dir = Scratch::new("limited-1016");
+    // 0x1016:01 limited to 65535: no room for the node-ID field of 0x7F012C.
+    let eds = epos4_with(
+        &dir,
+        "hb.eds",
+        &[(
+            "1016sub1",
+            "DefaultValue=0",
+            "DefaultValue=0\r\nHighLimit=65535",
+        )],
+    );
+    let report = checked_and_run(&dir, &eds);
+    let plan = &report["drive"]["plan"];
+    // The run learnt it from the drive's abort (0x06090031: too high); check from the EDS.
+    assert!(
+        plan["fallbacks"].as_array().unwrap().iter().any(|f| {
+            let f = f.as_str().unwrap();
+            f.contains("0x1016:01 takes at most 0x7F012B, not 0x7F012C")
+                && f.contains("does not watch")
+        }),
+        "{plan}"
+    );
+    let cfg = config(&dir, &eds, "max_torque_permille = 3000");
+    let said = text(&check(&cfg, &eds));
+    assert!(
+        said.contains("fallback: 0x1016:01 takes at most 0xFFFF, not 0x7F012C"),
+        "{said}"
+    );
+    assert!(
+        !plan["writes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| w["index"] == 0x1016),
+        "{plan}"
+    );
+}

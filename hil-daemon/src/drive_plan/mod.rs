@@ -23,16 +23,21 @@ use serde::Serialize;
 
 mod identity;
 mod pdos;
+mod settle;
 mod timing;
 mod torque;
 
 /// What is known of one sub-entry of the drive.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct Fact {
     /// Its value (read over SDO, or the EDS's default); `None`: not known before bring-up.
     pub value: Option<i64>,
     /// Writable over SDO; `None`: not known.
     pub writable: Option<bool>,
+    /// The least value it takes (the EDS's LowLimit, or learnt from a refused write).
+    pub low: Option<i64>,
+    /// The greatest value it takes (the EDS's HighLimit, or learnt from a refused write).
+    pub high: Option<i64>,
 }
 
 /// The sub-entries the plan looks at, and what is known of each. An entry not in the map
@@ -79,11 +84,14 @@ impl DriveFacts {
         let mut entries = BTreeMap::new();
         for o in &eds.objects {
             for e in &o.entries {
+                let (low, high) = e.limits(node);
                 entries.insert(
                     (o.index, e.sub),
                     Fact {
                         value: eds.value(o.index, e.sub, node).and_then(|v| v.as_i64()),
                         writable: Some(e.access.writable()),
+                        low,
+                        high,
                     },
                 );
             }
@@ -212,8 +220,10 @@ pub struct Plan {
     pub source: String,
     /// Writes in pre-operational, in order, each read back.
     pub writes: Vec<PlannedWrite>,
-    /// Each fallback taken because an object is missing.
+    /// Each fallback taken because an object is missing (or will not take the write).
     pub fallbacks: Vec<String>,
+    /// Writes not made: the drive keeps the object read-only and holds the value already.
+    pub kept: Vec<String>,
     /// What works, but not as well as it could (the drive cannot watch the master, ...).
     pub warnings: Vec<String>,
     /// What makes the drive unusable, each with its reason; empty: usable.
@@ -285,6 +295,7 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
         source: facts.source.clone(),
         writes: Vec::new(),
         fallbacks: Vec::new(),
+        kept: Vec::new(),
         warnings: Vec::new(),
         missing: Vec::new(),
         scaling: DriveScaling {
@@ -309,6 +320,7 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
     timing::sync_window(input, facts, &mut p);
     timing::heartbeats(input, facts, &mut p);
     identity::mode(facts, &mut p);
+    settle::settle(input, facts, &mut p);
     p
 }
 

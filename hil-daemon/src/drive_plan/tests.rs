@@ -50,6 +50,7 @@ fn builtin_facts() -> DriveFacts {
                     Fact {
                         value: e.value.as_i64(),
                         writable: Some(e.access.writable()),
+                        ..Fact::default()
                     },
                 )
             })
@@ -331,6 +332,7 @@ fn a_sync_window_is_turned_off() {
             Fact {
                 value: Some(us),
                 writable: Some(writable),
+                ..Fact::default()
             },
         );
         plan(&input(&d, &k), &f)
@@ -430,6 +432,7 @@ fn halt_left_set_is_cleared_just_before_the_mode() {
             Fact {
                 value: Some(word),
                 writable: Some(true),
+                ..Fact::default()
             },
         );
         plan(&input(&d, &k), &f)

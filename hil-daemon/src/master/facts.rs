@@ -54,13 +54,7 @@ async fn read(
         } else {
             raw as i64
         };
-        facts.entries.insert(
-            (i, s),
-            Fact {
-                value: Some(value),
-                writable: None,
-            },
-        );
+        facts.entries.entry((i, s)).or_default().value = Some(value);
     }
     Ok(b)
 }
@@ -114,6 +108,58 @@ async fn probe_write(
     };
     if let Some(f) = facts.entries.get_mut(&(i, 0)) {
         f.writable = Some(writable);
+    }
+    Ok(())
+}
+
+/// A planned write the drive refused for its access or its limits.
+#[derive(Clone, Debug)]
+pub struct Refused {
+    /// The write.
+    pub write: drive_plan::PlannedWrite,
+    /// The drive's abort code.
+    pub code: SdoAbortCode,
+}
+
+impl Refused {
+    /// `e`, if it is the drive refusing `write` as read-only or beyond its limits.
+    pub fn of(write: &drive_plan::PlannedWrite, e: &BringUpError) -> Option<Self> {
+        match e {
+            BringUpError::Sdo {
+                what: "writing",
+                source:
+                    SdoError::Aborted {
+                        code:
+                            code @ (SdoAbortCode::ReadOnly
+                            | SdoAbortCode::ValueTooHigh
+                            | SdoAbortCode::ValueTooLow),
+                        ..
+                    },
+                ..
+            } => Some(Self {
+                write: write.clone(),
+                code: *code,
+            }),
+            _ => None,
+        }
+    }
+}
+
+/// What a refused write teaches of the drive, into `facts`: read-only (with the value it
+/// holds, read now), or a limit just short of the value written.
+pub async fn learn(
+    sdo: &mut Sdo<'_>,
+    facts: &mut DriveFacts,
+    refused: &Refused,
+) -> Result<(), BringUpError> {
+    let (i, s) = (refused.write.index, refused.write.sub);
+    let v = refused.write.value.as_i64().unwrap_or(0);
+    read(sdo, facts, i, s).await?;
+    let fact = facts.entries.entry((i, s)).or_default();
+    match refused.code {
+        SdoAbortCode::ReadOnly => fact.writable = Some(false),
+        SdoAbortCode::ValueTooHigh => fact.high = Some(v - 1),
+        _ => fact.low = Some(v + 1),
     }
     Ok(())
 }

@@ -18,7 +18,7 @@ use can_protocol::pdo::PdoKind;
 use can_protocol::sdo::{SdoAbortCode, SdoClient, SdoError};
 
 use crate::cycle::{StopCause, followed_period};
-use crate::drive_plan::{self, DriveFacts, Fact, Plan, PlanInput};
+use crate::drive_plan::{self, DriveFacts, Plan, PlanInput};
 
 mod bring_down;
 mod enable;
@@ -198,10 +198,26 @@ async fn steps(
     bring_down_if_left_on(bus, b, stop).await?;
     let mut sdo = b.sdo(bus).with_stop(stop);
     // 3. What is it, and what does it have?
-    let facts = gather_facts(&mut sdo, b.input.drive.write_max_torque_permille.is_some()).await?;
-    let (identity, plan) = plan_for(b, &facts)?;
-    // 4. The plan's writes, each read back.
-    write_plan(&mut sdo, &plan, progress).await?;
+    let mut facts =
+        gather_facts(&mut sdo, b.input.drive.write_max_torque_permille.is_some()).await?;
+    // 4. The plan's writes, each read back; a write the drive refuses for its access or
+    // its limits is learnt, and the plan made again with it (each time one write fewer).
+    let (identity, plan) = loop {
+        let (identity, plan) = plan_for(b, &facts)?;
+        match write_plan(&mut sdo, &plan, progress).await? {
+            None => break (identity, plan),
+            Some(refused) => {
+                tracing::warn!(
+                    "node {}: {} refused {} ({}): planned again with what the drive takes",
+                    b.input.node,
+                    object(refused.write.index, refused.write.sub),
+                    drive_plan::show(&refused.write.value),
+                    refused.code
+                );
+                learn(&mut sdo, &mut facts, &refused).await?;
+            }
+        }
+    };
     // 5. Start, then CiA 402 to operation enabled (fault reset first if faulted).
     sdo.check_stop()?;
     progress.stage = Stage::Enabling;
@@ -388,13 +404,17 @@ fn plan_for(b: &BringUp<'_>, facts: &DriveFacts) -> Result<(Identity, Plan), Bri
     Ok((identity, plan))
 }
 
-/// Stage 4: the plan's writes, each read back; which entry of 0x1016 now watches the
-/// daemon's heartbeat goes into `progress`.
+/// Stage 4: the plan's writes, each read back, up to one the drive refuses for its access
+/// or its limits (returned); which entry of 0x1016 now watches the daemon's heartbeat goes
+/// into `progress`.
 async fn write_plan(
     sdo: &mut Sdo<'_>,
     plan: &Plan,
     progress: &mut Progress,
-) -> Result<(), BringUpError> {
+) -> Result<Option<Refused>, BringUpError> {
+    for k in &plan.kept {
+        tracing::info!("{k}");
+    }
     for w in &plan.writes {
         tracing::debug!(
             "write {} = {} ({})",
@@ -402,12 +422,17 @@ async fn write_plan(
             drive_plan::show(&w.value),
             w.why
         );
-        sdo.write_checked(w.index, w.sub, &w.value).await?;
+        if let Err(e) = sdo.write_checked(w.index, w.sub, &w.value).await {
+            return match Refused::of(w, &e) {
+                Some(refused) => Ok(Some(refused)),
+                None => Err(e),
+            };
+        }
         if w.index == can_protocol::profile::index::CONSUMER_HEARTBEAT {
             progress.watching = Some(w.sub);
         }
     }
-    Ok(())
+    Ok(None)
 }
 
 #[cfg(test)]
