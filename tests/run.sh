@@ -83,15 +83,32 @@ $only_install && exit 0
 step "building the binaries the cross-crate tests start"
 cargo build --workspace --bins --all-features
 
+# Every test binary runs, whatever an earlier one did (--no-fail-fast), and so does the
+# vcan0 suite; their `test result:` lines are kept and summed at the end.
+results=target/tmp/test-results.txt
+mkdir -p target/tmp
+: >"$results"
+failed=false
+tests() {
+  if ! "$@" 2>&1 | tee /dev/stderr | grep '^test result:' >>"$results"; then
+    failed=true
+  fi
+}
+# The totals of the `test result:` lines so far.
+totals() {
+  awk '{p += $4; f += $6; i += $8} END {printf "%d passed, %d failed, %d ignored in %d test binaries", p, f, i, NR}' "$results"
+}
+
 if ! $only_vcan; then
   step "cargo test --workspace --all-features"
-  cargo test --workspace --all-features
+  tests cargo test --workspace --all-features --no-fail-fast
   # The one path a plain build has and the full one has not: design --certify naming the
   # feature it lacks.
   step "hil-daemon's design tests without the lmi feature"
-  cargo test -p hil-cli --test design_cli
+  tests cargo test -p hil-cli --test design_cli
   # A figure, not a pass mark: the cycle thread's system calls per cycle.
   cat target/tmp/cycle-syscalls.txt 2>/dev/null || true
+  step "default suite: $(totals)"
 fi
 
 # The vcan0 suite runs optimised: in the VM (software emulation) a debug build is several
@@ -108,5 +125,9 @@ step "vcan0 suite"
 # with another HOME, where a version manager's shim (pyenv) finds no interpreter.
 HIL_PYTHON=$(python3 -c 'import sys; print(sys.executable)')
 export HIL_PYTHON
-tests/vm/vcan-suite.sh -- "$suite" --ignored --test-threads=1 --color never
-step "done: every test passed"
+tests tests/vm/vcan-suite.sh -- "$suite" --ignored --test-threads=1 --color never
+if $failed; then
+  step "FAILED: $(totals)"
+  exit 1
+fi
+step "done: $(totals), every test passed"

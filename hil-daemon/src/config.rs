@@ -59,8 +59,9 @@ pub struct LimitsConfig {
     pub max_position_rad: f64,
     /// |qdot_M| above this stops the run \[rad/s\].
     pub max_velocity_rad_per_s: f64,
-    /// This many consecutive cycles without feedback stop the run.
-    pub max_missed_feedback: u32,
+    /// This many consecutive cycles without feedback stop the run; unset: see
+    /// [`LimitsConfig::max_missed`].
+    pub max_missed_feedback: Option<u32>,
     /// Torque command limit \[Nm\]; `None`: the drive's max torque (0x6072 x 0x6076).
     pub torque_limit_nm: Option<f64>,
     /// The drive's heartbeat period (0x1017) \[ms\]; lost after 3 periods.
@@ -85,12 +86,31 @@ pub struct LimitsConfig {
     pub max_tx_queue_full: u32,
 }
 
+/// The consecutive cycles without feedback that stop a run on a drive on a bus: a real
+/// drive faults after a few missed SYNCs.
+pub const MAX_MISSED_FEEDBACK: u32 = 5;
+
+impl LimitsConfig {
+    /// The consecutive cycles without feedback that stop the run: the config's
+    /// `max_missed_feedback`; where it sets none, [`MAX_MISSED_FEEDBACK`] for a drive on a
+    /// bus, and for the embedded emulated drive its own SYNC-loss window
+    /// (`embedded_sync_loss`, `emulator.sync_loss_periods`). That drive is a simulation on
+    /// the daemon's host: a cycle it missed is a period the host did not give its thread
+    /// (the report's `missed_feedback` and `steal_ms` say how many, and how much the
+    /// hypervisor took), and it rides out as many as it is told to.
+    pub fn max_missed(&self, embedded_sync_loss: Option<u32>) -> u32 {
+        self.max_missed_feedback
+            .or(embedded_sync_loss)
+            .unwrap_or(MAX_MISSED_FEEDBACK)
+    }
+}
+
 impl Default for LimitsConfig {
     fn default() -> Self {
         Self {
             max_position_rad: 100.0,
             max_velocity_rad_per_s: 200.0,
-            max_missed_feedback: 5,
+            max_missed_feedback: None,
             torque_limit_nm: None,
             drive_heartbeat_ms: 100,
             master_heartbeat_ms: 100,
@@ -447,7 +467,10 @@ impl Config {
             return Err(format!("limits.torque_limit_nm = {t}: must be positive"));
         }
         for (key, v) in [
-            ("max_missed_feedback", l.max_missed_feedback),
+            (
+                "max_missed_feedback",
+                l.max_missed_feedback.unwrap_or(MAX_MISSED_FEEDBACK),
+            ),
             ("drive_heartbeat_ms", l.drive_heartbeat_ms.into()),
             ("master_heartbeat_ms", l.master_heartbeat_ms.into()),
             ("bringup_timeout_ms", l.bringup_timeout_ms),
@@ -554,6 +577,23 @@ mod tests {
     use plant_emulator::EmulatorFile;
 
     const MINIMAL: &str = "[cycle]\nperiod_us = 1000\n[controller]\ndesign = \"CM-low\"\n";
+
+    #[test]
+    fn the_miss_limit_is_a_real_drives_on_a_bus_and_the_emulated_drives_own_embedded() {
+        let c = Config::parse(MINIMAL).unwrap();
+        assert_eq!(c.limits.max_missed(None), 5);
+        // The embedded drive rides out as many periods as its SYNC-loss window.
+        assert_eq!(c.limits.max_missed(Some(500)), 500);
+        let c = Config::parse(&format!("{MINIMAL}[limits]\nmax_missed_feedback = 7\n")).unwrap();
+        assert_eq!(c.limits.max_missed(None), 7);
+        assert_eq!(c.limits.max_missed(Some(500)), 7);
+        let e =
+            Config::parse(&format!("{MINIMAL}[limits]\nmax_missed_feedback = 0\n")).unwrap_err();
+        assert!(
+            format!("{e:?}").contains("limits.max_missed_feedback = 0"),
+            "{e:?}"
+        );
+    }
 
     #[test]
     fn minimal_config_gets_the_paper_defaults() {

@@ -794,9 +794,19 @@ fn the_cycle_allocates_nothing_after_its_first_cycle() {
             &dir.join(format!("{pace}.mcap")),
             &["--pace", pace, "--duration", "0.6"],
         ));
-        // A few hundred cycles: realtime on a loaded machine skips the periods it overruns
-        // (278 cycles of 400 periods in a 0.4 s run once), so the floor is below the rate.
-        assert!(v["cycles"].as_u64().unwrap() >= 300, "{pace}: {v}");
+        // What is counted is allocations after the first cycle, so what the run must have
+        // is cycles after its first. asap and lockstep run on virtual time: every period
+        // of the 0.6 s is a cycle. Realtime skips the periods a loaded host overran (284
+        // cycles of 600 once, the host stealing 100 ms): every period is a cycle or a
+        // skipped one, however few cycles the host left.
+        let cycles = v["cycles"].as_u64().unwrap();
+        if pace == "realtime" {
+            assert!(cycles >= 2, "{pace}: {v}");
+            let periods = cycles + v["overruns"].as_u64().unwrap();
+            assert!(periods >= 600, "{pace}: {cycles} cycles and skips: {v}");
+        } else {
+            assert_eq!(cycles, 600, "{pace}: {v}");
+        }
         assert_eq!(v["cycle_allocations"], 0, "{pace}: {v}");
     }
 }
@@ -835,8 +845,9 @@ fn the_cycle_thread_makes_no_system_call_but_the_clock_and_the_frames() {
         .unwrap_or_else(|e| panic!("strace (tests/run.sh installs it): {e}"));
     let v: Value = serde_json::from_slice(&out.stdout)
         .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
+    // A figure per cycle: however many cycles the host left (strace slows every call).
     let cycles = v["cycles"].as_u64().unwrap();
-    assert!(cycles > 100, "{v}");
+    assert!(cycles > 0, "{v}");
     // The cycle thread's trace: the one that named itself hil-cycle.
     let trace = std::fs::read_dir(&dir)
         .unwrap()

@@ -229,7 +229,7 @@ fn realtime_follower(duration_s: f64) -> Config {
     cfg.cycle.sync_producer = false;
     cfg.cycle.pace = Pace::Realtime;
     cfg.run.duration_s = duration_s;
-    cfg.limits.max_missed_feedback = 20;
+    cfg.limits.max_missed_feedback = Some(20);
     cfg
 }
 
@@ -314,7 +314,7 @@ fn follows_another_sync_producer(pace: Pace) {
     cfg.cycle.pace = pace;
     cfg.run.duration_s = 1.0;
     // Slack for a loaded host (realtime, beside the rest of the suite).
-    cfg.limits.max_missed_feedback = 1000;
+    cfg.limits.max_missed_feedback = Some(1000);
     let r = run_with_sync_source(&cfg, &dir.join("s.mcap"), true);
     assert_safe(&r, StopCause::Duration);
     if pace == Pace::Realtime {

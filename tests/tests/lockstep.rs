@@ -542,14 +542,15 @@ fn a_realtime_run_held_still_by_the_host_ends_in_the_drives_fault_reaction() {
 /// A safe stop the drive never confirms (its every TPDO one byte short) lasts the stop
 /// timeout of the run's own time in lockstep, as every other wait there does: 1000
 /// periods of SYNC and 2 rejected TPDOs each, after the 5 cycles without feedback that
-/// stopped the run; the same in two runs, however fast the host runs them.
+/// stopped the run (a real drive's miss limit, set here: the embedded drive's default is
+/// its SYNC-loss window); the same in two runs, however fast the host runs them.
 #[test]
 fn an_unconfirmed_safe_stop_in_lockstep_lasts_its_timeout_in_virtual_time() {
     let dir = Scratch::new("lockstep-unconfirmed-stop");
     let config = hil_tests::config_with(
         &dir,
         "paper-exp2.toml",
-        "[emulator.faults]\ncorrupt_tpdo_fraction = 1.0",
+        "[limits]\nmax_missed_feedback = 5\n[emulator.faults]\ncorrupt_tpdo_fraction = 1.0",
     );
     // The frames from the first SYNC on, each at its time after it (the bring-up before
     // it is on the wall clock), in time order: the final SDO's request and answer are

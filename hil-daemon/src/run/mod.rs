@@ -233,6 +233,7 @@ pub fn run_with(
         sender_for(cfg.cycle.pace, mcap.sender()),
         wall_clock.clone(),
     )));
+    let embedded = wiring.emulator_log().is_some();
     let Wiring {
         tokio_side,
         cycle_side,
@@ -247,6 +248,7 @@ pub fn run_with(
         wall_clock,
         json: o.json,
         shared_bus,
+        embedded,
     };
     let result = runtime().and_then(|rt| {
         rt.block_on(supervise(

@@ -66,6 +66,8 @@ pub(super) struct Ends {
     pub(super) json: bool,
     /// Another master can share the bus, and the drive outlives the run.
     pub(super) shared_bus: bool,
+    /// The drive is the embedded emulated one.
+    pub(super) embedded: bool,
 }
 
 /// The tokio side's runtime: one thread, for the supervisor. It stamps by the wall clock
@@ -115,7 +117,7 @@ pub(super) async fn supervise(
             return Err(Supervise::BringUp(e));
         }
     };
-    let setup = cycle_setup(cfg, ends.node, &info);
+    let setup = cycle_setup(cfg, &ends, &info);
     let cycle_side = hand_over(cycle_side, cfg, ends.master_node)?;
     let torque_limit_nm = cfg
         .limits
@@ -285,7 +287,8 @@ struct Setup {
 }
 
 /// The cycle's set-up from the config and what the bring-up found (said in the log).
-fn cycle_setup(cfg: &Config, node: NodeId, info: &DriveInfo) -> Setup {
+fn cycle_setup(cfg: &Config, ends: &Ends, info: &DriveInfo) -> Setup {
+    let node = ends.node;
     let sc = &info.plan.scaling;
     tracing::info!(
         "drive enabled in CST: torque {}, velocity {}{}, {} writes, {} fallbacks",
@@ -319,7 +322,7 @@ fn cycle_setup(cfg: &Config, node: NodeId, info: &DriveInfo) -> Setup {
         feedback_timeout: Duration::from_micros(u64::from(feedback_timeout_us)),
         sync_producer: cfg.cycle.sync_producer,
         duration_s: cfg.run.duration_s,
-        max_missed: l.max_missed_feedback,
+        max_missed: l.max_missed(ends.embedded.then_some(cfg.emulator.sync_loss_periods)),
         max_tx_queue_full: l.max_tx_queue_full,
         stop_on_error_passive: cfg.bus.stop_on_error_passive,
         max_position_rad: l.max_position_rad,
