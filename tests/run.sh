@@ -90,9 +90,11 @@ mkdir -p target/tmp
 : >"$results"
 failed=false
 tests() {
-  if ! "$@" 2>&1 | tee /dev/stderr | grep '^test result:' >>"$results"; then
+  local out=target/tmp/test-output.txt
+  if ! "$@" 2>&1 | tee "$out"; then
     failed=true
   fi
+  grep -a '^test result:' "$out" >>"$results" || failed=true
 }
 # The totals of the `test result:` lines so far.
 totals() {
