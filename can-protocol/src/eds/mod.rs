@@ -98,8 +98,8 @@ impl RawValue {
             (Self::Text(t), DataType::VisibleString) => Some(Value::VisibleString(t.clone())),
             (Self::Text(t), DataType::OctetString) => hex_bytes(t).map(Value::OctetString),
             (Self::Text(t), DataType::Domain) => hex_bytes(t).map(Value::Domain),
-            (Self::Number { constant, relative }, ty) => {
-                let v = constant + if *relative { i128::from(node.get()) } else { 0 };
+            (Self::Number { .. }, ty) => {
+                let v = self.absolute(node)?;
                 if ty == DataType::Real32 {
                     return u32::try_from(v).ok().map(Value::Real32);
                 }
@@ -112,16 +112,19 @@ impl RawValue {
             (Self::Text(_), _) => None,
         }
     }
-}
 
-impl RawValue {
     /// The number for a node, unbounded (a limit need not fit the entry's type: a
     /// `HighLimit` of `0xFFFFFFFF` on an INTEGER32 is common); `None` for text.
     pub fn number_for(&self, node: NodeId) -> Option<i64> {
+        self.absolute(node)
+            .map(|v| v.clamp(i64::MIN.into(), i64::MAX.into()) as i64)
+    }
+
+    /// `constant`, plus the node id where it is relative; `None` for text.
+    fn absolute(&self, node: NodeId) -> Option<i128> {
         match self {
             Self::Number { constant, relative } => {
-                let v = constant + if *relative { i128::from(node.get()) } else { 0 };
-                Some(v.clamp(i64::MIN.into(), i64::MAX.into()) as i64)
+                Some(constant + if *relative { i128::from(node.get()) } else { 0 })
             }
             Self::Text(_) => None,
         }
@@ -343,8 +346,22 @@ impl Reader<'_> {
         self.ini.section(Some(name))
     }
 
-    /// A number key of a section: absent or empty is `None`; garbage is an error.
+    /// A number key of a section: absent or empty is `None`; garbage (or `$NODEID`,
+    /// which only values and limits may hold) is an error.
     fn number(&self, section: &str, key: &str) -> Result<Option<i128>, EdsError> {
+        match self.node_number(section, key)? {
+            Some(RawValue::Number {
+                constant,
+                relative: false,
+            }) => Ok(Some(constant)),
+            Some(_) => Err(self.not_a_number(section, key)),
+            None => Ok(None),
+        }
+    }
+
+    /// A number key that may be relative to the node id (`$NODEID+0x180`): absent or
+    /// empty is `None`; garbage is an error.
+    fn node_number(&self, section: &str, key: &str) -> Result<Option<RawValue>, EdsError> {
         let Some(text) = self.section(section).and_then(|p| p.get(key)) else {
             return Ok(None);
         };
@@ -352,12 +369,14 @@ impl Reader<'_> {
             return Ok(None);
         }
         match parse_number(text) {
-            Some(RawValue::Number {
-                constant,
-                relative: false,
-            }) => Ok(Some(constant)),
-            _ => Err(self.error(section, key, format!("`{text}` is not a number"))),
+            Some(raw) => Ok(Some(raw)),
+            None => Err(self.not_a_number(section, key)),
         }
+    }
+
+    fn not_a_number(&self, section: &str, key: &str) -> EdsError {
+        let text = self.section(section).and_then(|p| p.get(key)).unwrap_or("");
+        self.error(section, key, format!("`{text}` is not a number"))
     }
 
     fn flag(&self, section: &str, key: &str) -> Result<bool, EdsError> {
@@ -525,11 +544,9 @@ impl Reader<'_> {
                 return Ok(None);
             };
             if data_type.is_integer() || data_type == DataType::Real32 {
-                if text.trim().is_empty() {
+                let Some(raw) = r.node_number(section, key)? else {
                     return Ok(None);
-                }
-                let raw = parse_number(text)
-                    .ok_or_else(|| r.error(section, key, format!("`{text}` is not a number")))?;
+                };
                 let probe = NodeId::new(1).map_err(|_| r.error(section, key, "node id"))?;
                 if raw.resolve(data_type, probe).is_none() {
                     return Err(r.error(
@@ -554,16 +571,7 @@ impl Reader<'_> {
             if !data_type.is_integer() {
                 return Ok(None);
             }
-            let Some(text) = r.section(section).and_then(|p| p.get(key)) else {
-                return Ok(None);
-            };
-            if text.trim().is_empty() {
-                return Ok(None);
-            }
-            match parse_number(text) {
-                Some(raw @ RawValue::Number { .. }) => Ok(Some(raw)),
-                _ => Err(r.error(section, key, format!("`{text}` is not a number"))),
-            }
+            r.node_number(section, key)
         };
         let mut name = self.text(section, "ParameterName");
         if name.is_empty() {
