@@ -180,6 +180,14 @@ pub struct DriveScaling {
 }
 
 impl DriveScaling {
+    /// The config's torque scale: `drive.rated_torque_mnm`, and where it came from.
+    fn configs(d: &DriveConfig) -> (f64, String) {
+        (
+            d.rated_torque_nm(),
+            format!("drive.rated_torque_mnm = {}", d.rated_torque_mnm),
+        )
+    }
+
     /// Newton-metres per per mille of 0x6071, 0x6072 and 0x6077.
     pub fn nm_per_permille(&self) -> f64 {
         self.rated_torque_nm / 1000.0
@@ -291,6 +299,7 @@ fn cob_for(kind: PdoKind, n: u16, node: NodeId) -> u16 {
 /// Decides the bring-up for a drive with these facts: one pure function per concern, in
 /// the order the writes are made.
 pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
+    let (rated_torque_nm, rated_torque_from) = DriveScaling::configs(input.drive);
     let mut p = Plan {
         source: facts.source.clone(),
         writes: Vec::new(),
@@ -299,8 +308,8 @@ pub fn plan(input: &PlanInput<'_>, facts: &DriveFacts) -> Plan {
         warnings: Vec::new(),
         missing: Vec::new(),
         scaling: DriveScaling {
-            rated_torque_nm: input.drive.rated_torque_nm(),
-            rated_torque_from: format!("drive.rated_torque_mnm = {}", input.drive.rated_torque_mnm),
+            rated_torque_nm,
+            rated_torque_from,
             max_torque_permille: input.drive.max_torque_permille,
             velocity_units_per_rad_s: input.drive.velocity_scale(),
             velocity_unit: String::new(),

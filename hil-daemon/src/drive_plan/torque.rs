@@ -57,9 +57,8 @@ fn rated_torque_of_drive(input: &PlanInput<'_>, facts: &DriveFacts, raw: i64, p:
             (nm / again - 1.0) * 100.0
         );
         if set {
-            p.scaling.rated_torque_nm = config_nm;
-            p.scaling.rated_torque_from =
-                format!("drive.rated_torque_mnm = {}", input.drive.rated_torque_mnm);
+            (p.scaling.rated_torque_nm, p.scaling.rated_torque_from) =
+                DriveScaling::configs(input.drive);
             p.warnings.push(format!(
                 "{both}: drive.rated_torque_mnm = {} is the scale",
                 input.drive.rated_torque_mnm
