@@ -8,24 +8,32 @@ use std::path::{Path, PathBuf};
 use hil_tests::{Scratch, daemon_run, dcf_of, fixture_eds, hil_daemon, json_ok};
 use serde_json::Value;
 
-/// An EPOS4 50/15 as maxon's tool saves it: the EPOS4 EDS with the motor data of the
-/// issue's DCF (nominal current 4 760 mA, torque constant `torque_constant` uNm/A, 0x6076
-/// = 512 871 uNm: 0.513 Nm) and what a commissioned drive holds besides.
-fn epos4_50_15(dir: &Path, torque_constant: &str) -> PathBuf {
-    let dcf = dcf_of(
-        &fixture_eds("maxon-epos4-50-5.eds"),
-        &[
-            ("1000", "0x00020192"),
-            ("6502", "0x000003A5"),
-            ("6076", "512871"),
-            ("3001sub1", "4760"),
-            ("3001sub5", torque_constant),
-            ("1018sub3", "0x01700000"),
-        ],
-    );
-    let path = dir.join("epos4-50-15.dcf");
-    std::fs::write(&path, dcf).unwrap();
+/// maxon's EPOS4 EDS as a commissioned drive holds it (its device type and modes, which
+/// the file leaves without a value), with the `values` given besides: a DCF.
+fn commissioned_epos4(values: &[(&str, &str)]) -> String {
+    let mut all = vec![("1000", "0x00020192"), ("6502", "0x000003A5")];
+    all.extend_from_slice(values);
+    dcf_of(&fixture_eds("maxon-epos4-50-5.eds"), &all)
+}
+
+/// `text` written to `dir/name`.
+fn file(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
     path
+}
+
+/// An EPOS4 50/15 as maxon's tool saves it: the motor data of the DCF (nominal
+/// current 4 760 mA, torque constant `torque_constant` uNm/A, 0x6076 = 512 871 uNm: 0.513
+/// Nm).
+fn epos4_50_15(dir: &Path, torque_constant: &str) -> PathBuf {
+    let dcf = commissioned_epos4(&[
+        ("6076", "512871"),
+        ("3001sub1", "4760"),
+        ("3001sub5", torque_constant),
+        ("1018sub3", "0x01700000"),
+    ]);
+    file(dir, "epos4-50-15.dcf", &dcf)
 }
 
 /// A lockstep run of the paper's experiment 1 against the emulated drive of `dcf`.
@@ -46,14 +54,12 @@ fn config(dir: &Path, dcf: &Path, drive: &str) -> PathBuf {
     path
 }
 
-fn check(config: &Path, eds: &Path) -> std::process::Output {
-    hil_daemon(&[
-        "check".as_ref(),
-        "--config".as_ref(),
-        config.as_os_str(),
-        "--eds".as_ref(),
-        eds.as_os_str(),
-    ])
+/// `hil-daemon check --config CONFIG --eds EDS FLAGS...`.
+fn check(config: &Path, eds: &Path, flags: &[&str]) -> std::process::Output {
+    let mut args: Vec<&std::ffi::OsStr> = vec!["check".as_ref(), "--config".as_ref()];
+    args.extend([config.as_os_str(), "--eds".as_ref(), eds.as_os_str()]);
+    args.extend(flags.iter().map(std::ffi::OsStr::new));
+    hil_daemon(&args)
 }
 
 fn text(out: &std::process::Output) -> String {
@@ -84,7 +90,7 @@ fn a_drive_giving_its_rated_torque_in_micro_newton_metres_is_scaled_in_them() {
         &dcf,
         "velocity_unit = \"rpm\"\nmax_torque_permille = 3000",
     );
-    let out = check(&cfg, &dcf);
+    let out = check(&cfg, &dcf, &[]);
     let said = text(&out);
     assert!(out.status.success(), "{said}");
     assert!(
@@ -143,7 +149,7 @@ fn a_rated_torque_that_disagrees_with_the_motor_data_is_refused_with_both() {
         "velocity_unit = \"rpm\"\nmax_torque_permille = 3000",
     );
     for out in [
-        check(&cfg, &dcf),
+        check(&cfg, &dcf, &[]),
         daemon_run(&cfg, &dir.join("run.mcap"), &[]),
     ] {
         let said = text(&out);
@@ -203,28 +209,25 @@ fn the_velocity_unit_the_drive_reports_in_0x60a9_is_read_and_used() {
     }
 }
 
-/// `eds` without the object `section` (its own section; its listing stays, which a reader
-/// takes as absent with a warning).
-fn without(eds: &str, section: &str) -> String {
-    let header = format!("[{section}]");
-    let at = eds.find(&header).unwrap();
-    let end = eds[at..].find("\r\n\r\n").map_or(eds.len(), |e| at + e + 4);
-    format!("{}{}", &eds[..at], &eds[end..])
+/// Where `[section]` stands in `eds` (maxon's file, CR LF): its header to its blank line.
+fn section(eds: &str, section: &str) -> std::ops::Range<usize> {
+    let at = eds
+        .find(&format!("[{section}]\r\n"))
+        .unwrap_or_else(|| panic!("no [{section}]"));
+    at..eds[at..].find("\r\n\r\n").map_or(eds.len(), |e| at + e + 4)
 }
 
 #[test]
 fn a_drive_that_needs_two_keys_is_refused_once_naming_both() {
     let dir = Scratch::new("two-keys");
     // An EPOS4 without 0x6076 (it has no 0x6072 either), a config setting neither key.
-    let eds = dir.join("no-6076.eds");
-    let epos = dcf_of(
-        &fixture_eds("maxon-epos4-50-5.eds"),
-        &[("1000", "0x00020192"), ("6502", "0x000003A5")],
-    );
-    std::fs::write(&eds, without(&epos, "6076")).unwrap();
+    // (Its listing stays: the reader takes the object as absent, with a warning.)
+    let mut epos = commissioned_epos4(&[]);
+    epos.replace_range(section(&epos, "6076"), "");
+    let eds = file(&dir, "no-6076.eds", &epos);
     let cfg = config(&dir, &eds, "");
     for out in [
-        check(&cfg, &eds),
+        check(&cfg, &eds, &[]),
         daemon_run(&cfg, &dir.join("run.mcap"), &[]),
     ] {
         let said = text(&out);
@@ -253,38 +256,20 @@ fn a_drive_that_needs_two_keys_is_refused_once_naming_both() {
 /// The EPOS4's EDS, commissioned (0x6076 10 Nm in uNm, its modes), with `change` made to
 /// the text of one entry's section (`("60C2sub2", "AccessType=rww", "AccessType=ro")`).
 fn epos4_with(dir: &Path, name: &str, changes: &[(&str, &str, &str)]) -> PathBuf {
-    let mut eds = dcf_of(
-        &fixture_eds("maxon-epos4-50-5.eds"),
-        &[
-            ("1000", "0x00020192"),
-            ("6502", "0x000003A5"),
-            ("6076", "10000000"),
-        ],
-    );
-    for (section, from, to) in changes {
-        let at = eds.find(&format!("[{section}]")).unwrap();
-        let end = eds[at..].find("\r\n\r\n").unwrap() + at;
-        let body = eds[at..end].replacen(from, to, 1);
-        assert_ne!(body, eds[at..end], "[{section}] has no {from}");
-        eds.replace_range(at..end, &body);
+    let mut eds = commissioned_epos4(&[("6076", "10000000")]);
+    for (name, from, to) in changes {
+        let at = section(&eds, name);
+        let body = eds[at.clone()].replacen(from, to, 1);
+        assert_ne!(body, eds[at.clone()], "[{name}] has no {from}");
+        eds.replace_range(at, &body);
     }
-    let path = dir.join(name);
-    std::fs::write(&path, eds).unwrap();
-    path
+    file(dir, name, &eds)
 }
 
 /// `check` and a run of the EDS `eds`: both usable, with the same plan; the run's report.
 fn checked_and_run(dir: &Path, eds: &Path) -> Value {
     let cfg = config(dir, eds, "max_torque_permille = 3000");
-    let out = hil_daemon(&[
-        "check".as_ref(),
-        "--json".as_ref(),
-        "--config".as_ref(),
-        cfg.as_os_str(),
-        "--eds".as_ref(),
-        eds.as_os_str(),
-    ]);
-    let checked = json_ok(&out);
+    let checked = json_ok(&check(&cfg, eds, &["--json"]));
     assert_eq!(checked["usable"], true, "{checked}");
     let mcap = dir.join("run.mcap");
     let report = json_ok(&daemon_run(&cfg, &mcap, &["--overwrite"]));
@@ -380,7 +365,7 @@ fn a_heartbeat_consumer_entry_too_narrow_for_the_node_id_falls_back() {
         "{plan}"
     );
     let cfg = config(&dir, &eds, "max_torque_permille = 3000");
-    let said = text(&check(&cfg, &eds));
+    let said = text(&check(&cfg, &eds, &[]));
     assert!(
         said.contains("fallback: 0x1016:01 takes at most 0xFFFF, not 0x7F012C"),
         "{said}"
