@@ -272,9 +272,16 @@ fn checked_and_run(dir: &Path, eds: &Path) -> Value {
     let checked = json_ok(&check(&cfg, eds, &["--json"]));
     assert_eq!(checked["usable"], true, "{checked}");
     let mcap = dir.join("run.mcap");
-    let report = json_ok(&daemon_run(&cfg, &mcap, &["--overwrite"]));
+    let out = daemon_run(&cfg, &mcap, &["--overwrite"]);
+    let report = json_ok(&out);
     assert_eq!(report["stop_cause"], "duration", "{report}");
     let plan = &report["drive"]["plan"];
+    // The bring-up says each fallback once, however often it planned again.
+    let log = String::from_utf8_lossy(&out.stderr);
+    for f in plan["fallbacks"].as_array().unwrap() {
+        let line = format!("fallback: {}", f.as_str().unwrap());
+        assert_eq!(log.matches(&line).count(), 1, "{line}\n{log}");
+    }
     // What check said beforehand is what the bring-up did (a limit the run learnt from
     // the drive's refusal, where check read it from the EDS).
     for list in ["writes", "kept"] {

@@ -202,11 +202,13 @@ async fn steps(
         gather_facts(&mut sdo, b.input.drive.write_max_torque_permille.is_some()).await?;
     // 4. The plan's writes, each read back; a write the drive refuses for its access or
     // its limits is learnt, and the plan made again with it (each time one write fewer).
+    let mut before = None;
     let (identity, plan) = loop {
-        let (identity, plan) = plan_for(b, &facts)?;
+        let (identity, plan) = plan_for(b, &facts, before.as_ref())?;
         match write_plan(&mut sdo, &plan, progress).await? {
             None => break (identity, plan),
             Some(refused) => {
+                before = Some(plan);
                 tracing::warn!(
                     "node {}: {} refused {} ({}): planned again with what the drive takes",
                     b.input.node,
@@ -354,26 +356,36 @@ struct Identity {
 }
 
 /// Stage 3: the drive's identity, logged, and the plan for it, its fallbacks and warnings
-/// logged; a drive the plan cannot use refused with every reason at once (one that is not
-/// a CiA 402 drive or has no CST, alone, with its own error).
-fn plan_for(b: &BringUp<'_>, facts: &DriveFacts) -> Result<(Identity, Plan), BringUpError> {
+/// logged (made again after a refused write: only what the plan `before` did not say); a
+/// drive the plan cannot use refused with every reason at once (one that is not a CiA 402
+/// drive or has no CST, alone, with its own error).
+fn plan_for(
+    b: &BringUp<'_>,
+    facts: &DriveFacts,
+    before: Option<&Plan>,
+) -> Result<(Identity, Plan), BringUpError> {
     let node = b.input.node;
     let device_type = facts.value(0x1000, 0).unwrap_or(0) as u32;
     let identity = [1, 2, 3, 4].map(|s| facts.value(0x1018, s).map(|v| v as u32));
     let supported_modes = facts.value(0x6502, 0).map(|v| v as u32);
-    tracing::info!(
-        "node {node}: device type 0x{device_type:08X}, vendor {}, product {}, revision {}, serial {}, supported modes {}",
-        hex(identity[0]),
-        hex(identity[1]),
-        hex(identity[2]),
-        hex(identity[3]),
-        hex(supported_modes)
-    );
+    if before.is_none() {
+        tracing::info!(
+            "node {node}: device type 0x{device_type:08X}, vendor {}, product {}, revision {}, serial {}, supported modes {}",
+            hex(identity[0]),
+            hex(identity[1]),
+            hex(identity[2]),
+            hex(identity[3]),
+            hex(supported_modes)
+        );
+    }
     let plan = drive_plan::plan(&b.input, facts);
-    for f in &plan.fallbacks {
+    let new = |said: fn(&Plan) -> &Vec<String>, line: &String| {
+        !before.is_some_and(|p| said(p).contains(line))
+    };
+    for f in plan.fallbacks.iter().filter(|f| new(|p| &p.fallbacks, f)) {
         tracing::warn!("fallback: {f}");
     }
-    for w in &plan.warnings {
+    for w in plan.warnings.iter().filter(|w| new(|p| &p.warnings, w)) {
         tracing::warn!("{w}");
     }
     if plan.missing.len() == 1 {
