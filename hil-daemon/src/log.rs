@@ -210,12 +210,7 @@ impl Bus for LoggedBus {
 impl LogRecord for DaemonRecord {
     fn channel(&self) -> usize {
         match self {
-            Self::Frame(FrameRecord {
-                dir: Direction::Rx, ..
-            }) => 0,
-            Self::Frame(FrameRecord {
-                dir: Direction::Tx, ..
-            }) => 1,
+            Self::Frame(f) => f.channel(),
             Self::Cycle(..) => 2,
             Self::Timing(..) => 3,
             Self::Drive(..) => 4,

@@ -87,6 +87,15 @@ pub struct FrameRecord {
 }
 
 impl FrameRecord {
+    /// Its channel in a log whose first two are the received and the sent frames (both
+    /// binaries': `/daemon/can/rx`, `/daemon/can/tx`; `/emulator/can/rx`, `.../tx`).
+    pub fn channel(&self) -> usize {
+        match self.dir {
+            Direction::Rx => 0,
+            Direction::Tx => 1,
+        }
+    }
+
     /// The record's message: the frame as a [`FrameMessage`].
     pub fn write_json(&self, out: &mut Vec<u8>) -> serde_json::Result<()> {
         serde_json::to_writer(out, &FrameMessage::new(&self.frame))

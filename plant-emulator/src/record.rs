@@ -67,12 +67,7 @@ pub fn channels() -> Vec<Channel> {
 impl LogRecord for EmulatorRecord {
     fn channel(&self) -> usize {
         match self {
-            Self::Frame(FrameRecord {
-                dir: Direction::Rx, ..
-            }) => 0,
-            Self::Frame(FrameRecord {
-                dir: Direction::Tx, ..
-            }) => 1,
+            Self::Frame(f) => f.channel(),
             Self::Drive {
                 record: Record::Sync(_),
                 ..
