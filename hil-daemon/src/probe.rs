@@ -116,6 +116,94 @@ async fn listen_heartbeat(bus: &mut AsyncBus, node: NodeId, wait: Duration) -> O
     None
 }
 
+/// An unsigned object read over SDO, if the drive has it.
+async fn number(sdo: &mut Sdo<'_>, i: u16, s: u8) -> Result<Option<u64>, BringUpError> {
+    Ok(sdo.read_optional(i, s).await?.map(|b| le(&b)))
+}
+
+/// A VISIBLE_STRING object read over SDO, if the drive has it (trailing NULs dropped).
+async fn text(sdo: &mut Sdo<'_>, i: u16) -> Result<Option<String>, BringUpError> {
+    Ok(sdo.read_optional(i, 0).await?.map(|b| {
+        String::from_utf8_lossy(&b)
+            .trim_end_matches('\0')
+            .to_owned()
+    }))
+}
+
+/// 0x1003: the errors the drive keeps, newest first.
+async fn error_history(sdo: &mut Sdo<'_>) -> Result<Vec<u32>, BringUpError> {
+    let mut history = Vec::new();
+    let count = number(sdo, 0x1003, 0).await?.unwrap_or(0).min(254) as u8;
+    for s in 1..=count {
+        if let Some(v) = number(sdo, 0x1003, s).await? {
+            history.push(v as u32);
+        }
+    }
+    Ok(history)
+}
+
+/// 0x1016: the heartbeats the drive watches.
+async fn watches(sdo: &mut Sdo<'_>) -> Result<Vec<Watch>, BringUpError> {
+    let mut watches = Vec::new();
+    let entries = number(sdo, 0x1016, 0).await?.unwrap_or(0).min(127) as u8;
+    for sub in 1..=entries {
+        if let Some(e) = number(sdo, 0x1016, sub)
+            .await?
+            .and_then(|v| ConsumerEntry::from_u32(v as u32))
+        {
+            watches.push(Watch {
+                sub,
+                node: e.node.get(),
+                timeout_ms: e.timeout.as_millis() as u64,
+            });
+        }
+    }
+    Ok(watches)
+}
+
+/// Every PDO the drive has, of each kind up to the first absent one.
+async fn pdos(sdo: &mut Sdo<'_>) -> Result<Vec<ProbedPdo>, BringUpError> {
+    let mut pdos = Vec::new();
+    for kind in [PdoKind::Receive, PdoKind::Transmit] {
+        for n in 1..=512u16 {
+            match pdo(sdo, kind, n).await? {
+                Some(p) => pdos.push(p),
+                None => break,
+            }
+        }
+    }
+    Ok(pdos)
+}
+
+/// PDO `n` of `kind`: its COB-ID, transmission type and mapping; `None` if absent.
+async fn pdo(sdo: &mut Sdo<'_>, kind: PdoKind, n: u16) -> Result<Option<ProbedPdo>, BringUpError> {
+    let ci = kind.comm_index(n);
+    let Some(raw) = number(sdo, ci, 1).await? else {
+        return Ok(None);
+    };
+    let tt = number(sdo, ci, 2).await?.map(|v| v as u8);
+    let mi = kind.mapping_index(n);
+    let count = number(sdo, mi, 0).await?.unwrap_or(0).min(64) as u8;
+    let mut mapping = Vec::new();
+    for s in 1..=count {
+        if let Some(e) = number(sdo, mi, s).await? {
+            let e = MapEntry::from_u32(e as u32);
+            mapping.push(format!("0x{:04X}:{:02X}/{}", e.index, e.sub, e.bits));
+        }
+    }
+    let name = match kind {
+        PdoKind::Receive => "RPDO",
+        PdoKind::Transmit => "TPDO",
+    };
+    Ok(Some(ProbedPdo {
+        name: format!("{name}{n}"),
+        cob_id: raw as u32,
+        valid: PdoCobId::from_u32(raw as u32).valid,
+        transmission_type: tt,
+        mapping,
+    }))
+}
+
 /// Probes one node: listens `listen` for its heartbeat, then reads over SDO.
 pub async fn probe(
     bus: &mut AsyncBus,
@@ -129,77 +217,17 @@ pub async fn probe(
     ])?;
     let nmt_state = listen_heartbeat(bus, node, listen).await;
     let mut sdo = Sdo::new(bus, node, sdo_timeout).with_retries(1);
-    let u = async |sdo: &mut Sdo<'_>, i: u16, s: u8| -> Result<Option<u64>, BringUpError> {
-        Ok(sdo.read_optional(i, s).await?.map(|b| le(&b)))
-    };
-    let text = async |sdo: &mut Sdo<'_>, i: u16| -> Result<Option<String>, BringUpError> {
-        Ok(sdo.read_optional(i, 0).await?.map(|b| {
-            String::from_utf8_lossy(&b)
-                .trim_end_matches('\0')
-                .to_owned()
-        }))
-    };
-    let device_type = u(&mut sdo, 0x1000, 0).await?.map(|v| v as u32);
+    let sdo = &mut sdo;
+    let device_type = number(sdo, 0x1000, 0).await?.map(|v| v as u32);
     let mut id = [None; 4];
     for (k, slot) in id.iter_mut().enumerate() {
-        *slot = u(&mut sdo, 0x1018, k as u8 + 1).await?.map(|v| v as u32);
+        *slot = number(sdo, 0x1018, k as u8 + 1).await?.map(|v| v as u32);
     }
-    let statusword = u(&mut sdo, 0x6041, 0).await?.map(|v| v as u16);
-    let mut error_history = Vec::new();
-    let count = u(&mut sdo, 0x1003, 0).await?.unwrap_or(0).min(254) as u8;
-    for s in 1..=count {
-        if let Some(v) = u(&mut sdo, 0x1003, s).await? {
-            error_history.push(v as u32);
-        }
-    }
-    let mut watches = Vec::new();
-    let entries = u(&mut sdo, 0x1016, 0).await?.unwrap_or(0).min(127) as u8;
-    for sub in 1..=entries {
-        if let Some(e) = u(&mut sdo, 0x1016, sub)
-            .await?
-            .and_then(|v| ConsumerEntry::from_u32(v as u32))
-        {
-            watches.push(Watch {
-                sub,
-                node: e.node.get(),
-                timeout_ms: e.timeout.as_millis() as u64,
-            });
-        }
-    }
-    let mut pdos = Vec::new();
-    for kind in [PdoKind::Receive, PdoKind::Transmit] {
-        for n in 1..=512u16 {
-            let ci = kind.comm_index(n);
-            let Some(raw) = u(&mut sdo, ci, 1).await? else {
-                break;
-            };
-            let tt = u(&mut sdo, ci, 2).await?.map(|v| v as u8);
-            let mi = kind.mapping_index(n);
-            let count = u(&mut sdo, mi, 0).await?.unwrap_or(0).min(64) as u8;
-            let mut mapping = Vec::new();
-            for s in 1..=count {
-                if let Some(e) = u(&mut sdo, mi, s).await? {
-                    let e = MapEntry::from_u32(e as u32);
-                    mapping.push(format!("0x{:04X}:{:02X}/{}", e.index, e.sub, e.bits));
-                }
-            }
-            pdos.push(ProbedPdo {
-                name: format!(
-                    "{}{n}",
-                    if kind == PdoKind::Receive {
-                        "RPDO"
-                    } else {
-                        "TPDO"
-                    }
-                ),
-                cob_id: raw as u32,
-                valid: PdoCobId::from_u32(raw as u32).valid,
-                transmission_type: tt,
-                mapping,
-            });
-        }
-    }
-    let rated_torque = u(&mut sdo, 0x6076, 0).await?.map(|v| v as u32);
+    let statusword = number(sdo, 0x6041, 0).await?.map(|v| v as u16);
+    let error_history = error_history(sdo).await?;
+    let watches = watches(sdo).await?;
+    let pdos = pdos(sdo).await?;
+    let rated_torque = number(sdo, 0x6076, 0).await?.map(|v| v as u32);
     let rated_torque_unit = makers::units_of(id[0], id[1]).rated_torque;
     Ok(ProbeReport {
         node: node.get(),
@@ -209,24 +237,24 @@ pub async fn probe(
         product_code: id[1],
         revision: id[2],
         serial: id[3],
-        device_name: text(&mut sdo, 0x1008).await?,
-        software_version: text(&mut sdo, 0x100A).await?,
-        supported_modes: u(&mut sdo, 0x6502, 0).await?.map(|v| v as u32),
+        device_name: text(sdo, 0x1008).await?,
+        software_version: text(sdo, 0x100A).await?,
+        supported_modes: number(sdo, 0x6502, 0).await?.map(|v| v as u32),
         statusword,
         state: statusword.map(|w| {
             State::from_statusword(w).map_or_else(|| "undefined".to_owned(), |s| s.to_string())
         }),
-        controlword: u(&mut sdo, 0x6040, 0).await?.map(|v| v as u16),
-        mode_display: u(&mut sdo, 0x6061, 0).await?.map(|v| v as u8 as i8),
-        error_register: u(&mut sdo, 0x1001, 0).await?.map(|v| v as u8),
+        controlword: number(sdo, 0x6040, 0).await?.map(|v| v as u16),
+        mode_display: number(sdo, 0x6061, 0).await?.map(|v| v as u8 as i8),
+        error_register: number(sdo, 0x1001, 0).await?.map(|v| v as u8),
         error_history,
         rated_torque,
         rated_torque_unit,
         rated_torque_nm: rated_torque.map(|v| f64::from(v) * rated_torque_unit.nm_per_unit()),
-        max_torque_permille: u(&mut sdo, 0x6072, 0).await?.map(|v| v as u16),
-        si_unit_velocity: u(&mut sdo, 0x60A9, 0).await?.map(|v| v as u32),
-        cycle_period_us: u(&mut sdo, 0x1006, 0).await?.map(|v| v as u32),
-        heartbeat_ms: u(&mut sdo, 0x1017, 0).await?.map(|v| v as u16),
+        max_torque_permille: number(sdo, 0x6072, 0).await?.map(|v| v as u16),
+        si_unit_velocity: number(sdo, 0x60A9, 0).await?.map(|v| v as u32),
+        cycle_period_us: number(sdo, 0x1006, 0).await?.map(|v| v as u32),
+        heartbeat_ms: number(sdo, 0x1017, 0).await?.map(|v| v as u16),
         watches,
         pdos,
     })
@@ -313,8 +341,16 @@ fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
 
 /// The report as text.
 pub fn render(r: &ProbeReport) -> String {
-    use std::fmt::Write;
     let mut s = String::new();
+    for lines in [identity, state, scaling, supervision, pdo_lines] {
+        lines(r, &mut s);
+    }
+    s
+}
+
+/// Node, NMT state, device type, identity, name and version.
+fn identity(r: &ProbeReport, s: &mut String) {
+    use std::fmt::Write;
     let _ = writeln!(s, "node {}", r.node);
     let _ = writeln!(
         s,
@@ -337,6 +373,11 @@ pub fn render(r: &ProbeReport) -> String {
         "  software version   {}",
         opt(r.software_version.as_ref())
     );
+}
+
+/// Modes, the power state, the controlword, the mode and the errors.
+fn state(r: &ProbeReport, s: &mut String) {
+    use std::fmt::Write;
     let cst = r
         .supported_modes
         .map(|m| {
@@ -386,6 +427,11 @@ pub fn render(r: &ProbeReport) -> String {
                 .join(", ")
         }
     );
+}
+
+/// Rated and max torque, the velocity unit.
+fn scaling(r: &ProbeReport, s: &mut String) {
+    use std::fmt::Write;
     let _ = writeln!(
         s,
         "  rated torque 0x6076 {}",
@@ -405,6 +451,11 @@ pub fn render(r: &ProbeReport) -> String {
         opt(r.max_torque_permille)
     );
     let _ = writeln!(s, "  velocity 0x60A9    {}", hex(r.si_unit_velocity));
+}
+
+/// The SYNC cycle, its own heartbeat, the heartbeats it watches.
+fn supervision(r: &ProbeReport, s: &mut String) {
+    use std::fmt::Write;
     let _ = writeln!(s, "  cycle 0x1006       {} us", opt(r.cycle_period_us));
     let _ = writeln!(s, "  heartbeat 0x1017   {} ms", opt(r.heartbeat_ms));
     let _ = writeln!(
@@ -420,6 +471,11 @@ pub fn render(r: &ProbeReport) -> String {
                 .join(", ")
         }
     );
+}
+
+/// Every PDO with its COB-ID, validity, transmission type and mapping.
+fn pdo_lines(r: &ProbeReport, s: &mut String) {
+    use std::fmt::Write;
     for p in &r.pdos {
         let _ = writeln!(
             s,
@@ -435,7 +491,6 @@ pub fn render(r: &ProbeReport) -> String {
             }
         );
     }
-    s
 }
 
 #[cfg(test)]
