@@ -425,6 +425,23 @@ impl Config {
             return Err("cycle.period_us = 0: must be positive".into());
         }
         self.logging.rotation()?;
+        self.validate_cycle()?;
+        self.limits.validate()?;
+        self.validate_bus()?;
+        self.controller.validate()?;
+        self.reference.validate()?;
+        if self.run.duration_s.is_nan() || self.run.duration_s <= 0.0 {
+            return Err(format!(
+                "run.duration_s = {}: must be positive (or \"inf\")",
+                self.run.duration_s
+            ));
+        }
+        Ok(())
+    }
+
+    /// `[cycle]` beside the host and the bus: CPUs, priority, lockstep without an
+    /// interface, the feedback window.
+    fn validate_cycle(&self) -> Result<(), String> {
         for (key, cpu) in [("cpu", self.cycle.cpu), ("drive_cpu", self.cycle.drive_cpu)] {
             let n = std::thread::available_parallelism().map_or(1, |n| n.get());
             if let Some(c) = cpu
@@ -452,7 +469,30 @@ impl Config {
         if self.cycle.feedback_timeout_us == Some(0) {
             return Err("cycle.feedback_timeout_us = 0: must be positive".into());
         }
-        let l = &self.limits;
+        Ok(())
+    }
+
+    /// `[bus]`: the daemon's node-ID and the bit rate.
+    fn validate_bus(&self) -> Result<(), String> {
+        if !(1..=127).contains(&self.bus.master_node_id)
+            || self.bus.master_node_id == self.drive.node_id
+        {
+            return Err(format!(
+                "bus.master_node_id = {}: must be 1..=127 and not the drive's node id",
+                self.bus.master_node_id
+            ));
+        }
+        if self.bus.bitrate == 0 {
+            return Err("bus.bitrate = 0: must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+impl LimitsConfig {
+    /// Every limit positive (and finite).
+    fn validate(&self) -> Result<(), String> {
+        let l = self;
         for (key, v) in [
             ("max_position_rad", l.max_position_rad),
             ("max_velocity_rad_per_s", l.max_velocity_rad_per_s),
@@ -483,18 +523,14 @@ impl Config {
                 return Err(format!("limits.{key} = 0: must be positive"));
             }
         }
-        if !(1..=127).contains(&self.bus.master_node_id)
-            || self.bus.master_node_id == self.drive.node_id
-        {
-            return Err(format!(
-                "bus.master_node_id = {}: must be 1..=127 and not the drive's node id",
-                self.bus.master_node_id
-            ));
-        }
-        if self.bus.bitrate == 0 {
-            return Err("bus.bitrate = 0: must be positive".into());
-        }
-        let c = &self.controller;
+        Ok(())
+    }
+}
+
+impl ControllerConfig {
+    /// A design or gains (not both), finite gains, a positive Q and r.
+    fn validate(&self) -> Result<(), String> {
+        let c = self;
         match (c.design, &c.gains) {
             (None, None) => return Err("controller: give `design = \"<partition>\"` or a `[controller.gains]` table (kp, kv, ki)".into()),
             (Some(p), Some(_)) => return Err(format!("controller: both `design = \"{p}\"` and `[controller.gains]` are given; use one")),
@@ -517,7 +553,14 @@ impl Config {
         if !(c.r.is_finite() && c.r > 0.0) {
             return Err(format!("controller.r = {}: must be positive", c.r));
         }
-        let r = &self.reference;
+        Ok(())
+    }
+}
+
+impl ReferenceConfig {
+    /// A finite target and start, a positive ramp rate.
+    fn validate(&self) -> Result<(), String> {
+        let r = self;
         if !r.target_rad.is_finite() || !r.start_s.is_finite() || r.start_s < 0.0 {
             return Err(format!(
                 "reference: target_rad = {}, start_s = {}: must be finite, start_s >= 0",
@@ -530,12 +573,6 @@ impl Config {
             return Err(format!(
                 "reference.rate_rad_per_s = {}: must be positive for a ramp",
                 r.rate_rad_per_s
-            ));
-        }
-        if self.run.duration_s.is_nan() || self.run.duration_s <= 0.0 {
-            return Err(format!(
-                "run.duration_s = {}: must be positive (or \"inf\")",
-                self.run.duration_s
             ));
         }
         Ok(())
