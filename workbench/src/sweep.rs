@@ -352,20 +352,7 @@ fn run_point(
     text: &str,
     o: &Options,
 ) -> Row {
-    let mut row = Row {
-        index,
-        keys: point.iter().cloned().collect(),
-        class: "failed".into(),
-        stop_cause: None,
-        late_syncs: None,
-        settling_time_s: None,
-        final_error_rad: None,
-        limit_cycle_amplitude_rad: None,
-        limit_cycle_period_s: None,
-        partition_s: BTreeMap::new(),
-        rho: BTreeMap::new(),
-        error: None,
-    };
+    let mut row = Row::failed(index, point);
     if let Some(cause) = run::signalled() {
         row.class = INTERRUPTED.into();
         row.error = Some(format!(
@@ -382,18 +369,7 @@ fn run_point(
     // A run that is not kept hands its records to the analysis as they are made: no MCAP
     // is written, read back and deleted.
     let taps = (!o.keep_runs).then(analyze::Taps::default);
-    let overrides = Overrides {
-        pace: Some(Pace::Lockstep),
-        duration_s: o.duration_s,
-        mcap: Some(mcap.clone()),
-        json: true,
-        overwrite: true,
-        taps: taps
-            .clone()
-            .map(|t| std::sync::Arc::new(t) as std::sync::Arc<dyn run::RunTaps>),
-        ..Overrides::default()
-    };
-    let report = match run::run(cfg, path, text, &overrides) {
+    let report = match run::run(cfg, path, text, &overrides(o, &mcap, taps.as_ref())) {
         Ok(r) => r,
         Err(e) => {
             if e.signal().is_some() {
@@ -414,54 +390,99 @@ fn run_point(
         ));
         return row;
     }
-    let analysed = (|| -> Result<analyze::Analysis, String> {
-        let name = mcap.display().to_string();
-        let (back, emu) = match &taps {
-            Some(t) => {
-                let (daemon, emulator) = t.take();
-                (daemon, report.emulator_mcap.is_some().then_some(emulator))
-            }
-            None => (
-                analyze::read_path(&mcap).map_err(|e| e.to_string())?,
-                report
-                    .emulator_mcap
-                    .as_deref()
-                    .map(analyze::read_path)
-                    .transpose()
-                    .map_err(|e| e.to_string())?,
-            ),
-        };
-        let emu_name = report
-            .emulator_mcap
-            .as_ref()
-            .map(|p| p.display().to_string())
-            .unwrap_or_default();
-        analyze::analyze(
-            (&name, &back),
-            emu.as_ref().map(|e| (emu_name.as_str(), e)),
-            AnalyzeOptions {
-                band_fraction: o.band_fraction,
-            },
-        )
-        .map_err(|e| e.to_string())
-    })();
-    match analysed {
-        Ok(a) => {
-            row.class = a.class.name().to_owned();
-            row.settling_time_s = a.settling_time_s;
-            row.final_error_rad = Some(a.final_error_rad);
-            row.limit_cycle_amplitude_rad = a.limit_cycle.as_ref().map(|l| l.amplitude_rad);
-            row.limit_cycle_period_s = a.limit_cycle.as_ref().and_then(|l| l.period_s);
-            row.partition_s = a
-                .partitions
-                .unwrap_or_default()
-                .into_iter()
-                .map(|(k, v)| (k, v.seconds))
-                .collect();
-        }
+    match analysed(&mcap, taps.as_ref(), &report, o) {
+        Ok(a) => row.fill(a),
         Err(e) => row.error = Some(format!("analyze: {e}")),
     }
     row
+}
+
+/// A point's run: lockstep, its MCAP (or its taps), a JSON report, any duration asked.
+fn overrides(o: &Options, mcap: &Path, taps: Option<&analyze::Taps>) -> Overrides {
+    Overrides {
+        pace: Some(Pace::Lockstep),
+        duration_s: o.duration_s,
+        mcap: Some(mcap.to_path_buf()),
+        json: true,
+        overwrite: true,
+        taps: taps
+            .cloned()
+            .map(|t| std::sync::Arc::new(t) as std::sync::Arc<dyn run::RunTaps>),
+        ..Overrides::default()
+    }
+}
+
+/// The analysis of a point's run: of its taps' records, else of its MCAPs read back.
+fn analysed(
+    mcap: &Path,
+    taps: Option<&analyze::Taps>,
+    report: &run::RunReport,
+    o: &Options,
+) -> Result<analyze::Analysis, String> {
+    let name = mcap.display().to_string();
+    let (back, emu) = match taps {
+        Some(t) => {
+            let (daemon, emulator) = t.take();
+            (daemon, report.emulator_mcap.is_some().then_some(emulator))
+        }
+        None => (
+            analyze::read_path(mcap).map_err(|e| e.to_string())?,
+            report
+                .emulator_mcap
+                .as_deref()
+                .map(analyze::read_path)
+                .transpose()
+                .map_err(|e| e.to_string())?,
+        ),
+    };
+    let emu_name = report
+        .emulator_mcap
+        .as_ref()
+        .map(|p| p.display().to_string())
+        .unwrap_or_default();
+    analyze::analyze(
+        (&name, &back),
+        emu.as_ref().map(|e| (emu_name.as_str(), e)),
+        AnalyzeOptions {
+            band_fraction: o.band_fraction,
+        },
+    )
+    .map_err(|e| e.to_string())
+}
+
+impl Row {
+    /// Point `index` before its run: failed until the run and its analysis say otherwise.
+    fn failed(index: usize, point: &Point) -> Self {
+        Self {
+            index,
+            keys: point.iter().cloned().collect(),
+            class: "failed".into(),
+            stop_cause: None,
+            late_syncs: None,
+            settling_time_s: None,
+            final_error_rad: None,
+            limit_cycle_amplitude_rad: None,
+            limit_cycle_period_s: None,
+            partition_s: BTreeMap::new(),
+            rho: BTreeMap::new(),
+            error: None,
+        }
+    }
+
+    /// The figures of its run's analysis.
+    fn fill(&mut self, a: analyze::Analysis) {
+        self.class = a.class.name().to_owned();
+        self.settling_time_s = a.settling_time_s;
+        self.final_error_rad = Some(a.final_error_rad);
+        self.limit_cycle_amplitude_rad = a.limit_cycle.as_ref().map(|l| l.amplitude_rad);
+        self.limit_cycle_period_s = a.limit_cycle.as_ref().and_then(|l| l.period_s);
+        self.partition_s = a
+            .partitions
+            .unwrap_or_default()
+            .into_iter()
+            .map(|(k, v)| (k, v.seconds))
+            .collect();
+    }
 }
 
 /// What a sweep wrote.
