@@ -5,6 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use rayon::prelude::*;
 
@@ -98,29 +99,7 @@ pub(crate) fn draw(
     axes: &[Axis],
     rows: &[Row],
 ) -> Result<PathBuf, NoMap> {
-    if axes.len() != 2 {
-        return Err(NoMap::Skipped(format!(
-            "no map: it needs exactly two swept keys, not {}",
-            axes.len()
-        )));
-    }
-    let numbers = |a: &Axis| -> Option<Vec<f64>> {
-        a.values
-            .iter()
-            .map(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
-            .collect()
-    };
-    let (Some(xv), Some(yv)) = (numbers(&axes[0]), numbers(&axes[1])) else {
-        return Err(NoMap::Skipped("no map: a swept key is not numeric".into()));
-    };
-    if [&xv, &yv]
-        .iter()
-        .any(|v| v.windows(2).any(|w| w[1] <= w[0]))
-    {
-        return Err(NoMap::Skipped(
-            "no map: a swept key's values are not increasing".into(),
-        ));
-    }
+    let (xv, yv) = grid(axes)?;
     crate::plot::font().map_err(|e| NoMap::Failed(e.to_string()))?;
     let fail = |e: &dyn std::fmt::Display| NoMap::Failed(e.to_string());
     let (xe, ye) = (edges(&xv), edges(&yv));
@@ -157,19 +136,78 @@ pub(crate) fn draw(
         .y_desc(axes[1].key.as_str())
         .draw()
         .map_err(|e| fail(&e))?;
-    let ny = yv.len();
+    cells(&mut chart, rows, (&xe, &ye)).map_err(|e| fail(&e))?;
+    rho_lines(&mut chart, (&fx, &fy), &fields).map_err(|e| fail(&e))?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(|e| fail(&e))?;
+    class_legend(&legend).map_err(|e| fail(&e))?;
+    root.present().map_err(|e| fail(&e))?;
+    Ok(png.to_owned())
+}
+
+/// The two axes' values: numeric and increasing, else no map (said why).
+fn grid(axes: &[Axis]) -> Result<(Vec<f64>, Vec<f64>), NoMap> {
+    if axes.len() != 2 {
+        return Err(NoMap::Skipped(format!(
+            "no map: it needs exactly two swept keys, not {}",
+            axes.len()
+        )));
+    }
+    let numbers = |a: &Axis| -> Option<Vec<f64>> {
+        a.values
+            .iter()
+            .map(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
+            .collect()
+    };
+    let (Some(xv), Some(yv)) = (numbers(&axes[0]), numbers(&axes[1])) else {
+        return Err(NoMap::Skipped("no map: a swept key is not numeric".into()));
+    };
+    if [&xv, &yv]
+        .iter()
+        .any(|v| v.windows(2).any(|w| w[1] <= w[0]))
+    {
+        return Err(NoMap::Skipped(
+            "no map: a swept key's values are not increasing".into(),
+        ));
+    }
+    Ok((xv, yv))
+}
+
+/// The map's chart: the PNG's, in the axes' values.
+type Chart<'a> = ChartContext<'a, BitMapBackend<'a>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A drawing error of the PNG.
+type DrawError = DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>;
+
+/// Each run a cell between its grid `edges`, coloured by its class.
+fn cells(chart: &mut Chart<'_>, rows: &[Row], (xe, ye): (&[f64], &[f64])) -> Result<(), DrawError> {
+    let ny = ye.len() - 1;
     for r in rows {
         let (i, j) = (r.index / ny, r.index % ny);
-        chart
-            .draw_series(std::iter::once(Rectangle::new(
-                [(xe[i], ye[j]), (xe[i + 1], ye[j + 1])],
-                colour(&r.class).filled(),
-            )))
-            .map_err(|e| fail(&e))?;
+        chart.draw_series(std::iter::once(Rectangle::new(
+            [(xe[i], ye[j]), (xe[i + 1], ye[j + 1])],
+            colour(&r.class).filled(),
+        )))?;
     }
+    Ok(())
+}
+
+/// Each partition's rho = 1 line over the fine grid, labelled (or, where it does not
+/// cross the map, which side of 1 the map is on).
+fn rho_lines(
+    chart: &mut Chart<'_>,
+    (fx, fy): (&[f64], &[f64]),
+    fields: &Fields,
+) -> Result<(), DrawError> {
     for (k, (name, f)) in fields.iter().enumerate() {
         let style = ShapeStyle::from(partition_colour(k)).stroke_width(2);
-        let segments = contour(&fx, &fy, f);
+        let segments = contour(fx, fy, f);
         // A partition whose loop is on one side of rho = 1 over the whole map says which.
         let label = if segments.is_empty() {
             let above = f
@@ -186,22 +224,11 @@ pub(crate) fn draw(
                 segments
                     .into_iter()
                     .map(|s| PathElement::new(s.to_vec(), style)),
-            )
-            .map_err(|e| fail(&e))?
+            )?
             .label(label)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 13))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(|e| fail(&e))?;
-    class_legend(&legend).map_err(|e| fail(&e))?;
-    root.present().map_err(|e| fail(&e))?;
-    Ok(png.to_owned())
+    Ok(())
 }
 
 /// Each partition's spectral radius over the fine grid, `[x][y]`.
