@@ -865,43 +865,7 @@ pub fn analyze(
     let truncated = back.truncated || emulator.is_some_and(|e| e.truncated);
     let first = s[0];
     let last = s[s.len() - 1];
-    let target = last.reference_rad;
-    let step = target - first.q_m;
-    let dir = if step < 0.0 { -1.0 } else { 1.0 };
-    let progress = |x: &Sample| (x.q_m - first.q_m) * dir;
-    let t10 = s
-        .iter()
-        .find(|x| progress(x) >= 0.1 * step.abs())
-        .map(|x| x.t_s);
-    let t90 = s
-        .iter()
-        .find(|x| progress(x) >= 0.9 * step.abs())
-        .map(|x| x.t_s);
-    let peak = s.iter().map(progress).fold(f64::NEG_INFINITY, f64::max);
-    let first_crossing = s
-        .iter()
-        .find(|x| (x.reference_rad - x.q_m) * dir <= 0.0 && progress(x) > 0.0)
-        .map(|x| x.t_s);
-    let overshoot = if step != 0.0 {
-        ((peak - step.abs()) / step.abs() * 100.0).max(0.0)
-    } else {
-        0.0
-    };
-    let band = o.band_fraction * step.abs();
-    let outside = s
-        .iter()
-        .rposition(|x| (x.reference_rad - x.q_m).abs() > band);
-    // From the step: a reference that starts later (`reference.start_s`) does not count
-    // its wait as settling (the rise time is a difference of two times already).
-    let step_at = reference_start(&back.metadata)
-        .unwrap_or(first.t_s)
-        .max(first.t_s);
-    let settling = match outside {
-        None => Some(first.t_s),
-        Some(i) if i + 1 < s.len() => Some(s[i + 1].t_s),
-        Some(_) => None,
-    }
-    .map(|t| (t - step_at).max(0.0));
+    let r = StepResponse::of(s, reference_start(&back.metadata), o.band_fraction);
     let timing = &back.timing;
     let period = if s.len() > 1 {
         (last.t_s - first.t_s) / (s.len() - 1) as f64
@@ -912,18 +876,10 @@ pub fn analyze(
     // 0.1 mrad: a tenth of the paper's backlash gap, so chatter inside the gap counts.
     // From the first crossing of the reference, where hunting can start: a stick-slip
     // hunt can take tens of seconds a period.
-    let limit_cycle = limit_cycle(s, MIN_LIMIT_CYCLE_PP_RAD, first_crossing);
-    let stop_cause = back
-        .metadata
-        .iter()
-        .rev()
-        .find(|(name, _)| name == "stop")
-        .and_then(|(_, m)| m.get("cause").cloned());
+    let limit_cycle = limit_cycle(s, MIN_LIMIT_CYCLE_PP_RAD, r.first_crossing_s);
+    let stop_cause = stop_cause(back);
     let (emcys, can_errors) = drive_events(back);
-    let tail_from = last.t_s - ((last.t_s - first.t_s) * 0.3).max(1.0);
-    let tail: Vec<&Sample> = s.iter().filter(|x| x.t_s >= tail_from).collect();
-    let saturated_fraction =
-        tail.iter().filter(|x| x.saturated).count() as f64 / tail.len().max(1) as f64;
+    let saturated_fraction = saturated_fraction(s);
     let late_syncs = timing.last().map_or(0, |t| t.late_syncs);
     let class = classify(
         late_syncs,
@@ -931,17 +887,17 @@ pub fn analyze(
         stop_cause.as_deref(),
         saturated_fraction,
         limit_cycle.as_ref(),
-        settling,
+        r.settling_time_s,
     );
     Ok(Analysis {
         truncated,
         cycles: s.len(),
         duration_s: last.t_s - first.t_s,
-        step_rad: step,
-        rise_time_s: t10.zip(t90).map(|(a, b)| b - a),
-        overshoot_percent: overshoot,
-        band_rad: band,
-        settling_time_s: settling,
+        step_rad: r.step_rad,
+        rise_time_s: r.rise_time_s,
+        overshoot_percent: r.overshoot_percent,
+        band_rad: r.band_rad,
+        settling_time_s: r.settling_time_s,
         final_error_rad: last.reference_rad - last.q_m,
         limit_cycle,
         partitions,
@@ -962,6 +918,87 @@ pub fn analyze(
         emcys,
         can_errors,
     })
+}
+
+/// A step response's figures, from the run's samples.
+struct StepResponse {
+    /// The step: the last reference less the first position \[rad\].
+    step_rad: f64,
+    /// 10 % to 90 % of the step \[s\].
+    rise_time_s: Option<f64>,
+    /// The peak beyond the step, in per cent of it.
+    overshoot_percent: f64,
+    /// The settling band: `band_fraction` of the step \[rad\].
+    band_rad: f64,
+    /// From the step until the error stays inside the band \[s\]; `None`: it never does.
+    settling_time_s: Option<f64>,
+    /// When the position first reached the reference \[s\].
+    first_crossing_s: Option<f64>,
+}
+
+impl StepResponse {
+    /// The figures of `s`, a step at `step_at` (the reference's start; else the first
+    /// sample's time), settled inside `band_fraction` of the step.
+    fn of(s: &[Sample], step_at: Option<f64>, band_fraction: f64) -> Self {
+        let first = s[0];
+        let last = s[s.len() - 1];
+        let step = last.reference_rad - first.q_m;
+        let dir = if step < 0.0 { -1.0 } else { 1.0 };
+        let progress = |x: &Sample| (x.q_m - first.q_m) * dir;
+        let reached = |fraction: f64| {
+            s.iter()
+                .find(|x| progress(x) >= fraction * step.abs())
+                .map(|x| x.t_s)
+        };
+        let peak = s.iter().map(progress).fold(f64::NEG_INFINITY, f64::max);
+        let overshoot = if step != 0.0 {
+            ((peak - step.abs()) / step.abs() * 100.0).max(0.0)
+        } else {
+            0.0
+        };
+        let band = band_fraction * step.abs();
+        let outside = s
+            .iter()
+            .rposition(|x| (x.reference_rad - x.q_m).abs() > band);
+        // From the step: a reference that starts later (`reference.start_s`) does not count
+        // its wait as settling (the rise time is a difference of two times already).
+        let step_at = step_at.unwrap_or(first.t_s).max(first.t_s);
+        let settling = match outside {
+            None => Some(first.t_s),
+            Some(i) if i + 1 < s.len() => Some(s[i + 1].t_s),
+            Some(_) => None,
+        }
+        .map(|t| (t - step_at).max(0.0));
+        Self {
+            step_rad: step,
+            rise_time_s: reached(0.1).zip(reached(0.9)).map(|(a, b)| b - a),
+            overshoot_percent: overshoot,
+            band_rad: band,
+            settling_time_s: settling,
+            first_crossing_s: s
+                .iter()
+                .find(|x| (x.reference_rad - x.q_m) * dir <= 0.0 && progress(x) > 0.0)
+                .map(|x| x.t_s),
+        }
+    }
+}
+
+/// The cause the daemon's `stop` metadata names (the last one).
+fn stop_cause(back: &Recorded) -> Option<String> {
+    back.metadata
+        .iter()
+        .rev()
+        .find(|(name, _)| name == "stop")
+        .and_then(|(_, m)| m.get("cause").cloned())
+}
+
+/// The fraction of the run's tail (its last 30 %, at least 1 s) the command spent
+/// saturated.
+fn saturated_fraction(s: &[Sample]) -> f64 {
+    let (first, last) = (s[0], s[s.len() - 1]);
+    let tail_from = last.t_s - ((last.t_s - first.t_s) * 0.3).max(1.0);
+    let tail: Vec<&Sample> = s.iter().filter(|x| x.t_s >= tail_from).collect();
+    tail.iter().filter(|x| x.saturated).count() as f64 / tail.len().max(1) as f64
 }
 
 /// The time the plant spent in each partition during the run's cycles, from the
