@@ -821,86 +821,12 @@ impl Plant {
         let (h, y1, k7) = match self.integrator.method {
             Method::Rk4 => (dt, self.rk4(&y0, &k1, dt), None),
             Method::Adaptive | Method::Taylor => {
-                let (mut h, mut rejected, mut landed) = (dt, false, false);
-                loop {
-                    let (y1, err, k7) = self.dopri(&y0, &k1, h);
-                    if !landed && !self.stuck && y1[WM] * self.dir < 0.0 {
-                        // The step overshoots the motor's stop. Past it the friction branch
-                        // is not the physics (and its exponential grows fast), so rather
-                        // than let the error control creep up to the stop, aim just past
-                        // it: under the deceleration at the start (which only grows as the
-                        // Stribeck term rises towards the stop) it comes within w0 / a0.
-                        let (w0, a0) = (y0[WM] * self.dir, k1[WM] * self.dir);
-                        let to_stop = 1.05 * w0 / -a0;
-                        landed = true;
-                        if w0 > 0.0 && a0 < 0.0 && to_stop < h {
-                            h = to_stop.max(MIN_STEP_S);
-                            continue;
-                        }
-                    }
-                    let tol = &self.integrator;
-                    let mut e = 0.0f64;
-                    for i in 0..MOTION {
-                        let scale = tol.abs_tol + tol.rel_tol * y0[i].abs().max(y1[i].abs());
-                        let ei = err[i].abs() / scale;
-                        if ei > e || ei.is_nan() {
-                            e = ei;
-                        }
-                    }
-                    // The usual controller: safety 0.9, growth within [0.2, 5]; a step
-                    // that produced a non-finite state shrinks by the most.
-                    let factor = if e == 0.0 {
-                        5.0
-                    } else if e.is_finite() {
-                        (0.9 * e.powf(-0.2)).clamp(0.2, 5.0)
-                    } else {
-                        0.2
-                    };
-                    if e <= 1.0 || h <= MIN_STEP_S {
-                        let proposed = h * factor;
-                        self.h = if rejected {
-                            proposed.min(h)
-                        } else if h < self.h {
-                            // Cut short by the period's end: that says nothing against
-                            // the step the error control had proposed.
-                            self.h.max(proposed)
-                        } else {
-                            proposed
-                        };
-                        break (h, y1, Some(k7));
-                    }
-                    rejected = true;
-                    h = (h * factor).max(MIN_STEP_S);
-                }
+                let (h, y1, k7) = self.adaptive(&y0, &k1, dt);
+                (h, y1, Some(k7))
             }
         };
         let g0 = self.guards(&y0);
-        let g1 = self.guards(&y1);
-        // The earliest triggered guard: (step fraction bracketing it, guard index).
-        let mut first: Option<(f64, usize)> = None;
-        for i in 0..g1.len() {
-            let (hi, ghi) = if g1[i].1 < 0.0 || (g0[i].1 > 0.0 && g1[i].1 == 0.0) {
-                (1.0, g1[i].1)
-            } else if let Some(s) = self.grazing(i, &y0, &y1, h) {
-                // In and out again within the step: the interpolant's excursion past the
-                // face, confirmed by a real step to it.
-                let g = self.guards(&self.trial(&y0, &k1, s * h))[i].1;
-                if g > 0.0 {
-                    continue;
-                }
-                (s, g)
-            } else {
-                continue;
-            };
-            if first.is_some_and(|(t, _)| t <= 0.0) {
-                break;
-            }
-            let hi = self.locate(&y0, &k1, h, i, g0[i].1, hi, ghi);
-            if first.is_none_or(|(t, _)| hi < t) {
-                first = Some((hi, i));
-            }
-        }
-        match first {
+        match self.first_event(&y0, &k1, &y1, h, &g0) {
             None => {
                 self.y = y1;
                 self.t += h;
@@ -928,6 +854,110 @@ impl Plant {
                 self.handle(kind, gap_low_face);
             }
         }
+    }
+
+    /// The Dormand-Prince step from `y0` of at most `dt` the error control accepts (aimed
+    /// just past the motor's stop where it would overshoot it): its length, the state at
+    /// its end and the derivative there; the next step's proposal goes into `self.h`.
+    #[inline]
+    fn adaptive(&mut self, y0: &Y, k1: &Y, dt: f64) -> (f64, Y, Y) {
+        let (mut h, mut rejected, mut landed) = (dt, false, false);
+        loop {
+            let (y1, err, k7) = self.dopri(y0, k1, h);
+            if !landed && !self.stuck && y1[WM] * self.dir < 0.0 {
+                // The step overshoots the motor's stop. Past it the friction branch
+                // is not the physics (and its exponential grows fast), so rather
+                // than let the error control creep up to the stop, aim just past
+                // it: under the deceleration at the start (which only grows as the
+                // Stribeck term rises towards the stop) it comes within w0 / a0.
+                let (w0, a0) = (y0[WM] * self.dir, k1[WM] * self.dir);
+                let to_stop = 1.05 * w0 / -a0;
+                landed = true;
+                if w0 > 0.0 && a0 < 0.0 && to_stop < h {
+                    h = to_stop.max(MIN_STEP_S);
+                    continue;
+                }
+            }
+            let e = self.error_norm(y0, &y1, &err);
+            // The usual controller: safety 0.9, growth within [0.2, 5]; a step
+            // that produced a non-finite state shrinks by the most.
+            let factor = if e == 0.0 {
+                5.0
+            } else if e.is_finite() {
+                (0.9 * e.powf(-0.2)).clamp(0.2, 5.0)
+            } else {
+                0.2
+            };
+            if e <= 1.0 || h <= MIN_STEP_S {
+                let proposed = h * factor;
+                self.h = if rejected {
+                    proposed.min(h)
+                } else if h < self.h {
+                    // Cut short by the period's end: that says nothing against
+                    // the step the error control had proposed.
+                    self.h.max(proposed)
+                } else {
+                    proposed
+                };
+                return (h, y1, k7);
+            }
+            rejected = true;
+            h = (h * factor).max(MIN_STEP_S);
+        }
+    }
+
+    /// The step's error in units of the tolerance: the largest over the motion states
+    /// (NaN counts as the largest).
+    #[inline]
+    fn error_norm(&self, y0: &Y, y1: &Y, err: &Y) -> f64 {
+        let tol = &self.integrator;
+        let mut e = 0.0f64;
+        for i in 0..MOTION {
+            let scale = tol.abs_tol + tol.rel_tol * y0[i].abs().max(y1[i].abs());
+            let ei = err[i].abs() / scale;
+            if ei > e || ei.is_nan() {
+                e = ei;
+            }
+        }
+        e
+    }
+
+    /// The earliest guard the step from `y0` to `y1` (of length `h`) triggers: the step
+    /// fraction it is located at, and the guard's index.
+    #[inline]
+    fn first_event(
+        &self,
+        y0: &Y,
+        k1: &Y,
+        y1: &Y,
+        h: f64,
+        g0: &[(EventKind, f64); 4],
+    ) -> Option<(f64, usize)> {
+        let g1 = self.guards(y1);
+        let mut first: Option<(f64, usize)> = None;
+        for i in 0..g1.len() {
+            let (hi, ghi) = if g1[i].1 < 0.0 || (g0[i].1 > 0.0 && g1[i].1 == 0.0) {
+                (1.0, g1[i].1)
+            } else if let Some(s) = self.grazing(i, y0, y1, h) {
+                // In and out again within the step: the interpolant's excursion past the
+                // face, confirmed by a real step to it.
+                let g = self.guards(&self.trial(y0, k1, s * h))[i].1;
+                if g > 0.0 {
+                    continue;
+                }
+                (s, g)
+            } else {
+                continue;
+            };
+            if first.is_some_and(|(t, _)| t <= 0.0) {
+                break;
+            }
+            let hi = self.locate(y0, k1, h, i, g0[i].1, hi, ghi);
+            if first.is_none_or(|(t, _)| hi < t) {
+                first = Some((hi, i));
+            }
+        }
+        first
     }
 
     /// For the gap guards in backlash mode: the step fraction at which the cubic Hermite
