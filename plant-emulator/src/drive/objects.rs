@@ -26,6 +26,22 @@ pub use can_protocol::profile::tpdo2 as default_tpdo2;
 /// The dictionary of a freshly reset drive.
 pub fn dictionary(node: NodeId, drive: &DriveConfig, period_us: u32) -> ObjectDictionary {
     let mut od = ObjectDictionary::new();
+    communication(&mut od, period_us);
+    identity(&mut od, node);
+    pdos(&mut od, node);
+    for (i, name) in [
+        (index::CONSUMER_HEARTBEAT, "consumer heartbeat time"),
+        (index::IDENTITY, "identity object"),
+    ] {
+        od.set_object_name(i, name);
+    }
+    profile(&mut od, drive);
+    od
+}
+
+/// CiA 301's communication objects: device type, error register, SYNC and its period, the
+/// synchronous window, the maker's names, the heartbeats.
+fn communication(od: &mut ObjectDictionary, period_us: u32) {
     let s = |t: &str| Value::VisibleString(t.to_owned());
     od.insert(
         0x1000,
@@ -88,6 +104,10 @@ pub fn dictionary(node: NodeId, drive: &DriveConfig, period_us: u32) -> ObjectDi
         0,
         Entry::rw("producer heartbeat time", Value::U16(0)),
     );
+}
+
+/// 0x1018: the identity (the serial number is the node-ID).
+fn identity(od: &mut ObjectDictionary, node: NodeId) {
     od.insert(
         0x1018,
         0,
@@ -109,6 +129,11 @@ pub fn dictionary(node: NodeId, drive: &DriveConfig, period_us: u32) -> ObjectDi
         4,
         Entry::ro("serial number", Value::U32(u32::from(node.get()))),
     );
+}
+
+/// Four RPDOs and four TPDOs: RPDO1, TPDO1 and TPDO2 mapped and valid (the profile's
+/// defaults, synchronous), the others empty and invalid.
+fn pdos(od: &mut ObjectDictionary, node: NodeId) {
     for n in 1..=4u8 {
         let (rmap, tmap) = match n {
             1 => (default_rpdo1(), default_tpdo1()),
@@ -125,26 +150,25 @@ pub fn dictionary(node: NodeId, drive: &DriveConfig, period_us: u32) -> ObjectDi
             ..CommParams::synchronous(id)
         };
         pdo::insert_objects(
-            &mut od,
+            od,
             PdoKind::Receive,
             n.into(),
             &comm(cob::rpdo(n, node), valid_r),
             &rmap,
         );
         pdo::insert_objects(
-            &mut od,
+            od,
             PdoKind::Transmit,
             n.into(),
             &comm(cob::tpdo(n, node), valid_t),
             &tmap,
         );
     }
-    for (i, name) in [
-        (index::CONSUMER_HEARTBEAT, "consumer heartbeat time"),
-        (index::IDENTITY, "identity object"),
-    ] {
-        od.set_object_name(i, name);
-    }
+}
+
+/// CiA 402's objects of a CST drive: the connection-loss and quick-stop reactions, the
+/// power state machine's words, the modes, the actual values, the torques.
+fn profile(od: &mut ObjectDictionary, drive: &DriveConfig) {
     // 0x6007: 1 = fault on connection loss (heartbeat or SYNC), 2 = disable voltage,
     // 3 = quick stop, 0 = no action.
     od.insert(
@@ -217,7 +241,6 @@ pub fn dictionary(node: NodeId, drive: &DriveConfig, period_us: u32) -> ObjectDi
             Value::U32(cia402::supported_modes(&MODES)),
         ),
     );
-    od
 }
 
 /// What [`build`] could not fill: objects the EDS lists without a value (they hold zero),
