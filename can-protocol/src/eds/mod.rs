@@ -539,40 +539,6 @@ impl Reader<'_> {
                 Access::Ro
             }
         };
-        let value_of = |r: &Self, key: &str| -> Result<Option<RawValue>, EdsError> {
-            let Some(text) = r.section(section).and_then(|p| p.get(key)) else {
-                return Ok(None);
-            };
-            if data_type.is_integer() || data_type == DataType::Real32 {
-                let Some(raw) = r.node_number(section, key)? else {
-                    return Ok(None);
-                };
-                let probe = NodeId::new(1).map_err(|_| r.error(section, key, "node id"))?;
-                if raw.resolve(data_type, probe).is_none() {
-                    return Err(r.error(
-                        section,
-                        key,
-                        format!("`{text}` does not fit {data_type:?}"),
-                    ));
-                }
-                Ok(Some(raw))
-            } else if text.is_empty() && data_type != DataType::VisibleString {
-                Ok(None)
-            } else {
-                let raw = RawValue::Text(text.to_owned());
-                let probe = NodeId::new(1).map_err(|_| r.error(section, key, "node id"))?;
-                if raw.resolve(data_type, probe).is_none() {
-                    return Err(r.error(section, key, format!("`{text}` is not a {data_type:?}")));
-                }
-                Ok(Some(raw))
-            }
-        };
-        let limit = |r: &Self, key: &str| -> Result<Option<RawValue>, EdsError> {
-            if !data_type.is_integer() {
-                return Ok(None);
-            }
-            r.node_number(section, key)
-        };
         let mut name = self.text(section, "ParameterName");
         if name.is_empty() {
             name = object.map_or_else(|| format!("sub-index {sub}"), |o| format!("{o} {sub}"));
@@ -582,13 +548,59 @@ impl Reader<'_> {
             name,
             data_type,
             access,
-            default: value_of(self, "DefaultValue")?,
-            parameter_value: value_of(self, "ParameterValue")?,
-            low_limit: limit(self, "LowLimit")?,
-            high_limit: limit(self, "HighLimit")?,
+            default: self.value(section, "DefaultValue", data_type)?,
+            parameter_value: self.value(section, "ParameterValue", data_type)?,
+            low_limit: self.limit(section, "LowLimit", data_type)?,
+            high_limit: self.limit(section, "HighLimit", data_type)?,
             pdo_mapping: self.flag(section, "PDOMapping")?,
             line,
         }))
+    }
+
+    /// A value key (`DefaultValue`, `ParameterValue`) of an entry of `data_type`: a number
+    /// (possibly node-relative) that fits the type, or text of a string type.
+    fn value(
+        &self,
+        section: &str,
+        key: &str,
+        data_type: DataType,
+    ) -> Result<Option<RawValue>, EdsError> {
+        let Some(text) = self.section(section).and_then(|p| p.get(key)) else {
+            return Ok(None);
+        };
+        let raw = if data_type.is_integer() || data_type == DataType::Real32 {
+            match self.node_number(section, key)? {
+                Some(raw) => raw,
+                None => return Ok(None),
+            }
+        } else if text.is_empty() && data_type != DataType::VisibleString {
+            return Ok(None);
+        } else {
+            RawValue::Text(text.to_owned())
+        };
+        let probe = NodeId::new(1).map_err(|_| self.error(section, key, "node id"))?;
+        if raw.resolve(data_type, probe).is_none() {
+            let why = match raw {
+                RawValue::Number { .. } => format!("`{text}` does not fit {data_type:?}"),
+                RawValue::Text(_) => format!("`{text}` is not a {data_type:?}"),
+            };
+            return Err(self.error(section, key, why));
+        }
+        Ok(Some(raw))
+    }
+
+    /// A limit key (`LowLimit`, `HighLimit`): a number, possibly node-relative, for an
+    /// integer entry; none for others.
+    fn limit(
+        &self,
+        section: &str,
+        key: &str,
+        data_type: DataType,
+    ) -> Result<Option<RawValue>, EdsError> {
+        if !data_type.is_integer() {
+            return Ok(None);
+        }
+        self.node_number(section, key)
     }
 
     fn object(&mut self, index: u16, section: &str) -> Result<Option<EdsObject>, EdsError> {
