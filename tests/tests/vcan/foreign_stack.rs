@@ -10,10 +10,16 @@ use serde_json::Value;
 
 const TESTS: &str = env!("CARGO_MANIFEST_DIR");
 
-/// Starts the drive as node 1 and waits for its "ready" (sent after its boot-up message).
+/// Starts the drive as node 1 on maxon's EDS and waits for its "ready" (sent after its
+/// boot-up message).
 fn foreign_drive() -> LineProcess {
+    foreign_drive_of(&format!("{TESTS}/fixtures/eds/maxon-epos4-50-5.eds"))
+}
+
+/// [`foreign_drive`] on the EDS `eds`.
+fn foreign_drive_of(eds: &str) -> LineProcess {
     let script = format!("{TESTS}/interop/canopen_drive.py");
-    let eds = format!("{TESTS}/fixtures/eds/maxon-epos4-50-5.eds");
+    let eds = eds.to_owned();
     let iface = vcan_iface();
     // What the EDS leaves without a value, as in tests/fixtures/configs/epos4-exp1.toml;
     // the serial number (0x1018:04) stays without one. An EPOS4 keeps 0x6076 in uNm.
@@ -124,6 +130,56 @@ fn a_drive_on_python_canopens_stack_is_probed_brought_up_run_and_released() {
         "{}",
         drive.stderr()
     );
+}
+
+/// A drive on python canopen's stack that keeps 0x60C2:02 read-only (maxon's EDS with
+/// `AccessType=ro` there), at -2, -3 and -4: python canopen aborts the write of it with
+/// 0x06010002. The run's SYNC period is 10 ms, 1 x 10^-2 s: at -2 the drive holds the
+/// exponent wanted (not written); at -3 and -4 the bring-up keeps the drive's exponent
+/// and scales 0x60C2:01 to it (10, 100). Each runs, its interpolation period the SYNC
+/// period.
+#[test]
+#[ignore = "needs a vcan interface: run tests/run.sh"]
+fn a_python_canopen_drive_with_a_read_only_interpolation_exponent_is_brought_up_and_run() {
+    let dir = hil_tests::Scratch::new("vcan-foreign-ro-60c2");
+    let maxon = std::fs::read_to_string(format!("{TESTS}/fixtures/eds/maxon-epos4-50-5.eds"))
+        .expect("maxon's EDS");
+    let entry = "[60C2sub2]\r\nParameterName=Interpolation time index\r\nObjectType=0x7\r\nDataType=0x2\r\nAccessType=rww\r\nDefaultValue=-3";
+    assert!(maxon.contains(entry), "maxon's EDS changed");
+    let config = format!("{TESTS}/fixtures/configs/foreign-epos4.toml");
+    for (exponent, value) in [(-2, 1), (-3, 10), (-4, 100)] {
+        let ro = entry
+            .replace("AccessType=rww", "AccessType=ro")
+            .replace("DefaultValue=-3", &format!("DefaultValue={exponent}"));
+        let eds = dir.join(format!("ro{exponent}.eds"));
+        std::fs::write(&eds, maxon.replace(entry, &ro)).expect("write EDS");
+        let mut drive = foreign_drive_of(eds.to_str().expect("utf-8"));
+        let mcap = dir.join(format!("ro{exponent}.mcap"));
+        let (status, report) = Daemon::spawn(&config, &mcap, &[]).finish();
+        hil_tests::run_tool("kill", &["-TERM", &drive.pid().to_string()]);
+        drive.wait();
+        assert!(status.success(), "{exponent}: {report}");
+        assert_eq!(report["stop_cause"], "duration", "{exponent}: {report}");
+        let plan = &report["drive"]["plan"];
+        let writes = plan["writes"].as_array().expect("writes");
+        let sub = |s: u64| {
+            writes
+                .iter()
+                .find(|w| w["index"] == 0x60C2 && w["sub"] == s)
+        };
+        assert!(sub(2).is_none(), "{exponent}: 0x60C2:02 written: {plan}");
+        let written = sub(1).and_then(|w| w["value"].as_str()).expect("0x60C2:01");
+        assert_eq!(written, format!("0x{value:X}"), "{exponent}: {plan}");
+        let period = can_protocol::profile::interpolation_period_us(value, exponent);
+        assert_eq!(period, Some(10_000), "{exponent}");
+        let said = if exponent == -2 {
+            "0x60C2:02 is read-only and holds -2 already: not written".to_owned()
+        } else {
+            format!("0x60C2:02 is read-only at {exponent}, not -2: 0x60C2:01 = {value} instead")
+        };
+        let all = format!("{}{}", plan["kept"], plan["fallbacks"]);
+        assert!(all.contains(&said), "{exponent}: {plan}");
+    }
 }
 
 /// python canopen's master (tests/interop/canopen_master.py) on the emulated drive of
