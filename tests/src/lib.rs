@@ -122,8 +122,8 @@ impl Drop for Scratch {
     }
 }
 
-/// A fresh empty directory for one test's files (kept: [`Scratch`] removes its own).
-pub fn scratch_dir(test: &str) -> std::path::PathBuf {
+/// A fresh empty directory for one test's files.
+fn scratch_dir(test: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("hil-{test}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("create scratch dir");

@@ -11,7 +11,7 @@ use std::process::Command;
 use can_protocol::NodeId;
 use can_protocol::eds::Eds;
 use can_protocol::od::Value;
-use hil_tests::{bin_path, scratch_dir};
+use hil_tests::{Scratch, bin_path};
 use serde_json::Value as Json;
 
 const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp1.toml");
@@ -65,7 +65,7 @@ fn canopen_view(path: &std::path::Path, node: u8) -> BTreeMap<(u16, u8), Json> {
 }
 
 fn check(name: &str, eds: Option<&str>, node: u8) {
-    let dir = scratch_dir(&format!("eds-interop-{name}"));
+    let dir = Scratch::new(&format!("eds-interop-{name}"));
     let path = dir.join(format!("{name}.eds"));
     export(&path, node, eds);
     let text = std::fs::read_to_string(&path).unwrap();

@@ -2,14 +2,14 @@
 //! is a clear error naming what was wrong, a non-zero exit, and no output file left behind
 //! as if it were complete, from both binaries.
 
-use hil_tests::{refused, scratch_dir, vcan_iface};
+use hil_tests::{Scratch, refused, vcan_iface};
 
 const EXP2: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp2.toml");
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn bad_configs_and_flags_are_refused_by_both_binaries() {
-    let dir = scratch_dir("bad-input");
+    let dir = Scratch::new("bad-input");
     let mcap = dir.join("never.mcap");
     let m = mcap.to_str().expect("utf-8");
     let iface = vcan_iface();
@@ -152,5 +152,4 @@ fn bad_configs_and_flags_are_refused_by_both_binaries() {
         "notes.mcap",
         &png,
     );
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }

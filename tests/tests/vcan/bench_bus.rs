@@ -4,7 +4,7 @@
 //! from, and that both MCAPs are complete.
 
 use hil_log::{ReadBack, read_messages};
-use hil_tests::{Daemon, run_tool, scratch_dir, stop_emulator, vcan_iface};
+use hil_tests::{Daemon, Scratch, run_tool, stop_emulator, vcan_iface};
 
 const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp2.toml");
 
@@ -37,7 +37,7 @@ fn with(dir: &std::path::Path, extra: &str) -> String {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_drive_power_cycled_mid_run_gets_no_setpoint_and_is_read_by_sdo() {
-    let dir = scratch_dir("bench-power-cycle");
+    let dir = Scratch::new("bench-power-cycle");
     let config = with(&dir, "[emulator.faults]\npower_cycle_at_sync = 1500");
     let emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
     let d = Daemon::spawn(
@@ -77,7 +77,6 @@ fn a_drive_power_cycled_mid_run_gets_no_setpoint_and_is_read_by_sdo() {
             .any(|(t, _, j)| t == "/drive/event" && j.contains("PowerCycled")),
         "the injection is logged"
     );
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 #[test]
@@ -89,7 +88,7 @@ fn nmt_commands_from_another_master_stop_the_run() {
         ("000#8001", "Fault", "sdo", true),
         ("000#0201", "OperationEnabled", "tpdo", false),
     ] {
-        let dir = scratch_dir("bench-foreign-nmt");
+        let dir = Scratch::new("bench-foreign-nmt");
         let config = with(&dir, "[limits]\nsdo_timeout_ms = 200\nsdo_retries = 0");
         let (emu, d) = enabled(&dir, &config);
         run_tool("cansend", &[&vcan_iface(), frame]);
@@ -113,14 +112,13 @@ fn nmt_commands_from_another_master_stop_the_run() {
             "{frame}: logged"
         );
         complete(&dir.join("emu.mcap"));
-        std::fs::remove_dir_all(&dir).expect("clean up");
     }
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_second_sync_producer_stops_the_run_safely() {
-    let dir = scratch_dir("bench-second-sync");
+    let dir = Scratch::new("bench-second-sync");
     let (emu, d) = enabled(&dir, CONFIG);
     for _ in 0..3 {
         run_tool("cansend", &[&vcan_iface(), "080#"]);
@@ -142,13 +140,12 @@ fn a_second_sync_producer_stops_the_run_safely() {
     stop_emulator(emu);
     complete(&dir.join("d.mcap"));
     complete(&dir.join("emu.mcap"));
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_second_daemon_on_the_bus_is_refused_before_it_touches_the_drive() {
-    let dir = scratch_dir("bench-second-daemon");
+    let dir = Scratch::new("bench-second-daemon");
     let (emu, d) = enabled(&dir, CONFIG);
     // The same command again, in another terminal: it hears the first one's SYNC and its
     // commands to the drive.
@@ -184,13 +181,12 @@ fn a_second_daemon_on_the_bus_is_refused_before_it_touches_the_drive() {
     stop_emulator(emu);
     complete(&dir.join("d.mcap"));
     complete(&second);
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn an_emcy_is_logged_with_its_meaning() {
-    let dir = scratch_dir("bench-emcy-meaning");
+    let dir = Scratch::new("bench-emcy-meaning");
     let (emu, d) = enabled(&dir, CONFIG);
     // DC link overvoltage, error register generic + voltage.
     run_tool("cansend", &[&vcan_iface(), "081#1032050000000000"]);
@@ -213,14 +209,13 @@ fn an_emcy_is_logged_with_its_meaning() {
                 && j.contains("\"meaning\":\"DC link overvoltage\"")),
         "and in the drive state record"
     );
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn error_frames_on_vcan0_are_counted_by_both_and_bus_off_stops_the_run() {
     use socketcan::{CanErrorFrame, CanSocket, Socket};
-    let dir = scratch_dir("bench-error-frames");
+    let dir = Scratch::new("bench-error-frames");
     let (emu, d) = enabled(&dir, CONFIG);
     // From a raw socket, as a controller driver would: error-passive (with counters),
     // then bus-off.
@@ -259,7 +254,6 @@ fn error_frames_on_vcan0_are_counted_by_both_and_bus_off_stops_the_run() {
             .any(|(t, _, j)| t == "/drive/event" && j.contains("error_passive")),
         "the emulator counts and logs them too"
     );
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 /// Sets the interface up again when dropped, so a failing test still leaves a bus.
@@ -276,7 +270,7 @@ impl Drop for UpAgain {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_down_or_missing_interface_is_refused_before_anything_with_the_fix() {
-    let dir = scratch_dir("bench-iface-check");
+    let dir = Scratch::new("bench-iface-check");
     let iface = vcan_iface();
     let mcap = dir.join("d.mcap");
     let _up = UpAgain;
@@ -304,7 +298,6 @@ fn a_down_or_missing_interface_is_refused_before_anything_with_the_fix() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("`nosuchcan4` does not exist"), "{err}");
     assert!(!mcap.exists());
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 /// Experiment 2's config for one axis of a two-axis bench on vcan0: at `period_us` (10 ms:
@@ -330,7 +323,7 @@ fn axis(dir: &std::path::Path, name: &str, period_us: u32, cycle: &str, bus: &st
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn two_drives_on_one_bus_each_under_its_own_daemon_one_following_the_others_sync() {
-    let dir = scratch_dir("bench-two-axes");
+    let dir = Scratch::new("bench-two-axes");
     let first = axis(&dir, "first.toml", 10_000, "", "");
     let emu1 = hil_tests::emulator(&first, &dir.join("emu1.mcap"), &[]);
     let emu2 = hil_tests::emulator(&first, &dir.join("emu2.mcap"), &["--node-id", "2"]);
@@ -418,7 +411,6 @@ fn two_drives_on_one_bus_each_under_its_own_daemon_one_following_the_others_sync
             .any(|(t, _, j)| t == "/emulator/can/rx" && j.contains("\"text\":\"202#0F00")),
         "the second drive enabled by its daemon"
     );
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 /// A SYNC producer that is not a daemon, every 10 ms on the kernel's timer
@@ -440,7 +432,7 @@ fn sync_producer() -> hil_tests::LineProcess {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_follower_stops_when_a_second_sync_producer_joins_the_one_it_follows() {
-    let dir = scratch_dir("bench-followed-joined");
+    let dir = Scratch::new("bench-followed-joined");
     let config = axis(&dir, "follower.toml", 10_000, "sync_producer = false", "");
     let emu = hil_tests::emulator(&config, &dir.join("emu.mcap"), &[]);
     let plc = sync_producer();
@@ -464,5 +456,4 @@ fn a_follower_stops_when_a_second_sync_producer_joins_the_one_it_follows() {
     stop_emulator(emu);
     complete(&mcap);
     complete(&dir.join("emu.mcap"));
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }

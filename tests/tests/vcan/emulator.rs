@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use can_protocol::bus::SocketCanBus;
 use can_protocol::text::parse_log_line;
 use hil_log::read_messages;
-use hil_tests::{LineProcess, bin_path, run_tool, scratch_dir, vcan_iface};
+use hil_tests::{LineProcess, Scratch, bin_path, run_tool, vcan_iface};
 
 use super::candump;
 
@@ -34,7 +34,7 @@ fn terminate(mut child: Child) -> std::process::ExitStatus {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn emulator_process_answers_cansend_nmt_and_sdo() {
     let iface = vcan_iface();
-    let dir = scratch_dir("emu-vcan");
+    let dir = Scratch::new("emu-vcan");
     let mcap = dir.join("emulator.mcap");
     let probe_tx = SocketCanBus::open(&iface).expect("open");
     let dump = candump(&probe_tx);
@@ -95,13 +95,12 @@ fn emulator_process_answers_cansend_nmt_and_sdo() {
             .iter()
             .any(|(t, _, j)| t == "/emulator/can/tx" && j.contains("585#4300100092010200"))
     );
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn emulator_refuses_a_missing_interface_and_writes_nothing() {
-    let dir = scratch_dir("emu-noiface");
+    let dir = Scratch::new("emu-noiface");
     let mcap = dir.join("x.mcap");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp1.toml");
     let out = Command::new(bin_path("plant-emulator"))
@@ -112,7 +111,6 @@ fn emulator_refuses_a_missing_interface_and_writes_nothing() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nosuchcan3"));
     assert!(!mcap.exists(), "no output left behind");
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 /// Another run's MCAP at `--mcap` is refused, naming it, and left as it was; with
@@ -120,7 +118,7 @@ fn emulator_refuses_a_missing_interface_and_writes_nothing() {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn the_emulator_overwrites_no_log_without_being_told() {
-    let dir = scratch_dir("emu-no-overwrite");
+    let dir = Scratch::new("emu-no-overwrite");
     let mcap = dir.join("taken.mcap");
     std::fs::write(&mcap, b"another run's log").expect("write");
     let config = hil_tests::repo_config("paper-exp2.toml");
@@ -158,5 +156,4 @@ fn the_emulator_overwrites_no_log_without_being_told() {
     hil_tests::stop_emulator(emu);
     let back = read_messages(&std::fs::read(&mcap).expect("read")).expect("an MCAP");
     assert!(!back.truncated);
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }

@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use hil_log::read_messages;
-use hil_tests::{Daemon, LineProcess, run_tool, scratch_dir, stop_emulator, vcan_iface};
+use hil_tests::{Daemon, LineProcess, Scratch, run_tool, stop_emulator, vcan_iface};
 use serde_json::Value;
 
 const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp2.toml");
@@ -34,7 +34,7 @@ fn disabled(state: &Value) -> bool {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn emulator_killed_mid_run_ends_in_the_safe_stop() {
-    let dir = scratch_dir("fault-kill-emu");
+    let dir = Scratch::new("fault-kill-emu");
     let (mut emu, d) = enabled_run(&dir, "600");
     // The kill waits for the drive's first TPDO1 in the cycle (its TPDOs answer SYNC, and
     // only the cycle sends SYNC): before it, the daemon has no state of the drive to report.
@@ -59,7 +59,6 @@ fn emulator_killed_mid_run_ends_in_the_safe_stop() {
     // The emulator's MCAP was cut by SIGKILL: readable up to its last flushed chunk.
     let emu_log = readable(&dir.join("emu.mcap"));
     assert!(emu_log.truncated);
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 #[test]
@@ -67,7 +66,7 @@ fn emulator_killed_mid_run_ends_in_the_safe_stop() {
 fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
     use can_protocol::bus::Bus;
     use can_protocol::emcy::Emcy;
-    let dir = scratch_dir("fault-kill-daemon");
+    let dir = Scratch::new("fault-kill-daemon");
     let (emu, mut d) = enabled_run(&dir, "600");
     // Open before the kill: the drive's EMCY comes after it. The kill waits for the
     // cycle's first SYNC ("drive enabled" is said just before the cycle thread starts).
@@ -118,13 +117,12 @@ fn daemon_killed_mid_run_the_drive_zeroes_its_torque_itself() {
         reaction_ms <= 1000.0,
         "fault reaction {reaction_ms} ms after the last SYNC"
     );
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn an_emcy_from_cansend_ends_in_the_safe_stop() {
-    let dir = scratch_dir("fault-cansend-emcy");
+    let dir = Scratch::new("fault-cansend-emcy");
     let (emu, d) = enabled_run(&dir, "600");
     // Node 1, error code 0x2310 (current), error register 0x03.
     run_tool("cansend", &[&vcan_iface(), "081#1023030000000000"]);
@@ -136,13 +134,12 @@ fn an_emcy_from_cansend_ends_in_the_safe_stop() {
     stop_emulator(emu);
     assert!(!readable(&dir.join("d.mcap")).truncated);
     assert!(!readable(&dir.join("emu.mcap")).truncated);
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
-    let dir = scratch_dir("fault-wrong-length");
+    let dir = Scratch::new("fault-wrong-length");
     let (emu, d) = enabled_run(&dir, "600");
     // On the drive's TPDO ids, with the wrong lengths: the daemon must not use them.
     for f in ["181#0102", "281#01", "181#01020304050607"] {
@@ -157,13 +154,12 @@ fn wrong_length_feedback_look_alikes_are_rejected_and_counted() {
     assert_eq!(v["rejected_frames"], 3, "{v}");
     assert!(disabled(&v["final_state"]), "{v}");
     stop_emulator(emu);
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_cangen_flood_crashes_neither_process() {
-    let dir = scratch_dir("fault-cangen");
+    let dir = Scratch::new("fault-cangen");
     let (emu, d) = enabled_run(&dir, "5");
     // 2000 random frames: random ids, lengths and data, as fast as cangen sends them.
     run_tool(
@@ -194,7 +190,6 @@ fn a_cangen_flood_crashes_neither_process() {
     stop_emulator(emu);
     assert!(!readable(&dir.join("d.mcap")).truncated);
     assert!(!readable(&dir.join("emu.mcap")).truncated);
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 /// `paper-exp2.toml` with an `[emulator.faults]` section appended, in `dir`.
@@ -210,7 +205,7 @@ fn config_with_faults(dir: &std::path::Path, faults: &str) -> String {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
     for (len, cause) in [(3, "duration"), (8, "no_feedback")] {
-        let dir = scratch_dir("fault-drop-burst");
+        let dir = Scratch::new("fault-drop-burst");
         let config = config_with_faults(
             &dir,
             &format!("drop_burst_start = 300\ndrop_burst_len = {len}"),
@@ -245,14 +240,13 @@ fn dropped_tpdo_bursts_below_and_above_the_miss_limit() {
                 .any(|(t, _, j)| t == "/drive/event" && j.contains("Injected")),
             "the drops are logged"
         );
-        std::fs::remove_dir_all(&dir).expect("clean up");
     }
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_second_nodes_sdo_write_is_logged_and_its_rpdo_stops_the_run() {
-    let dir = scratch_dir("fault-second-sender");
+    let dir = Scratch::new("fault-second-sender");
     let (emu, d) = enabled_run(&dir, "600");
     // Another node writes an object the run does not set (0x2000:01, which the drive does
     // not have): warned of and logged, and the run goes on.
@@ -288,7 +282,6 @@ fn a_second_nodes_sdo_write_is_logged_and_its_rpdo_stops_the_run() {
             .any(|(t, _, j)| t == "/drive/event" && j.contains("RpdoOverwrite")),
         "two RPDOs in one cycle (the other node's and the daemon's) are detected and logged by the drive"
     );
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 fn emulator(mcap: &std::path::Path) -> LineProcess {
@@ -368,7 +361,7 @@ fn sdo_upload(bus: &dyn can_protocol::bus::Bus, index: u16) -> Vec<u8> {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn interface_down_mid_run_the_daemon_stops_and_the_drive_faults() {
-    let dir = scratch_dir("fault-link-down");
+    let dir = Scratch::new("fault-link-down");
     let (emu, d) = enabled_run(&dir, "600");
     let up = LinkUpOnDrop;
     run_tool("ip", &["link", "set", &vcan_iface(), "down"]);
@@ -399,7 +392,6 @@ fn interface_down_mid_run_the_daemon_stops_and_the_drive_faults() {
         code == 0x8700 || code == 0x8130,
         "SYNC or heartbeat loss: 0x{code:04X}"
     );
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }
 
 /// Unmounts the test's tmpfs when dropped, whatever the test's outcome.
@@ -418,7 +410,7 @@ impl Drop for Unmount {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_full_disk_stops_the_run_with_log_failed() {
-    let dir = scratch_dir("fault-full-disk");
+    let dir = Scratch::new("fault-full-disk");
     let small = dir.join("small");
     std::fs::create_dir_all(&small).expect("mkdir");
     let mounted = std::process::Command::new("mount")
@@ -451,5 +443,4 @@ fn a_full_disk_stops_the_run_with_log_failed() {
     stop_emulator(emu);
     assert!(!readable(&dir.join("emu.mcap")).truncated);
     drop(_unmount);
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }

@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use hil_tests::{Daemon, LineProcess, python, scratch_dir, vcan_iface};
+use hil_tests::{Daemon, LineProcess, Scratch, python, vcan_iface};
 use serde_json::Value;
 
 const TESTS: &str = env!("CARGO_MANIFEST_DIR");
@@ -71,7 +71,7 @@ fn probe() -> Value {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_drive_on_python_canopens_stack_is_probed_brought_up_run_and_released() {
-    let dir = scratch_dir("vcan-foreign-stack");
+    let dir = Scratch::new("vcan-foreign-stack");
     let mut drive = foreign_drive();
 
     // Objects the maker left without a value (the serial number, the device name) are
@@ -141,7 +141,7 @@ fn a_drive_on_python_canopens_stack_is_probed_brought_up_run_and_released() {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_python_canopen_drive_with_a_read_only_interpolation_exponent_is_brought_up_and_run() {
-    let dir = hil_tests::Scratch::new("vcan-foreign-ro-60c2");
+    let dir = Scratch::new("vcan-foreign-ro-60c2");
     let maxon = std::fs::read_to_string(format!("{TESTS}/fixtures/eds/maxon-epos4-50-5.eds"))
         .expect("maxon's EDS");
     let entry = "[60C2sub2]\r\nParameterName=Interpolation time index\r\nObjectType=0x7\r\nDataType=0x2\r\nAccessType=rww\r\nDefaultValue=-3";
@@ -208,7 +208,7 @@ fn mastered_by_python(config: &str, eds: &std::path::Path, emu_mcap: &std::path:
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn python_canopens_cia402_master_remaps_enables_and_moves_the_emulated_drive() {
-    let dir = scratch_dir("vcan-foreign-master");
+    let dir = Scratch::new("vcan-foreign-master");
     let builtin = format!("{TESTS}/../configs/paper-exp1.toml");
     let exported = dir.join("drive.eds");
     let out = std::process::Command::new(hil_tests::bin_path("plant-emulator"))

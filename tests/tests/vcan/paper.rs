@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use hil_log::read_messages;
-use hil_tests::{Daemon, analyze, bin_path, scratch_dir, stop_emulator};
+use hil_tests::{Daemon, Scratch, analyze, bin_path, stop_emulator};
 use serde_json::Value;
 
 const EXP1: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-exp1.toml");
@@ -149,7 +149,7 @@ fn paper_experiments_in_asap_pace_are_the_in_process_loop_exactly() {
         ("experiment 2", EXP2),
         ("discrete (CM-low)", DISCRETE),
     ] {
-        let dir = scratch_dir("paper-asap");
+        let dir = Scratch::new("paper-asap");
         let slack = vm_slack(config, &dir);
         let run = on_vcan(&slack, &dir, &["--pace", "asap", "--duration", "10"], &[]);
         assert_clean_stop(&run.json);
@@ -172,7 +172,6 @@ fn paper_experiments_in_asap_pace_are_the_in_process_loop_exactly() {
         assert_eq!(a["truncated"], false);
         assert_verdict(config, &a);
         table.push(summary(name, &a));
-        std::fs::remove_dir_all(&dir).expect("clean up");
     }
     eprintln!(
         "asap, sync clock, 1 kHz, 10 s on vcan0:\n{}",
@@ -253,7 +252,7 @@ fn timing_line(v: &Value) -> String {
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn paper_experiments_in_realtime_pace_at_1_khz() {
     for (name, config) in [("experiment 1", EXP1), ("experiment 2", EXP2)] {
-        let dir = scratch_dir("paper-realtime");
+        let dir = Scratch::new("paper-realtime");
         let recording = recording_config(config, &dir);
         let run = on_vcan(
             &recording,
@@ -288,14 +287,13 @@ fn paper_experiments_in_realtime_pace_at_1_khz() {
             // design assumed. Recorded, and the stop is still orderly.
             eprintln!("{name}: the host did not hold 1 kHz; verdict not compared");
         }
-        std::fs::remove_dir_all(&dir).expect("clean up");
     }
 }
 
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn wall_clock_runs_record_their_timing() {
-    let dir = scratch_dir("paper-wall");
+    let dir = Scratch::new("paper-wall");
     let recording = recording_config(EXP2, &dir);
     let run = on_vcan(
         &recording,
@@ -344,5 +342,4 @@ fn wall_clock_runs_record_their_timing() {
         samples.len()
     );
     eprintln!("{}", summary("experiment 2, wall", &run.analysis()));
-    std::fs::remove_dir_all(&dir).expect("clean up");
 }

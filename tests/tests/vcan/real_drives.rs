@@ -4,7 +4,7 @@
 
 use std::process::Command;
 
-use hil_tests::{Daemon, analyze, bin_path, emulator, scratch_dir, stop_emulator, vcan_iface};
+use hil_tests::{Daemon, Scratch, analyze, bin_path, emulator, stop_emulator, vcan_iface};
 use serde_json::Value;
 
 const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures");
@@ -152,7 +152,7 @@ fn run_and_analyze(drive: &str, node: u8, dir: &std::path::Path) -> (Value, Valu
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn vendor_drives_checked_probed_and_run_like_the_default_drive() {
-    let dir = scratch_dir("vcan-real-drives");
+    let dir = Scratch::new("vcan-real-drives");
     let epos = check("epos4", "maxon-epos4-50-5.eds");
     let c5e = check("c5e", "nanotec-c5e-2-09.eds");
     let ipos = check("ipos", "technosoft-ipos-d-v1.04.eds");
@@ -260,7 +260,6 @@ fn vendor_drives_checked_probed_and_run_like_the_default_drive() {
     assert_eq!(p["state"], "switch on disabled", "left disabled: {p}");
     assert_eq!(p["mode_display"], 0, "no mode was set: {p}");
     stop_emulator(emu);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// What real drives do differently with a master's requests (ARCHITECTURE.md, Real drives), all at once
@@ -272,7 +271,7 @@ fn vendor_drives_checked_probed_and_run_like_the_default_drive() {
 #[test]
 #[ignore = "needs a vcan interface: run tests/run.sh"]
 fn a_drive_with_the_quirks_of_real_ones_is_brought_up_and_run() {
-    let dir = scratch_dir("vcan-quirky-drive");
+    let dir = Scratch::new("vcan-quirky-drive");
     let cfg = hil_tests::config_with(
         &dir,
         "paper-exp1.toml",
@@ -320,5 +319,4 @@ fn a_drive_with_the_quirks_of_real_ones_is_brought_up_and_run() {
     let after = probe(1, 8);
     assert_eq!(after["mode_display"], 10, "{after}");
     stop_emulator(emu);
-    std::fs::remove_dir_all(&dir).ok();
 }
