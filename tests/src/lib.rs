@@ -412,3 +412,9 @@ pub fn fixture_eds(name: &str) -> String {
     ))
     .expect("fixture EDS")
 }
+
+/// A run's JSON report stopped for `cause` (its `stop_cause`); the report in the failure.
+#[track_caller]
+pub fn assert_stop(report: &Value, cause: &str) {
+    assert_eq!(report["stop_cause"], cause, "{report}");
+}

@@ -336,7 +336,7 @@ fn cycle_records_off_leaves_an_mcap_without_per_cycle_records() {
         .output()
         .unwrap();
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["stop_cause"], "duration", "{v}");
+    hil_tests::assert_stop(&v, "duration");
     assert_eq!(v["cycles"], 500);
     assert!(v["emulator_mcap"].is_null(), "{v}");
     assert!(!dir.join("quiet-emulator.mcap").exists());
@@ -385,7 +385,7 @@ fn frames_and_plant_events_off_leave_out_only_their_topics() {
             .output()
             .unwrap();
         let v: Value = serde_json::from_slice(&out.stdout).unwrap();
-        assert_eq!(v["stop_cause"], "duration", "{v}");
+        hil_tests::assert_stop(&v, "duration");
         let emulator = std::path::PathBuf::from(v["emulator_mcap"].as_str().unwrap());
         (topics(&mcap), topics(&emulator))
     };

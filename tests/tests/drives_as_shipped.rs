@@ -102,7 +102,7 @@ fn a_drive_giving_its_rated_torque_in_micro_newton_metres_is_scaled_in_them() {
 
     let mcap = dir.join("run.mcap");
     let report = json_ok(&daemon_run(&cfg, &mcap, &[]));
-    assert_eq!(report["stop_cause"], "duration", "{report}");
+    hil_tests::assert_stop(&report, "duration");
     // The torque the emulated motor receives is the torque the controller commanded, to
     // within half a per mille of 0.513 Nm (the command's quantisation).
     let commands: Vec<f64> = messages(&mcap, "/control/cycle")
@@ -250,7 +250,7 @@ fn a_drive_that_needs_two_keys_is_refused_once_naming_both() {
         "rated_torque_mnm = 10000\nmax_torque_permille = 3000",
     );
     let report = json_ok(&daemon_run(&cfg, &dir.join("ok.mcap"), &[]));
-    assert_eq!(report["stop_cause"], "duration", "{report}");
+    hil_tests::assert_stop(&report, "duration");
 }
 
 /// The EPOS4's EDS, commissioned (0x6076 10 Nm in uNm, its modes), with `change` made to
@@ -274,7 +274,7 @@ fn checked_and_run(dir: &Path, eds: &Path) -> Value {
     let mcap = dir.join("run.mcap");
     let out = daemon_run(&cfg, &mcap, &["--overwrite"]);
     let report = json_ok(&out);
-    assert_eq!(report["stop_cause"], "duration", "{report}");
+    hil_tests::assert_stop(&report, "duration");
     let plan = &report["drive"]["plan"];
     // The bring-up says each fallback once, however often it planned again.
     let log = String::from_utf8_lossy(&out.stderr);

@@ -104,7 +104,7 @@ fn loses_nothing(tag: &str, pace: &str, extra: &str) {
     let cfg = hil_tests::config_with(&dir, "paper-exp1.toml", extra);
     let mcap = dir.join("run.mcap");
     let r = run(cfg.to_str().unwrap(), pace, "1", &mcap);
-    assert_eq!(r["stop_cause"], "duration", "{r}");
+    hil_tests::assert_stop(&r, "duration");
     assert_eq!(r["mcap_dropped"], 0, "{r}");
     assert_eq!(records(&mcap, &["/control/cycle"]).len(), 1000);
     let truth = records(&dir.join("run-emulator.mcap"), &["/plant/sync"]);
@@ -149,7 +149,7 @@ fn a_lockstep_run_s_logs_are_on_its_simulated_timeline() {
     let dir = Scratch::new("lockstep-timeline");
     let mcap = dir.join("run.mcap");
     let r = run(&config("paper-exp1.toml"), "lockstep", "2", &mcap);
-    assert_eq!(r["stop_cause"], "duration", "{r}");
+    hil_tests::assert_stop(&r, "duration");
     let read = |p: &Path| read_messages(&std::fs::read(p).unwrap()).unwrap().messages;
     let (daemon, drive) = (read(&mcap), read(&dir.join("run-emulator.mcap")));
     let times = |msgs: &[(String, u64, String)], topic: &str| -> Vec<i64> {
@@ -586,7 +586,7 @@ fn an_unconfirmed_safe_stop_in_lockstep_lasts_its_timeout_in_virtual_time() {
         })
         .collect();
     for (r, _) in &runs {
-        assert_eq!(r["stop_cause"], "no_feedback", "{r}");
+        hil_tests::assert_stop(r, "no_feedback");
         assert_eq!(r["rejected_frames"], 2 * (5 + 1000), "{r}");
     }
     assert!(runs[0].1 == runs[1].1, "the same frames at the same times");

@@ -270,7 +270,7 @@ fn a_log_that_cannot_be_written_is_a_fault() {
     );
     let v = report(&out);
     assert_eq!(out.status.code(), Some(1), "{v}");
-    assert_eq!(v["stop_cause"], "log_failed", "{v}");
+    hil_tests::assert_stop(&v, "log_failed");
     assert_eq!(v["stop_confirmed"], true, "the safe stop went through: {v}");
     let e = v["log_error"].as_str().expect("the error in the report");
     assert!(e.contains("full") && e.contains("File too large"), "{e}");
@@ -294,7 +294,7 @@ fn a_log_that_cannot_be_written_is_a_fault() {
         300_000,
     );
     let v = report(&out);
-    assert_eq!(v["stop_cause"], "duration", "{v}");
+    hil_tests::assert_stop(&v, "duration");
     assert_eq!(v["cycles"], 20_000, "{v}");
     assert!(
         v["log_error"]
@@ -320,7 +320,7 @@ fn memory_does_not_grow_with_the_run() {
             &["--pace", "asap", "--duration", seconds],
         );
         let v = report(&out);
-        assert_eq!(v["stop_cause"], "duration", "{v}");
+        hil_tests::assert_stop(&v, "duration");
         v["heap_peak_bytes"].as_u64().unwrap()
     };
     let (short, long) = (peak("10"), peak("300"));

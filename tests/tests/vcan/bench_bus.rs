@@ -47,7 +47,7 @@ fn a_drive_power_cycled_mid_run_gets_no_setpoint_and_is_read_by_sdo() {
     );
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(1));
-    assert_eq!(v["stop_cause"], "drive_rebooted", "{v}");
+    hil_tests::assert_stop(&v, "drive_rebooted");
     assert_eq!(v["final_state_from"], "sdo", "{v}");
     assert_eq!(v["final_state"], "SwitchOnDisabled", "{v}");
     assert_eq!(v["stop_confirmed"], true, "{v}");
@@ -125,7 +125,7 @@ fn a_second_sync_producer_stops_the_run_safely() {
     }
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(1));
-    assert_eq!(v["stop_cause"], "second_sync_producer", "{v}");
+    hil_tests::assert_stop(&v, "second_sync_producer");
     // The interface check ran: vcan0 is virtual, so its bit rate was not checked.
     assert_eq!(v["interface"]["virtual_interface"], true, "{v}");
     assert!(v["frames_stamped_on_read"].is_u64(), "{v}");
@@ -175,7 +175,7 @@ fn a_second_daemon_on_the_bus_is_refused_before_it_touches_the_drive() {
     run_tool("kill", &["-INT", &d.pid().to_string()]);
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(130), "{v}");
-    assert_eq!(v["stop_cause"], "sigint", "{v}");
+    hil_tests::assert_stop(&v, "sigint");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert_eq!(v["drive"]["released"], true, "{v}");
     stop_emulator(emu);
@@ -191,7 +191,7 @@ fn an_emcy_is_logged_with_its_meaning() {
     // DC link overvoltage, error register generic + voltage.
     run_tool("cansend", &[&vcan_iface(), "081#1032050000000000"]);
     let (_, v) = d.finish();
-    assert_eq!(v["stop_cause"], "emcy", "{v}");
+    hil_tests::assert_stop(&v, "emcy");
     stop_emulator(emu);
     let daemon = complete(&dir.join("d.mcap"));
     assert!(
@@ -226,7 +226,7 @@ fn error_frames_on_vcan0_are_counted_by_both_and_bus_off_stops_the_run() {
     raw.write_frame(&bus_off).expect("write bus-off");
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(1));
-    assert_eq!(v["stop_cause"], "bus_off", "{v}");
+    hil_tests::assert_stop(&v, "bus_off");
     assert_eq!(v["can_errors"]["error_passive"], 1, "{v}");
     assert_eq!(v["can_errors"]["bus_off"], 1, "{v}");
     assert_eq!(v["error_counters_max"][0], 130, "{v}");
@@ -380,7 +380,7 @@ fn two_drives_on_one_bus_each_under_its_own_daemon_one_following_the_others_sync
     let b = Daemon::spawn(&config, &mcap, &args);
     let (status, v) = b.finish();
     assert_eq!(status.code(), Some(0), "{v}");
-    assert_eq!(v["stop_cause"], "duration", "{v}");
+    hil_tests::assert_stop(&v, "duration");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert_eq!(v["drive"]["released"], true, "{v}");
     eprintln!(
@@ -397,7 +397,7 @@ fn two_drives_on_one_bus_each_under_its_own_daemon_one_following_the_others_sync
     run_tool("kill", &["-INT", &a.pid().to_string()]);
     let (status, v) = a.finish();
     assert_eq!(status.code(), Some(130), "{v}");
-    assert_eq!(v["stop_cause"], "sigint", "{v}");
+    hil_tests::assert_stop(&v, "sigint");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     stop_emulator(emu1);
     stop_emulator(emu2);
@@ -446,7 +446,7 @@ fn a_follower_stops_when_a_second_sync_producer_joins_the_one_it_follows() {
     drop(second);
     drop(plc);
     assert_eq!(status.code(), Some(1), "{v}");
-    assert_eq!(v["stop_cause"], "sync_period", "{v}");
+    hil_tests::assert_stop(&v, "sync_period");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert_eq!(v["drive"]["released"], true, "{v}");
     eprintln!(

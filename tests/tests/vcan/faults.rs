@@ -128,7 +128,7 @@ fn an_emcy_from_cansend_ends_in_the_safe_stop() {
     run_tool("cansend", &[&vcan_iface(), "081#1023030000000000"]);
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(1));
-    assert_eq!(v["stop_cause"], "emcy", "{v}");
+    hil_tests::assert_stop(&v, "emcy");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert!(disabled(&v["final_state"]), "{v}");
     stop_emulator(emu);
@@ -257,7 +257,7 @@ fn a_second_nodes_sdo_write_is_logged_and_its_rpdo_stops_the_run() {
     d.wait_for("this run's RPDO to node 1, from another master mid-run");
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(1), "{v}");
-    assert_eq!(v["stop_cause"], "foreign_setpoint", "{v}");
+    hil_tests::assert_stop(&v, "foreign_setpoint");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert!(disabled(&v["final_state"]), "{v}");
     stop_emulator(emu);
@@ -369,7 +369,7 @@ fn interface_down_mid_run_the_daemon_stops_and_the_drive_faults() {
     // bus that is down, and reports it unconfirmed.
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(1), "{v}");
-    assert_eq!(v["stop_cause"], "bus_error", "{v}");
+    hil_tests::assert_stop(&v, "bus_error");
     assert_eq!(v["stop_confirmed"], false, "{v}");
     assert!(!readable(&dir.join("d.mcap")).truncated);
     // By now (over 1 s without SYNC or heartbeat) the drive has faulted on its own; its
@@ -431,7 +431,7 @@ fn a_full_disk_stops_the_run_with_log_failed() {
     );
     let (status, v) = d.finish();
     assert_eq!(status.code(), Some(1), "{v}");
-    assert_eq!(v["stop_cause"], "log_failed", "{v}");
+    hil_tests::assert_stop(&v, "log_failed");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     let e = v["log_error"].as_str().expect("the error in the report");
     assert!(

@@ -87,7 +87,7 @@ fn a_drive_on_python_canopens_stack_is_probed_brought_up_run_and_released() {
     let mcap = dir.join("foreign.mcap");
     let (status, report) = Daemon::spawn(&config, &mcap, &[]).finish();
     assert!(status.success(), "{report}");
-    assert_eq!(report["stop_cause"], "duration", "{report}");
+    hil_tests::assert_stop(&report, "duration");
     assert_eq!(report["final_state"], "SwitchOnDisabled", "{report}");
     assert_eq!(report["drive"]["released"], true, "{report}");
     // 5 s at 100 Hz (periods the VM held the cycle past are overruns), and the loop

@@ -79,7 +79,7 @@ fn fraction(a: &Value, partition: &str) -> f64 {
 }
 
 fn assert_clean_stop(v: &Value) {
-    assert_eq!(v["stop_cause"], "duration", "{v}");
+    hil_tests::assert_stop(v, "duration");
     assert_eq!(v["stop_confirmed"], true, "{v}");
     assert_eq!(v["final_state"], "SwitchOnDisabled", "{v}");
 }

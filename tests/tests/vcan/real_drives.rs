@@ -297,7 +297,7 @@ fn a_drive_with_the_quirks_of_real_ones_is_brought_up_and_run() {
     d.wait_for("confirmed cyclic synchronous torque in 0x6061 after 1.");
     let (status, report) = d.finish();
     assert!(status.success(), "{report}");
-    assert_eq!(report["stop_cause"], "duration", "{report}");
+    hil_tests::assert_stop(&report, "duration");
     assert_eq!(report["cycles"], 1000, "{report}");
     let plan = &report["drive"]["plan"];
     let writes = plan["writes"].as_array().expect("writes");
